@@ -1,0 +1,170 @@
+"""One typed configuration for ROPNet; every default is the paper's value.
+
+Sections mirror the paper: the context-guided module (Sec. 3.2, App. A), the TFMR module
+(Sec. 3.3, App. A-B), the losses (Sec. 3.4, App. A), the pair protocol (Sec. 4.3, RPMNet's) and
+training (App. B). Where the paper is silent the value follows RPMNet, which ROPNet builds on, and
+the field's docstring says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from ropnet_core.errors import InputError
+
+__all__ = [
+    'CGConfig',
+    'LossConfig',
+    'ModelConfig',
+    'PairConfig',
+    'TFMRConfig',
+    'TrainConfig',
+    'config_from_dict',
+    'config_to_dict',
+]
+
+
+@dataclass(frozen=True)
+class CGConfig:
+    """Context-guided module: PointNet encoder and the two decoders (App. A)."""
+
+    in_channels: int = 3
+    """Encoder input channels: 3 (xyz)."""
+    encoder_channels: tuple[int, ...] = (64, 64, 64, 128, 512)
+    transform_decoder_channels: tuple[int, ...] = (512, 512, 256, 7)
+    overlap_decoder_channels: tuple[int, ...] = (512, 512, 256, 2)
+    factorized_overlap_decoder: bool = True
+    """Split the overlap decoder's first layer into a per-point and a per-cloud part (exact)."""
+
+
+@dataclass(frozen=True)
+class TFMRConfig:
+    """Transformer-based feature matching removal (Sec. 3.3, App. A-B)."""
+
+    num_neighbors: int = 64
+    """k of the PPF neighbourhood (RPMNet's value; the paper does not state it)."""
+    radius: float = 0.3
+    """Ball-query radius of the PPF neighbourhood (RPMNet's value)."""
+    local_channels: tuple[int, ...] = (64, 128, 192)
+    """Shared MLP mu_theta over [m_i, m_i - x, PPF_i]; the last is C_p."""
+    attention_channels: int = 192
+    """Output channels of each offset-attention block (192 in the paper)."""
+    num_attention_blocks: int = 4
+    qk_reduction: int = 4
+    """C_0 = attention_channels / qk_reduction (PCT's choice)."""
+    group_norm_groups: int = 8
+    top_n1: int = 448
+    """Source points kept by overlap score."""
+    top_prob_train: float = 0.6
+    top_prob_test: float = 0.4
+    top_k_train: int = 3
+    top_k_test: int = 1
+    iters_train: int = 1
+    iters_test: int = 2
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The whole network."""
+
+    cg: CGConfig = field(default_factory=CGConfig)
+    tfmr: TFMRConfig = field(default_factory=TFMRConfig)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights (App. A) and the overlap label threshold (App. B)."""
+
+    weight_fin: float = 1.0
+    weight_ol: float = 0.1
+    weight_init: float = 1.0
+    overlap_threshold: float = 0.05
+    weight_similarity: float = 0.0
+    """Dense similarity supervision (not in the paper; 0 keeps the paper's loss)."""
+    similarity_temperature: float = 0.1
+    overlap_pos_weight: float = 1.0
+    """Weight of the positive class in L_ol (1 = the paper's plain cross-entropy)."""
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """Pair generation protocol (Sec. 4.3, following RPMNet)."""
+
+    num_points: int = 1024
+    """Points sampled independently for source and target ("twice sample")."""
+    keep_ratio: float = 0.7
+    """Fraction kept by the random-plane crop: 717 of 1024."""
+    rot_max_deg: float = 45.0
+    trans_max: float = 0.5
+    noise_sigma: float = 0.01
+    noise_clip: float = 0.05
+    """RPMNet's clip of the Gaussian noise (5 sigma)."""
+    noise: bool = True
+    flip: bool = True
+    """Horizontal flip augmentation (training only)."""
+    overlap_threshold: float = 0.05
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (App. B)."""
+
+    lr: float = 1e-4
+    batch_size: int = 8
+    epochs: int = 600
+    restart_first: int = 40
+    """Cosine annealing with warm restarts: first restart after this many epochs."""
+    restart_mult: int = 2
+    weight_decay: float = 0.0
+    warmup_steps: int = 0
+    seed: int = 0
+    bf16: bool = False
+    grad_clip: float = 0.0
+
+
+_T = TypeVar('_T')
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """Nested plain dict of a config dataclass (tuples become lists)."""
+    def convert(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: convert(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [convert(v) for v in value]
+        return value
+    return convert(config)
+
+
+def config_from_dict(cls: type[_T], data: dict[str, Any] | None) -> _T:
+    """Build ``cls`` from a (partial) nested dict; unknown keys raise :class:`InputError`.
+
+    Args:
+        cls: a config dataclass type.
+        data: nested mapping, e.g. from YAML; missing keys keep their defaults.
+    """
+    data = dict(data or {})
+    kwargs: dict[str, Any] = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise InputError(f'{cls.__name__}: unknown keys {unknown}; valid: {sorted(fields)}')
+    for name, value in data.items():
+        default = getattr(cls(), name)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(value, dict):
+                raise InputError(f'{cls.__name__}.{name} must be a mapping, got {value!r}')
+            kwargs[name] = config_from_dict(type(default), value)
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise InputError(f'{cls.__name__}.{name} must be a bool, got {value!r}')
+            kwargs[name] = value
+        elif isinstance(default, (int, float)) and not isinstance(value, (int, float)):
+            raise InputError(f'{cls.__name__}.{name} must be a number, got {value!r}')
+        else:
+            kwargs[name] = type(default)(value) if isinstance(default, (int, float)) else value
+    return cls(**kwargs)
