@@ -1,0 +1,146 @@
+"""Tests of ropnet_core.metrics on hand-computed examples and scipy references."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from ropnet_core.errors import InputError
+from ropnet_core.geometry import euler_to_rotmat, se3_compose, se3_from_rt, se3_inverse
+from ropnet_core.metrics import (
+    RegistrationErrors,
+    overlap_precision_recall,
+    registration_errors,
+    summarise,
+)
+
+
+def transform(angles_xyz_deg: list[float], t: list[float]) -> torch.Tensor:
+    """(1, 4, 4) float64 transform from extrinsic xyz Euler angles and a translation."""
+    R = euler_to_rotmat(torch.tensor([angles_xyz_deg], dtype=torch.float64))
+    return se3_from_rt(R, torch.tensor([t], dtype=torch.float64))
+
+
+def errors_of(error_r_deg: list[float]) -> RegistrationErrors:
+    values = torch.tensor(error_r_deg, dtype=torch.float64)
+    return RegistrationErrors(values, values / 100, values / 2, values / 200)
+
+
+def test_hand_computed_errors() -> None:
+    T_gt = transform([0.0, 0.0, 30.0], [1.0, 2.0, 3.0])
+    # 10 deg more about z, and 0.1 along the ground truth's own x axis.
+    T_residual = transform([0.0, 0.0, 10.0], [0.1, 0.0, 0.0])
+    T_pred = se3_compose(T_gt, T_residual)
+    errors = registration_errors(T_pred, T_gt)
+    np.testing.assert_allclose(errors.error_r_deg.numpy(), [10.0], atol=1e-9)
+    np.testing.assert_allclose(errors.error_t.numpy(), [0.1], atol=1e-12)
+    np.testing.assert_allclose(errors.mae_r_deg.numpy(), [10.0 / 3], atol=1e-9)
+    # t_pred - t_gt = R_gt (0.1, 0, 0) = 0.1 (cos 30, sin 30, 0).
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    np.testing.assert_allclose(errors.mae_t.numpy(), [0.1 * (c + s) / 3], atol=1e-12)
+
+
+def test_identical_transforms_give_zero_errors() -> None:
+    R = torch.tensor(Rotation.random(16, random_state=0).as_matrix())
+    T = se3_from_rt(R, torch.randn(16, 3, dtype=torch.float64))
+    errors = registration_errors(T, T.clone())
+    for name in ('error_r_deg', 'error_t', 'mae_r_deg', 'mae_t'):
+        value = getattr(errors, name)
+        assert value.shape == (16,) and value.dtype == torch.float64
+        np.testing.assert_allclose(value.numpy(), 0.0, atol=1e-5)
+    # float32 rounding leaves R slightly non-orthonormal: a floor of a few 0.01 deg.
+    errors32 = registration_errors(T.float(), T.float())
+    assert errors32.error_r_deg.dtype == torch.float64
+    assert errors32.error_r_deg.max() < 0.05
+    np.testing.assert_allclose(errors32.error_t.numpy(), 0.0, atol=1e-6)
+
+
+def test_errors_agree_with_scipy_and_inverse_composition() -> None:
+    rng = np.random.default_rng(1)
+    rot_gt, rot_pred = Rotation.random(32, random_state=2), Rotation.random(32, random_state=3)
+    T_gt = se3_from_rt(torch.tensor(rot_gt.as_matrix()), torch.tensor(rng.normal(size=(32, 3))))
+    T_pred = se3_from_rt(torch.tensor(rot_pred.as_matrix()),
+                         torch.tensor(rng.normal(size=(32, 3))))
+    errors = registration_errors(T_pred, T_gt)
+    np.testing.assert_allclose(
+        errors.error_r_deg.numpy(), np.degrees((rot_gt.inv() * rot_pred).magnitude()),
+        atol=1e-6,
+    )
+    residual = se3_compose(se3_inverse(T_gt), T_pred)
+    np.testing.assert_allclose(errors.error_t.numpy(), residual[:, :3, 3].norm(dim=-1).numpy())
+    euler_diff = rot_pred.as_euler('xyz', degrees=True) - rot_gt.as_euler('xyz', degrees=True)
+    euler_diff = (euler_diff + 180) % 360 - 180
+    np.testing.assert_allclose(errors.mae_r_deg.numpy(), np.abs(euler_diff).mean(1), atol=1e-6)
+
+
+def test_half_turn_and_euler_wrap_around() -> None:
+    T_gt = transform([0.0, 0.0, 179.0], [0.0, 0.0, 0.0])
+    T_pred = transform([0.0, 0.0, -179.0], [0.0, 0.0, 0.0])
+    errors = registration_errors(T_pred, T_gt)
+    np.testing.assert_allclose(errors.error_r_deg.numpy(), [2.0], atol=1e-6)
+    np.testing.assert_allclose(errors.mae_r_deg.numpy(), [2.0 / 3], atol=1e-6)
+    half_turn = registration_errors(transform([180.0, 0.0, 0.0], [0, 0, 0]),
+                                    transform([0.0, 0.0, 0.0], [0, 0, 0]))
+    assert torch.isfinite(half_turn.error_r_deg).all()
+    np.testing.assert_allclose(half_turn.error_r_deg.numpy(), [180.0], atol=1e-5)
+
+
+def test_registration_errors_shape_errors() -> None:
+    with pytest.raises(InputError, match=r'T_pred must have shape \(B, 4, 4\)'):
+        registration_errors(torch.eye(4), torch.eye(4)[None])
+    with pytest.raises(InputError, match=r'T_gt must have shape \(B, 4, 4\) with B=2'):
+        registration_errors(torch.eye(4).expand(2, 4, 4), torch.eye(4)[None])
+    with pytest.raises(InputError, match='must be a torch.Tensor'):
+        registration_errors(np.eye(4)[None], torch.eye(4)[None])  # type: ignore[arg-type]
+
+
+def test_summarise_values_and_batches() -> None:
+    summary = summarise(errors_of([0.5, 2.0, 10.0, 0.9]))
+    assert set(summary) == {
+        'error_r_mean', 'error_r_median', 'error_t_mean', 'error_t_median', 'mae_r_mean',
+        'mae_t_mean', 'recall_1deg', 'recall_5deg', 'count',
+    }
+    assert summary['count'] == 4
+    assert summary['error_r_mean'] == pytest.approx(13.4 / 4)
+    assert summary['error_r_median'] == pytest.approx(1.45)
+    assert summary['error_t_median'] == pytest.approx(0.0145)
+    assert summary['mae_r_mean'] == pytest.approx(13.4 / 8)
+    assert summary['mae_t_mean'] == pytest.approx(13.4 / 800)
+    assert summary['recall_1deg'] == pytest.approx(0.5)
+    assert summary['recall_5deg'] == pytest.approx(0.75)
+    batched = summarise([errors_of([0.5, 2.0]), errors_of([10.0, 0.9])])
+    assert batched == pytest.approx(summary)
+
+
+def test_summarise_rejects_empty_and_wrong_types() -> None:
+    with pytest.raises(InputError, match='zero registration pairs'):
+        summarise([])
+    with pytest.raises(InputError, match='zero registration pairs'):
+        summarise(errors_of([]))
+    with pytest.raises(InputError, match='must be a RegistrationErrors'):
+        summarise([{'error_r_deg': 1.0}])  # type: ignore[list-item]
+
+
+def test_overlap_precision_recall_is_micro_averaged() -> None:
+    pred = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    gt = torch.tensor([[True, False, True, False], [True, True, False, False]])
+    # 2 true positives of 3 predicted and 4 actual (per-row averaging would give 0.75, 0.5).
+    precision, recall = overlap_precision_recall(pred, gt)
+    assert precision == pytest.approx(2 / 3)
+    assert recall == pytest.approx(0.5)
+
+
+def test_overlap_precision_recall_empty_conventions_and_errors() -> None:
+    nothing = torch.zeros(2, 5, dtype=torch.bool)
+    everything = torch.ones(2, 5, dtype=torch.bool)
+    assert overlap_precision_recall(nothing, everything) == (1.0, 0.0)
+    assert overlap_precision_recall(everything, nothing) == (0.0, 1.0)
+    assert overlap_precision_recall(nothing, nothing) == (1.0, 1.0)
+    with pytest.raises(InputError, match='must be bool'):
+        overlap_precision_recall(everything.float(), everything)
+    with pytest.raises(InputError, match=r'gt_mask must have shape \(B, N\) with N=5'):
+        overlap_precision_recall(everything, torch.ones(2, 6, dtype=torch.bool))
