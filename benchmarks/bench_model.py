@@ -1,0 +1,127 @@
+"""Speed of the network at the paper's sizes on this machine (issue: ROPNet core).
+
+Prints, for one pair of 717-point clouds: forward latency (fp32 and bf16 autocast), FLOPs per pair
+(``torch.utils.flop_counter``), a training step per pair (batch 8, fp32 and bf16) and the achieved
+FLOP/s against the matmul peak measured in the same run.
+
+    python benchmarks/bench_model.py [--config model.yaml] [--repeats 20] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+
+import torch
+import yaml
+from torch.utils.flop_counter import FlopCounterMode
+
+from ropnet_core import geometry
+from ropnet_core.config import ModelConfig, config_from_dict
+from ropnet_core.losses import ROPNetLoss
+from ropnet_core.model import ROPNet
+
+
+def random_pairs(batch: int, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random clouds with unit normals and random transforms (speed does not depend on content)."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def cloud() -> torch.Tensor:
+        xyz = torch.nn.functional.normalize(torch.randn(batch, n, 3, generator=gen), dim=-1)
+        return torch.cat([xyz, xyz], dim=-1)
+
+    angles = torch.rand(batch, 3, generator=gen) * 45
+    T = geometry.se3_from_rt(geometry.euler_to_rotmat(angles), torch.rand(batch, 3) - 0.5)
+    return {'src': cloud(), 'tgt': cloud(), 'T_gt': T,
+            'overlap_src': torch.rand(batch, n, generator=gen) > 0.3,
+            'overlap_tgt': torch.rand(batch, n, generator=gen) > 0.3}
+
+
+def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> float:
+    """Achieved FLOP/s of a square matmul, the practical peak of this CPU and dtype."""
+    a = torch.randn(size, size, dtype=dtype)
+    b = torch.randn(size, size, dtype=dtype)
+    return 2 * size**3 / median_seconds(lambda: a @ b, repeats)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--config', help='YAML with a ModelConfig (default: the paper sizes)')
+    parser.add_argument('--points', type=int, default=717)
+    parser.add_argument('--batch', type=int, default=8, help='training batch size')
+    parser.add_argument('--repeats', type=int, default=10)
+    parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    config = ModelConfig()
+    if args.config:
+        with open(args.config, encoding='utf-8') as handle:
+            config = config_from_dict(ModelConfig, yaml.safe_load(handle) or {})
+    torch.manual_seed(0)
+    model = ROPNet(config)
+    loss_fn = ROPNetLoss()
+    one = random_pairs(1, args.points)
+    batch = random_pairs(args.batch, args.points)
+
+    model.eval()
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(one['src'], one['tgt'])
+    flops_fwd = counter.get_total_flops()
+    model.train()
+    with FlopCounterMode(display=False) as counter:
+        loss_fn(model(batch['src'], batch['tgt']), batch).total.backward()
+    flops_train = counter.get_total_flops() / args.batch
+
+    peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
+    print(f'threads: {torch.get_num_threads()}  points: {args.points}  '
+          f'params: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M')
+    print(f'matmul peak: fp32 {peaks["fp32"] / 1e9:.0f} GFLOP/s, '
+          f'bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s')
+    print(f'FLOPs per pair: forward (2 TFMR iterations) {flops_fwd / 1e9:.2f} G, '
+          f'training step (1 iteration, fwd+bwd) {flops_train / 1e9:.2f} G')
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
+    for name in ('fp32', 'bf16'):
+        bf16 = name == 'bf16'
+
+        def autocast(bf16: bool = bf16) -> torch.autocast | nullcontext[None]:
+            return torch.autocast('cpu', dtype=torch.bfloat16) if bf16 else nullcontext()
+
+        def forward() -> None:
+            with torch.inference_mode(), autocast():
+                model(one['src'], one['tgt'])
+
+        def train_step() -> None:
+            with autocast():
+                terms = loss_fn(model(batch['src'], batch['tgt']), batch)
+            optimiser.zero_grad()
+            terms.total.backward()
+            optimiser.step()
+
+        model.eval()
+        fwd = median_seconds(forward, args.repeats)
+        model.train()
+        step = median_seconds(train_step, max(3, args.repeats // 3), warmup=1)
+        print(f'{name}: forward {fwd * 1e3:7.1f} ms/pair ({flops_fwd / fwd / 1e9:6.1f} GFLOP/s, '
+              f'{100 * flops_fwd / fwd / peaks[name]:4.1f} % of peak) | training step '
+              f'{step / args.batch * 1e3:7.1f} ms/pair = {args.batch / step:5.2f} pairs/s '
+              f'({100 * flops_train * args.batch / step / peaks[name]:4.1f} % of peak)')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

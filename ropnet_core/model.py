@@ -1,0 +1,389 @@
+"""ROPNet: context-guided module, Transformer-based feature matching removal, weighted SVD.
+
+The stages follow the paper section by section:
+
+* :class:`ContextGuidedModule` (Sec. 3.2, App. A): a shared PointNet encoder, the transformation
+  decoder regressing (q0, t0) from the concatenated global features, and the overlap decoder on
+  ``[F_X, r(g_X), r(g_Y), r(g_X - g_Y)]`` followed by a softmax.
+* :class:`PPFEmbedding` (Sec. 3.3): ``max_k mu([m_i, m_i - x, PPF_i])`` over the k nearest
+  neighbours within a radius.
+* :class:`PointTransformer` (Sec. 3.3, App. A): four offset-attention blocks with Group
+  Normalisation whose outputs are concatenated and L2-normalised.
+* :class:`ROPNet`: top-N1 by overlap score, top-prob by best similarity, top-k weighted
+  correspondences, weighted SVD weighted by the overlap scores; ``R = R1 R0``, ``t = R1 t0 + t1``;
+  target features are computed once and reused across TFMR iterations.
+
+Tensors are channels-last, ``(B, N, C)``, so every per-point layer is a single matmul.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import pairwise
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ropnet_core import geometry
+from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
+from ropnet_core.errors import InputError
+
+__all__ = [
+    'ContextGuidedModule',
+    'PPFEmbedding',
+    'PointTransformer',
+    'ROPNet',
+    'ROPNetOutput',
+    'validate_clouds',
+]
+
+MIN_POINTS = 8
+"""Fewest points per cloud the network accepts."""
+
+
+@dataclass
+class ROPNetOutput:
+    """What one forward pass returns.
+
+    Attributes:
+        T_target_source: (B, 4, 4) final transform mapping source points into the target frame.
+        transforms: accumulated transforms after each stage: ``[T0 (CG), T after TFMR 1, ...]``.
+        overlap_src: (B, N) overlap score O_X in [0, 1].
+        overlap_tgt: (B, M) overlap score O_Y in [0, 1].
+        overlap_logits_src: (B, N, 2) logits behind O_X (class 1 = overlapping).
+        overlap_logits_tgt: (B, M, 2) logits behind O_Y.
+        representative_idx: (B, K) indices into the source of the points kept by FMR in the last
+            iteration.
+        similarity: (B, N1, M) similarity of the top-N1 source points to every target point in
+            the last iteration; only kept in training mode, for dense supervision.
+        similarity_idx: (B, N1) source indices of the rows of ``similarity``.
+    """
+
+    T_target_source: torch.Tensor
+    transforms: list[torch.Tensor]
+    overlap_src: torch.Tensor
+    overlap_tgt: torch.Tensor
+    overlap_logits_src: torch.Tensor
+    overlap_logits_tgt: torch.Tensor
+    representative_idx: torch.Tensor
+    similarity: torch.Tensor | None = None
+    similarity_idx: torch.Tensor | None = None
+
+
+def validate_clouds(src: torch.Tensor, tgt: torch.Tensor) -> None:
+    """Raise :class:`InputError` unless both clouds are finite (B, N, 6) tensors of one batch."""
+    for name, cloud in (('source', src), ('target', tgt)):
+        if not isinstance(cloud, torch.Tensor):
+            raise InputError(f'{name} must be a torch.Tensor, got {type(cloud).__name__}')
+        if cloud.dim() != 3 or cloud.shape[-1] != 6:
+            raise InputError(
+                f'{name} must have shape (B, N, 6) (xyz + normals), got {tuple(cloud.shape)}')
+        if cloud.shape[1] < MIN_POINTS:
+            raise InputError(
+                f'{name} has {cloud.shape[1]} points; ROPNet needs at least {MIN_POINTS}')
+        if not torch.isfinite(cloud).all():
+            raise InputError(f'{name} contains NaN or Inf values')
+    if src.shape[0] != tgt.shape[0]:
+        raise InputError(f'batch sizes differ: source {src.shape[0]}, target {tgt.shape[0]}')
+
+
+def _full_precision(like: torch.Tensor) -> torch.autocast:
+    """Context that turns autocast off: geometry (transforms, SVD, distances) stays in fp32."""
+    return torch.autocast(like.device.type, enabled=False)
+
+
+def _mlp(channels: tuple[int, ...], in_channels: int, last_relu: bool) -> nn.Sequential:
+    """Per-point MLP (a 1x1 Conv1d is a Linear in channels-last layout), no normalisation."""
+    layers: list[nn.Module] = []
+    for i, out_channels in enumerate(channels):
+        layers.append(nn.Linear(in_channels, out_channels))
+        if last_relu or i < len(channels) - 1:
+            layers.append(nn.ReLU(inplace=True))
+        in_channels = out_channels
+    return nn.Sequential(*layers)
+
+
+class ChannelsLastGroupNorm(nn.GroupNorm):
+    """``nn.GroupNorm`` over the last dimension of a channels-last tensor ``(..., C)``.
+
+    Statistics are taken per batch element over every non-batch position and the channels of a
+    group, exactly as ``nn.GroupNorm`` on the channels-first layout.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        batch, channels = x.shape[0], x.shape[-1]
+        grouped = x.reshape(batch, -1, self.num_groups, channels // self.num_groups)
+        var, mean = torch.var_mean(grouped.float(), dim=(1, 3), keepdim=True, unbiased=False)
+        normed = ((grouped - mean) * torch.rsqrt(var + self.eps)).reshape(x.shape)
+        return (normed * self.weight + self.bias).to(x.dtype)
+
+
+class ContextGuidedModule(nn.Module):
+    """CG module: initial pose (q0, t0) and overlap scores from a shared PointNet encoder."""
+
+    def __init__(self, config: CGConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = _mlp(config.encoder_channels, config.in_channels, last_relu=True)
+        feat = config.encoder_channels[-1]
+        self.transform_decoder = _mlp(config.transform_decoder_channels, 2 * feat,
+                                      last_relu=False)
+        self.overlap_decoder = _mlp(config.overlap_decoder_channels, 4 * feat, last_relu=False)
+        # Start from the identity pose: a random quaternion would make the first updates fight
+        # the TFMR module's correspondences.
+        last = self.transform_decoder[-1]
+        nn.init.normal_(last.weight, std=1e-3)
+        with torch.no_grad():
+            last.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
+
+    def _overlap_logits(self, feats: torch.Tensor, g_self: torch.Tensor,
+                        g_other: torch.Tensor) -> torch.Tensor:
+        """Overlap decoder on ``[F, r(g_self), r(g_other), r(g_self - g_other)]``.
+
+        Args:
+            feats: (B, N, C) per-point encoder features.
+            g_self, g_other: (B, C) global features of this cloud and of the other one.
+
+        Returns:
+            (B, N, 2) logits.
+        """
+        first = self.overlap_decoder[0]
+        rest = self.overlap_decoder[1:]
+        if not self.config.factorized_overlap_decoder:
+            n = feats.shape[1]
+            fused = torch.cat([feats, g_self[:, None].expand(-1, n, -1),
+                               g_other[:, None].expand(-1, n, -1),
+                               (g_self - g_other)[:, None].expand(-1, n, -1)], dim=-1)
+            return rest(first(fused))
+        # Exact split of the first layer: W [F; g1; g2; g1 - g2] = W_F F + (W_1 g1 + ...), so the
+        # per-cloud part is computed once instead of once per point.
+        c = feats.shape[-1]
+        w_f, w_s, w_o, w_d = first.weight.split(c, dim=1)
+        per_cloud = F.linear(g_self, w_s) + F.linear(g_other, w_o) + \
+            F.linear(g_self - g_other, w_d, first.bias)
+        return rest(F.linear(feats, w_f) + per_cloud[:, None])
+
+    def forward(self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Initial pose and overlap logits.
+
+        Args:
+            src_xyz: (B, N, 3) source points X.
+            tgt_xyz: (B, M, 3) target points Y.
+
+        Returns:
+            R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2).
+        """
+        f_src = self.encoder(src_xyz)
+        f_tgt = self.encoder(tgt_xyz)
+        g_src = f_src.max(dim=1).values
+        g_tgt = f_tgt.max(dim=1).values
+        v = self.transform_decoder(torch.cat([g_src, g_tgt], dim=-1)).float()
+        quat = v[:, :4] / v[:, :4].norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        with _full_precision(quat):
+            rot0 = geometry.quat_to_rotmat(quat)
+        logits_src = self._overlap_logits(f_src, g_src, g_tgt)
+        logits_tgt = self._overlap_logits(f_tgt, g_tgt, g_src)
+        return rot0, v[:, 4:], logits_src.float(), logits_tgt.float()
+
+
+class PPFEmbedding(nn.Module):
+    """Local features ``max_k mu([m_i, m_i - x, PPF_i])`` (Sec. 3.3, after RPMNet)."""
+
+    def __init__(self, config: TFMRConfig) -> None:
+        super().__init__()
+        self.config = config
+        channels = config.local_channels
+        self.first = nn.Linear(10, channels[0])
+        self.first_norm = ChannelsLastGroupNorm(config.group_norm_groups, channels[0])
+        layers: list[nn.Module] = []
+        for c_in, c_out in pairwise(channels):
+            layers += [nn.Linear(c_in, c_out),
+                       ChannelsLastGroupNorm(config.group_norm_groups, c_out),
+                       nn.ReLU(inplace=True)]
+        self.rest = nn.Sequential(*layers)
+
+    def forward(self, xyz: torch.Tensor, normals: torch.Tensor,
+                nbr_idx: torch.Tensor) -> torch.Tensor:
+        """Per-point local feature.
+
+        Args:
+            xyz: (B, N, 3) points in the current frame.
+            normals: (B, N, 3) unit normals in the current frame.
+            nbr_idx: (B, N, k) neighbour indices (ball query).
+
+        Returns:
+            (B, N, C_p) features.
+        """
+        with _full_precision(xyz):
+            nbr_xyz = geometry.gather_points(xyz, nbr_idx)
+            nbr_normals = geometry.gather_points(normals, nbr_idx)
+            ppf = geometry.point_pair_features(xyz, normals, nbr_xyz, nbr_normals)
+        # The first layer is linear in [m, m - x, ppf]:
+        # W_m m + W_d (m - x) = (W_m + W_d) m - W_d x, so the coordinate terms are projected once
+        # per point and gathered, not once per neighbour pair.
+        w_m, w_d, w_p = self.first.weight.split([3, 3, 4], dim=1)
+        per_point = F.linear(xyz, w_m + w_d)
+        centre = F.linear(xyz, w_d, -self.first.bias)
+        h = geometry.gather_points(per_point, nbr_idx) - centre[:, :, None] + \
+            F.linear(ppf.to(per_point.dtype), w_p)
+        h = F.relu(self.first_norm(h), inplace=True)
+        h = self.rest(h)
+        return h.max(dim=2).values
+
+
+class OffsetAttention(nn.Module):
+    """Offset-attention block (PCT): ``x + LBR(x - attention(x))``.
+
+    Row softmax, then column normalisation of the attention map, as in the paper's
+    ``s_i = norm(softmax(Q K^T))``.
+    """
+
+    def __init__(self, channels: int, qk_channels: int, groups: int) -> None:
+        super().__init__()
+        self.q = nn.Linear(channels, qk_channels, bias=False)
+        self.k = nn.Linear(channels, qk_channels, bias=False)
+        self.v = nn.Linear(channels, channels)
+        self.trans = nn.Linear(channels, channels)
+        self.norm = ChannelsLastGroupNorm(groups, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Args: x (B, N, C). Returns: (B, N, C)."""
+        energy = self.q(x) @ self.k(x).transpose(1, 2)
+        attention = torch.softmax(energy.float(), dim=-1)
+        attention = attention / (1e-9 + attention.sum(dim=1, keepdim=True))
+        attended = attention.transpose(1, 2).to(x.dtype) @ self.v(x)
+        return x + F.relu(self.norm(self.trans(x - attended)))
+
+
+class PointTransformer(nn.Module):
+    """PPF embedding, then offset-attention blocks; outputs concatenated and L2-normalised."""
+
+    def __init__(self, config: TFMRConfig) -> None:
+        super().__init__()
+        self.embedding = PPFEmbedding(config)
+        c_in = config.local_channels[-1]
+        c = config.attention_channels
+        self.input_proj = nn.Identity() if c_in == c else nn.Linear(c_in, c)
+        self.blocks = nn.ModuleList(
+            OffsetAttention(c, max(1, c // config.qk_reduction), config.group_norm_groups)
+            for _ in range(config.num_attention_blocks))
+
+    def forward(self, xyz: torch.Tensor, normals: torch.Tensor,
+                nbr_idx: torch.Tensor) -> torch.Tensor:
+        """Args: xyz, normals (B, N, 3); nbr_idx (B, N, k). Returns: (B, N, blocks * C), unit."""
+        x = self.input_proj(self.embedding(xyz, normals, nbr_idx))
+        outputs = []
+        for block in self.blocks:
+            x = block(x)
+            outputs.append(x)
+        features = torch.cat(outputs, dim=-1).float()
+        return F.normalize(features, dim=-1)
+
+
+class ROPNet(nn.Module):
+    """The whole network: CG module, then TFMR iterations with weighted SVD."""
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        self.cg = ContextGuidedModule(self.config.cg)
+        self.transformer = PointTransformer(self.config.tfmr)
+
+    def neighbours(self, xyz: torch.Tensor) -> torch.Tensor:
+        """Ball-query neighbour lists, computed once per cloud (rigid motions keep them).
+
+        Args:
+            xyz: (B, N, 3).
+
+        Returns:
+            (B, N, k) long indices, k = min(num_neighbors, N).
+        """
+        k = min(self.config.tfmr.num_neighbors, xyz.shape[1])
+        with _full_precision(xyz):
+            dist, idx = geometry.knn(xyz.float(), xyz.float(), k)
+        return geometry.ball_query_from_knn(dist, idx, self.config.tfmr.radius)
+
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor,
+                num_iters: int | None = None) -> ROPNetOutput:
+        """Register source to target.
+
+        Args:
+            src: (B, N, 6) source points X with unit normals.
+            tgt: (B, M, 6) target points Y with unit normals.
+            num_iters: TFMR iterations; default 1 in training mode, 2 in eval mode (paper).
+
+        Returns:
+            :class:`ROPNetOutput`; ``T_target_source`` maps X into Y's frame.
+        """
+        validate_clouds(src, tgt)
+        cfg = self.config.tfmr
+        training = self.training
+        if num_iters is None:
+            num_iters = cfg.iters_train if training else cfg.iters_test
+        if num_iters < 1:
+            raise InputError(f'num_iters must be at least 1, got {num_iters}')
+        top_prob = cfg.top_prob_train if training else cfg.top_prob_test
+        top_k = cfg.top_k_train if training else cfg.top_k_test
+
+        src_xyz, src_normals = src[..., :3], src[..., 3:]
+        tgt_xyz, tgt_normals = tgt[..., :3], tgt[..., 3:]
+
+        # Context-guided module: T0 and overlap scores.
+        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz)
+        overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
+        overlap_tgt = torch.softmax(logits_tgt, dim=-1)[..., 1]
+        transforms = [geometry.se3_from_rt(rot, trans)]
+
+        # Target features once; neighbour lists once per cloud.
+        src_nbrs = self.neighbours(src_xyz)
+        tgt_feats = self.transformer(tgt_xyz, tgt_normals, self.neighbours(tgt_xyz))
+
+        n1 = min(cfg.top_n1, src.shape[1])
+        n2 = max(1, round(top_prob * n1))
+        k = min(top_k, tgt.shape[1])
+        idx1 = overlap_src.detach().topk(n1, dim=1).indices
+        similarity = None
+        representative = idx1
+        for _ in range(num_iters):
+            # Transformer features of the currently transformed source X'.
+            with _full_precision(src_xyz):
+                moved_xyz = geometry.transform_points((rot, trans), src_xyz)
+                moved_normals = geometry.transform_normals(rot, src_normals)
+            src_feats = self.transformer(moved_xyz, moved_normals, src_nbrs)
+
+            # Feature matching removal: top-N1 by O_X, then top-prob by best similarity.
+            sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)
+            best = sim1.detach().max(dim=-1).values
+            keep = best.topk(n2, dim=1).indices
+            representative = torch.gather(idx1, 1, keep)
+            sim2 = torch.gather(sim1, 1, keep[..., None].expand(-1, -1, sim1.shape[-1]))
+
+            # Top-k weighted correspondences in the complete target.
+            weights, cols = sim2.topk(k, dim=-1)
+            with _full_precision(weights):
+                weights = weights.float().clamp_min(1e-6)
+                weights = weights / weights.sum(dim=-1, keepdim=True)
+                matched = (geometry.gather_points(tgt_xyz, cols) * weights[..., None]).sum(dim=2)
+
+                # Weighted SVD with the overlap scores as correspondence weights.
+                rot_i, trans_i = geometry.weighted_kabsch(
+                    geometry.gather_points(moved_xyz, representative), matched,
+                    torch.gather(overlap_src, 1, representative))
+                rot = rot_i @ rot
+                trans = (rot_i @ trans[..., None])[..., 0] + trans_i
+            transforms.append(geometry.se3_from_rt(rot, trans))
+            similarity = sim1
+
+        return ROPNetOutput(
+            T_target_source=transforms[-1],
+            transforms=transforms,
+            overlap_src=overlap_src,
+            overlap_tgt=overlap_tgt,
+            overlap_logits_src=logits_src,
+            overlap_logits_tgt=logits_tgt,
+            representative_idx=representative,
+            similarity=similarity if training else None,
+            similarity_idx=idx1 if training else None,
+        )

@@ -1,0 +1,247 @@
+"""ROPNet model, losses and checkpoints: shapes, exactness of the speed-ups, learning, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from ropnet_core import geometry
+from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
+from ropnet_core.config import CGConfig, LossConfig, ModelConfig, TFMRConfig
+from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.losses import ROPNetLoss
+from ropnet_core.model import ChannelsLastGroupNorm, ROPNet, ROPNetOutput
+
+SMALL = ModelConfig(
+    cg=CGConfig(encoder_channels=(16, 16, 32), transform_decoder_channels=(32, 7),
+                overlap_decoder_channels=(32, 2)),
+    tfmr=TFMRConfig(num_neighbors=8, local_channels=(16, 32), attention_channels=32,
+                    num_attention_blocks=2, group_norm_groups=4, top_n1=48))
+
+
+def ellipsoid_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n, 6) points on an ellipsoid with outward unit normals."""
+    axes = torch.tensor([0.8, 0.5, 0.3])
+    d = F.normalize(torch.randn(n, 3, generator=generator), dim=-1)
+    xyz = d * axes
+    normals = F.normalize(xyz / axes**2, dim=-1)
+    return torch.cat([xyz, normals], dim=-1)
+
+
+def make_batch(batch: int, n: int, seed: int = 0, max_angle_deg: float = 30.0
+               ) -> dict[str, torch.Tensor]:
+    """Partial pairs: the target is the source's 3/4 with the largest x, moved by a known T."""
+    gen = torch.Generator().manual_seed(seed)
+    src = torch.stack([ellipsoid_cloud(n, gen) for _ in range(batch)])
+    m = 3 * n // 4
+    order = src[..., 0].argsort(dim=1)[:, n - m:]
+    tgt_base = geometry.gather_points(src, order)
+    angles = (torch.rand(batch, 3, generator=gen) * 2 - 1) * max_angle_deg
+    rot = geometry.euler_to_rotmat(angles)
+    trans = (torch.rand(batch, 3, generator=gen) - 0.5) * 0.5
+    T_gt = geometry.se3_from_rt(rot, trans)
+    tgt = torch.cat([geometry.transform_points(T_gt, tgt_base[..., :3]),
+                     geometry.transform_normals(rot, tgt_base[..., 3:])], dim=-1)
+    overlap_src = torch.zeros(batch, n, dtype=torch.bool).scatter_(1, order, True)
+    return {'src': src, 'tgt': tgt, 'T_gt': T_gt, 'overlap_src': overlap_src,
+            'overlap_tgt': torch.ones(batch, m, dtype=torch.bool)}
+
+
+def assert_proper_rotation(T: torch.Tensor) -> None:
+    rot = T[:, :3, :3].double()
+    eye = torch.eye(3, dtype=rot.dtype).expand_as(rot)
+    torch.testing.assert_close(rot.transpose(1, 2) @ rot, eye, atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(rot), torch.ones(rot.shape[0], dtype=rot.dtype),
+                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(T[:, 3], torch.tensor([0.0, 0, 0, 1]).expand(T.shape[0], 4))
+
+
+def test_paper_sizes_give_proper_rotations_and_typed_output() -> None:
+    torch.manual_seed(0)
+    model = ROPNet().eval()
+    batch = make_batch(2, 717)
+    with torch.inference_mode():
+        out = model(batch['src'], batch['tgt'])
+    assert isinstance(out, ROPNetOutput)
+    assert out.T_target_source.shape == (2, 4, 4)
+    assert len(out.transforms) == 1 + ModelConfig().tfmr.iters_test
+    for T in out.transforms:
+        assert_proper_rotation(T)
+    assert out.overlap_src.shape == (2, 717) and out.overlap_tgt.shape == (2, 537)
+    assert ((out.overlap_src >= 0) & (out.overlap_src <= 1)).all()
+    # top-prob 0.4 of top-N1 448 at test time.
+    assert out.representative_idx.shape == (2, round(0.4 * 448))
+    assert out.similarity is None
+
+
+def test_training_mode_uses_train_time_constants() -> None:
+    torch.manual_seed(0)
+    model = ROPNet(SMALL).train()
+    batch = make_batch(2, 64)
+    out = model(batch['src'], batch['tgt'])
+    assert len(out.transforms) == 2
+    assert out.representative_idx.shape == (2, round(0.6 * 48))
+    assert out.similarity is not None and out.similarity.shape == (2, 48, 48)
+    assert set(out.representative_idx[0].tolist()) <= set(out.similarity_idx[0].tolist())
+
+
+def test_factorised_overlap_decoder_equals_plain_form() -> None:
+    torch.manual_seed(1)
+    plain_cfg = dataclasses.replace(SMALL, cg=dataclasses.replace(
+        SMALL.cg, factorized_overlap_decoder=False))
+    fast, plain = ROPNet(SMALL), ROPNet(plain_cfg)
+    plain.load_state_dict(fast.state_dict())
+    batch = make_batch(2, 64)
+    _, _, logits_fast, _ = fast.cg(batch['src'][..., :3], batch['tgt'][..., :3])
+    _, _, logits_plain, _ = plain.cg(batch['src'][..., :3], batch['tgt'][..., :3])
+    torch.testing.assert_close(logits_fast, logits_plain, atol=1e-5, rtol=1e-5)
+
+
+def test_ppf_embedding_factorisation_equals_concatenated_input() -> None:
+    torch.manual_seed(2)
+    model = ROPNet(SMALL)
+    emb = model.transformer.embedding
+    cloud = make_batch(1, 64)['src']
+    xyz, normals = cloud[..., :3], cloud[..., 3:]
+    idx = model.neighbours(xyz)
+    nbr_xyz = geometry.gather_points(xyz, idx)
+    ppf = geometry.point_pair_features(xyz, normals, nbr_xyz,
+                                       geometry.gather_points(normals, idx))
+    concat = torch.cat([nbr_xyz, nbr_xyz - xyz[:, :, None], ppf], dim=-1)
+    h = F.relu(emb.first_norm(emb.first(concat)))
+    expected = emb.rest(h).max(dim=2).values
+    torch.testing.assert_close(emb(xyz, normals, idx), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_channels_last_group_norm_matches_torch() -> None:
+    torch.manual_seed(3)
+    norm = ChannelsLastGroupNorm(4, 16)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    x = torch.randn(2, 10, 5, 16)
+    reference = F.group_norm(x.permute(0, 3, 1, 2), 4, norm.weight, norm.bias, norm.eps)
+    torch.testing.assert_close(norm(x), reference.permute(0, 2, 3, 1), atol=1e-5, rtol=1e-5)
+
+
+def test_neighbour_lists_survive_rigid_motion() -> None:
+    model = ROPNet(SMALL)
+    batch = make_batch(2, 64)
+    moved = geometry.transform_points(batch['T_gt'], batch['src'][..., :3])
+    assert torch.equal(model.neighbours(batch['src'][..., :3]), model.neighbours(moved))
+
+
+def test_overfitting_one_batch_lowers_the_loss() -> None:
+    torch.manual_seed(4)
+    model = ROPNet(SMALL).train()
+    loss_fn = ROPNetLoss(LossConfig())
+    batch = make_batch(2, 64, seed=5)
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(60):
+        terms = loss_fn(model(batch['src'], batch['tgt']), batch)
+        optimiser.zero_grad()
+        terms.total.backward()
+        optimiser.step()
+        losses.append(float(terms.total.detach()))
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert min(losses[-5:]) < 0.4 * losses[0], losses
+
+
+def test_seeded_runs_are_deterministic() -> None:
+    def run() -> torch.Tensor:
+        torch.manual_seed(7)
+        model = ROPNet(SMALL).train()
+        batch = make_batch(2, 64, seed=8)
+        optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+        for _ in range(3):
+            terms = ROPNetLoss()(model(batch['src'], batch['tgt']), batch)
+            optimiser.zero_grad()
+            terms.total.backward()
+            optimiser.step()
+        return model.eval()(batch['src'], batch['tgt']).T_target_source.detach()
+
+    assert torch.equal(run(), run())
+
+
+def test_similarity_loss_is_finite_and_trains_features() -> None:
+    torch.manual_seed(9)
+    model = ROPNet(SMALL).train()
+    batch = make_batch(2, 64)
+    terms = ROPNetLoss(LossConfig(weight_similarity=1.0))(model(batch['src'], batch['tgt']),
+                                                          batch)
+    assert float(terms.sim) > 0
+    terms.total.backward()
+    grad = model.transformer.blocks[0].q.weight.grad
+    assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+def test_bf16_autocast_forward_is_close_to_fp32() -> None:
+    torch.manual_seed(10)
+    model = ROPNet(SMALL).eval()
+    batch = make_batch(2, 64)
+    with torch.inference_mode():
+        ref = model(batch['src'], batch['tgt']).transforms[0]
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            out = model(batch['src'], batch['tgt'])
+    assert out.T_target_source.dtype == torch.float32
+    assert_proper_rotation(out.T_target_source)
+    torch.testing.assert_close(out.transforms[0], ref, atol=0.05, rtol=0.05)
+
+
+@pytest.mark.parametrize('src, match', [
+    (torch.zeros(64, 6), r'shape \(B, N, 6\)'),
+    (torch.zeros(1, 64, 3), r'shape \(B, N, 6\)'),
+    (torch.zeros(1, 4, 6), 'at least 8'),
+    (torch.full((1, 64, 6), float('nan')), 'NaN'),
+])
+def test_bad_input_raises_clear_errors(src: torch.Tensor, match: str) -> None:
+    model = ROPNet(SMALL).eval()
+    with pytest.raises(InputError, match=match):
+        model(src, make_batch(1, 64)['tgt'])
+
+
+def test_checkpoint_round_trip_fp16_and_errors(tmp_path) -> None:
+    torch.manual_seed(11)
+    model = ROPNet(SMALL).eval()
+    path = save_checkpoint(tmp_path / 'm.pt', model, extra={'epoch': 3}, half=True)
+    state, config, extra = load_checkpoint(path)
+    assert set(state) == set(model.state_dict())
+    assert config == SMALL and extra == {'epoch': 3}
+    loaded = load_model(path)
+    for name, tensor in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[name], tensor, atol=2e-3, rtol=2e-3)
+
+    with pytest.raises(CheckpointError, match='does not exist'):
+        load_model(tmp_path / 'missing.pt')
+    truncated = tmp_path / 'truncated.pt'
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match='truncated.pt cannot be read'):
+        load_model(truncated)
+    foreign = tmp_path / 'foreign.pt'
+    torch.save({'weights': torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match='not a ROPNet checkpoint'):
+        load_model(foreign)
+    with pytest.raises(CheckpointError, match='different model config'):
+        load_model(path, config=ModelConfig())
+    other = tmp_path / 'other.pt'
+    save_checkpoint(other, model)
+    payload = torch.load(other, weights_only=True)
+    payload['state_dict']['cg.encoder.0.weight'] = torch.zeros(5, 5)
+    torch.save(payload, other)
+    with pytest.raises(CheckpointError, match=r'other.pt does not match .*cg.encoder.0.weight'):
+        load_model(other)
+
+
+def test_checkpoint_loading_refuses_pickled_code(tmp_path) -> None:
+    class Evil:
+        def __reduce__(self):
+            return (print, ('executed',))
+
+    path = tmp_path / 'evil.pt'
+    torch.save({'format': 'ropnet-checkpoint', 'payload': Evil()}, path)
+    with pytest.raises(CheckpointError, match='cannot be read'):
+        load_model(path)
