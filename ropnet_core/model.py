@@ -104,21 +104,6 @@ def _mlp(channels: tuple[int, ...], in_channels: int, last_relu: bool) -> nn.Seq
     return nn.Sequential(*layers)
 
 
-class ChannelsLastGroupNorm(nn.GroupNorm):
-    """``nn.GroupNorm`` over the last dimension of a channels-last tensor ``(..., C)``.
-
-    Statistics are taken per batch element over every non-batch position and the channels of a
-    group, exactly as ``nn.GroupNorm`` on the channels-first layout.
-    """
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        batch, channels = x.shape[0], x.shape[-1]
-        grouped = x.reshape(batch, -1, self.num_groups, channels // self.num_groups)
-        var, mean = torch.var_mean(grouped.float(), dim=(1, 3), keepdim=True, unbiased=False)
-        normed = ((grouped - mean) * torch.rsqrt(var + self.eps)).reshape(x.shape)
-        return (normed * self.weight + self.bias).to(x.dtype)
-
-
 class ContextGuidedModule(nn.Module):
     """CG module: initial pose (q0, t0) and overlap scores from a shared PointNet encoder."""
 
@@ -188,72 +173,109 @@ class ContextGuidedModule(nn.Module):
         return rot0, v[:, 4:], logits_src.float(), logits_tgt.float()
 
 
+class ChannelsFirstLinear(nn.Linear):
+    """A ``nn.Linear`` applied to channels-first input ``(B, C_in, L) -> (B, C_out, L)``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight = self.weight.expand(x.shape[0], -1, -1)
+        if self.bias is None:
+            return torch.bmm(weight, x)
+        return torch.baddbmm(self.bias[None, :, None], weight, x)
+
+
 class PPFEmbedding(nn.Module):
-    """Local features ``max_k mu([m_i, m_i - x, PPF_i])`` (Sec. 3.3, after RPMNet)."""
+    """Local features ``max_k mu([m_i, m_i - x, PPF_i])`` (Sec. 3.3, after RPMNet).
+
+    The per-neighbour tensors are channels-first ``(B, C, N * k)`` so that Group Normalisation
+    runs as torch's fused kernel; they are the largest activations of the network.
+    """
 
     def __init__(self, config: TFMRConfig) -> None:
         super().__init__()
         self.config = config
         channels = config.local_channels
         self.first = nn.Linear(10, channels[0])
-        self.first_norm = ChannelsLastGroupNorm(config.group_norm_groups, channels[0])
+        self.first_norm = nn.GroupNorm(config.group_norm_groups, channels[0])
         layers: list[nn.Module] = []
         for c_in, c_out in pairwise(channels):
-            layers += [nn.Linear(c_in, c_out),
-                       ChannelsLastGroupNorm(config.group_norm_groups, c_out),
+            layers += [ChannelsFirstLinear(c_in, c_out),
+                       nn.GroupNorm(config.group_norm_groups, c_out),
                        nn.ReLU(inplace=True)]
         self.rest = nn.Sequential(*layers)
 
-    def forward(self, xyz: torch.Tensor, normals: torch.Tensor,
-                nbr_idx: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def point_pair_features(xyz: torch.Tensor, normals: torch.Tensor,
+                            nbr_idx: torch.Tensor) -> torch.Tensor:
+        """PPF of every point with its neighbours, channels-first.
+
+        PPFs are invariant under rigid motions, so they are computed once per cloud and reused by
+        every TFMR iteration.
+
+        Args:
+            xyz, normals: (B, N, 3).
+            nbr_idx: (B, N, k).
+
+        Returns:
+            (B, 4, N * k) float32.
+        """
+        with _full_precision(xyz), torch.no_grad():
+            ppf = geometry.point_pair_features(
+                xyz.float(), normals.float(), geometry.gather_points(xyz.float(), nbr_idx),
+                geometry.gather_points(normals.float(), nbr_idx))
+        batch, n, k, _ = ppf.shape
+        return ppf.reshape(batch, n * k, 4).transpose(1, 2).contiguous()
+
+    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
+                ppf: torch.Tensor) -> torch.Tensor:
         """Per-point local feature.
 
         Args:
             xyz: (B, N, 3) points in the current frame.
-            normals: (B, N, 3) unit normals in the current frame.
             nbr_idx: (B, N, k) neighbour indices (ball query).
+            ppf: (B, 4, N * k) from :meth:`point_pair_features`.
 
         Returns:
-            (B, N, C_p) features.
+            (B, C_p, N) features, channels-first.
         """
-        with _full_precision(xyz):
-            nbr_xyz = geometry.gather_points(xyz, nbr_idx)
-            nbr_normals = geometry.gather_points(normals, nbr_idx)
-            ppf = geometry.point_pair_features(xyz, normals, nbr_xyz, nbr_normals)
+        batch, n, k = nbr_idx.shape
         # The first layer is linear in [m, m - x, ppf]:
         # W_m m + W_d (m - x) = (W_m + W_d) m - W_d x, so the coordinate terms are projected once
         # per point and gathered, not once per neighbour pair.
         w_m, w_d, w_p = self.first.weight.split([3, 3, 4], dim=1)
-        per_point = F.linear(xyz, w_m + w_d)
-        centre = F.linear(xyz, w_d, -self.first.bias)
-        h = geometry.gather_points(per_point, nbr_idx) - centre[:, :, None] + \
-            F.linear(ppf.to(per_point.dtype), w_p)
-        h = F.relu(self.first_norm(h), inplace=True)
+        per_point = F.linear(xyz, w_m + w_d).transpose(1, 2)
+        centre = F.linear(xyz, w_d, -self.first.bias).transpose(1, 2)
+        channels = per_point.shape[1]
+        flat_idx = nbr_idx.reshape(batch, 1, n * k).expand(batch, channels, n * k)
+        h = torch.gather(per_point, 2, flat_idx).view(batch, channels, n, k) - centre[..., None]
+        h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, n, k)
+        h = F.relu(self.first_norm(h.view(batch, channels, n * k)), inplace=True)
         h = self.rest(h)
-        return h.max(dim=2).values
+        return h.view(batch, h.shape[1], n, k).max(dim=-1).values
 
 
 class OffsetAttention(nn.Module):
-    """Offset-attention block (PCT): ``x + LBR(x - attention(x))``.
+    """Offset-attention block (PCT): ``x + LBR(x - attention(x))``, channels-first.
 
     Row softmax, then column normalisation of the attention map, as in the paper's
-    ``s_i = norm(softmax(Q K^T))``.
+    ``s_i = norm(softmax(Q K^T))``; ``F^{i+1} = s_i V``.
     """
 
     def __init__(self, channels: int, qk_channels: int, groups: int) -> None:
         super().__init__()
-        self.q = nn.Linear(channels, qk_channels, bias=False)
-        self.k = nn.Linear(channels, qk_channels, bias=False)
-        self.v = nn.Linear(channels, channels)
-        self.trans = nn.Linear(channels, channels)
-        self.norm = ChannelsLastGroupNorm(groups, channels)
+        self.q = ChannelsFirstLinear(channels, qk_channels, bias=False)
+        self.k = ChannelsFirstLinear(channels, qk_channels, bias=False)
+        self.v = ChannelsFirstLinear(channels, channels)
+        self.trans = ChannelsFirstLinear(channels, channels)
+        self.norm = nn.GroupNorm(groups, channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Args: x (B, N, C). Returns: (B, N, C)."""
-        energy = self.q(x) @ self.k(x).transpose(1, 2)
-        attention = torch.softmax(energy.float(), dim=-1)
-        attention = attention / (1e-9 + attention.sum(dim=1, keepdim=True))
-        attended = attention.transpose(1, 2).to(x.dtype) @ self.v(x)
+        """Args: x (B, C, N). Returns: (B, C, N)."""
+        energy = self.q(x).transpose(1, 2) @ self.k(x)
+        attention = torch.softmax(energy, dim=-1)
+        # Column normalisation, applied after the product: V (A / colsum) = (V A) / colsum,
+        # which saves a pass over the N x N map.
+        column_sum = attention.sum(dim=1, keepdim=True, dtype=torch.float32)
+        attended = (self.v(x) @ attention) / (1e-9 + column_sum).to(attention.dtype)
         return x + F.relu(self.norm(self.trans(x - attended)))
 
 
@@ -265,21 +287,30 @@ class PointTransformer(nn.Module):
         self.embedding = PPFEmbedding(config)
         c_in = config.local_channels[-1]
         c = config.attention_channels
-        self.input_proj = nn.Identity() if c_in == c else nn.Linear(c_in, c)
+        self.input_proj = nn.Identity() if c_in == c else ChannelsFirstLinear(c_in, c)
         self.blocks = nn.ModuleList(
             OffsetAttention(c, max(1, c // config.qk_reduction), config.group_norm_groups)
             for _ in range(config.num_attention_blocks))
 
-    def forward(self, xyz: torch.Tensor, normals: torch.Tensor,
-                nbr_idx: torch.Tensor) -> torch.Tensor:
-        """Args: xyz, normals (B, N, 3); nbr_idx (B, N, k). Returns: (B, N, blocks * C), unit."""
-        x = self.input_proj(self.embedding(xyz, normals, nbr_idx))
+    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
+                ppf: torch.Tensor) -> torch.Tensor:
+        """Per-point features of one cloud.
+
+        Args:
+            xyz: (B, N, 3) points in the current frame.
+            nbr_idx: (B, N, k) neighbour indices.
+            ppf: (B, 4, N * k) point pair features (:meth:`PPFEmbedding.point_pair_features`).
+
+        Returns:
+            (B, N, blocks * C) unit-length features (a transposed view).
+        """
+        x = self.input_proj(self.embedding(xyz, nbr_idx, ppf))
         outputs = []
         for block in self.blocks:
             x = block(x)
             outputs.append(x)
-        features = torch.cat(outputs, dim=-1).float()
-        return F.normalize(features, dim=-1)
+        features = torch.cat(outputs, dim=1).float()
+        return F.normalize(features, dim=1).transpose(1, 2)
 
 
 class ROPNet(nn.Module):
@@ -305,14 +336,16 @@ class ROPNet(nn.Module):
             dist, idx = geometry.knn(xyz.float(), xyz.float(), k)
         return geometry.ball_query_from_knn(dist, idx, self.config.tfmr.radius)
 
-    def forward(self, src: torch.Tensor, tgt: torch.Tensor,
-                num_iters: int | None = None) -> ROPNetOutput:
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor, num_iters: int | None = None,
+                neighbours: tuple[torch.Tensor, torch.Tensor] | None = None) -> ROPNetOutput:
         """Register source to target.
 
         Args:
             src: (B, N, 6) source points X with unit normals.
             tgt: (B, M, 6) target points Y with unit normals.
             num_iters: TFMR iterations; default 1 in training mode, 2 in eval mode (paper).
+            neighbours: optional precomputed :meth:`neighbours` of source and target, (B, N, k)
+                and (B, M, k), e.g. from DataLoader workers, to keep them off the critical path.
 
         Returns:
             :class:`ROPNetOutput`; ``T_target_source`` maps X into Y's frame.
@@ -336,9 +369,18 @@ class ROPNet(nn.Module):
         overlap_tgt = torch.softmax(logits_tgt, dim=-1)[..., 1]
         transforms = [geometry.se3_from_rt(rot, trans)]
 
-        # Target features once; neighbour lists once per cloud.
-        src_nbrs = self.neighbours(src_xyz)
-        tgt_feats = self.transformer(tgt_xyz, tgt_normals, self.neighbours(tgt_xyz))
+        # Target features once; neighbour lists and PPFs once per cloud (rigid motions keep them).
+        if neighbours is None:
+            src_nbrs, tgt_nbrs = self.neighbours(src_xyz), self.neighbours(tgt_xyz)
+        else:
+            src_nbrs, tgt_nbrs = neighbours
+            k = min(cfg.num_neighbors, src.shape[1])
+            if src_nbrs.shape != (*src.shape[:2], k) or tgt_nbrs.shape[:2] != tgt.shape[:2]:
+                raise InputError(f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
+                                 f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})')
+        src_ppf = PPFEmbedding.point_pair_features(src_xyz, src_normals, src_nbrs)
+        tgt_feats = self.transformer(
+            tgt_xyz, tgt_nbrs, PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs))
 
         n1 = min(cfg.top_n1, src.shape[1])
         n2 = max(1, round(top_prob * n1))
@@ -350,8 +392,7 @@ class ROPNet(nn.Module):
             # Transformer features of the currently transformed source X'.
             with _full_precision(src_xyz):
                 moved_xyz = geometry.transform_points((rot, trans), src_xyz)
-                moved_normals = geometry.transform_normals(rot, src_normals)
-            src_feats = self.transformer(moved_xyz, moved_normals, src_nbrs)
+            src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
 
             # Feature matching removal: top-N1 by O_X, then top-prob by best similarity.
             sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)

@@ -13,7 +13,7 @@ from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import CGConfig, LossConfig, ModelConfig, TFMRConfig
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.losses import ROPNetLoss
-from ropnet_core.model import ChannelsLastGroupNorm, ROPNet, ROPNetOutput
+from ropnet_core.model import PPFEmbedding, ROPNet, ROPNetOutput
 
 SMALL = ModelConfig(
     cg=CGConfig(encoder_channels=(16, 16, 32), transform_decoder_channels=(32, 7),
@@ -110,21 +110,60 @@ def test_ppf_embedding_factorisation_equals_concatenated_input() -> None:
     nbr_xyz = geometry.gather_points(xyz, idx)
     ppf = geometry.point_pair_features(xyz, normals, nbr_xyz,
                                        geometry.gather_points(normals, idx))
-    concat = torch.cat([nbr_xyz, nbr_xyz - xyz[:, :, None], ppf], dim=-1)
-    h = F.relu(emb.first_norm(emb.first(concat)))
-    expected = emb.rest(h).max(dim=2).values
-    torch.testing.assert_close(emb(xyz, normals, idx), expected, atol=1e-5, rtol=1e-5)
+    # The plain form of the paper: one shared MLP over [m_i, m_i - x, PPF_i], then max over k.
+    h = emb.first(torch.cat([nbr_xyz, nbr_xyz - xyz[:, :, None], ppf], dim=-1))
+    for layer in [emb.first_norm, torch.nn.ReLU(), *emb.rest]:
+        if isinstance(layer, torch.nn.GroupNorm):  # the plain, channels-last evaluation
+            h = F.group_norm(h.permute(0, 3, 1, 2), layer.num_groups, layer.weight, layer.bias,
+                             layer.eps).permute(0, 2, 3, 1)
+        elif isinstance(layer, torch.nn.Linear):
+            h = F.linear(h, layer.weight, layer.bias)
+        else:
+            h = layer(h)
+    expected = h.max(dim=2).values
+    fast = emb(xyz, idx, emb.point_pair_features(xyz, normals, idx)).transpose(1, 2)
+    torch.testing.assert_close(fast, expected, atol=1e-5, rtol=1e-5)
 
 
-def test_channels_last_group_norm_matches_torch() -> None:
-    torch.manual_seed(3)
-    norm = ChannelsLastGroupNorm(4, 16)
-    with torch.no_grad():
-        norm.weight.normal_()
-        norm.bias.normal_()
-    x = torch.randn(2, 10, 5, 16)
-    reference = F.group_norm(x.permute(0, 3, 1, 2), 4, norm.weight, norm.bias, norm.eps)
-    torch.testing.assert_close(norm(x), reference.permute(0, 2, 3, 1), atol=1e-5, rtol=1e-5)
+def test_ppf_features_are_reused_exactly_after_a_rigid_motion() -> None:
+    model = ROPNet(SMALL)
+    batch = make_batch(2, 64)
+    xyz, normals = batch['src'][..., :3], batch['src'][..., 3:]
+    rot = batch['T_gt'][:, :3, :3]
+    idx = model.neighbours(xyz)
+    moved = PPFEmbedding.point_pair_features(geometry.transform_points(batch['T_gt'], xyz),
+                                             geometry.transform_normals(rot, normals), idx)
+    torch.testing.assert_close(moved, PPFEmbedding.point_pair_features(xyz, normals, idx),
+                               atol=1e-4, rtol=1e-4)
+
+
+def test_offset_attention_equals_plain_column_normalised_form() -> None:
+    torch.manual_seed(12)
+    block = ROPNet(SMALL).transformer.blocks[0]
+    x = torch.randn(2, 32, 50)
+    q = torch.einsum('oc,bcn->bon', block.q.weight, x)
+    k = torch.einsum('oc,bcn->bon', block.k.weight, x)
+    v = torch.einsum('oc,bcn->bon', block.v.weight, x) + block.v.bias[:, None]
+    energy = q.transpose(1, 2) @ k
+    s = torch.softmax(energy, dim=-1)
+    s = s / (1e-9 + s.sum(dim=1, keepdim=True))  # norm(): every column sums to one
+    offset = x - v @ s
+    trans = torch.einsum('oc,bcn->bon', block.trans.weight, offset) + block.trans.bias[:, None]
+    expected = x + F.relu(block.norm(trans))
+    torch.testing.assert_close(block(x), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_precomputed_neighbours_give_the_same_output() -> None:
+    torch.manual_seed(13)
+    model = ROPNet(SMALL).eval()
+    batch = make_batch(2, 64)
+    nbrs = (model.neighbours(batch['src'][..., :3]), model.neighbours(batch['tgt'][..., :3]))
+    with torch.inference_mode():
+        plain = model(batch['src'], batch['tgt'])
+        given = model(batch['src'], batch['tgt'], neighbours=nbrs)
+    assert torch.equal(plain.T_target_source, given.T_target_source)
+    with pytest.raises(InputError, match='precomputed neighbours'):
+        model(batch['src'], batch['tgt'], neighbours=(nbrs[0][:, :10], nbrs[1]))
 
 
 def test_neighbour_lists_survive_rigid_motion() -> None:
