@@ -1,0 +1,479 @@
+"""RPMNet's partial-to-partial pair protocol (paper Sec. 4.3), the torch dataset, pairs NPZ files.
+
+One pair from one shape (P points with normals), in this order:
+
+1. training only, with ``config.flip``: with probability 1/2 mirror the whole shape along one
+   horizontal axis (x or z; +y is up), normals too. Both clouds come from the mirrored shape,
+   so the pair stays rigid.
+2. "twice sample": two independent random subsets of ``num_points`` points (source, target).
+3. crop each by its own random plane: a uniformly random unit direction, keeping the
+   ``ceil(keep_ratio * num_points)`` points with the largest projection onto it (717 of 1024).
+4. ground-truth overlap labels on the noise-free clouds, both still in the target frame: a point
+   overlaps when its nearest neighbour in the other cloud is closer than ``overlap_threshold``.
+5. ``T_gt`` = [R | t] with R from extrinsic xyz Euler angles, each U[0, rot_max_deg], and t
+   U[-trans_max, trans_max] per axis; the source is moved by ``inv(T_gt)`` (normals by R^T),
+   so ``T_gt`` maps the source into the target frame: ``tgt ~ R @ src + t``.
+6. with ``config.noise`` (training and test alike): Gaussian noise N(0, noise_sigma^2) clipped to
+   +-noise_clip on every coordinate of both clouds (normals are left as they are).
+
+Test pairs are a function of (seed, index); training pairs of (seed, epoch, index).
+
+Command line: ``ropnet-make-pairs --dataset DIR --partition test --categories unseen_test
+--symmetric TO [--noise] [--count N] --output pairs.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import tempfile
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from torch.utils.data import Dataset
+
+from ropnet_core.config import PairConfig
+from ropnet_core.data.modelnet import (
+    CATEGORY_SPLITS,
+    PARTITIONS,
+    SYMMETRY_SPLITS,
+    ShapeSet,
+    load_split,
+)
+from ropnet_core.data.procedural import default_dataset_dir
+from ropnet_core.errors import DatasetError, InputError, RopnetError
+
+__all__ = [
+    'Pair',
+    'PairDataset',
+    'PairsFile',
+    'crop_count',
+    'load_pairs',
+    'main',
+    'make_pair',
+    'save_pairs',
+]
+
+_TEST_STREAM, _TRAIN_STREAM = 0, 1
+_HORIZONTAL_AXES = (0, 2)
+
+
+@dataclass
+class Pair:
+    """One registration problem.
+
+    Attributes:
+        src: (N, 6) float32 source xyz + unit normals, in the source frame.
+        tgt: (M, 6) float32 target xyz + unit normals.
+        T_gt: (4, 4) float32 ``T_target_source``: maps source points into the target frame.
+        overlap_src: (N,) bool, source points with a target point within the threshold.
+        overlap_tgt: (M,) bool, target points with a source point within the threshold.
+    """
+
+    src: np.ndarray
+    tgt: np.ndarray
+    T_gt: np.ndarray
+    overlap_src: np.ndarray
+    overlap_tgt: np.ndarray
+
+
+def crop_count(config: PairConfig) -> int:
+    """Points kept by the crop: ``ceil(keep_ratio * num_points)`` (717 for the paper)."""
+    return math.ceil(config.keep_ratio * config.num_points - 1e-9)
+
+
+def _check_config(config: PairConfig) -> None:
+    if config.num_points < 1:
+        raise InputError(f'PairConfig.num_points must be >= 1, got {config.num_points}')
+    if not 0.0 < config.keep_ratio <= 1.0:
+        raise InputError(f'PairConfig.keep_ratio must lie in (0, 1], got {config.keep_ratio}')
+    for name in ('rot_max_deg', 'trans_max', 'noise_sigma', 'overlap_threshold'):
+        if not getattr(config, name) >= 0.0:
+            raise InputError(f'PairConfig.{name} must be >= 0, got {getattr(config, name)}')
+    if config.noise and not config.noise_clip > 0.0:
+        raise InputError(f'PairConfig.noise_clip must be > 0, got {config.noise_clip}')
+
+
+def _random_direction(rng: np.random.Generator) -> np.ndarray:
+    """(3,) unit vector, uniform on the sphere."""
+    while True:
+        direction = rng.normal(size=3)
+        norm = np.linalg.norm(direction)
+        if norm > 1e-8:
+            return direction / norm
+
+
+def _sample_and_crop(
+    points: np.ndarray, normals: np.ndarray, config: PairConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random subset of ``num_points``, then the part in front of a random plane (random order)."""
+    subset = rng.choice(points.shape[0], size=config.num_points, replace=False)
+    projection = points[subset] @ _random_direction(rng)
+    keep = crop_count(config)
+    kept = np.sort(np.argpartition(-projection, keep - 1)[:keep])  # keeps the random order
+    chosen = subset[kept]
+    return points[chosen], normals[chosen]
+
+
+def _overlap(points: np.ndarray, other: np.ndarray, threshold: float) -> np.ndarray:
+    """(N,) bool: nearest neighbour in ``other`` closer than ``threshold``."""
+    distance, _ = cKDTree(other).query(points, k=1, distance_upper_bound=threshold)
+    return distance < threshold
+
+
+def _noise(shape: tuple[int, ...], config: PairConfig, rng: np.random.Generator) -> np.ndarray:
+    return np.clip(rng.normal(0.0, config.noise_sigma, shape), -config.noise_clip,
+                   config.noise_clip)
+
+
+def make_pair(
+    points: np.ndarray,
+    normals: np.ndarray,
+    config: PairConfig,
+    rng: np.random.Generator,
+    train: bool,
+) -> Pair:
+    """One source/target pair from one shape, by the protocol of this module's docstring.
+
+    Args:
+        points: (P, 3) shape points, P >= ``config.num_points``.
+        normals: (P, 3) unit normals.
+        config: the protocol's parameters.
+        rng: the only source of randomness.
+        train: apply the training-only flip augmentation (when ``config.flip``).
+
+    Returns:
+        The pair; N = M = ``crop_count(config)``.
+
+    Raises:
+        InputError: arrays of the wrong shape, non-finite values, or a bad config.
+    """
+    _check_config(config)
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f'points must be (P, 3), got {points.shape}')
+    if normals.shape != points.shape:
+        raise InputError(f'normals {normals.shape} must match points {points.shape}')
+    if points.shape[0] < config.num_points:
+        raise InputError(f'shape has {points.shape[0]} points, fewer than num_points = '
+                         f'{config.num_points}')
+    if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+        raise InputError('points and normals must be finite')
+
+    if train and config.flip and rng.random() < 0.5:
+        axis = _HORIZONTAL_AXES[rng.integers(len(_HORIZONTAL_AXES))]
+        points, normals = points.copy(), normals.copy()
+        points[:, axis] *= -1.0
+        normals[:, axis] *= -1.0
+
+    src_xyz, src_normals = _sample_and_crop(points, normals, config, rng)
+    tgt_xyz, tgt_normals = _sample_and_crop(points, normals, config, rng)
+    # Both clouds are still in the target frame: this is the ground-truth alignment.
+    overlap_src = _overlap(src_xyz, tgt_xyz, config.overlap_threshold)
+    overlap_tgt = _overlap(tgt_xyz, src_xyz, config.overlap_threshold)
+
+    angles_deg = rng.uniform(0.0, config.rot_max_deg, 3)
+    rotation = Rotation.from_euler('xyz', angles_deg, degrees=True).as_matrix()
+    translation = rng.uniform(-config.trans_max, config.trans_max, 3)
+    T_gt = np.eye(4)
+    T_gt[:3, :3], T_gt[:3, 3] = rotation, translation
+    # Row vectors: (R^T (p - t))^T = (p - t)^T R.
+    src_xyz = (src_xyz - translation) @ rotation
+    src_normals = src_normals @ rotation
+
+    if config.noise:
+        src_xyz = src_xyz + _noise(src_xyz.shape, config, rng)
+        tgt_xyz = tgt_xyz + _noise(tgt_xyz.shape, config, rng)
+    return Pair(
+        src=np.concatenate([src_xyz, src_normals], 1).astype(np.float32),
+        tgt=np.concatenate([tgt_xyz, tgt_normals], 1).astype(np.float32),
+        T_gt=T_gt.astype(np.float32),
+        overlap_src=overlap_src,
+        overlap_tgt=overlap_tgt,
+    )
+
+
+class PairDataset(Dataset):
+    """Pairs made on the fly from a :class:`ShapeSet`.
+
+    Items are dicts of tensors: ``src`` (N, 6) float32, ``tgt`` (M, 6) float32, ``T_gt``
+    (4, 4) float32 (maps src into tgt), ``overlap_src`` (N,) bool, ``overlap_tgt`` (M,) bool,
+    ``label`` () int64 category and ``index`` () int64 item index.
+
+    Test pairs (``train=False``) depend only on (seed, index). Training pairs depend on
+    (seed, epoch, index): call :meth:`set_epoch` before each epoch. DataLoader workers copy the
+    dataset when they start, so use ``persistent_workers=False`` for the epoch to reach them.
+
+    Args:
+        shapes: the shapes.
+        config: the pair protocol.
+        train: training pairs (flip augmentation, fresh each epoch) or test pairs.
+        seed: base seed (>= 0).
+        num_pairs: number of items (default: one per shape); item i uses shape i mod S.
+    """
+
+    def __init__(
+        self,
+        shapes: ShapeSet,
+        config: PairConfig,
+        train: bool,
+        seed: int = 0,
+        num_pairs: int | None = None,
+    ) -> None:
+        _check_config(config)
+        if len(shapes) == 0:
+            raise InputError('PairDataset needs at least one shape')
+        if seed < 0:
+            raise InputError(f'seed must be >= 0, got {seed}')
+        if num_pairs is not None and num_pairs < 1:
+            raise InputError(f'num_pairs must be >= 1, got {num_pairs}')
+        self.shapes = shapes
+        self.config = config
+        self.train = train
+        self.seed = seed
+        self.num_pairs = len(shapes) if num_pairs is None else num_pairs
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the training pairs of ``epoch`` (>= 0); test pairs do not change."""
+        if epoch < 0:
+            raise InputError(f'epoch must be >= 0, got {epoch}')
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.num_pairs
+
+    def rng(self, index: int) -> np.random.Generator:
+        """The generator that makes item ``index`` (this epoch's, for training pairs)."""
+        if self.train:
+            return np.random.default_rng([self.seed, _TRAIN_STREAM, self.epoch, index])
+        return np.random.default_rng([self.seed, _TEST_STREAM, index])
+
+    def pair(self, index: int) -> Pair:
+        """Item ``index`` as a numpy :class:`Pair`."""
+        if not 0 <= index < self.num_pairs:
+            raise IndexError(f'pair index {index} out of range [0, {self.num_pairs})')
+        shape = index % len(self.shapes)
+        return make_pair(self.shapes.points[shape], self.shapes.normals[shape], self.config,
+                         self.rng(index), self.train)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        pair = self.pair(int(index))
+        return {
+            'src': torch.from_numpy(pair.src),
+            'tgt': torch.from_numpy(pair.tgt),
+            'T_gt': torch.from_numpy(pair.T_gt),
+            'overlap_src': torch.from_numpy(pair.overlap_src),
+            'overlap_tgt': torch.from_numpy(pair.overlap_tgt),
+            'label': torch.tensor(int(self.shapes.labels[index % len(self.shapes)])),
+            'index': torch.tensor(int(index)),
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Pairs files
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class PairsFile:
+    """Fixed registration pairs (an NPZ file).
+
+    Attributes:
+        src: (P, N, 3) float32 source points.
+        tgt: (P, M, 3) float32 target points.
+        T_gt: (P, 4, 4) float32 ``T_target_source`` per pair, or None.
+        src_normals: (P, N, 3) float32, or None.
+        tgt_normals: (P, M, 3) float32, or None.
+    """
+
+    src: np.ndarray
+    tgt: np.ndarray
+    T_gt: np.ndarray | None = None
+    src_normals: np.ndarray | None = None
+    tgt_normals: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.src.shape[0])
+
+
+_PAIRS_KEYS = ('src', 'tgt', 'T_gt', 'src_normals', 'tgt_normals')
+
+
+def _validated(arrays: dict[str, np.ndarray | None], where: str, error: type[RopnetError]
+               ) -> PairsFile:
+    """Check shapes, dtypes and finiteness; ``where`` names the file in the messages."""
+    checked: dict[str, np.ndarray | None] = {}
+    for key in _PAIRS_KEYS:
+        value = arrays.get(key)
+        if value is None:
+            checked[key] = None
+            continue
+        value = np.asarray(value)
+        if not np.issubdtype(value.dtype, np.floating):
+            raise error(f'{where}: {key} must be a float array, got dtype {value.dtype}')
+        if not np.isfinite(value).all():
+            raise error(f'{where}: {key} holds NaN or infinite values')
+        checked[key] = value.astype(np.float32)
+    src, tgt = checked['src'], checked['tgt']
+    if src is None or tgt is None:
+        raise error(f'{where}: src and tgt are required')
+    if src.ndim != 3 or src.shape[2] != 3 or src.shape[0] == 0 or src.shape[1] == 0:
+        raise error(f'{where}: src must be (P, N, 3) with P, N > 0, got {src.shape}')
+    count = src.shape[0]
+    if tgt.ndim != 3 or tgt.shape[2] != 3 or tgt.shape[0] != count or tgt.shape[1] == 0:
+        raise error(f'{where}: tgt must be ({count}, M, 3) with M > 0, got {tgt.shape}')
+    for key, points in (('src_normals', src), ('tgt_normals', tgt)):
+        normals = checked[key]
+        if normals is not None and normals.shape != points.shape:
+            raise error(f'{where}: {key} must be {points.shape}, got {normals.shape}')
+    T_gt = checked['T_gt']
+    if T_gt is not None:
+        if T_gt.shape != (count, 4, 4):
+            raise error(f'{where}: T_gt must be ({count}, 4, 4), got {T_gt.shape}')
+        if not np.allclose(T_gt[:, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            raise error(f'{where}: T_gt rows 4 must be [0, 0, 0, 1]')
+        rotations = T_gt[:, :3, :3].astype(np.float64)
+        gram = rotations @ rotations.transpose(0, 2, 1)
+        if not (np.allclose(gram, np.eye(3), atol=1e-4)
+                and np.allclose(np.linalg.det(rotations), 1.0, atol=1e-4)):
+            raise error(f'{where}: T_gt rotations must be orthonormal with det +1')
+    return PairsFile(**checked)
+
+
+def save_pairs(
+    path: str | Path,
+    src: np.ndarray,
+    tgt: np.ndarray,
+    T_gt: np.ndarray | None = None,
+    src_normals: np.ndarray | None = None,
+    tgt_normals: np.ndarray | None = None,
+) -> Path:
+    """Write pairs to an NPZ file atomically (a temporary file beside it, then a rename).
+
+    Args:
+        path: output file; its folder must exist.
+        src: (P, N, 3) source points.
+        tgt: (P, M, 3) target points.
+        T_gt: (P, 4, 4) rigid transforms mapping each source into its target's frame.
+        src_normals: (P, N, 3) source normals.
+        tgt_normals: (P, M, 3) target normals.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        InputError: an array has the wrong shape or non-finite values (the message names
+            ``path``).
+        DatasetError: the file cannot be written.
+    """
+    path = Path(path)
+    pairs = _validated({'src': src, 'tgt': tgt, 'T_gt': T_gt, 'src_normals': src_normals,
+                        'tgt_normals': tgt_normals}, str(path), InputError)
+    arrays = {key: value for key, value in dataclasses.asdict(pairs).items() if value is not None}
+    try:
+        handle, temporary = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp',
+                                             dir=path.parent)
+    except OSError as err:
+        raise DatasetError(f'{path}: cannot write pairs file: {err}') from err
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(handle, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from others
+        with os.fdopen(handle, 'wb') as file:
+            np.savez(file, **arrays)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except OSError as err:
+        raise DatasetError(f'{path}: cannot write pairs file: {err}') from err
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+    return path
+
+
+def load_pairs(path: str | Path) -> PairsFile:
+    """Read and validate a pairs NPZ file.
+
+    Raises:
+        DatasetError: the file is missing, not an NPZ archive, has unknown or missing keys,
+            arrays of the wrong shape or dtype, or non-finite values (the message names it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f'{path}: pairs file does not exist')
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise DatasetError(f'{path}: not a readable NPZ file: {err}') from err
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise DatasetError(f'{path}: holds a single array, not an NPZ archive of named arrays')
+    with archive:
+        unknown = sorted(set(archive.files) - set(_PAIRS_KEYS))
+        if unknown:
+            raise DatasetError(f'{path}: unknown keys {unknown}; expected a subset of '
+                               f'{list(_PAIRS_KEYS)}')
+        try:
+            arrays = {key: archive[key] for key in archive.files}
+        except (OSError, ValueError, zipfile.BadZipFile) as err:
+            raise DatasetError(f'{path}: not a readable NPZ file: {err}') from err
+    return _validated(arrays, str(path), DatasetError)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``ropnet-make-pairs``: write fixed test pairs of a dataset split; returns the exit code."""
+    parser = argparse.ArgumentParser(
+        prog='ropnet-make-pairs',
+        description='Make fixed registration pairs (RPMNet protocol) from a dataset split.',
+    )
+    parser.add_argument('--dataset', type=Path, default=None,
+                        help=f'dataset folder in the ModelNet40 HDF5 layout '
+                             f'(default: {default_dataset_dir()})')
+    parser.add_argument('--partition', choices=PARTITIONS, default='test')
+    parser.add_argument('--categories', choices=CATEGORY_SPLITS, default='all')
+    parser.add_argument('--symmetric', choices=SYMMETRY_SPLITS, default='TO')
+    parser.add_argument('--noise', action='store_true', help='add clipped Gaussian noise')
+    parser.add_argument('--count', type=int, default=None,
+                        help='number of pairs (default: one per shape; more cycle the shapes)')
+    parser.add_argument('--seed', type=int, default=0, help='pair seed (>= 0)')
+    parser.add_argument('--output', type=Path, required=True, help='output .npz file')
+    args = parser.parse_args(argv)
+    try:
+        if args.count is not None and args.count < 1:
+            raise InputError(f'--count must be >= 1, got {args.count}')
+        dataset = args.dataset if args.dataset is not None else default_dataset_dir()
+        shapes = load_split(dataset, args.partition, args.categories, args.symmetric)
+        if len(shapes) == 0:
+            raise DatasetError(f'{dataset}: split {args.partition}/{args.categories}/'
+                               f'{args.symmetric} holds no shapes')
+        config = PairConfig(noise=args.noise)
+        pairs = PairDataset(shapes, config, train=False, seed=args.seed, num_pairs=args.count)
+        made = [pairs.pair(i) for i in range(len(pairs))]
+        save_pairs(
+            args.output,
+            src=np.stack([p.src[:, :3] for p in made]),
+            tgt=np.stack([p.tgt[:, :3] for p in made]),
+            T_gt=np.stack([p.T_gt for p in made]),
+            src_normals=np.stack([p.src[:, 3:] for p in made]),
+            tgt_normals=np.stack([p.tgt[:, 3:] for p in made]),
+        )
+    except (RopnetError, OSError) as err:
+        print(f'ropnet-make-pairs: error: {err}', file=sys.stderr)
+        return 2
+    print(f'wrote {len(made)} pairs ({args.partition}/{args.categories}/{args.symmetric}'
+          f'{", noise" if args.noise else ""}) to {args.output}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
