@@ -1,0 +1,33 @@
+# Parameters of register_node (ropnet_ros/params.py holds the schema, ranges and descriptions).
+# ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points \
+#   --params-file $(ros2 pkg prefix ropnet_ros)/share/ropnet_ros/config/register_node.yaml
+register_node:
+  ros__parameters:
+    checkpoint: ''            # empty: the packaged default checkpoint
+    device: cpu               # cpu, cuda or cuda:N
+    odom_frame: odom
+    base_frame: ''            # empty: the cloud's frame_id
+    publish_tf: true
+    publish_overlap_cloud: true
+    qos:
+      reliability: best_effort  # best_effort (sensor data) or reliable
+      depth: 5
+    registration:
+      voxel_size_m: 0.0       # 0: automatic, from the cloud's extent
+      max_dense_points: 6000  # bounds the time per frame
+      min_range_m: 0.0
+      max_range_m: 0.0        # 0: no limit
+      num_points: 717
+      refine: true
+      min_fitness: 0.3
+    tracking:
+      max_invalid_in_row: 5
+      reset_restarts_pose: false
+    covariance:
+      position_m2: 1.0e-4
+      rotation_rad2: 1.0e-4
+      linear_velocity_m2_s2: 1.0e-2
+      angular_velocity_rad2_s2: 1.0e-2
+      scale_by_quality: true
+    diagnostics:
+      period_s: 1.0

@@ -1,0 +1,275 @@
+"""ROS-free builders of the node's output messages, for rclpy and rosbags classes alike.
+
+Every builder takes numpy arrays, a header and a :class:`MessageTypes` bundle of message classes;
+:func:`rclpy_message_types` and :func:`rosbags_message_types` make the bundle for the two
+families, so ``register_node`` and bag replay publish or write the same messages from one code
+path. Both families accept every field as a keyword and ``float64[36]`` covariances as numpy
+arrays; only ``PointCloud2.data`` differs, which :func:`ropnet_ros.pointcloud2.to_ros_msg`
+handles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ropnet_ros.errors import RopnetRosError
+from ropnet_ros.pointcloud2 import overlap_colormap, pack_rgb, to_ros_msg
+
+__all__ = [
+    'MessageTypes',
+    'covariance_matrix',
+    'make_header',
+    'make_odometry',
+    'make_overlap_cloud',
+    'make_transform_stamped',
+    'ns_to_stamp_parts',
+    'rclpy_message_types',
+    'rosbags_message_types',
+    'se3_log',
+    'stamp_to_ns',
+    'twist_from_relative',
+]
+
+MIN_QUALITY = 0.01
+"""Lowest fitness used when scaling a covariance (caps the scale at 1 / MIN_QUALITY)."""
+
+
+@dataclass(frozen=True)
+class MessageTypes:
+    """Message classes of one family (rclpy or a rosbags typestore)."""
+
+    Time: type
+    Header: type
+    Vector3: type
+    Quaternion: type
+    Transform: type
+    TransformStamped: type
+    Point: type
+    Pose: type
+    PoseWithCovariance: type
+    Twist: type
+    TwistWithCovariance: type
+    Odometry: type
+    PointCloud2: type
+    PointField: type
+
+
+def rclpy_message_types() -> MessageTypes:
+    """The rclpy message classes (imports the ROS message packages)."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import (
+        Point,
+        Pose,
+        PoseWithCovariance,
+        Quaternion,
+        Transform,
+        TransformStamped,
+        Twist,
+        TwistWithCovariance,
+        Vector3,
+    )
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import PointCloud2, PointField
+    from std_msgs.msg import Header
+
+    return MessageTypes(Time=Time, Header=Header, Vector3=Vector3, Quaternion=Quaternion,
+                        Transform=Transform, TransformStamped=TransformStamped, Point=Point,
+                        Pose=Pose, PoseWithCovariance=PoseWithCovariance, Twist=Twist,
+                        TwistWithCovariance=TwistWithCovariance, Odometry=Odometry,
+                        PointCloud2=PointCloud2, PointField=PointField)
+
+
+def rosbags_message_types(typestore: Any) -> MessageTypes:
+    """The classes of a rosbags typestore, e.g. ``get_typestore(Stores.ROS2_JAZZY)``."""
+    names = {
+        'Time': 'builtin_interfaces/msg/Time',
+        'Header': 'std_msgs/msg/Header',
+        'Vector3': 'geometry_msgs/msg/Vector3',
+        'Quaternion': 'geometry_msgs/msg/Quaternion',
+        'Transform': 'geometry_msgs/msg/Transform',
+        'TransformStamped': 'geometry_msgs/msg/TransformStamped',
+        'Point': 'geometry_msgs/msg/Point',
+        'Pose': 'geometry_msgs/msg/Pose',
+        'PoseWithCovariance': 'geometry_msgs/msg/PoseWithCovariance',
+        'Twist': 'geometry_msgs/msg/Twist',
+        'TwistWithCovariance': 'geometry_msgs/msg/TwistWithCovariance',
+        'Odometry': 'nav_msgs/msg/Odometry',
+        'PointCloud2': 'sensor_msgs/msg/PointCloud2',
+        'PointField': 'sensor_msgs/msg/PointField',
+    }
+    return MessageTypes(**{key: typestore.types[name] for key, name in names.items()})
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """``builtin_interfaces/Time`` (``sec``, ``nanosec``) -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp_parts(stamp_ns: int) -> tuple[int, int]:
+    """Integer nanoseconds -> ``(sec, nanosec)`` with ``0 <= nanosec < 1e9``."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return sec, nanosec
+
+
+def make_header(types: MessageTypes, stamp: Any, frame_id: str) -> Any:
+    """A ``std_msgs/Header`` with a copy of ``stamp`` (a Time of the same family)."""
+    return types.Header(stamp=types.Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec)),
+                        frame_id=str(frame_id))
+
+
+def _check_transform(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise RopnetRosError(f'expected a finite (4, 4) transform, got shape {T.shape}')
+    return T
+
+
+def _quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    q = Rotation.from_matrix(R).as_quat()
+    return -q if q[3] < 0 else q
+
+
+def make_transform_stamped(T: np.ndarray, header: Any, child_frame_id: str,
+                           types: MessageTypes) -> Any:
+    """``geometry_msgs/TransformStamped`` of ``T_header_child``.
+
+    Args:
+        T: (4, 4) transform mapping ``child_frame_id`` points into ``header.frame_id`` (m).
+        header: stamp and parent frame.
+        child_frame_id: the child frame.
+        types: message classes.
+    """
+    T = _check_transform(T)
+    q = _quaternion_xyzw(T[:3, :3])
+    transform = types.Transform(
+        translation=types.Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+        rotation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    return types.TransformStamped(header=header, child_frame_id=str(child_frame_id),
+                                  transform=transform)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """SE(3) logarithm: the body twist ``(v, w)`` (6,) with ``exp([v, w]^) = T``.
+
+    ``w`` is the rotation vector (rad), ``v`` the translational part (m).
+    """
+    T = _check_transform(T)
+    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    theta = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-8:
+        V_inv = np.eye(3) - 0.5 * K
+    else:
+        half = theta / 2
+        V_inv = np.eye(3) - 0.5 * K + (1 - half / np.tan(half)) / theta ** 2 * (K @ K)
+    return np.concatenate([V_inv @ T[:3, 3], w])
+
+
+def twist_from_relative(T_prev_current: np.ndarray, dt_s: float | None) -> np.ndarray:
+    """Constant body twist that moves the previous frame onto the current one in ``dt_s``.
+
+    Args:
+        T_prev_current: (4, 4) current frame -> previous frame.
+        dt_s: stamp difference (s); None or <= 0 gives a zero twist.
+
+    Returns:
+        (6,) ``[vx, vy, vz, wx, wy, wz]`` in the current (child) frame, m/s and rad/s.
+    """
+    if dt_s is None or dt_s <= 0:
+        return np.zeros(6)
+    return se3_log(T_prev_current) / dt_s
+
+
+def covariance_matrix(variances: np.ndarray, fitness: float | None = None) -> np.ndarray:
+    """(6, 6) diagonal covariance, optionally inflated by poor registration quality.
+
+    Args:
+        variances: (6,) ``[x, y, z, roll, pitch, yaw]`` variances (m^2, rad^2), all > 0.
+        fitness: registration fitness in [0, 1]; the variances are divided by
+            ``max(fitness, MIN_QUALITY)``. None leaves them unscaled.
+    """
+    variances = np.asarray(variances, dtype=np.float64)
+    if variances.shape != (6,) or not (variances > 0).all() or not np.isfinite(variances).all():
+        raise RopnetRosError(f'variances must be 6 finite values > 0, got {variances.tolist()}')
+    scale = 1.0 if fitness is None else 1.0 / max(float(fitness), MIN_QUALITY)
+    return np.diag(variances * scale)
+
+
+def make_odometry(T_odom_child: np.ndarray, header: Any, child_frame_id: str,
+                  types: MessageTypes, twist: np.ndarray | None = None,
+                  pose_covariance: np.ndarray | None = None,
+                  twist_covariance: np.ndarray | None = None) -> Any:
+    """``nav_msgs/Odometry`` of a pose and a body twist.
+
+    Args:
+        T_odom_child: (4, 4) pose of ``child_frame_id`` in ``header.frame_id`` (m).
+        header: stamp and odometry frame.
+        child_frame_id: the moving frame.
+        types: message classes.
+        twist: (6,) ``[vx, vy, vz, wx, wy, wz]`` in the child frame; None gives zeros.
+        pose_covariance: (6, 6); None gives a zero matrix (unknown).
+        twist_covariance: (6, 6); None gives a zero matrix (unknown).
+    """
+    T = _check_transform(T_odom_child)
+    q = _quaternion_xyzw(T[:3, :3])
+    twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=np.float64)
+    if twist.shape != (6,):
+        raise RopnetRosError(f'twist must be (6,), got {twist.shape}')
+
+    def flat(cov: np.ndarray | None) -> np.ndarray:
+        cov = np.zeros((6, 6)) if cov is None else np.asarray(cov, dtype=np.float64)
+        if cov.shape != (6, 6):
+            raise RopnetRosError(f'covariance must be (6, 6), got {cov.shape}')
+        return np.ascontiguousarray(cov).reshape(36).copy()
+
+    pose = types.Pose(
+        position=types.Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+        orientation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                     w=float(q[3])))
+    velocity = types.Twist(
+        linear=types.Vector3(x=float(twist[0]), y=float(twist[1]), z=float(twist[2])),
+        angular=types.Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])))
+    return types.Odometry(
+        header=header, child_frame_id=str(child_frame_id),
+        pose=types.PoseWithCovariance(pose=pose, covariance=flat(pose_covariance)),
+        twist=types.TwistWithCovariance(twist=velocity, covariance=flat(twist_covariance)))
+
+
+def make_overlap_cloud(points: np.ndarray, overlap_score: np.ndarray,
+                       representative_idx: np.ndarray, header: Any,
+                       types: MessageTypes) -> Any:
+    """``sensor_msgs/PointCloud2`` of a frame coloured by its overlap score.
+
+    Fields: ``x, y, z`` float32 (m), ``overlap`` float32 in [0, 1], ``rgb`` packed float32
+    (:func:`ropnet_ros.pointcloud2.overlap_colormap`) and ``representative`` uint8 (1 for the
+    points TFMR kept).
+
+    Args:
+        points: (N, 3) coordinates.
+        overlap_score: (N,) scores; clipped to [0, 1], NaN becomes 0.
+        representative_idx: (K,) indices into ``points``.
+        header: the frame's header.
+        types: message classes.
+    """
+    points = np.asarray(points)
+    score = np.asarray(overlap_score, dtype=np.float32).reshape(-1)
+    if points.ndim != 2 or points.shape[1] < 3 or score.shape[0] != points.shape[0]:
+        raise RopnetRosError(
+            f'points (N, 3) and overlap_score (N,) must match, got {points.shape} and '
+            f'{score.shape}')
+    idx = np.asarray(representative_idx, dtype=np.int64).reshape(-1)
+    if idx.size and (idx.min() < 0 or idx.max() >= points.shape[0]):
+        raise RopnetRosError(f'representative_idx out of range [0, {points.shape[0]})')
+    score = np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0)
+    cloud = np.zeros(points.shape[0], dtype=[('x', np.float32), ('y', np.float32),
+                                             ('z', np.float32), ('overlap', np.float32),
+                                             ('rgb', np.float32), ('representative', np.uint8)])
+    cloud['x'], cloud['y'], cloud['z'] = points[:, 0], points[:, 1], points[:, 2]
+    cloud['overlap'] = score
+    cloud['rgb'] = pack_rgb(overlap_colormap(score))
+    cloud['representative'][idx] = 1
+    return to_ros_msg(cloud, header, types.PointCloud2, types.PointField)

@@ -1,0 +1,253 @@
+"""ROS-free frame-to-frame tracker shared by ``register_node`` and bag replay.
+
+Each frame is registered as the source to the previous frame as the target, and the relative
+motions are chained into an odometry pose::
+
+    T_odom_current = T_odom_prev @ T_prev_current
+
+Rules:
+    * The first frame (and the first frame after a reset) becomes the reference; its pose is
+      the current odometry pose (identity at start).
+    * A frame's prepared cloud is computed once and reused when the frame becomes the target.
+    * An invalid registration never changes the pose and keeps the last good frame as the
+      reference; after ``max_invalid_in_row`` invalid registrations in a row the current frame
+      becomes the reference and the pose continues from where it was.
+    * A stamp earlier than the previous one (a bag looping) resets the tracker; the pose then
+      restarts at identity or continues, by ``restart_pose_on_reset``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from ropnet_core.errors import InputError, RegistrationError
+
+__all__ = [
+    'FrameTracker',
+    'RegistrarLike',
+    'RegistrationLike',
+    'TrackResult',
+    'TrackStatus',
+    'TrackerConfig',
+]
+
+
+class RegistrationLike(Protocol):
+    """What the tracker reads from a registration result (``ropnet_core.registrar``'s)."""
+
+    T_target_source: np.ndarray
+    """(4, 4) float64 mapping source points into the target frame."""
+    valid: bool
+    reason: str
+    fitness: float
+    inlier_rmse: float
+    overlap_score: np.ndarray
+    """(N_input,) float32 in [0, 1] over the source cloud given to ``prepare``."""
+    representative_idx: np.ndarray
+    """(K,) indices into the source cloud of the points the network kept."""
+    timings_s: dict[str, float]
+
+
+class RegistrarLike(Protocol):
+    """A pluggable registrar: ``ropnet_core.registrar.Registrar`` or a test double."""
+
+    def prepare(self, cloud: np.ndarray) -> Any:
+        """Preprocess one cloud ``(N, 3)`` or ``(N, 6)`` so that it can be reused."""
+        ...
+
+    def register(self, source: Any, target: Any) -> RegistrationLike:
+        """Register ``source`` onto ``target`` (both prepared)."""
+        ...
+
+
+class TrackStatus(str, enum.Enum):
+    """What happened to a frame."""
+
+    FIRST = 'first'
+    """First frame: became the reference, pose unchanged (identity at start)."""
+    OK = 'ok'
+    """Registered; the pose moved by the relative transform."""
+    INVALID = 'invalid'
+    """Registration invalid: pose unchanged."""
+    RESET = 'reset'
+    """Reset (requested or stamp went backwards): became the reference."""
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Behaviour of :class:`FrameTracker`.
+
+    Attributes:
+        max_invalid_in_row: invalid registrations in a row after which the current frame becomes
+            the reference (the pose continues).
+        restart_pose_on_reset: on a reset (requested or backwards stamp) restart the pose at
+            identity instead of continuing from the last pose.
+    """
+
+    max_invalid_in_row: int = 5
+    restart_pose_on_reset: bool = False
+
+    def __post_init__(self) -> None:
+        if int(self.max_invalid_in_row) < 1:
+            raise InputError(f'max_invalid_in_row must be >= 1, got {self.max_invalid_in_row}')
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Outcome of one frame.
+
+    Attributes:
+        T_odom_current: (4, 4) float64 pose of the current frame in the odometry frame.
+        T_prev_current: (4, 4) float64 current frame -> reference frame (identity unless
+            ``status`` is OK).
+        registration: the registrar's result; None for FIRST and RESET frames.
+        stamp_ns: the frame's stamp (ns).
+        status: see :class:`TrackStatus`.
+        dt_s: stamp difference to the reference frame (s); None for FIRST and RESET frames.
+        reinitialised: the frame became the reference after too many invalid registrations.
+        reason: why a frame is INVALID or RESET ('' otherwise).
+    """
+
+    T_odom_current: np.ndarray
+    T_prev_current: np.ndarray
+    registration: RegistrationLike | None
+    stamp_ns: int
+    status: TrackStatus
+    dt_s: float | None = None
+    reinitialised: bool = False
+    reason: str = ''
+
+
+class FrameTracker:
+    """Chains frame-to-frame registrations into odometry (see the module docstring).
+
+    Args:
+        registrar: object with ``prepare`` and ``register`` (:class:`RegistrarLike`).
+        config: tracker behaviour.
+    """
+
+    def __init__(self, registrar: RegistrarLike, config: TrackerConfig | None = None) -> None:
+        self.registrar = registrar
+        self.config = config or TrackerConfig()
+        self._T_odom = np.eye(4)
+        self._reference: Any = None
+        self._reference_stamp_ns: int | None = None
+        self._last_stamp_ns: int | None = None
+        self._pending_reset: bool | None = None
+        self.num_frames = 0
+        self.num_invalid = 0
+        self.num_invalid_in_row = 0
+        self.num_resets = 0
+        self.num_reinitialisations = 0
+
+    @property
+    def T_odom_current(self) -> np.ndarray:
+        """(4, 4) pose of the last frame in the odometry frame (a copy)."""
+        return self._T_odom.copy()
+
+    @property
+    def has_reference(self) -> bool:
+        """True once a frame is held as the reference."""
+        return self._reference is not None
+
+    def reset(self, restart_pose: bool | None = None) -> None:
+        """Make the next frame the new reference.
+
+        Args:
+            restart_pose: restart the pose at identity; None uses
+                ``config.restart_pose_on_reset``.
+        """
+        self._pending_reset = (self.config.restart_pose_on_reset if restart_pose is None
+                               else bool(restart_pose))
+
+    def process(self, points: np.ndarray, stamp_ns: int) -> TrackResult:
+        """Track one frame.
+
+        Args:
+            points: (N, 3) xyz or (N, 6) xyz + normals of the current frame (m).
+            stamp_ns: the frame's stamp (ns).
+
+        Returns:
+            :class:`TrackResult`.
+
+        Raises:
+            InputError: the registrar cannot prepare the cloud (e.g. too few points); the
+                tracker's state is unchanged.
+        """
+        stamp_ns = int(stamp_ns)
+        prepared = self.registrar.prepare(points)
+        self.num_frames += 1
+
+        # Resets: requested, or time went backwards (a bag looping).
+        reset_reason = ''
+        restart_pose = self.config.restart_pose_on_reset
+        if self._pending_reset is not None and self._reference is not None:
+            reset_reason, restart_pose = 'reset requested', self._pending_reset
+        elif self._last_stamp_ns is not None and stamp_ns < self._last_stamp_ns:
+            reset_reason = (f'stamp went backwards by {(self._last_stamp_ns - stamp_ns) / 1e9:.3f}'
+                            ' s')
+        self._pending_reset = None
+        if self._reference is None or reset_reason:
+            if reset_reason:
+                self.num_resets += 1
+                if restart_pose:
+                    self._T_odom = np.eye(4)
+            self._take_reference(prepared, stamp_ns)
+            return TrackResult(
+                T_odom_current=self._T_odom.copy(), T_prev_current=np.eye(4),
+                registration=None, stamp_ns=stamp_ns,
+                status=TrackStatus.RESET if reset_reason else TrackStatus.FIRST,
+                reason=reset_reason)
+
+        # Register current (source) onto the reference (target).
+        dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
+        self._last_stamp_ns = stamp_ns
+        try:
+            registration = self.registrar.register(prepared, self._reference)
+            reason = '' if registration.valid else (registration.reason or 'invalid')
+            valid = bool(registration.valid) and _is_rigid(registration.T_target_source)
+            if registration.valid and not valid:
+                reason = 'transform is not a finite rigid motion'
+        except RegistrationError as err:
+            registration, valid, reason = None, False, str(err)
+
+        if valid:
+            T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
+            self._T_odom = self._T_odom @ T_prev_current
+            self.num_invalid_in_row = 0
+            self._reference, self._reference_stamp_ns = prepared, stamp_ns
+            return TrackResult(T_odom_current=self._T_odom.copy(),
+                               T_prev_current=T_prev_current.copy(), registration=registration,
+                               stamp_ns=stamp_ns, status=TrackStatus.OK, dt_s=dt_s)
+
+        # Invalid: the pose stays; the last good frame stays the reference unless too many fail.
+        self.num_invalid += 1
+        self.num_invalid_in_row += 1
+        reinitialised = self.num_invalid_in_row >= self.config.max_invalid_in_row
+        if reinitialised:
+            self.num_reinitialisations += 1
+            self._take_reference(prepared, stamp_ns)
+        return TrackResult(T_odom_current=self._T_odom.copy(), T_prev_current=np.eye(4),
+                           registration=registration, stamp_ns=stamp_ns,
+                           status=TrackStatus.INVALID, dt_s=dt_s, reinitialised=reinitialised,
+                           reason=reason)
+
+    def _take_reference(self, prepared: Any, stamp_ns: int) -> None:
+        self._reference = prepared
+        self._reference_stamp_ns = stamp_ns
+        self._last_stamp_ns = stamp_ns
+        self.num_invalid_in_row = 0
+
+
+def _is_rigid(T: np.ndarray, tol: float = 1e-3) -> bool:
+    """True for a finite (4, 4) matrix whose rotation block is orthonormal with det +1."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return False
+    R = T[:3, :3]
+    return (np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol
+            and np.allclose(T[3], [0, 0, 0, 1], atol=tol))

@@ -1,0 +1,263 @@
+"""The parameters of ``register_node``: one ROS-free schema for the node, its YAML and ``--help``.
+
+Grouped parameters are dotted like KISS-ICP's (``registration.voxel_size_m``); in a parameter
+YAML file they nest (``registration: {voxel_size_m: ...}``). :data:`PARAMETERS` lists every
+parameter with its default, description, range and whether it is read-only (fixed once the node
+has started). :meth:`NodeSettings.from_values` validates a complete set of values and raises
+:class:`ropnet_ros.errors.ParameterError` with the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from ropnet_ros.errors import ParameterError
+
+__all__ = [
+    'PARAMETERS',
+    'REGISTRAR_PARAMETERS',
+    'NodeSettings',
+    'ParameterSpec',
+    'default_values',
+    'nested_defaults',
+    'registrar_config_kwargs',
+]
+
+ParameterValue = bool | int | float | str
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One node parameter.
+
+    Attributes:
+        name: dotted name.
+        default: default value; its type is the parameter's type.
+        description: one line for the descriptor and ``--help``.
+        read_only: fixed after start-up.
+        min_value: lowest allowed number (inclusive), or None.
+        max_value: highest allowed number (inclusive), or None.
+        choices: allowed strings, or None.
+    """
+
+    name: str
+    default: ParameterValue
+    description: str
+    read_only: bool = False
+    min_value: float | None = None
+    max_value: float | None = None
+    choices: tuple[str, ...] | None = None
+
+    def validate(self, value: Any) -> ParameterValue:
+        """``value`` converted to the parameter's type (int -> float allowed), or raise."""
+        kind = type(self.default)
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise ParameterError(f'{self.name} must be a bool, got {value!r}')
+        elif kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ParameterError(f'{self.name} must be an integer, got {value!r}')
+        elif kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f'{self.name} must be a number, got {value!r}')
+            value = float(value)
+            if not math.isfinite(value):
+                raise ParameterError(f'{self.name} must be finite, got {value}')
+        elif not isinstance(value, str):
+            raise ParameterError(f'{self.name} must be a string, got {value!r}')
+        if self.min_value is not None and value < self.min_value:
+            raise ParameterError(f'{self.name} must be >= {self.min_value}, got {value}')
+        if self.max_value is not None and value > self.max_value:
+            raise ParameterError(f'{self.name} must be <= {self.max_value}, got {value}')
+        if self.choices is not None and value not in self.choices:
+            raise ParameterError(f'{self.name} must be one of {list(self.choices)}, got {value!r}')
+        return value
+
+
+PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec('checkpoint', '', 'ROPNet checkpoint file; empty: the packaged default',
+                  read_only=True),
+    ParameterSpec('device', 'cpu', "torch device of the network: 'cpu', 'cuda' or 'cuda:N'",
+                  read_only=True),
+    ParameterSpec('odom_frame', 'odom', 'frame_id of the odometry and the TF parent'),
+    ParameterSpec('base_frame', '',
+                  "child_frame_id of the odometry and TF; empty: the cloud's frame_id"),
+    ParameterSpec('publish_tf', True, 'broadcast TF odom_frame -> child (needs tf2_ros)'),
+    ParameterSpec('publish_overlap_cloud', True,
+                  'publish ~/overlap_cloud (the frame coloured by its overlap score)'),
+    ParameterSpec('qos.reliability', 'best_effort',
+                  'reliability of the points subscription (sensor-data profile by default)',
+                  read_only=True, choices=('best_effort', 'reliable')),
+    ParameterSpec('qos.depth', 5, 'history depth of the points subscription', read_only=True,
+                  min_value=1, max_value=1000),
+    ParameterSpec('registration.voxel_size_m', 0.0,
+                  'voxel edge of the downsampled cloud (m); 0: automatic, from the extent',
+                  read_only=True, min_value=0.0, max_value=100.0),
+    ParameterSpec('registration.max_dense_points', 6000,
+                  'the voxel grows until the downsampled cloud has at most this many points',
+                  read_only=True, min_value=8, max_value=10_000_000),
+    ParameterSpec('registration.min_range_m', 0.0,
+                  'points closer to the sensor are dropped (m)', read_only=True,
+                  min_value=0.0, max_value=1000.0),
+    ParameterSpec('registration.max_range_m', 0.0,
+                  'points farther from the sensor are dropped (m); 0: no limit', read_only=True,
+                  min_value=0.0, max_value=10000.0),
+    ParameterSpec('registration.num_points', 717, 'points per cloud fed to the network',
+                  read_only=True, min_value=8, max_value=65536),
+    ParameterSpec('registration.refine', True,
+                  'refine the network transform with point-to-plane ICP', read_only=True),
+    ParameterSpec('registration.min_fitness', 0.3,
+                  'registrations with a lower inlier fraction are invalid', read_only=True,
+                  min_value=0.0, max_value=1.0),
+    ParameterSpec('tracking.max_invalid_in_row', 5,
+                  'invalid registrations in a row before the current frame becomes the '
+                  'reference', min_value=1, max_value=100000),
+    ParameterSpec('tracking.reset_restarts_pose', False,
+                  'a reset (service or backwards stamp) restarts the pose at identity instead '
+                  'of continuing'),
+    ParameterSpec('covariance.position_m2', 1e-4, 'pose variance of x, y, z (m^2)',
+                  min_value=1e-12, max_value=1e6),
+    ParameterSpec('covariance.rotation_rad2', 1e-4, 'pose variance of roll, pitch, yaw (rad^2)',
+                  min_value=1e-12, max_value=1e6),
+    ParameterSpec('covariance.linear_velocity_m2_s2', 1e-2, 'twist variance of vx, vy, vz',
+                  min_value=1e-12, max_value=1e6),
+    ParameterSpec('covariance.angular_velocity_rad2_s2', 1e-2, 'twist variance of wx, wy, wz',
+                  min_value=1e-12, max_value=1e6),
+    ParameterSpec('covariance.scale_by_quality', True,
+                  'divide the covariances by the registration fitness'),
+    ParameterSpec('diagnostics.period_s', 1.0, 'period of /diagnostics (s)', read_only=True,
+                  min_value=0.05, max_value=3600.0),
+)
+
+SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
+
+REGISTRAR_PARAMETERS: dict[str, str] = {
+    'checkpoint': 'checkpoint',
+    'device': 'device',
+    'registration.voxel_size_m': 'voxel_size_m',
+    'registration.max_dense_points': 'max_dense_points',
+    'registration.min_range_m': 'min_range_m',
+    'registration.max_range_m': 'max_range_m',
+    'registration.num_points': 'num_points',
+    'registration.refine': 'refine',
+    'registration.min_fitness': 'min_fitness',
+}
+"""Node parameter -> ``ropnet_core.registrar.RegistrarConfig`` field."""
+
+_DEVICE = re.compile(r'^(cpu|cuda(:\d+)?)$')
+
+
+def default_values() -> dict[str, ParameterValue]:
+    """Parameter name -> default."""
+    return {spec.name: spec.default for spec in PARAMETERS}
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """A validated, complete set of ``register_node`` parameters (see :data:`PARAMETERS`)."""
+
+    checkpoint: str
+    device: str
+    odom_frame: str
+    base_frame: str
+    publish_tf: bool
+    publish_overlap_cloud: bool
+    qos_reliability: str
+    qos_depth: int
+    voxel_size_m: float
+    max_dense_points: int
+    min_range_m: float
+    max_range_m: float
+    num_points: int
+    refine: bool
+    min_fitness: float
+    max_invalid_in_row: int
+    reset_restarts_pose: bool
+    pose_variances: tuple[float, ...]
+    """(6,) x, y, z (m^2), roll, pitch, yaw (rad^2)."""
+    twist_variances: tuple[float, ...]
+    """(6,) vx, vy, vz (m^2/s^2), wx, wy, wz (rad^2/s^2)."""
+    scale_covariance_by_quality: bool
+    diagnostics_period_s: float
+    values: dict[str, ParameterValue] = dataclasses.field(default_factory=dict)
+    """The validated values by dotted name."""
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> NodeSettings:
+        """Validate ``values`` (missing names take their defaults).
+
+        Raises:
+            ParameterError: an unknown name, a wrong type, a value out of range, or an
+                inconsistent combination; the message says which and why.
+        """
+        unknown = sorted(set(values) - set(SPECS))
+        if unknown:
+            raise ParameterError(f'unknown parameters {unknown}')
+        merged = default_values()
+        merged.update({name: SPECS[name].validate(value) for name, value in values.items()})
+        v = merged
+        if not _DEVICE.match(v['device']):
+            raise ParameterError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {v['device']!r}")
+        if not v['odom_frame']:
+            raise ParameterError('odom_frame must not be empty')
+        if v['base_frame'] == v['odom_frame']:
+            raise ParameterError(f"base_frame must differ from odom_frame {v['odom_frame']!r}")
+        if 0.0 < v['registration.max_range_m'] <= v['registration.min_range_m']:
+            raise ParameterError(
+                f"registration.max_range_m ({v['registration.max_range_m']}) must exceed "
+                f"registration.min_range_m ({v['registration.min_range_m']})")
+        position, rotation = v['covariance.position_m2'], v['covariance.rotation_rad2']
+        linear = v['covariance.linear_velocity_m2_s2']
+        angular = v['covariance.angular_velocity_rad2_s2']
+        return cls(
+            checkpoint=v['checkpoint'], device=v['device'], odom_frame=v['odom_frame'],
+            base_frame=v['base_frame'], publish_tf=v['publish_tf'],
+            publish_overlap_cloud=v['publish_overlap_cloud'],
+            qos_reliability=v['qos.reliability'], qos_depth=v['qos.depth'],
+            voxel_size_m=v['registration.voxel_size_m'],
+            max_dense_points=v['registration.max_dense_points'],
+            min_range_m=v['registration.min_range_m'],
+            max_range_m=v['registration.max_range_m'],
+            num_points=v['registration.num_points'], refine=v['registration.refine'],
+            min_fitness=v['registration.min_fitness'],
+            max_invalid_in_row=v['tracking.max_invalid_in_row'],
+            reset_restarts_pose=v['tracking.reset_restarts_pose'],
+            pose_variances=(position,) * 3 + (rotation,) * 3,
+            twist_variances=(linear,) * 3 + (angular,) * 3,
+            scale_covariance_by_quality=v['covariance.scale_by_quality'],
+            diagnostics_period_s=v['diagnostics.period_s'], values=dict(v))
+
+
+def registrar_config_kwargs(settings: NodeSettings,
+                            config_fields: Iterable[str]) -> dict[str, Any]:
+    """Keyword arguments of ``RegistrarConfig`` from the node's settings.
+
+    Args:
+        settings: validated parameters.
+        config_fields: the field names ``RegistrarConfig`` has; parameters it lacks are left
+            out, so the config keeps its own default.
+    """
+    available = set(config_fields)
+    kwargs: dict[str, Any] = {}
+    for parameter, field_name in REGISTRAR_PARAMETERS.items():
+        if field_name in available:
+            value = settings.values[parameter]
+            kwargs[field_name] = None if field_name == 'checkpoint' and value == '' else value
+    return kwargs
+
+
+def nested_defaults() -> dict[str, Any]:
+    """The defaults as the nested mapping a ROS parameter YAML holds."""
+    nested: dict[str, Any] = {}
+    for spec in PARAMETERS:
+        *groups, leaf = spec.name.split('.')
+        node = nested
+        for group in groups:
+            node = node.setdefault(group, {})
+        node[leaf] = spec.default
+    return nested

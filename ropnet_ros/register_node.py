@@ -1,0 +1,535 @@
+"""``register_node``: frame-to-frame ROPNet odometry on a ``sensor_msgs/PointCloud2`` stream.
+
+Subscribes:
+    ``points`` (sensor_msgs/PointCloud2; remap it). QoS from ``qos.reliability`` and
+    ``qos.depth`` (default: the sensor-data profile, best effort, depth 5). Points with a
+    non-finite coordinate are dropped; ``normal_x/y/z``, when present, are passed on to the
+    registrar with the points.
+
+Publishes (every output stamped with the input cloud's ``header.stamp``):
+    ``~/relative_transform`` (geometry_msgs/TransformStamped): previous frame <- current frame;
+        ``header.frame_id`` is the previous cloud's frame, ``child_frame_id`` the current one's.
+        Only for registered frames.
+    ``~/odometry`` (nav_msgs/Odometry): the accumulated pose ``T_odom_current``, frame
+        ``odom_frame``, child ``base_frame`` (empty: the cloud's frame), body twist from the
+        relative motion and the stamp difference, covariances from ``covariance.*`` (scaled by
+        1 / fitness when ``covariance.scale_by_quality``). Not published for an invalid
+        registration (the pose did not move).
+    TF ``odom_frame -> child`` when ``publish_tf`` and ``tf2_ros`` is importable (else one
+        warning), for the same frames as the odometry.
+    ``~/overlap_cloud`` (sensor_msgs/PointCloud2, the current frame's header): the registered
+        points with ``x, y, z``, ``overlap`` (float32 in [0, 1]), ``rgb`` (packed colour of the
+        overlap) and ``representative`` (uint8, the points TFMR kept).
+    ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) every ``diagnostics.period_s``.
+
+Services:
+    ``~/reset`` (std_srvs/Trigger): the next frame becomes the reference; the pose continues or
+    restarts at identity (``tracking.reset_restarts_pose``).
+
+The subscription callback only stores the newest message (older unprocessed ones are dropped and
+counted); a worker thread converts, tracks and publishes it, so a slow registration never builds
+a backlog. :meth:`RegisterNode.process_cloud` does the same synchronously.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from ropnet_core.errors import InputError, RegistrationError, RopnetError
+from ropnet_ros.errors import ParameterError, PointCloud2Error, RopnetRosError
+from ropnet_ros.messages import (
+    covariance_matrix,
+    make_header,
+    make_odometry,
+    make_overlap_cloud,
+    make_transform_stamped,
+    rclpy_message_types,
+    stamp_to_ns,
+    twist_from_relative,
+)
+from ropnet_ros.odometry import (
+    FrameTracker,
+    RegistrarLike,
+    TrackerConfig,
+    TrackResult,
+    TrackStatus,
+)
+from ropnet_ros.params import PARAMETERS, NodeSettings, ParameterSpec, registrar_config_kwargs
+from ropnet_ros.pointcloud2 import cloud_to_xyz
+
+__all__ = ['NodeStats', 'RegisterNode', 'TransformBroadcasterLike', 'build_registrar', 'main']
+
+NODE_NAME = 'register_node'
+THROTTLE_S = 5.0
+RATE_WINDOW = 20
+"""Arrivals over which the input rate is measured."""
+
+
+class TransformBroadcasterLike(Protocol):
+    """``tf2_ros.TransformBroadcaster`` or a test double."""
+
+    def sendTransform(self, transform: TransformStamped) -> None:
+        """Broadcast one transform."""
+        ...
+
+
+@dataclass
+class NodeStats:
+    """Counters and last values reported on ``/diagnostics``."""
+
+    received: int = 0
+    processed: int = 0
+    dropped: int = 0
+    malformed: int = 0
+    rejected: int = 0
+    invalid: int = 0
+    resets: int = 0
+    reinitialisations: int = 0
+    points_in: int = 0
+    points_used: int = 0
+    fitness: float = float('nan')
+    inlier_rmse: float = float('nan')
+    processing_s: float = float('nan')
+    latency_s: float = float('nan')
+    last_status: str = ''
+    last_reason: str = ''
+
+
+def build_registrar(settings: NodeSettings) -> RegistrarLike:
+    """The ROPNet ``Registrar`` configured from the node's parameters (loads the network).
+
+    Raises:
+        RopnetError: the checkpoint cannot be loaded or the config is invalid.
+    """
+    from ropnet_core.registrar import Registrar, RegistrarConfig
+
+    names = [f.name for f in dataclasses.fields(RegistrarConfig)]
+    return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
+
+
+def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    kinds = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+    descriptor = ParameterDescriptor(name=spec.name, type=kinds[type(spec.default)],
+                                     description=spec.description, read_only=spec.read_only)
+    low, high = spec.min_value, spec.max_value
+    if low is not None and high is not None:
+        if isinstance(spec.default, float):
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+        elif isinstance(spec.default, int):
+            descriptor.integer_range = [
+                IntegerRange(from_value=int(low), to_value=int(high), step=0)]
+    if spec.choices:
+        descriptor.additional_constraints = f'one of {list(spec.choices)}'
+    return descriptor
+
+
+class RegisterNode(Node):
+    """The ``register_node`` node (see the module docstring).
+
+    Args:
+        registrar: registrar to use; None builds ``ropnet_core.registrar.Registrar`` from the
+            parameters.
+        tf_broadcaster: TF broadcaster to use; None creates a ``tf2_ros.TransformBroadcaster``
+            when ``publish_tf`` is true and ``tf2_ros`` is importable.
+        threaded: process subscribed clouds in a worker thread (newest wins); False processes
+            them in the subscription callback.
+        node_name: the node's name.
+        **node_kwargs: passed to ``rclpy.node.Node`` (``context``, ``namespace``,
+            ``parameter_overrides``, ``cli_args``...).
+
+    Raises:
+        ParameterError: a parameter override is invalid.
+        RopnetError: the default registrar cannot be built (e.g. ``CheckpointError``).
+    """
+
+    def __init__(self, registrar: RegistrarLike | None = None, *,
+                 tf_broadcaster: TransformBroadcasterLike | None = None, threaded: bool = True,
+                 node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self.types = rclpy_message_types()
+        self.stats = NodeStats()
+        try:
+            self._settings = self._declare_parameters()
+            self._registrar = (registrar if registrar is not None
+                               else build_registrar(self._settings))
+        except BaseException:
+            # Nothing else is created yet; release the node handle before reporting.
+            super().destroy_node()
+            raise
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self.tracker = FrameTracker(self._registrar, self._tracker_config(self._settings))
+        self._tf_broadcaster = tf_broadcaster
+        self._tf_unavailable_warned = False
+        self._previous_frame_id = ''
+
+        self._process_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._pending: tuple[PointCloud2, float] | None = None
+        self._pending_reset: bool | None = None
+        self._arrivals: collections.deque[float] = collections.deque(maxlen=RATE_WINDOW)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self._settings.qos_depth,
+            reliability=(ReliabilityPolicy.RELIABLE if self._settings.qos_reliability
+                         == 'reliable' else ReliabilityPolicy.BEST_EFFORT),
+            durability=DurabilityPolicy.VOLATILE)
+        self.relative_pub = self.create_publisher(TransformStamped, '~/relative_transform', 10)
+        self.odometry_pub = self.create_publisher(Odometry, '~/odometry', 10)
+        self.overlap_pub = self.create_publisher(PointCloud2, '~/overlap_cloud', 10)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.diagnostics_timer = self.create_timer(self._settings.diagnostics_period_s,
+                                                   self.publish_diagnostics)
+        self._threaded = threaded
+        self._worker: threading.Thread | None = None
+        if threaded:
+            self._worker = threading.Thread(target=self._work, name=f'{node_name}_worker',
+                                            daemon=True)
+            self._worker.start()
+        self.subscription = self.create_subscription(PointCloud2, 'points', self._on_cloud, qos)
+        if self._settings.publish_tf:
+            self._ensure_tf_broadcaster()
+        self.get_logger().info(
+            f'listening on {self.subscription.topic_name} '
+            f'({self._settings.qos_reliability}, depth {self._settings.qos_depth})')
+
+    # Parameters -------------------------------------------------------------------------------
+
+    @property
+    def settings(self) -> NodeSettings:
+        """The validated parameters in force."""
+        return self._settings
+
+    def _declare_parameters(self) -> NodeSettings:
+        values = {}
+        for spec in PARAMETERS:
+            try:
+                values[spec.name] = self.declare_parameter(spec.name, spec.default,
+                                                           _descriptor(spec)).value
+            except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+                raise ParameterError(f'parameter {spec.name}: {err}') from err
+        return NodeSettings.from_values(values)
+
+    def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        values = dict(self._settings.values)
+        values.update({p.name: p.value for p in parameters})
+        try:
+            NodeSettings.from_values(values)
+        except ParameterError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        values = dict(self._settings.values)
+        values.update({p.name: p.value for p in parameters})
+        self._settings = NodeSettings.from_values(values)
+        self.tracker.config = self._tracker_config(self._settings)
+        if self._settings.publish_tf:
+            self._ensure_tf_broadcaster()
+
+    @staticmethod
+    def _tracker_config(settings: NodeSettings) -> TrackerConfig:
+        return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
+                             restart_pose_on_reset=settings.reset_restarts_pose)
+
+    def _ensure_tf_broadcaster(self) -> None:
+        if self._tf_broadcaster is not None or self._tf_unavailable_warned:
+            return
+        try:
+            from tf2_ros import TransformBroadcaster
+        except ImportError:
+            self._tf_unavailable_warned = True
+            self.get_logger().warning('publish_tf is true but tf2_ros is not importable; '
+                                      'TF is not broadcast (odometry still is)')
+            return
+        self._tf_broadcaster = TransformBroadcaster(self)
+
+    # Input --------------------------------------------------------------------------------------
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        now = time.monotonic()
+        with self._state_lock:
+            self.stats.received += 1
+            self._arrivals.append(now)
+            if self._threaded:
+                # Newest wins: an unprocessed older message is replaced, never queued.
+                if self._pending is not None:
+                    self.stats.dropped += 1
+                self._pending = (msg, now)
+        if self._threaded:
+            self._wake.set()
+        else:
+            self.process_cloud(msg, received_at=now)
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._wake.wait(timeout=0.1):
+                continue
+            with self._state_lock:
+                self._wake.clear()
+                pending, self._pending = self._pending, None
+            if pending is None:
+                continue
+            try:
+                self.process_cloud(pending[0], received_at=pending[1])
+            except Exception as err:  # noqa: BLE001 (the worker must survive any frame)
+                self.get_logger().error(f'frame processing failed: {err!r}',
+                                        throttle_duration_sec=THROTTLE_S)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        restart = self._settings.reset_restarts_pose
+        with self._state_lock:
+            self._pending_reset = restart
+        response.success = True
+        response.message = ('the next frame becomes the reference; the pose '
+                            + ('restarts at identity' if restart else 'continues'))
+        self.get_logger().info(f'reset requested: {response.message}')
+        return response
+
+    # Processing ---------------------------------------------------------------------------------
+
+    def process_cloud(self, msg: Any, received_at: float | None = None) -> TrackResult | None:
+        """Convert, track and publish one cloud synchronously.
+
+        Args:
+            msg: a ``sensor_msgs/PointCloud2``.
+            received_at: ``time.monotonic()`` at reception, for the latency; None: now.
+
+        Returns:
+            The tracker's result, or None when the message was malformed or the cloud refused
+            (both counted and logged, throttled).
+        """
+        received_at = time.monotonic() if received_at is None else received_at
+        with self._process_lock:
+            start = time.monotonic()
+            try:
+                cloud = cloud_to_xyz(msg, normals=True, dtype=np.float32)
+                stamp_ns = stamp_to_ns(msg.header.stamp)
+            except (PointCloud2Error, AttributeError, TypeError) as err:
+                with self._state_lock:
+                    self.stats.malformed += 1
+                self.get_logger().warning(f'malformed PointCloud2 ignored: {err}',
+                                          throttle_duration_sec=THROTTLE_S)
+                return None
+            with self._state_lock:
+                reset, self._pending_reset = self._pending_reset, None
+            if reset is not None:
+                self.tracker.reset(restart_pose=reset)
+            # Normals in the message (normal_x/y/z) go to the registrar with the points.
+            points = (cloud.points if cloud.normals is None
+                      else np.concatenate([cloud.points, cloud.normals], axis=1))
+            try:
+                result = self.tracker.process(points, stamp_ns)
+            except (InputError, RegistrationError) as err:
+                with self._state_lock:
+                    self.stats.rejected += 1
+                self.get_logger().warning(f'cloud refused by the registrar: {err}',
+                                          throttle_duration_sec=THROTTLE_S)
+                return None
+            self._publish(msg, cloud.points, result)
+            self._record(msg, cloud.points.shape[0], result, start, received_at)
+            return result
+
+    def _publish(self, msg: Any, points: np.ndarray, result: TrackResult) -> None:
+        settings = self._settings
+        cloud_frame = str(msg.header.frame_id)
+        child_frame = settings.base_frame or cloud_frame
+        registration = result.registration
+        if result.status is TrackStatus.OK:
+            header = make_header(self.types, msg.header.stamp,
+                                 self._previous_frame_id or cloud_frame)
+            self.relative_pub.publish(make_transform_stamped(
+                result.T_prev_current, header, cloud_frame, self.types))
+        if result.status is not TrackStatus.INVALID or result.reinitialised:
+            self._previous_frame_id = cloud_frame
+        if result.status is not TrackStatus.INVALID:
+            fitness = (registration.fitness if registration is not None
+                       and settings.scale_covariance_by_quality else None)
+            header = make_header(self.types, msg.header.stamp, settings.odom_frame)
+            odometry = make_odometry(
+                result.T_odom_current, header, child_frame, self.types,
+                twist=twist_from_relative(result.T_prev_current, result.dt_s),
+                pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
+                twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness))
+            self.odometry_pub.publish(odometry)
+            if settings.publish_tf and self._tf_broadcaster is not None:
+                self._tf_broadcaster.sendTransform(make_transform_stamped(
+                    result.T_odom_current, header, child_frame, self.types))
+        if settings.publish_overlap_cloud and registration is not None:
+            try:
+                overlap = make_overlap_cloud(points, registration.overlap_score,
+                                             registration.representative_idx,
+                                             make_header(self.types, msg.header.stamp,
+                                                         cloud_frame), self.types)
+            except RopnetRosError as err:
+                self.get_logger().warning(f'overlap cloud not published: {err}',
+                                          throttle_duration_sec=THROTTLE_S)
+            else:
+                self.overlap_pub.publish(overlap)
+
+    def _record(self, msg: Any, points_used: int, result: TrackResult, start: float,
+                received_at: float) -> None:
+        end = time.monotonic()
+        with self._state_lock:
+            stats = self.stats
+            stats.processed += 1
+            stats.points_in = int(msg.height) * int(msg.width)
+            stats.points_used = points_used
+            stats.invalid = self.tracker.num_invalid
+            stats.resets = self.tracker.num_resets
+            stats.reinitialisations = self.tracker.num_reinitialisations
+            stats.processing_s = end - start
+            stats.latency_s = end - received_at
+            stats.last_status = result.status.value
+            stats.last_reason = result.reason
+            if result.registration is not None:
+                stats.fitness = float(result.registration.fitness)
+                stats.inlier_rmse = float(result.registration.inlier_rmse)
+        if result.status is TrackStatus.INVALID:
+            self.get_logger().warning(
+                f'invalid registration ({result.reason}); pose kept'
+                + ('; current frame is the new reference' if result.reinitialised else ''),
+                throttle_duration_sec=THROTTLE_S)
+        elif result.status is TrackStatus.RESET:
+            self.get_logger().info(f'tracker reset: {result.reason}')
+
+    # Diagnostics --------------------------------------------------------------------------------
+
+    def input_rate_hz(self) -> float:
+        """Arrival rate of ``points`` over the last arrivals (Hz); NaN with fewer than two."""
+        with self._state_lock:
+            arrivals = list(self._arrivals)
+        if len(arrivals) < 2 or arrivals[-1] <= arrivals[0]:
+            return float('nan')
+        return (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """The node's ``DiagnosticStatus`` now."""
+        rate = self.input_rate_hz()
+        with self._state_lock:
+            stats = dataclasses.replace(self.stats)
+        values = {
+            'input rate (Hz)': f'{rate:.3f}',
+            'latency (s)': f'{stats.latency_s:.4f}',
+            'processing time (s)': f'{stats.processing_s:.4f}',
+            'points in': str(stats.points_in),
+            'points used': str(stats.points_used),
+            'fitness': f'{stats.fitness:.4f}',
+            'inlier rmse (m)': f'{stats.inlier_rmse:.4f}',
+            'frames received': str(stats.received),
+            'frames processed': str(stats.processed),
+            'frames dropped': str(stats.dropped),
+            'malformed messages': str(stats.malformed),
+            'refused clouds': str(stats.rejected),
+            'invalid registrations': str(stats.invalid),
+            'invalid in a row': str(self.tracker.num_invalid_in_row),
+            'resets': str(stats.resets),
+            're-initialisations': str(stats.reinitialisations),
+            'last status': stats.last_status,
+        }
+        if stats.processed == 0:
+            level, message = DiagnosticStatus.WARN, 'waiting for point clouds'
+        elif self.tracker.num_invalid_in_row > 0:
+            level, message = DiagnosticStatus.WARN, f'invalid registration: {stats.last_reason}'
+        else:
+            level, message = DiagnosticStatus.OK, 'tracking'
+        return DiagnosticStatus(level=level, name=f'{self.get_name()}: registration',
+                                message=message, hardware_id=self.get_fully_qualified_name(),
+                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+    def publish_diagnostics(self) -> None:
+        """Publish one ``/diagnostics`` message."""
+        array = DiagnosticArray(status=[self.diagnostic_status()])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
+
+    # Shutdown -----------------------------------------------------------------------------------
+
+    def destroy_node(self) -> None:
+        """Stop the worker thread, then destroy the node."""
+        self._stop.set()
+        self._wake.set()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=5.0)
+        super().destroy_node()
+
+
+def _parser() -> argparse.ArgumentParser:
+    lines = [f'  {spec.name} (default {spec.default!r}{", read-only" if spec.read_only else ""}):'
+             f' {spec.description}' for spec in PARAMETERS]
+    return argparse.ArgumentParser(
+        prog=NODE_NAME,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='Frame-to-frame ROPNet registration of a sensor_msgs/PointCloud2 stream: '
+                    'subscribes to points, publishes ~/relative_transform, ~/odometry, '
+                    '~/overlap_cloud, /diagnostics and TF; service ~/reset.',
+        epilog='ROS arguments follow --ros-args, e.g.\n'
+               '  ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points '
+               '-p registration.voxel_size_m:=0.3\n\nparameters:\n' + '\n'.join(lines))
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point; ``args`` as ``sys.argv`` (program name first). Returns the exit code."""
+    argv = list(sys.argv if args is None else args)
+    _parser().parse_args(remove_ros_args(argv)[1:])
+    rclpy.init(args=argv)
+    node: RegisterNode | None = None
+    try:
+        node = RegisterNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (RopnetError, ImportError) as err:
+        get_logger(NODE_NAME).error(f'{NODE_NAME} cannot start: {err}')
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

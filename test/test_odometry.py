@@ -1,0 +1,193 @@
+"""Tests of ropnet_ros.odometry.FrameTracker with an ICP and a scripted registrar."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from icp_double import (
+    IcpRegistrar,
+    Registration,
+    ScriptedRegistrar,
+    make_transform,
+    scene_in_sensor,
+    synthetic_scene,
+)
+
+from ropnet_core.errors import InputError, RegistrationError
+from ropnet_ros.odometry import FrameTracker, TrackerConfig, TrackStatus
+
+SECOND_NS = 1_000_000_000
+
+
+def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+
+
+def good(T: np.ndarray | None = None) -> Registration:
+    return Registration(T_target_source=np.eye(4) if T is None else T,
+                        overlap_score=np.ones(4, np.float32), representative_idx=np.arange(2),
+                        fitness=0.9, inlier_rmse=0.01)
+
+
+def bad(reason: str = 'fitness too low') -> Registration:
+    return Registration(T_target_source=make_transform((0, 0, 30), (5, 0, 0)),
+                        overlap_score=np.zeros(4, np.float32), representative_idx=np.arange(2),
+                        fitness=0.05, inlier_rmse=1.0, valid=False, reason=reason)
+
+
+def frame(i: int) -> np.ndarray:
+    """Distinct (4, 3) clouds so a scripted test can tell frames apart."""
+    return np.full((4, 3), float(i))
+
+
+def test_first_frame_is_reference_with_identity_pose() -> None:
+    tracker = FrameTracker(ScriptedRegistrar([]))
+    result = tracker.process(frame(0), 5 * SECOND_NS)
+    assert result.status is TrackStatus.FIRST
+    assert result.registration is None and result.dt_s is None
+    np.testing.assert_array_equal(result.T_odom_current, np.eye(4))
+    np.testing.assert_array_equal(result.T_prev_current, np.eye(4))
+    assert tracker.has_reference
+
+
+def test_icp_sequence_relative_and_accumulated_pose() -> None:
+    scene = synthetic_scene(3000)
+    steps = [make_transform((0.5, -0.3, 2.0), (0.15, 0.05, 0.0)),
+             make_transform((0.0, 0.4, -1.5), (0.12, -0.04, 0.02)),
+             make_transform((0.2, 0.0, 1.0), (0.10, 0.08, -0.01)),
+             make_transform((-0.3, 0.2, 2.5), (0.14, 0.0, 0.03))]
+    poses = [np.eye(4)]
+    for step in steps:
+        poses.append(poses[-1] @ step)
+    registrar = IcpRegistrar()
+    tracker = FrameTracker(registrar)
+    results = [tracker.process(scene_in_sensor(scene, pose), i * SECOND_NS // 10)
+               for i, pose in enumerate(poses)]
+    assert [r.status for r in results] == [TrackStatus.FIRST] + [TrackStatus.OK] * 4
+    for result, step in zip(results[1:], steps):
+        np.testing.assert_allclose(result.T_prev_current[:3, 3], step[:3, 3], atol=5e-3)
+        assert rotation_error_deg(result.T_prev_current, step) < 0.1
+        assert result.dt_s == pytest.approx(0.1)
+        assert result.registration is not None and result.registration.fitness > 0.9
+    np.testing.assert_allclose(results[-1].T_odom_current[:3, 3], poses[-1][:3, 3], atol=1e-2)
+    assert rotation_error_deg(results[-1].T_odom_current, poses[-1]) < 0.2
+    # Each frame was prepared once and reused as the next target.
+    assert registrar.prepared_count == len(poses)
+
+
+def test_registers_current_as_source_to_previous_as_target() -> None:
+    step = make_transform((0, 0, 10), (1, 0, 0))
+    registrar = ScriptedRegistrar([good(step), good(step)])
+    tracker = FrameTracker(registrar)
+    for i in range(3):
+        result = tracker.process(frame(i), i)
+    source, target = registrar.calls[1]
+    np.testing.assert_array_equal(source, frame(2))
+    np.testing.assert_array_equal(target, frame(1))
+    np.testing.assert_allclose(result.T_odom_current, step @ step)
+    np.testing.assert_allclose(result.T_prev_current, step)
+
+
+def test_invalid_registration_keeps_pose_and_reference_then_reinitialises() -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    registrar = ScriptedRegistrar([good(step), bad(), bad(), bad(), good(step)])
+    tracker = FrameTracker(registrar, TrackerConfig(max_invalid_in_row=3))
+    tracker.process(frame(0), 0)
+    tracker.process(frame(1), 1)
+    first_bad = tracker.process(frame(2), 2)
+    assert first_bad.status is TrackStatus.INVALID
+    assert first_bad.reason == 'fitness too low' and not first_bad.reinitialised
+    np.testing.assert_allclose(first_bad.T_odom_current, step)
+    np.testing.assert_array_equal(first_bad.T_prev_current, np.eye(4))
+    second_bad = tracker.process(frame(3), 3)
+    # The last good frame (1) stays the target while registrations fail.
+    np.testing.assert_array_equal(registrar.calls[2][1], frame(1))
+    assert second_bad.dt_s == pytest.approx(2e-9)
+    third_bad = tracker.process(frame(4), 4)
+    assert third_bad.reinitialised
+    assert (tracker.num_invalid, tracker.num_invalid_in_row) == (3, 0)
+    assert tracker.num_reinitialisations == 1
+    after = tracker.process(frame(5), 5)
+    assert after.status is TrackStatus.OK
+    np.testing.assert_array_equal(registrar.calls[4][1], frame(4))
+    np.testing.assert_allclose(after.T_odom_current, step @ step)
+
+
+def test_valid_flag_with_non_rigid_transform_is_invalid() -> None:
+    skewed = np.eye(4)
+    skewed[0, 1] = 0.5
+    not_finite = np.eye(4)
+    not_finite[0, 3] = np.nan
+    tracker = FrameTracker(ScriptedRegistrar([good(skewed), good(not_finite)]))
+    tracker.process(frame(0), 0)
+    for i in (1, 2):
+        result = tracker.process(frame(i), i)
+        assert result.status is TrackStatus.INVALID
+        assert result.reason == 'transform is not a finite rigid motion'
+        np.testing.assert_array_equal(result.T_odom_current, np.eye(4))
+
+
+def test_registration_error_counts_as_invalid() -> None:
+    class Failing(ScriptedRegistrar):
+        def register(self, source: object, target: object) -> Registration:
+            raise RegistrationError('no correspondences')
+
+    tracker = FrameTracker(Failing([]))
+    tracker.process(frame(0), 0)
+    result = tracker.process(frame(1), 1)
+    assert result.status is TrackStatus.INVALID and result.registration is None
+    assert result.reason == 'no correspondences' and tracker.num_invalid == 1
+
+
+def test_prepare_error_propagates_and_leaves_state() -> None:
+    tracker = FrameTracker(IcpRegistrar())
+    with pytest.raises(InputError, match='need at least 3 points'):
+        tracker.process(np.zeros((2, 3)), 0)
+    assert not tracker.has_reference and tracker.num_frames == 0
+
+
+@pytest.mark.parametrize('restart', [False, True])
+def test_backwards_stamp_resets(restart: bool) -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    registrar = ScriptedRegistrar([good(step), good(step)])
+    tracker = FrameTracker(registrar, TrackerConfig(restart_pose_on_reset=restart))
+    tracker.process(frame(0), 10 * SECOND_NS)
+    tracker.process(frame(1), 11 * SECOND_NS)
+    looped = tracker.process(frame(2), 2 * SECOND_NS)
+    assert looped.status is TrackStatus.RESET
+    assert looped.reason == 'stamp went backwards by 9.000 s'
+    assert tracker.num_resets == 1 and len(registrar.calls) == 1
+    expected = np.eye(4) if restart else step
+    np.testing.assert_allclose(looped.T_odom_current, expected)
+    after = tracker.process(frame(3), 3 * SECOND_NS)
+    assert after.status is TrackStatus.OK
+    np.testing.assert_array_equal(registrar.calls[1][1], frame(2))
+    np.testing.assert_allclose(after.T_odom_current, expected @ step)
+
+
+def test_equal_stamp_is_not_a_reset() -> None:
+    tracker = FrameTracker(ScriptedRegistrar([good()]))
+    tracker.process(frame(0), 7)
+    assert tracker.process(frame(1), 7).status is TrackStatus.OK
+
+
+def test_reset_request_makes_next_frame_reference() -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    registrar = ScriptedRegistrar([good(step), good(step)])
+    tracker = FrameTracker(registrar)
+    tracker.process(frame(0), 0)
+    tracker.process(frame(1), 1)
+    tracker.reset()
+    kept = tracker.process(frame(2), 2)
+    assert kept.status is TrackStatus.RESET and kept.reason == 'reset requested'
+    np.testing.assert_allclose(kept.T_odom_current, step)
+    tracker.reset(restart_pose=True)
+    restarted = tracker.process(frame(3), 3)
+    np.testing.assert_array_equal(restarted.T_odom_current, np.eye(4))
+    assert tracker.num_resets == 2 and len(registrar.calls) == 1
+
+
+def test_config_validation() -> None:
+    with pytest.raises(InputError, match='max_invalid_in_row must be >= 1'):
+        TrackerConfig(max_invalid_in_row=0)
