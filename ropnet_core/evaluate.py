@@ -1,0 +1,289 @@
+"""``ropnet-eval``: the paper's table for a checkpoint, on a dataset split or on a pairs file.
+
+Two inputs:
+
+* ``--pairs FILE.npz``: fixed pairs (``ropnet-make-pairs`` writes them); metrics need ``T_gt``
+  in the file, predictions are written either way;
+* ``--data DIR``: pairs drawn from a split in the ModelNet40 layout with RPMNet's protocol
+  (``--unseen`` for the held-out categories, ``--symmetric AO|TO``, ``--noise``, ``--count``);
+  without either, the procedural dataset (generated if missing).
+
+It prints Error(R), Error(t), MAE(R), MAE(t) (means, as in the paper's tables) with the medians
+of the isotropic errors, recall at 1 and 5 degrees, the overlap precision and recall (d = 0.05)
+of the CG head and of TFMR where labels exist, and the per-pair latency of the forward pass
+(batch size 1 by default, after an untimed warm-up). ``--output PRED.npz`` writes ``T_pred``
+(P, 4, 4), mapping each source into its target, and ``time_s`` (P,), in input order;
+``--json PATH`` writes the summary. Missing or malformed files give a message and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from ropnet_core import geometry
+from ropnet_core.checkpoint import default_checkpoint_path, load_model
+from ropnet_core.config import PairConfig
+from ropnet_core.data.modelnet import load_split
+from ropnet_core.data.pairs import PairDataset, load_pairs
+from ropnet_core.data.procedural import ensure_dataset
+from ropnet_core.engine import (
+    Predictions,
+    batch_to_device,
+    iterate_in_batches,
+    predict,
+    resolve_device,
+    summarise_predictions,
+)
+from ropnet_core.errors import InputError, RopnetError
+from ropnet_core.model import ROPNet
+
+__all__ = [
+    'build_parser',
+    'evaluate',
+    'format_table',
+    'main',
+    'write_predictions',
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class _PairSource:
+    """Batches of pairs plus a one-line description for the table header."""
+
+    batches: Iterable[Mapping[str, Any]]
+    first_batch: Mapping[str, Any]
+    description: str
+
+
+def _with_normals(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
+    """(P, N, 3) points and normals -> (P, N, 6); missing normals are estimated (PCA, k = 16)."""
+    if normals is None:
+        chunks = [geometry.estimate_normals(torch.from_numpy(points[i:i + 64])).numpy()
+                  for i in range(0, len(points), 64)]
+        normals = np.concatenate(chunks)
+    return np.concatenate([points, normals], axis=-1).astype(np.float32)
+
+
+def _pairs_file_source(path: Path, batch_size: int) -> _PairSource:
+    pairs = load_pairs(path)
+    arrays: dict[str, np.ndarray] = {'src': _with_normals(pairs.src, pairs.src_normals),
+                                     'tgt': _with_normals(pairs.tgt, pairs.tgt_normals)}
+    if pairs.T_gt is not None:
+        arrays['T_gt'] = pairs.T_gt
+    batches = list(iterate_in_batches(arrays, batch_size))
+    normals = 'normals from the file' if pairs.src_normals is not None and \
+        pairs.tgt_normals is not None else 'estimated normals where missing'
+    return _PairSource(batches, batches[0], f'{len(pairs)} pairs from {path} ({normals})')
+
+
+def _split_source(args: argparse.Namespace) -> _PairSource:
+    root = ensure_dataset(progress=True) if args.data is None else args.data
+    categories = 'unseen_test' if args.unseen else 'all'
+    shapes = load_split(root, args.partition, categories=categories, symmetric=args.symmetric)
+    config = dataclasses.replace(PairConfig(), noise=args.noise)
+    if args.num_points is not None:
+        config = dataclasses.replace(config, num_points=args.num_points)
+    dataset = PairDataset(shapes, config, train=False, seed=args.seed)
+    count = len(dataset) if args.count is None else min(args.count, len(dataset))
+    if count == 0:
+        raise InputError(f'{root}: the {args.partition} split ({categories}, {args.symmetric}) '
+                         'holds no shapes')
+    loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size,
+                        shuffle=False, num_workers=args.workers,
+                        generator=torch.Generator().manual_seed(args.seed))
+    first = next(iter(DataLoader(Subset(dataset, [0]), batch_size=1)))
+    description = (f'{count} pairs of {root} ({args.partition}, '
+                   f'{"unseen categories" if args.unseen else "all categories"}, '
+                   f'{args.symmetric}, {"noise" if args.noise else "clean"})')
+    return _PairSource(loader, first, description)
+
+
+def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.device,
+             num_iters: int | None = None, bf16: bool = False, warmup: int = 1,
+             warmup_batch: Mapping[str, Any] | None = None) -> Predictions:
+    """Predict every pair after ``warmup`` untimed forward passes on ``warmup_batch``.
+
+    Args:
+        model: the network (put in eval mode).
+        batches: batches of ``src``/``tgt`` (and ``T_gt``, ``overlap_src``).
+        device: where to run.
+        num_iters: TFMR iterations (``None``: the model's test-time default).
+        bf16: bfloat16 autocast.
+        warmup: untimed passes first, so one-off set-up costs stay out of the latency.
+        warmup_batch: the batch for them (needed when ``warmup`` > 0).
+
+    Returns:
+        :class:`ropnet_core.engine.Predictions` in input order.
+    """
+    if warmup > 0:
+        if warmup_batch is None:
+            raise InputError('warmup needs a warmup_batch')
+        batch = batch_to_device(warmup_batch, device)
+        model.eval()
+        with torch.inference_mode():
+            for _ in range(warmup):
+                model(batch['src'], batch['tgt'], num_iters=num_iters)
+    return predict(model, batches, device, num_iters=num_iters, bf16=bf16)
+
+
+def _write_atomic(path: Path, write: Any, mode: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as handle:
+            write(handle)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; keep the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_predictions(path: str | os.PathLike[str], predictions: Predictions) -> Path:
+    """Write ``T_pred`` (P, 4, 4) float64 and ``time_s`` (P,) float64 to an NPZ, atomically."""
+    path = Path(path)
+    _write_atomic(path, lambda handle: np.savez(handle, T_pred=predictions.T_pred,
+                                                time_s=predictions.time_s), 'wb')
+    return path
+
+
+def _cell(summary: Mapping[str, float], key: str, digits: int) -> str:
+    value = summary.get(key)
+    return f'{value:>10.{digits}f}' if value is not None else f'{"-":>10}'
+
+
+def format_table(summary: Mapping[str, float], description: str = '') -> str:
+    """The paper's columns (means and medians), recalls, overlap precision and latency.
+
+    Args:
+        summary: the output of :func:`ropnet_core.engine.summarise_predictions`.
+        description: a header line (which pairs, which checkpoint).
+    """
+    lines = [description] if description else []
+    if 'error_r_mean' in summary:
+        lines += [
+            f'{"":8}{"Error(R)":>10}{"Error(t)":>10}{"MAE(R)":>10}{"MAE(t)":>10}',
+            f'{"mean":8}' + ''.join(_cell(summary, k, d) for k, d in (
+                ('error_r_mean', 4), ('error_t_mean', 5), ('mae_r_mean', 4),
+                ('mae_t_mean', 5))),
+            f'{"median":8}' + ''.join(_cell(summary, k, d) for k, d in (
+                ('error_r_median', 4), ('error_t_median', 5), ('mae_r_median', 4),
+                ('mae_t_median', 5))),
+            (f'recall: {100 * summary["recall_1deg"]:.1f} % under 1 deg, '
+             f'{100 * summary["recall_5deg"]:.1f} % under 5 deg (Error(R) in deg)'),
+        ]
+    else:
+        lines.append('no ground truth (T_gt) for these pairs: predictions only')
+    if 'overlap_precision_cg' in summary:
+        lines.append(
+            f'overlap precision / recall (d = 0.05): CG {summary["overlap_precision_cg"]:.3f} / '
+            f'{summary["overlap_recall_cg"]:.3f}, TFMR {summary["overlap_precision_tfmr"]:.3f}'
+            f' / {summary["overlap_recall_tfmr"]:.3f}')
+    lines.append(f'latency per pair: mean {1e3 * summary["time_s_mean"]:.2f} ms, median '
+                 f'{1e3 * summary["time_s_median"]:.2f} ms ({int(summary["count"])} pairs)')
+    return '\n'.join(lines)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be >= 1, got {value}')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Arguments of ``ropnet-eval``."""
+    parser = argparse.ArgumentParser(
+        prog='ropnet-eval',
+        description="Evaluate a ROPNet checkpoint with the paper's metrics.")
+    parser.add_argument('--checkpoint', type=Path, default=None,
+                        help='checkpoint file (default: the packaged '
+                             f'{default_checkpoint_path().name})')
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument('--pairs', type=Path, default=None,
+                        help='pairs NPZ (src, tgt, optional normals and T_gt)')
+    source.add_argument('--data', type=Path, default=None,
+                        help='dataset root in the ModelNet40 layout (default without --pairs: '
+                             'the procedural dataset)')
+    parser.add_argument('--partition', choices=('train', 'test'), default='test')
+    parser.add_argument('--unseen', action='store_true',
+                        help='only the held-out categories (unseen-category protocol)')
+    parser.add_argument('--symmetric', choices=('AO', 'TO'), default='TO',
+                        help='AO drops symmetric categories, TO keeps all objects')
+    parser.add_argument('--noise', action='store_true', help='Gaussian noise on the clouds')
+    parser.add_argument('--count', type=_positive_int, default=None,
+                        help='evaluate the first N pairs of the split')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the split pairs')
+    parser.add_argument('--num-points', type=_positive_int, default=None,
+                        help='points per cloud before cropping (default 1024)')
+    parser.add_argument('--iters', type=_positive_int, default=None,
+                        help='TFMR iterations (default: the test-time value, 2)')
+    parser.add_argument('--device', default='auto', help='auto, cpu, cuda or cuda:N')
+    parser.add_argument('--batch-size', type=_positive_int, default=1,
+                        help='pairs per forward pass (latency is per pair)')
+    parser.add_argument('--workers', type=int, default=0, help='DataLoader workers')
+    parser.add_argument('--bf16', action='store_true', help='bfloat16 autocast')
+    parser.add_argument('--warmup', type=int, default=1, help='untimed forward passes first')
+    parser.add_argument('--output', type=Path, default=None,
+                        help='write T_pred (P, 4, 4) and time_s (P,) to this NPZ')
+    parser.add_argument('--json', type=Path, default=None,
+                        help="write the summary as JSON to this file ('-': standard output)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ropnet-eval``; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.workers < 0 or args.warmup < 0:
+        parser.error('--workers and --warmup must be >= 0')
+    try:
+        device = resolve_device(args.device)
+        model = load_model(args.checkpoint, device=device)
+        if args.pairs is not None:
+            source = _pairs_file_source(args.pairs, args.batch_size)
+        else:
+            source = _split_source(args)
+        predictions = evaluate(model, source.batches, device, num_iters=args.iters,
+                               bf16=args.bf16, warmup=args.warmup,
+                               warmup_batch=source.first_batch)
+        summary = summarise_predictions(predictions)
+        checkpoint = args.checkpoint or default_checkpoint_path()
+        iters = args.iters or model.config.tfmr.iters_test
+        print(format_table(summary, f'{source.description}\ncheckpoint {checkpoint}, '
+                                    f'{iters} TFMR iterations, {device}, batch size '
+                                    f'{args.batch_size}'))
+        if args.output is not None:
+            write_predictions(args.output, predictions)
+            print(f'predictions written to {args.output}')
+        if args.json is not None:
+            record = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+                      for k, v in summary.items()}
+            text = json.dumps(record, indent=2) + '\n'
+            if str(args.json) == '-':
+                sys.stdout.write(text)
+            else:
+                _write_atomic(args.json, lambda handle: handle.write(text), 'w')
+    except RopnetError as err:
+        print(f'ropnet-eval: error: {err}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

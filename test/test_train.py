@@ -1,0 +1,307 @@
+"""ropnet-train: resume equals an uninterrupted run, clean stops, logs, CLI, torchrun DDP."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from torch.utils.data import default_collate
+
+from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
+from ropnet_core.config import (
+    CGConfig,
+    ModelConfig,
+    PairConfig,
+    TFMRConfig,
+    TrainConfig,
+    config_to_dict,
+)
+from ropnet_core.data.modelnet import load_split, write_split
+from ropnet_core.data.pairs import PairDataset
+from ropnet_core.data.procedural import family_names, generate_shape
+from ropnet_core.engine import predict, summarise_predictions
+from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.model import ROPNet
+from ropnet_core.train import (
+    VALIDATION_SEED,
+    ExperimentConfig,
+    RunOptions,
+    export_weights,
+    load_yaml_overrides,
+    main,
+    merge_config,
+    train,
+    weights_digest,
+)
+
+TINY_MODEL = ModelConfig(
+    cg=CGConfig(encoder_channels=(8, 16), transform_decoder_channels=(16, 7),
+                overlap_decoder_channels=(16, 2)),
+    tfmr=TFMRConfig(num_neighbors=8, local_channels=(8, 16), attention_channels=16,
+                    num_attention_blocks=1, group_norm_groups=4, top_n1=32),
+)
+TINY = ExperimentConfig(model=TINY_MODEL, pairs=PairConfig(num_points=64),
+                        train=TrainConfig(batch_size=2, epochs=3))
+"""Two categories for training, two held out; 6 training shapes make 3 steps per epoch."""
+
+
+def write_tiny_dataset(root: Path) -> Path:
+    """Six training shapes (categories 0, 1) and four test shapes (held-out 2, 3), 128 points."""
+    names = family_names()[:4]
+
+    def shapes(labels: list[int], seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        made = [generate_shape(names[label], np.random.default_rng([seed, i]))
+                for i, label in enumerate(labels)]
+        return (np.stack([p[:128] for p, _ in made]), np.stack([n[:128] for _, n in made]),
+                np.array(labels))
+
+    write_split(root, 'train', *shapes([0, 1, 0, 1, 0, 1], 0), names)
+    write_split(root, 'test', *shapes([2, 3, 2, 3], 1), names)
+    return root
+
+
+def tiny_yaml(path: Path, config: ExperimentConfig = TINY) -> Path:
+    """``config`` as a YAML file for ``--config``."""
+    path.write_text(yaml.safe_dump(config_to_dict(config)))
+    return path
+
+
+@pytest.fixture(scope='module')
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp('tiny_modelnet'))
+
+
+def options(run_dir: Path, data: Path, **kwargs: object) -> RunOptions:
+    defaults = {'data_dir': data, 'val_pairs': 2, 'checkpoint_every': 0, 'progress': False,
+                'tensorboard': False}
+    defaults.update(kwargs)
+    return RunOptions(run_dir=run_dir, **defaults)  # type: ignore[arg-type]
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline='') as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_two_steps_then_resume_equals_uninterrupted_run(tmp_path: Path, dataset: Path) -> None:
+    whole = train(TINY, options(tmp_path / 'whole', dataset, max_steps=4))
+    first = train(TINY, options(tmp_path / 'split', dataset, max_steps=2))
+    assert (first.stop_reason, first.global_step, first.epoch) == ('max_steps', 2, 0)
+    _, _, extra = load_checkpoint(tmp_path / 'split' / 'last.pt')
+    assert (extra['epoch'], extra['step_in_epoch'], extra['global_step']) == (0, 2, 2)
+
+    resumed = train(TINY, options(tmp_path / 'split', dataset, max_steps=4, resume=True))
+
+    # Four steps cross the epoch end (3 steps per epoch): validation and a scheduler step too.
+    assert (resumed.global_step, resumed.epoch) == (whole.global_step, whole.epoch) == (4, 1)
+    state_whole, _, extra_whole = load_checkpoint(tmp_path / 'whole' / 'last.pt')
+    state_split, _, extra_split = load_checkpoint(tmp_path / 'split' / 'last.pt')
+    for name, tensor in state_whole.items():
+        assert torch.equal(tensor, state_split[name]), name
+    assert resumed.rank_weight_digests == whole.rank_weight_digests
+    adam_whole = extra_whole['optimizer']['state']
+    adam_split = extra_split['optimizer']['state']
+    assert all(torch.equal(adam_whole[i]['exp_avg_sq'], adam_split[i]['exp_avg_sq'])
+               for i in adam_whole)
+    assert extra_whole['scheduler'] == extra_split['scheduler']
+    def metrics(values: dict[str, float]) -> dict[str, float]:
+        return {k: v for k, v in values.items() if not k.startswith('time_s')}
+
+    assert metrics(resumed.last_val) == metrics(whole.last_val)
+
+    # The logs of the split run read like those of the uninterrupted one.
+    log_whole = read_csv(tmp_path / 'whole' / 'train_log.csv')
+    log_split = read_csv(tmp_path / 'split' / 'train_log.csv')
+    assert [r['global_step'] for r in log_split] == ['1', '2', '3', '4']
+    assert [r['total'] for r in log_split] == [r['total'] for r in log_whole]
+    # Cosine annealing steps once per epoch: epoch 1 runs at lr (1 + cos(pi / 40)) / 2.
+    assert float(log_whole[3]['lr']) == pytest.approx(1e-4 * (1 + math.cos(math.pi / 40)) / 2,
+                                                      rel=1e-5)
+    assert float(log_whole[2]['lr']) == pytest.approx(1e-4)
+
+
+def test_resume_rewinds_logs_written_after_the_checkpoint(tmp_path: Path, dataset: Path) -> None:
+    run = tmp_path / 'run'
+    train(TINY, options(run, dataset, max_steps=2))
+    # A crash after logging step 3 but before its checkpoint: the row must not repeat.
+    with (run / 'train_log.csv').open('a') as handle:
+        handle.write('3,0,0.0001,9,9,9,9,0,1,0,0.1,0\n')
+    train(TINY, options(run, dataset, max_steps=3, resume=True))
+    rows = read_csv(run / 'train_log.csv')
+    assert [r['global_step'] for r in rows] == ['1', '2', '3']
+    assert rows[2]['total'] != '9'
+
+
+def test_time_budget_stops_cleanly_with_a_checkpoint(tmp_path: Path, dataset: Path) -> None:
+    run = tmp_path / 'run'
+    summary = train(TINY, options(run, dataset, time_budget_min=0.0))
+    assert (summary.stop_reason, summary.global_step) == ('time_budget', 1)
+    _, _, extra = load_checkpoint(run / 'last.pt')
+    assert (extra['global_step'], extra['step_in_epoch']) == (1, 1)
+    # The next session picks the run up where it stopped.
+    again = train(TINY, options(run, dataset, time_budget_min=0.0, resume=True))
+    assert again.global_step == 2
+
+
+def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path,
+                                                          dataset: Path) -> None:
+    run = tmp_path / 'run'
+    summary = train(TINY, options(run, dataset, max_steps=6, tensorboard=True,
+                                  checkpoint_every=1))
+    assert summary.stop_reason == 'max_steps' and summary.epoch == 2
+    rows = read_csv(run / 'val_log.csv')
+    assert [r['epoch'] for r in rows] == ['0', '1']
+    errors = [float(r['error_r_mean']) for r in rows]
+    assert summary.best_error_r == pytest.approx(min(errors), rel=1e-5)
+    for row in rows:
+        assert 0.0 <= float(row['overlap_precision_cg']) <= 1.0
+        assert float(row['recall_5deg']) in (0.0, 0.5, 1.0)
+    _, _, best = load_checkpoint(run / 'best.pt')
+    assert best['val']['error_r_mean'] == pytest.approx(min(errors), rel=1e-5)
+    assert best['epoch'] == 1 + int(np.argmin(errors))
+    assert list((run / 'tensorboard').glob('events.out.tfevents.*'))
+    # config.yaml is the effective config; read back it reproduces the run's config.
+    record = yaml.safe_load((run / 'config.yaml').read_text())
+    assert record['run']['val_pairs'] == 2
+    assert merge_config(ExperimentConfig(), load_yaml_overrides(run / 'config.yaml')) == TINY
+    assert json.loads((run / 'summary.json').read_text())['global_step'] == 6
+
+
+def test_validation_runs_on_fixed_noisy_unseen_category_pairs(tmp_path: Path,
+                                                             dataset: Path) -> None:
+    one_epoch = merge_config(TINY, {'train': {'epochs': 1}})
+    summary = train(one_epoch, options(tmp_path / 'run', dataset))
+    # Recompute by hand: the held-out test categories (TO), noisy test pairs of a fixed seed.
+    shapes = load_split(dataset, 'test', categories='unseen_test', symmetric='TO')
+    pairs = PairDataset(shapes, dataclasses.replace(TINY.pairs, noise=True), train=False,
+                        seed=VALIDATION_SEED)
+    batch = default_collate([pairs[0], pairs[1]])
+    expected = summarise_predictions(
+        predict(load_model(tmp_path / 'run' / 'last.pt'), [batch], torch.device('cpu')))
+    for key in ('count', 'error_r_mean', 'error_t_mean', 'mae_r_mean', 'recall_5deg',
+                'overlap_precision_cg', 'overlap_precision_tfmr'):
+        assert summary.last_val[key] == pytest.approx(expected[key], rel=1e-5), key
+
+
+def test_warmup_scales_the_first_steps(tmp_path: Path, dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'warmup_steps': 4}})
+    train(config, options(tmp_path / 'run', dataset, max_steps=2, val_pairs=0))
+    rows = read_csv(tmp_path / 'run' / 'train_log.csv')
+    assert [float(r['lr']) for r in rows] == pytest.approx([0.25e-4, 0.5e-4])
+    assert not (tmp_path / 'run' / 'best.pt').exists()
+
+
+def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path,
+                                                        dataset: Path) -> None:
+    # The choices of config/train_compact.yaml: bf16 autocast and the dense similarity term.
+    config = merge_config(TINY, {'train': {'bf16': True}, 'loss': {'weight_similarity': 1.0}})
+    summary = train(config, options(tmp_path / 'run', dataset, max_steps=3, num_points=32))
+    rows = read_csv(tmp_path / 'run' / 'train_log.csv')
+    assert all(math.isfinite(float(r['total'])) and r['skipped'] == '0' for r in rows)
+    assert all(float(r['sim']) > 0 for r in rows)
+    assert math.isfinite(summary.last_val['error_r_mean'])
+    record = yaml.safe_load((tmp_path / 'run' / 'config.yaml').read_text())
+    assert record['run']['train_num_points'] == 32 and record['pairs']['num_points'] == 64
+
+
+def test_resume_with_another_model_config_is_refused(tmp_path: Path, dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
+    other = merge_config(TINY, {'model': {'tfmr': {'top_n1': 16}}})
+    with pytest.raises(CheckpointError, match='another model config'):
+        train(other, options(tmp_path / 'run', dataset, max_steps=2, resume=True))
+
+
+def test_a_new_run_never_overwrites_an_old_one(tmp_path: Path, dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
+    with pytest.raises(InputError, match='already holds a run'):
+        train(TINY, options(tmp_path / 'run', dataset, max_steps=2))
+
+
+def test_resume_from_weights_only_checkpoint_is_refused(tmp_path: Path, dataset: Path) -> None:
+    save_checkpoint(tmp_path / 'last.pt', ROPNet(TINY_MODEL))
+    with pytest.raises(CheckpointError, match='no training state'):
+        train(TINY, options(tmp_path, dataset, max_steps=1, resume=True))
+
+
+def test_yaml_overrides_are_checked(tmp_path: Path) -> None:
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('train:\n  learning_rate: 0.1\n')
+    with pytest.raises(InputError, match='unknown keys'):
+        merge_config(TINY, load_yaml_overrides(bad))
+    bad.write_text('- a list\n')
+    with pytest.raises(InputError, match='mapping of sections'):
+        load_yaml_overrides(bad)
+    with pytest.raises(InputError, match='does not exist'):
+        load_yaml_overrides(tmp_path / 'missing.yaml')
+
+
+def test_export_weights_drops_the_training_state(tmp_path: Path, dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'run', dataset, max_steps=3))
+    exported = export_weights(tmp_path / 'run' / 'best.pt', tmp_path / 'best_fp16.pt')
+    _, config, extra = load_checkpoint(exported)
+    assert config == TINY_MODEL and 'optimizer' not in extra and 'rng' not in extra
+    assert extra['val']['count'] == 2
+    assert exported.stat().st_size < (tmp_path / 'run' / 'best.pt').stat().st_size / 3
+    model = load_model(exported)
+    reference = load_model(tmp_path / 'run' / 'best.pt')
+    for name, tensor in model.state_dict().items():
+        assert torch.allclose(tensor, reference.state_dict()[name], rtol=1e-3, atol=1e-4)
+
+
+def test_cli_trains_and_resumes_with_the_stored_config(tmp_path: Path, dataset: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    config = tiny_yaml(tmp_path / 'tiny.yaml')
+    run = tmp_path / 'run'
+    common = ['--data', str(dataset), '--run-dir', str(run), '--val-pairs', '1',
+              '--no-progress', '--no-tensorboard', '--device', 'cpu']
+    assert main(common + ['--config', str(config), '--max-steps', '1', '--lr', '3e-4',
+                          '--workers', '1']) == 0
+    # Resuming needs no --config: the checkpoint's config (and the lr flag) carry over.
+    assert main(common + ['--resume', '--max-steps', '2', '--workers', '0']) == 0
+    rows = read_csv(run / 'train_log.csv')
+    assert [float(r['lr']) for r in rows] == pytest.approx([3e-4, 3e-4])
+    _, model_config, _ = load_checkpoint(run / 'last.pt')
+    assert model_config == TINY_MODEL
+
+    assert main(common + ['--config', str(tmp_path / 'nope.yaml')]) == 2
+    assert 'nope.yaml does not exist' in capsys.readouterr().err
+    assert main(['--data', str(tmp_path / 'no_data'), '--run-dir', str(tmp_path / 'r2'),
+                 '--config', str(config), '--device', 'cpu', '--no-progress']) == 2
+    assert 'dataset folder does not exist' in capsys.readouterr().err
+
+
+def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path,
+                                                           dataset: Path) -> None:
+    config = tiny_yaml(tmp_path / 'tiny.yaml')
+    run = tmp_path / 'ddp'
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
+               '--nproc-per-node', '2', '-m', 'ropnet_core.train', '--data', str(dataset),
+               '--run-dir', str(run), '--config', str(config), '--max-steps', '3',
+               '--val-pairs', '2', '--workers', '0', '--device', 'cpu', '--no-progress',
+               '--no-tensorboard']
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180,
+                            check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((run / 'summary.json').read_text())
+    assert summary['world_size'] == 2
+    digests = summary['rank_weight_digests']
+    assert len(digests) == 2 and digests[0] == digests[1]
+    # Each rank sees half of the 6 shapes: 2 steps per epoch, so step 3 is in epoch 1.
+    rows = read_csv(run / 'train_log.csv')
+    assert [r['epoch'] for r in rows] == ['0', '0', '1']
+    # The weights rank 0 saved are the weights every rank ended with.
+    assert weights_digest(load_model(run / 'last.pt')) == digests[0]
+    _, _, extra = load_checkpoint(run / 'last.pt')
+    assert extra['world_size'] == 2 and len(extra['rng']) == 2
