@@ -351,7 +351,7 @@ class _SpecialProcrustes(torch.autograd.Function):
         s_signed = S * D
         floor = eps * S[..., :1, None].clamp_min(eps)
         denom = (s_signed[..., :, None] + s_signed[..., None, :]).clamp_min(floor)
-        M = D[..., :, None] * (U.transpose(-1, -2) @ grad_R.transpose(-1, -2) @ V)
+        M = D[..., :, None] * (U.transpose(-1, -2) @ grad_R.to(U.dtype).transpose(-1, -2) @ V)
         W = (M - M.transpose(-1, -2)) / denom
         return (U * D[..., None, :]) @ W @ V.transpose(-1, -2)
 
@@ -379,19 +379,21 @@ def weighted_kabsch(
         check_shapes(('src', src, 'B N 3'), ('weights', weights, 'B N'))
     out_dtype = src.dtype if src.is_floating_point() else torch.float32
     work = _work_dtype(src.dtype)
-    src_w, tgt_w = src.to(work), tgt.to(work)
-    if weights is None:
-        w = torch.ones(src.shape[:-1], dtype=work, device=src.device)
-    else:
-        w = weights.to(work)
-    w = (w / w.sum(dim=-1, keepdim=True).clamp_min(eps))[..., None]
-    centroid_src = (w * src_w).sum(dim=-2)
-    centroid_tgt = (w * tgt_w).sum(dim=-2)
-    H = (src_w - centroid_src[..., None, :]).transpose(-1, -2) @ (
-        w * (tgt_w - centroid_tgt[..., None, :])
-    )
-    R = _SpecialProcrustes.apply(H)
-    t = centroid_tgt - (R @ centroid_src[..., None]).squeeze(-1)
+    # Autocast would run the covariance matmul in bf16; the SVD needs full precision.
+    with torch.autocast(src.device.type, enabled=False):
+        src_w, tgt_w = src.to(work), tgt.to(work)
+        if weights is None:
+            w = torch.ones(src.shape[:-1], dtype=work, device=src.device)
+        else:
+            w = weights.to(work)
+        w = (w / w.sum(dim=-1, keepdim=True).clamp_min(eps))[..., None]
+        centroid_src = (w * src_w).sum(dim=-2)
+        centroid_tgt = (w * tgt_w).sum(dim=-2)
+        H = (src_w - centroid_src[..., None, :]).transpose(-1, -2) @ (
+            w * (tgt_w - centroid_tgt[..., None, :])
+        )
+        R = _SpecialProcrustes.apply(H)
+        t = centroid_tgt - (R @ centroid_src[..., None]).squeeze(-1)
     return R.to(out_dtype), t.to(out_dtype)
 
 

@@ -446,3 +446,16 @@ def test_functions_run_on_device(device: str) -> None:
     assert geo.farthest_point_sample(points, 16, 'random').device == points.device
     assert geo.estimate_normals(points).device == points.device
     assert geo.chamfer_distance(points, points).abs().max() < 1e-6
+
+
+def test_kabsch_under_bf16_autocast_stays_full_precision_and_differentiable() -> None:
+    gen = torch.Generator().manual_seed(21)
+    src = torch.randn(2, 50, 3, generator=gen, requires_grad=True)
+    R_gt = geo.euler_to_rotmat(torch.tensor([[10.0, 20.0, 30.0], [5.0, -15.0, 40.0]]))
+    tgt = src.detach() @ R_gt.transpose(1, 2) + 0.1
+    with torch.autocast('cpu', dtype=torch.bfloat16):
+        R, t = geo.weighted_kabsch(src, tgt)
+    assert R.dtype == torch.float32
+    torch.testing.assert_close(R, R_gt, atol=1e-4, rtol=0)
+    (R.sum() + t.sum()).backward()
+    assert src.grad is not None and torch.isfinite(src.grad).all()

@@ -1,0 +1,106 @@
+"""Sample-efficiency ablation: each row trains for the same budget, then is evaluated on the
+same held-out pairs (unseen procedural families, noise, crop 70 %, TO).
+
+The budget is a number of optimiser steps (``--steps``; equal pairs seen) or minutes
+(``--budget-min``); on a machine shared with other jobs, steps compare rows more fairly, and the
+wall time of each row is reported beside it.
+
+Rows are YAML overrides on top of ``config/train_compact.yaml``'s model; the first row is the
+paper's losses and optimiser. Results go to ``RUN_ROOT/ablation.md`` and ``ablation.json``.
+
+    python benchmarks/ablation.py --data data/procedural --run-root runs/ablation \\
+        --steps 300 --threads 1 [--rows paper,dense,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+COMPACT_MODEL = {'tfmr': {'num_neighbors': 16, 'local_channels': [32, 64, 96],
+                          'attention_channels': 96}}
+
+ROWS: dict[str, tuple[str, dict, list[str]]] = {
+    'paper': ("paper's losses, Adam 1e-4", {
+        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-4, 'warmup_steps': 0}}, []),
+    'lr': ('+ lr 1e-3 with 200-step warm-up', {
+        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
+    'dense': ('+ dense similarity supervision (InfoNCE, w = 1)', {
+        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
+    'balance': ('+ overlap class balance (positive weight 0.5)', {
+        'loss': {'weight_similarity': 1.0, 'overlap_pos_weight': 0.5},
+        'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
+    'fewpts': ('+ fewer points (512 sampled -> 358 after crop)', {
+        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
+        ['--num-points', '512']),
+}
+
+
+def run(cmd: list[str], env: dict[str, str], log: Path) -> None:
+    with log.open('w', encoding='utf-8') as handle:
+        subprocess.run(cmd, check=True, stdout=handle, stderr=subprocess.STDOUT, env=env)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--data', required=True)
+    parser.add_argument('--run-root', required=True, type=Path)
+    parser.add_argument('--steps', type=int, default=300)
+    parser.add_argument('--budget-min', type=float, default=0.0, help='0: no time limit')
+    parser.add_argument('--threads', type=int, default=1)
+    parser.add_argument('--eval-count', type=int, default=128)
+    parser.add_argument('--rows', default=','.join(ROWS))
+    args = parser.parse_args(argv)
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    bindir = Path(sys.executable).parent
+    results = []
+    for key in args.rows.split(','):
+        label, overrides, extra = ROWS[key]
+        run_dir = args.run_root / key
+        run_dir.mkdir(parents=True, exist_ok=True)
+        config = dict(overrides, model=COMPACT_MODEL)
+        config['train'] = dict(config['train'], bf16=True)
+        cfg_path = run_dir.parent / f'{key}.yaml'
+        cfg_path.write_text(yaml.safe_dump(config), encoding='utf-8')
+        if not (run_dir / 'last.pt').exists():
+            run([str(bindir / 'ropnet-train'), '--data', args.data, '--run-dir', str(run_dir),
+                 '--config', str(cfg_path), '--max-steps', str(args.steps),
+                 *(['--time-budget-min', str(args.budget_min)] if args.budget_min else []),
+                 '--val-pairs', '0', '--workers', '0', '--no-progress', '--no-tensorboard',
+                 '--checkpoint-every', '50', *extra], env, run_dir.parent / f'{key}.train.log')
+        summary = run_dir.parent / f'{key}.eval.json'
+        run([str(bindir / 'ropnet-eval'), '--checkpoint', str(run_dir / 'last.pt'),
+             '--data', args.data, '--unseen', '--noise', '--symmetric', 'TO',
+             '--count', str(args.eval_count), '--batch-size', '16', '--json', str(summary)],
+            env, run_dir.parent / f'{key}.eval.log')
+        metrics = json.loads(summary.read_text(encoding='utf-8'))
+        with (run_dir / 'train_log.csv').open(encoding='utf-8') as handle:
+            rows = list(csv.DictReader(handle))
+        wall_min = sum(float(r['step_time_s']) + float(r['data_time_s']) for r in rows) / 60
+        results.append({'row': key, 'label': label, 'steps': len(rows), 'train_min': wall_min,
+                        **metrics})
+        print(key, json.dumps(results[-1]), flush=True)
+    (args.run_root / 'ablation.json').write_text(json.dumps(results, indent=2), encoding='utf-8')
+    lines = [(f'Budget {args.steps} steps per row, {args.threads} thread(s), batch 8, bf16; '
+             f'{args.eval_count} held-out pairs (unseen families, noise, TO).'), '',
+             ('| row | steps | train min | Error(R) mean | median | Error(t) mean | recall@5° '
+             '| CG OP |'), '|---|---|---|---|---|---|---|---|']
+    for r in results:
+        lines.append(f"| {r['label']} | {r['steps']} | {r['train_min']:.1f} | "
+                     f"{r['error_r_mean']:.2f} | "
+                     f"{r['error_r_median']:.2f} | {r['error_t_mean']:.4f} | "
+                     f"{r['recall_5deg']:.2f} | {r['overlap_precision_cg']:.3f} |")
+    (args.run_root / 'ablation.md').write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    print('\n'.join(lines))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
