@@ -2,7 +2,7 @@
 """Bootstrap for a fresh machine that has only python3 (stdlib only).
 
 Usage:
-    python3 dev.py demo [args...]   register a built-in sample pair and print the result
+    python3 dev.py demo [args...]   replay a simulated sequence through the packaged model
     python3 dev.py test [args...]   run the test suite (arguments go to pytest)
 
 Creates ``.venv`` when it is missing and (re)installs the package into it with

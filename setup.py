@@ -54,7 +54,7 @@ setup(
             'ropnet-eval = ropnet_core.evaluate:main',
             'ropnet-make-pairs = ropnet_core.data.pairs:main',
             'ropnet-make-dataset = ropnet_core.data.procedural:main',
-            'ropnet-demo = ropnet_core.demo:main',
+            'ropnet-demo = ropnet_ros.demo:main',
         ],
     },
 )

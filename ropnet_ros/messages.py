@@ -6,10 +6,14 @@ families, so ``register_node`` and bag replay publish or write the same messages
 path. Both families accept every field as a keyword and ``float64[36]`` covariances as numpy
 arrays; only ``PointCloud2.data`` differs, which :func:`ropnet_ros.pointcloud2.to_ros_msg`
 handles.
+
+:func:`build_frame_outputs` is the node's publishing policy (which messages go out for which
+tracking status); the node publishes what it returns and bag replay writes it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,10 +21,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ropnet_ros.errors import RopnetRosError
+from ropnet_ros.odometry import TrackResult, TrackStatus
+from ropnet_ros.params import NodeSettings
 from ropnet_ros.pointcloud2 import overlap_colormap, pack_rgb, to_ros_msg
 
 __all__ = [
+    'FrameOutputs',
     'MessageTypes',
+    'build_frame_outputs',
     'covariance_matrix',
     'make_header',
     'make_odometry',
@@ -190,12 +198,15 @@ def covariance_matrix(variances: np.ndarray, fitness: float | None = None) -> np
     Args:
         variances: (6,) ``[x, y, z, roll, pitch, yaw]`` variances (m^2, rad^2), all > 0.
         fitness: registration fitness in [0, 1]; the variances are divided by
-            ``max(fitness, MIN_QUALITY)``. None leaves them unscaled.
+            ``fitness`` clipped to ``[MIN_QUALITY, 1]`` (a NaN fitness counts as
+            ``MIN_QUALITY``: never a NaN or an over-confident covariance). None leaves them
+            unscaled.
     """
     variances = np.asarray(variances, dtype=np.float64)
     if variances.shape != (6,) or not (variances > 0).all() or not np.isfinite(variances).all():
         raise RopnetRosError(f'variances must be 6 finite values > 0, got {variances.tolist()}')
-    scale = 1.0 if fitness is None else 1.0 / max(float(fitness), MIN_QUALITY)
+    quality = MIN_QUALITY if fitness is None or math.isnan(fitness) else float(fitness)
+    scale = 1.0 if fitness is None else 1.0 / min(max(quality, MIN_QUALITY), 1.0)
     return np.diag(variances * scale)
 
 
@@ -273,3 +284,93 @@ def make_overlap_cloud(points: np.ndarray, overlap_score: np.ndarray,
     cloud['rgb'] = pack_rgb(overlap_colormap(score))
     cloud['representative'][idx] = 1
     return to_ros_msg(cloud, header, types.PointCloud2, types.PointField)
+
+
+# ---------------------------------------------------------------------------------------------
+# The node's publishing policy
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FrameOutputs:
+    """What ``register_node`` publishes for one tracked frame; None where it publishes nothing.
+
+    Attributes:
+        relative: ``geometry_msgs/TransformStamped`` previous <- current (status OK only).
+        odometry: ``nav_msgs/Odometry`` (not for an invalid registration: the pose did not move).
+        tf: ``geometry_msgs/TransformStamped`` odom -> child, when ``publish_tf``; same frames
+            as the odometry.
+        overlap: ``sensor_msgs/PointCloud2`` coloured by overlap, when ``publish_overlap_cloud``
+            and the frame has a registration.
+        overlap_error: why the overlap cloud could not be built ('' otherwise); the other
+            messages go out regardless.
+        reference_frame: ``header.frame_id`` of the reference cloud for the next frame (the
+            ``previous_frame`` of the next call).
+    """
+
+    relative: Any = None
+    odometry: Any = None
+    tf: Any = None
+    overlap: Any = None
+    overlap_error: str = ''
+    reference_frame: str = ''
+
+    def messages(self) -> dict[str, Any]:
+        """The messages built, in publishing order: name (``relative``, ``odometry``, ``tf``,
+        ``overlap``) -> message."""
+        named = (('relative', self.relative), ('odometry', self.odometry), ('tf', self.tf),
+                 ('overlap', self.overlap))
+        return {name: message for name, message in named if message is not None}
+
+
+def build_frame_outputs(result: TrackResult, points: np.ndarray, stamp: Any, cloud_frame: str,
+                        previous_frame: str, settings: NodeSettings,
+                        types: MessageTypes) -> FrameOutputs:
+    """The messages ``register_node`` publishes for a tracked frame, all stamped ``stamp``.
+
+    Policy:
+        * OK: the relative transform (parent: the reference cloud's frame), odometry, TF.
+        * FIRST / RESET: odometry and TF (the pose is where it was, or identity).
+        * INVALID: nothing but the overlap cloud; the pose did not move.
+        * the overlap cloud whenever there is a registration (OK, INVALID).
+        * the current frame becomes the reference frame unless the registration was invalid
+          (and the tracker did not re-initialise on it).
+
+    Args:
+        result: the tracker's result for the frame.
+        points: (N, 3) the frame's points given to the tracker (m), for the overlap cloud.
+        stamp: the cloud's ``header.stamp`` (a Time of the ``types`` family).
+        cloud_frame: the cloud's ``header.frame_id``.
+        previous_frame: frame id of the reference cloud ('' for none: the cloud's own).
+        settings: the node's parameters (frames, TF, covariances).
+        types: message classes.
+    """
+    child_frame = settings.base_frame or cloud_frame
+    registration = result.registration
+    relative = odometry = tf = overlap = None
+    overlap_error = ''
+    if result.status is TrackStatus.OK:
+        relative = make_transform_stamped(
+            result.T_prev_current, make_header(types, stamp, previous_frame or cloud_frame),
+            cloud_frame, types)
+    if result.status is not TrackStatus.INVALID:
+        fitness = (registration.fitness if registration is not None
+                   and settings.scale_covariance_by_quality else None)
+        header = make_header(types, stamp, settings.odom_frame)
+        odometry = make_odometry(
+            result.T_odom_current, header, child_frame, types,
+            twist=twist_from_relative(result.T_prev_current, result.dt_s),
+            pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
+            twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness))
+        if settings.publish_tf:
+            tf = make_transform_stamped(result.T_odom_current, header, child_frame, types)
+    if settings.publish_overlap_cloud and registration is not None:
+        try:
+            overlap = make_overlap_cloud(points, registration.overlap_score,
+                                         registration.representative_idx,
+                                         make_header(types, stamp, cloud_frame), types)
+        except RopnetRosError as err:
+            overlap_error = str(err)
+    keeps_reference = result.status is TrackStatus.INVALID and not result.reinitialised
+    return FrameOutputs(relative=relative, odometry=odometry, tf=tf, overlap=overlap,
+                        overlap_error=overlap_error,
+                        reference_frame=previous_frame if keeps_reference else cloud_frame)

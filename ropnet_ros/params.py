@@ -14,15 +14,19 @@ import math
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ropnet_ros.errors import ParameterError
+
+if TYPE_CHECKING:
+    from ropnet_core.registrar import Registrar
 
 __all__ = [
     'PARAMETERS',
     'REGISTRAR_PARAMETERS',
     'NodeSettings',
     'ParameterSpec',
+    'build_registrar',
     'default_values',
     'nested_defaults',
     'registrar_config_kwargs',
@@ -249,6 +253,25 @@ def registrar_config_kwargs(settings: NodeSettings,
             value = settings.values[parameter]
             kwargs[field_name] = None if field_name == 'checkpoint' and value == '' else value
     return kwargs
+
+
+def build_registrar(settings: NodeSettings) -> Registrar:
+    """The ROPNet ``Registrar`` configured from the node's parameters (loads the network).
+
+    The node and bag replay both build their registrar here, so one parameter file gives the
+    same registration in both.
+
+    Args:
+        settings: validated parameters (``checkpoint``, ``device``, ``registration.*``).
+
+    Raises:
+        RopnetError: the checkpoint cannot be loaded (``CheckpointError``) or the config is
+            invalid (``InputError``).
+    """
+    from ropnet_core.registrar import Registrar, RegistrarConfig
+
+    names = [f.name for f in dataclasses.fields(RegistrarConfig)]
+    return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
 
 
 def nested_defaults() -> dict[str, Any]:

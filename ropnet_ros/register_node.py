@@ -69,17 +69,8 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from ropnet_core.errors import InputError, RegistrationError, RopnetError
-from ropnet_ros.errors import ParameterError, PointCloud2Error, RopnetRosError
-from ropnet_ros.messages import (
-    covariance_matrix,
-    make_header,
-    make_odometry,
-    make_overlap_cloud,
-    make_transform_stamped,
-    rclpy_message_types,
-    stamp_to_ns,
-    twist_from_relative,
-)
+from ropnet_ros.errors import ParameterError, PointCloud2Error
+from ropnet_ros.messages import build_frame_outputs, rclpy_message_types, stamp_to_ns
 from ropnet_ros.odometry import (
     FrameTracker,
     RegistrarLike,
@@ -87,10 +78,10 @@ from ropnet_ros.odometry import (
     TrackResult,
     TrackStatus,
 )
-from ropnet_ros.params import PARAMETERS, NodeSettings, ParameterSpec, registrar_config_kwargs
+from ropnet_ros.params import PARAMETERS, NodeSettings, ParameterSpec, build_registrar
 from ropnet_ros.pointcloud2 import cloud_to_xyz
 
-__all__ = ['NodeStats', 'RegisterNode', 'TransformBroadcasterLike', 'build_registrar', 'main']
+__all__ = ['NodeStats', 'RegisterNode', 'TransformBroadcasterLike', 'main']
 
 NODE_NAME = 'register_node'
 THROTTLE_S = 5.0
@@ -126,18 +117,6 @@ class NodeStats:
     latency_s: float = float('nan')
     last_status: str = ''
     last_reason: str = ''
-
-
-def build_registrar(settings: NodeSettings) -> RegistrarLike:
-    """The ROPNet ``Registrar`` configured from the node's parameters (loads the network).
-
-    Raises:
-        RopnetError: the checkpoint cannot be loaded or the config is invalid.
-    """
-    from ropnet_core.registrar import Registrar, RegistrarConfig
-
-    names = [f.name for f in dataclasses.fields(RegistrarConfig)]
-    return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -345,7 +324,8 @@ class RegisterNode(Node):
             try:
                 cloud = cloud_to_xyz(msg, normals=True, dtype=np.float32)
                 stamp_ns = stamp_to_ns(msg.header.stamp)
-            except (PointCloud2Error, AttributeError, TypeError) as err:
+            # ValueError / OverflowError: a stamp that is no integer (NaN, inf, text).
+            except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
                 with self._state_lock:
                     self.stats.malformed += 1
                 self.get_logger().warning(f'malformed PointCloud2 ignored: {err}',
@@ -366,46 +346,32 @@ class RegisterNode(Node):
                 self.get_logger().warning(f'cloud refused by the registrar: {err}',
                                           throttle_duration_sec=THROTTLE_S)
                 return None
+            except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
+                with self._state_lock:
+                    self.stats.rejected += 1
+                self.get_logger().error(f'registrar failed, frame skipped: {err!r}',
+                                        throttle_duration_sec=THROTTLE_S)
+                return None
             self._publish(msg, cloud.points, result)
             self._record(msg, cloud.points.shape[0], result, start, received_at)
             return result
 
     def _publish(self, msg: Any, points: np.ndarray, result: TrackResult) -> None:
-        settings = self._settings
-        cloud_frame = str(msg.header.frame_id)
-        child_frame = settings.base_frame or cloud_frame
-        registration = result.registration
-        if result.status is TrackStatus.OK:
-            header = make_header(self.types, msg.header.stamp,
-                                 self._previous_frame_id or cloud_frame)
-            self.relative_pub.publish(make_transform_stamped(
-                result.T_prev_current, header, cloud_frame, self.types))
-        if result.status is not TrackStatus.INVALID or result.reinitialised:
-            self._previous_frame_id = cloud_frame
-        if result.status is not TrackStatus.INVALID:
-            fitness = (registration.fitness if registration is not None
-                       and settings.scale_covariance_by_quality else None)
-            header = make_header(self.types, msg.header.stamp, settings.odom_frame)
-            odometry = make_odometry(
-                result.T_odom_current, header, child_frame, self.types,
-                twist=twist_from_relative(result.T_prev_current, result.dt_s),
-                pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
-                twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness))
-            self.odometry_pub.publish(odometry)
-            if settings.publish_tf and self._tf_broadcaster is not None:
-                self._tf_broadcaster.sendTransform(make_transform_stamped(
-                    result.T_odom_current, header, child_frame, self.types))
-        if settings.publish_overlap_cloud and registration is not None:
-            try:
-                overlap = make_overlap_cloud(points, registration.overlap_score,
-                                             registration.representative_idx,
-                                             make_header(self.types, msg.header.stamp,
-                                                         cloud_frame), self.types)
-            except RopnetRosError as err:
-                self.get_logger().warning(f'overlap cloud not published: {err}',
-                                          throttle_duration_sec=THROTTLE_S)
-            else:
-                self.overlap_pub.publish(overlap)
+        # Which messages go out is build_frame_outputs' policy, shared with bag replay.
+        outputs = build_frame_outputs(result, points, msg.header.stamp, str(msg.header.frame_id),
+                                      self._previous_frame_id, self._settings, self.types)
+        self._previous_frame_id = outputs.reference_frame
+        if outputs.relative is not None:
+            self.relative_pub.publish(outputs.relative)
+        if outputs.odometry is not None:
+            self.odometry_pub.publish(outputs.odometry)
+        if outputs.tf is not None and self._tf_broadcaster is not None:
+            self._tf_broadcaster.sendTransform(outputs.tf)
+        if outputs.overlap is not None:
+            self.overlap_pub.publish(outputs.overlap)
+        elif outputs.overlap_error:
+            self.get_logger().warning(f'overlap cloud not published: {outputs.overlap_error}',
+                                      throttle_duration_sec=THROTTLE_S)
 
     def _record(self, msg: Any, points_used: int, result: TrackResult, start: float,
                 received_at: float) -> None:

@@ -35,26 +35,22 @@ import sqlite3
 import struct
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import yaml
 
 from ropnet_core.errors import DatasetError, InputError, RegistrationError, RopnetError
-from ropnet_ros.errors import PointCloud2Error, RopnetRosError
+from ropnet_ros.errors import PointCloud2Error
 from ropnet_ros.messages import (
+    FrameOutputs,
     MessageTypes,
-    covariance_matrix,
-    make_header,
-    make_odometry,
-    make_overlap_cloud,
-    make_transform_stamped,
+    build_frame_outputs,
     rosbags_message_types,
     stamp_to_ns,
-    twist_from_relative,
 )
 from ropnet_ros.odometry import (
     FrameTracker,
@@ -63,7 +59,8 @@ from ropnet_ros.odometry import (
     TrackResult,
     TrackStatus,
 )
-from ropnet_ros.params import NodeSettings, nested_defaults, registrar_config_kwargs
+from ropnet_ros.params import NodeSettings, nested_defaults
+from ropnet_ros.params import build_registrar as default_registrar
 from ropnet_ros.pointcloud2 import cloud_to_xyz
 from ropnet_ros.simulate import prepare_output_dir, storage_plugin
 from ropnet_ros.trajectory import (
@@ -80,10 +77,8 @@ from ropnet_ros.trajectory import (
 __all__ = [
     'NODE_NAME',
     'OUTPUT_NAMES',
-    'FrameOutputs',
     'ReplaySummary',
-    'build_frame_outputs',
-    'default_registrar',
+    'ReplayedFrame',
     'load_parameters',
     'main',
     'replay',
@@ -173,14 +168,6 @@ def load_parameters(source: str | Path | Mapping[str, Any] | None) -> NodeSettin
     return NodeSettings.from_values(_flatten(values))
 
 
-def default_registrar(settings: NodeSettings) -> RegistrarLike:
-    """The ROPNet ``Registrar`` the node would build from ``settings`` (loads the network)."""
-    from ropnet_core.registrar import Registrar, RegistrarConfig
-
-    names = [f.name for f in dataclasses.fields(RegistrarConfig)]
-    return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
-
-
 def _tracker_config(settings: NodeSettings) -> TrackerConfig:
     return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
                          restart_pose_on_reset=settings.reset_restarts_pose)
@@ -195,62 +182,6 @@ def _parameters_yaml(settings: NodeSettings) -> str:
             node = node[group]
         node[leaf] = value
     return yaml.safe_dump({NODE_NAME: {'ros__parameters': nested}}, sort_keys=False)
-
-
-# ---------------------------------------------------------------------------------------------
-# The node's outputs for one frame
-# ---------------------------------------------------------------------------------------------
-
-class FrameOutputs(NamedTuple):
-    """Messages the node publishes for one frame; None where it publishes nothing."""
-
-    relative: Any
-    """``geometry_msgs/TransformStamped`` previous <- current (registered frames only)."""
-    odometry: Any
-    """``nav_msgs/Odometry`` (not for invalid registrations: the pose did not move)."""
-    tf: Any
-    """``geometry_msgs/TransformStamped`` odom -> child, when ``publish_tf``."""
-    overlap: Any
-    """``sensor_msgs/PointCloud2`` coloured by overlap, when there is a registration."""
-
-
-def build_frame_outputs(result: TrackResult, points: np.ndarray, stamp: Any, cloud_frame: str,
-                        previous_frame: str, settings: NodeSettings,
-                        types: MessageTypes) -> FrameOutputs:
-    """The messages ``register_node`` publishes for a tracked frame.
-
-    Args:
-        result: the tracker's result for the frame.
-        points: (N,3) the frame's points given to the tracker (m).
-        stamp: the cloud's ``header.stamp``.
-        cloud_frame: the cloud's ``header.frame_id``.
-        previous_frame: frame id of the reference cloud ('' for none).
-        settings: the node's parameters.
-        types: message classes.
-    """
-    child_frame = settings.base_frame or cloud_frame
-    registration = result.registration
-    relative = odometry = tf = overlap = None
-    if result.status is TrackStatus.OK:
-        relative = make_transform_stamped(
-            result.T_prev_current, make_header(types, stamp, previous_frame or cloud_frame),
-            cloud_frame, types)
-    if result.status is not TrackStatus.INVALID:
-        fitness = (registration.fitness if registration is not None
-                   and settings.scale_covariance_by_quality else None)
-        header = make_header(types, stamp, settings.odom_frame)
-        odometry = make_odometry(
-            result.T_odom_current, header, child_frame, types,
-            twist=twist_from_relative(result.T_prev_current, result.dt_s),
-            pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
-            twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness))
-        if settings.publish_tf:
-            tf = make_transform_stamped(result.T_odom_current, header, child_frame, types)
-    if settings.publish_overlap_cloud and registration is not None:
-        overlap = make_overlap_cloud(points, registration.overlap_score,
-                                     registration.representative_idx,
-                                     make_header(types, stamp, cloud_frame), types)
-    return FrameOutputs(relative=relative, odometry=odometry, tf=tf, overlap=overlap)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -479,6 +410,26 @@ def _evaluate(estimate: Trajectory, truth: Trajectory, source: str, output: Path
 # Replay
 # ---------------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class ReplayedFrame:
+    """One PointCloud2 message of a replay, as given to the ``on_frame`` callback.
+
+    Attributes:
+        index: message number from 0, in bag order.
+        stamp_ns: the cloud's ``header.stamp`` (ns); the bag timestamp of a malformed message.
+        status: ``first``, ``ok``, ``invalid`` or ``reset`` (:class:`TrackStatus` values), or
+            ``malformed`` / ``refused`` for a message that was skipped.
+        result: the tracker's result; None for a skipped message.
+        latency_s: processing time of the message (s): conversion, tracking, output messages.
+    """
+
+    index: int
+    stamp_ns: int
+    status: str
+    result: TrackResult | None
+    latency_s: float
+
+
 class _FrameLoop:
     """Per-frame work of a replay: message -> numpy -> tracker -> the node's messages -> bag.
 
@@ -488,15 +439,18 @@ class _FrameLoop:
         typestore: rosbags typestore (deserialises the input, serialises the output).
         types: message classes of ``typestore``.
         summary: counters updated per message.
+        on_frame: called with every message's :class:`ReplayedFrame`, or None.
     """
 
     def __init__(self, tracker: FrameTracker, settings: NodeSettings, typestore: Any,
-                 types: MessageTypes, summary: ReplaySummary) -> None:
+                 types: MessageTypes, summary: ReplaySummary,
+                 on_frame: Callable[[ReplayedFrame], None] | None = None) -> None:
         self.tracker = tracker
         self.settings = settings
         self.typestore = typestore
         self.types = types
         self.summary = summary
+        self.on_frame = on_frame
         self.stamps_ns: list[int] = []
         """Stamps of the trajectory (strictly increasing: a frame stamped at or before the
         previous one is tracked and written to the bag but left out of the TUM file)."""
@@ -529,38 +483,38 @@ class _FrameLoop:
             stamp_ns = stamp_to_ns(msg.header.stamp)
         except (SerdeError, PointCloud2Error, AttributeError, TypeError):
             self.summary.malformed += 1
-            return 'malformed'
+            return self._report(timestamp_ns, 'malformed', None, time.perf_counter() - start)
         try:
             result = self.tracker.process(cloud.points, stamp_ns)
         except (InputError, RegistrationError):
             self.summary.refused += 1
-            return 'refused'
+            return self._report(stamp_ns, 'refused', None, time.perf_counter() - start)
 
-        cloud_frame = str(msg.header.frame_id)
-        try:
-            outputs = build_frame_outputs(result, cloud.points, msg.header.stamp, cloud_frame,
-                                          self._previous_frame, self.settings, self.types)
-        except RopnetRosError:
-            # Like the node: a frame whose overlap cloud cannot be built still gets its pose out.
-            outputs = build_frame_outputs(
-                result, cloud.points, msg.header.stamp, cloud_frame, self._previous_frame,
-                dataclasses.replace(self.settings, publish_overlap_cloud=False), self.types)
-        if result.status is not TrackStatus.INVALID:
-            self._previous_frame = cloud_frame
+        # The node's policy: a frame whose overlap cloud cannot be built still gets its pose out.
+        outputs = build_frame_outputs(result, cloud.points, msg.header.stamp,
+                                      str(msg.header.frame_id), self._previous_frame,
+                                      self.settings, self.types)
+        self._previous_frame = outputs.reference_frame
         self._write(outputs, timestamp_ns)
-        self.latencies_s.append(time.perf_counter() - start)
+        latency_s = time.perf_counter() - start
+        self.latencies_s.append(latency_s)
 
         if not self.stamps_ns or stamp_ns > self.stamps_ns[-1]:
             self.stamps_ns.append(stamp_ns)
             self.poses.append(result.T_odom_current)
         self.summary.frames += 1
         self.summary.registered += result.status is TrackStatus.OK
-        return result.status.value
+        return self._report(stamp_ns, result.status.value, result, latency_s)
+
+    def _report(self, stamp_ns: int, status: str, result: TrackResult | None,
+                latency_s: float) -> str:
+        if self.on_frame is not None:
+            self.on_frame(ReplayedFrame(index=self.summary.messages - 1, stamp_ns=stamp_ns,
+                                        status=status, result=result, latency_s=latency_s))
+        return status
 
     def _write(self, outputs: FrameOutputs, timestamp_ns: int) -> None:
-        for name, message in outputs._asdict().items():
-            if message is None:
-                continue
+        for name, message in outputs.messages().items():
             if name == 'tf':
                 message = self.typestore.types[TF_MESSAGE](transforms=[message])
             connection, msgtype = self._connections[name]
@@ -573,7 +527,8 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
            parameters: str | Path | Mapping[str, Any] | None = None,
            storage: str | None = None, ground_truth: str | Path | None = None,
            ground_truth_topic: str | None = None, ground_truth_frame: str | None = None,
-           overwrite: bool = False, progress: bool = False) -> ReplaySummary:
+           overwrite: bool = False, progress: bool = False,
+           on_frame: Callable[[ReplayedFrame], None] | None = None) -> ReplaySummary:
     """Replay a bag through the node's tracker and write its outputs (see the module docstring).
 
     Args:
@@ -590,6 +545,8 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
         ground_truth_frame: child frame of the TF ground truth; None: the cloud's frame.
         overwrite: replace the outputs of an earlier replay in ``output_dir``.
         progress: show a progress bar (frames/s, ETA) on stderr.
+        on_frame: called after each PointCloud2 message with its :class:`ReplayedFrame` (e.g.
+            to print a per-frame table).
 
     Returns:
         :class:`ReplaySummary`; ``interrupted`` is set when Ctrl-C stopped it early.
@@ -627,13 +584,14 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
         if output.resolve() == input_path.resolve() or output.resolve() in \
                 input_path.resolve().parents:
             raise InputError(f'output {output} would hold or replace the input {input_path}')
+        # default_registrar is params.build_registrar: the registrar the node builds.
         registrar = registrar if registrar is not None else default_registrar(settings)
         prepare_output_dir(output, OUTPUT_NAMES, overwrite)
 
         summary = ReplaySummary(input=str(input_path), output=str(output), topic=cloud_topic,
                                 storage=storage, parameters=dict(settings.values))
         frames = _FrameLoop(FrameTracker(registrar, _tracker_config(settings)), settings,
-                            typestore, types, summary)
+                            typestore, types, summary, on_frame)
         failure: DatasetError | None = None
         start = time.perf_counter()
         bag_path = output / BAG_NAME

@@ -150,7 +150,7 @@ def test_ament_index_marker_exists(repo_root: Path) -> None:
 def test_console_scripts_declared(repo_root: Path) -> None:
     scripts = console_scripts(repo_root / 'setup.py')
     assert scripts['register_node'] == 'ropnet_ros.register_node:main'
-    assert scripts['ropnet-demo'] == 'ropnet_core.demo:main'
+    assert scripts['ropnet-demo'] == 'ropnet_ros.demo:main'
     assert {
         'bag_replay',
         'ropnet-replay',
