@@ -1,0 +1,281 @@
+"""Speed and accuracy of the scan registrar (issue: ROPNet as a scan aligner).
+
+Prints, for this machine and the default ``RegistrarConfig``:
+
+* the matmul peak (fp32 and bf16, square 1024 matmul) measured in the same run;
+* per-stage medians: preprocessing of a 100k-point LiDAR frame (clean, voxel, normals, sample),
+  the network per pair in fp32 and bf16 with its FLOPs (``FlopCounterMode``) and achieved
+  FLOP/s, and the refinement per pair;
+* accuracy on three benchmarks, a depth camera on a turntable and a LiDAR in a street (simulated
+  by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real, /work/shared/data), for the
+  network alone, the network + ICP, and ICP from identity; and how far bf16 moves the network's
+  estimate from fp32.
+
+Without a checkpoint the network has random weights: its speed is real, its accuracy is not.
+
+    python benchmarks/bench_registrar.py [--checkpoint PATH] [--repeats 15] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+from torch.utils.flop_counter import FlopCounterMode
+
+from ropnet_core.checkpoint import load_model
+from ropnet_core.config import ModelConfig
+from ropnet_core.errors import CheckpointError
+from ropnet_core.model import ROPNet
+from ropnet_core.preprocess import PreparedCloud
+from ropnet_core.refine import point_to_plane_icp
+from ropnet_core.registrar import Registrar, RegistrarConfig, Registration
+from ropnet_ros.scenes import DepthCamera, SpinningLidar, scan, street_scenario, turntable_scenario
+
+BUNNY = Path('/work/shared/data/stanford-bunny')
+BUNNY_PAIRS = (('bun045', 'bun000'), ('bun090', 'bun045'), ('bun000', 'bun315'),
+               ('bun315', 'bun270'))
+"""(source, target) scans about 45 degrees apart."""
+
+Pair = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(source (N, 3), target (M, 3), T_target_source (4, 4))."""
+
+
+def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> float:
+    """Achieved FLOP/s of a square matmul, the practical peak of this CPU and dtype."""
+    a = torch.randn(size, size, dtype=dtype)
+    b = torch.randn(size, size, dtype=dtype)
+    return 2 * size**3 / median_seconds(lambda: a @ b, repeats)
+
+
+def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error (deg), translation error (m)) of T against T_gt."""
+    E = np.linalg.inv(T_gt) @ T
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    return float(angle), float(np.linalg.norm(E[:3, 3]))
+
+
+# ------------------------------------------------------------------------------------------
+# Benchmark data
+
+
+def scenario_pairs(scenario, gaps_s: tuple[float, ...], starts_s: tuple[float, ...],
+                   seed: int = 0) -> list[Pair]:
+    """Frames ``gap`` apart: the later frame is the source, the earlier one the target."""
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for start in starts_s:
+        T_world_target = scenario.pose_at(start)
+        target = scan(scenario.scene, scenario.sensor, T_world_target, rng)
+        for gap in gaps_s:
+            T_world_source = scenario.pose_at(start + gap)
+            source = scan(scenario.scene, scenario.sensor, T_world_source, rng)
+            pairs.append((source, target, np.linalg.inv(T_world_target) @ T_world_source))
+    return pairs
+
+
+def read_ply_xyz(path: Path) -> np.ndarray:
+    """(N, 3) vertices of an ASCII PLY file whose vertex element starts with x y z."""
+    with path.open() as handle:
+        count = 0
+        for line in handle:
+            if line.startswith('element vertex'):
+                count = int(line.split()[2])
+            if line.startswith('end_header'):
+                break
+        return np.loadtxt(handle, max_rows=count, usecols=(0, 1, 2))
+
+
+def bunny_pairs() -> list[Pair]:
+    """Stanford bunny scans; bun.conf gives ``p_world = R(q)^T p + t`` per scan."""
+    poses = {}
+    for line in (BUNNY / 'bun.conf').read_text().splitlines():
+        fields = line.split()
+        if fields and fields[0] == 'bmesh':
+            T = np.eye(4)
+            T[:3, 3] = [float(v) for v in fields[2:5]]
+            T[:3, :3] = Rotation.from_quat([float(v) for v in fields[5:9]]).as_matrix().T
+            poses[fields[1].removesuffix('.ply')] = T
+    clouds = {name: read_ply_xyz(BUNNY / f'{name}.ply') for pair in BUNNY_PAIRS for name in pair}
+    return [(clouds[s], clouds[t], np.linalg.inv(poses[t]) @ poses[s]) for s, t in BUNNY_PAIRS]
+
+
+def benchmarks() -> dict[str, tuple[list[Pair], dict]]:
+    """name -> (pairs, RegistrarConfig overrides)."""
+    turntable = turntable_scenario(0, sensor=DepthCamera(width=320, height=240))
+    street = street_scenario(0)
+    out = {
+        'turntable depth 3deg': (scenario_pairs(turntable, (0.1,), (0.0, 2.0, 4.0, 6.0)), {}),
+        'turntable depth 15deg': (scenario_pairs(turntable, (0.5,), (0.0, 2.0, 4.0, 6.0)), {}),
+        'street lidar 0.3m': (scenario_pairs(street, (0.1,), (0.0, 2.5, 5.0, 7.5)), {}),
+        'street lidar 1.5m': (scenario_pairs(street, (0.5,), (0.0, 2.5, 5.0, 7.5)), {}),
+    }
+    if BUNNY.is_dir():
+        out['bunny scans 45deg'] = (bunny_pairs(), {'orient_normals': 'outward'})
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Stages
+
+
+def load_network(checkpoint: str | None) -> tuple[ROPNet, str]:
+    try:
+        return load_model(checkpoint), f'checkpoint {checkpoint or "(packaged default)"}'
+    except CheckpointError as err:
+        torch.manual_seed(0)
+        return ROPNet(ModelConfig()).eval(), f'RANDOM WEIGHTS ({err})'
+
+
+def bench_preprocess(registrar: Registrar, frame: np.ndarray, repeats: int) -> None:
+    stages: dict[str, list[float]] = {}
+    prepared = registrar.prepare(frame)
+    for _ in range(repeats):
+        prepared = registrar.prepare(frame)
+        for name, value in prepared.timings_s.items():
+            stages.setdefault(name, []).append(value)
+    med = {name: 1e3 * statistics.median(values) for name, values in stages.items()}
+    parts = ', '.join(f'{name} {med[name]:.1f}' for name in ('clean', 'voxel', 'normals',
+                                                             'sample'))
+    print(f'  {frame.shape[0]} points -> {prepared.num_dense} dense '
+          f'(voxel {prepared.voxel_size_m:.3g} m), sample {prepared.sample_idx.shape[0]}: '
+          f'total {med["total"]:.1f} ms [{parts}]  (budget 30 ms: '
+          f'{"ok" if med["total"] <= 30 else "OVER"})')
+
+
+def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
+                  tgt: PreparedCloud, repeats: int, peaks: dict[str, float]) -> None:
+    probe = Registrar(base, model=model)
+    src_t, tgt_t, _, _ = probe.network_input(src, tgt)
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(src_t, tgt_t, num_iters=base.num_iters)
+    flops = counter.get_total_flops()
+    print(f'  FLOPs per pair ({src_t.shape[1]} + {tgt_t.shape[1]} points): {flops / 1e9:.2f} G')
+    for name, bf16 in (('fp32', False), ('bf16', True)):
+        registrar = Registrar(dataclasses.replace(base, bf16=bf16, refine=False), model=model)
+        times = []
+        registrar.register(src, tgt)
+        for _ in range(repeats):
+            times.append(registrar.register(src, tgt).timings_s['network'])
+        seconds = statistics.median(times)
+        print(f'  {name}: {seconds * 1e3:8.1f} ms/pair, {flops / seconds / 1e9:6.1f} GFLOP/s '
+              f'= {100 * flops / seconds / peaks[name]:5.1f} % of the {name} matmul peak  '
+              f'(budget 50 ms: {"ok" if seconds <= 0.05 else "OVER"})')
+
+
+def bench_accuracy(model: ROPNet, base: RegistrarConfig,
+                   suites: dict[str, tuple[list[Pair], dict]]) -> list[float]:
+    """Prints one row per benchmark; returns the refinement times (s)."""
+    refine_times: list[float] = []
+    print(f'  {"benchmark":22s} {"pairs":>5s} {"points":>7s} | '
+          f'{"network: rot deg / trans m":>27s} | {"network+ICP":>19s} | '
+          f'{"ICP from identity":>19s} | {"fitness":>7s} {"valid":>5s} | '
+          f'{"bf16-fp32: rot / trans":>23s} | {"bf16+ICP":>17s}')
+    for name, (pairs, overrides) in suites.items():
+        config = dataclasses.replace(base, **overrides)
+        fp32 = Registrar(config, model=model)
+        bf16 = Registrar(dataclasses.replace(config, bf16=True), model=model)
+        rows: dict[str, list[tuple[float, float]]] = {k: [] for k in (
+            'net', 'icp', 'ident', 'dbf', 'bficp')}
+        fitness, valid, points = [], 0, []
+        for source, target, T_gt in pairs:
+            src, tgt = fp32.prepare(source), fp32.prepare(target)
+            points.append(source.shape[0])
+            result: Registration = fp32.register(src, tgt)
+            refine_times.append(result.timings_s['refine'])
+            rows['net'].append(errors(result.T_coarse, T_gt))
+            rows['icp'].append(errors(result.T_target_source, T_gt))
+            fitness.append(result.fitness)
+            valid += result.valid
+            voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+            ident = point_to_plane_icp(
+                src.points, tgt.points, tgt.normals, np.eye(4),
+                max_corr_dist=config.refine_max_corr_voxels * voxel,
+                final_corr_dist=config.refine_final_corr_voxels * voxel,
+                fitness_dist=config.fitness_distance_voxels * voxel,
+                max_iters=config.refine_max_iters, target_tree=tgt.tree)
+            rows['ident'].append(errors(ident.T_target_source, T_gt))
+            low = bf16.register(src, tgt)
+            rows['dbf'].append(errors(low.T_coarse, result.T_coarse))
+            rows['bficp'].append(errors(low.T_target_source, T_gt))
+
+        def cell(key: str, rows: dict[str, list[tuple[float, float]]] = rows) -> str:
+            rot = statistics.median(r for r, _ in rows[key])
+            trans = statistics.median(t for _, t in rows[key])
+            return f'{rot:8.3f} / {trans:8.4f}'
+
+        print(f'  {name:22s} {len(pairs):5d} {int(statistics.median(points)):7d} | '
+              f'{cell("net"):>27s} | {cell("icp"):>19s} | {cell("ident"):>19s} | '
+              f'{statistics.median(fitness):7.3f} {valid:2d}/{len(pairs):<2d} | '
+              f'{cell("dbf"):>23s} | {cell("bficp"):>17s}')
+    return refine_times
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--checkpoint', help='checkpoint (default: the packaged one)')
+    parser.add_argument('--repeats', type=int, default=15)
+    parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
+    parser.add_argument('--skip-accuracy', action='store_true')
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model, origin = load_network(args.checkpoint)
+    base = RegistrarConfig(checkpoint=args.checkpoint)
+
+    peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
+    print(f'torch threads: {torch.get_num_threads()}; matmul peak: fp32 '
+          f'{peaks["fp32"] / 1e9:.0f} GFLOP/s, bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s')
+    print(f'network: {origin}')
+    print(f'medians over --repeats runs; default RegistrarConfig; load average '
+          f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (other jobs inflate wall times)')
+
+    print('preprocessing (one frame):')
+    rng = np.random.default_rng(0)
+    lidar = street_scenario(0, sensor=SpinningLidar(num_beams=64, num_azimuths=2048))
+    frame_a = scan(lidar.scene, lidar.sensor, lidar.pose_at(0.0), rng)[:100_000]
+    frame_b = scan(lidar.scene, lidar.sensor, lidar.pose_at(0.1), rng)[:100_000]
+    registrar = Registrar(base, model=model)
+    bench_preprocess(registrar, frame_a, args.repeats)
+    depth = turntable_scenario(0, sensor=DepthCamera(width=960, height=720))
+    bench_preprocess(registrar, scan(depth.scene, depth.sensor, depth.pose_at(0.0), rng)[
+        :100_000], args.repeats)
+
+    print('network per pair (default: 2 TFMR iterations):')
+    src, tgt = registrar.prepare(frame_b), registrar.prepare(frame_a)
+    bench_network(model, base, src, tgt, args.repeats, peaks)
+
+    refine_times = [registrar.register(src, tgt).timings_s['refine']
+                    for _ in range(args.repeats)]
+    if not args.skip_accuracy:
+        print('accuracy (medians over pairs; errors against the ground truth, bf16-fp32 is the '
+              'network estimate of bf16 against fp32):')
+        refine_times += bench_accuracy(model, base, benchmarks())
+    seconds = statistics.median(refine_times)
+    print(f'refinement per pair: {seconds * 1e3:.1f} ms over {len(refine_times)} pairs '
+          f'(budget 20 ms: {"ok" if seconds <= 0.02 else "OVER"}); load average '
+          f'{os.getloadavg()[0]:.1f}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,373 @@
+"""ROPNet as a scan aligner: real clouds of any size and scale in, a typed registration out.
+
+``Registrar.register(source, target)`` reads top to bottom as the algorithm:
+
+1. prepare each cloud (unless given a :class:`PreparedCloud`): clean, crop, voxelise, normals,
+   network sample (:mod:`ropnet_core.preprocess`); a frame is prepared once and can be the
+   source of one pair and the target of the next;
+2. normalise the pair with ONE similarity into the unit sphere the network was trained in, run
+   ROPNet, and bring its transform back to metres exactly (``T = S^-1 T_n S``);
+3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`);
+4. check the result: a finite rigid motion with enough inliers, else ``valid`` is False with the
+   reason. No field is ever NaN.
+
+Distances of the refinement and the fitness are in voxels (of the coarser of the two dense
+clouds), so one configuration serves a tabletop depth camera and a street LiDAR.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ropnet_core.checkpoint import load_model
+from ropnet_core.errors import InputError
+from ropnet_core.model import ROPNet
+from ropnet_core.preprocess import (
+    ORIENTATIONS,
+    SAMPLINGS,
+    PreparedCloud,
+    pair_similarity,
+    prepare_cloud,
+    similarity_to_metric,
+)
+from ropnet_core.refine import alignment_quality, point_to_plane_icp
+
+__all__ = [
+    'PreparedCloud',
+    'Registrar',
+    'RegistrarConfig',
+    'Registration',
+    'project_to_rotation',
+    'rigidity_error',
+]
+
+RIGID_TOL = 1e-3
+"""Largest ``|R^T R - I|`` entry (and ``|det R - 1|``) accepted as a rotation."""
+
+
+@dataclass(frozen=True)
+class RegistrarConfig:
+    """How real clouds are registered. Lengths in metres unless the name says voxels.
+
+    Build it from a YAML mapping with ``config_from_dict(RegistrarConfig, data)``.
+    """
+
+    checkpoint: str | None = None
+    """Checkpoint file; None = the packaged default."""
+    device: str = 'cpu'
+    """Torch device of the network ('cpu', 'cuda', 'cuda:1', ...)."""
+    bf16: bool = False
+    """Run the network under bf16 autocast (see benchmarks/bench_registrar.py for its cost)."""
+    num_points: int = 717
+    """Points per cloud given to the network (717 = 70 % of 1024, as in training)."""
+    sampling: str = 'random'
+    """'random' (like the training pairs, uniform over the voxel grid) or 'fps'."""
+    voxel_size_m: float | None = None
+    """Voxel edge of the dense cloud (m); None or 0 = ``voxel_auto_fraction`` of the extent."""
+    voxel_auto_fraction: float = 1 / 64
+    """Automatic voxel edge as a fraction of the cloud's robust bounding-box diagonal."""
+    max_dense_points: int = 6000
+    """The voxel grows until the dense cloud has at most this many points (bounds the time)."""
+    min_range_m: float = 0.0
+    """Drop points closer to the sensor (the cloud's origin); 0 = off."""
+    max_range_m: float = 0.0
+    """Drop points farther from the sensor; 0 = off."""
+    normal_neighbors: int = 10
+    """k of the PCA normals, when the input has none."""
+    orient_normals: str = 'sensor'
+    """'sensor': normals face the cloud's origin (scans); 'outward': away from the centroid."""
+    min_points: int = 32
+    """Fewest points a cloud must keep after cleaning and downsampling."""
+    refine: bool = True
+    """Point-to-plane ICP from the network's estimate."""
+    refine_max_iters: int = 10
+    """Most Gauss-Newton steps."""
+    refine_max_corr_voxels: float = 6.0
+    """ICP correspondence gate of the first (coarse) stage, in voxels; the Huber threshold is a
+    third of the gate."""
+    refine_final_corr_voxels: float = 2.0
+    """Gate of the second (fine) stage, in voxels. 6 then 2 beat a single gate of 3 or 6 on
+    every scene of benchmarks/bench_registrar.py (wide to converge, tight to ignore
+    non-overlapping parts)."""
+    refine_max_points: int = 2000
+    """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
+    min_fitness: float = 0.3
+    """A registration with a smaller inlier fraction is invalid."""
+    fitness_distance_voxels: float = 1.0
+    """A moved source point within this many voxels of the target is an inlier."""
+    num_iters: int | None = None
+    """TFMR iterations; None = the model's test-time default (2)."""
+    seed: int = 0
+    """Seed of random sampling and of the ICP subset (results are repeatable)."""
+
+    def __post_init__(self) -> None:
+        def number(name: str, low: float, allow_none: bool = False) -> None:
+            value = getattr(self, name)
+            if value is None and allow_none:
+                return
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not np.isfinite(value) or value < low:
+                raise InputError(f'RegistrarConfig.{name} must be a number >= {low}, '
+                                 f'got {value!r}')
+
+        def integer(name: str, low: int, allow_none: bool = False) -> None:
+            value = getattr(self, name)
+            if value is None and allow_none:
+                return
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise InputError(f'RegistrarConfig.{name} must be an integer >= {low}, '
+                                 f'got {value!r}')
+
+        if self.checkpoint is not None and not isinstance(self.checkpoint, str):
+            raise InputError(f'RegistrarConfig.checkpoint must be a path or None, '
+                             f'got {self.checkpoint!r}')
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as err:
+            raise InputError(f'RegistrarConfig.device {self.device!r} is not a torch device'
+                             ) from err
+        if self.sampling not in SAMPLINGS:
+            raise InputError(f'RegistrarConfig.sampling must be one of {SAMPLINGS}, '
+                             f'got {self.sampling!r}')
+        if self.orient_normals not in ORIENTATIONS:
+            raise InputError(f'RegistrarConfig.orient_normals must be one of {ORIENTATIONS}, '
+                             f'got {self.orient_normals!r}')
+        for name in ('bf16', 'refine'):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f'RegistrarConfig.{name} must be a bool')
+        integer('num_points', 8)
+        integer('max_dense_points', 8)
+        integer('normal_neighbors', 3)
+        integer('min_points', 8)
+        integer('refine_max_iters', 0)
+        integer('refine_max_points', 8)
+        integer('num_iters', 1, allow_none=True)
+        integer('seed', 0)
+        number('voxel_size_m', 0.0, allow_none=True)
+        number('voxel_auto_fraction', 1e-6)
+        number('min_range_m', 0.0)
+        number('max_range_m', 0.0)
+        number('refine_max_corr_voxels', 1e-6)
+        number('refine_final_corr_voxels', 1e-6)
+        number('fitness_distance_voxels', 1e-6)
+        number('min_fitness', 0.0)
+        if self.min_fitness > 1:
+            raise InputError(f'RegistrarConfig.min_fitness must be in [0, 1], '
+                             f'got {self.min_fitness}')
+        if self.max_range_m and self.max_range_m <= self.min_range_m:
+            raise InputError(f'RegistrarConfig.max_range_m ({self.max_range_m}) must exceed '
+                             f'min_range_m ({self.min_range_m})')
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """Result of :meth:`Registrar.register`.
+
+    Attributes:
+        T_target_source: (4, 4) float64 rigid transform mapping source points into the target
+            frame (m); identity when no estimate could be made.
+        overlap_score: (N_input,) float32 in [0, 1], the network's overlap score of every input
+            source point (that of its nearest network point); 0 for dropped points.
+        representative_idx: (K,) int64 indices into the input source cloud of the points the
+            network kept as representative overlapping points (one input point per kept
+            network point).
+        fitness: fraction of the (subset of) dense source points within
+            ``fitness_distance_voxels`` of the target after alignment, in [0, 1].
+        inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
+        timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
+            ``refine``, ``total``.
+        valid: True when the transform is a finite rigid motion with enough inliers.
+        reason: why ``valid`` is False ('' otherwise).
+        T_coarse: (4, 4) float64 the network's estimate before refinement (m).
+    """
+
+    T_target_source: np.ndarray
+    overlap_score: np.ndarray
+    representative_idx: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    timings_s: dict[str, float]
+    valid: bool
+    reason: str = ''
+    T_coarse: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+def rigidity_error(T: np.ndarray) -> float:
+    """Largest deviation of ``T`` from a rigid motion (orthonormality, det, last row); inf if
+    any entry is not finite."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return float('inf')
+    R = T[:3, :3]
+    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0),
+                     np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max()))
+
+
+def project_to_rotation(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation block replaced by the nearest rotation (SVD, det +1)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = U @ D @ Vt
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return out
+
+
+class Registrar:
+    """Registers real point clouds with ROPNet and point-to-plane ICP.
+
+    Args:
+        config: behaviour; None = defaults.
+        model: the network to use (moved to ``config.device``, put in eval mode); None loads
+            ``config.checkpoint`` (or the packaged default).
+
+    Raises:
+        CheckpointError: ``model`` is None and the checkpoint is missing or does not match.
+    """
+
+    def __init__(self, config: RegistrarConfig | None = None, model: ROPNet | None = None
+                 ) -> None:
+        self.config = config or RegistrarConfig()
+        self.device = torch.device(self.config.device)
+        if model is None:
+            model = load_model(self.config.checkpoint, device=self.device)
+        self.model = model.to(self.device).eval()
+
+    def prepare(self, cloud: np.ndarray) -> PreparedCloud:
+        """Preprocess one frame for use as source or target (reusable).
+
+        Args:
+            cloud: (N, 3) xyz or (N, 6) xyz + unit normals (m), in the sensor frame.
+
+        Raises:
+            InputError: wrong shape (e.g. (N, 4)) or dtype, or too few usable points (empty,
+                all NaN, out of range, coincident or collinear).
+        """
+        c = self.config
+        return prepare_cloud(
+            cloud, num_points=c.num_points, sampling=c.sampling, voxel_size_m=c.voxel_size_m,
+            voxel_auto_fraction=c.voxel_auto_fraction, max_dense_points=c.max_dense_points,
+            min_range_m=c.min_range_m, max_range_m=c.max_range_m,
+            normal_neighbors=c.normal_neighbors, orient_normals=c.orient_normals,
+            min_points=c.min_points, seed=c.seed)
+
+    def register(self, source: np.ndarray | PreparedCloud,
+                 target: np.ndarray | PreparedCloud) -> Registration:
+        """Estimate ``T_target_source`` (see the module docstring).
+
+        Args:
+            source: the cloud to move, (N, 3) / (N, 6) array or :class:`PreparedCloud`.
+            target: the reference cloud, likewise.
+
+        Returns:
+            :class:`Registration`; an unusable estimate comes back with ``valid`` False.
+
+        Raises:
+            InputError: an array cannot be prepared (see :meth:`prepare`).
+        """
+        start = time.perf_counter()
+        timings: dict[str, float] = {}
+        cfg = self.config
+
+        # Prepare (work already done for a PreparedCloud is not repeated).
+        src = source if isinstance(source, PreparedCloud) else self.prepare(source)
+        tgt = target if isinstance(target, PreparedCloud) else self.prepare(target)
+        timings['prepare'] = time.perf_counter() - start
+
+        # Network on the pair under one similarity, its transform back in metres.
+        tick = time.perf_counter()
+        T_normalised, overlap, representative, centre, scale = self._run_network(src, tgt)
+        T_coarse = similarity_to_metric(T_normalised, centre, scale)
+        timings['network'] = time.perf_counter() - tick
+        overlap_ok = bool(np.isfinite(overlap).all())
+        overlap = np.clip(np.nan_to_num(overlap, nan=0.0), 0.0, 1.0).astype(np.float32)
+        overlap_score = src.input_values(overlap)
+        representative_idx = src.dense_to_input[src.sample_idx[representative]]
+
+        def result(T: np.ndarray, fitness: float, rmse: float, reason: str) -> Registration:
+            timings['total'] = time.perf_counter() - start
+            return Registration(
+                T_target_source=T, overlap_score=overlap_score,
+                representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
+                timings_s=timings, valid=not reason, reason=reason,
+                T_coarse=T_coarse if np.isfinite(T_coarse).all() else np.eye(4))
+
+        if rigidity_error(T_coarse) > RIGID_TOL:
+            timings['refine'] = 0.0
+            return result(np.eye(4), 0.0, float('inf'),
+                          'the network returned a non-finite or non-rigid transform')
+        T_coarse = project_to_rotation(T_coarse)
+
+        # Refinement on the dense clouds; distances in voxels of the coarser cloud.
+        tick = time.perf_counter()
+        voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+        fitness_dist = cfg.fitness_distance_voxels * voxel
+        icp_source = self._icp_source(src)
+        T = T_coarse
+        if cfg.refine and cfg.refine_max_iters > 0:
+            icp = point_to_plane_icp(
+                icp_source, tgt.points, tgt.normals, T_coarse,
+                max_corr_dist=cfg.refine_max_corr_voxels * voxel,
+                final_corr_dist=cfg.refine_final_corr_voxels * voxel,
+                fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree)
+            # ICP can slide into a worse minimum; keep whichever explains more of the source.
+            if icp.fitness >= icp.initial_fitness and rigidity_error(icp.T_target_source) < \
+                    RIGID_TOL:
+                T, fitness, rmse = icp.T_target_source, icp.fitness, icp.inlier_rmse
+            else:
+                fitness, rmse = icp.initial_fitness, icp.initial_rmse
+        else:
+            fitness, rmse = alignment_quality(icp_source, tgt.tree, T_coarse, fitness_dist)
+        timings['refine'] = time.perf_counter() - tick
+
+        # Validity.
+        reason = ''
+        if not overlap_ok:
+            reason = 'the network returned non-finite overlap scores'
+        elif fitness < cfg.min_fitness:
+            reason = (f'fitness {fitness:.3f} < min_fitness {cfg.min_fitness} '
+                      f'(inliers within {fitness_dist:.3g} m)')
+        return result(project_to_rotation(T), float(fitness), float(rmse), reason)
+
+    def network_input(self, source: PreparedCloud, target: PreparedCloud
+                      ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:
+        """The pair as the network sees it: both samples under one similarity.
+
+        Returns:
+            ``(src (1, K, 6), tgt (1, K', 6))`` float32 tensors on the device, and the
+            similarity's ``centre`` (3,) (m) and ``scale`` (1/m).
+        """
+        centre, scale = pair_similarity(source.points[source.sample_idx],
+                                        target.points[target.sample_idx])
+
+        def normalised(cloud: PreparedCloud) -> torch.Tensor:
+            xyz = (cloud.points[cloud.sample_idx] - centre) * scale
+            sample = np.concatenate([xyz, cloud.normals[cloud.sample_idx]], axis=1)
+            return torch.from_numpy(sample.astype(np.float32))[None].to(self.device)
+
+        return normalised(source), normalised(target), centre, scale
+
+    def _run_network(self, source: PreparedCloud, target: PreparedCloud
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """(T_n (4, 4), overlap (K,), representative (R,) indices into the sample, centre,
+        scale)."""
+        src, tgt, centre, scale = self.network_input(source, target)
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                    enabled=self.config.bf16):
+            out = self.model(src, tgt, num_iters=self.config.num_iters)
+        T_normalised = out.T_target_source[0].double().cpu().numpy()
+        overlap = out.overlap_src[0].float().cpu().numpy()
+        representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
+        return T_normalised, overlap, representative, centre, scale
+
+    def _icp_source(self, source: PreparedCloud) -> np.ndarray:
+        """(S, 3) fixed random subset of the dense source (all of it when small enough)."""
+        if source.num_dense <= self.config.refine_max_points:
+            return source.points
+        rng = np.random.default_rng(self.config.seed)
+        return source.points[rng.choice(source.num_dense, self.config.refine_max_points,
+                                        replace=False)]

@@ -1,0 +1,183 @@
+"""Tests of ropnet_core.refine: point-to-plane ICP and alignment quality."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from ropnet_core.errors import InputError
+from ropnet_core.preprocess import prepare_cloud
+from ropnet_core.refine import alignment_quality, point_to_plane_icp, rotation_from_vector
+
+
+def room(num_points: int, seed: int) -> np.ndarray:
+    """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""
+    rng = np.random.default_rng(seed)
+    n = num_points // 6
+    parts = [
+        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
+        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
+        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (n, 3)),
+        rng.uniform([-2.5, 1.0, -1.0], [-1.8, 2.2, 1.0], (num_points - 5 * n, 3)),
+    ]
+    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
+
+
+def transform(rotvec_deg, translation) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
+    T[:3, 3] = translation
+    return T
+
+
+def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error) of T against T_gt."""
+    E = np.linalg.inv(T_gt) @ T
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    return float(angle), float(np.linalg.norm(E[:3, 3]))
+
+
+@pytest.fixture(scope='module')
+def scan_pair():
+    """Two independent scans of one room: target in the world, source from a moved sensor."""
+    T_gt = transform((2.0, -3.0, 8.0), (0.3, -0.2, 0.1))
+    target = room(30000, seed=1)
+    world = room(30000, seed=2)
+    source = (world - T_gt[:3, 3]) @ T_gt[:3, :3]
+    return source, target, T_gt
+
+
+def test_rotation_from_vector_matches_scipy():
+    for omega in ([0.1, -0.2, 0.3], [2.5, 0.0, 0.0], [1e-14, 0, 0]):
+        np.testing.assert_allclose(rotation_from_vector(np.array(omega)),
+                                   Rotation.from_rotvec(omega).as_matrix(), atol=1e-12)
+
+
+@pytest.mark.parametrize('scale, offset', [(1.0, 0.0), (0.01, 3.0), (1000.0, 1e5)])
+@pytest.mark.parametrize('perturbation', [((1.0, 1.0, -2.0), (0.1, 0.1, -0.05)),
+                                          ((-3.0, 0.0, 4.0), (-0.15, 0.05, 0.1))])
+def test_icp_lowers_the_error_of_a_perturbed_start(scan_pair, scale, offset, perturbation):
+    source, target, T_gt = scan_pair
+    # Express everything in other units and around another origin: results must follow.
+    shift = np.array([offset, -offset, 0.5 * offset])
+    src = prepare_cloud(source * scale)
+    tgt = prepare_cloud(target * scale + shift)
+    T_gt_s = T_gt.copy()
+    T_gt_s[:3, 3] = T_gt[:3, 3] * scale + shift
+    # Perturb in the source frame, whose origin is near the points.
+    delta = transform(perturbation[0], np.array(perturbation[1]) * scale)
+    T_init = T_gt_s @ delta
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    result = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
+                                max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=15,
+                                huber_delta=voxel, target_tree=tgt.tree)
+    rot0, trans0 = errors(T_init, T_gt_s)
+    rot, trans = errors(result.T_target_source, T_gt_s)
+    assert rot < 0.1 < rot0
+    assert trans < 0.01 * scale < trans0
+    assert result.converged
+    assert 1 <= result.num_iters <= 15
+    assert result.fitness > 0.95
+    assert result.fitness >= result.initial_fitness
+    assert result.inlier_rmse < 0.5 * voxel
+    R = result.T_target_source[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+
+
+def test_fine_gate_ignores_what_does_not_overlap():
+    # The source sees a slab 0.55 m (about 3 voxels) above the floor that the target lacks:
+    # inside the wide gate it drags the estimate, outside the fine gate it is ignored.
+    rng = np.random.default_rng(7)
+    T_gt = transform((2.0, -3.0, 8.0), (0.3, -0.2, 0.1))
+    slab = np.c_[rng.uniform(-4, 0, 6000), rng.uniform(-3, 3, 6000), np.full(6000, -0.45)]
+    source = (np.vstack([room(30000, seed=2), slab]) - T_gt[:3, 3]) @ T_gt[:3, :3]
+    src, tgt = prepare_cloud(source), prepare_cloud(room(30000, seed=1))
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    T_init = T_gt @ transform((2.0, -2.0, 1.0), (0.1, 0.05, -0.05))
+    kwargs = {'max_corr_dist': 6 * voxel, 'fitness_dist': voxel, 'target_tree': tgt.tree}
+    wide = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init, **kwargs)
+    staged = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
+                                final_corr_dist=2 * voxel, **kwargs)
+    rot_wide, trans_wide = errors(wide.T_target_source, T_gt)
+    rot, trans = errors(staged.T_target_source, T_gt)
+    assert rot < 0.2 and rot_wide > 1.0
+    assert trans < 0.01 and trans_wide > 0.05
+
+
+def test_icp_builds_its_own_tree_and_zero_iterations_only_measure(scan_pair):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    T_init = transform((0.5, 0, 0), (0.05, 0, 0)) @ T_gt
+    kwargs = {'max_corr_dist': 0.5, 'fitness_dist': 0.2}
+    with_tree = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
+                                   target_tree=tgt.tree, **kwargs)
+    without = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init, **kwargs)
+    np.testing.assert_allclose(with_tree.T_target_source, without.T_target_source, atol=1e-12)
+    zero = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init, max_iters=0,
+                              **kwargs)
+    np.testing.assert_array_equal(zero.T_target_source, T_init)
+    assert zero.num_iters == 0
+    assert zero.fitness == zero.initial_fitness == with_tree.initial_fitness
+
+
+def test_icp_on_a_single_plane_stays_finite_and_rigid():
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    T_init = transform((0, 0, 0), (0.01, 0.02, 0.05))
+    result = point_to_plane_icp(plane, plane, normals, T_init, max_corr_dist=0.2,
+                                fitness_dist=0.05)
+    T = result.T_target_source
+    assert np.isfinite(T).all()
+    np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+    assert abs(T[2, 3]) < 1e-6          # the observable direction is corrected ...
+    np.testing.assert_allclose(T[:2, 3], [0.01, 0.02], atol=1e-6)   # ... the others kept
+
+
+def test_icp_without_correspondences_returns_the_start():
+    rng = np.random.default_rng(1)
+    target = rng.uniform(-1, 1, (500, 3))
+    normals = np.tile([0.0, 0.0, 1.0], (500, 1))
+    far = target + 100.0
+    result = point_to_plane_icp(far, target, normals, np.eye(4), max_corr_dist=0.1,
+                                fitness_dist=0.1)
+    np.testing.assert_array_equal(result.T_target_source, np.eye(4))
+    assert result.fitness == 0.0
+    assert result.inlier_rmse == float('inf')
+    assert not result.converged
+
+
+def test_icp_rejects_bad_arguments():
+    pts = np.zeros((10, 3))
+    with pytest.raises(InputError, match='T_init'):
+        point_to_plane_icp(pts, pts, pts, np.full((4, 4), np.nan), max_corr_dist=1,
+                           fitness_dist=1)
+    with pytest.raises(InputError, match='target_normals'):
+        point_to_plane_icp(pts, pts, pts[:5], np.eye(4), max_corr_dist=1, fitness_dist=1)
+    with pytest.raises(InputError, match=r'\(N, 3\)'):
+        point_to_plane_icp(np.zeros((10, 4)), pts, pts, np.eye(4), max_corr_dist=1,
+                           fitness_dist=1)
+    with pytest.raises(InputError, match='positive'):
+        point_to_plane_icp(pts, pts, pts, np.eye(4), max_corr_dist=0, fitness_dist=1)
+    with pytest.raises(InputError, match='positive'):
+        point_to_plane_icp(pts, pts, pts, np.eye(4), max_corr_dist=1, fitness_dist=1,
+                           final_corr_dist=-1.0)
+
+
+def test_alignment_quality_counts_inliers():
+    rng = np.random.default_rng(2)
+    target = rng.uniform(-1, 1, (1000, 3))
+    tree = cKDTree(target)
+    assert alignment_quality(target, tree, np.eye(4), 0.01) == (1.0, 0.0)
+    half = np.vstack([target[:500], target[:500] + 10.0])
+    fitness, rmse = alignment_quality(half, tree, np.eye(4), 0.01)
+    assert fitness == 0.5 and rmse == 0.0
+    shifted = transform((0, 0, 0), (0.003, 0, 0))
+    fitness, rmse = alignment_quality(target, tree, shifted, 0.01)
+    assert fitness == 1.0 and 0 < rmse <= 0.003 + 1e-12
+    assert alignment_quality(target + 10.0, tree, np.eye(4), 0.01) == (0.0, float('inf'))
+    assert alignment_quality(np.zeros((0, 3)), tree, np.eye(4), 0.01) == (0.0, float('inf'))

@@ -1,0 +1,393 @@
+"""Tests of ropnet_core.registrar: config, normalisation round trip, recovery, validity, reuse.
+
+No trained checkpoint is needed: the network is either a small ROPNet with fixed random weights
+(its transforms are meaningless, but they must not depend on the units or origin of the input)
+or a stand-in module that estimates the motion in the normalised frame by other means.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+from torch import nn
+
+from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_from_dict
+from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.model import ROPNet, ROPNetOutput
+from ropnet_core.refine import point_to_plane_icp
+from ropnet_core.registrar import (
+    PreparedCloud,
+    Registrar,
+    RegistrarConfig,
+    Registration,
+    project_to_rotation,
+    rigidity_error,
+)
+
+SMALL_MODEL = ModelConfig(
+    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
+                overlap_decoder_channels=(32, 2)),
+    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
+                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
+
+
+def room(num_points: int, seed: int) -> np.ndarray:
+    """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""
+    rng = np.random.default_rng(seed)
+    n = num_points // 6
+    parts = [
+        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
+        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
+        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (n, 3)),
+        rng.uniform([-2.5, 1.0, -1.0], [-1.8, 2.2, 1.0], (num_points - 5 * n, 3)),
+    ]
+    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
+
+
+def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+    """(N, 3) jittered lattice (spacing 1, jitter +-0.2) on a floor, two walls and a box.
+
+    With a voxel equal to the spacing every point keeps its own voxel, far from voxel borders,
+    whatever scale and offset the cloud is given: downsampling is then exactly equivariant.
+    """
+    rng = np.random.default_rng(seed)
+    i, j = np.meshgrid(np.arange(30), np.arange(24), indexing='ij')
+    floor = np.c_[i.ravel(), j.ravel(), np.zeros(i.size)]
+    i, k = np.meshgrid(np.arange(30), np.arange(1, 10), indexing='ij')
+    wall_a = np.c_[i.ravel(), np.full(i.size, 23), k.ravel()]
+    j, k = np.meshgrid(np.arange(24), np.arange(1, 10), indexing='ij')
+    wall_b = np.c_[np.zeros(j.size), j.ravel(), k.ravel()]
+    box = np.stack(np.meshgrid(np.arange(8, 12), np.arange(5, 9), np.arange(1, 5),
+                               indexing='ij'), -1).reshape(-1, 3)
+    cells = np.unique(np.vstack([floor, wall_a, wall_b, box]), axis=0) + shift_cells
+    return cells + rng.uniform(-0.2, 0.2, cells.shape)
+
+
+def transform(rotvec_deg, translation) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
+    T[:3, 3] = translation
+    return T
+
+
+def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error) of T against T_gt."""
+    E = np.linalg.inv(T_gt) @ T
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    return float(angle), float(np.linalg.norm(E[:3, 3]))
+
+
+def network_output(T: np.ndarray, n: int, m: int, overlap: float = 0.75) -> ROPNetOutput:
+    T_t = torch.as_tensor(T, dtype=torch.float32)[None]
+    return ROPNetOutput(
+        T_target_source=T_t, transforms=[T_t], overlap_src=torch.full((1, n), overlap),
+        overlap_tgt=torch.full((1, m), overlap), overlap_logits_src=torch.zeros(1, n, 2),
+        overlap_logits_tgt=torch.zeros(1, m, 2), representative_idx=torch.arange(10)[None])
+
+
+class FixedNetwork(nn.Module):
+    """Returns one preset normalised transform and overlap score for every pair."""
+
+    def __init__(self, T: np.ndarray, overlap: float = 0.75) -> None:
+        super().__init__()
+        self.T = T
+        self.overlap = overlap
+        self.inputs: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def forward(self, src, tgt, num_iters=None) -> ROPNetOutput:
+        self.inputs.append((src.clone(), tgt.clone()))
+        return network_output(self.T, src.shape[1], tgt.shape[1], self.overlap)
+
+
+class IcpNetwork(nn.Module):
+    """Stands in for a trained network: estimates the motion in the normalised frame by
+    point-to-plane ICP from identity between the two network samples."""
+
+    def forward(self, src, tgt, num_iters=None) -> ROPNetOutput:
+        s, t = src[0].double().numpy(), tgt[0].double().numpy()
+        icp = point_to_plane_icp(s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3,
+                                 fitness_dist=0.05, max_iters=40, rotation_tol_rad=1e-6)
+        return network_output(icp.T_target_source, src.shape[1], tgt.shape[1])
+
+
+@pytest.fixture(scope='module')
+def small_ropnet() -> ROPNet:
+    torch.manual_seed(0)
+    return ROPNet(SMALL_MODEL).eval()
+
+
+@pytest.fixture(scope='module')
+def scan_pair():
+    """Two independent scans of one room, the source from a moved sensor; T_target_source."""
+    T_gt = transform((2.0, -3.0, 8.0), (0.3, -0.2, 0.1))
+    target = room(20000, seed=1)
+    source = (room(20000, seed=2) - T_gt[:3, 3]) @ T_gt[:3, :3]
+    return source, target, T_gt
+
+
+def scaled(source, target, T_gt, scale, offset):
+    """The pair in other units (x scale) around another origin (+ offset, both clouds)."""
+    return source * scale + offset, target * scale + offset, to_units(T_gt, scale, offset)
+
+
+def to_units(T: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
+    """``A T A^-1`` with ``A x = scale x + offset``: T acting on the scaled, shifted clouds."""
+    A = np.diag([scale, scale, scale, 1.0])
+    A[:3, 3] = offset
+    return A @ T @ np.linalg.inv(A)
+
+
+def from_units(T: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_units`; errors are then measured near the clouds, in metres."""
+    return to_units(T, 1.0 / scale, -np.asarray(offset) / scale)
+
+
+# ------------------------------------------------------------------------------------------
+# Config
+
+
+def test_config_from_yaml_dict():
+    config = config_from_dict(RegistrarConfig, {
+        'voxel_size_m': 0.1, 'sampling': 'fps', 'num_iters': 1, 'max_range_m': 30,
+        'refine': False, 'checkpoint': 'weights.pt'})
+    assert config.voxel_size_m == 0.1 and config.sampling == 'fps' and config.num_iters == 1
+    assert config.max_range_m == 30.0 and config.refine is False
+    assert config.checkpoint == 'weights.pt'
+    assert RegistrarConfig().num_points == 717
+
+
+@pytest.mark.parametrize('data, message', [
+    ({'sampling': 'grid'}, 'sampling'),
+    ({'orient_normals': 'inward'}, 'orient_normals'),
+    ({'min_fitness': 1.5}, 'min_fitness'),
+    ({'num_points': 4}, 'num_points'),
+    ({'voxel_size_m': -1.0}, 'voxel_size_m'),
+    ({'voxel_size_m': 'big'}, 'voxel_size_m'),
+    ({'num_iters': 0}, 'num_iters'),
+    ({'device': 'toaster'}, 'device'),
+    ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
+    ({'refine': 'yes'}, 'refine'),
+    ({'voxel': 0.1}, 'unknown keys'),
+])
+def test_config_rejects_bad_values(data, message):
+    with pytest.raises(InputError, match=message):
+        config_from_dict(RegistrarConfig, data)
+
+
+def test_missing_checkpoint_is_a_checkpoint_error(tmp_path):
+    with pytest.raises(CheckpointError, match='does not exist'):
+        Registrar(RegistrarConfig(checkpoint=str(tmp_path / 'missing.pt')))
+
+
+def test_rigidity_helpers():
+    T = transform((10, 20, 30), (1, 2, 3))
+    assert rigidity_error(T) < 1e-12
+    noisy = T.copy()
+    noisy[:3, :3] *= 1.0005
+    assert 1e-4 < rigidity_error(noisy) < 2e-3
+    np.testing.assert_allclose(project_to_rotation(noisy), T, atol=1e-9)
+    assert rigidity_error(np.full((4, 4), np.nan)) == float('inf')
+    reflection = np.diag([1.0, 1.0, -1.0, 1.0])
+    assert rigidity_error(reflection) > 1
+
+
+# ------------------------------------------------------------------------------------------
+# Normalisation: exact round trip and invariance
+
+
+@pytest.mark.parametrize('scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.01, (3.0, -1.0, 2.0)),
+                                           (1000.0, (2e5, 1e5, -3e4))])
+def test_network_transform_comes_back_exactly_in_metres(scan_pair, scale, offset):
+    source, target, T_gt = scaled(*scan_pair, scale, np.array(offset))
+    probe = Registrar(RegistrarConfig(refine=False), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    _, _, centre, s = probe.network_input(src, tgt)
+    S = np.diag([s, s, s, 1.0])
+    S[:3, 3] = -s * centre
+    network = FixedNetwork(S @ T_gt @ np.linalg.inv(S))
+    registration = Registrar(RegistrarConfig(refine=False), model=network).register(src, tgt)
+    # The network saw the pair inside the unit sphere ...
+    seen_src, seen_tgt = network.inputs[0]
+    radius = torch.cat([seen_src[0, :, :3], seen_tgt[0, :, :3]]).norm(dim=1).max()
+    assert float(radius) == pytest.approx(1.0, abs=1e-6)
+    # ... and its normalised transform is T_gt again in the input's units.
+    rot, trans = errors(registration.T_target_source, T_gt)
+    assert rot < 1e-4
+    assert trans < 1e-5 * scale
+    np.testing.assert_allclose(registration.T_coarse, registration.T_target_source, atol=1e-12)
+
+
+@pytest.mark.parametrize('sampling', ['random', 'fps'])
+def test_scale_does_not_change_the_network_transform(small_ropnet, sampling):
+    source, target = lattice_room(0), lattice_room(1, shift_cells=(2, -1, 0))[100:]
+    results = {}
+    for scale in (1.0, 2.0**-3, 2.0**6):
+        config = RegistrarConfig(voxel_size_m=scale, num_points=256, sampling=sampling,
+                                 orient_normals='outward', refine=False, min_fitness=0.0)
+        registrar = Registrar(config, model=small_ropnet)
+        results[scale] = registrar.register(source * scale, target * scale)
+    base = results[1.0]
+    assert not np.allclose(base.T_coarse, np.eye(4), atol=1e-3)    # a real network output
+    for scale, registration in results.items():
+        # Power-of-two scales are exact in floating point: the network input is identical.
+        np.testing.assert_array_equal(registration.T_target_source[:3, :3],
+                                      base.T_target_source[:3, :3])
+        np.testing.assert_array_equal(registration.T_target_source[:3, 3],
+                                      base.T_target_source[:3, 3] * scale)
+        np.testing.assert_array_equal(registration.overlap_score, base.overlap_score)
+        np.testing.assert_array_equal(registration.representative_idx, base.representative_idx)
+
+
+def test_scale_and_offset_do_not_change_the_network_transform(small_ropnet):
+    source, target = lattice_room(2), lattice_room(3, shift_cells=(1, 2, 0))[:-150]
+    results = []
+    for scale, offset in ((1.0, (0.0, 0.0, 0.0)), (0.037, (5.0, -2.0, 1.0)),
+                          (370.0, (1e5, -4e4, 2e3))):
+        config = RegistrarConfig(voxel_size_m=scale, num_points=256, orient_normals='outward',
+                                 refine=False, min_fitness=0.0)
+        registrar = Registrar(config, model=small_ropnet)
+        shift = np.array(offset)
+        registration = registrar.register(source * scale + shift, target * scale + shift)
+        results.append((from_units(registration.T_target_source, scale, shift), registration))
+    T0, base = results[0]
+    assert not np.allclose(T0[:3, :3], np.eye(3), atol=1e-3)
+    for T, registration in results[1:]:
+        # Equal up to the network's float32 rounding (the clouds span 30 units).
+        np.testing.assert_allclose(T[:3, :3], T0[:3, :3], atol=1e-5)
+        np.testing.assert_allclose(T[:3, 3], T0[:3, 3], atol=3e-4)
+        np.testing.assert_allclose(registration.overlap_score, base.overlap_score, atol=1e-5)
+        np.testing.assert_array_equal(registration.representative_idx, base.representative_idx)
+
+
+# ------------------------------------------------------------------------------------------
+# Recovery of known transforms
+
+
+@pytest.mark.parametrize('scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.02, (1.0, 2.0, -3.0)),
+                                           (500.0, (1e5, -2e5, 3e3))])
+def test_known_transforms_are_recovered_at_any_scale_and_offset(scan_pair, scale, offset):
+    shift = np.array(offset)
+    source, target, _ = scaled(*scan_pair, scale, shift)
+    T_gt = scan_pair[2]
+    coarse = Registrar(RegistrarConfig(refine=False), model=IcpNetwork()).register(
+        source, target)
+    refined = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
+    # Errors in metres, around the clouds (a shifted origin would turn rotation errors into
+    # translation errors).
+    rot_c, trans_c = errors(from_units(coarse.T_target_source, scale, shift), T_gt)
+    rot_r, trans_r = errors(from_units(refined.T_target_source, scale, shift), T_gt)
+    assert rot_c < 1.0 and trans_c < 0.05      # estimated on ~700 points per cloud
+    assert rot_r < 0.1 and trans_r < 0.01      # refined on the dense clouds
+    assert rot_r < rot_c and trans_r < trans_c
+    np.testing.assert_allclose(from_units(refined.T_coarse, scale, shift),
+                               from_units(coarse.T_target_source, scale, shift), atol=1e-6)
+    for registration in (coarse, refined):
+        assert registration.valid and registration.reason == ''
+        assert registration.fitness > 0.8
+    assert refined.fitness >= coarse.fitness
+    assert refined.inlier_rmse < coarse.inlier_rmse
+
+
+# ------------------------------------------------------------------------------------------
+# The result with a real (random-weight) ROPNet
+
+
+@pytest.mark.parametrize('bf16', [False, True])
+def test_registration_fields_with_a_ropnet(small_ropnet, scan_pair, bf16):
+    source, target, _ = scan_pair
+    source = source.copy()
+    source[::50] = np.nan
+    registrar = Registrar(RegistrarConfig(num_points=200, min_fitness=0.0, bf16=bf16),
+                          model=small_ropnet)
+    registration = registrar.register(source, target)
+    assert isinstance(registration, Registration)
+    T = registration.T_target_source
+    assert T.shape == (4, 4) and T.dtype == np.float64
+    assert rigidity_error(T) < 1e-12
+    score = registration.overlap_score
+    assert score.shape == (source.shape[0],) and score.dtype == np.float32
+    assert np.isfinite(score).all() and score.min() >= 0 and score.max() <= 1
+    assert (score[::50] == 0).all() and (score[1::50] > 0).all()
+    idx = registration.representative_idx
+    assert idx.dtype == np.int64 and 0 < idx.shape[0] <= 200
+    assert np.isfinite(source[idx]).all()
+    assert 0 <= registration.fitness <= 1 and np.isfinite(registration.inlier_rmse)
+    assert set(registration.timings_s) == {'prepare', 'network', 'refine', 'total'}
+    assert all(v >= 0 for v in registration.timings_s.values())
+    assert registration.valid
+
+
+def test_prepared_clouds_are_reused_unchanged(small_ropnet, scan_pair, monkeypatch):
+    source, target, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(num_points=200), model=small_ropnet)
+    from_arrays = registrar.register(source, target)
+    src, tgt = registrar.prepare(source), registrar.prepare(target)
+    before = {name: getattr(tgt, name).copy() for name in ('points', 'normals', 'sample_idx')}
+    assert isinstance(src, PreparedCloud)
+
+    def no_prepare(cloud):
+        raise AssertionError('prepare called for a prepared cloud')
+
+    monkeypatch.setattr(registrar, 'prepare', no_prepare)
+    # One frame as the target of a pair and as the source of the next.
+    first = registrar.register(src, tgt)
+    second = registrar.register(tgt, src)
+    np.testing.assert_array_equal(first.T_target_source, from_arrays.T_target_source)
+    np.testing.assert_array_equal(first.overlap_score, from_arrays.overlap_score)
+    assert first.timings_s['prepare'] < 1e-3
+    assert second.overlap_score.shape == (target.shape[0],)
+    for name, value in before.items():
+        np.testing.assert_array_equal(getattr(tgt, name), value)
+
+
+# ------------------------------------------------------------------------------------------
+# Invalid inputs and results
+
+
+@pytest.mark.parametrize('cloud, message', [
+    (np.zeros((0, 3)), 'too few usable points'),
+    (np.ones((1, 3)), 'too few usable points'),
+    (np.full((1000, 3), np.nan), 'too few usable points: 0 of 1000'),
+    (np.linspace(-1, 1, 1000)[:, None] * [3.0, 1.0, 0.5], 'collinear'),
+    (np.zeros((1000, 4)), r'shape \(N, 3\)'),
+])
+def test_unusable_clouds_raise_input_errors(scan_pair, cloud, message):
+    registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    with pytest.raises(InputError, match=message):
+        registrar.register(cloud, scan_pair[1])
+    with pytest.raises(InputError, match=message):
+        registrar.register(scan_pair[0], cloud)
+
+
+@pytest.mark.parametrize('refine', [True, False])
+def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
+    source, target, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(refine=refine), model=FixedNetwork(np.eye(4)))
+    registration = registrar.register(source + [50.0, 0.0, 0.0], target)
+    assert not registration.valid
+    assert registration.reason.startswith('fitness 0.000 < min_fitness 0.3')
+    assert registration.fitness == 0.0 and registration.inlier_rmse == float('inf')
+    assert np.isfinite(registration.T_target_source).all()
+
+
+@pytest.mark.parametrize('T, overlap, message', [
+    (np.full((4, 4), np.nan), 0.5, 'non-finite or non-rigid transform'),
+    (np.diag([1.1, 1.1, 1.1, 1.0]), 0.5, 'non-finite or non-rigid transform'),
+    (np.diag([1.0, 1.0, -1.0, 1.0]), 0.5, 'non-finite or non-rigid transform'),
+    (np.eye(4), float('nan'), 'non-finite overlap scores'),
+])
+def test_broken_network_outputs_are_invalid_never_nan(scan_pair, T, overlap, message):
+    source, target, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(), model=FixedNetwork(T, overlap))
+    registration = registrar.register(source, target)
+    assert not registration.valid
+    assert message in registration.reason
+    for array in (registration.T_target_source, registration.T_coarse,
+                  registration.overlap_score):
+        assert np.isfinite(array).all()
+    assert not np.isnan(registration.fitness) and not np.isnan(registration.inlier_rmse)
+    assert rigidity_error(registration.T_target_source) < 1e-12
