@@ -60,7 +60,7 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
-from ropnet_core.checkpoint import load_checkpoint, save_checkpoint
+from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import (
     LossConfig,
     ModelConfig,
@@ -139,6 +139,8 @@ class RunOptions:
             (checked after each step; every invocation takes at least one step).
         val_pairs: validation pairs per epoch (0: no validation, no ``best.pt``).
         resume: continue from ``run_dir/last.pt`` when it exists.
+        init_from: start a new run from these weights (fresh optimiser and schedule), e.g. to
+            fine-tune at another point count or learning rate; ignored when resuming.
         checkpoint_every: write ``last.pt`` every this many steps (0: only at epoch ends).
         num_points: points per training cloud, overriding ``pairs.num_points`` for training only
             (validation keeps the config's value).
@@ -156,6 +158,7 @@ class RunOptions:
     time_budget_min: float | None = None
     val_pairs: int = 256
     resume: bool = False
+    init_from: Path | None = None
     checkpoint_every: int = 200
     num_points: int | None = None
     train_categories: str = 'unseen_train'
@@ -422,6 +425,11 @@ class _Trainer:
         self.epoch_loss = [0.0, 0]
         if resume_state is not None:
             self.raw_model.load_state_dict(resume_state[0])
+        elif options.init_from is not None:
+            self.raw_model.load_state_dict(
+                load_model(options.init_from, config=config.model).state_dict())
+            if self.dist.is_main:
+                LOG.info('new run initialised from the weights of %s', options.init_from)
         self.raw_model.to(self.device)
         self.model: torch.nn.Module = self.raw_model
         if self.dist.enabled:
@@ -877,6 +885,8 @@ def build_parser() -> argparse.ArgumentParser:
                              'all')
     parser.add_argument('--resume', action='store_true',
                         help='continue from RUN_DIR/last.pt if it exists')
+    parser.add_argument('--init-from', type=Path, default=None, metavar='CKPT',
+                        help='start a new run from these weights (fresh optimiser/schedule)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--no-tensorboard', action='store_true', help='no TensorBoard logs')
     parser.add_argument('--log-level', default='INFO', help='logging level')
@@ -926,7 +936,7 @@ def main(argv: list[str] | None = None) -> int:
         options = RunOptions(
             run_dir=args.run_dir, data_dir=args.data, device=args.device, workers=args.workers,
             max_steps=args.max_steps, time_budget_min=args.time_budget_min,
-            val_pairs=args.val_pairs, resume=args.resume,
+            val_pairs=args.val_pairs, resume=args.resume, init_from=args.init_from,
             checkpoint_every=args.checkpoint_every, num_points=args.num_points,
             train_categories=args.train_categories, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard)

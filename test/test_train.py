@@ -258,6 +258,26 @@ def test_export_weights_drops_the_training_state(tmp_path: Path, dataset: Path) 
         assert torch.allclose(tensor, reference.state_dict()[name], rtol=1e-3, atol=1e-4)
 
 
+def test_init_from_starts_a_fresh_run_from_trained_weights(tmp_path: Path,
+                                                          dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'first', dataset, max_steps=3))
+    source = load_model(tmp_path / 'first' / 'last.pt')
+    fine = merge_config(TINY, {'train': {'lr': 5e-5}})
+    train(fine, options(tmp_path / 'fine', dataset, max_steps=1,
+                        init_from=tmp_path / 'first' / 'last.pt'))
+    rows = read_csv(tmp_path / 'fine' / 'train_log.csv')
+    assert [int(r['global_step']) for r in rows] == [1]
+    assert float(rows[0]['lr']) == pytest.approx(5e-5)
+    tuned = load_model(tmp_path / 'fine' / 'last.pt')
+    moved = [not torch.equal(tuned.state_dict()[k], v)
+             for k, v in source.state_dict().items() if v.is_floating_point()]
+    # One small step away from the source weights, not from a random initialisation.
+    assert any(moved)
+    gap = max((tuned.state_dict()[k] - v).abs().max().item()
+              for k, v in source.state_dict().items() if v.is_floating_point())
+    assert gap < 1e-2
+
+
 def test_cli_trains_and_resumes_with_the_stored_config(tmp_path: Path, dataset: Path,
                                                        capsys: pytest.CaptureFixture[str]
                                                        ) -> None:
