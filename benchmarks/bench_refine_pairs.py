@@ -1,0 +1,71 @@
+"""Network alone vs network + refinement through the Registrar, on a pairs file.
+
+The pairs (e.g. held-out procedural families, noise, crop 70 %) go through the same
+``Registrar`` a user calls, once with ``refine=False`` and once with the default refinement, and
+are scored with the paper's metrics.
+
+    ropnet-make-pairs --dataset data/procedural --partition test --categories unseen_test \\
+        --symmetric TO --noise --count 256 --output /tmp/pairs_unseen_noise_TO.npz
+    python benchmarks/bench_refine_pairs.py /tmp/pairs_unseen_noise_TO.npz [--checkpoint CKPT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from ropnet_core.data.pairs import load_pairs
+from ropnet_core.metrics import registration_errors, summarise
+from ropnet_core.registrar import Registrar, RegistrarConfig
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('pairs')
+    parser.add_argument('--checkpoint', default=None, help='default: the packaged one')
+    parser.add_argument('--count', type=int, default=0, help='first N pairs (0: all)')
+    parser.add_argument('--threads', type=int, default=0)
+    parser.add_argument('--json', default=None)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    pairs = load_pairs(args.pairs)
+    count = len(pairs.src) if args.count <= 0 else min(args.count, len(pairs.src))
+    if pairs.T_gt is None:
+        parser.error(f'{args.pairs} has no T_gt')
+    results = {}
+    for refine in (False, True):
+        registrar = Registrar(RegistrarConfig(checkpoint=args.checkpoint, refine=refine))
+        T_pred, times = [], []
+        for i in range(count):
+            src = pairs.src[i] if pairs.src_normals is None else np.concatenate(
+                [pairs.src[i], pairs.src_normals[i]], axis=1)
+            tgt = pairs.tgt[i] if pairs.tgt_normals is None else np.concatenate(
+                [pairs.tgt[i], pairs.tgt_normals[i]], axis=1)
+            start = time.perf_counter()
+            result = registrar.register(src, tgt)
+            times.append(time.perf_counter() - start)
+            T_pred.append(result.T_target_source)
+        errors = registration_errors(torch.from_numpy(np.stack(T_pred)),
+                                     torch.from_numpy(pairs.T_gt[:count].astype(np.float64)))
+        name = 'network + refinement' if refine else 'network alone'
+        results[name] = {**summarise(errors), 'time_s_median': float(np.median(times))}
+    print(f'{count} pairs from {args.pairs}')
+    print(f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
+          f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s}')
+    for name, r in results.items():
+        print(f'{name:22s} {r["error_r_mean"]:13.3f} {r["error_r_median"]:7.3f} '
+              f'{r["error_t_mean"]:13.4f} {r["error_t_median"]:7.4f} {r["recall_1deg"]:6.2f} '
+              f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f}')
+    if args.json:
+        with open(args.json, 'w', encoding='utf-8') as handle:
+            json.dump(results, handle, indent=2)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
