@@ -94,11 +94,20 @@ def _full_precision(like: torch.Tensor) -> torch.autocast:
 
 
 def _mlp(channels: tuple[int, ...], in_channels: int, last_relu: bool) -> nn.Sequential:
-    """Per-point MLP (a 1x1 Conv1d is a Linear in channels-last layout), no normalisation."""
+    """Per-point MLP (a 1x1 Conv1d is a Linear in channels-last layout), no normalisation.
+
+    Layers followed by a ReLU get He (Kaiming) initialisation. With torch's default
+    initialisation each unnormalised ReLU layer shrinks the activations' variance about six-fold,
+    so after the encoder's five layers the max-pooled global features hardly vary between clouds:
+    the decoders then see a constant, the CG module learns nothing and its last layer's units die.
+    """
     layers: list[nn.Module] = []
     for i, out_channels in enumerate(channels):
-        layers.append(nn.Linear(in_channels, out_channels))
+        linear = nn.Linear(in_channels, out_channels)
+        layers.append(linear)
         if last_relu or i < len(channels) - 1:
+            nn.init.kaiming_normal_(linear.weight, nonlinearity='relu')
+            nn.init.zeros_(linear.bias)
             layers.append(nn.ReLU(inplace=True))
         in_channels = out_channels
     return nn.Sequential(*layers)

@@ -77,6 +77,20 @@ def test_paper_sizes_give_proper_rotations_and_typed_output() -> None:
     assert out.similarity is None
 
 
+def test_cg_global_features_vary_between_clouds_at_initialisation() -> None:
+    # A shrinking initialisation makes max-pooled features (nearly) constant across clouds, and
+    # the CG module then never learns (its initial pose and overlap stay at the prior).
+    torch.manual_seed(14)
+    model = ROPNet()
+    batch = make_batch(8, 256, seed=15)
+    with torch.no_grad():
+        features = model.cg.encoder(batch['src'][..., :3])
+    global_features = features.max(dim=1).values
+    alive = (features > 0).flatten(0, 1).any(dim=0).float().mean()
+    assert float(alive) > 0.8
+    assert float(global_features.std(dim=0).mean()) > 0.05 * float(global_features.mean())
+
+
 def test_training_mode_uses_train_time_constants() -> None:
     torch.manual_seed(0)
     model = ROPNet(SMALL).train()
