@@ -83,8 +83,9 @@ def test_cg_global_features_vary_between_clouds_at_initialisation() -> None:
     torch.manual_seed(14)
     model = ROPNet()
     batch = make_batch(8, 256, seed=15)
+    stretch = 0.3 + 0.7 * torch.rand(8, 1, 3, generator=torch.Generator().manual_seed(16))
     with torch.no_grad():
-        features = model.cg.encoder(batch['src'][..., :3])
+        features = model.cg.encoder(batch['src'][..., :3] * stretch)
     global_features = features.max(dim=1).values
     alive = (features > 0).flatten(0, 1).any(dim=0).float().mean()
     assert float(alive) > 0.8
