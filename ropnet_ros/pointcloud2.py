@@ -31,7 +31,13 @@ API:
     ``overlap_colormap(score) -> (N, 3) uint8``
         Blue (0) -> cyan -> green -> yellow -> red (1) colour ramp.
 
-Malformed messages raise :class:`ropnet_ros.errors.PointCloud2Error` (a ``ValueError``).
+Malformed messages raise :class:`ropnet_ros.errors.PointCloud2Error` (a ``ValueError``), never
+another exception (property-tested in ``test/test_fuzz_pointcloud2.py``): sizes that are no
+``uint32`` (negative, non-integer, ``>= 2**32``) or a ``point_step`` over 2 GiB, unknown
+datatypes, counts of 0, empty, duplicate or non-string names, fields past ``point_step``,
+``data`` whose length is not ``row_step * height`` or that is not bytes (``bytes``,
+``array('B')``, a uint8 array or a list of byte values; other dtypes are refused, never
+reinterpreted), and points that would overlap (``row_step < width * point_step``).
 """
 
 from __future__ import annotations
@@ -81,6 +87,8 @@ _KIND_SIZE_TO_DATATYPE: dict[tuple[str, int], int] = {
 }
 
 _NORMAL_FIELDS = ('normal_x', 'normal_y', 'normal_z')
+_MAX_UINT32 = 2**32 - 1
+_MAX_POINT_STEP = 2**31 - 1
 
 
 class FieldSpec(NamedTuple):
@@ -143,56 +151,95 @@ def _as_int(value: Any, what: str) -> int:
         raise PointCloud2Error(f'{what} must be an integer, got {value!r}') from err
     if number < 0:
         raise PointCloud2Error(f'{what} must be >= 0, got {number}')
+    if number > _MAX_UINT32:
+        raise PointCloud2Error(f'{what} is {number}; PointCloud2 holds it as uint32 '
+                               f'(at most {_MAX_UINT32})')
     return number
 
 
+def _attribute(obj: Any, name: str, what: str) -> Any:
+    try:
+        return getattr(obj, name)
+    except AttributeError as err:
+        raise PointCloud2Error(f'{what} has no attribute {name!r}; not a PointCloud2') from err
+
+
 def _read_fields(msg: Any) -> list[FieldSpec]:
+    fields = _attribute(msg, 'fields', 'message')
+    try:
+        fields = list(fields)
+    except TypeError as err:
+        raise PointCloud2Error(
+            f'fields must be a sequence of PointField, got {type(fields).__name__}') from err
     specs: list[FieldSpec] = []
     seen: set[str] = set()
-    for i, pf in enumerate(msg.fields):
-        name = str(pf.name)
+    for i, pf in enumerate(fields):
+        name = _attribute(pf, 'name', f'field {i}')
+        if not isinstance(name, str):
+            raise PointCloud2Error(f'field {i} name must be a string, got {name!r}')
         if not name:
             raise PointCloud2Error(f'field {i} has an empty name')
         if name in seen:
             raise PointCloud2Error(f'duplicate field name {name!r}')
         seen.add(name)
-        datatype = _as_int(pf.datatype, f'field {name!r} datatype')
+        datatype = _as_int(_attribute(pf, 'datatype', f'field {name!r}'),
+                           f'field {name!r} datatype')
         if datatype not in DATATYPE_TO_DTYPE:
             raise PointCloud2Error(
                 f'field {name!r} has unknown datatype {datatype} (valid: 1..8, INT8..FLOAT64)')
-        count = _as_int(pf.count, f'field {name!r} count')
+        count = _as_int(_attribute(pf, 'count', f'field {name!r}'), f'field {name!r} count')
         if count < 1:
             raise PointCloud2Error(f'field {name!r} has count {count}; must be >= 1')
-        specs.append(FieldSpec(name, _as_int(pf.offset, f'field {name!r} offset'), datatype,
-                               count))
+        offset = _as_int(_attribute(pf, 'offset', f'field {name!r}'), f'field {name!r} offset')
+        specs.append(FieldSpec(name, offset, datatype, count))
     return specs
 
 
 def _data_buffer(data: Any) -> np.ndarray:
+    """``data`` as a flat uint8 array: bytes, ``array('B')``, a uint8 array or a list of bytes.
+
+    Anything else (another dtype, a float, text) is refused rather than reinterpreted, which
+    would decode garbage without an error.
+    """
     if isinstance(data, np.ndarray):
-        return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
-    if isinstance(data, (bytes, bytearray, memoryview, array.array)):
+        if data.dtype != np.uint8:
+            raise PointCloud2Error(f'data must hold bytes, got an array of dtype {data.dtype}')
+        return np.ascontiguousarray(data).reshape(-1)
+    if isinstance(data, array.array):
+        if data.typecode not in ('B', 'b'):
+            raise PointCloud2Error(f"data must hold bytes, got array('{data.typecode}')")
         return np.frombuffer(data, dtype=np.uint8)
-    try:
-        return np.asarray(data, dtype=np.uint8).reshape(-1)
-    except (TypeError, ValueError, OverflowError) as err:
-        raise PointCloud2Error(f'cannot read data of type {type(data).__name__}') from err
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return np.frombuffer(data, dtype=np.uint8)
+    if isinstance(data, (list, tuple)):
+        if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v <= 255
+               for v in data):
+            return np.array(data, dtype=np.uint8).reshape(-1)
+        raise PointCloud2Error('data must be a sequence of byte values 0..255')
+    raise PointCloud2Error(f'cannot read data of type {type(data).__name__}')
 
 
 def _strided_view(msg: Any) -> np.ndarray:
     """Zero-copy ``(height, width)`` structured view of the message buffer, message byte order."""
-    height = _as_int(msg.height, 'height')
-    width = _as_int(msg.width, 'width')
-    point_step = _as_int(msg.point_step, 'point_step')
-    row_step = _as_int(msg.row_step, 'row_step')
+    height = _as_int(_attribute(msg, 'height', 'message'), 'height')
+    width = _as_int(_attribute(msg, 'width', 'message'), 'width')
+    point_step = _as_int(_attribute(msg, 'point_step', 'message'), 'point_step')
+    row_step = _as_int(_attribute(msg, 'row_step', 'message'), 'row_step')
+    if point_step > _MAX_POINT_STEP:
+        # numpy's record size is a C int; no real sensor comes near 2 GiB per point.
+        raise PointCloud2Error(f'point_step {point_step} exceeds {_MAX_POINT_STEP} bytes')
     specs = _read_fields(msg)
-    order = '>' if bool(msg.is_bigendian) else '<'
+    big_endian = _attribute(msg, 'is_bigendian', 'message')
+    if not isinstance(big_endian, (bool, int, np.bool_, np.integer)) or \
+            int(big_endian) not in (0, 1):
+        raise PointCloud2Error(f'is_bigendian must be a bool, got {big_endian!r}')
+    order = '>' if bool(big_endian) else '<'
     for spec in specs:
         end = spec.offset + DATATYPE_TO_DTYPE[spec.datatype].itemsize * spec.count
         if end > point_step:
             raise PointCloud2Error(
                 f'field {spec.name!r} ends at byte {end}, past point_step {point_step}')
-    buf = _data_buffer(msg.data)
+    buf = _data_buffer(_attribute(msg, 'data', 'message'))
     if buf.size != row_step * height:
         raise PointCloud2Error(
             f'data has {buf.size} bytes; row_step * height = {row_step} * {height} = '
@@ -279,10 +326,13 @@ def cloud_to_xyz(
             raise PointCloud2Error(f'cloud has no field {name!r}; fields: {list(names)}')
         if view.dtype.fields[name][0].shape:
             raise PointCloud2Error(f'coordinate field {name!r} must have count 1')
-    points = np.stack([view[name].astype(out_dtype) for name in fields], axis=1)
-    normal_array = None
-    if normals and all(n in names and not view.dtype.fields[n][0].shape for n in _NORMAL_FIELDS):
-        normal_array = np.stack([view[n].astype(out_dtype) for n in _NORMAL_FIELDS], axis=1)
+    # Values beyond float32 become +-inf here and are dropped below like NaN.
+    with np.errstate(over='ignore', invalid='ignore'):
+        points = np.stack([view[name].astype(out_dtype) for name in fields], axis=1)
+        normal_array = None
+        if normals and all(n in names and not view.dtype.fields[n][0].shape
+                           for n in _NORMAL_FIELDS):
+            normal_array = np.stack([view[n].astype(out_dtype) for n in _NORMAL_FIELDS], axis=1)
     if isinstance(extra, str):
         if extra != '*':
             raise PointCloud2Error(f"extra must be a sequence of names or '*', got {extra!r}")

@@ -610,8 +610,12 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
                 except DatasetError as err:
                     # Leave the with-block normally: the output bag is closed and stays valid.
                     failure = err
+                except (WriterError, OSError) as err:
+                    # A full output disk: the same, or the Writer would abort the whole bag.
+                    failure = DatasetError(f'cannot write the output bag {bag_path}: {err}')
                 finally:
                     bar.close()
+                failure = failure or _incomplete_read(summary, num_messages, input_path)
         except (WriterError, OSError) as err:
             raise DatasetError(f'cannot write the output bag {bag_path}: {err}') from err
     finally:
@@ -627,22 +631,44 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
     summary.error = str(failure) if failure is not None else ''
     estimate = Trajectory(np.asarray(frames.stamps_ns, dtype=np.int64),
                           np.asarray(frames.poses).reshape(-1, 4, 4))
-    write_tum(output / TUM_NAME, estimate)
-    (output / PARAMETERS_NAME).write_text(_parameters_yaml(settings), encoding='utf-8')
-    summary.files = {'bag': str(bag_path), 'trajectory': str(output / TUM_NAME),
-                     'summary': str(output / SUMMARY_NAME),
-                     'parameters': str(output / PARAMETERS_NAME)}
-    if truth is not None:
-        summary.ground_truth = _evaluate(estimate, truth, truth_source, output, summary.files)
-    elif len(estimate):
-        plot_trajectories(output / TRAJECTORY_PLOT_NAME, estimate, None, 'estimate')
-        summary.files['trajectory_plot'] = str(output / TRAJECTORY_PLOT_NAME)
-    (output / SUMMARY_NAME).write_text(json.dumps(dataclasses.asdict(summary), indent=2) + '\n',
-                                       encoding='utf-8')
+    try:
+        write_tum(output / TUM_NAME, estimate)
+        (output / PARAMETERS_NAME).write_text(_parameters_yaml(settings), encoding='utf-8')
+        summary.files = {'bag': str(bag_path), 'trajectory': str(output / TUM_NAME),
+                         'summary': str(output / SUMMARY_NAME),
+                         'parameters': str(output / PARAMETERS_NAME)}
+        if truth is not None:
+            summary.ground_truth = _evaluate(estimate, truth, truth_source, output,
+                                             summary.files)
+        elif len(estimate):
+            plot_trajectories(output / TRAJECTORY_PLOT_NAME, estimate, None, 'estimate')
+            summary.files['trajectory_plot'] = str(output / TRAJECTORY_PLOT_NAME)
+        (output / SUMMARY_NAME).write_text(
+            json.dumps(dataclasses.asdict(summary), indent=2) + '\n', encoding='utf-8')
+    except OSError as err:
+        raise DatasetError(f'cannot write the outputs in {output}: {err}; the bag {bag_path} '
+                           f'holds the {summary.frames} frames replayed'
+                           + (f' ({failure})' if failure is not None else '')) from err
     if failure is not None:
         raise DatasetError(f'{failure}; the {summary.frames} frames read before were written to '
                            f'{output}') from failure
     return summary
+
+
+def _incomplete_read(summary: ReplaySummary, num_messages: int, input_path: Path
+                     ) -> DatasetError | None:
+    """Why a replay that read to the end still failed: messages lost to damage the reader
+    passes over silently, or a topic none of whose messages is a PointCloud2."""
+    if summary.interrupted:
+        return None
+    if summary.messages < num_messages:
+        return DatasetError(f'the bag {input_path} is damaged: it declares {num_messages} '
+                            f'messages on {summary.topic} but only {summary.messages} could be '
+                            'read')
+    if summary.messages and summary.malformed == summary.messages:
+        return DatasetError(f'none of the {summary.messages} messages on {summary.topic} of '
+                            f'{input_path} is a readable PointCloud2 (mislabelled topic?)')
+    return None
 
 
 def _first_frame_id(reader: Any, connections: list[Any], typestore: Any) -> str:
