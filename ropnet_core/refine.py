@@ -4,12 +4,13 @@ Correspondences come from a scipy ``cKDTree`` over the target (built once per pr
 large queries use all cores), gated coarse to fine. Each iteration linearises the rotation
 about the centroid of the matched target points (small-angle), weights residuals with Huber,
 solves the 6x6 normal equations and applies the exact rotation of the step, so the estimate
-stays a rigid motion.
+stays a rigid motion. The same 6x6 system, at the returned estimate, is the information
+matrix that tells how well the matched geometry constrains each degree of freedom.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -20,7 +21,9 @@ from ropnet_core.preprocess import query_workers
 __all__ = [
     'ICPResult',
     'alignment_quality',
+    'condition_ratio',
     'point_to_plane_icp',
+    'point_to_plane_information',
     'rotation_from_vector',
 ]
 
@@ -40,6 +43,10 @@ class ICPResult:
         initial_rmse: the same RMSE at the starting transform.
         num_iters: Gauss-Newton steps taken.
         converged: the last step was below the tolerances.
+        information: (6, 6) float64 Huber-weighted point-to-plane information matrix
+            ``J^T W J / sum(W)`` at the returned transform, over the correspondences within the
+            final gate (rotation about their centroid, scaled by the RMS arm: no unit); zeros
+            when fewer than six matched.
     """
 
     T_target_source: np.ndarray
@@ -49,6 +56,12 @@ class ICPResult:
     initial_rmse: float
     num_iters: int
     converged: bool
+    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+
+    @property
+    def condition_ratio(self) -> float:
+        """:func:`condition_ratio` of :attr:`information`."""
+        return condition_ratio(self.information)
 
 
 def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
@@ -67,6 +80,95 @@ def _quality(dist: np.ndarray, fitness_dist: float) -> tuple[float, float]:
     if count == 0:
         return 0.0, float('inf')
     return count / dist.shape[0], float(np.sqrt(np.mean(dist[inliers] ** 2)))
+
+
+def condition_ratio(information: np.ndarray) -> float:
+    """Smallest over largest eigenvalue of a (6, 6) information matrix, in [0, 1].
+
+    Near 0 when the matched geometry leaves a direction unconstrained (a plane, a corridor, a
+    sphere); 0 for a zero or non-finite matrix, never NaN.
+    """
+    information = np.asarray(information, dtype=np.float64)
+    if information.shape != (6, 6) or not np.isfinite(information).all():
+        return 0.0
+    eigenvalues = np.linalg.eigvalsh(0.5 * (information + information.T))
+    if not eigenvalues[-1] > 0:
+        return 0.0
+    return float(min(max(eigenvalues[0], 0.0) / eigenvalues[-1], 1.0))
+
+
+def _plane_system(p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Gauss-Newton system of the point-to-plane residuals ``n . (p - q)``.
+
+    Rotation is about the centroid of ``q``, its columns scaled by the RMS arm so the 6x6
+    system is well conditioned whatever the units and offset of the clouds.
+
+    Args:
+        p: (K, 3) moved source points.
+        q: (K, 3) their target correspondences.
+        n: (K, 3) unit target normals.
+        delta: Huber threshold on the residual (same unit as the points).
+
+    Returns:
+        ``(A (6, 6), b (6,), centre (3,), spread)`` with ``A = J^T W J``, ``b = J^T W r``.
+    """
+    residual = np.einsum('ij,ij->i', p - q, n)
+    centre = q.mean(axis=0)
+    arm = p - centre
+    spread = float(np.sqrt(np.mean(np.einsum('ij,ij->i', arm, arm)))) or 1.0
+    J = np.concatenate([np.cross(arm, n) / spread, n], axis=1)
+    abs_r = np.abs(residual)
+    weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300))
+    Jw = J * weight[:, None]
+    return Jw.T @ J, Jw.T @ residual, centre, spread
+
+
+def _information(p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float) -> np.ndarray:
+    """(6, 6) ``J^T W J / sum(W)`` of :func:`_plane_system`; zeros under six matches."""
+    if p.shape[0] < _MIN_CORRESPONDENCES:
+        return np.zeros((6, 6))
+    A = _plane_system(p, q, n, delta)[0]
+    # sum(W) is the trace of the translation block (unit normals).
+    return A / max(float(np.trace(A[3:, 3:])), 1e-300)
+
+
+def point_to_plane_information(
+    source: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    T_target_source: np.ndarray,
+    *,
+    max_corr_dist: float,
+    huber_delta: float | None = None,
+    target_tree: cKDTree | None = None,
+) -> np.ndarray:
+    """Point-to-plane information matrix of ``source`` moved by ``T_target_source``.
+
+    The same matrix as :attr:`ICPResult.information`, for an estimate that was not refined.
+
+    Args:
+        source: (N, 3) source points (m).
+        target: (M, 3) target points (m).
+        target_normals: (M, 3) unit normals of ``target``.
+        T_target_source: (4, 4) the estimate to judge.
+        max_corr_dist: farther nearest neighbours are no correspondence (m).
+        huber_delta: Huber threshold on the plane residual (m); None = a third of the gate.
+        target_tree: k-d tree over ``target`` (built here when None).
+
+    Returns:
+        (6, 6) float64 ``J^T W J / sum(W)``; zeros when fewer than six points matched.
+    """
+    source = np.asarray(source, dtype=np.float64)
+    T = np.asarray(T_target_source, dtype=np.float64)
+    tree = cKDTree(target) if target_tree is None else target_tree
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_corr_dist,
+                           workers=query_workers(moved.shape[0]))
+    matched = dist <= max_corr_dist
+    delta = max_corr_dist / 3.0 if huber_delta is None else huber_delta
+    return _information(moved[matched], np.asarray(target, dtype=np.float64)[idx[matched]],
+                        np.asarray(target_normals, dtype=np.float64)[idx[matched]], delta)
 
 
 def alignment_quality(source: np.ndarray, target_tree: cKDTree, T_target_source: np.ndarray,
@@ -155,10 +257,11 @@ def point_to_plane_icp(
     gate = max_corr_dist
     initial = (0.0, float('inf'))
     quality = initial
+    information = np.zeros((6, 6))
     converged = False
     steps = 0
     # One nearest-neighbour query per pass serves both the step and the quality at the current
-    # estimate; the last pass only measures.
+    # estimate; the last pass only measures (quality and information).
     for it in range(max_iters + 1):
         if gate != final_gate and (converged or 2 * it >= max_iters):
             gate, converged = final_gate, False
@@ -168,28 +271,15 @@ def point_to_plane_icp(
         quality = _quality(dist, fitness_dist) if source.shape[0] else initial
         if it == 0:
             initial = quality
-        if converged or it == max_iters:
-            break
         matched = dist <= gate
-        if int(matched.sum()) < _MIN_CORRESPONDENCES:
-            break
         p = moved[matched]
         q = target[idx[matched]]
         n = target_normals[idx[matched]]
-        residual = np.einsum('ij,ij->i', p - q, n)
-
-        # Rotation about the matched centroid, its columns scaled by the spread so the 6x6
-        # system is well conditioned whatever the units and offset of the clouds.
-        centre = q.mean(axis=0)
-        arm = p - centre
-        spread = float(np.sqrt(np.mean(np.einsum('ij,ij->i', arm, arm)))) or 1.0
-        J = np.concatenate([np.cross(arm, n) / spread, n], axis=1)
         delta = gate / 3.0 if huber_delta is None else huber_delta
-        abs_r = np.abs(residual)
-        weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300))
-        Jw = J * weight[:, None]
-        A = Jw.T @ J
-        b = Jw.T @ residual
+        if converged or it == max_iters or p.shape[0] < _MIN_CORRESPONDENCES:
+            information = _information(p, q, n, delta)
+            break
+        A, b, centre, spread = _plane_system(p, q, n, delta)
         # lstsq: a degenerate direction (a single plane, a corridor) gets no update.
         x = np.linalg.lstsq(A, -b, rcond=1e-10)[0]
         omega = x[:3] / spread
@@ -204,4 +294,4 @@ def point_to_plane_icp(
                      and float(np.linalg.norm(tau)) < trans_tol)
     return ICPResult(T_target_source=T, fitness=quality[0], inlier_rmse=quality[1],
                      initial_fitness=initial[0], initial_rmse=initial[1], num_iters=steps,
-                     converged=converged)
+                     converged=converged, information=information)

@@ -8,8 +8,12 @@
 2. normalise the pair with ONE similarity into the unit sphere the network was trained in, run
    ROPNet, and bring its transform back to metres exactly (``T = S^-1 T_n S``);
 3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`);
-4. check the result: a finite rigid motion with enough inliers, else ``valid`` is False with the
-   reason. No field is ever NaN.
+4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
+   six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
+
+The last check exists because an ill-posed scene (a single plane, a corridor, the inside of a
+sphere) fits with high fitness whatever the estimate does along the directions it cannot see,
+so fitness alone lets the pose jump (docs/hardening.md).
 
 Distances of the refinement and the fitness are in voxels (of the coarser of the two dense
 clouds), so one configuration serves a tabletop depth camera and a street LiDAR.
@@ -34,7 +38,12 @@ from ropnet_core.preprocess import (
     prepare_cloud,
     similarity_to_metric,
 )
-from ropnet_core.refine import alignment_quality, point_to_plane_icp
+from ropnet_core.refine import (
+    alignment_quality,
+    condition_ratio,
+    point_to_plane_icp,
+    point_to_plane_information,
+)
 
 __all__ = [
     'PreparedCloud',
@@ -97,6 +106,10 @@ class RegistrarConfig:
     """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
+    min_condition_ratio: float = 0.03
+    """A registration whose point-to-plane information matrix has a smallest / largest
+    eigenvalue ratio below this is invalid (degenerate geometry); 0 = off. The ill-posed scenes
+    of test/test_hardening_node.py give <= 0.013 (corridor), well-posed rooms >= 0.08."""
     fitness_distance_voxels: float = 1.0
     """A moved source point within this many voxels of the target is an inlier."""
     num_iters: int | None = None
@@ -155,9 +168,11 @@ class RegistrarConfig:
         number('refine_final_corr_voxels', 1e-6)
         number('fitness_distance_voxels', 1e-6)
         number('min_fitness', 0.0)
-        if self.min_fitness > 1:
-            raise InputError(f'RegistrarConfig.min_fitness must be in [0, 1], '
-                             f'got {self.min_fitness}')
+        number('min_condition_ratio', 0.0)
+        for name in ('min_fitness', 'min_condition_ratio'):
+            if getattr(self, name) > 1:
+                raise InputError(f'RegistrarConfig.{name} must be in [0, 1], '
+                                 f'got {getattr(self, name)}')
         if self.max_range_m and self.max_range_m <= self.min_range_m:
             raise InputError(f'RegistrarConfig.max_range_m ({self.max_range_m}) must exceed '
                              f'min_range_m ({self.min_range_m})')
@@ -180,9 +195,13 @@ class Registration:
         inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
         timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
             ``refine``, ``total``.
-        valid: True when the transform is a finite rigid motion with enough inliers.
+        valid: True when the transform is a finite rigid motion with enough inliers and the
+            geometry is not degenerate.
         reason: why ``valid`` is False ('' otherwise).
         T_coarse: (4, 4) float64 the network's estimate before refinement (m).
+        condition_ratio: smallest / largest eigenvalue of the point-to-plane information
+            matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
+            [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
     """
 
     T_target_source: np.ndarray
@@ -194,6 +213,7 @@ class Registration:
     valid: bool
     reason: str = ''
     T_coarse: np.ndarray = field(default_factory=lambda: np.eye(4))
+    condition_ratio: float = 0.0
 
 
 def rigidity_error(T: np.ndarray) -> float:
@@ -288,13 +308,15 @@ class Registrar:
         overlap_score = src.input_values(overlap)
         representative_idx = src.dense_to_input[src.sample_idx[representative]]
 
-        def result(T: np.ndarray, fitness: float, rmse: float, reason: str) -> Registration:
+        def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
+                   ratio: float = 0.0) -> Registration:
             timings['total'] = time.perf_counter() - start
             return Registration(
                 T_target_source=T, overlap_score=overlap_score,
                 representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
                 timings_s=timings, valid=not reason, reason=reason,
-                T_coarse=T_coarse if np.isfinite(T_coarse).all() else np.eye(4))
+                T_coarse=T_coarse if np.isfinite(T_coarse).all() else np.eye(4),
+                condition_ratio=ratio)
 
         if rigidity_error(T_coarse) > RIGID_TOL:
             timings['refine'] = 0.0
@@ -306,22 +328,31 @@ class Registrar:
         tick = time.perf_counter()
         voxel = max(src.voxel_size_m, tgt.voxel_size_m)
         fitness_dist = cfg.fitness_distance_voxels * voxel
+        final_gate = cfg.refine_final_corr_voxels * voxel
         icp_source = self._icp_source(src)
         T = T_coarse
+        information = None
         if cfg.refine and cfg.refine_max_iters > 0:
             icp = point_to_plane_icp(
                 icp_source, tgt.points, tgt.normals, T_coarse,
-                max_corr_dist=cfg.refine_max_corr_voxels * voxel,
-                final_corr_dist=cfg.refine_final_corr_voxels * voxel,
+                max_corr_dist=cfg.refine_max_corr_voxels * voxel, final_corr_dist=final_gate,
                 fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree)
             # ICP can slide into a worse minimum; keep whichever explains more of the source.
             if icp.fitness >= icp.initial_fitness and rigidity_error(icp.T_target_source) < \
                     RIGID_TOL:
                 T, fitness, rmse = icp.T_target_source, icp.fitness, icp.inlier_rmse
+                information = icp.information
             else:
                 fitness, rmse = icp.initial_fitness, icp.initial_rmse
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T_coarse, fitness_dist)
+        if information is None:
+            # Not refined (or refinement discarded): the same matrix at the kept estimate, with
+            # the final ICP gate, so the degeneracy check does not depend on ``refine``.
+            information = point_to_plane_information(
+                icp_source, tgt.points, tgt.normals, T, max_corr_dist=final_gate,
+                target_tree=tgt.tree)
+        ratio = condition_ratio(information)
         timings['refine'] = time.perf_counter() - tick
 
         # Validity.
@@ -331,7 +362,11 @@ class Registrar:
         elif fitness < cfg.min_fitness:
             reason = (f'fitness {fitness:.3f} < min_fitness {cfg.min_fitness} '
                       f'(inliers within {fitness_dist:.3g} m)')
-        return result(project_to_rotation(T), float(fitness), float(rmse), reason)
+        elif ratio < cfg.min_condition_ratio:
+            reason = (f'degenerate geometry: the matched surfaces leave a motion unconstrained '
+                      f'(plane, corridor, sphere?), condition ratio {ratio:.2g} < '
+                      f'min_condition_ratio {cfg.min_condition_ratio}')
+        return result(project_to_rotation(T), float(fitness), float(rmse), reason, ratio)
 
     def network_input(self, source: PreparedCloud, target: PreparedCloud
                       ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:

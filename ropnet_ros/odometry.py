@@ -10,8 +10,10 @@ Rules:
       the current odometry pose (identity at start).
     * A frame's prepared cloud is computed once and reused when the frame becomes the target.
     * An invalid registration never changes the pose and keeps the last good frame as the
-      reference; after ``max_invalid_in_row`` invalid registrations in a row the current frame
-      becomes the reference and the pose continues from where it was.
+      reference; a registrar that raises (other than ``InputError``) gives an invalid
+      registration with the exception as the reason. After ``max_invalid_in_row`` invalid
+      registrations in a row the current frame becomes the reference and the pose continues
+      from where it was.
     * A stamp earlier than the previous one (a bag looping) resets the tracker; the pose then
       restarts at identity or continues, by ``restart_pose_on_reset``.
 """
@@ -175,8 +177,9 @@ class FrameTracker:
             :class:`TrackResult`.
 
         Raises:
-            InputError: the registrar cannot prepare the cloud (e.g. too few points); the
-                tracker's state is unchanged.
+            InputError: the registrar cannot prepare (or register) the cloud, e.g. too few
+                points; the tracker's state is unchanged. Any other exception of the
+                registrar's ``register`` (a bug, a CUDA error) is an INVALID frame instead.
         """
         stamp_ns = int(stamp_ns)
         prepared = self.registrar.prepare(points)
@@ -205,15 +208,23 @@ class FrameTracker:
 
         # Register current (source) onto the reference (target).
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
-        self._last_stamp_ns = stamp_ns
+        last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
         try:
             registration = self.registrar.register(prepared, self._reference)
-            reason = '' if registration.valid else (registration.reason or 'invalid')
-            valid = bool(registration.valid) and _is_rigid(registration.T_target_source)
-            if registration.valid and not valid:
-                reason = 'transform is not a finite rigid motion'
+            valid = bool(registration.valid)
+            reason = '' if valid else (str(registration.reason) or 'invalid')
+            if valid and not _is_rigid(registration.T_target_source):
+                valid, reason = False, 'transform is not a finite rigid motion'
+        except InputError:
+            # The cloud is refused, as by prepare: leave no trace of this frame.
+            self.num_frames -= 1
+            self._last_stamp_ns = last_stamp_ns
+            raise
         except RegistrationError as err:
             registration, valid, reason = None, False, str(err)
+        except Exception as err:  # noqa: BLE001 (a registrar bug must not move or stop odometry)
+            registration, valid = None, False
+            reason = f'registrar failed: {type(err).__name__}: {err}'
 
         if valid:
             T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)

@@ -196,7 +196,10 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
 
     Raises:
         InputError: bad arguments.
-        DatasetError: ``output`` exists (without ``overwrite``) or cannot be written.
+        DatasetError: ``output`` exists (without ``overwrite``) or cannot be written. A write
+            that fails part way (a full disk) still closes the bag, which then holds what was
+            written, and the TUM file holds the complete frames; ``simulation.json`` is not
+            written.
     """
     from rosbags.rosbag2 import Writer, WriterError
     from rosbags.typesys import Stores, get_typestore
@@ -227,6 +230,7 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
     poses: list[np.ndarray] = []
     num_points = 0
     interrupted = False
+    failure: OSError | WriterError | None = None
     frames = simulate_frames(scenario, num_frames, rate_hz, seed)
     try:
         with Writer(bag_path, version=9, storage_plugin=plugin) as writer:
@@ -263,10 +267,15 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
             except KeyboardInterrupt:
                 # Leave the with-block normally so that the bag is closed with its metadata.
                 interrupted = True
+            except (WriterError, OSError) as err:
+                # A full disk: the same, or the Writer would abort the whole bag.
+                failure = err
             finally:
                 bar.close()
     except (WriterError, OSError) as err:
         raise DatasetError(f'cannot write the bag {bag_path}: {err}') from err
+    if failure is not None:
+        _write_partial_truth(tum_path, stamps, poses, bag_path, failure)
 
     write_tum(tum_path, Trajectory(np.asarray(stamps, dtype=np.int64),
                                    np.asarray(poses).reshape(-1, 4, 4)))
@@ -290,6 +299,24 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
     return SimulationResult(bag_path=bag_path, tum_path=tum_path, info_path=info_path,
                             num_frames=len(stamps), num_points=num_points,
                             interrupted=interrupted)
+
+
+def _write_partial_truth(tum_path: Path, stamps: list[int], poses: list[np.ndarray],
+                         bag_path: Path, failure: Exception) -> None:
+    """After a failed bag write: the ground truth of the complete frames, then the error.
+
+    Raises:
+        DatasetError: always, naming the bag, the error and the frames kept.
+    """
+    message = (f'cannot write the bag {bag_path}: {failure}; it holds the {len(stamps)} '
+               f'complete frames written before')
+    try:
+        write_tum(tum_path, Trajectory(np.asarray(stamps, dtype=np.int64),
+                                       np.asarray(poses).reshape(-1, 4, 4)))
+    except OSError as err:
+        raise DatasetError(f'{message}; the ground truth {tum_path} cannot be written either: '
+                           f'{err}') from failure
+    raise DatasetError(f'{message} (ground truth in {tum_path})') from failure
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -347,16 +347,29 @@ def test_output_disk_full_for_the_summary(runs, tmp_path, cli, monkeypatch) -> N
     assert found['/register_node/odometry'] == found['tum'] == NUM_FRAMES
 
 
-@pytest.mark.xfail(strict=True, raises=FileNotFoundError,
-                   reason='write_simulation lets the OSError leave the Writer block, which '
-                          'aborts the bag (no metadata.yaml): see docs/hardening.md')
-def test_simulator_disk_fills_up(tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_simulator_disk_fills_up(tmp_path, monkeypatch, storage: str) -> None:
     from ropnet_core.errors import DatasetError
 
     monkeypatch.setattr(Writer, 'write', _failing_after(5))
-    with pytest.raises(DatasetError, match='cannot write the bag .*No space left'):
-        write_simulation(tmp_path / 'sim', num_frames=4, seed=1,
+    with pytest.raises(DatasetError, match='cannot write the bag .*No space left.*the 2 complete '
+                                           'frames'):
+        write_simulation(tmp_path / 'sim', num_frames=4, seed=1, storage=storage,
                          scenario=turntable_scenario(1, DepthCamera(width=32, height=24)))
     monkeypatch.undo()
     with Reader(tmp_path / 'sim' / 'bag') as reader:
         assert sum(1 for _ in reader.messages()) == 5
+    assert len(read_tum(tmp_path / 'sim' / 'ground_truth.tum')) == 2
+    assert not (tmp_path / 'sim' / 'simulation.json').exists()
+
+
+def test_simulator_cli_exits_1_when_the_disk_fills_up(tmp_path, monkeypatch, capsys) -> None:
+    import ropnet_ros.simulate as simulate_module
+
+    monkeypatch.setattr(simulate_module, 'make_scenario', lambda *args, **kwargs:
+                        turntable_scenario(1, DepthCamera(width=32, height=24)))
+    monkeypatch.setattr(Writer, 'write', _failing_after(3))
+    code = simulate_module.main(['--scene', 'turntable', '--frames', '3', '--no-progress',
+                                 '--output', str(tmp_path / 'sim')])
+    assert code == 1
+    assert 'ropnet-simulate: error: cannot write the bag' in capsys.readouterr().err

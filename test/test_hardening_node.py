@@ -6,15 +6,15 @@ perfectly (fitness near 1) and still be arbitrary along the unobservable directi
 sensor stands still and every frame is a fresh noisy scan, so the true motion is zero: the node
 must report such frames as invalid (or register them as no motion) and its pose must not jump.
 
-Registrars, alone (validity by fitness only) and behind :class:`DegeneracyGate`, the check
-proposed for ``ropnet_core.registrar.Registrar`` (the smallest eigenvalue of the point-to-plane
-information matrix relative to the largest):
-    * the ICP double (point-to-point from the identity);
+Registrars, alone and behind :class:`DegeneracyGate`, a reference of the check that
+``ropnet_core.registrar.Registrar`` now makes itself (``min_condition_ratio``: the smallest
+eigenvalue of the point-to-plane information matrix relative to the largest):
+    * the ICP double (point-to-point from the identity, validity by fitness only);
     * ``ropnet_core.registrar.Registrar`` with a randomly initialised ROPNet saved as a
       checkpoint in tmp_path (and the packaged checkpoint where it exists).
-Alone, both fit these scenes with fitness near 1 and the pose jumps by centimetres to decimetres
-and degrees per frame: strict xfails that document the gap and fail once it is closed. Gated,
-every frame after the first is invalid and the pose does not move.
+Alone, the ICP double fits these scenes with fitness near 1 and the pose jumps by centimetres
+and degrees per frame: strict xfails that document what fitness alone misses. The Registrar,
+alone or gated, reports every frame after the first as invalid and the pose does not move.
 """
 
 from __future__ import annotations
@@ -297,17 +297,23 @@ def test_gate_accepts_the_well_posed_room(run_scene, ropnet_registrar) -> None:
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG
 
 
-@pytest.mark.xfail(strict=True, reason='validity by fitness alone: ill-posed scenes fit well '
-                                       'and the pose jumps (docs/hardening.md)')
-@pytest.mark.parametrize('kind', ['icp', 'ropnet'])
+@pytest.mark.parametrize('kind', [
+    pytest.param('icp', marks=pytest.mark.xfail(
+        strict=True, reason='the ICP double judges by fitness alone: ill-posed scenes fit well '
+                            'and the pose jumps (docs/hardening.md)')),
+    'ropnet'])
 @pytest.mark.parametrize('scene', ILL_POSED)
-def test_fitness_alone_keeps_the_pose_on_ill_posed_scenes(run_scene, random_checkpoint,
-                                                          scene: str, kind: str) -> None:
+def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(run_scene, random_checkpoint,
+                                                              scene: str, kind: str) -> None:
+    """Without :class:`DegeneracyGate`: the Registrar's own condition-ratio check suffices."""
     registrar = IcpRegistrar() if kind == 'icp' else Registrar(
         RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
     run = run_scene(registrar, ILL_POSED[scene])
     translation, rotation = run.largest_step()
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG, (translation, rotation)
+    if kind == 'ropnet':
+        assert run.statuses == ['first'] + ['invalid'] * (NUM_FRAMES - 1), run.statuses
+        assert all(reason.startswith('degenerate geometry') for reason in run.reasons[1:])
 
 
 @pytest.mark.parametrize('kind', ['icp', 'ropnet'])

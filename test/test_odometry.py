@@ -140,6 +140,53 @@ def test_registration_error_counts_as_invalid() -> None:
     assert result.reason == 'no correspondences' and tracker.num_invalid == 1
 
 
+class Raising(ScriptedRegistrar):
+    """Registers as scripted, but raises the exceptions in the script."""
+
+    def register(self, source: object, target: object) -> Registration:
+        outcome = super().register(source, target)
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+
+@pytest.mark.parametrize('error', [RuntimeError('CUDA error: device-side assert'),
+                                   np.linalg.LinAlgError('SVD did not converge'),
+                                   ZeroDivisionError('division by zero'), KeyError('missing')])
+def test_unexpected_registrar_error_is_an_invalid_frame(error: Exception) -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    tracker = FrameTracker(Raising([good(step), error, error, good(step)]),
+                           TrackerConfig(max_invalid_in_row=2))
+    tracker.process(frame(0), 0)
+    tracker.process(frame(1), 1)
+    first = tracker.process(frame(2), 2)
+    assert first.status is TrackStatus.INVALID and first.registration is None
+    assert first.reason == f'registrar failed: {type(error).__name__}: {error}'
+    np.testing.assert_array_equal(first.T_odom_current, step)
+    np.testing.assert_array_equal(first.T_prev_current, np.eye(4))
+    assert not first.reinitialised and tracker.num_invalid == 1
+    # Counted like any invalid registration: max_invalid_in_row applies.
+    second = tracker.process(frame(3), 3)
+    assert second.status is TrackStatus.INVALID and second.reinitialised
+    assert tracker.num_invalid == 2 and tracker.num_reinitialisations == 1
+    after = tracker.process(frame(4), 4)
+    assert after.status is TrackStatus.OK
+    np.testing.assert_allclose(after.T_odom_current, step @ step)
+    source, target = tracker.registrar.calls[-1]
+    np.testing.assert_array_equal(source, frame(4))
+    np.testing.assert_array_equal(target, frame(3))
+
+
+def test_register_input_error_propagates_and_leaves_state() -> None:
+    tracker = FrameTracker(Raising([InputError('cloud refused'), good()]))
+    tracker.process(frame(0), 5)
+    with pytest.raises(InputError, match='cloud refused'):
+        tracker.process(frame(1), 7)
+    assert tracker.num_frames == 1 and tracker.num_invalid == 0
+    # The refused frame's stamp is forgotten: an earlier stamp is no loop.
+    assert tracker.process(frame(2), 6).status is TrackStatus.OK
+
+
 def test_prepare_error_propagates_and_leaves_state() -> None:
     tracker = FrameTracker(IcpRegistrar())
     with pytest.raises(InputError, match='need at least 3 points'):

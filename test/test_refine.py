@@ -9,7 +9,13 @@ from scipy.spatial.transform import Rotation
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import prepare_cloud
-from ropnet_core.refine import alignment_quality, point_to_plane_icp, rotation_from_vector
+from ropnet_core.refine import (
+    alignment_quality,
+    condition_ratio,
+    point_to_plane_icp,
+    point_to_plane_information,
+    rotation_from_vector,
+)
 
 
 def room(num_points: int, seed: int) -> np.ndarray:
@@ -181,3 +187,43 @@ def test_alignment_quality_counts_inliers():
     assert fitness == 1.0 and 0 < rmse <= 0.003 + 1e-12
     assert alignment_quality(target + 10.0, tree, np.eye(4), 0.01) == (0.0, float('inf'))
     assert alignment_quality(np.zeros((0, 3)), tree, np.eye(4), 0.01) == (0.0, float('inf'))
+
+
+def test_information_matrix_measures_how_well_the_geometry_pins_the_motion(scan_pair):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    result = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_gt,
+                                max_corr_dist=2 * voxel, fitness_dist=voxel,
+                                target_tree=tgt.tree)
+    info = result.information
+    assert info.shape == (6, 6)
+    np.testing.assert_allclose(info, info.T, atol=1e-12)
+    assert np.trace(info[3:, 3:]) == pytest.approx(1.0)
+    assert 0.06 < result.condition_ratio <= 1.0
+    assert result.condition_ratio == condition_ratio(info)
+    # Unrefined: the same matrix at the returned transform.
+    again = point_to_plane_information(src.points, tgt.points, tgt.normals,
+                                       result.T_target_source, max_corr_dist=2 * voxel)
+    np.testing.assert_allclose(again, info, atol=1e-9)
+    # A single plane leaves in-plane translation and yaw free.
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    flat = point_to_plane_icp(plane, plane, normals, np.eye(4), max_corr_dist=0.2,
+                              fitness_dist=0.05)
+    assert flat.fitness == 1.0 and flat.condition_ratio < 1e-12
+
+
+def test_condition_ratio_is_never_nan():
+    assert condition_ratio(np.eye(6)) == 1.0
+    assert condition_ratio(np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.01])) == pytest.approx(0.01)
+    assert condition_ratio(np.zeros((6, 6))) == 0.0
+    assert condition_ratio(np.full((6, 6), np.nan)) == 0.0
+    assert condition_ratio(np.eye(3)) == 0.0
+    rng = np.random.default_rng(1)
+    far = point_to_plane_icp(rng.uniform(-1, 1, (100, 3)) + 100.0, rng.uniform(-1, 1, (100, 3)),
+                             np.tile([0.0, 0.0, 1.0], (100, 1)), np.eye(4), max_corr_dist=0.1,
+                             fitness_dist=0.1)
+    np.testing.assert_array_equal(far.information, np.zeros((6, 6)))
+    assert far.condition_ratio == 0.0

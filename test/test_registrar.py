@@ -158,12 +158,16 @@ def test_config_from_yaml_dict():
     assert config.max_range_m == 30.0 and config.refine is False
     assert config.checkpoint == 'weights.pt'
     assert RegistrarConfig().num_points == 717
+    assert RegistrarConfig().min_condition_ratio == 0.03
 
 
 @pytest.mark.parametrize('data, message', [
     ({'sampling': 'grid'}, 'sampling'),
     ({'orient_normals': 'inward'}, 'orient_normals'),
     ({'min_fitness': 1.5}, 'min_fitness'),
+    ({'min_condition_ratio': -0.1}, 'min_condition_ratio'),
+    ({'min_condition_ratio': 2.0}, 'min_condition_ratio'),
+    ({'min_condition_ratio': float('nan')}, 'min_condition_ratio'),
     ({'num_points': 4}, 'num_points'),
     ({'voxel_size_m': -1.0}, 'voxel_size_m'),
     ({'voxel_size_m': 'big'}, 'voxel_size_m'),
@@ -391,3 +395,86 @@ def test_broken_network_outputs_are_invalid_never_nan(scan_pair, T, overlap, mes
         assert np.isfinite(array).all()
     assert not np.isnan(registration.fitness) and not np.isnan(registration.inlier_rmse)
     assert rigidity_error(registration.T_target_source) < 1e-12
+
+
+# ------------------------------------------------------------------------------------------
+# Degenerate geometry: high fitness, but a motion the surfaces cannot pin down
+
+
+def plane_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """A 10 m x 10 m floor: in-plane translation and yaw are unobservable."""
+    return np.c_[rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.normal(0, 0.005, n)]
+
+
+def corridor_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """A 20 m rectangular tube along x: travel along it is unobservable."""
+    k = n // 4
+    x = rng.uniform(-10, 10, (4, k))
+    points = np.vstack([
+        np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
+        np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
+        np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
+        np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)]])
+    return points + rng.normal(0, 0.005, points.shape)
+
+
+def sphere_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """The inside of a 3 m sphere: every rotation about its centre is unobservable."""
+    directions = rng.normal(size=(n, 3))
+    return 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True) + \
+        rng.normal(0, 0.005, (n, 3))
+
+
+def box_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """The room of :func:`room`: well posed."""
+    return room(n, seed=int(rng.integers(1000)))
+
+
+DEGENERATE = {'plane': plane_scene, 'corridor': corridor_scene, 'sphere': sphere_scene}
+DEGENERACY_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
+
+
+@pytest.mark.parametrize('refine', [True, False])
+@pytest.mark.parametrize('scene', DEGENERATE)
+def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
+    rng = np.random.default_rng(7)
+    target, source = DEGENERATE[scene](rng), DEGENERATE[scene](rng)
+    registrar = Registrar(RegistrarConfig(refine=refine, **DEGENERACY_CONFIG),
+                          model=FixedNetwork(np.eye(4)))
+    registration = registrar.register(source, target)
+    assert registration.fitness >= 0.3
+    assert not registration.valid
+    assert 0.0 <= registration.condition_ratio < 0.015
+    assert registration.reason.startswith('degenerate geometry: ')
+    assert registration.reason.endswith(
+        f'condition ratio {registration.condition_ratio:.2g} < min_condition_ratio 0.03')
+    # 0 switches the check off: the same registration is then valid.
+    off = Registrar(RegistrarConfig(refine=refine, min_condition_ratio=0.0,
+                                    **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4)))
+    unchecked = off.register(source, target)
+    assert unchecked.valid and unchecked.reason == ''
+    assert unchecked.condition_ratio == pytest.approx(registration.condition_ratio)
+
+
+@pytest.mark.parametrize('refine', [True, False])
+def test_well_posed_room_passes_the_degeneracy_check(scan_pair, refine):
+    source, target, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(refine=refine), model=IcpNetwork())
+    registration = registrar.register(source, target)
+    assert registration.valid, registration.reason
+    assert registration.condition_ratio > 2 * 0.03
+    rng = np.random.default_rng(3)
+    box = Registrar(RegistrarConfig(refine=refine, **DEGENERACY_CONFIG),
+                    model=FixedNetwork(np.eye(4))).register(box_scene(rng), box_scene(rng))
+    assert box.valid, box.reason
+    assert box.condition_ratio > 2 * 0.03
+
+
+def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
+    source, target, _ = scan_pair
+    broken = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
+    assert broken.register(source, target).condition_ratio == 0.0
+    far = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    registration = far.register(source + [50.0, 0.0, 0.0], target)
+    assert registration.condition_ratio == 0.0
+    assert registration.reason.startswith('fitness 0.000')
