@@ -60,7 +60,8 @@ def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> floa
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--config', help='YAML with a ModelConfig (default: the paper sizes)')
+    parser.add_argument('--config', help='YAML with a ModelConfig, or a training YAML with a '
+                        'model section (default: the paper sizes)')
     parser.add_argument('--points', type=int, default=717)
     parser.add_argument('--batch', type=int, default=8, help='training batch size')
     parser.add_argument('--repeats', type=int, default=10)
@@ -71,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     config = ModelConfig()
     if args.config:
         with open(args.config, encoding='utf-8') as handle:
-            config = config_from_dict(ModelConfig, yaml.safe_load(handle) or {})
+            data = yaml.safe_load(handle) or {}
+        # A training YAML (config/train_compact.yaml) holds the model under 'model'.
+        config = config_from_dict(ModelConfig, data.get('model', data))
     torch.manual_seed(0)
     model = ROPNet(config)
     loss_fn = ROPNetLoss()
