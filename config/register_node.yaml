@@ -20,6 +20,7 @@ register_node:
       num_points: 717
       refine: true
       min_fitness: 0.3
+      min_condition_ratio: 0.03  # invalid when the geometry leaves a motion unconstrained
     tracking:
       max_invalid_in_row: 5
       reset_restarts_pose: false

@@ -118,6 +118,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('registration.min_fitness', 0.3,
                   'registrations with a lower inlier fraction are invalid', read_only=True,
                   min_value=0.0, max_value=1.0),
+    ParameterSpec('registration.min_condition_ratio', 0.03,
+                  'registrations whose point-to-plane information matrix is worse conditioned '
+                  '(smallest / largest eigenvalue) are invalid: planes, corridors; 0: off',
+                  read_only=True, min_value=0.0, max_value=1.0),
     ParameterSpec('tracking.max_invalid_in_row', 5,
                   'invalid registrations in a row before the current frame becomes the '
                   'reference', min_value=1, max_value=100000),
@@ -150,6 +154,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.num_points': 'num_points',
     'registration.refine': 'refine',
     'registration.min_fitness': 'min_fitness',
+    'registration.min_condition_ratio': 'min_condition_ratio',
 }
 """Node parameter -> ``ropnet_core.registrar.RegistrarConfig`` field."""
 
@@ -180,6 +185,7 @@ class NodeSettings:
     num_points: int
     refine: bool
     min_fitness: float
+    min_condition_ratio: float
     max_invalid_in_row: int
     reset_restarts_pose: bool
     pose_variances: tuple[float, ...]
@@ -229,6 +235,7 @@ class NodeSettings:
             max_range_m=v['registration.max_range_m'],
             num_points=v['registration.num_points'], refine=v['registration.refine'],
             min_fitness=v['registration.min_fitness'],
+            min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],
             reset_restarts_pose=v['tracking.reset_restarts_pose'],
             pose_variances=(position,) * 3 + (rotation,) * 3,
