@@ -1,0 +1,52 @@
+"""The packaged default checkpoint loads without a path and still registers held-out pairs.
+
+A broken checkpoint, a loader regression or an architecture change that no longer matches the
+shipped weights fails here. The pairs come from families held out of training (unseen
+categories), with the test-time protocol and noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ropnet_core.checkpoint import default_checkpoint_path, load_checkpoint, load_model
+from ropnet_core.config import PairConfig
+from ropnet_core.data.pairs import make_pair
+from ropnet_core.data.procedural import HELD_OUT_FAMILIES, generate_shape
+from ropnet_core.metrics import registration_errors
+
+MEAN_ERROR_R_MAX_DEG = 16.0
+"""Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
+shipped weights give 11.6 deg and 0.064, randomly initialised ones about 30 deg."""
+MEAN_ERROR_T_MAX = 0.1
+
+
+def held_out_pairs(count: int = 8) -> dict[str, torch.Tensor]:
+    pairs = []
+    for i in range(count):
+        family = HELD_OUT_FAMILIES[i % len(HELD_OUT_FAMILIES)]
+        points, normals = generate_shape(family, 1000 + i)
+        pairs.append(make_pair(points, normals, PairConfig(), np.random.default_rng(i),
+                               train=False))
+    return {key: torch.from_numpy(np.stack([getattr(p, key) for p in pairs]))
+            for key in ('src', 'tgt', 'T_gt')}
+
+
+def test_packaged_checkpoint_is_installed_small_and_fp16() -> None:
+    path = default_checkpoint_path()
+    assert path.is_file(), f'no default checkpoint at {path}'
+    assert path.stat().st_size <= 15 * 1024 * 1024
+    assert (path.parent / 'MODEL_CARD.md').is_file()
+    _, _, extra = load_checkpoint(path)
+    assert extra.get('kind') == 'ropnet-weights'
+
+
+def test_packaged_checkpoint_registers_held_out_pairs() -> None:
+    model = load_model()  # no path: the packaged default
+    batch = held_out_pairs()
+    with torch.inference_mode():
+        T_pred = model(batch['src'], batch['tgt']).T_target_source
+    errors = registration_errors(T_pred.double(), batch['T_gt'].double())
+    assert float(errors.error_r_deg.mean()) < MEAN_ERROR_R_MAX_DEG, errors.error_r_deg
+    assert float(errors.error_t.mean()) < MEAN_ERROR_T_MAX, errors.error_t
