@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import os
 import pickle  # only for its UnpicklingError: nothing is ever unpickled with it
-import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from ropnet_core.atomic import atomic_open
 from ropnet_core.config import ModelConfig, config_from_dict, config_to_dict
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.model import ROPNet
@@ -69,16 +69,8 @@ def save_checkpoint(path: str | os.PathLike[str], model: ROPNet,
                'model_config': config_to_dict(model.config), 'state_dict': state,
                'extra': extra or {}}
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path) as handle:
+        torch.save(payload, handle)
     return path
 
 

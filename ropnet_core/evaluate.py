@@ -24,7 +24,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from ropnet_core import geometry
+from ropnet_core.atomic import atomic_open
 from ropnet_core.checkpoint import default_checkpoint_path, load_model
 from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import load_split
@@ -139,26 +139,12 @@ def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.
     return predict(model, batches, device, num_iters=num_iters, bf16=bf16)
 
 
-def _write_atomic(path: Path, write: Any, mode: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as handle:
-            write(handle)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; keep the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_predictions(path: str | os.PathLike[str], predictions: Predictions) -> Path:
     """Write ``T_pred`` (P, 4, 4) float64 and ``time_s`` (P,) float64 to an NPZ, atomically."""
     path = Path(path)
-    _write_atomic(path, lambda handle: np.savez(handle, T_pred=predictions.T_pred,
-                                                time_s=predictions.time_s), 'wb')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path) as handle:
+        np.savez(handle, T_pred=predictions.T_pred, time_s=predictions.time_s)
     return path
 
 
@@ -278,7 +264,9 @@ def main(argv: list[str] | None = None) -> int:
             if str(args.json) == '-':
                 sys.stdout.write(text)
             else:
-                _write_atomic(args.json, lambda handle: handle.write(text), 'w')
+                Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+                with atomic_open(args.json, 'w') as handle:
+                    handle.write(text)
     except RopnetError as err:
         print(f'ropnet-eval: error: {err}', file=sys.stderr)
         return 2

@@ -13,13 +13,13 @@ from __future__ import annotations
 import os
 import re
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
+from ropnet_core.atomic import atomic_open
 from ropnet_core.errors import DatasetError, InputError
 
 __all__ = ['PlyCloud', 'read_ply', 'write_ply']
@@ -183,23 +183,11 @@ def write_ply(path: str | os.PathLike[str], points: np.ndarray, normals: np.ndar
     body = np.ascontiguousarray(np.concatenate(arrays, axis=1), dtype='<' + _TYPES[ply_type])
 
     try:
-        handle, temporary = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp',
-                                             dir=path.parent)
-    except OSError as err:
-        raise DatasetError(f'{path}: cannot write PLY file: {err}') from err
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(handle, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from others
-        with os.fdopen(handle, 'wb') as file:
+        with atomic_open(path) as file:
             file.write(header.encode('ascii'))
             file.write(body.tobytes())
-        os.replace(temporary, path)
     except OSError as err:
         raise DatasetError(f'{path}: cannot write PLY file: {err}') from err
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
     return path
 
 

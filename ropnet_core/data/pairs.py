@@ -41,6 +41,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset
 
+from ropnet_core.atomic import atomic_open
 from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import (
     CATEGORY_SPLITS,
@@ -381,24 +382,10 @@ def save_pairs(
                         'tgt_normals': tgt_normals}, str(path), InputError)
     arrays = {key: value for key, value in dataclasses.asdict(pairs).items() if value is not None}
     try:
-        handle, temporary = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp',
-                                             dir=path.parent)
-    except OSError as err:
-        raise DatasetError(f'{path}: cannot write pairs file: {err}') from err
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(handle, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from others
-        with os.fdopen(handle, 'wb') as file:
+        with atomic_open(path) as file:
             np.savez(file, **arrays)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
     except OSError as err:
         raise DatasetError(f'{path}: cannot write pairs file: {err}') from err
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
     return path
 
 
