@@ -34,6 +34,7 @@ from icp_double import IcpRegistrar, synthetic_scene
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from scipy.spatial.transform import Rotation
+from synthetic_scenes import corridor, plane, sphere
 from test_fuzz_node import (
     RecordingBroadcaster,
     RecordingPublisher,
@@ -65,30 +66,6 @@ _namespaces = itertools.count()
 
 
 # Scenes (m), each call a fresh noisy scan of the same surfaces --------------------------------
-
-def plane(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """A 10 m x 10 m floor."""
-    return np.c_[rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.normal(0, 0.005, n)]
-
-
-def corridor(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """A 20 m rectangular tube along x (walls at y = +-1, floor 0, ceiling 2.5)."""
-    k = n // 4
-    x = rng.uniform(-10, 10, (4, k))
-    points = np.vstack([
-        np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
-        np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)]])
-    return points + rng.normal(0, 0.005, points.shape)
-
-
-def sphere(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """The inside of a 3 m sphere around the sensor."""
-    directions = rng.normal(size=(n, 3))
-    points = 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    return points + rng.normal(0, 0.005, points.shape)
-
 
 def room(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     """The well-posed control: floor, three walls and two boxes."""

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+from synthetic_scenes import room
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import prepare_cloud
@@ -16,21 +17,6 @@ from ropnet_core.refine import (
     point_to_plane_information,
     rotation_from_vector,
 )
-
-
-def room(num_points: int, seed: int) -> np.ndarray:
-    """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""
-    rng = np.random.default_rng(seed)
-    n = num_points // 6
-    parts = [
-        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
-        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
-        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (n, 3)),
-        rng.uniform([-2.5, 1.0, -1.0], [-1.8, 2.2, 1.0], (num_points - 5 * n, 3)),
-    ]
-    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
 
 
 def transform(rotvec_deg, translation) -> np.ndarray:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
+from synthetic_scenes import corridor, plane, room, sphere
 from torch import nn
 
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_from_dict
@@ -31,21 +32,6 @@ SMALL_MODEL = ModelConfig(
                 overlap_decoder_channels=(32, 2)),
     tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
                     num_attention_blocks=2, group_norm_groups=4, top_n1=96))
-
-
-def room(num_points: int, seed: int) -> np.ndarray:
-    """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""
-    rng = np.random.default_rng(seed)
-    n = num_points // 6
-    parts = [
-        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
-        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
-        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (n, 3)),
-        rng.uniform([-2.5, 1.0, -1.0], [-1.8, 2.2, 1.0], (num_points - 5 * n, 3)),
-    ]
-    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
 
 
 def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
@@ -401,36 +387,12 @@ def test_broken_network_outputs_are_invalid_never_nan(scan_pair, T, overlap, mes
 # Degenerate geometry: high fitness, but a motion the surfaces cannot pin down
 
 
-def plane_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """A 10 m x 10 m floor: in-plane translation and yaw are unobservable."""
-    return np.c_[rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.normal(0, 0.005, n)]
-
-
-def corridor_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """A 20 m rectangular tube along x: travel along it is unobservable."""
-    k = n // 4
-    x = rng.uniform(-10, 10, (4, k))
-    points = np.vstack([
-        np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
-        np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)]])
-    return points + rng.normal(0, 0.005, points.shape)
-
-
-def sphere_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """The inside of a 3 m sphere: every rotation about its centre is unobservable."""
-    directions = rng.normal(size=(n, 3))
-    return 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True) + \
-        rng.normal(0, 0.005, (n, 3))
-
-
 def box_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     """The room of :func:`room`: well posed."""
     return room(n, seed=int(rng.integers(1000)))
 
 
-DEGENERATE = {'plane': plane_scene, 'corridor': corridor_scene, 'sphere': sphere_scene}
+DEGENERATE = {'plane': plane, 'corridor': corridor, 'sphere': sphere}
 DEGENERACY_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
 
 

@@ -1,0 +1,50 @@
+"""Synthetic scans (m) shared by the registration tests: a well-posed room and ill-posed scenes.
+
+Imported by the test modules as a plain module (pytest puts ``test/`` on the import path), like
+``icp_double``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def room(num_points: int, seed: int) -> np.ndarray:
+    """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""
+    rng = np.random.default_rng(seed)
+    n = num_points // 6
+    parts = [
+        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
+        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
+        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
+        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (n, 3)),
+        rng.uniform([-2.5, 1.0, -1.0], [-1.8, 2.2, 1.0], (num_points - 5 * n, 3)),
+    ]
+    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
+
+
+def plane(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """A 10 m x 10 m floor: in-plane translation and yaw are unobservable."""
+    return np.c_[rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.normal(0, 0.005, n)]
+
+
+def corridor(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """A 20 m rectangular tube along x (walls at y = +-1, floor 0, ceiling 2.5): travel along it
+    is unobservable."""
+    k = n // 4
+    x = rng.uniform(-10, 10, (4, k))
+    points = np.vstack([
+        np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
+        np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
+        np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
+        np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)]])
+    return points + rng.normal(0, 0.005, points.shape)
+
+
+def sphere(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """The inside of a 3 m sphere around the sensor: every rotation about its centre is
+    unobservable."""
+    directions = rng.normal(size=(n, 3))
+    points = 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    return points + rng.normal(0, 0.005, points.shape)
