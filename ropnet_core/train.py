@@ -551,7 +551,8 @@ class _Trainer:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError as err:
-                LOG.warning('TensorBoard logging disabled: %s', err)
+                LOG.warning('TensorBoard logging disabled (%s); pip install tensorboard, or the '
+                            "package's [train] extra, to enable it", err)
             else:
                 self.tb = SummaryWriter(str(self.run_dir / 'tensorboard'),
                                         purge_step=self.global_step + 1 if resumed else None)
