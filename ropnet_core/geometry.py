@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from ropnet_core.errors import InputError
@@ -472,8 +474,8 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
 def knn(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """The k nearest neighbours of each query point.
 
-    Candidates come from the squared-distance matmul (computed without gradient, centred for
-    accuracy far from the origin); the returned distances are recomputed exactly from the
+    Candidates come, without gradient, from scipy's k-d tree on a CPU and from the centred
+    squared-distance matmul elsewhere (or when coordinates are not finite); the returned distances are recomputed exactly from the
     gathered neighbours, so they are differentiable and not subject to cancellation.
 
     Args:
@@ -489,18 +491,62 @@ def knn(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     if not 1 <= k <= sizes['N']:
         raise InputError(f'k must be in [1, N={sizes["N"]}], got {k}')
     with torch.no_grad():
-        work = _work_dtype(points.dtype)
-        centre = points.to(work).mean(dim=-2, keepdim=True)
-        q, p = query.to(work) - centre, points.to(work) - centre
-        sq_dist = (
-            (q * q).sum(dim=-1)[..., :, None]
-            + (p * p).sum(dim=-1)[..., None, :]
-            - 2 * q @ p.transpose(-1, -2)
-        )
-        idx = sq_dist.topk(k, dim=-1, largest=False, sorted=True).indices
+        # The k-d tree needs finite coordinates; non-finite ones take the matmul path, whose
+        # candidates are then as arbitrary as the distances.
+        if points.device.type == 'cpu' and bool(torch.isfinite(points).all()) and \
+                bool(torch.isfinite(query).all()):
+            idx = _knn_indices_kdtree(query, points, k)
+        else:
+            idx = _knn_indices_matmul(query, points, k)
     dist = torch.linalg.vector_norm(gather_points(points, idx) - query[..., None, :], dim=-1)
     dist, order = dist.sort(dim=-1, stable=True)
     return dist, idx.gather(-1, order)
+
+
+def _knn_indices_matmul(query: Tensor, points: Tensor, k: int) -> Tensor:
+    """Candidate search of :func:`knn` on any device: squared-distance matmul and top-k.
+
+    Args:
+        query: (B, M, 3).
+        points: (B, N, 3).
+        k: Number of neighbours, 1 <= k <= N.
+
+    Returns:
+        (B, M, k) long indices, nearest first.
+    """
+    work = _work_dtype(points.dtype)
+    centre = points.to(work).mean(dim=-2, keepdim=True)
+    q, p = query.to(work) - centre, points.to(work) - centre
+    sq_dist = (
+        (q * q).sum(dim=-1)[..., :, None]
+        + (p * p).sum(dim=-1)[..., None, :]
+        - 2 * q @ p.transpose(-1, -2)
+    )
+    return sq_dist.topk(k, dim=-1, largest=False, sorted=True).indices
+
+
+def _knn_indices_kdtree(query: Tensor, points: Tensor, k: int) -> Tensor:
+    """CPU candidate search of :func:`knn` with scipy's k-d tree, in float64.
+
+    On a CPU this is 4-6x faster than the distance matmul and top-k for the network's 717-point
+    clouds (``benchmarks/profile_step.py``) and needs O(N k) memory instead of O(N M).
+
+    Args:
+        query: (B, M, 3) CPU tensor.
+        points: (B, N, 3) CPU tensor.
+        k: Number of neighbours, 1 <= k <= N.
+
+    Returns:
+        (B, M, k) long indices, nearest first.
+    """
+    queries = query.detach().to(torch.float64).numpy()
+    clouds = points.detach().to(torch.float64).numpy()
+    workers = max(1, torch.get_num_threads())
+    out = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.int64)
+    for b in range(queries.shape[0]):
+        _, nearest = cKDTree(clouds[b]).query(queries[b], k=k, workers=workers)
+        out[b] = np.asarray(nearest).reshape(queries.shape[1], k)
+    return torch.from_numpy(out)
 
 
 def ball_query_from_knn(dist: Tensor, idx: Tensor, radius: float) -> Tensor:

@@ -313,6 +313,29 @@ def test_knn_matches_kdtree(offset: float) -> None:
         np.testing.assert_allclose(dist[b].numpy(), ref_dist, atol=1e-3 if offset else 1e-5)
 
 
+@pytest.mark.parametrize('offset', [0.0, 1000.0])
+def test_knn_candidate_searches_agree(offset: float) -> None:
+    # The CPU k-d tree and the matmul/top-k search (GPUs, non-finite input) give the same lists.
+    rng = np.random.default_rng(16)
+    points = torch.tensor(rng.random((3, 300, 3)) + offset, dtype=torch.float32)
+    query = torch.tensor(rng.random((3, 40, 3)) + offset, dtype=torch.float32)
+    tree = geo._knn_indices_kdtree(query, points, 6)
+    matmul = geo._knn_indices_matmul(query, points, 6)
+    assert tree.shape == matmul.shape == (3, 40, 6)
+    # Compare as sets of distances: exact ties may be ordered differently.
+    gather = torch.vmap(lambda p, i: p[i])
+    d_tree = (gather(points, tree) - query[..., None, :]).norm(dim=-1)
+    d_matmul = (gather(points, matmul) - query[..., None, :]).norm(dim=-1)
+    torch.testing.assert_close(d_tree, d_matmul, atol=1e-3 if offset else 1e-6, rtol=0)
+
+
+def test_knn_with_non_finite_points_does_not_raise() -> None:
+    points = torch.rand(1, 20, 3)
+    points[0, 3] = float('nan')
+    dist, idx = geo.knn(points, points, 4)
+    assert idx.shape == (1, 20, 4) and bool(((idx >= 0) & (idx < 20)).all())
+
+
 def test_knn_self_query_and_errors() -> None:
     points = torch.rand(1, 30, 3, dtype=torch.float64)
     dist, idx = geo.knn(points, points, 1)
