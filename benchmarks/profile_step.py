@@ -10,6 +10,7 @@ CG module (encoder + decoders), PPF embedding MLP, attention blocks, feature mat
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from collections.abc import Callable
@@ -47,9 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--batch', type=int, default=8)
     parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--fp32', action='store_true', help='no bf16 autocast')
+    parser.add_argument('--knn-search', choices=('auto', 'kdtree', 'matmul'), default='auto',
+                        help="neighbour search (matmul: the search before the k-d tree)")
     args = parser.parse_args(argv)
     with open(args.config, encoding='utf-8') as handle:
         model_cfg = config_from_dict(ModelConfig, (yaml.safe_load(handle) or {}).get('model'))
+    model_cfg = dataclasses.replace(
+        model_cfg, tfmr=dataclasses.replace(model_cfg.tfmr, neighbour_search=args.knn_search))
     bf16 = not args.fp32
     torch.manual_seed(0)
     model = ROPNet(model_cfg).train()

@@ -63,6 +63,9 @@ class TFMRConfig:
     top_k_test: int = 1
     iters_train: int = 1
     iters_test: int = 2
+    neighbour_search: str = 'auto'
+    """How the kNN candidates are found (:func:`ropnet_core.geometry.knn`): ``auto``, ``kdtree`` or
+    ``matmul``. Implementation only: the neighbour lists are the same up to the order of ties."""
 
 
 @dataclass(frozen=True)

@@ -343,7 +343,8 @@ class ROPNet(nn.Module):
         """
         k = min(self.config.tfmr.num_neighbors, xyz.shape[1])
         with _full_precision(xyz):
-            dist, idx = geometry.knn(xyz.float(), xyz.float(), k)
+            dist, idx = geometry.knn(xyz.float(), xyz.float(), k,
+                                     search=self.config.tfmr.neighbour_search)
         return geometry.ball_query_from_knn(dist, idx, self.config.tfmr.radius)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, num_iters: int | None = None,

@@ -319,14 +319,14 @@ def test_knn_candidate_searches_agree(offset: float) -> None:
     rng = np.random.default_rng(16)
     points = torch.tensor(rng.random((3, 300, 3)) + offset, dtype=torch.float32)
     query = torch.tensor(rng.random((3, 40, 3)) + offset, dtype=torch.float32)
-    tree = geo._knn_indices_kdtree(query, points, 6)
-    matmul = geo._knn_indices_matmul(query, points, 6)
-    assert tree.shape == matmul.shape == (3, 40, 6)
-    # Compare as sets of distances: exact ties may be ordered differently.
-    gather = torch.vmap(lambda p, i: p[i])
-    d_tree = (gather(points, tree) - query[..., None, :]).norm(dim=-1)
-    d_matmul = (gather(points, matmul) - query[..., None, :]).norm(dim=-1)
+    d_tree, i_tree = geo.knn(query, points, 6, search='kdtree')
+    d_matmul, i_matmul = geo.knn(query, points, 6, search='matmul')
+    assert i_tree.shape == i_matmul.shape == (3, 40, 6)
+    # Compare distances: exact ties may be ordered differently.
     torch.testing.assert_close(d_tree, d_matmul, atol=1e-3 if offset else 1e-6, rtol=0)
+    assert (i_tree == i_matmul).float().mean() > 0.99
+    with pytest.raises(InputError, match='search must be'):
+        geo.knn(query, points, 6, search='brute')
 
 
 def test_knn_with_non_finite_points_does_not_raise() -> None:
@@ -334,6 +334,8 @@ def test_knn_with_non_finite_points_does_not_raise() -> None:
     points[0, 3] = float('nan')
     dist, idx = geo.knn(points, points, 4)
     assert idx.shape == (1, 20, 4) and bool(((idx >= 0) & (idx < 20)).all())
+    with pytest.raises(InputError, match='finite points'):
+        geo.knn(points, points, 4, search='kdtree')
 
 
 def test_knn_self_query_and_errors() -> None:
