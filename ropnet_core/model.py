@@ -171,9 +171,10 @@ class ContextGuidedModule(nn.Module):
         """
         f_src = self.encoder(src_xyz)
         f_tgt = self.encoder(tgt_xyz)
-        # amax, not max: the indices of the maxima are not needed (about 2x faster on a CPU).
-        g_src = f_src.amax(dim=1)
-        g_tgt = f_tgt.amax(dim=1)
+        # max(), not amax(): amax's backward divides by the count of elements equal to the
+        # maximum, and a compiled graph that recomputes them in another precision can count none.
+        g_src = f_src.max(dim=1).values
+        g_tgt = f_tgt.max(dim=1).values
         v = self.transform_decoder(torch.cat([g_src, g_tgt], dim=-1)).float()
         quat = v[:, :4] / v[:, :4].norm(dim=-1, keepdim=True).clamp_min(1e-8)
         with _full_precision(quat):
@@ -260,7 +261,8 @@ class PPFEmbedding(nn.Module):
         h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, n, k)
         h = F.relu(self.first_norm(h.view(batch, channels, n * k)), inplace=True)
         h = self.rest(h)
-        return h.view(batch, h.shape[1], n, k).amax(dim=-1)
+        # max() rather than amax(): see ContextGuidedModule.forward.
+        return h.view(batch, h.shape[1], n, k).max(dim=-1).values
 
 
 class OffsetAttention(nn.Module):

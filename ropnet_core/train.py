@@ -42,6 +42,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from collections.abc import Iterator, Mapping
@@ -148,6 +149,10 @@ class RunOptions:
             test, the paper's first 20) or ``all``.
         progress: show a progress bar.
         tensorboard: write TensorBoard event files.
+        compile: compile the CG module and the transformer with ``torch.compile`` (inductor):
+            about 1.4x faster training steps on a CPU after a one-off compilation of about a
+            minute (``benchmarks/profile_step.py --compile``); needs a C++ compiler on a CPU.
+            Weights and checkpoints are unchanged by it.
     """
 
     run_dir: Path
@@ -164,6 +169,7 @@ class RunOptions:
     train_categories: str = 'unseen_train'
     progress: bool = True
     tensorboard: bool = True
+    compile: bool = False
 
 
 @dataclass(frozen=True)
@@ -344,6 +350,30 @@ def _write_text_atomic(path: Path, text: str) -> None:
         handle.write(text)
 
 
+def compile_model(model: ROPNet, device: torch.device) -> bool:
+    """Compile the network's CG module and transformer in place with ``torch.compile``.
+
+    ``nn.Module.compile`` keeps the parameters and state-dict keys, so checkpoints are the same
+    with and without it. The neighbour search (scipy) and the feature matching removal stay
+    eager. On a CPU inductor needs a C++ compiler; without one this logs a warning and leaves
+    the model eager.
+
+    Returns:
+        Whether the modules were compiled.
+    """
+    if device.type == 'cpu' and not any(shutil.which(cxx) for cxx in
+                                        (os.environ.get('CXX', ''), 'g++', 'c++', 'clang++')
+                                        if cxx):
+        LOG.warning('no C++ compiler found (g++, c++, clang++ or $CXX): training eagerly, '
+                    'about 1.4x slower; install one or pass --no-compile to silence this')
+        return False
+    model.cg.compile()
+    model.transformer.compile()
+    LOG.info('compiling the CG module and the transformer (torch.compile); the first steps '
+             'of training and of validation take about a minute longer')
+    return True
+
+
 class _CsvLog:
     """Append-only CSV with a fixed header; on resume, rows past the resumed step are dropped
     (they were logged after the checkpoint that the run restarts from)."""
@@ -417,6 +447,8 @@ class _Trainer:
             if self.dist.is_main:
                 LOG.info('new run initialised from the weights of %s', options.init_from)
         self.raw_model.to(self.device)
+        if options.compile:
+            compile_model(self.raw_model, self.device)
         self.model: torch.nn.Module = self.raw_model
         if self.dist.enabled:
             self.model = DistributedDataParallel(
@@ -876,6 +908,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='start a new run from these weights (fresh optimiser/schedule)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--no-tensorboard', action='store_true', help='no TensorBoard logs')
+    parser.add_argument('--compile', action=argparse.BooleanOptionalAction, default=True,
+                        help='torch.compile the CG module and the transformer (about 1.4x '
+                             'faster steps on a CPU after a one-off compilation of about a '
+                             'minute; skipped with a warning when no C++ compiler is found)')
     parser.add_argument('--log-level', default='INFO', help='logging level')
     return parser
 
@@ -926,7 +962,7 @@ def main(argv: list[str] | None = None) -> int:
             val_pairs=args.val_pairs, resume=args.resume, init_from=args.init_from,
             checkpoint_every=args.checkpoint_every, num_points=args.num_points,
             train_categories=args.train_categories, progress=not args.no_progress,
-            tensorboard=not args.no_tensorboard)
+            tensorboard=not args.no_tensorboard, compile=args.compile)
         summary = train(config, options)
     except RopnetError as err:
         print(f'ropnet-train: error: {err}', file=sys.stderr)

@@ -84,7 +84,7 @@ if [[ -f "$RUN_DIR/last.pt" ]]; then echo "resuming $RUN_DIR/last.pt"; else echo
 echo "== train (${BUDGET} min)"
 status=0
 "$PYTHON" -m ropnet_core.train --data "$DATA" --run-dir "$RUN_DIR" --device "$DEVICE" --bf16 \
-    --time-budget-min "$BUDGET" --resume --workers "$WORKERS" --no-progress "$@" || status=$?
+    --time-budget-min "$BUDGET" --resume --workers "$WORKERS" --no-progress --no-compile "$@" || status=$?
 echo "ropnet-train exited with status $status"
 
 echo "== collect results into $OUT"

@@ -284,7 +284,7 @@ def test_cli_trains_and_resumes_with_the_stored_config(tmp_path: Path, dataset: 
     config = tiny_yaml(tmp_path / 'tiny.yaml')
     run = tmp_path / 'run'
     common = ['--data', str(dataset), '--run-dir', str(run), '--val-pairs', '1',
-              '--no-progress', '--no-tensorboard', '--device', 'cpu']
+              '--no-progress', '--no-tensorboard', '--no-compile', '--device', 'cpu']
     assert main(common + ['--config', str(config), '--max-steps', '1', '--lr', '3e-4',
                           '--workers', '1']) == 0
     # Resuming needs no --config: the checkpoint's config (and the lr flag) carry over.
@@ -310,7 +310,7 @@ def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path,
                '--nproc-per-node', '2', '-m', 'ropnet_core.train', '--data', str(dataset),
                '--run-dir', str(run), '--config', str(config), '--max-steps', '3',
                '--val-pairs', '2', '--workers', '0', '--device', 'cpu', '--no-progress',
-               '--no-tensorboard']
+               '--no-tensorboard', '--no-compile']
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180,
                             check=False)
     assert result.returncode == 0, result.stderr[-3000:]
