@@ -4,7 +4,11 @@ Stages: data generation (pair protocol, per pair), neighbour lists (kNN + ball q
 CG module (encoder + decoders), PPF embedding MLP, attention blocks, feature matching removal
 (similarity, top-k, gathers) and weighted SVD, plus the whole step for reference.
 
-    python benchmarks/profile_step.py [--config config/train_compact.yaml] [--points 717]
+The last line gives the step's matmul FLOPs, the matmul peak measured in the same run and the
+roofline throughput.
+
+    python benchmarks/profile_step.py [--config config/train_compact.yaml] [--points 1024]
+        [--knn-search matmul] [--compile] [--fp32]
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 import yaml
+from torch.utils.flop_counter import FlopCounterMode
 
 from ropnet_core import geometry
 from ropnet_core.config import ModelConfig, PairConfig, config_from_dict
@@ -25,6 +30,7 @@ from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import FAMILIES, generate_shape
 from ropnet_core.losses import ROPNetLoss
 from ropnet_core.model import PPFEmbedding, ROPNet
+from ropnet_core.train import compile_model
 
 
 def timed(fn: Callable[[], torch.Tensor | None], repeats: int, bf16: bool) -> float:
@@ -49,7 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--fp32', action='store_true', help='no bf16 autocast')
     parser.add_argument('--knn-search', choices=('auto', 'kdtree', 'matmul'), default='auto',
-                        help="neighbour search (matmul: the search before the k-d tree)")
+                        help='neighbour search (matmul: the search before the k-d tree)')
+    parser.add_argument('--compile', action='store_true',
+                        help='torch.compile the CG module and the transformer as ropnet-train '
+                             'does (affects the CG and whole-step lines; the embedding and '
+                             'attention lines call submodules and stay eager)')
     args = parser.parse_args(argv)
     with open(args.config, encoding='utf-8') as handle:
         model_cfg = config_from_dict(ModelConfig, (yaml.safe_load(handle) or {}).get('model'))
@@ -58,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     bf16 = not args.fp32
     torch.manual_seed(0)
     model = ROPNet(model_cfg).train()
+    if args.compile and not compile_model(model, torch.device('cpu')):
+        parser.error('--compile needs a C++ compiler')
     pair_cfg = PairConfig(num_points=args.points)
     rng = np.random.default_rng(0)
     points, normals = generate_shape(FAMILIES[0].name, 0)
@@ -118,12 +130,40 @@ def main(argv: list[str] | None = None) -> int:
         ('whole training step (fwd + loss + bwd)', whole, 1),
     ]
     print(f'batch {args.batch}, {src.shape[1]} points per cloud, '
-          f'{"bf16" if bf16 else "fp32"}, threads {torch.get_num_threads()}; ms per batch')
+          f'{"bf16" if bf16 else "fp32"}, threads {torch.get_num_threads()}, '
+          f'knn {args.knn_search}, {"compiled" if args.compile else "eager"}; ms per batch')
     print(f'{"pair generation (numpy; runs in DataLoader workers)":52s} {data_s * 1e3:8.1f}')
+    step_s = 0.0
     for name, fn, times in stages:
         seconds = timed(fn, args.repeats, bf16) * times
+        step_s = seconds
         print(f'{name + (f" x{times}" if times > 1 else ""):52s} {seconds * 1e3:8.1f}')
+
+    # Roofline: the step's matmul FLOPs (forward + backward) at the matmul peak of this run.
+    with FlopCounterMode(display=False) as counter:
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
+            loss = whole()
+        loss.backward()
+    flops = counter.get_total_flops()
+    peak = matmul_peak(torch.bfloat16 if bf16 else torch.float32)
+    pairs_s = args.batch / step_s
+    roofline = args.batch / (flops / peak)
+    print(f'training pairs/s {pairs_s:.1f}; step {flops / 1e9:.1f} GFLOP (fwd + bwd matmuls); '
+          f'matmul peak {peak / 1e9:.0f} GFLOP/s; roofline {roofline:.1f} pairs/s '
+          f'({roofline / pairs_s:.1f}x away)')
     return 0
+
+
+def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 20) -> float:
+    """FLOP/s of a square matmul on this machine at the current thread count."""
+    a = torch.randn(size, size).to(dtype)
+    b = torch.randn(size, size).to(dtype)
+    for _ in range(3):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * size**3 * repeats / (time.perf_counter() - start)
 
 
 if __name__ == '__main__':

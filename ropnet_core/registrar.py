@@ -102,6 +102,9 @@ class RegistrarConfig:
     """Gate of the second (fine) stage, in voxels. 6 then 2 beat a single gate of 3 or 6 on
     every scene of benchmarks/bench_registrar.py (wide to converge, tight to ignore
     non-overlapping parts)."""
+    refine_objective: str = 'symmetric'
+    """'symmetric' (residuals along the mean of both normals, less bias on curved surfaces) or
+    'plane' (classic point-to-plane, target normals only)."""
     refine_max_points: int = 2000
     """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
     min_fitness: float = 0.3
@@ -149,6 +152,9 @@ class RegistrarConfig:
         if self.orient_normals not in ORIENTATIONS:
             raise InputError(f'RegistrarConfig.orient_normals must be one of {ORIENTATIONS}, '
                              f'got {self.orient_normals!r}')
+        if self.refine_objective not in ('symmetric', 'plane'):
+            raise InputError(f"RegistrarConfig.refine_objective must be 'symmetric' or 'plane', "
+                             f'got {self.refine_objective!r}')
         for name in ('bf16', 'refine'):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f'RegistrarConfig.{name} must be a bool')
@@ -329,14 +335,17 @@ class Registrar:
         voxel = max(src.voxel_size_m, tgt.voxel_size_m)
         fitness_dist = cfg.fitness_distance_voxels * voxel
         final_gate = cfg.refine_final_corr_voxels * voxel
-        icp_source = self._icp_source(src)
+        icp_subset = self._icp_subset(src)
+        icp_source = src.points[icp_subset]
         T = T_coarse
         information = None
         if cfg.refine and cfg.refine_max_iters > 0:
             icp = point_to_plane_icp(
                 icp_source, tgt.points, tgt.normals, T_coarse,
                 max_corr_dist=cfg.refine_max_corr_voxels * voxel, final_corr_dist=final_gate,
-                fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree)
+                fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree,
+                source_normals=src.normals[icp_subset] if cfg.refine_objective == 'symmetric'
+                else None)
             # ICP can slide into a worse minimum; keep whichever explains more of the source.
             if icp.fitness >= icp.initial_fitness and rigidity_error(icp.T_target_source) < \
                     RIGID_TOL:
@@ -399,10 +408,9 @@ class Registrar:
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
 
-    def _icp_source(self, source: PreparedCloud) -> np.ndarray:
-        """(S, 3) fixed random subset of the dense source (all of it when small enough)."""
+    def _icp_subset(self, source: PreparedCloud) -> np.ndarray:
+        """(S,) indices of a fixed random subset of the dense source (all of it when small)."""
         if source.num_dense <= self.config.refine_max_points:
-            return source.points
+            return np.arange(source.num_dense)
         rng = np.random.default_rng(self.config.seed)
-        return source.points[rng.choice(source.num_dense, self.config.refine_max_points,
-                                        replace=False)]
+        return rng.choice(source.num_dense, self.config.refine_max_points, replace=False)

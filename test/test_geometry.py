@@ -332,7 +332,7 @@ def test_knn_candidate_searches_agree(offset: float) -> None:
 def test_knn_with_non_finite_points_does_not_raise() -> None:
     points = torch.rand(1, 20, 3)
     points[0, 3] = float('nan')
-    dist, idx = geo.knn(points, points, 4)
+    _, idx = geo.knn(points, points, 4)
     assert idx.shape == (1, 20, 4) and bool(((idx >= 0) & (idx < 20)).all())
     with pytest.raises(InputError, match='finite points'):
         geo.knn(points, points, 4, search='kdtree')

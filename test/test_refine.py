@@ -213,3 +213,68 @@ def test_condition_ratio_is_never_nan():
                              fitness_dist=0.1)
     np.testing.assert_array_equal(far.information, np.zeros((6, 6)))
     assert far.condition_ratio == 0.0
+
+
+def _bumpy_ellipsoid(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count, 3) points and outward unit normals of a smooth asymmetric closed surface.
+
+    Sampled at random directions, so two seeds give two different sparse samples of it.
+    """
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(count, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+
+    def radius(u: np.ndarray) -> np.ndarray:
+        return 1.0 + 0.25 * u[:, 0] * u[:, 1] + 0.2 * u[:, 2] ** 2 + 0.1 * u[:, 0]
+
+    axes = np.array([1.0, 0.7, 0.5])
+    points = d * radius(d)[:, None] * axes
+    # Normals: cross product of the surface's derivatives along two tangent directions.
+    eps = 1e-5
+    first = np.cross(d, [0.0, 0.0, 1.0]) + 1e-3 * np.cross(d, [1.0, 0.0, 0.0])
+    first /= np.linalg.norm(first, axis=1, keepdims=True)
+    second = np.cross(d, first)
+    tangents = []
+    for direction in (first, second):
+        shifted = d + eps * direction
+        shifted /= np.linalg.norm(shifted, axis=1, keepdims=True)
+        tangents.append((shifted * radius(shifted)[:, None] * axes - points) / eps)
+    normals = np.cross(tangents[0], tangents[1])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals *= np.sign(np.einsum('ij,ij->i', normals, points))[:, None]
+    return points, normals
+
+
+def test_symmetric_objective_drifts_less_from_the_truth_on_sparse_curved_samples():
+    # Two independent sparse samples of one curved surface, already aligned: point-to-plane's
+    # curvature bias moves the estimate away from the truth; the symmetric objective much less.
+    drift = {'plane': [], 'symmetric': []}
+    for seed in range(6):
+        source, source_normals = _bumpy_ellipsoid(700, seed)
+        target, target_normals = _bumpy_ellipsoid(700, 100 + seed)
+        keep = source[:, 0] < 0.5  # a partial source
+        for name, normals in (('plane', None), ('symmetric', source_normals[keep])):
+            result = point_to_plane_icp(source[keep], target, target_normals, np.eye(4),
+                                        max_corr_dist=0.2, fitness_dist=0.05, max_iters=20,
+                                        source_normals=normals)
+            drift[name].append(errors(result.T_target_source, np.eye(4)))
+    plane = np.array(drift['plane'])
+    symmetric = np.array(drift['symmetric'])
+    # Measured: plane 0.30-0.55 deg and 3-4 mm, symmetric < 0.02 deg and < 0.1 mm.
+    assert plane[:, 0].mean() > 0.1
+    assert symmetric[:, 0].mean() < 0.3 * plane[:, 0].mean()
+    assert symmetric[:, 1].mean() < 0.3 * plane[:, 1].mean()
+
+
+def test_symmetric_objective_recovers_a_perturbed_start(scan_pair):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    start = transform((1.0, 1.0, -2.0), (0.1, 0.1, -0.05)) @ T_gt
+    result = point_to_plane_icp(src.points, tgt.points, tgt.normals, start, max_corr_dist=0.3,
+                                final_corr_dist=0.1, fitness_dist=0.05, max_iters=20,
+                                source_normals=src.normals)
+    rot, trans = errors(result.T_target_source, T_gt)
+    assert rot < 0.3 and trans < 0.02
+    with pytest.raises(InputError, match='source_normals must match'):
+        point_to_plane_icp(src.points, tgt.points, tgt.normals, start, max_corr_dist=0.3,
+                           fitness_dist=0.05, source_normals=src.normals[:10])

@@ -145,6 +145,7 @@ def test_config_from_yaml_dict():
     assert config.checkpoint == 'weights.pt'
     assert RegistrarConfig().num_points == 717
     assert RegistrarConfig().min_condition_ratio == 0.03
+    assert RegistrarConfig().refine_objective == 'symmetric'
 
 
 @pytest.mark.parametrize('data, message', [
@@ -161,6 +162,7 @@ def test_config_from_yaml_dict():
     ({'device': 'toaster'}, 'device'),
     ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
     ({'refine': 'yes'}, 'refine'),
+    ({'refine_objective': 'point'}, 'refine_objective'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
