@@ -216,7 +216,8 @@ def predict(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.d
             synchronize(device)
             start = time.perf_counter()
             with autocast(device, bf16):
-                output = model(batch['src'], batch['tgt'], num_iters=num_iters)
+                output = model(batch['src'], batch['tgt'], num_iters=num_iters,
+                               target_overlap=False)
             T_pred = output.T_target_source.float()
             synchronize(device)
             elapsed = time.perf_counter() - start

@@ -135,7 +135,7 @@ def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.
         model.eval()
         with torch.inference_mode():
             for _ in range(warmup):
-                model(batch['src'], batch['tgt'], num_iters=num_iters)
+                model(batch['src'], batch['tgt'], num_iters=num_iters, target_overlap=False)
     return predict(model, batches, device, num_iters=num_iters, bf16=bf16)
 
 

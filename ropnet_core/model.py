@@ -50,9 +50,10 @@ class ROPNetOutput:
         T_target_source: (B, 4, 4) final transform mapping source points into the target frame.
         transforms: accumulated transforms after each stage: ``[T0 (CG), T after TFMR 1, ...]``.
         overlap_src: (B, N) overlap score O_X in [0, 1].
-        overlap_tgt: (B, M) overlap score O_Y in [0, 1].
+        overlap_tgt: (B, M) overlap score O_Y in [0, 1]; None when the forward pass was asked
+            not to compute it (``target_overlap=False``; the pose does not use it).
         overlap_logits_src: (B, N, 2) logits behind O_X (class 1 = overlapping).
-        overlap_logits_tgt: (B, M, 2) logits behind O_Y.
+        overlap_logits_tgt: (B, M, 2) logits behind O_Y, or None like ``overlap_tgt``.
         representative_idx: (B, K) indices into the source of the points kept by FMR in the last
             iteration.
         similarity: (B, N1, M) similarity of the top-N1 source points to every target point in
@@ -63,9 +64,9 @@ class ROPNetOutput:
     T_target_source: torch.Tensor
     transforms: list[torch.Tensor]
     overlap_src: torch.Tensor
-    overlap_tgt: torch.Tensor
+    overlap_tgt: torch.Tensor | None
     overlap_logits_src: torch.Tensor
-    overlap_logits_tgt: torch.Tensor
+    overlap_logits_tgt: torch.Tensor | None
     representative_idx: torch.Tensor
     similarity: torch.Tensor | None = None
     similarity_idx: torch.Tensor | None = None
@@ -158,16 +159,18 @@ class ContextGuidedModule(nn.Module):
             F.linear(g_self - g_other, w_d, first.bias)
         return rest(F.linear(feats, w_f) + per_cloud[:, None])
 
-    def forward(self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool = True
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Initial pose and overlap logits.
 
         Args:
             src_xyz: (B, N, 3) source points X.
             tgt_xyz: (B, M, 3) target points Y.
+            target_overlap: also decode the target's overlap logits (the loss needs them; the
+                pose does not).
 
         Returns:
-            R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2).
+            R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2) or None.
         """
         f_src = self.encoder(src_xyz)
         f_tgt = self.encoder(tgt_xyz)
@@ -180,6 +183,8 @@ class ContextGuidedModule(nn.Module):
         with _full_precision(quat):
             rot0 = geometry.quat_to_rotmat(quat)
         logits_src = self._overlap_logits(f_src, g_src, g_tgt)
+        if not target_overlap:
+            return rot0, v[:, 4:], logits_src.float(), None
         logits_tgt = self._overlap_logits(f_tgt, g_tgt, g_src)
         return rot0, v[:, 4:], logits_src.float(), logits_tgt.float()
 
@@ -261,8 +266,11 @@ class PPFEmbedding(nn.Module):
         h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, n, k)
         h = F.relu(self.first_norm(h.view(batch, channels, n * k)), inplace=True)
         h = self.rest(h)
-        # max() rather than amax(): see ContextGuidedModule.forward.
-        return h.view(batch, h.shape[1], n, k).max(dim=-1).values
+        h = h.view(batch, h.shape[1], n, k)
+        if not torch.is_grad_enabled():
+            return h.amax(dim=-1)  # the same values, ~4x faster than max() on a CPU
+        # max() rather than amax() under autograd: see ContextGuidedModule.forward.
+        return h.max(dim=-1).values
 
 
 class OffsetAttention(nn.Module):
@@ -350,7 +358,8 @@ class ROPNet(nn.Module):
         return geometry.ball_query_from_knn(dist, idx, self.config.tfmr.radius)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, num_iters: int | None = None,
-                neighbours: tuple[torch.Tensor, torch.Tensor] | None = None) -> ROPNetOutput:
+                neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
+                target_overlap: bool = True) -> ROPNetOutput:
         """Register source to target.
 
         Args:
@@ -359,6 +368,8 @@ class ROPNet(nn.Module):
             num_iters: TFMR iterations; default 1 in training mode, 2 in eval mode (paper).
             neighbours: optional precomputed :meth:`neighbours` of source and target, (B, N, k)
                 and (B, M, k), e.g. from DataLoader workers, to keep them off the critical path.
+            target_overlap: compute the target's overlap scores O_Y (the loss needs them; the
+                pose does not, and skipping them saves a per-point decoder at inference).
 
         Returns:
             :class:`ROPNetOutput`; ``T_target_source`` maps X into Y's frame.
@@ -377,9 +388,9 @@ class ROPNet(nn.Module):
         tgt_xyz, tgt_normals = tgt[..., :3], tgt[..., 3:]
 
         # Context-guided module: T0 and overlap scores.
-        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz)
+        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz, target_overlap)
         overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
-        overlap_tgt = torch.softmax(logits_tgt, dim=-1)[..., 1]
+        overlap_tgt = None if logits_tgt is None else torch.softmax(logits_tgt, dim=-1)[..., 1]
         transforms = [geometry.se3_from_rt(rot, trans)]
 
         # Target features once; neighbour lists and PPFs once per cloud (rigid motions keep them).

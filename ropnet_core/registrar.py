@@ -402,7 +402,7 @@ class Registrar:
         src, tgt, centre, scale = self.network_input(source, target)
         with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
                                                     enabled=self.config.bf16):
-            out = self.model(src, tgt, num_iters=self.config.num_iters)
+            out = self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
         T_normalised = out.T_target_source[0].double().cpu().numpy()
         overlap = out.overlap_src[0].float().cpu().numpy()
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)

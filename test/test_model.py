@@ -75,6 +75,12 @@ def test_paper_sizes_give_proper_rotations_and_typed_output() -> None:
     # top-prob 0.4 of top-N1 448 at test time.
     assert out.representative_idx.shape == (2, round(0.4 * 448))
     assert out.similarity is None
+    # Without the target's overlap decoder the pose and the source scores are the same.
+    with torch.inference_mode():
+        lean = model(batch['src'], batch['tgt'], target_overlap=False)
+    assert lean.overlap_tgt is None and lean.overlap_logits_tgt is None
+    torch.testing.assert_close(lean.T_target_source, out.T_target_source)
+    torch.testing.assert_close(lean.overlap_src, out.overlap_src)
 
 
 def test_cg_global_features_vary_between_clouds_at_initialisation() -> None:

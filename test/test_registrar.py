@@ -84,7 +84,7 @@ class FixedNetwork(nn.Module):
         self.overlap = overlap
         self.inputs: list[tuple[torch.Tensor, torch.Tensor]] = []
 
-    def forward(self, src, tgt, num_iters=None) -> ROPNetOutput:
+    def forward(self, src, tgt, num_iters=None, target_overlap=True) -> ROPNetOutput:
         self.inputs.append((src.clone(), tgt.clone()))
         return network_output(self.T, src.shape[1], tgt.shape[1], self.overlap)
 
@@ -93,7 +93,7 @@ class IcpNetwork(nn.Module):
     """Stands in for a trained network: estimates the motion in the normalised frame by
     point-to-plane ICP from identity between the two network samples."""
 
-    def forward(self, src, tgt, num_iters=None) -> ROPNetOutput:
+    def forward(self, src, tgt, num_iters=None, target_overlap=True) -> ROPNetOutput:
         s, t = src[0].double().numpy(), tgt[0].double().numpy()
         icp = point_to_plane_icp(s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3,
                                  fitness_dist=0.05, max_iters=40, rotation_tol_rad=1e-6)
