@@ -202,8 +202,10 @@ class ChannelsFirstLinear(nn.Linear):
 class PPFEmbedding(nn.Module):
     """Local features ``max_k mu([m_i, m_i - x, PPF_i])`` (Sec. 3.3, after RPMNet).
 
-    The per-neighbour tensors are channels-first ``(B, C, N * k)`` so that Group Normalisation
-    runs as torch's fused kernel; they are the largest activations of the network.
+    The per-neighbour tensors are channels-first and neighbour-major, ``(B, C, k * N)``: Group
+    Normalisation runs as torch's fused kernel, and the max over the k neighbours reduces k
+    contiguous rows of N (vectorised) instead of runs of k (about 5x faster on a CPU). They are
+    the largest activations of the network.
     """
 
     def __init__(self, config: TFMRConfig) -> None:
@@ -232,14 +234,14 @@ class PPFEmbedding(nn.Module):
             nbr_idx: (B, N, k).
 
         Returns:
-            (B, 4, N * k) float32.
+            (B, 4, k * N) float32, neighbour-major (``[..., j * N + i]`` is point i's j-th).
         """
         with _full_precision(xyz), torch.no_grad():
             ppf = geometry.point_pair_features(
                 xyz.float(), normals.float(), geometry.gather_points(xyz.float(), nbr_idx),
                 geometry.gather_points(normals.float(), nbr_idx))
         batch, n, k, _ = ppf.shape
-        return ppf.reshape(batch, n * k, 4).transpose(1, 2).contiguous()
+        return ppf.permute(0, 3, 2, 1).reshape(batch, 4, k * n)
 
     def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
                 ppf: torch.Tensor) -> torch.Tensor:
@@ -248,7 +250,7 @@ class PPFEmbedding(nn.Module):
         Args:
             xyz: (B, N, 3) points in the current frame.
             nbr_idx: (B, N, k) neighbour indices (ball query).
-            ppf: (B, 4, N * k) from :meth:`point_pair_features`.
+            ppf: (B, 4, k * N) from :meth:`point_pair_features`.
 
         Returns:
             (B, C_p, N) features, channels-first.
@@ -261,16 +263,16 @@ class PPFEmbedding(nn.Module):
         per_point = F.linear(xyz, w_m + w_d).transpose(1, 2)
         centre = F.linear(xyz, w_d, -self.first.bias).transpose(1, 2)
         channels = per_point.shape[1]
-        flat_idx = nbr_idx.reshape(batch, 1, n * k).expand(batch, channels, n * k)
-        h = torch.gather(per_point, 2, flat_idx).view(batch, channels, n, k) - centre[..., None]
-        h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, n, k)
-        h = F.relu(self.first_norm(h.view(batch, channels, n * k)), inplace=True)
+        flat_idx = nbr_idx.transpose(1, 2).reshape(batch, 1, k * n).expand(-1, channels, -1)
+        h = torch.gather(per_point, 2, flat_idx).view(batch, channels, k, n) - centre[:, :, None]
+        h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, k, n)
+        h = F.relu(self.first_norm(h.view(batch, channels, k * n)), inplace=True)
         h = self.rest(h)
-        h = h.view(batch, h.shape[1], n, k)
+        h = h.view(batch, h.shape[1], k, n)
         if not torch.is_grad_enabled():
-            return h.amax(dim=-1)  # the same values, ~4x faster than max() on a CPU
+            return h.amax(dim=2)  # the same values as max(), faster without the indices
         # max() rather than amax() under autograd: see ContextGuidedModule.forward.
-        return h.max(dim=-1).values
+        return h.max(dim=2).values
 
 
 class OffsetAttention(nn.Module):
@@ -292,10 +294,13 @@ class OffsetAttention(nn.Module):
         """Args: x (B, C, N). Returns: (B, C, N)."""
         energy = self.q(x).transpose(1, 2) @ self.k(x)
         attention = torch.softmax(energy, dim=-1)
-        # Column normalisation, applied after the product: V (A / colsum) = (V A) / colsum,
-        # which saves a pass over the N x N map.
-        column_sum = attention.sum(dim=1, keepdim=True, dtype=torch.float32)
-        attended = (self.v(x) @ attention) / (1e-9 + column_sum).to(attention.dtype)
+        # Column normalisation, applied after the product: V (A / colsum) = (V A) / colsum, and
+        # the column sums come out of the same matmul as a row of ones appended to V, which
+        # saves two passes over the N x N map.
+        v = self.v(x)
+        ones = torch.ones_like(v[:, :1])
+        product = torch.cat([v, ones], dim=1) @ attention
+        attended = product[:, :-1] / (1e-9 + product[:, -1:].float()).to(product.dtype)
         return x + F.relu(self.norm(self.trans(x - attended)))
 
 
@@ -319,7 +324,7 @@ class PointTransformer(nn.Module):
         Args:
             xyz: (B, N, 3) points in the current frame.
             nbr_idx: (B, N, k) neighbour indices.
-            ppf: (B, 4, N * k) point pair features (:meth:`PPFEmbedding.point_pair_features`).
+            ppf: (B, 4, k * N) point pair features (:meth:`PPFEmbedding.point_pair_features`).
 
         Returns:
             (B, N, blocks * C) unit-length features (a transposed view).
