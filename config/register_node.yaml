@@ -19,6 +19,7 @@ register_node:
       max_range_m: 0.0        # 0: no limit
       num_points: 717
       refine: true
+      refine_objective: symmetric  # or plane
       min_fitness: 0.3
       min_condition_ratio: 0.03  # invalid when the geometry leaves a motion unconstrained
     tracking:

@@ -115,6 +115,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   read_only=True, min_value=8, max_value=65536),
     ParameterSpec('registration.refine', True,
                   'refine the network transform with point-to-plane ICP', read_only=True),
+    ParameterSpec('registration.refine_objective', 'symmetric',
+                  "ICP objective: 'symmetric' (residuals along the mean of both normals, less "
+                  "bias on curved surfaces) or 'plane' (target normals only)", read_only=True,
+                  choices=('symmetric', 'plane')),
     ParameterSpec('registration.min_fitness', 0.3,
                   'registrations with a lower inlier fraction are invalid', read_only=True,
                   min_value=0.0, max_value=1.0),
@@ -153,6 +157,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.max_range_m': 'max_range_m',
     'registration.num_points': 'num_points',
     'registration.refine': 'refine',
+    'registration.refine_objective': 'refine_objective',
     'registration.min_fitness': 'min_fitness',
     'registration.min_condition_ratio': 'min_condition_ratio',
 }
@@ -184,6 +189,7 @@ class NodeSettings:
     max_range_m: float
     num_points: int
     refine: bool
+    refine_objective: str
     min_fitness: float
     min_condition_ratio: float
     max_invalid_in_row: int
@@ -234,6 +240,7 @@ class NodeSettings:
             min_range_m=v['registration.min_range_m'],
             max_range_m=v['registration.max_range_m'],
             num_points=v['registration.num_points'], refine=v['registration.refine'],
+            refine_objective=v['registration.refine_objective'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],
