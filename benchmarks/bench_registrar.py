@@ -167,7 +167,8 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
     probe = Registrar(base, model=model)
     src_t, tgt_t, _, _ = probe.network_input(src, tgt)
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
-        model(src_t, tgt_t, num_iters=base.num_iters)
+        # What the Registrar runs: the target's overlap decoder is skipped.
+        model(src_t, tgt_t, num_iters=base.num_iters, target_overlap=False)
     flops = counter.get_total_flops()
     print(f'  FLOPs per pair ({src_t.shape[1]} + {tgt_t.shape[1]} points): {flops / 1e9:.2f} G')
     for name, bf16 in (('fp32', False), ('bf16', True)):
