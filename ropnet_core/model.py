@@ -300,7 +300,7 @@ class OffsetAttention(nn.Module):
         v = self.v(x)
         ones = torch.ones_like(v[:, :1])
         product = torch.cat([v, ones], dim=1) @ attention
-        attended = product[:, :-1] / (1e-9 + product[:, -1:].float()).to(product.dtype)
+        attended = product[:, :-1] / (1e-9 + product[:, -1:])
         return x + F.relu(self.norm(self.trans(x - attended)))
 
 
