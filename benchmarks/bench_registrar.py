@@ -193,7 +193,7 @@ def bench_accuracy(model: ROPNet, base: RegistrarConfig,
           f'{"bf16-fp32: rot / trans":>23s} | {"bf16+ICP":>17s}')
     for name, (pairs, overrides) in suites.items():
         config = dataclasses.replace(base, **overrides)
-        fp32 = Registrar(config, model=model)
+        fp32 = Registrar(dataclasses.replace(config, bf16=False), model=model)
         bf16 = Registrar(dataclasses.replace(config, bf16=True), model=model)
         rows: dict[str, list[tuple[float, float]]] = {k: [] for k in (
             'net', 'icp', 'ident', 'dbf', 'bficp')}
@@ -213,7 +213,8 @@ def bench_accuracy(model: ROPNet, base: RegistrarConfig,
                 max_corr_dist=config.refine_max_corr_voxels * voxel,
                 final_corr_dist=config.refine_final_corr_voxels * voxel,
                 fitness_dist=config.fitness_distance_voxels * voxel,
-                max_iters=config.refine_max_iters, target_tree=tgt.tree)
+                max_iters=config.refine_max_iters, target_tree=tgt.tree,
+                source_normals=src.normals if config.refine_objective == 'symmetric' else None)
             rows['ident'].append(errors(ident.T_target_source, T_gt))
             low = bf16.register(src, tgt)
             rows['dbf'].append(errors(low.T_coarse, result.T_coarse))

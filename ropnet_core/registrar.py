@@ -50,6 +50,7 @@ __all__ = [
     'Registrar',
     'RegistrarConfig',
     'Registration',
+    'native_bf16',
     'project_to_rotation',
     'rigidity_error',
 ]
@@ -69,8 +70,11 @@ class RegistrarConfig:
     """Checkpoint file; None = the packaged default."""
     device: str = 'cpu'
     """Torch device of the network ('cpu', 'cuda', 'cuda:1', ...)."""
-    bf16: bool = False
-    """Run the network under bf16 autocast (see benchmarks/bench_registrar.py for its cost)."""
+    bf16: bool | None = None
+    """Run the network under bf16 autocast. None = where the hardware has native bf16 matmuls
+    (:func:`native_bf16`: a CUDA GPU with bf16, a CPU with AVX512-BF16 or AMX), where it is
+    faster and costs no accuracy (network 9.77 vs 9.75 deg on held-out pairs, the same after
+    ICP; benchmarks/bench_registrar.py); elsewhere emulated bf16 is slower than fp32."""
     num_points: int = 717
     """Points per cloud given to the network (717 = 70 % of 1024, as in training)."""
     sampling: str = 'random'
@@ -155,9 +159,10 @@ class RegistrarConfig:
         if self.refine_objective not in ('symmetric', 'plane'):
             raise InputError(f"RegistrarConfig.refine_objective must be 'symmetric' or 'plane', "
                              f'got {self.refine_objective!r}')
-        for name in ('bf16', 'refine'):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f'RegistrarConfig.{name} must be a bool')
+        if self.bf16 is not None and not isinstance(self.bf16, bool):
+            raise InputError('RegistrarConfig.bf16 must be a bool or None (auto)')
+        if not isinstance(self.refine, bool):
+            raise InputError('RegistrarConfig.refine must be a bool')
         integer('num_points', 8)
         integer('max_dense_points', 8)
         integer('normal_neighbors', 3)
@@ -222,6 +227,21 @@ class Registration:
     condition_ratio: float = 0.0
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` runs bf16 matmuls natively (faster than fp32).
+
+    CUDA: ``torch.cuda.is_bf16_supported()``. CPU: AVX512-BF16 or AMX tiles, as torch's CPU
+    feature probes report them; False when the probes are unavailable.
+    """
+    if device.type == 'cuda':
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != 'cpu':
+        return False
+    probes = [getattr(torch.cpu, name, None)
+              for name in ('_is_avx512_bf16_supported', '_is_amx_tile_supported')]
+    return any(bool(probe()) for probe in probes if callable(probe))
+
+
 def rigidity_error(T: np.ndarray) -> float:
     """Largest deviation of ``T`` from a rigid motion (orthonormality, det, last row); inf if
     any entry is not finite."""
@@ -262,6 +282,8 @@ class Registrar:
         if model is None:
             model = load_model(self.config.checkpoint, device=self.device)
         self.model = model.to(self.device).eval()
+        self.bf16 = native_bf16(self.device) if self.config.bf16 is None else self.config.bf16
+        """Whether the network runs under bf16 autocast (``config.bf16`` resolved)."""
 
     def prepare(self, cloud: np.ndarray) -> PreparedCloud:
         """Preprocess one frame for use as source or target (reusable).
@@ -401,7 +423,7 @@ class Registrar:
         scale)."""
         src, tgt, centre, scale = self.network_input(source, target)
         with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                                    enabled=self.config.bf16):
+                                                    enabled=self.bf16):
             out = self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
         T_normalised = out.T_target_source[0].double().cpu().numpy()
         overlap = out.overlap_src[0].float().cpu().numpy()

@@ -23,6 +23,7 @@ from ropnet_core.registrar import (
     Registrar,
     RegistrarConfig,
     Registration,
+    native_bf16,
     project_to_rotation,
     rigidity_error,
 )
@@ -146,6 +147,15 @@ def test_config_from_yaml_dict():
     assert RegistrarConfig().num_points == 717
     assert RegistrarConfig().min_condition_ratio == 0.03
     assert RegistrarConfig().refine_objective == 'symmetric'
+    assert RegistrarConfig().bf16 is None  # auto: native bf16 hardware only
+
+
+def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
+    auto = Registrar(RegistrarConfig(), model=small_ropnet)
+    assert auto.bf16 == native_bf16(torch.device('cpu'))
+    assert Registrar(RegistrarConfig(bf16=False), model=small_ropnet).bf16 is False
+    assert Registrar(RegistrarConfig(bf16=True), model=small_ropnet).bf16 is True
+    assert native_bf16(torch.device('meta')) is False
 
 
 @pytest.mark.parametrize('data, message', [
@@ -162,6 +172,7 @@ def test_config_from_yaml_dict():
     ({'device': 'toaster'}, 'device'),
     ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
     ({'refine': 'yes'}, 'refine'),
+    ({'bf16': 'on'}, 'bf16'),
     ({'refine_objective': 'point'}, 'refine_objective'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
