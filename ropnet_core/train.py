@@ -350,6 +350,19 @@ def _write_text_atomic(path: Path, text: str) -> None:
         handle.write(text)
 
 
+def _background_worker(worker_id: int) -> None:
+    """DataLoader worker set-up: one thread at the lowest priority.
+
+    The workers share the machine with the training step's OpenMP threads; on a small CPU a
+    worker at equal priority preempts one of them and the whole team waits for it (measured on
+    2 cores: 675 ms per step with one such worker, 544 ms with none).
+    """
+    del worker_id
+    torch.set_num_threads(1)
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(19)
+
+
 def compile_model(model: ROPNet, device: torch.device) -> bool:
     """Compile the network's CG module and transformer in place with ``torch.compile``.
 
@@ -608,7 +621,8 @@ class _Trainer:
         generator = torch.Generator().manual_seed(self.config.train.seed * 100003 + self.epoch)
         return DataLoader(self.train_set, batch_size=self.config.train.batch_size,
                           sampler=sampler, num_workers=self.options.workers,
-                          pin_memory=self.device.type == 'cuda', generator=generator)
+                          pin_memory=self.device.type == 'cuda', generator=generator,
+                          worker_init_fn=_background_worker)
 
     def _stop_reason(self) -> str | None:
         """Why to stop now, or ``None``. The time budget counts only after this invocation's
@@ -885,8 +899,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--bf16', action=argparse.BooleanOptionalAction, default=None,
                         help='bfloat16 autocast for forward and loss (train.bf16)')
     parser.add_argument('--device', default='auto', help='auto, cpu, cuda or cuda:N')
-    parser.add_argument('--workers', type=int, default=min(4, max(0, (os.cpu_count() or 1) - 1)),
-                        help='DataLoader worker processes per rank')
+    cpus = os.cpu_count() or 1
+    parser.add_argument('--workers', type=int, default=0 if cpus <= 2 else min(4, cpus - 1),
+                        help='DataLoader worker processes per rank (default: 0 on a CPU with '
+                             'at most 2 cores, where a worker slows the step more than pair '
+                             'generation costs in-process, else min(4, cores - 1))')
     parser.add_argument('--max-steps', type=int, default=None,
                         help='stop after this many optimiser steps in total')
     parser.add_argument('--time-budget-min', type=float, default=None,
