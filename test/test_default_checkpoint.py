@@ -16,9 +16,10 @@ from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import HELD_OUT_FAMILIES, generate_shape
 from ropnet_core.metrics import registration_errors
 
-MEAN_ERROR_R_MAX_DEG = 16.0
+MEAN_ERROR_R_MAX_DEG = 14.0
 """Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
-shipped weights give 11.6 deg and 0.064, randomly initialised ones about 30 deg."""
+shipped weights give 10.95 deg and 0.062 (the previous ones 11.6 deg), randomly initialised ones
+about 30 deg."""
 MEAN_ERROR_T_MAX = 0.1
 
 
