@@ -10,13 +10,11 @@ FLOP/s against the matmul peak measured in the same run.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-from collections.abc import Callable
 from contextlib import nullcontext
 
 import torch
 import yaml
+from timing import matmul_peak, median_seconds
 from torch.utils.flop_counter import FlopCounterMode
 
 from ropnet_core import geometry
@@ -38,24 +36,6 @@ def random_pairs(batch: int, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
     return {'src': cloud(), 'tgt': cloud(), 'T_gt': T,
             'overlap_src': torch.rand(batch, n, generator=gen) > 0.3,
             'overlap_tgt': torch.rand(batch, n, generator=gen) > 0.3}
-
-
-def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> float:
-    """Achieved FLOP/s of a square matmul, the practical peak of this CPU and dtype."""
-    a = torch.randn(size, size, dtype=dtype)
-    b = torch.randn(size, size, dtype=dtype)
-    return 2 * size**3 / median_seconds(lambda: a @ b, repeats)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             optimiser.step()
 
         model.eval()
-        fwd = median_seconds(forward, args.repeats)
+        fwd = median_seconds(forward, args.repeats, warmup=2)
         model.train()
         step = median_seconds(train_step, max(3, args.repeats // 3), warmup=1)
         print(f'{name}: forward {fwd * 1e3:7.1f} ms/pair ({flops_fwd / fwd / 1e9:6.1f} GFLOP/s, '

@@ -22,13 +22,12 @@ import argparse
 import dataclasses
 import os
 import statistics
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
+from timing import matmul_peak
 from torch.utils.flop_counter import FlopCounterMode
 
 from ropnet_core.checkpoint import load_model
@@ -47,24 +46,6 @@ BUNNY_PAIRS = (('bun045', 'bun000'), ('bun090', 'bun045'), ('bun000', 'bun315'),
 
 Pair = tuple[np.ndarray, np.ndarray, np.ndarray]
 """(source (N, 3), target (M, 3), T_target_source (4, 4))."""
-
-
-def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> float:
-    """Achieved FLOP/s of a square matmul, the practical peak of this CPU and dtype."""
-    a = torch.randn(size, size, dtype=dtype)
-    b = torch.randn(size, size, dtype=dtype)
-    return 2 * size**3 / median_seconds(lambda: a @ b, repeats)
 
 
 def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 import yaml
+from timing import matmul_peak
 from torch.utils.flop_counter import FlopCounterMode
 
 from ropnet_core import geometry
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             loss = whole()
         loss.backward()
     flops = counter.get_total_flops()
-    peak = matmul_peak(torch.bfloat16 if bf16 else torch.float32)
+    peak = matmul_peak(torch.bfloat16 if bf16 else torch.float32, repeats=20)
     pairs_s = args.batch / step_s
     roofline = args.batch / (flops / peak)
     print(f'training pairs/s {pairs_s:.1f}; step {flops / 1e9:.1f} GFLOP (fwd + bwd matmuls); '
@@ -153,17 +154,6 @@ def main(argv: list[str] | None = None) -> int:
           f'({roofline / pairs_s:.1f}x away)')
     return 0
 
-
-def matmul_peak(dtype: torch.dtype, size: int = 1024, repeats: int = 20) -> float:
-    """FLOP/s of a square matmul on this machine at the current thread count."""
-    a = torch.randn(size, size).to(dtype)
-    b = torch.randn(size, size).to(dtype)
-    for _ in range(3):
-        a @ b
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * size**3 * repeats / (time.perf_counter() - start)
 
 
 if __name__ == '__main__':
