@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from synthetic_scenes import room
+from synthetic_scenes import errors, room, transform
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import prepare_cloud
@@ -17,20 +17,6 @@ from ropnet_core.refine import (
     point_to_plane_information,
     rotation_from_vector,
 )
-
-
-def transform(rotvec_deg, translation) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
-    T[:3, 3] = translation
-    return T
-
-
-def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error) of T against T_gt."""
-    E = np.linalg.inv(T_gt) @ T
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(np.linalg.norm(E[:3, 3]))
 
 
 @pytest.fixture(scope='module')

@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from scipy.spatial.transform import Rotation
-from synthetic_scenes import corridor, plane, room, sphere
+from synthetic_scenes import corridor, errors, plane, room, sphere, transform
 from torch import nn
 
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_from_dict
@@ -52,20 +51,6 @@ def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np
                                indexing='ij'), -1).reshape(-1, 3)
     cells = np.unique(np.vstack([floor, wall_a, wall_b, box]), axis=0) + shift_cells
     return cells + rng.uniform(-0.2, 0.2, cells.shape)
-
-
-def transform(rotvec_deg, translation) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
-    T[:3, 3] = translation
-    return T
-
-
-def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error) of T against T_gt."""
-    E = np.linalg.inv(T_gt) @ T
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(np.linalg.norm(E[:3, 3]))
 
 
 def network_output(T: np.ndarray, n: int, m: int, overlap: float = 0.75) -> ROPNetOutput:
