@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+from synthetic_scenes import room
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import (
@@ -20,21 +21,6 @@ from ropnet_core.preprocess import (
     similarity_to_metric,
     voxel_downsample,
 )
-
-
-def room(num_points: int = 20000, seed: int = 0) -> np.ndarray:
-    """(N, 3) points on a floor, three walls and a box (m), noise 5 mm."""
-    rng = np.random.default_rng(seed)
-    n = num_points // 5
-    parts = [
-        np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), np.full(n, -1.0)],
-        np.c_[np.full(n, 4.0), rng.uniform(-3, 3, n), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 4, n), np.full(n, 3.0), rng.uniform(-1, 2, n)],
-        np.c_[rng.uniform(-4, 0, n), np.full(n, -3.0), rng.uniform(-1, 2, n)],
-        rng.uniform([1.0, -1.0, -1.0], [2.0, 0.5, 0.3], (num_points - 4 * n, 3)),
-    ]
-    return np.vstack(parts) + rng.normal(0, 0.005, (num_points, 3))
-
 
 # ------------------------------------------------------------------------------------------
 # Input checks
@@ -116,7 +102,7 @@ def test_voxel_grid_moves_with_the_cloud():
 
 
 def test_voxel_table_and_sort_paths_agree():
-    xyz = room(5000)
+    xyz = room(5000, seed=0)
     table = voxel_downsample(xyz, 0.1)
     # A far outlier (beyond the maximum corner: the grid origin stays) makes the grid box too
     # large for a table; the keys are sorted instead, and the other voxels must not change.
@@ -137,7 +123,7 @@ def test_voxel_downsample_rejects_overflowing_keys():
 
 
 def test_auto_voxel_size_scales_exactly_and_ignores_outliers():
-    xyz = room(5000)
+    xyz = room(5000, seed=0)
     voxel = auto_voxel_size(xyz, 1 / 64)
     assert auto_voxel_size(xyz * 4.0, 1 / 64) == voxel * 4.0
     with_outliers = np.vstack([xyz, [[1e4, 1e4, 1e4]] * 10])
@@ -170,7 +156,7 @@ def test_normals_of_a_sphere_point_outward():
 
 
 def test_normals_reject_unknown_orientation():
-    xyz = room(200)
+    xyz = room(200, seed=0)
     with pytest.raises(InputError, match='orient'):
         estimate_normals(xyz, cKDTree(xyz), 8, 'inward')
 
@@ -193,7 +179,7 @@ def test_farthest_point_sample_spreads_over_the_corners():
 
 
 def test_prepare_cloud_maps_every_input_point():
-    cloud = room(20000)
+    cloud = room(20000, seed=0)
     cloud[::97] = np.nan
     pc = prepare_cloud(cloud, num_points=300, sampling='fps')
     dropped = ~np.isfinite(cloud).all(axis=1)
@@ -221,7 +207,7 @@ def test_prepare_cloud_maps_every_input_point():
 
 
 def test_prepare_cloud_crops_by_range():
-    cloud = room(10000)
+    cloud = room(10000, seed=0)
     ranges = np.linalg.norm(cloud, axis=1)
     pc = prepare_cloud(cloud, min_range_m=1.5, max_range_m=4.0)
     kept = pc.input_to_dense >= 0
@@ -239,17 +225,17 @@ def test_prepare_cloud_keeps_given_normals():
 
 
 def test_prepare_cloud_bounds_the_dense_cloud():
-    pc = prepare_cloud(room(30000), voxel_size_m=0.02, max_dense_points=1500)
+    pc = prepare_cloud(room(30000, seed=0), voxel_size_m=0.02, max_dense_points=1500)
     assert pc.num_dense <= 1500
     assert pc.voxel_size_m > 0.02
     kept = pc.input_to_dense >= 0
     assert kept.all()
-    gap = np.linalg.norm(room(30000) - pc.points[pc.input_to_dense], axis=1)
+    gap = np.linalg.norm(room(30000, seed=0) - pc.points[pc.input_to_dense], axis=1)
     assert np.median(gap) < pc.voxel_size_m
 
 
 def test_prepare_cloud_random_sampling_is_repeatable():
-    cloud = room(8000)
+    cloud = room(8000, seed=0)
     a = prepare_cloud(cloud, num_points=200, sampling='random', seed=1)
     b = prepare_cloud(cloud, num_points=200, sampling='random', seed=1)
     c = prepare_cloud(cloud, num_points=200, sampling='random', seed=2)
@@ -258,7 +244,7 @@ def test_prepare_cloud_random_sampling_is_repeatable():
 
 
 def test_prepare_cloud_small_cloud_uses_every_point():
-    cloud = room(100)
+    cloud = room(100, seed=0)
     pc = prepare_cloud(cloud, num_points=717, voxel_size_m=1e-4, min_points=8)
     assert pc.num_dense == 100
     assert sorted(pc.sample_idx.tolist()) == list(range(100))
@@ -280,11 +266,11 @@ def test_prepare_cloud_rejects_unusable_clouds(cloud, message):
 
 def test_prepare_cloud_rejects_out_of_range_and_sparse_clouds():
     with pytest.raises(InputError, match='finite and in range'):
-        prepare_cloud(room(1000), max_range_m=0.1)
+        prepare_cloud(room(1000, seed=0), max_range_m=0.1)
     with pytest.raises(InputError, match='after voxel downsampling'):
-        prepare_cloud(room(1000), voxel_size_m=5.0)
+        prepare_cloud(room(1000, seed=0), voxel_size_m=5.0)
     with pytest.raises(InputError, match='sampling'):
-        prepare_cloud(room(1000), sampling='grid')
+        prepare_cloud(room(1000, seed=0), sampling='grid')
 
 
 # ------------------------------------------------------------------------------------------
