@@ -430,9 +430,10 @@ class Registrar:
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
 
-    def _icp_subset(self, source: PreparedCloud) -> np.ndarray:
-        """(S,) indices of a fixed random subset of the dense source (all of it when small)."""
+    def _icp_subset(self, source: PreparedCloud) -> np.ndarray | slice:
+        """(S,) indices of a fixed random subset of the dense source; the whole cloud (a slice,
+        so nothing is copied) when it is small enough."""
         if source.num_dense <= self.config.refine_max_points:
-            return np.arange(source.num_dense)
+            return slice(None)
         rng = np.random.default_rng(self.config.seed)
         return rng.choice(source.num_dense, self.config.refine_max_points, replace=False)
