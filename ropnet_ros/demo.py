@@ -32,7 +32,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ropnet_core.checkpoint import default_checkpoint_path
+from ropnet_core.checkpoint import default_checkpoint_path, validate_checkpoint_path
 from ropnet_core.errors import CheckpointError, DatasetError, RopnetError
 from ropnet_ros.params import build_registrar
 from ropnet_ros.replay import ReplayedFrame, ReplaySummary, load_parameters, replay
@@ -77,10 +77,7 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
             trained checkpoint is packaged yet and how to pass one.
     """
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise CheckpointError(f'checkpoint {path} does not exist')
-        return path
+        return validate_checkpoint_path(path)
     default = default_checkpoint_path()
     if not default.is_file():
         raise CheckpointError(

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ropnet_core.atomic import atomic_open
 from ropnet_core.errors import DatasetError, InputError
 
 __all__ = [
@@ -103,7 +104,9 @@ def write_tum(path: str | Path, trajectory: Trajectory) -> None:
     for stamp, pose, quat in zip(trajectory.stamps_ns, trajectory.poses, quats):
         values = ' '.join(f'{v:.9f}' for v in (*pose[:3, 3], *quat))
         lines.append(f'{_format_stamp(stamp)} {values}')
-    path.write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    # Atomic: a full disk or a crash leaves the previous file (or none), never half a trajectory.
+    with atomic_open(path, 'w') as handle:
+        handle.write('\n'.join(lines) + '\n')
 
 
 def read_tum(path: str | Path) -> Trajectory:
