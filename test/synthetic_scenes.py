@@ -1,5 +1,5 @@
 """Synthetic scans (m) shared by the registration tests: a well-posed room and ill-posed scenes,
-plus the rigid-transform helpers those tests use.
+plus the error measure those tests use (transforms: ``icp_double.make_transform``).
 
 Imported by the test modules as a plain module (pytest puts ``test/`` on the import path), like
 ``icp_double``.
@@ -8,7 +8,6 @@ Imported by the test modules as a plain module (pytest puts ``test/`` on the imp
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def room(num_points: int, seed: int) -> np.ndarray:
@@ -51,13 +50,6 @@ def sphere(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     points = 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     return points + rng.normal(0, 0.005, points.shape)
 
-
-def transform(rotvec_deg, translation) -> np.ndarray:
-    """(4, 4) rigid transform from a rotation vector (degrees) and a translation."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
-    T[:3, 3] = translation
-    return T
 
 
 def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

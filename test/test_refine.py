@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from icp_double import make_transform as transform
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from synthetic_scenes import errors, room, transform
+from synthetic_scenes import errors, room
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import prepare_cloud

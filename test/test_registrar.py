@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from synthetic_scenes import corridor, errors, plane, room, sphere, transform
+from icp_double import make_transform as transform
+from synthetic_scenes import corridor, errors, plane, room, sphere
 from torch import nn
 
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_from_dict
