@@ -407,15 +407,14 @@ class Registrar:
             ``(src (1, K, 6), tgt (1, K', 6))`` float32 tensors on the device, and the
             similarity's ``centre`` (3,) (m) and ``scale`` (1/m).
         """
-        centre, scale = pair_similarity(source.points[source.sample_idx],
-                                        target.points[target.sample_idx])
+        src, tgt = source.sample, target.sample  # (K, 6) each, gathered once
+        centre, scale = pair_similarity(src[:, :3], tgt[:, :3])
 
-        def normalised(cloud: PreparedCloud) -> torch.Tensor:
-            xyz = (cloud.points[cloud.sample_idx] - centre) * scale
-            sample = np.concatenate([xyz, cloud.normals[cloud.sample_idx]], axis=1)
+        def normalised(sample: np.ndarray) -> torch.Tensor:
+            sample[:, :3] = (sample[:, :3] - centre) * scale
             return torch.from_numpy(sample.astype(np.float32))[None].to(self.device)
 
-        return normalised(source), normalised(target), centre, scale
+        return normalised(src), normalised(tgt), centre, scale
 
     def _run_network(self, source: PreparedCloud, target: PreparedCloud
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
