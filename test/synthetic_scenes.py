@@ -9,6 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
+
+SMALL_MODEL = ModelConfig(
+    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
+                overlap_decoder_channels=(32, 2)),
+    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
+                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
+"""A ROPNet small enough for fast tests (random weights; speed and plumbing, not accuracy)."""
+
 
 def room(num_points: int, seed: int) -> np.ndarray:
     """(N, 3) points on a floor, three walls and two boxes (m), noise 5 mm; not symmetric."""

@@ -17,6 +17,7 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from synthetic_scenes import SMALL_MODEL as SMALL
 from test_fuzz_pointcloud2 import fuzz_settings
 
 from ropnet_core.checkpoint import (
@@ -25,17 +26,12 @@ from ropnet_core.checkpoint import (
     save_checkpoint,
     validate_checkpoint_path,
 )
-from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_to_dict
+from ropnet_core.config import CGConfig, ModelConfig, config_to_dict
 from ropnet_core.errors import CheckpointError
 from ropnet_core.model import ROPNet
 from ropnet_core.registrar import Registrar, RegistrarConfig
 from ropnet_ros import register_node
 
-SMALL = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
-                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
 OTHER = ModelConfig(
     cg=CGConfig(encoder_channels=(16, 48), transform_decoder_channels=(32, 7),
                 overlap_decoder_channels=(32, 2)),

@@ -34,7 +34,7 @@ from icp_double import IcpRegistrar, synthetic_scene
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from scipy.spatial.transform import Rotation
-from synthetic_scenes import corridor, plane, sphere
+from synthetic_scenes import SMALL_MODEL, corridor, plane, sphere
 from test_fuzz_node import (
     RecordingBroadcaster,
     RecordingPublisher,
@@ -43,16 +43,10 @@ from test_fuzz_node import (
 )
 
 from ropnet_core.checkpoint import default_checkpoint_path, save_checkpoint
-from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
 from ropnet_core.model import ROPNet
 from ropnet_core.registrar import Registrar, RegistrarConfig
 from ropnet_ros.register_node import RegisterNode
 
-SMALL_MODEL = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
-                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
 REGISTRAR_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
 NUM_FRAMES = 6
 MAX_STEP_M = 0.03
@@ -175,7 +169,7 @@ def random_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_checkpoint(tmp_path_factory.mktemp('ckpt') / 'random.pt', ROPNet(SMALL_MODEL))
 
 
-@pytest.fixture(params=['random', 'packaged'])
+@pytest.fixture(scope='module', params=['random', 'packaged'])
 def ropnet_registrar(request: pytest.FixtureRequest, random_checkpoint: Path) -> Registrar:
     """The real Registrar on the random checkpoint, or on the packaged one when it exists."""
     if request.param == 'packaged':

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 from icp_double import make_transform as transform
-from synthetic_scenes import corridor, errors, plane, room, sphere
+from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
 from torch import nn
 
-from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig, config_from_dict
+from ropnet_core.config import config_from_dict
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.model import ROPNet, ROPNetOutput
 from ropnet_core.refine import point_to_plane_icp
@@ -27,12 +27,6 @@ from ropnet_core.registrar import (
     project_to_rotation,
     rigidity_error,
 )
-
-SMALL_MODEL = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
-                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
 
 
 def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
