@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ropnet_core.atomic import atomic_open
 from ropnet_core.data.pairs import PairsFile, load_pairs
 from ropnet_core.engine import Predictions
 from ropnet_core.errors import InputError, RopnetError
@@ -207,9 +208,8 @@ def markdown_table(summaries: dict[str, dict[str, float]], title: str) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    temporary = path.with_name(f'.{path.name}.tmp')
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    with atomic_open(path, 'w') as handle:
+        handle.write(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
