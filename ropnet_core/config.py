@@ -125,6 +125,14 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = False
     grad_clip: float = 0.0
+    rotation_curriculum_steps: int = 0
+    """Rotation curriculum (not in the paper; 0 = off): for this many optimiser steps every
+    training pair's rotation angle is scaled by a factor growing linearly from
+    ``rotation_curriculum_start`` to 1 (same axis, same target, same overlap labels)."""
+    rotation_curriculum_start: float = 0.25
+    cg_first_steps: int = 0
+    """Train the CG module alone (L_init + L_ol, TFMR skipped) for this many optimiser steps
+    first (not in the paper; 0 = off)."""
 
 
 _T = TypeVar('_T')

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ropnet_core import geometry
 from ropnet_core.errors import InputError
 from ropnet_core.losses import ROPNetLoss
 from ropnet_core.metrics import overlap_precision_recall, registration_errors, summarise
@@ -32,6 +33,7 @@ __all__ = [
     'iterate_in_batches',
     'predict',
     'resolve_device',
+    'scale_pair_rotations',
     'summarise_predictions',
     'synchronize',
     'train_step',
@@ -55,6 +57,38 @@ def batch_to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str,
             value = value.float()
         moved[name] = value.to(device, non_blocking=True)
     return moved
+
+
+def scale_pair_rotations(batch: Mapping[str, torch.Tensor], factor: float
+                         ) -> dict[str, torch.Tensor]:
+    """The same pairs with every ground-truth rotation angle scaled by ``factor`` (a rotation
+    curriculum): the target, the translation and the overlap labels are unchanged and the source
+    is re-posed so that ``tgt ~ R' @ src' + t`` with ``R' = scale_rotation(R, factor)``.
+
+    Args:
+        batch: ``src`` (B, N, 6) xyz + normals, ``T_gt`` (B, 4, 4), and any other entries (kept).
+        factor: angle scale in [0, 1].
+
+    Returns:
+        A new batch dict; the input is not modified.
+    """
+    if not 0.0 <= factor <= 1.0:
+        raise InputError(f'rotation scale must be in [0, 1], got {factor}')
+    out = dict(batch)
+    if factor == 1.0:
+        return out
+    T_gt = batch['T_gt']
+    rot = T_gt[:, :3, :3].double()
+    scaled = geometry.scale_rotation(rot, factor)
+    # src' = R'^T R src: the source points (and normals) seen from the smaller rotation.
+    move = (scaled.transpose(1, 2) @ rot).to(batch['src'].dtype)
+    src = batch['src']
+    out['src'] = torch.cat([src[..., :3] @ move.transpose(1, 2),
+                            src[..., 3:] @ move.transpose(1, 2)], dim=-1)
+    T_new = T_gt.clone()
+    T_new[:, :3, :3] = scaled.to(T_gt.dtype)
+    out['T_gt'] = T_new
+    return out
 
 
 def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[Any]:
@@ -109,7 +143,7 @@ class StepResult:
 
 def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Optimizer,
                batch: Mapping[str, torch.Tensor], device: torch.device, bf16: bool = False,
-               grad_clip: float = 0.0) -> StepResult:
+               grad_clip: float = 0.0, num_iters: int | None = None) -> StepResult:
     """Forward, loss, backward and update on one batch (already on ``device``).
 
     A step whose gradients are not finite is skipped rather than applied. Under
@@ -124,10 +158,12 @@ def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Opt
         device: the device of the batch (selects the autocast kind).
         bf16: run forward and loss under bfloat16 autocast.
         grad_clip: clip the global gradient norm to this value (0: no clipping).
+        num_iters: TFMR iterations of the forward pass (None: the model's training value; 0:
+            the CG module alone).
     """
     optimizer.zero_grad(set_to_none=True)
     with autocast(device, bf16):
-        output = model(batch['src'], batch['tgt'])
+        output = model(batch['src'], batch['tgt'], num_iters=num_iters)
         terms = loss_fn(output, batch)
     terms.total.backward()
     params = [p for p in model.parameters() if p.grad is not None]

@@ -32,6 +32,7 @@ __all__ = [
     'quat_to_rotmat',
     'rotmat_to_euler',
     'rotmat_to_quat',
+    'scale_rotation',
     'se3_compose',
     'se3_from_rt',
     'se3_inverse',
@@ -135,6 +136,27 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
     q = candidates.gather(-2, best).squeeze(-2)
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
     return torch.where(q[..., 3:] < 0, -q, q)
+
+
+def scale_rotation(R: Tensor, factor: Tensor | float) -> Tensor:
+    """The rotations about the same axes by ``factor`` times the angle (geodesic interpolation
+    from the identity: ``exp(factor * log(R))``).
+
+    Args:
+        R: (B, 3, 3) rotation matrices.
+        factor: scalar or (B,) angle scale.
+
+    Returns:
+        (B, 3, 3) rotation matrices.
+    """
+    check_shapes(('R', R, 'B 3 3'))
+    q = rotmat_to_quat(R)
+    q = torch.where(q[:, 3:] < 0, -q, q)  # w >= 0: the angle is at most pi
+    half = torch.atan2(torch.linalg.vector_norm(q[:, :3], dim=-1), q[:, 3])
+    axis = q[:, :3] / torch.sin(half).clamp_min(1e-12)[:, None]
+    scaled = torch.as_tensor(factor, dtype=R.dtype, device=R.device) * half
+    return quat_to_rotmat(torch.cat([axis * torch.sin(scaled)[:, None],
+                                     torch.cos(scaled)[:, None]], dim=-1))
 
 
 def _parse_seq(seq: str) -> tuple[tuple[int, int, int], bool]:

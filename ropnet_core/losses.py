@@ -101,8 +101,11 @@ class ROPNetLoss(nn.Module):
         src_xyz = batch['src'][..., :3].float()
         T_gt = batch['T_gt'].float()
         init = transform_loss(output.transforms[0], T_gt, src_xyz)
-        fin = torch.stack([transform_loss(T, T_gt, src_xyz)
-                           for T in output.transforms[1:]]).mean()
+        if len(output.transforms) > 1:
+            fin = torch.stack([transform_loss(T, T_gt, src_xyz)
+                               for T in output.transforms[1:]]).mean()
+        else:  # the CG module alone (num_iters=0): there is no final transform to supervise
+            fin = src_xyz.new_zeros(())
         ol = 0.5 * (self._overlap_loss(output.overlap_logits_src, batch['overlap_src']) +
                     self._overlap_loss(output.overlap_logits_tgt, batch['overlap_tgt']))
         if cfg.weight_similarity > 0:

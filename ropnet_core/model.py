@@ -55,7 +55,7 @@ class ROPNetOutput:
         overlap_logits_src: (B, N, 2) logits behind O_X (class 1 = overlapping).
         overlap_logits_tgt: (B, M, 2) logits behind O_Y, or None like ``overlap_tgt``.
         representative_idx: (B, K) indices into the source of the points kept by FMR in the last
-            iteration.
+            iteration (with ``num_iters=0``, the CG module's top-N1 points).
         similarity: (B, N1, M) similarity of the top-N1 source points to every target point in
             the last iteration; only kept in training mode, for dense supervision.
         similarity_idx: (B, N1) source indices of the rows of ``similarity``.
@@ -371,6 +371,8 @@ class ROPNet(nn.Module):
             src: (B, N, 6) source points X with unit normals.
             tgt: (B, M, 6) target points Y with unit normals.
             num_iters: TFMR iterations; default 1 in training mode, 2 in eval mode (paper).
+                0 runs the CG module alone (``transforms`` holds T0 only), e.g. to train it
+                first.
             neighbours: optional precomputed :meth:`neighbours` of source and target, (B, N, k)
                 and (B, M, k), e.g. from DataLoader workers, to keep them off the critical path.
             target_overlap: compute the target's overlap scores O_Y (the loss needs them; the
@@ -384,8 +386,8 @@ class ROPNet(nn.Module):
         training = self.training
         if num_iters is None:
             num_iters = cfg.iters_train if training else cfg.iters_test
-        if num_iters < 1:
-            raise InputError(f'num_iters must be at least 1, got {num_iters}')
+        if num_iters < 0:
+            raise InputError(f'num_iters must be at least 0, got {num_iters}')
         top_prob = cfg.top_prob_train if training else cfg.top_prob_test
         top_k = cfg.top_k_train if training else cfg.top_k_test
 
@@ -397,6 +399,13 @@ class ROPNet(nn.Module):
         overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
         overlap_tgt = None if logits_tgt is None else torch.softmax(logits_tgt, dim=-1)[..., 1]
         transforms = [geometry.se3_from_rt(rot, trans)]
+        n1 = min(cfg.top_n1, src.shape[1])
+        idx1 = overlap_src.detach().topk(n1, dim=1).indices
+        if num_iters == 0:
+            return ROPNetOutput(
+                T_target_source=transforms[0], transforms=transforms, overlap_src=overlap_src,
+                overlap_tgt=overlap_tgt, overlap_logits_src=logits_src,
+                overlap_logits_tgt=logits_tgt, representative_idx=idx1)
 
         # Target features once; neighbour lists and PPFs once per cloud (rigid motions keep them).
         if neighbours is None:
@@ -411,10 +420,8 @@ class ROPNet(nn.Module):
         tgt_feats = self.transformer(
             tgt_xyz, tgt_nbrs, PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs))
 
-        n1 = min(cfg.top_n1, src.shape[1])
         n2 = max(1, round(top_prob * n1))
         k = min(top_k, tgt.shape[1])
-        idx1 = overlap_src.detach().topk(n1, dim=1).indices
         similarity = None
         representative = idx1
         for _ in range(num_iters):

@@ -78,6 +78,7 @@ from ropnet_core.engine import (
     batch_to_device,
     predict,
     resolve_device,
+    scale_pair_rotations,
     summarise_predictions,
     train_step,
 )
@@ -105,10 +106,11 @@ LOG = logging.getLogger('ropnet_core.train')
 STATE_KIND = 'ropnet-train-state'
 VALIDATION_SEED = 20240
 """Seed of the fixed validation pairs, independent of the training seed so runs compare."""
-TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'total', 'fin', 'init', 'ol', 'sim', 'grad_norm',
-                'skipped', 'step_time_s', 'data_time_s')
-"""Columns of ``train_log.csv``; ``data_time_s`` is the wait for the batch (0 when the loader
-keeps up), ``step_time_s`` the rest of the step."""
+TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'rot_scale', 'total', 'fin', 'init', 'ol', 'sim',
+                'grad_norm', 'skipped', 'step_time_s', 'data_time_s')
+"""Columns of ``train_log.csv``; ``rot_scale`` is the rotation curriculum's angle scale (1 when
+it is off), ``data_time_s`` the wait for the batch (0 when the loader keeps up), ``step_time_s``
+the rest of the step."""
 VAL_FIELDS = ('epoch', 'global_step', 'train_loss', 'count', 'error_r_mean', 'error_r_median',
               'error_t_mean', 'error_t_median', 'mae_r_mean', 'mae_t_mean', 'recall_1deg',
               'recall_5deg', 'overlap_precision_cg', 'overlap_recall_cg',
@@ -437,6 +439,10 @@ class _Trainer:
             raise InputError('train.batch_size must be >= 1, train.epochs >= 0 and train.lr > 0')
         if train_cfg.restart_first < 1 or train_cfg.restart_mult < 1:
             raise InputError('train.restart_first and train.restart_mult must be >= 1')
+        if train_cfg.rotation_curriculum_steps < 0 or train_cfg.cg_first_steps < 0 \
+                or not 0.0 <= train_cfg.rotation_curriculum_start <= 1.0:
+            raise InputError('train.rotation_curriculum_steps and train.cg_first_steps must be '
+                             '>= 0 and train.rotation_curriculum_start in [0, 1]')
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -464,9 +470,11 @@ class _Trainer:
             compile_model(self.raw_model, self.device)
         self.model: torch.nn.Module = self.raw_model
         if self.dist.enabled:
+            # While the CG module trains alone the transformer gets no gradients.
             self.model = DistributedDataParallel(
                 self.raw_model,
-                device_ids=[self.device.index] if self.device.type == 'cuda' else None)
+                device_ids=[self.device.index] if self.device.type == 'cuda' else None,
+                find_unused_parameters=train_cfg.cg_first_steps > 0)
         self.loss_fn = ROPNetLoss(config.loss)
         self.optimizer = torch.optim.Adam(self.raw_model.parameters(), lr=train_cfg.lr,
                                           weight_decay=train_cfg.weight_decay)
@@ -649,6 +657,14 @@ class _Trainer:
             group['lr'] = base_lr * factor
         return float(self.optimizer.param_groups[0]['lr'])
 
+    def _rotation_scale(self) -> float:
+        """The rotation curriculum's angle scale at this step (1 once it is over or off)."""
+        steps = self.config.train.rotation_curriculum_steps
+        if steps <= 0 or self.global_step >= steps:
+            return 1.0
+        start = self.config.train.rotation_curriculum_start
+        return start + (1.0 - start) * self.global_step / steps
+
     def _train_epoch(self, bar: tqdm) -> None:
         self.train_set.set_epoch(self.epoch)
         self.model.train()
@@ -657,10 +673,13 @@ class _Trainer:
             start = time.perf_counter()
             data_time = start - ready
             lr = self._set_lr()
-            batch = batch_to_device(raw, self.device)
+            rot_scale = self._rotation_scale()
+            batch = scale_pair_rotations(batch_to_device(raw, self.device), rot_scale)
+            cg_only = self.global_step < self.config.train.cg_first_steps
             result = train_step(self.model, self.loss_fn, self.optimizer, batch, self.device,
                                 bf16=self.config.train.bf16,
-                                grad_clip=self.config.train.grad_clip)
+                                grad_clip=self.config.train.grad_clip,
+                                num_iters=0 if cg_only else None)
             self.global_step += 1
             self.step_in_epoch += 1
             self.steps_this_run += 1
@@ -670,7 +689,7 @@ class _Trainer:
                 self.epoch_loss[1] += 1
             else:
                 LOG.warning('step %d: non-finite gradients, update skipped', self.global_step)
-            self._log_step(losses, lr, result.grad_norm, result.skipped,
+            self._log_step(losses, lr, rot_scale, result.grad_norm, result.skipped,
                            time.perf_counter() - start, data_time, bar)
             if self.options.checkpoint_every > 0 \
                     and self.global_step % self.options.checkpoint_every == 0:
@@ -689,7 +708,8 @@ class _Trainer:
         dist.all_reduce(packed)
         return dict(zip(names, (packed / self.dist.world_size).tolist()))
 
-    def _log_step(self, losses: dict[str, float], lr: float, grad_norm: float, skipped: bool,
+    def _log_step(self, losses: dict[str, float], lr: float, rot_scale: float,
+                  grad_norm: float, skipped: bool,
                   step_time: float, data_time: float, bar: tqdm) -> None:
         bar.update(1)
         if not self.dist.is_main:
@@ -699,6 +719,7 @@ class _Trainer:
                         lr=f'{lr:.2e}', refresh=False)
         assert self.train_log is not None
         self.train_log.write({'global_step': self.global_step, 'epoch': self.epoch, 'lr': lr,
+                              'rot_scale': rot_scale,
                               **losses, 'grad_norm': grad_norm, 'skipped': int(skipped),
                               'step_time_s': step_time, 'data_time_s': data_time})
         if self.tb is not None:

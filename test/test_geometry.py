@@ -63,6 +63,17 @@ def test_rotmat_to_quat_matches_scipy_with_nonnegative_w() -> None:
     )
 
 
+def test_scale_rotation_scales_the_angle_about_the_same_axis() -> None:
+    rotvec = np.array([[0.3, -0.2, 0.5], [0.0, 0.0, 2.5], [1e-10, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    R = torch.tensor(Rotation.from_rotvec(rotvec).as_matrix())
+    for factor in (0.0, 0.25, 1.0):
+        expected = Rotation.from_rotvec(factor * rotvec).as_matrix()
+        np.testing.assert_allclose(geo.scale_rotation(R, factor).numpy(), expected, atol=1e-9)
+    per_pair = torch.tensor([0.5, 0.1, 1.0, 0.3], dtype=torch.float64)
+    expected = Rotation.from_rotvec(per_pair.numpy()[:, None] * rotvec).as_matrix()
+    np.testing.assert_allclose(geo.scale_rotation(R, per_pair).numpy(), expected, atol=1e-9)
+
+
 @pytest.mark.parametrize('seq', SEQS)
 def test_euler_agrees_with_scipy(seq: str) -> None:
     rot = random_rotations(100, 2)

@@ -109,6 +109,24 @@ def test_training_mode_uses_train_time_constants() -> None:
     assert set(out.representative_idx[0].tolist()) <= set(out.similarity_idx[0].tolist())
 
 
+def test_cg_module_alone_trains_only_the_cg_parameters() -> None:
+    torch.manual_seed(3)
+    model = ROPNet(SMALL).train()
+    batch = make_batch(2, 64)
+    out = model(batch['src'], batch['tgt'], num_iters=0)
+    assert len(out.transforms) == 1 and out.similarity is None
+    assert out.representative_idx.shape == (2, 48)  # the CG module's top-N1 points
+    terms = ROPNetLoss(LossConfig(weight_similarity=1.0))(out, batch)
+    values = terms.as_floats()
+    assert values['fin'] == 0.0 and values['sim'] == 0.0 and values['init'] > 0
+    terms.total.backward()
+    assert all(p.grad is None for p in model.transformer.parameters())
+    assert all(p.grad is not None and torch.isfinite(p.grad).all()
+               for p in model.cg.parameters())
+    with pytest.raises(InputError, match='num_iters must be at least 0'):
+        model(batch['src'], batch['tgt'], num_iters=-1)
+
+
 def test_factorised_overlap_decoder_equals_plain_form() -> None:
     torch.manual_seed(1)
     plain_cfg = dataclasses.replace(SMALL, cg=dataclasses.replace(

@@ -17,6 +17,7 @@ import torch
 import yaml
 from torch.utils.data import default_collate
 
+from ropnet_core import geometry
 from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import (
     CGConfig,
@@ -29,7 +30,7 @@ from ropnet_core.config import (
 from ropnet_core.data.modelnet import load_split, write_split
 from ropnet_core.data.pairs import PairDataset
 from ropnet_core.data.procedural import family_names, generate_shape
-from ropnet_core.engine import predict, summarise_predictions
+from ropnet_core.engine import predict, scale_pair_rotations, summarise_predictions
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.model import ROPNet
 from ropnet_core.train import (
@@ -199,6 +200,65 @@ def test_warmup_scales_the_first_steps(tmp_path: Path, dataset: Path) -> None:
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     assert [float(r['lr']) for r in rows] == pytest.approx([0.25e-4, 0.5e-4])
     assert not (tmp_path / 'run' / 'best.pt').exists()
+
+
+def test_rotation_curriculum_reposes_the_source_with_a_smaller_rotation(dataset: Path) -> None:
+    shapes = load_split(dataset, 'train')
+    pairs = PairDataset(shapes, dataclasses.replace(TINY.pairs, noise=False), train=False)
+    batch = default_collate([pairs[0], pairs[1]])
+    scaled = scale_pair_rotations(batch, 0.25)
+    angle = geometry.rotmat_to_quat(batch['T_gt'][:, :3, :3].double())[:, 3].acos()
+    new_angle = geometry.rotmat_to_quat(scaled['T_gt'][:, :3, :3].double())[:, 3].acos()
+    torch.testing.assert_close(new_angle, 0.25 * angle, atol=1e-5, rtol=0)
+    # Every source point lands where it did: same target, translation and overlap labels.
+    torch.testing.assert_close(geometry.transform_points(scaled['T_gt'], scaled['src'][..., :3]),
+                               geometry.transform_points(batch['T_gt'], batch['src'][..., :3]),
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(geometry.transform_normals(scaled['T_gt'][:, :3, :3],
+                                                          scaled['src'][..., 3:]),
+                               geometry.transform_normals(batch['T_gt'][:, :3, :3],
+                                                          batch['src'][..., 3:]),
+                               atol=1e-5, rtol=0)
+    for key in ('tgt', 'overlap_src', 'overlap_tgt'):
+        assert torch.equal(scaled[key], batch[key])
+    torch.testing.assert_close(scaled['T_gt'][:, :3, 3], batch['T_gt'][:, :3, 3])
+    assert torch.equal(scale_pair_rotations(batch, 1.0)['src'], batch['src'])
+    with pytest.raises(InputError, match='rotation scale'):
+        scale_pair_rotations(batch, 1.5)
+
+
+def test_rotation_curriculum_grows_linearly_to_the_full_rotation(tmp_path: Path,
+                                                                 dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'rotation_curriculum_steps': 4,
+                                           'rotation_curriculum_start': 0.2}})
+    train(config, options(tmp_path / 'run', dataset, max_steps=6, val_pairs=0))
+    rows = read_csv(tmp_path / 'run' / 'train_log.csv')
+    assert [float(r['rot_scale']) for r in rows] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1, 1])
+    with pytest.raises(InputError, match='rotation_curriculum_start'):
+        train(merge_config(TINY, {'train': {'rotation_curriculum_start': 2.0}}),
+              options(tmp_path / 'bad', dataset, max_steps=1))
+
+
+def test_cg_first_steps_leave_the_transformer_untouched(tmp_path: Path, dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'first', dataset, max_steps=1, val_pairs=0))
+    source = load_model(tmp_path / 'first' / 'last.pt').state_dict()
+    config = merge_config(TINY, {'train': {'cg_first_steps': 2}})
+    run = tmp_path / 'cg_first'
+    train(config, options(run, dataset, max_steps=2, val_pairs=0,
+                          init_from=tmp_path / 'first' / 'last.pt'))
+    rows = read_csv(run / 'train_log.csv')
+    assert [float(r['fin']) for r in rows] == [0.0, 0.0]
+    assert all(float(r['init']) > 0 for r in rows)
+    after = load_model(run / 'last.pt').state_dict()
+    assert all(torch.equal(after[k], v) for k, v in source.items() if k.startswith('transformer.'))
+    assert any(not torch.equal(after[k], v) for k, v in source.items() if k.startswith('cg.'))
+    # Then the whole network trains with the paper's losses.
+    train(config, options(run, dataset, max_steps=3, val_pairs=0, resume=True))
+    rows = read_csv(run / 'train_log.csv')
+    assert len(rows) == 3 and float(rows[-1]['fin']) > 0
+    final = load_model(run / 'last.pt').state_dict()
+    assert any(not torch.equal(final[k], v) for k, v in source.items()
+               if k.startswith('transformer.') and v.is_floating_point())
 
 
 def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path,
