@@ -40,7 +40,16 @@ ROWS: dict[str, tuple[str, dict, list[str]]] = {
     'fewpts': ('+ fewer points (512 sampled -> 358 after crop)', {
         'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
         ['--num-points', '512']),
+    'curriculum': ('+ rotation curriculum (angles x0.25 -> x1 over 300 steps)', {
+        'loss': {'weight_similarity': 1.0},
+        'train': {'lr': 1e-3, 'warmup_steps': 200, 'rotation_curriculum_steps': 300,
+                  'rotation_curriculum_start': 0.25}}, []),
+    'cgfirst': ('+ CG module alone for the first 150 steps', {
+        'loss': {'weight_similarity': 1.0},
+        'train': {'lr': 1e-3, 'warmup_steps': 200, 'cg_first_steps': 150}}, []),
 }
+"""Row key -> (label, YAML overrides, extra ropnet-train arguments). Rows after ``lr`` add one
+choice each to the ``dense`` row (config/train_compact.yaml's losses and optimiser)."""
 
 
 def run(cmd: list[str], env: dict[str, str], log: Path) -> None:
@@ -52,12 +61,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--data', required=True)
     parser.add_argument('--run-root', required=True, type=Path)
-    parser.add_argument('--steps', type=int, default=300)
+    parser.add_argument('--steps', type=int, default=300,
+                        help='optimiser steps per row (0: no step limit, --budget-min decides)')
     parser.add_argument('--budget-min', type=float, default=0.0, help='0: no time limit')
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--eval-count', type=int, default=128)
     parser.add_argument('--rows', default=','.join(ROWS))
     args = parser.parse_args(argv)
+    if args.steps <= 0 and args.budget_min <= 0:
+        parser.error('give a step budget (--steps) or a time budget (--budget-min)')
+    unknown = sorted(set(args.rows.split(',')) - set(ROWS))
+    if unknown:
+        parser.error(f'unknown rows {unknown}; choose from {sorted(ROWS)}')
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     bindir = Path(sys.executable).parent
     results = []
@@ -71,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg_path.write_text(yaml.safe_dump(config), encoding='utf-8')
         if not (run_dir / 'last.pt').exists():
             run([str(bindir / 'ropnet-train'), '--data', args.data, '--run-dir', str(run_dir),
-                 '--config', str(cfg_path), '--max-steps', str(args.steps),
+                 '--config', str(cfg_path),
+                 *(['--max-steps', str(args.steps)] if args.steps > 0 else []),
                  *(['--time-budget-min', str(args.budget_min)] if args.budget_min else []),
                  '--val-pairs', '0', '--workers', '0', '--no-progress', '--no-tensorboard',
                  '--checkpoint-every', '50', *extra], env, run_dir.parent / f'{key}.train.log')
@@ -88,7 +104,10 @@ def main(argv: list[str] | None = None) -> int:
                         **metrics})
         print(key, json.dumps(results[-1]), flush=True)
     (args.run_root / 'ablation.json').write_text(json.dumps(results, indent=2), encoding='utf-8')
-    lines = [(f'Budget {args.steps} steps per row, {args.threads} thread(s), batch 8, bf16; '
+    budget = ' and '.join(part for part in (
+        f'{args.steps} steps' if args.steps > 0 else '',
+        f'{args.budget_min:g} min' if args.budget_min > 0 else '') if part)
+    lines = [(f'Budget {budget} per row, {args.threads} thread(s), batch 8, bf16; '
              f'{args.eval_count} held-out pairs (unseen families, noise, TO).'), '',
              ('| row | steps | train min | Error(R) mean | median | Error(t) mean | recall@5° '
              '| CG OP |'), '|---|---|---|---|---|---|---|---|']

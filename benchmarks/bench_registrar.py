@@ -22,37 +22,30 @@ import argparse
 import dataclasses
 import os
 import statistics
-from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
+from bench_bunny import DEFAULT_DATA as BUNNY
+from bench_bunny import errors, read_poses, world_pose
 from timing import matmul_peak
 from torch.utils.flop_counter import FlopCounterMode
 
 from ropnet_core.checkpoint import load_model
 from ropnet_core.config import ModelConfig
 from ropnet_core.errors import CheckpointError
+from ropnet_core.io import read_ply
 from ropnet_core.model import ROPNet
 from ropnet_core.preprocess import PreparedCloud
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import Registrar, RegistrarConfig, Registration
 from ropnet_ros.scenes import DepthCamera, SpinningLidar, scan, street_scenario, turntable_scenario
 
-BUNNY = Path('/work/shared/data/stanford-bunny')
 BUNNY_PAIRS = (('bun045', 'bun000'), ('bun090', 'bun045'), ('bun000', 'bun315'),
                ('bun315', 'bun270'))
 """(source, target) scans about 45 degrees apart."""
 
 Pair = tuple[np.ndarray, np.ndarray, np.ndarray]
 """(source (N, 3), target (M, 3), T_target_source (4, 4))."""
-
-
-def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(rotation error (deg), translation error (m)) of T against T_gt."""
-    E = np.linalg.inv(T_gt) @ T
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(np.linalg.norm(E[:3, 3]))
 
 
 # ------------------------------------------------------------------------------------------
@@ -74,29 +67,11 @@ def scenario_pairs(scenario, gaps_s: tuple[float, ...], starts_s: tuple[float, .
     return pairs
 
 
-def read_ply_xyz(path: Path) -> np.ndarray:
-    """(N, 3) vertices of an ASCII PLY file whose vertex element starts with x y z."""
-    with path.open() as handle:
-        count = 0
-        for line in handle:
-            if line.startswith('element vertex'):
-                count = int(line.split()[2])
-            if line.startswith('end_header'):
-                break
-        return np.loadtxt(handle, max_rows=count, usecols=(0, 1, 2))
-
-
 def bunny_pairs() -> list[Pair]:
-    """Stanford bunny scans; bun.conf gives ``p_world = R(q)^T p + t`` per scan."""
-    poses = {}
-    for line in (BUNNY / 'bun.conf').read_text().splitlines():
-        fields = line.split()
-        if fields and fields[0] == 'bmesh':
-            T = np.eye(4)
-            T[:3, 3] = [float(v) for v in fields[2:5]]
-            T[:3, :3] = Rotation.from_quat([float(v) for v in fields[5:9]]).as_matrix().T
-            poses[fields[1].removesuffix('.ply')] = T
-    clouds = {name: read_ply_xyz(BUNNY / f'{name}.ply') for pair in BUNNY_PAIRS for name in pair}
+    """Stanford bunny scans about 45 degrees apart, with bench_bunny's reading of bun.conf."""
+    poses = {name: world_pose(*pose) for name, pose in read_poses(BUNNY / 'bun.conf').items()}
+    clouds = {name: read_ply(BUNNY / f'{name}.ply').points for pair in BUNNY_PAIRS
+              for name in pair}
     return [(clouds[s], clouds[t], np.linalg.inv(poses[t]) @ poses[s]) for s, t in BUNNY_PAIRS]
 
 

@@ -46,6 +46,7 @@ from ropnet_core.refine import (
 )
 
 __all__ = [
+    'RIGID_TOL',
     'PreparedCloud',
     'Registrar',
     'RegistrarConfig',

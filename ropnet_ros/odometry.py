@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ropnet_core.errors import InputError, RegistrationError
+from ropnet_core.registrar import RIGID_TOL, rigidity_error
 
 __all__ = [
     'FrameTracker',
@@ -213,7 +214,7 @@ class FrameTracker:
             registration = self.registrar.register(prepared, self._reference)
             valid = bool(registration.valid)
             reason = '' if valid else (str(registration.reason) or 'invalid')
-            if valid and not _is_rigid(registration.T_target_source):
+            if valid and rigidity_error(registration.T_target_source) > RIGID_TOL:
                 valid, reason = False, 'transform is not a finite rigid motion'
         except InputError:
             # The cloud is refused, as by prepare: leave no trace of this frame.
@@ -252,13 +253,3 @@ class FrameTracker:
         self._reference_stamp_ns = stamp_ns
         self._last_stamp_ns = stamp_ns
         self.num_invalid_in_row = 0
-
-
-def _is_rigid(T: np.ndarray, tol: float = 1e-3) -> bool:
-    """True for a finite (4, 4) matrix whose rotation block is orthonormal with det +1."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        return False
-    R = T[:3, :3]
-    return (np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol
-            and np.allclose(T[3], [0, 0, 0, 1], atol=tol))
