@@ -12,7 +12,7 @@ import contextlib
 import math
 import time
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -134,11 +134,15 @@ class StepResult:
         losses: ``total``, ``fin``, ``init``, ``ol``, ``sim`` of the batch (before the update).
         grad_norm: global L2 norm of the gradients before clipping.
         skipped: the gradients were not finite, so the parameters were left unchanged.
+        times_s: wall seconds of ``forward`` (forward pass and loss), ``backward`` and
+            ``update`` (gradient norm, clipping and the optimiser step). On a GPU these are
+            launch times, not kernel times: the work is asynchronous until the losses are read.
     """
 
     losses: dict[str, float]
     grad_norm: float
     skipped: bool
+    times_s: dict[str, float] = field(default_factory=dict)
 
 
 def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Optimizer,
@@ -161,11 +165,14 @@ def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Opt
         num_iters: TFMR iterations of the forward pass (None: the model's training value; 0:
             the CG module alone).
     """
+    start = time.perf_counter()
     optimizer.zero_grad(set_to_none=True)
     with autocast(device, bf16):
         output = model(batch['src'], batch['tgt'], num_iters=num_iters)
         terms = loss_fn(output, batch)
+    forward_done = time.perf_counter()
     terms.total.backward()
+    backward_done = time.perf_counter()
     params = [p for p in model.parameters() if p.grad is not None]
     max_norm = grad_clip if grad_clip > 0 else math.inf
     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
@@ -174,7 +181,10 @@ def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Opt
         optimizer.zero_grad(set_to_none=True)
     else:
         optimizer.step()
-    return StepResult(losses=terms.as_floats(), grad_norm=grad_norm, skipped=skipped)
+    times = {'forward': forward_done - start, 'backward': backward_done - forward_done,
+             'update': time.perf_counter() - backward_done}
+    return StepResult(losses=terms.as_floats(), grad_norm=grad_norm, skipped=skipped,
+                      times_s=times)
 
 
 @dataclass

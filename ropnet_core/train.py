@@ -75,6 +75,7 @@ from ropnet_core.data.pairs import PairDataset
 from ropnet_core.data.procedural import ensure_dataset
 from ropnet_core.engine import (
     Predictions,
+    StepResult,
     batch_to_device,
     predict,
     resolve_device,
@@ -107,10 +108,13 @@ STATE_KIND = 'ropnet-train-state'
 VALIDATION_SEED = 20240
 """Seed of the fixed validation pairs, independent of the training seed so runs compare."""
 TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'rot_scale', 'total', 'fin', 'init', 'ol', 'sim',
-                'grad_norm', 'skipped', 'step_time_s', 'data_time_s')
+                'grad_norm', 'skipped', 'step_time_s', 'data_time_s', 'forward_s', 'backward_s',
+                'update_s')
 """Columns of ``train_log.csv``; ``rot_scale`` is the rotation curriculum's angle scale (1 when
 it is off), ``data_time_s`` the wait for the batch (0 when the loader keeps up), ``step_time_s``
-the rest of the step."""
+the rest of the step, of which ``forward_s`` (forward and loss), ``backward_s`` and ``update_s``
+(clipping and the optimiser) are :func:`train_step`'s parts and the remainder is the loop's own
+work (moving the batch, the curriculum, logging)."""
 VAL_FIELDS = ('epoch', 'global_step', 'train_loss', 'count', 'error_r_mean', 'error_r_median',
               'error_t_mean', 'error_t_median', 'mae_r_mean', 'mae_t_mean', 'recall_1deg',
               'recall_5deg', 'overlap_precision_cg', 'overlap_recall_cg',
@@ -689,7 +693,7 @@ class _Trainer:
                 self.epoch_loss[1] += 1
             else:
                 LOG.warning('step %d: non-finite gradients, update skipped', self.global_step)
-            self._log_step(losses, lr, rot_scale, result.grad_norm, result.skipped,
+            self._log_step(losses, lr, rot_scale, result,
                            time.perf_counter() - start, data_time, bar)
             if self.options.checkpoint_every > 0 \
                     and self.global_step % self.options.checkpoint_every == 0:
@@ -709,8 +713,7 @@ class _Trainer:
         return dict(zip(names, (packed / self.dist.world_size).tolist()))
 
     def _log_step(self, losses: dict[str, float], lr: float, rot_scale: float,
-                  grad_norm: float, skipped: bool,
-                  step_time: float, data_time: float, bar: tqdm) -> None:
+                  result: StepResult, step_time: float, data_time: float, bar: tqdm) -> None:
         bar.update(1)
         if not self.dist.is_main:
             return
@@ -719,14 +722,15 @@ class _Trainer:
                         lr=f'{lr:.2e}', refresh=False)
         assert self.train_log is not None
         self.train_log.write({'global_step': self.global_step, 'epoch': self.epoch, 'lr': lr,
-                              'rot_scale': rot_scale,
-                              **losses, 'grad_norm': grad_norm, 'skipped': int(skipped),
-                              'step_time_s': step_time, 'data_time_s': data_time})
+                              'rot_scale': rot_scale, **losses,
+                              'grad_norm': result.grad_norm, 'skipped': int(result.skipped),
+                              'step_time_s': step_time, 'data_time_s': data_time,
+                              **{f'{name}_s': value for name, value in result.times_s.items()}})
         if self.tb is not None:
             for name, value in losses.items():
                 self.tb.add_scalar(f'train/loss_{name}', value, self.global_step)
             self.tb.add_scalar('train/lr', lr, self.global_step)
-            self.tb.add_scalar('train/grad_norm', grad_norm, self.global_step)
+            self.tb.add_scalar('train/grad_norm', result.grad_norm, self.global_step)
 
     def _validate(self) -> dict[str, float]:
         """The paper's metrics on the validation pairs; every rank takes part, all get them."""

@@ -269,6 +269,10 @@ def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path,
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     assert all(math.isfinite(float(r['total'])) and r['skipped'] == '0' for r in rows)
     assert all(float(r['sim']) > 0 for r in rows)
+    # The step's parts are logged and add up to no more than the whole step.
+    parts = ('forward_s', 'backward_s', 'update_s')
+    assert all(all(float(r[p]) > 0 for p in parts) and
+               sum(float(r[p]) for p in parts) <= float(r['step_time_s']) for r in rows)
     assert math.isfinite(summary.last_val['error_r_mean'])
     record = yaml.safe_load((tmp_path / 'run' / 'config.yaml').read_text())
     assert record['run']['train_num_points'] == 32 and record['pairs']['num_points'] == 64
