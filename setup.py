@@ -39,7 +39,7 @@ setup(
     extras_require={
         # rclpy and the message packages as PyPI wheels, for use without an apt ROS install.
         'ros': ['ros-jazzy-rclpy[fastrtps]==7.1.6', 'ros-jazzy-common-interfaces==5.3.6'],
-        # TensorBoard event files from ropnet-train (its logger is skipped with a warning without it).
+        # TensorBoard event files from ropnet-train (skipped with a warning without it).
         'train': ['tensorboard'],
         # colcon builds the package in the packaging test; the training tests check TensorBoard.
         'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'tensorboard'],

@@ -21,10 +21,11 @@ register_node:
       refine: true
       refine_objective: symmetric  # or plane
       min_fitness: 0.3
-      min_condition_ratio: 0.03  # invalid when the geometry leaves a motion unconstrained
+      min_condition_ratio: 0.02  # invalid when the geometry leaves a motion unconstrained
     tracking:
       max_invalid_in_row: 5
       reset_restarts_pose: false
+      motion_prior: constant_velocity  # or none: the network's estimate is the only start
     covariance:
       position_m2: 1.0e-4
       rotation_rad2: 1.0e-4

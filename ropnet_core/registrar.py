@@ -7,7 +7,9 @@
    source of one pair and the target of the next;
 2. normalise the pair with ONE similarity into the unit sphere the network was trained in, run
    ROPNet, and bring its transform back to metres exactly (``T = S^-1 T_n S``);
-3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`);
+3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`), starting from
+   the network's transform or, when the caller has one (``initial``, e.g. a constant-velocity
+   motion prior) and it explains more of the source, from that;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -114,10 +116,11 @@ class RegistrarConfig:
     """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
-    min_condition_ratio: float = 0.03
+    min_condition_ratio: float = 0.02
     """A registration whose point-to-plane information matrix has a smallest / largest
     eigenvalue ratio below this is invalid (degenerate geometry); 0 = off. The ill-posed scenes
-    of test/test_hardening_node.py give <= 0.013 (corridor), well-posed rooms >= 0.08."""
+    of test/test_hardening_node.py give <= 0.013 (corridor), well-posed rooms >= 0.08 and the
+    simulated street's frames 0.027-0.06 (docs/hardening.md)."""
     fitness_distance_voxels: float = 1.0
     """A moved source point within this many voxels of the target is an inlier."""
     num_iters: int | None = None
@@ -211,6 +214,8 @@ class Registration:
             geometry is not degenerate.
         reason: why ``valid`` is False ('' otherwise).
         T_coarse: (4, 4) float64 the network's estimate before refinement (m).
+        start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
+            caller's guess, which had the higher fitness).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -226,6 +231,7 @@ class Registration:
     reason: str = ''
     T_coarse: np.ndarray = field(default_factory=lambda: np.eye(4))
     condition_ratio: float = 0.0
+    start: str = 'network'
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -305,22 +311,34 @@ class Registrar:
             min_points=c.min_points, seed=c.seed)
 
     def register(self, source: np.ndarray | PreparedCloud,
-                 target: np.ndarray | PreparedCloud) -> Registration:
+                 target: np.ndarray | PreparedCloud,
+                 initial: np.ndarray | None = None) -> Registration:
         """Estimate ``T_target_source`` (see the module docstring).
 
         Args:
             source: the cloud to move, (N, 3) / (N, 6) array or :class:`PreparedCloud`.
             target: the reference cloud, likewise.
+            initial: optional (4, 4) rigid guess of ``T_target_source`` (m), e.g. the last
+                relative motion of a sequence. The refinement starts from it instead of the
+                network's estimate when it explains more of the source (higher fitness); the
+                network still runs and ``T_coarse`` is its estimate.
 
         Returns:
             :class:`Registration`; an unusable estimate comes back with ``valid`` False.
 
         Raises:
-            InputError: an array cannot be prepared (see :meth:`prepare`).
+            InputError: an array cannot be prepared (see :meth:`prepare`), or ``initial`` is
+                not a finite (4, 4) rigid transform.
         """
         start = time.perf_counter()
         timings: dict[str, float] = {}
         cfg = self.config
+        if initial is not None:
+            initial = np.asarray(initial, dtype=np.float64)
+            if rigidity_error(initial) > RIGID_TOL:
+                raise InputError('initial must be a finite (4, 4) rigid transform, got '
+                                 f'{np.array2string(initial, precision=3)}')
+            initial = project_to_rotation(initial)
 
         # Prepare (work already done for a PreparedCloud is not repeated).
         src = source if isinstance(source, PreparedCloud) else self.prepare(source)
@@ -337,6 +355,9 @@ class Registrar:
         overlap_score = src.input_values(overlap)
         representative_idx = src.dense_to_input[src.sample_idx[representative]]
 
+        network_ok = rigidity_error(T_coarse) <= RIGID_TOL
+        start_name = 'network'
+
         def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
                    ratio: float = 0.0) -> Registration:
             timings['total'] = time.perf_counter() - start
@@ -344,14 +365,13 @@ class Registrar:
                 T_target_source=T, overlap_score=overlap_score,
                 representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
                 timings_s=timings, valid=not reason, reason=reason,
-                T_coarse=T_coarse if np.isfinite(T_coarse).all() else np.eye(4),
-                condition_ratio=ratio)
+                T_coarse=project_to_rotation(T_coarse) if network_ok else np.eye(4),
+                condition_ratio=ratio, start=start_name)
 
-        if rigidity_error(T_coarse) > RIGID_TOL:
+        if not network_ok and initial is None:
             timings['refine'] = 0.0
             return result(np.eye(4), 0.0, float('inf'),
                           'the network returned a non-finite or non-rigid transform')
-        T_coarse = project_to_rotation(T_coarse)
 
         # Refinement on the dense clouds; distances in voxels of the coarser cloud.
         tick = time.perf_counter()
@@ -360,11 +380,19 @@ class Registrar:
         final_gate = cfg.refine_final_corr_voxels * voxel
         icp_subset = self._icp_subset(src)
         icp_source = src.points[icp_subset]
-        T = T_coarse
+        T = project_to_rotation(T_coarse) if network_ok else initial
+        if initial is not None and network_ok:
+            # The caller's guess wins when more of the source lands on the target from it.
+            network_fit = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
+            initial_fit = alignment_quality(icp_source, tgt.tree, initial, fitness_dist)
+            if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
+                T = initial
+        if T is initial:
+            start_name = 'initial'
         information = None
         if cfg.refine and cfg.refine_max_iters > 0:
             icp = point_to_plane_icp(
-                icp_source, tgt.points, tgt.normals, T_coarse,
+                icp_source, tgt.points, tgt.normals, T,
                 max_corr_dist=cfg.refine_max_corr_voxels * voxel, final_corr_dist=final_gate,
                 fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree,
                 source_normals=src.normals[icp_subset] if cfg.refine_objective == 'symmetric'
@@ -377,7 +405,7 @@ class Registrar:
             else:
                 fitness, rmse = icp.initial_fitness, icp.initial_rmse
         else:
-            fitness, rmse = alignment_quality(icp_source, tgt.tree, T_coarse, fitness_dist)
+            fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
         if information is None:
             # Not refined (or refinement discarded): the same matrix at the kept estimate, with
             # the final ICP gate, so the degeneracy check does not depend on ``refine``.

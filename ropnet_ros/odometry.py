@@ -16,6 +16,10 @@ Rules:
       from where it was.
     * A stamp earlier than the previous one (a bag looping) resets the tracker; the pose then
       restarts at identity or continues, by ``restart_pose_on_reset``.
+    * With ``motion_prior='constant_velocity'`` (the default) the last relative motion, scaled
+      to the time since the reference frame, is handed to the registrar as ``initial``: a
+      guess it refines from when that fits better than the network's estimate. A reset or a
+      re-initialisation forgets it.
 """
 
 from __future__ import annotations
@@ -25,17 +29,20 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_core.registrar import RIGID_TOL, rigidity_error
 
 __all__ = [
+    'MOTION_PRIORS',
     'FrameTracker',
     'RegistrarLike',
     'RegistrationLike',
     'TrackResult',
     'TrackStatus',
     'TrackerConfig',
+    'scale_motion',
 ]
 
 
@@ -62,9 +69,49 @@ class RegistrarLike(Protocol):
         """Preprocess one cloud ``(N, 3)`` or ``(N, 6)`` so that it can be reused."""
         ...
 
-    def register(self, source: Any, target: Any) -> RegistrationLike:
-        """Register ``source`` onto ``target`` (both prepared)."""
+    def register(self, source: Any, target: Any,
+                 initial: np.ndarray | None = None) -> RegistrationLike:
+        """Register ``source`` onto ``target`` (both prepared); ``initial`` is an optional
+        (4, 4) guess of ``T_target_source``."""
         ...
+
+
+MOTION_PRIORS = ('constant_velocity', 'none')
+MAX_PRIOR_EXTRAPOLATION = 5.0
+"""The prior extrapolates the last motion over at most this many times its duration (after
+dropped frames); farther than that it is a guess no better than the network's."""
+
+
+def _left_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """(3, 3) ``V`` of the SE(3) exponential: ``exp([w, u]) = [R(w) | V(w) u]``."""
+    theta = float(np.linalg.norm(rotvec))
+    K = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]],
+                  [-rotvec[1], rotvec[0], 0.0]])
+    if theta < 1e-6:  # series: 1/2 - theta^2/24 and 1/6 - theta^2/120
+        a, b = 0.5 - theta**2 / 24.0, 1.0 / 6.0 - theta**2 / 120.0
+    else:
+        a, b = (1.0 - np.cos(theta)) / theta**2, (theta - np.sin(theta)) / theta**3
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
+    """The rigid motion ``T`` extrapolated (or shortened) to ``factor`` times its duration at
+    constant velocity (constant twist): ``exp(factor * log(T))``, so ``scale_motion(T, 2)`` is
+    ``T @ T``.
+
+    Args:
+        T: (4, 4) rigid transform (rotation angle below pi).
+        factor: >= 0.
+
+    Returns:
+        (4, 4) float64 rigid transform (identity for ``factor`` 0, ``T`` for 1).
+    """
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    twist_t = np.linalg.solve(_left_jacobian(rotvec), np.asarray(T[:3, 3], dtype=np.float64))
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(factor * rotvec).as_matrix()
+    out[:3, 3] = _left_jacobian(factor * rotvec) @ (factor * twist_t)
+    return out
 
 
 class TrackStatus(str, enum.Enum):
@@ -89,14 +136,20 @@ class TrackerConfig:
             the reference (the pose continues).
         restart_pose_on_reset: on a reset (requested or backwards stamp) restart the pose at
             identity instead of continuing from the last pose.
+        motion_prior: ``'constant_velocity'``: offer the registrar the last relative motion,
+            scaled to the elapsed time, as its initial guess; ``'none'``: no guess.
     """
 
     max_invalid_in_row: int = 5
     restart_pose_on_reset: bool = False
+    motion_prior: str = 'constant_velocity'
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:
             raise InputError(f'max_invalid_in_row must be >= 1, got {self.max_invalid_in_row}')
+        if self.motion_prior not in MOTION_PRIORS:
+            raise InputError(f'motion_prior must be one of {MOTION_PRIORS}, '
+                             f'got {self.motion_prior!r}')
 
 
 @dataclass(frozen=True)
@@ -146,6 +199,8 @@ class FrameTracker:
         self.num_invalid_in_row = 0
         self.num_resets = 0
         self.num_reinitialisations = 0
+        self._motion: tuple[np.ndarray, float] | None = None
+        """The last valid relative motion and the seconds it took (the motion prior)."""
 
     @property
     def T_odom_current(self) -> np.ndarray:
@@ -210,8 +265,13 @@ class FrameTracker:
         # Register current (source) onto the reference (target).
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
         last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
+        prior = self._prior(dt_s)
         try:
-            registration = self.registrar.register(prepared, self._reference)
+            if prior is None:
+                registration = self.registrar.register(prepared, self._reference)
+            else:
+                registration = self.registrar.register(prepared, self._reference,
+                                                       initial=prior)
             valid = bool(registration.valid)
             reason = '' if valid else (str(registration.reason) or 'invalid')
             if valid and rigidity_error(registration.T_target_source) > RIGID_TOL:
@@ -230,6 +290,7 @@ class FrameTracker:
         if valid:
             T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
             self._T_odom = self._T_odom @ T_prev_current
+            self._motion = (T_prev_current.copy(), dt_s)
             self.num_invalid_in_row = 0
             self._reference, self._reference_stamp_ns = prepared, stamp_ns
             return TrackResult(T_odom_current=self._T_odom.copy(),
@@ -248,7 +309,19 @@ class FrameTracker:
                            status=TrackStatus.INVALID, dt_s=dt_s, reinitialised=reinitialised,
                            reason=reason)
 
+    def _prior(self, dt_s: float) -> np.ndarray | None:
+        """The constant-velocity guess of the current frame's motion from the reference, or
+        None (no prior configured, no motion yet, or no usable time base)."""
+        if self.config.motion_prior == 'none' or self._motion is None:
+            return None
+        T_last, dt_last = self._motion
+        if dt_last <= 0.0 or dt_s <= 0.0:
+            # Equal stamps: no time base to scale by; the last motion is the best guess.
+            return T_last.copy()
+        return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
+
     def _take_reference(self, prepared: Any, stamp_ns: int) -> None:
+        self._motion = None
         self._reference = prepared
         self._reference_stamp_ns = stamp_ns
         self._last_stamp_ns = stamp_ns

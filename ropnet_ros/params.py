@@ -20,6 +20,7 @@ from ropnet_ros.errors import ParameterError
 
 if TYPE_CHECKING:
     from ropnet_core.registrar import Registrar
+    from ropnet_ros.odometry import TrackerConfig
 
 __all__ = [
     'PARAMETERS',
@@ -30,6 +31,7 @@ __all__ = [
     'default_values',
     'nested_defaults',
     'registrar_config_kwargs',
+    'tracker_config',
 ]
 
 ParameterValue = bool | int | float | str
@@ -122,7 +124,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('registration.min_fitness', 0.3,
                   'registrations with a lower inlier fraction are invalid', read_only=True,
                   min_value=0.0, max_value=1.0),
-    ParameterSpec('registration.min_condition_ratio', 0.03,
+    ParameterSpec('registration.min_condition_ratio', 0.02,
                   'registrations whose point-to-plane information matrix is worse conditioned '
                   '(smallest / largest eigenvalue) are invalid: planes, corridors; 0: off',
                   read_only=True, min_value=0.0, max_value=1.0),
@@ -132,6 +134,11 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('tracking.reset_restarts_pose', False,
                   'a reset (service or backwards stamp) restarts the pose at identity instead '
                   'of continuing'),
+    ParameterSpec('tracking.motion_prior', 'constant_velocity',
+                  "'constant_velocity': the last motion, scaled to the elapsed time, is a "
+                  "second start for the refinement (kept when it fits better than the "
+                  "network's estimate); 'none': the network's estimate only",
+                  choices=('constant_velocity', 'none')),
     ParameterSpec('covariance.position_m2', 1e-4, 'pose variance of x, y, z (m^2)',
                   min_value=1e-12, max_value=1e6),
     ParameterSpec('covariance.rotation_rad2', 1e-4, 'pose variance of roll, pitch, yaw (rad^2)',
@@ -194,6 +201,7 @@ class NodeSettings:
     min_condition_ratio: float
     max_invalid_in_row: int
     reset_restarts_pose: bool
+    motion_prior: str
     pose_variances: tuple[float, ...]
     """(6,) x, y, z (m^2), roll, pitch, yaw (rad^2)."""
     twist_variances: tuple[float, ...]
@@ -245,6 +253,7 @@ class NodeSettings:
             min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],
             reset_restarts_pose=v['tracking.reset_restarts_pose'],
+            motion_prior=v['tracking.motion_prior'],
             pose_variances=(position,) * 3 + (rotation,) * 3,
             twist_variances=(linear,) * 3 + (angular,) * 3,
             scale_covariance_by_quality=v['covariance.scale_by_quality'],
@@ -286,6 +295,15 @@ def build_registrar(settings: NodeSettings) -> Registrar:
 
     names = [f.name for f in dataclasses.fields(RegistrarConfig)]
     return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
+
+
+def tracker_config(settings: NodeSettings) -> TrackerConfig:
+    """The frame tracker's config from the node's ``tracking.*`` parameters (node and replay)."""
+    from ropnet_ros.odometry import TrackerConfig
+
+    return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
+                         restart_pose_on_reset=settings.reset_restarts_pose,
+                         motion_prior=settings.motion_prior)
 
 
 def nested_defaults() -> dict[str, Any]:

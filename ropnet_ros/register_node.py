@@ -74,11 +74,16 @@ from ropnet_ros.messages import build_frame_outputs, rclpy_message_types, stamp_
 from ropnet_ros.odometry import (
     FrameTracker,
     RegistrarLike,
-    TrackerConfig,
     TrackResult,
     TrackStatus,
 )
-from ropnet_ros.params import PARAMETERS, NodeSettings, ParameterSpec, build_registrar
+from ropnet_ros.params import (
+    PARAMETERS,
+    NodeSettings,
+    ParameterSpec,
+    build_registrar,
+    tracker_config,
+)
 from ropnet_ros.pointcloud2 import cloud_to_xyz
 
 __all__ = ['NodeStats', 'RegisterNode', 'TransformBroadcasterLike', 'main']
@@ -173,7 +178,7 @@ class RegisterNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
-        self.tracker = FrameTracker(self._registrar, self._tracker_config(self._settings))
+        self.tracker = FrameTracker(self._registrar, tracker_config(self._settings))
         self._tf_broadcaster = tf_broadcaster
         self._tf_unavailable_warned = False
         self._previous_frame_id = ''
@@ -241,14 +246,9 @@ class RegisterNode(Node):
         values = dict(self._settings.values)
         values.update({p.name: p.value for p in parameters})
         self._settings = NodeSettings.from_values(values)
-        self.tracker.config = self._tracker_config(self._settings)
+        self.tracker.config = tracker_config(self._settings)
         if self._settings.publish_tf:
             self._ensure_tf_broadcaster()
-
-    @staticmethod
-    def _tracker_config(settings: NodeSettings) -> TrackerConfig:
-        return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
-                             restart_pose_on_reset=settings.reset_restarts_pose)
 
     def _ensure_tf_broadcaster(self) -> None:
         if self._tf_broadcaster is not None or self._tf_unavailable_warned:

@@ -55,11 +55,10 @@ from ropnet_ros.messages import (
 from ropnet_ros.odometry import (
     FrameTracker,
     RegistrarLike,
-    TrackerConfig,
     TrackResult,
     TrackStatus,
 )
-from ropnet_ros.params import NodeSettings, nested_defaults
+from ropnet_ros.params import NodeSettings, nested_defaults, tracker_config
 from ropnet_ros.params import build_registrar as default_registrar
 from ropnet_ros.pointcloud2 import cloud_to_xyz
 from ropnet_ros.simulate import prepare_output_dir, storage_plugin
@@ -166,11 +165,6 @@ def load_parameters(source: str | Path | Mapping[str, Any] | None) -> NodeSettin
     if not isinstance(values, Mapping):
         raise InputError(f'{origin}: ros__parameters must be a mapping')
     return NodeSettings.from_values(_flatten(values))
-
-
-def _tracker_config(settings: NodeSettings) -> TrackerConfig:
-    return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
-                         restart_pose_on_reset=settings.reset_restarts_pose)
 
 
 def _parameters_yaml(settings: NodeSettings) -> str:
@@ -590,7 +584,7 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
 
         summary = ReplaySummary(input=str(input_path), output=str(output), topic=cloud_topic,
                                 storage=storage, parameters=dict(settings.values))
-        frames = _FrameLoop(FrameTracker(registrar, _tracker_config(settings)), settings,
+        frames = _FrameLoop(FrameTracker(registrar, tracker_config(settings)), settings,
                             typestore, types, summary, on_frame)
         failure: DatasetError | None = None
         start = time.perf_counter()

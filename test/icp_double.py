@@ -57,6 +57,7 @@ class IcpRegistrar:
         self.min_fitness = min_fitness
         self.num_representative = num_representative
         self.prepared_count = 0
+        self.initials: list[np.ndarray | None] = []
 
     def prepare(self, cloud: np.ndarray) -> PreparedCloud:
         points = np.asarray(cloud, dtype=np.float64)[:, :3]
@@ -67,7 +68,10 @@ class IcpRegistrar:
         self.prepared_count += 1
         return PreparedCloud(points=points, tree=cKDTree(points))
 
-    def register(self, source: PreparedCloud, target: PreparedCloud) -> Registration:
+    def register(self, source: PreparedCloud, target: PreparedCloud,
+                 initial: np.ndarray | None = None) -> Registration:
+        """ICP from identity; ``initial`` (a motion prior) is recorded, not used."""
+        self.initials.append(initial)
         start = time.perf_counter()
         T = np.eye(4)
         src = source.points
@@ -107,12 +111,15 @@ class ScriptedRegistrar:
     def __init__(self, registrations: list[Registration]) -> None:
         self.registrations = list(registrations)
         self.calls: list[tuple[object, object]] = []
+        self.initials: list[np.ndarray | None] = []
 
     def prepare(self, cloud: np.ndarray) -> np.ndarray:
         return np.asarray(cloud)
 
-    def register(self, source: object, target: object) -> Registration:
+    def register(self, source: object, target: object,
+                 initial: np.ndarray | None = None) -> Registration:
         self.calls.append((source, target))
+        self.initials.append(initial)
         return self.registrations.pop(0)
 
 

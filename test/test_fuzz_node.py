@@ -390,11 +390,12 @@ class ChaosRegistrar(GuardedIcpRegistrar):
         super().__init__()
         self.plan: tuple[str, Any] = ('honest', None)
 
-    def register(self, source: PreparedCloud, target: PreparedCloud) -> Registration:
+    def register(self, source: PreparedCloud, target: PreparedCloud,
+                 initial: np.ndarray | None = None) -> Registration:
         kind, value = self.plan
         if kind == 'raise':
             raise value
-        honest = super().register(source, target)
+        honest = super().register(source, target, initial)
         if kind == 'honest':
             return honest
         return replace(honest, **value)

@@ -40,7 +40,7 @@ class StillRegistrar:
     def prepare(self, cloud: np.ndarray) -> np.ndarray:
         return np.asarray(cloud)
 
-    def register(self, source: np.ndarray, target: np.ndarray) -> Any:
+    def register(self, source: np.ndarray, target: np.ndarray, initial: Any = None) -> Any:
         return SimpleNamespace(T_target_source=np.eye(4), valid=True, reason='', fitness=1.0,
                                inlier_rmse=0.0, overlap_score=np.full(len(source), 0.5),
                                representative_idx=np.arange(min(3, len(source))),

@@ -133,8 +133,8 @@ class DegeneracyGate:
     def prepare(self, cloud: np.ndarray) -> Any:
         return self.registrar.prepare(cloud)
 
-    def register(self, source: Any, target: Any) -> Any:
-        registration = self.registrar.register(source, target)
+    def register(self, source: Any, target: Any, initial: Any = None) -> Any:
+        registration = self.registrar.register(source, target, initial)
         distance = self.max_distance_m
         if distance is None:
             distance = self.registrar.config.refine_max_corr_voxels * max(

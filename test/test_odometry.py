@@ -14,7 +14,7 @@ from icp_double import (
 )
 
 from ropnet_core.errors import InputError, RegistrationError
-from ropnet_ros.odometry import FrameTracker, TrackerConfig, TrackStatus
+from ropnet_ros.odometry import FrameTracker, TrackerConfig, TrackStatus, scale_motion
 
 SECOND_NS = 1_000_000_000
 
@@ -130,7 +130,8 @@ def test_valid_flag_with_non_rigid_transform_is_invalid() -> None:
 
 def test_registration_error_counts_as_invalid() -> None:
     class Failing(ScriptedRegistrar):
-        def register(self, source: object, target: object) -> Registration:
+        def register(self, source: object, target: object,
+                     initial: np.ndarray | None = None) -> Registration:
             raise RegistrationError('no correspondences')
 
     tracker = FrameTracker(Failing([]))
@@ -143,8 +144,9 @@ def test_registration_error_counts_as_invalid() -> None:
 class Raising(ScriptedRegistrar):
     """Registers as scripted, but raises the exceptions in the script."""
 
-    def register(self, source: object, target: object) -> Registration:
-        outcome = super().register(source, target)
+    def register(self, source: object, target: object,
+                 initial: np.ndarray | None = None) -> Registration:
+        outcome = super().register(source, target, initial)
         if isinstance(outcome, BaseException):
             raise outcome
         return outcome
@@ -238,3 +240,44 @@ def test_reset_request_makes_next_frame_reference() -> None:
 def test_config_validation() -> None:
     with pytest.raises(InputError, match='max_invalid_in_row must be >= 1'):
         TrackerConfig(max_invalid_in_row=0)
+
+
+def test_constant_velocity_prior_is_the_last_motion_scaled_to_the_elapsed_time() -> None:
+    step = make_transform((0.0, 0.0, 4.0), (0.3, 0.1, 0.0))
+    registrar = ScriptedRegistrar([good(step), good(step), bad(), good(step), good(step)])
+    tracker = FrameTracker(registrar)
+    tracker.process(frame(0), 0)
+    tracker.process(frame(1), SECOND_NS)  # no motion known yet: no prior
+    tracker.process(frame(2), 2 * SECOND_NS)  # 1 s after the reference: the last motion
+    tracker.process(frame(3), 3 * SECOND_NS)  # invalid; frame 2 stays the reference
+    tracker.process(frame(4), 4 * SECOND_NS)  # 2 s after frame 2: twice the motion
+    assert registrar.initials[0] is None
+    np.testing.assert_allclose(registrar.initials[1], step, atol=1e-12)
+    np.testing.assert_allclose(registrar.initials[3], step @ step, atol=1e-9)
+    # A reset forgets the motion: the first registration after it has no prior.
+    tracker.reset()
+    tracker.process(frame(5), 5 * SECOND_NS)
+    tracker.process(frame(6), 6 * SECOND_NS)
+    assert len(registrar.initials) == 5 and registrar.initials[4] is None
+
+
+def test_motion_prior_none_never_offers_a_guess() -> None:
+    step = make_transform((0.0, 0.0, 4.0), (0.3, 0.1, 0.0))
+    registrar = ScriptedRegistrar([good(step)] * 3)
+    tracker = FrameTracker(registrar, TrackerConfig(motion_prior='none'))
+    for i in range(4):
+        tracker.process(frame(i), i * SECOND_NS)
+    assert registrar.initials == [None, None, None]
+    with pytest.raises(InputError, match='motion_prior'):
+        TrackerConfig(motion_prior='kalman')
+
+
+def test_scale_motion_is_the_constant_twist_extrapolation() -> None:
+    T = make_transform((3.0, -8.0, 20.0), (1.2, -0.4, 0.3))
+    np.testing.assert_allclose(scale_motion(T, 1.0), T, atol=1e-12)
+    np.testing.assert_allclose(scale_motion(T, 0.0), np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(scale_motion(T, 3.0), T @ T @ T, atol=1e-9)
+    half = scale_motion(T, 0.5)
+    np.testing.assert_allclose(half @ half, T, atol=1e-9)
+    tiny = make_transform((1e-8, 0.0, 0.0), (0.5, 0.0, 0.0))
+    np.testing.assert_allclose(scale_motion(tiny, 2.0), tiny @ tiny, atol=1e-12)

@@ -74,9 +74,9 @@ class SlowRegistrar(IcpRegistrar):
         super().__init__()
         self.delay_s = delay_s
 
-    def register(self, source: Any, target: Any) -> Registration:
+    def register(self, source: Any, target: Any, initial: Any = None) -> Registration:
         time.sleep(self.delay_s)
-        return super().register(source, target)
+        return super().register(source, target, initial)
 
 
 @pytest.fixture(scope='module')
@@ -334,8 +334,11 @@ def test_invalid_registration_keeps_pose(make_harness: Callable[..., Harness]) -
     assert [stamp_ns(m) for m in harness.odometry] == [10**9, 2 * 10**9, 4 * 10**9]
     np.testing.assert_allclose(pose_of(harness.odometry[-1]), step @ step, atol=1e-9)
     assert harness.node.stats.invalid == 1
+    # Wait for this call's message: on a slow machine the periodic timer may have published
+    # one before the frames above were processed.
+    published = len(harness.diagnostics)
     harness.node.publish_diagnostics()
-    harness.wait_until(lambda: len(harness.diagnostics) >= 1)
+    harness.wait_until(lambda: len(harness.diagnostics) > published)
     values = {kv.key: kv.value for kv in harness.diagnostics[-1].status[0].values}
     assert values['invalid registrations'] == '1'
 
@@ -357,8 +360,11 @@ def test_malformed_message_counted_nothing_published(make_harness: Callable[...,
     assert not harness.odometry and not harness.relative and not harness.overlap
     assert harness.node.process_cloud(cloud_msg(points, 4 * 10**9)).status is TrackStatus.FIRST
 
+    # Wait for this call's message: on a slow machine the periodic timer may have published
+    # one before the frames above were processed.
+    published = len(harness.diagnostics)
     harness.node.publish_diagnostics()
-    harness.wait_until(lambda: len(harness.diagnostics) >= 1)
+    harness.wait_until(lambda: len(harness.diagnostics) > published)
     status = harness.diagnostics[-1].status[0]
     values = {kv.key: kv.value for kv in status.values}
     assert values['malformed messages'] == '2' and values['refused clouds'] == '1'
@@ -451,7 +457,7 @@ def test_tf_switch_and_missing_tf2_ros(make_harness: Callable[..., Harness]) -> 
 
 def test_worker_survives_unexpected_error(make_harness: Callable[..., Harness]) -> None:
     class Broken(IcpRegistrar):
-        def register(self, source: Any, target: Any) -> Registration:
+        def register(self, source: Any, target: Any, initial: Any = None) -> Registration:
             raise RuntimeError('boom')
 
     harness = make_harness(Broken(), parameters={'qos.reliability': 'reliable'})

@@ -125,7 +125,7 @@ def test_config_from_yaml_dict():
     assert config.max_range_m == 30.0 and config.refine is False
     assert config.checkpoint == 'weights.pt'
     assert RegistrarConfig().num_points == 717
-    assert RegistrarConfig().min_condition_ratio == 0.03
+    assert RegistrarConfig().min_condition_ratio == 0.02
     assert RegistrarConfig().refine_objective == 'symmetric'
     assert RegistrarConfig().bf16 is None  # auto: native bf16 hardware only
 
@@ -402,7 +402,7 @@ def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
     assert 0.0 <= registration.condition_ratio < 0.015
     assert registration.reason.startswith('degenerate geometry: ')
     assert registration.reason.endswith(
-        f'condition ratio {registration.condition_ratio:.2g} < min_condition_ratio 0.03')
+        f'condition ratio {registration.condition_ratio:.2g} < min_condition_ratio 0.02')
     # 0 switches the check off: the same registration is then valid.
     off = Registrar(RegistrarConfig(refine=refine, min_condition_ratio=0.0,
                                     **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4)))
@@ -417,12 +417,12 @@ def test_well_posed_room_passes_the_degeneracy_check(scan_pair, refine):
     registrar = Registrar(RegistrarConfig(refine=refine), model=IcpNetwork())
     registration = registrar.register(source, target)
     assert registration.valid, registration.reason
-    assert registration.condition_ratio > 2 * 0.03
+    assert registration.condition_ratio > 0.06
     rng = np.random.default_rng(3)
     box = Registrar(RegistrarConfig(refine=refine, **DEGENERACY_CONFIG),
                     model=FixedNetwork(np.eye(4))).register(box_scene(rng), box_scene(rng))
     assert box.valid, box.reason
-    assert box.condition_ratio > 2 * 0.03
+    assert box.condition_ratio > 0.06
 
 
 def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
@@ -433,3 +433,48 @@ def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
     registration = far.register(source + [50.0, 0.0, 0.0], target)
     assert registration.condition_ratio == 0.0
     assert registration.reason.startswith('fitness 0.000')
+
+
+# ------------------------------------------------------------------------------------------
+# A caller's initial guess (the tracker's motion prior)
+
+
+def test_initial_guess_is_refined_when_it_fits_better_than_the_network(scan_pair):
+    source, target, T_gt = scan_pair
+    network = FixedNetwork(transform((0, 0, 120), (0.4, 0, 0)))  # far beyond ICP's basin
+    registrar = Registrar(RegistrarConfig(), model=network)
+    alone = registrar.register(source, target)
+    guess = T_gt @ transform((0.5, -0.5, 1.0), (0.03, -0.02, 0.0))
+    helped = registrar.register(source, target, initial=guess)
+    assert alone.start == 'network' and errors(alone.T_target_source, T_gt)[0] > 10.0
+    assert helped.start == 'initial' and helped.valid
+    assert errors(helped.T_target_source, T_gt)[0] < 0.3
+    # T_coarse stays the network's estimate.
+    np.testing.assert_allclose(helped.T_coarse, alone.T_coarse, atol=1e-12)
+
+
+def test_a_worse_initial_guess_does_not_override_a_good_network(scan_pair):
+    source, target, T_gt = scan_pair
+    registrar = Registrar(RegistrarConfig(), model=IcpNetwork())
+    wrong = transform((0, 0, -30), (1.0, 1.0, 0.0))
+    registration = registrar.register(source, target, initial=wrong)
+    assert registration.start == 'network' and registration.valid
+    assert errors(registration.T_target_source, T_gt)[0] < 0.3
+
+
+def test_initial_guess_rescues_a_broken_network_output(scan_pair):
+    source, target, T_gt = scan_pair
+    registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
+    registration = registrar.register(source, target, initial=T_gt)
+    assert registration.start == 'initial' and registration.valid
+    np.testing.assert_array_equal(registration.T_coarse, np.eye(4))
+    assert errors(registration.T_target_source, T_gt)[0] < 0.3
+
+
+@pytest.mark.parametrize('initial', [np.full((4, 4), np.nan), np.diag([2.0, 2.0, 2.0, 1.0]),
+                                     np.eye(3)])
+def test_bad_initial_guesses_are_refused(scan_pair, initial):
+    source, target, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    with pytest.raises(InputError, match='initial must be a finite'):
+        registrar.register(source, target, initial=initial)

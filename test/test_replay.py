@@ -46,7 +46,8 @@ class OracleRegistrar:
         self.prepared += 1
         return np.asarray(cloud), self.poses[key], key in self.invalid
 
-    def register(self, source: tuple, target: tuple) -> Registration:
+    def register(self, source: tuple, target: tuple,
+                 initial: np.ndarray | None = None) -> Registration:
         points, T_world_source, invalid = source
         T_world_target = target[1]
         count = len(points)
