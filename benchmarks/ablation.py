@@ -6,7 +6,8 @@ The budget is a number of optimiser steps (``--steps``; equal pairs seen) or min
 wall time of each row is reported beside it.
 
 Rows are YAML overrides on top of ``config/train_compact.yaml``'s model; the first row is the
-paper's losses and optimiser. Results go to ``RUN_ROOT/ablation.md`` and ``ablation.json``.
+paper's losses and optimiser. Results go to ``RUN_ROOT/ablation.md`` and ``ablation.json``, which
+list every row evaluated under ``RUN_ROOT`` so far.
 
     python benchmarks/ablation.py --data data/procedural --run-root runs/ablation \\
         --steps 300 --threads 1 [--rows paper,dense,...]
@@ -27,29 +28,34 @@ import yaml
 COMPACT_MODEL = {'tfmr': {'num_neighbors': 16, 'local_channels': [32, 64, 96],
                           'attention_channels': 96}}
 
-ROWS: dict[str, tuple[str, dict, list[str]]] = {
+Phases = tuple[tuple[float, list[str]], ...]
+"""(fraction of the budget, extra ropnet-train arguments) per phase; phases after the first
+resume the run."""
+WHOLE: Phases = ((1.0, []),)
+
+ROWS: dict[str, tuple[str, dict, Phases]] = {
     'paper': ("paper's losses, Adam 1e-4", {
-        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-4, 'warmup_steps': 0}}, []),
+        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-4, 'warmup_steps': 0}}, WHOLE),
     'lr': ('+ lr 1e-3 with 200-step warm-up', {
-        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
+        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
     'dense': ('+ dense similarity supervision (InfoNCE, w = 1)', {
-        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
+        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
     'balance': ('+ overlap class balance (positive weight 0.5)', {
         'loss': {'weight_similarity': 1.0, 'overlap_pos_weight': 0.5},
-        'train': {'lr': 1e-3, 'warmup_steps': 200}}, []),
-    'fewpts': ('+ fewer points (512 sampled -> 358 after crop)', {
+        'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
+    'fewpts': ('+ fewer points early (512 sampled -> 358 after crop), then 717', {
         'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
-        ['--num-points', '512']),
+        ((0.5, ['--num-points', '512']), (0.5, []))),
     'curriculum': ('+ rotation curriculum (angles x0.25 -> x1 over 300 steps)', {
         'loss': {'weight_similarity': 1.0},
         'train': {'lr': 1e-3, 'warmup_steps': 200, 'rotation_curriculum_steps': 300,
-                  'rotation_curriculum_start': 0.25}}, []),
+                  'rotation_curriculum_start': 0.25}}, WHOLE),
     'cgfirst': ('+ CG module alone for the first 150 steps', {
         'loss': {'weight_similarity': 1.0},
-        'train': {'lr': 1e-3, 'warmup_steps': 200, 'cg_first_steps': 150}}, []),
+        'train': {'lr': 1e-3, 'warmup_steps': 200, 'cg_first_steps': 150}}, WHOLE),
 }
-"""Row key -> (label, YAML overrides, extra ropnet-train arguments). Rows after ``lr`` add one
-choice each to the ``dense`` row (config/train_compact.yaml's losses and optimiser)."""
+"""Row key -> (label, YAML overrides, phases). Rows after ``lr`` add one choice each to the
+``dense`` row (config/train_compact.yaml's losses and optimiser)."""
 
 
 def run(cmd: list[str], env: dict[str, str], log: Path) -> None:
@@ -75,34 +81,47 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f'unknown rows {unknown}; choose from {sorted(ROWS)}')
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     bindir = Path(sys.executable).parent
-    results = []
     for key in args.rows.split(','):
-        label, overrides, extra = ROWS[key]
+        label, overrides, phases = ROWS[key]
         run_dir = args.run_root / key
         run_dir.mkdir(parents=True, exist_ok=True)
         config = dict(overrides, model=COMPACT_MODEL)
         config['train'] = dict(config['train'], bf16=True)
         cfg_path = run_dir.parent / f'{key}.yaml'
         cfg_path.write_text(yaml.safe_dump(config), encoding='utf-8')
-        if not (run_dir / 'last.pt').exists():
+        steps_done = 0
+        for number, (fraction, extra) in enumerate(phases):
+            steps_done += round(fraction * args.steps)
+            marker = run_dir / f'phase{number}.done'
+            if marker.exists() or (len(phases) == 1 and (run_dir / 'last.pt').exists()):
+                continue
             run([str(bindir / 'ropnet-train'), '--data', args.data, '--run-dir', str(run_dir),
-                 '--config', str(cfg_path),
-                 *(['--max-steps', str(args.steps)] if args.steps > 0 else []),
-                 *(['--time-budget-min', str(args.budget_min)] if args.budget_min else []),
+                 '--config', str(cfg_path), *(['--resume'] if number else []),
+                 *(['--max-steps', str(steps_done)] if args.steps > 0 else []),
+                 *(['--time-budget-min', f'{fraction * args.budget_min:g}']
+                   if args.budget_min else []),
                  '--val-pairs', '0', '--workers', '0', '--no-progress', '--no-tensorboard',
-                 '--checkpoint-every', '50', *extra], env, run_dir.parent / f'{key}.train.log')
+                 '--checkpoint-every', '50', *extra], env,
+                run_dir.parent / f'{key}.train{number or ""}.log')
+            marker.touch()
         summary = run_dir.parent / f'{key}.eval.json'
         run([str(bindir / 'ropnet-eval'), '--checkpoint', str(run_dir / 'last.pt'),
              '--data', args.data, '--unseen', '--noise', '--symmetric', 'TO',
              '--count', str(args.eval_count), '--batch-size', '16', '--json', str(summary)],
             env, run_dir.parent / f'{key}.eval.log')
+        print(key, summary.read_text(encoding='utf-8'), flush=True)
+    # The table holds every row evaluated under this run root, in ROWS order.
+    results = []
+    for key, (label, _, _) in ROWS.items():
+        summary = args.run_root / f'{key}.eval.json'
+        if not summary.exists():
+            continue
         metrics = json.loads(summary.read_text(encoding='utf-8'))
-        with (run_dir / 'train_log.csv').open(encoding='utf-8') as handle:
+        with (args.run_root / key / 'train_log.csv').open(encoding='utf-8') as handle:
             rows = list(csv.DictReader(handle))
         wall_min = sum(float(r['step_time_s']) + float(r['data_time_s']) for r in rows) / 60
         results.append({'row': key, 'label': label, 'steps': len(rows), 'train_min': wall_min,
                         **metrics})
-        print(key, json.dumps(results[-1]), flush=True)
     (args.run_root / 'ablation.json').write_text(json.dumps(results, indent=2), encoding='utf-8')
     budget = ' and '.join(part for part in (
         f'{args.steps} steps' if args.steps > 0 else '',
