@@ -114,6 +114,8 @@ class NodeStats:
     invalid: int = 0
     resets: int = 0
     reinitialisations: int = 0
+    prior_starts: int = 0
+    """Registrations refined from the motion prior rather than the network's estimate."""
     points_in: int = 0
     points_used: int = 0
     fitness: float = float('nan')
@@ -391,6 +393,8 @@ class RegisterNode(Node):
             if result.registration is not None:
                 stats.fitness = float(result.registration.fitness)
                 stats.inlier_rmse = float(result.registration.inlier_rmse)
+                # ``start`` is the Registrar's; registrars without it never use a prior.
+                stats.prior_starts += getattr(result.registration, 'start', '') == 'initial'
         if result.status is TrackStatus.INVALID:
             self.get_logger().warning(
                 f'invalid registration ({result.reason}); pose kept'
@@ -431,6 +435,7 @@ class RegisterNode(Node):
             'invalid in a row': str(self.tracker.num_invalid_in_row),
             'resets': str(stats.resets),
             're-initialisations': str(stats.reinitialisations),
+            'refined from motion prior': str(stats.prior_starts),
             'last status': stats.last_status,
         }
         if stats.processed == 0:

@@ -369,6 +369,7 @@ def test_malformed_message_counted_nothing_published(make_harness: Callable[...,
     values = {kv.key: kv.value for kv in status.values}
     assert values['malformed messages'] == '2' and values['refused clouds'] == '1'
     assert values['points in'] == '30' and values['frames dropped'] == '0'
+    assert values['refined from motion prior'] == '0'
     for key in ('input rate (Hz)', 'latency (s)', 'points used', 'fitness', 'resets',
                 'invalid registrations'):
         assert key in values
