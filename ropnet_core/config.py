@@ -130,6 +130,11 @@ class TrainConfig:
     training pair's rotation angle is scaled by a factor growing linearly from
     ``rotation_curriculum_start`` to 1 (same axis, same target, same overlap labels)."""
     rotation_curriculum_start: float = 0.25
+    early_num_points: int = 0
+    """Fewer points early (not in the paper; 0 = off): for the first ``early_steps`` optimiser
+    steps the training pairs sample this many points per cloud instead of
+    ``pairs.num_points`` (before the crop), which makes those steps about twice as fast."""
+    early_steps: int = 0
     cg_first_steps: int = 0
     """Train the CG module alone (L_init + L_ol, TFMR skipped) for this many optimiser steps
     first (not in the paper; 0 = off)."""

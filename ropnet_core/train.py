@@ -107,11 +107,12 @@ LOG = logging.getLogger('ropnet_core.train')
 STATE_KIND = 'ropnet-train-state'
 VALIDATION_SEED = 20240
 """Seed of the fixed validation pairs, independent of the training seed so runs compare."""
-TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'rot_scale', 'total', 'fin', 'init', 'ol', 'sim',
-                'grad_norm', 'skipped', 'step_time_s', 'data_time_s', 'forward_s', 'backward_s',
-                'update_s')
-"""Columns of ``train_log.csv``; ``rot_scale`` is the rotation curriculum's angle scale (1 when
-it is off), ``data_time_s`` the wait for the batch (0 when the loader keeps up), ``step_time_s``
+TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'points', 'rot_scale', 'total', 'fin', 'init', 'ol',
+                'sim', 'grad_norm', 'skipped', 'step_time_s', 'data_time_s', 'forward_s',
+                'backward_s', 'update_s')
+"""Columns of ``train_log.csv``; ``points`` is the source points per cloud of the batch,
+``rot_scale`` the rotation curriculum's angle scale (1 when it is off), ``data_time_s`` the wait
+for the batch (0 when the loader keeps up), ``step_time_s``
 the rest of the step, of which ``forward_s`` (forward and loss), ``backward_s`` and ``update_s``
 (clipping and the optimiser) are :func:`train_step`'s parts and the remainder is the loop's own
 work (moving the batch, the curriculum, logging)."""
@@ -443,6 +444,10 @@ class _Trainer:
             raise InputError('train.batch_size must be >= 1, train.epochs >= 0 and train.lr > 0')
         if train_cfg.restart_first < 1 or train_cfg.restart_mult < 1:
             raise InputError('train.restart_first and train.restart_mult must be >= 1')
+        if train_cfg.early_steps < 0 or train_cfg.early_num_points < 0 \
+                or (train_cfg.early_steps > 0) != (train_cfg.early_num_points > 0):
+            raise InputError('train.early_steps and train.early_num_points must be both 0 '
+                             '(off) or both > 0')
         if train_cfg.rotation_curriculum_steps < 0 or train_cfg.cg_first_steps < 0 \
                 or not 0.0 <= train_cfg.rotation_curriculum_start <= 1.0:
             raise InputError('train.rotation_curriculum_steps and train.cg_first_steps must be '
@@ -535,6 +540,13 @@ class _Trainer:
                                   symmetric='TO')
         self.train_set = PairDataset(train_shapes, train_pairs, train=True,
                                      seed=self.config.train.seed)
+        # The same pairs at fewer points for the first train.early_steps steps.
+        self.early_set = None
+        if self.config.train.early_steps > 0:
+            self.early_set = PairDataset(
+                train_shapes,
+                dataclasses.replace(train_pairs, num_points=self.config.train.early_num_points),
+                train=True, seed=self.config.train.seed)
         if len(self.train_set) == 0:
             raise InputError(f'the training split of {self.data_dir} holds no shapes')
         per_rank = math.ceil(len(self.train_set) / self.dist.world_size)
@@ -623,15 +635,22 @@ class _Trainer:
 
     # loop
 
+    def _current_train_set(self) -> PairDataset:
+        """The early (fewer points) pairs during ``train.early_steps``, then the full ones."""
+        if self.early_set is not None and self.global_step < self.config.train.early_steps:
+            return self.early_set
+        return self.train_set
+
     def _train_loader(self) -> DataLoader[Any]:
-        base = DistributedSampler(self.train_set, num_replicas=self.dist.world_size,
+        train_set = self._current_train_set()
+        base = DistributedSampler(train_set, num_replicas=self.dist.world_size,
                                   rank=self.dist.rank, shuffle=True, seed=self.config.train.seed)
         base.set_epoch(self.epoch)
         sampler = _SkipSampler(base, self.step_in_epoch * self.config.train.batch_size)
         # A generator of our own keeps the worker seeds off the global RNG, so a resumed run
         # draws exactly what an uninterrupted one does.
         generator = torch.Generator().manual_seed(self.config.train.seed * 100003 + self.epoch)
-        return DataLoader(self.train_set, batch_size=self.config.train.batch_size,
+        return DataLoader(train_set, batch_size=self.config.train.batch_size,
                           sampler=sampler, num_workers=self.options.workers,
                           pin_memory=self.device.type == 'cuda', generator=generator,
                           worker_init_fn=_background_worker)
@@ -670,7 +689,10 @@ class _Trainer:
         return start + (1.0 - start) * self.global_step / steps
 
     def _train_epoch(self, bar: tqdm) -> None:
-        self.train_set.set_epoch(self.epoch)
+        """Train until the epoch ends, a stop reason arises or the early phase ends (the caller
+        then continues the same epoch at the full point count)."""
+        self._current_train_set().set_epoch(self.epoch)
+        early = self._current_train_set() is self.early_set
         self.model.train()
         ready = time.perf_counter()
         for raw in self._train_loader():
@@ -693,12 +715,15 @@ class _Trainer:
                 self.epoch_loss[1] += 1
             else:
                 LOG.warning('step %d: non-finite gradients, update skipped', self.global_step)
-            self._log_step(losses, lr, rot_scale, result,
+            self._log_step(losses, {'lr': lr, 'points': int(batch['src'].shape[1]),
+                                    'rot_scale': rot_scale}, result,
                            time.perf_counter() - start, data_time, bar)
             if self.options.checkpoint_every > 0 \
                     and self.global_step % self.options.checkpoint_every == 0:
                 self._save(best=False)
             if self._stop_reason() is not None:
+                return
+            if early and self.global_step >= self.config.train.early_steps:
                 return
             ready = time.perf_counter()
 
@@ -712,8 +737,11 @@ class _Trainer:
         dist.all_reduce(packed)
         return dict(zip(names, (packed / self.dist.world_size).tolist()))
 
-    def _log_step(self, losses: dict[str, float], lr: float, rot_scale: float,
-                  result: StepResult, step_time: float, data_time: float, bar: tqdm) -> None:
+    def _log_step(self, losses: dict[str, float], state: dict[str, float], result: StepResult,
+                  step_time: float, data_time: float, bar: tqdm) -> None:
+        """One row of train_log.csv (and TensorBoard); ``state`` holds ``lr``, ``points`` and
+        ``rot_scale`` of the step."""
+        lr = state['lr']
         bar.update(1)
         if not self.dist.is_main:
             return
@@ -721,8 +749,8 @@ class _Trainer:
         bar.set_postfix(epoch=self.epoch, loss=f'{losses["total"]:.4f}', mean=f'{mean:.4f}',
                         lr=f'{lr:.2e}', refresh=False)
         assert self.train_log is not None
-        self.train_log.write({'global_step': self.global_step, 'epoch': self.epoch, 'lr': lr,
-                              'rot_scale': rot_scale, **losses,
+        self.train_log.write({'global_step': self.global_step, 'epoch': self.epoch, **state,
+                              **losses,
                               'grad_norm': result.grad_norm, 'skipped': int(result.skipped),
                               'step_time_s': step_time, 'data_time_s': data_time,
                               **{f'{name}_s': value for name, value in result.times_s.items()}})

@@ -28,7 +28,7 @@ from ropnet_core.config import (
     config_to_dict,
 )
 from ropnet_core.data.modelnet import load_split, write_split
-from ropnet_core.data.pairs import PairDataset
+from ropnet_core.data.pairs import PairDataset, crop_count
 from ropnet_core.data.procedural import family_names, generate_shape
 from ropnet_core.engine import predict, scale_pair_rotations, summarise_predictions
 from ropnet_core.errors import CheckpointError, InputError
@@ -236,6 +236,21 @@ def test_rotation_curriculum_grows_linearly_to_the_full_rotation(tmp_path: Path,
     assert [float(r['rot_scale']) for r in rows] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1, 1])
     with pytest.raises(InputError, match='rotation_curriculum_start'):
         train(merge_config(TINY, {'train': {'rotation_curriculum_start': 2.0}}),
+              options(tmp_path / 'bad', dataset, max_steps=1))
+
+
+def test_fewer_points_early_then_the_full_count_mid_epoch(tmp_path: Path,
+                                                        dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'early_num_points': 32, 'early_steps': 2}})
+    train(config, options(tmp_path / 'run', dataset, max_steps=5, val_pairs=0))
+    rows = read_csv(tmp_path / 'run' / 'train_log.csv')
+    early = crop_count(dataclasses.replace(TINY.pairs, num_points=32))
+    full = crop_count(TINY.pairs)
+    # The switch falls inside epoch 0 (3 steps per epoch): the epoch goes on at full size.
+    assert [(int(r['points']), int(r['epoch'])) for r in rows] == \
+        [(early, 0), (early, 0), (full, 0), (full, 1), (full, 1)]
+    with pytest.raises(InputError, match='early_steps and train.early_num_points'):
+        train(merge_config(TINY, {'train': {'early_steps': 2}}),
               options(tmp_path / 'bad', dataset, max_steps=1))
 
 
