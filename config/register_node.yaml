@@ -25,7 +25,7 @@ register_node:
     tracking:
       max_invalid_in_row: 5
       reset_restarts_pose: false
-      motion_prior: constant_velocity  # or none: the network's estimate is the only start
+      motion_prior: none  # or constant_velocity: the last motion is a second ICP start
     covariance:
       position_m2: 1.0e-4
       rotation_rad2: 1.0e-4

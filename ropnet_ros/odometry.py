@@ -16,7 +16,7 @@ Rules:
       from where it was.
     * A stamp earlier than the previous one (a bag looping) resets the tracker; the pose then
       restarts at identity or continues, by ``restart_pose_on_reset``.
-    * With ``motion_prior='constant_velocity'`` (the default) the last relative motion, scaled
+    * With ``motion_prior='constant_velocity'`` (off by default) the last relative motion, scaled
       to the time since the reference frame, is handed to the registrar as ``initial``: a
       guess it refines from when that fits better than the network's estimate. A reset or a
       re-initialisation forgets it.
@@ -142,7 +142,7 @@ class TrackerConfig:
 
     max_invalid_in_row: int = 5
     restart_pose_on_reset: bool = False
-    motion_prior: str = 'constant_velocity'
+    motion_prior: str = 'none'
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:

@@ -134,7 +134,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('tracking.reset_restarts_pose', False,
                   'a reset (service or backwards stamp) restarts the pose at identity instead '
                   'of continuing'),
-    ParameterSpec('tracking.motion_prior', 'constant_velocity',
+    ParameterSpec('tracking.motion_prior', 'none',
                   "'constant_velocity': the last motion, scaled to the elapsed time, is a "
                   "second start for the refinement (kept when it fits better than the "
                   "network's estimate); 'none': the network's estimate only",

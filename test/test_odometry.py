@@ -245,7 +245,7 @@ def test_config_validation() -> None:
 def test_constant_velocity_prior_is_the_last_motion_scaled_to_the_elapsed_time() -> None:
     step = make_transform((0.0, 0.0, 4.0), (0.3, 0.1, 0.0))
     registrar = ScriptedRegistrar([good(step), good(step), bad(), good(step), good(step)])
-    tracker = FrameTracker(registrar)
+    tracker = FrameTracker(registrar, TrackerConfig(motion_prior='constant_velocity'))
     tracker.process(frame(0), 0)
     tracker.process(frame(1), SECOND_NS)  # no motion known yet: no prior
     tracker.process(frame(2), 2 * SECOND_NS)  # 1 s after the reference: the last motion
@@ -264,7 +264,7 @@ def test_constant_velocity_prior_is_the_last_motion_scaled_to_the_elapsed_time()
 def test_motion_prior_none_never_offers_a_guess() -> None:
     step = make_transform((0.0, 0.0, 4.0), (0.3, 0.1, 0.0))
     registrar = ScriptedRegistrar([good(step)] * 3)
-    tracker = FrameTracker(registrar, TrackerConfig(motion_prior='none'))
+    tracker = FrameTracker(registrar)  # the default: no prior
     for i in range(4):
         tracker.process(frame(i), i * SECOND_NS)
     assert registrar.initials == [None, None, None]
