@@ -150,8 +150,7 @@ def scale_rotation(R: Tensor, factor: Tensor | float) -> Tensor:
         (B, 3, 3) rotation matrices.
     """
     check_shapes(('R', R, 'B 3 3'))
-    q = rotmat_to_quat(R)
-    q = torch.where(q[:, 3:] < 0, -q, q)  # w >= 0: the angle is at most pi
+    q = rotmat_to_quat(R)  # w >= 0: the angle is at most pi
     half = torch.atan2(torch.linalg.vector_norm(q[:, :3], dim=-1), q[:, 3])
     axis = q[:, :3] / torch.sin(half).clamp_min(1e-12)[:, None]
     scaled = torch.as_tensor(factor, dtype=R.dtype, device=R.device) * half

@@ -355,7 +355,9 @@ class Registrar:
         overlap_score = src.input_values(overlap)
         representative_idx = src.dense_to_input[src.sample_idx[representative]]
 
-        network_ok = rigidity_error(T_coarse) <= RIGID_TOL
+        # The network's estimate as a rotation, or None when it is not a rigid motion.
+        T_network = project_to_rotation(T_coarse) if rigidity_error(T_coarse) <= RIGID_TOL \
+            else None
         start_name = 'network'
 
         def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
@@ -365,10 +367,10 @@ class Registrar:
                 T_target_source=T, overlap_score=overlap_score,
                 representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
                 timings_s=timings, valid=not reason, reason=reason,
-                T_coarse=project_to_rotation(T_coarse) if network_ok else np.eye(4),
+                T_coarse=np.eye(4) if T_network is None else T_network,
                 condition_ratio=ratio, start=start_name)
 
-        if not network_ok and initial is None:
+        if T_network is None and initial is None:
             timings['refine'] = 0.0
             return result(np.eye(4), 0.0, float('inf'),
                           'the network returned a non-finite or non-rigid transform')
@@ -380,15 +382,16 @@ class Registrar:
         final_gate = cfg.refine_final_corr_voxels * voxel
         icp_subset = self._icp_subset(src)
         icp_source = src.points[icp_subset]
-        T = project_to_rotation(T_coarse) if network_ok else initial
-        if initial is not None and network_ok:
+        T = T_network
+        if initial is not None:
             # The caller's guess wins when more of the source lands on the target from it.
-            network_fit = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
-            initial_fit = alignment_quality(icp_source, tgt.tree, initial, fitness_dist)
-            if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
-                T = initial
-        if T is initial:
-            start_name = 'initial'
+            if T_network is None:
+                T, start_name = initial, 'initial'
+            else:
+                network_fit = alignment_quality(icp_source, tgt.tree, T_network, fitness_dist)
+                initial_fit = alignment_quality(icp_source, tgt.tree, initial, fitness_dist)
+                if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
+                    T, start_name = initial, 'initial'
         information = None
         if cfg.refine and cfg.refine_max_iters > 0:
             icp = point_to_plane_icp(

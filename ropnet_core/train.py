@@ -112,10 +112,10 @@ TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'points', 'rot_scale', 'total', 'f
                 'backward_s', 'update_s')
 """Columns of ``train_log.csv``; ``points`` is the source points per cloud of the batch,
 ``rot_scale`` the rotation curriculum's angle scale (1 when it is off), ``data_time_s`` the wait
-for the batch (0 when the loader keeps up), ``step_time_s``
-the rest of the step, of which ``forward_s`` (forward and loss), ``backward_s`` and ``update_s``
-(clipping and the optimiser) are :func:`train_step`'s parts and the remainder is the loop's own
-work (moving the batch, the curriculum, logging)."""
+for the batch (0 when the loader keeps up), ``step_time_s`` the rest of the step, of which
+``forward_s`` (forward and loss), ``backward_s`` and ``update_s`` (clipping and the optimiser)
+are :func:`train_step`'s parts and the remainder is the loop's own work (moving the batch, the
+curriculum, logging)."""
 VAL_FIELDS = ('epoch', 'global_step', 'train_loss', 'count', 'error_r_mean', 'error_r_median',
               'error_t_mean', 'error_t_median', 'mae_r_mean', 'mae_t_mean', 'recall_1deg',
               'recall_5deg', 'overlap_precision_cg', 'overlap_recall_cg',
@@ -691,8 +691,9 @@ class _Trainer:
     def _train_epoch(self, bar: tqdm) -> None:
         """Train until the epoch ends, a stop reason arises or the early phase ends (the caller
         then continues the same epoch at the full point count)."""
-        self._current_train_set().set_epoch(self.epoch)
-        early = self._current_train_set() is self.early_set
+        train_set = self._current_train_set()
+        train_set.set_epoch(self.epoch)
+        early = train_set is self.early_set
         self.model.train()
         ready = time.perf_counter()
         for raw in self._train_loader():

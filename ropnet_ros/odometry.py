@@ -267,6 +267,8 @@ class FrameTracker:
         last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
         prior = self._prior(dt_s)
         try:
+            # Without a prior, the two-argument call: registrars written before ``initial``
+            # existed keep working while the prior is off (the default).
             if prior is None:
                 registration = self.registrar.register(prepared, self._reference)
             else:
