@@ -321,3 +321,174 @@ def point_to_plane_icp(
     return ICPResult(T_target_source=T, fitness=quality[0], inlier_rmse=quality[1],
                      initial_fitness=initial[0], initial_rmse=initial[1], num_iters=steps,
                      converged=converged, information=information)
+
+
+def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
+    """(H, 3, 3) rotations of the (H, 3) rotation vectors ``omega`` (rad), by Rodrigues."""
+    angle = np.linalg.norm(omega, axis=1)
+    k = omega / np.maximum(angle, 1e-12)[:, None]
+    K = np.zeros((omega.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
+    return np.eye(3) + s * K + c * (K @ K)
+
+
+def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: float
+                     ) -> np.ndarray:
+    """``T`` and ``count`` copies of it turned by ``angle_rad`` about ``pivot``.
+
+    The axes are fixed and spread over the sphere (the first ``count`` of the 8 cube diagonals,
+    then the 6 face normals, then a golden-angle spiral), so a registration is repeatable.
+
+    Args:
+        T: (4, 4) estimate of ``T_target_source``.
+        pivot: (3,) point of the target frame the rotations keep fixed (e.g. the moved source
+            centroid, so the starts turn the cloud in place).
+        count: extra starts.
+        angle_rad: how far each extra start is turned.
+
+    Returns:
+        (1 + count, 4, 4) float64; row 0 is ``T``.
+    """
+    axes = [np.array(v, dtype=np.float64) for v in
+            np.array(np.meshgrid([1, -1], [1, -1], [1, -1], indexing='ij')).reshape(3, -1).T]
+    axes += [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
+    golden = np.pi * (3.0 - np.sqrt(5.0))
+    for i in range(max(0, count - len(axes))):
+        z = 1.0 - 2.0 * (i + 0.5) / max(1, count - 14)
+        r = np.sqrt(max(0.0, 1.0 - z * z))
+        axes.append(np.array([r * np.cos(golden * i), r * np.sin(golden * i), z]))
+    axes_arr = np.stack(axes[:count]) if count else np.zeros((0, 3))
+    axes_arr /= np.linalg.norm(axes_arr, axis=1, keepdims=True).clip(1e-12)
+    R = rotations_from_vectors(axes_arr * angle_rad)  # (count, 3, 3)
+    starts = np.repeat(np.asarray(T, dtype=np.float64)[None], 1 + count, axis=0)
+    starts[1:, :3, :3] = R @ T[:3, :3]
+    starts[1:, :3, 3] = np.einsum('hij,j->hi', R, T[:3, 3] - pivot) + pivot
+    return starts
+
+
+def multi_start_icp(
+    source: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    starts: np.ndarray,
+    *,
+    max_corr_dist: float,
+    fitness_dist: float,
+    max_iters: int = 8,
+    target_tree: cKDTree | None = None,
+    source_normals: np.ndarray | None = None,
+    prune_after: int = 0,
+    prune_keep: int = 3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point-to-plane ICP from several starts at once; the qualities tell which basin is right.
+
+    All starts step together: one k-d tree query of ``H * N`` points and one batch of 6x6
+    systems per iteration, so H starts cost far less than H calls of
+    :func:`point_to_plane_icp`. One gate (``max_corr_dist``) and a fixed number of steps: this
+    finds the basin; :func:`point_to_plane_icp` from the best start then converges in it.
+
+    Args:
+        source: (N, 3) source points (m), e.g. a few hundred of them.
+        target: (M, 3) target points (m).
+        target_normals: (M, 3) unit normals of ``target``.
+        starts: (H, 4, 4) starting estimates of ``T_target_source``.
+        max_corr_dist: farther nearest neighbours are no correspondence (m).
+        fitness_dist: inlier distance of the returned fitness and RMSE (m).
+        max_iters: Gauss-Newton steps of every start.
+        target_tree: k-d tree over ``target`` (built here when None).
+        source_normals: (N, 3) unit source normals: the symmetric objective (see
+            :func:`point_to_plane_icp`); None = point-to-plane.
+        prune_after: after this many steps (0: never) only the ``prune_keep`` starts of the
+            highest fitness (then lowest RMSE) go on stepping; the others stay where they are.
+        prune_keep: starts kept by the pruning.
+
+    Returns:
+        ``(T (H, 4, 4), fitness (H,), rmse (H,))``, in the order of ``starts``; ``rmse`` is
+        ``inf`` for a start without inliers. A pruned start has the fitness and RMSE measured
+        where it stopped.
+
+    Raises:
+        InputError: inconsistent shapes, a non-finite start or a non-positive distance.
+    """
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    target_normals = np.asarray(target_normals, dtype=np.float64)
+    T = np.array(starts, dtype=np.float64)
+    if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
+        raise InputError(f'source and target must be (N, 3), got {source.shape}, {target.shape}')
+    if target_normals.shape != target.shape:
+        raise InputError(f'target_normals must match target {target.shape}, got '
+                         f'{target_normals.shape}')
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
+        raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
+    if source_normals is not None:
+        source_normals = np.asarray(source_normals, dtype=np.float64)
+        if source_normals.shape != source.shape:
+            raise InputError(f'source_normals must match source {source.shape}, got '
+                             f'{source_normals.shape}')
+    if not (max_corr_dist > 0 and fitness_dist > 0):
+        raise InputError('max_corr_dist and fitness_dist must be positive')
+    tree = cKDTree(target) if target_tree is None else target_tree
+    H, N = T.shape[0], source.shape[0]
+    delta = max_corr_dist / 3.0
+    bound = max(max_corr_dist, fitness_dist)
+    fitness, rmse = np.zeros(H), np.full(H, np.inf)
+    active = np.arange(H)  # the starts still stepping; T_all holds every start
+    T_all, T = T, T
+    for it in range(max_iters + 1):
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        moved = source @ R.transpose(0, 2, 1) + t[:, None, :]  # (H', N, 3)
+        dist, idx = tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=bound,
+                               workers=query_workers(moved.shape[0] * N))
+        dist, idx = dist.reshape(-1, N), idx.reshape(-1, N)
+        fitness[active], rmse[active] = _qualities(dist, fitness_dist)
+        T_all[active] = T
+        if it == max_iters or N == 0:
+            break
+        if prune_after and it == prune_after and active.size > prune_keep:
+            order = np.lexsort((rmse[active], -fitness[active]))[:prune_keep]
+            active, T, moved, dist, idx = (active[order], T[order], moved[order],
+                                           dist[order], idx[order])
+            R = T[:, :3, :3]
+        H = active.size
+        matched = dist <= max_corr_dist  # (H, N)
+        safe = np.where(matched, idx, 0)
+        q, n = target[safe], target_normals[safe]  # (H, N, 3)
+        if source_normals is not None:
+            n = _symmetric_normals(n.reshape(-1, 3), (source_normals @ R.transpose(0, 2, 1))
+                                   .reshape(-1, 3)).reshape(H, N, 3)
+        residual = ((moved - q) * n).sum(axis=2)
+        abs_r = np.abs(residual)
+        weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300)) * matched
+        count = matched.sum(axis=1)
+        mask = matched.astype(np.float64)[:, None, :]  # (H, 1, N)
+        centre = (mask @ q)[:, 0] / np.maximum(count, 1)[:, None]
+        arm = moved - centre[:, None, :]
+        spread = np.sqrt((mask[:, 0] * (arm * arm).sum(axis=2)).sum(axis=1)
+                         / np.maximum(count, 1))
+        spread = np.where(spread > 0, spread, 1.0)
+        J = np.concatenate([np.cross(arm, n) / spread[:, None, None], n], axis=2)  # (H, N, 6)
+        Jw = J * weight[..., None]
+        A = Jw.transpose(0, 2, 1) @ J
+        b = (Jw.transpose(0, 2, 1) @ residual[..., None])[..., 0]
+        # A little damping stands in for lstsq's zero step along an unconstrained direction.
+        damping = 1e-9 * np.trace(A, axis1=1, axis2=2) + 1e-300
+        x = -np.linalg.solve(A + damping[:, None, None] * np.eye(6), b[..., None])[..., 0]
+        x[count < _MIN_CORRESPONDENCES] = 0.0
+        R_step = rotations_from_vectors(x[:, :3] / spread[:, None])
+        step = np.repeat(np.eye(4)[None], H, axis=0)
+        step[:, :3, :3] = R_step
+        step[:, :3, 3] = centre + x[:, 3:] - (R_step @ centre[..., None])[..., 0]
+        T = step @ T
+    return T_all, fitness, rmse
+
+
+def _qualities(dist: np.ndarray, fitness_dist: float) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise :func:`_quality` of (H, N) distances: ((H,) fitness, (H,) inlier RMSE)."""
+    inliers = dist <= fitness_dist
+    hits = inliers.sum(axis=1)
+    squared = np.where(inliers, dist, 0.0) ** 2
+    rmse = np.where(hits > 0, np.sqrt(squared.sum(axis=1) / np.maximum(hits, 1)), np.inf)
+    return hits / max(dist.shape[1], 1), rmse

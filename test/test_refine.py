@@ -14,9 +14,12 @@ from ropnet_core.preprocess import prepare_cloud
 from ropnet_core.refine import (
     alignment_quality,
     condition_ratio,
+    multi_start_icp,
+    perturbed_starts,
     point_to_plane_icp,
     point_to_plane_information,
     rotation_from_vector,
+    rotations_from_vectors,
 )
 
 
@@ -265,3 +268,106 @@ def test_symmetric_objective_recovers_a_perturbed_start(scan_pair):
     with pytest.raises(InputError, match='source_normals must match'):
         point_to_plane_icp(src.points, tgt.points, tgt.normals, start, max_corr_dist=0.3,
                            fitness_dist=0.05, source_normals=src.normals[:10])
+
+
+# ------------------------------------------------------------------------------------------
+# Several starts at once
+
+
+def test_rotations_from_vectors_match_the_single_version():
+    omega = np.array([[0.1, -0.2, 0.3], [2.5, 0.0, 0.0], [1e-14, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    for R, w in zip(rotations_from_vectors(omega), omega):
+        np.testing.assert_allclose(R, rotation_from_vector(w), atol=1e-12)
+
+
+@pytest.mark.parametrize('count', [0, 8, 14, 20])
+def test_perturbed_starts_turn_in_place_by_the_angle(count):
+    T = transform((10.0, -20.0, 5.0), (1.0, 2.0, 3.0))
+    pivot = np.array([0.5, -1.0, 2.0])
+    starts = perturbed_starts(T, pivot, count, np.deg2rad(25.0))
+    assert starts.shape == (1 + count, 4, 4)
+    np.testing.assert_array_equal(starts[0], T)
+    axes = []
+    for start in starts[1:]:
+        relative = start @ np.linalg.inv(T)
+        np.testing.assert_allclose(relative[:3, :3].T @ relative[:3, :3], np.eye(3), atol=1e-12)
+        rotvec = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
+        assert np.degrees(np.linalg.norm(rotvec)) == pytest.approx(25.0, abs=1e-9)
+        np.testing.assert_allclose(relative[:3, :3] @ pivot + relative[:3, 3], pivot, atol=1e-12)
+        axes.append(rotvec / np.linalg.norm(rotvec))
+    # Distinct axes, and the same starts every time.
+    if count > 1:
+        gram = np.array(axes) @ np.array(axes).T
+        assert (gram[~np.eye(count, dtype=bool)] < 0.999).all()
+    np.testing.assert_array_equal(perturbed_starts(T, pivot, count, np.deg2rad(25.0)), starts)
+
+
+@pytest.mark.parametrize('symmetric', [False, True])
+def test_one_start_steps_exactly_like_single_gate_icp(scan_pair, symmetric):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    T_init = T_gt @ transform((2.0, -1.0, 3.0), (0.1, -0.1, 0.05))
+    normals = src.normals if symmetric else None
+    single = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
+                                max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=6,
+                                target_tree=tgt.tree, rotation_tol_rad=0.0,
+                                translation_tol=0.0, source_normals=normals)
+    T, fitness, rmse = multi_start_icp(src.points, tgt.points, tgt.normals, T_init[None],
+                                       max_corr_dist=3 * voxel, fitness_dist=voxel,
+                                       max_iters=6, target_tree=tgt.tree,
+                                       source_normals=normals)
+    assert single.num_iters == 6
+    np.testing.assert_allclose(T[0], single.T_target_source, atol=1e-9)
+    assert fitness[0] == pytest.approx(single.fitness, abs=1e-3)
+    assert rmse[0] == pytest.approx(single.inlier_rmse, rel=1e-3)
+
+
+def test_the_start_in_the_right_basin_fits_best_and_pruning_keeps_it(scan_pair):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    subset = src.points[::8]
+    starts = np.stack([T_gt @ transform((0.0, 0.0, angle), (0.0, 0.0, 0.0))
+                       for angle in (170.0, 90.0, 3.0, -120.0)])
+    kwargs = dict(max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=8,
+                  target_tree=tgt.tree)
+    T, fitness, rmse = multi_start_icp(subset, tgt.points, tgt.normals, starts, **kwargs)
+    assert int(np.argmax(fitness)) == 2 and fitness[2] > 0.9
+    assert errors(T[2], T_gt)[0] < 0.2
+    assert np.isfinite(rmse[2]) and rmse[2] < voxel
+    # Pruned after two steps: the same winner ends in the same place; the others stop early.
+    T_p, fitness_p, _ = multi_start_icp(subset, tgt.points, tgt.normals, starts,
+                                        prune_after=2, prune_keep=1, **kwargs)
+    np.testing.assert_allclose(T_p[2], T[2], atol=1e-9)
+    assert fitness_p[2] == fitness[2]
+    assert all(errors(T_p[i], starts[i])[0] > 0.0 for i in (0, 1, 3))
+
+
+def test_multi_start_icp_rejects_bad_arguments():
+    pts = np.zeros((10, 3))
+    starts = np.eye(4)[None]
+    with pytest.raises(InputError, match='starts'):
+        multi_start_icp(pts, pts, pts, np.eye(4), max_corr_dist=1, fitness_dist=1)
+    with pytest.raises(InputError, match='starts'):
+        multi_start_icp(pts, pts, pts, np.full((2, 4, 4), np.nan), max_corr_dist=1,
+                        fitness_dist=1)
+    with pytest.raises(InputError, match='target_normals'):
+        multi_start_icp(pts, pts, pts[:5], starts, max_corr_dist=1, fitness_dist=1)
+    with pytest.raises(InputError, match='source_normals'):
+        multi_start_icp(pts, pts, pts, starts, max_corr_dist=1, fitness_dist=1,
+                        source_normals=pts[:3])
+    with pytest.raises(InputError, match='positive'):
+        multi_start_icp(pts, pts, pts, starts, max_corr_dist=0, fitness_dist=1)
+
+
+def test_multi_start_icp_without_correspondences_keeps_the_starts():
+    rng = np.random.default_rng(0)
+    target = rng.normal(size=(200, 3))
+    normals = target / np.linalg.norm(target, axis=1, keepdims=True)
+    starts = perturbed_starts(np.eye(4), np.zeros(3), 3, 0.3)
+    starts[:, :3, 3] += 100.0  # far from everything
+    T, fitness, rmse = multi_start_icp(target, target, normals, starts, max_corr_dist=0.5,
+                                       fitness_dist=0.1, max_iters=4)
+    np.testing.assert_array_equal(T, starts)
+    assert (fitness == 0).all() and np.isinf(rmse).all()
