@@ -38,7 +38,8 @@ Open3D max. corr. distance    0.05       1.0
 Runs in the benchmark venv (open3d, kiss-icp, evo, torch and this package)::
 
     /work/benchvenv/bin/python benchmarks/bench_odometry.py --output OUT [--frames 60] \\
-        [--scenes turntable,street] [--checkpoint PATH] [--threads 1] [--overwrite]
+        [--scenes turntable,street] [--checkpoint PATH] [--threads 1] [--overwrite] \\
+        [--param registration.refine_starts=0 ...]
 
 ``OUT`` receives per scene ``SCENE/simulation/`` (bag, ground truth), ``SCENE/ropnet/`` (the
 replay's outputs) and ``SCENE/METHOD.tum``, and ``results.json`` and ``results.md`` (the tables).
@@ -61,6 +62,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+import yaml
 
 from ropnet_core.errors import CheckpointError, DatasetError, InputError, RopnetError
 from ropnet_ros.trajectory import (
@@ -230,9 +232,10 @@ def run_open3d_icp(stamps_ns: np.ndarray, frames: list[np.ndarray],
     return MethodRun(Trajectory(stamps_ns, np.stack(poses)), seconds)
 
 
-def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str
-               ) -> tuple[MethodRun, dict[str, Any]]:
-    """``ropnet_ros.replay.replay`` with the node's defaults and ``checkpoint``.
+def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str,
+               parameters: dict[str, Any] | None = None) -> tuple[MethodRun, dict[str, Any]]:
+    """``ropnet_ros.replay.replay`` with the node's defaults, ``checkpoint`` and the node
+    ``parameters`` given (dotted names, e.g. ``registration.refine_starts``).
 
     Returns:
         The replayed trajectory (``seconds``: the replay's wall time) and its summary.json.
@@ -242,7 +245,7 @@ def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str
     """
     from ropnet_ros.replay import replay
 
-    summary = replay(bag_path, output, parameters={'checkpoint': checkpoint},
+    summary = replay(bag_path, output, parameters={**(parameters or {}), 'checkpoint': checkpoint},
                      ground_truth=truth_path, overwrite=True)
     trajectory = read_tum(summary.files['trajectory'])
     return MethodRun(trajectory, summary.wall_time_s), asdict(summary)
@@ -315,7 +318,7 @@ def evaluate(name: str, run: MethodRun, truth: Trajectory, frames: int) -> dict[
 # ---------------------------------------------------------------------------------------------
 
 def bench_scene(scene: str, output: Path, frames: int, seed: int, checkpoint: str,
-                threads: int) -> dict[str, Any]:
+                threads: int, parameters: dict[str, Any] | None = None) -> dict[str, Any]:
     """Simulate ``scene``, run the three odometries, score them; returns the scene's report."""
     from ropnet_ros.simulate import write_simulation
 
@@ -333,7 +336,7 @@ def bench_scene(scene: str, output: Path, frames: int, seed: int, checkpoint: st
 
     try:
         ropnet, summary = run_ropnet(simulation.bag_path, simulation.tum_path,
-                                     output / 'ropnet', checkpoint)
+                                     output / 'ropnet', checkpoint, parameters)
     except CheckpointError as err:
         report['rows'].append({'method': 'ropnet', 'available': False, 'error': str(err)})
     else:
@@ -396,7 +399,9 @@ def table_lines(report: dict[str, Any]) -> list[str]:
 
 def markdown(results: dict[str, Any]) -> str:
     """The whole report as markdown."""
-    intro = (f'Checkpoint: {results["checkpoint"]}; {results["threads"]} thread(s) per method; '
+    changed = ', '.join(f'{k}={v}' for k, v in results.get('parameters', {}).items())
+    intro = (f'Checkpoint: {results["checkpoint"]}; node parameters: '
+             f'{changed or "defaults"}; {results["threads"]} thread(s) per method; '
              f'load average {results["load_average_start"]:.1f} on {results["cpus"]} CPUs. '
              'ATE after SE(3) Umeyama alignment; RPE over consecutive frames. Frames/s: ROPNet '
              'the replay (read, register, write the output bag), the baselines their per-frame '
@@ -418,6 +423,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='ROPNet checkpoint (node parameter; default: the packaged one)')
     parser.add_argument('--threads', type=int, default=1,
                         help='threads of torch, KISS-ICP and Open3D (OpenMP)')
+    parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
+                        help='a register_node parameter for the ROPNet replay, e.g. '
+                             'registration.refine_starts=0 (repeatable; YAML values)')
     parser.add_argument('--json', type=Path, help='JSON report (default: OUTPUT/results.json)')
     parser.add_argument('--overwrite', action='store_true', help='reuse an existing --output')
     args = parser.parse_args(argv)
@@ -429,6 +437,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error('--frames must be >= 2 and --threads >= 1')
     if args.output.exists() and not args.overwrite:
         parser.error(f'{args.output} exists; pass --overwrite to reuse it')
+    parameters: dict[str, Any] = {}
+    for item in args.param:
+        name, sep, value = item.partition('=')
+        if not sep or not name:
+            parser.error(f'--param {item!r}: expected NAME=VALUE')
+        parameters[name] = yaml.safe_load(value)
     # Before open3d is imported: its OpenMP pool reads this once.
     os.environ['OMP_NUM_THREADS'] = str(args.threads)
     import torch
@@ -436,7 +450,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     results: dict[str, Any] = {
-        'checkpoint': args.checkpoint or 'packaged default', 'threads': args.threads,
+        'checkpoint': args.checkpoint or 'packaged default', 'parameters': parameters,
+        'threads': args.threads,
         'frames': args.frames, 'seed': args.seed, 'cpus': os.cpu_count(),
         'load_average_start': os.getloadavg()[0], 'platform': platform.platform(),
         'scenes': []}
@@ -445,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f'{scene}: simulating {args.frames} frames and running the odometries',
                   flush=True)
             report = bench_scene(scene, args.output / scene, args.frames, args.seed,
-                                 args.checkpoint, args.threads)
+                                 args.checkpoint, args.threads, parameters)
             results['scenes'].append(report)
             print('\n'.join(table_lines(report)) + '\n', flush=True)
     except RopnetError as err:

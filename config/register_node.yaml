@@ -20,6 +20,7 @@ register_node:
       num_points: 717
       refine: true
       refine_objective: symmetric  # or plane
+      refine_starts: 8        # extra ICP starts 25 deg around the network estimate; 0: off
       min_fitness: 0.3
       min_condition_ratio: 0.02  # invalid when the geometry leaves a motion unconstrained
     tracking:

@@ -43,6 +43,8 @@ from ropnet_core.preprocess import (
 from ropnet_core.refine import (
     alignment_quality,
     condition_ratio,
+    multi_start_icp,
+    perturbed_starts,
     point_to_plane_icp,
     point_to_plane_information,
 )
@@ -114,6 +116,27 @@ class RegistrarConfig:
     'plane' (classic point-to-plane, target normals only)."""
     refine_max_points: int = 2000
     """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
+    refine_starts: int = 8
+    """Extra ICP starts around the first estimate, each turned by ``refine_start_angle_deg``
+    about the moved source centroid (8 cube diagonals, then 6 face axes, then a spiral); all of
+    them step together on ``refine_start_points`` source points and ICP goes on from the one
+    that explains most of the source. 0 = ICP from the first estimate only. It widens ICP's
+    basin past the network's larger errors; the values were chosen on pairs of the training
+    families (benchmarks/bench_refine_pairs.py, MODEL_CARD.md)."""
+    refine_start_angle_deg: float = 25.0
+    """How far each extra start is turned (deg)."""
+    refine_start_points: int = 200
+    """Source points of the multi-start stage."""
+    refine_start_iters: int = 6
+    """Gauss-Newton steps of every start (at the coarse gate)."""
+    refine_start_reach_deg: float = 30.0
+    """An extra start that ends farther than this from the first estimate (rotation angle,
+    deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
+    that happens to fit more points."""
+    refine_start_margin: float = 0.05
+    """An extra start replaces the first estimate only when its fitness is higher by more than
+    this, so a pair the first estimate already solves is refined exactly as without
+    restarts."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
     min_condition_ratio: float = 0.02
@@ -173,6 +196,12 @@ class RegistrarConfig:
         integer('min_points', 8)
         integer('refine_max_iters', 0)
         integer('refine_max_points', 8)
+        integer('refine_starts', 0)
+        integer('refine_start_points', 8)
+        integer('refine_start_iters', 1)
+        number('refine_start_angle_deg', 0.0)
+        number('refine_start_margin', 0.0)
+        number('refine_start_reach_deg', 0.0)
         integer('num_iters', 1, allow_none=True)
         integer('seed', 0)
         number('voxel_size_m', 0.0, allow_none=True)
@@ -216,6 +245,8 @@ class Registration:
         T_coarse: (4, 4) float64 the network's estimate before refinement (m).
         start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
             caller's guess, which had the higher fitness).
+        restarted: True when one of the extra starts around that estimate
+            (``refine_starts``) explained clearly more of the source and ICP began there.
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -232,6 +263,7 @@ class Registration:
     T_coarse: np.ndarray = field(default_factory=lambda: np.eye(4))
     condition_ratio: float = 0.0
     start: str = 'network'
+    restarted: bool = False
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -359,6 +391,7 @@ class Registrar:
         T_network = project_to_rotation(T_coarse) if rigidity_error(T_coarse) <= RIGID_TOL \
             else None
         start_name = 'network'
+        restarted = False
 
         def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
                    ratio: float = 0.0) -> Registration:
@@ -368,7 +401,7 @@ class Registrar:
                 representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
                 timings_s=timings, valid=not reason, reason=reason,
                 T_coarse=np.eye(4) if T_network is None else T_network,
-                condition_ratio=ratio, start=start_name)
+                condition_ratio=ratio, start=start_name, restarted=restarted)
 
         if T_network is None and initial is None:
             timings['refine'] = 0.0
@@ -393,6 +426,8 @@ class Registrar:
                 if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
                     T, start_name = initial, 'initial'
         information = None
+        if cfg.refine and cfg.refine_max_iters > 0 and cfg.refine_starts > 0:
+            T, restarted = self._best_start(src, tgt, icp_subset, T)
         if cfg.refine and cfg.refine_max_iters > 0:
             icp = point_to_plane_icp(
                 icp_source, tgt.points, tgt.normals, T,
@@ -460,6 +495,43 @@ class Registrar:
         overlap = out.overlap_src[0].float().cpu().numpy()
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
+
+    def _best_start(self, source: PreparedCloud, target: PreparedCloud,
+                    icp_subset: np.ndarray | slice, T: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The estimate ICP should start from: ``T``, or the best of the extra starts around it
+        when it explains clearly more of the source (``refine_start_margin``).
+
+        Returns:
+            ``(T (4, 4), restarted)``; ``T`` is returned unchanged when no start is better.
+        """
+        cfg = self.config
+        voxel = max(source.voxel_size_m, target.voxel_size_m)
+        points = source.points[icp_subset]
+        normals = source.normals[icp_subset]
+        if points.shape[0] > cfg.refine_start_points:
+            rng = np.random.default_rng(cfg.seed + 1)
+            chosen = rng.choice(points.shape[0], cfg.refine_start_points, replace=False)
+            points, normals = points[chosen], normals[chosen]
+        pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
+        starts = perturbed_starts(T, pivot, cfg.refine_starts,
+                                  np.deg2rad(cfg.refine_start_angle_deg))
+        moved, fitness, rmse = multi_start_icp(
+            points, target.points, target.normals, starts,
+            max_corr_dist=cfg.refine_max_corr_voxels * voxel,
+            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
+            target_tree=target.tree,
+            source_normals=normals if cfg.refine_objective == 'symmetric' else None)
+        # Rotation angle of each end pose from the first estimate.
+        relative = moved[:, :3, :3] @ T[:3, :3].T
+        cosine = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        far = np.degrees(np.arccos(cosine)) > cfg.refine_start_reach_deg
+        far[0] = False
+        fitness = np.where(far, -1.0, fitness)
+        best = int(np.lexsort((rmse, -fitness))[0])
+        if best == 0 or fitness[best] <= fitness[0] + cfg.refine_start_margin or \
+                rigidity_error(moved[best]) > RIGID_TOL:
+            return T, False
+        return project_to_rotation(moved[best]), True
 
     def _icp_subset(self, source: PreparedCloud) -> np.ndarray | slice:
         """(S,) indices of a fixed random subset of the dense source; the whole cloud (a slice,

@@ -121,6 +121,11 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "ICP objective: 'symmetric' (residuals along the mean of both normals, less "
                   "bias on curved surfaces) or 'plane' (target normals only)", read_only=True,
                   choices=('symmetric', 'plane')),
+    ParameterSpec('registration.refine_starts', 8,
+                  'extra ICP starts, each turned 25 deg from the network estimate; the one '
+                  'that fits clearly more of the frame wins (widens the basin for large '
+                  'motions); 0: ICP from the network estimate only', read_only=True,
+                  min_value=0, max_value=64),
     ParameterSpec('registration.min_fitness', 0.3,
                   'registrations with a lower inlier fraction are invalid', read_only=True,
                   min_value=0.0, max_value=1.0),
@@ -165,6 +170,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.num_points': 'num_points',
     'registration.refine': 'refine',
     'registration.refine_objective': 'refine_objective',
+    'registration.refine_starts': 'refine_starts',
     'registration.min_fitness': 'min_fitness',
     'registration.min_condition_ratio': 'min_condition_ratio',
 }
@@ -197,6 +203,7 @@ class NodeSettings:
     num_points: int
     refine: bool
     refine_objective: str
+    refine_starts: int
     min_fitness: float
     min_condition_ratio: float
     max_invalid_in_row: int
@@ -249,6 +256,7 @@ class NodeSettings:
             max_range_m=v['registration.max_range_m'],
             num_points=v['registration.num_points'], refine=v['registration.refine'],
             refine_objective=v['registration.refine_objective'],
+            refine_starts=v['registration.refine_starts'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],

@@ -17,6 +17,7 @@ from torch import nn
 from ropnet_core.config import config_from_dict
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.model import ROPNet, ROPNetOutput
+from ropnet_core.data.procedural import generate_shape
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import (
     PreparedCloud,
@@ -478,3 +479,72 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
     registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     with pytest.raises(InputError, match='initial must be a finite'):
         registrar.register(source, target, initial=initial)
+
+
+# ------------------------------------------------------------------------------------------
+# Extra ICP starts around the network's estimate
+
+
+def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A procedural shape seen twice as in the benchmarks: each view keeps the 70 % of the
+    points beyond a random plane and gets N(0, 0.01) noise. (source (N, 6), target (M, 6),
+    T_target_source)."""
+    points, normals = generate_shape(family, seed, 1024)
+    rng = np.random.default_rng(seed)
+    T_gt = transform((20.0, -15.0, 10.0), (0.2, -0.1, 0.1))
+
+    def view() -> tuple[np.ndarray, np.ndarray]:
+        height = points @ rng.normal(size=3)
+        keep = height > np.quantile(height, 0.3)
+        return points[keep] + rng.normal(0.0, 0.01, (int(keep.sum()), 3)), normals[keep]
+
+    target = np.concatenate(view(), axis=1)
+    seen, seen_normals = view()
+    source = np.c_[(seen - T_gt[:3, 3]) @ T_gt[:3, :3], seen_normals @ T_gt[:3, :3]]
+    return source, target, T_gt
+
+
+def network_at(registrar: Registrar, source: PreparedCloud, target: PreparedCloud,
+               T: np.ndarray) -> FixedNetwork:
+    """A network whose estimate, brought back to metres by ``registrar``, is ``T``."""
+    _, _, centre, scale = registrar.network_input(source, target)
+    return FixedNetwork(to_units(T, scale, -scale * centre))
+
+
+def test_extra_starts_recover_an_estimate_outside_icps_basin():
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    off = T_gt @ transform((28 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0))  # 28 deg off
+    network = network_at(probe, src, tgt, off)
+    alone = Registrar(RegistrarConfig(refine_starts=0), model=network).register(src, tgt)
+    helped = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    assert errors(alone.T_coarse, T_gt)[0] == pytest.approx(28.0, abs=1e-3)
+    assert errors(alone.T_target_source, T_gt)[0] > 10.0 and not alone.restarted
+    assert not alone.valid  # the wrong basin explains too little of the source
+    assert helped.restarted and helped.valid and helped.start == 'network'
+    assert errors(helped.T_target_source, T_gt)[0] < 1.0
+    assert helped.fitness > alone.fitness
+    np.testing.assert_allclose(helped.T_coarse, alone.T_coarse, atol=1e-12)
+
+
+def test_extra_starts_leave_a_solved_pair_exactly_as_it_was(scan_pair):
+    source, target, T_gt = scan_pair
+    single = Registrar(RegistrarConfig(refine_starts=0), model=IcpNetwork()).register(
+        source, target)
+    multi = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
+    assert not multi.restarted and multi.valid
+    np.testing.assert_array_equal(multi.T_target_source, single.T_target_source)
+    assert errors(multi.T_target_source, T_gt)[0] < 0.1
+
+
+def test_a_start_that_slides_beyond_reach_is_discarded():
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
+    # The winning start ends about 28 deg from the network's estimate: out of a 15 deg reach.
+    near = Registrar(RegistrarConfig(refine_start_reach_deg=15.0), model=network).register(
+        src, tgt)
+    assert not near.restarted
+    assert errors(near.T_target_source, T_gt)[0] > 10.0
