@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import queue
+import threading
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -32,6 +35,7 @@ __all__ = [
     'batch_to_device',
     'iterate_in_batches',
     'predict',
+    'prefetch',
     'resolve_device',
     'scale_pair_rotations',
     'summarise_predictions',
@@ -143,6 +147,65 @@ class StepResult:
     grad_norm: float
     skipped: bool
     times_s: dict[str, float] = field(default_factory=dict)
+
+
+_END = object()
+
+
+def prefetch(items: Iterable[Any], transform: Any = None, depth: int = 2) -> Iterator[Any]:
+    """Yield ``transform(item)`` for the items in order, made ahead by a background thread.
+
+    The thread runs at the lowest scheduling priority where the OS allows it (Linux), so on a
+    small CPU it fills the gaps of the training step's threads instead of preempting them. It
+    should run numpy work (pair generation) only: torch operators in a second thread start a
+    second OpenMP team, which on 2 cores slowed the training step by a third (measured with the
+    neighbour search moved there). An exception in the thread is raised here, at the item where
+    it happened; leaving the loop early stops the thread.
+
+    Args:
+        items: what to iterate, e.g. a DataLoader.
+        transform: callable applied to each item in the thread (None: identity).
+        depth: items made ahead at most (>= 1).
+    """
+    if depth < 1:
+        raise InputError(f'depth must be at least 1, got {depth}')
+    ready: queue.Queue[Any] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(value: Any) -> bool:
+        while not stop.is_set():
+            try:
+                ready.put(value, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        try:
+            for item in items:
+                if not put(item if transform is None else transform(item)):
+                    return
+        except BaseException as err:  # noqa: BLE001 - re-raised in the consumer
+            put((_END, err))
+            return
+        put((_END, None))
+
+    thread = threading.Thread(target=produce, name='ropnet-prefetch', daemon=True)
+    thread.start()
+    try:
+        while True:
+            value = ready.get()
+            if isinstance(value, tuple) and len(value) == 2 and value[0] is _END:
+                if value[1] is not None:
+                    raise value[1]
+                return
+            yield value
+    finally:
+        stop.set()
+        thread.join()
 
 
 def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Optimizer,

@@ -7,8 +7,10 @@ import dataclasses
 import json
 import math
 import os
+import itertools
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +32,8 @@ from ropnet_core.config import (
 from ropnet_core.data.modelnet import load_split, write_split
 from ropnet_core.data.pairs import PairDataset, crop_count
 from ropnet_core.data.procedural import family_names, generate_shape
-from ropnet_core.engine import predict, scale_pair_rotations, summarise_predictions
-from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.engine import predict, prefetch, scale_pair_rotations, summarise_predictions
+from ropnet_core.errors import CheckpointError, DatasetError, InputError
 from ropnet_core.model import ROPNet
 from ropnet_core.train import (
     VALIDATION_SEED,
@@ -129,6 +131,50 @@ def test_two_steps_then_resume_equals_uninterrupted_run(tmp_path: Path, dataset:
     assert float(log_whole[3]['lr']) == pytest.approx(1e-4 * (1 + math.cos(math.pi / 40)) / 2,
                                                       rel=1e-5)
     assert float(log_whole[2]['lr']) == pytest.approx(1e-4)
+
+
+def test_prefetched_batches_train_exactly_like_batches_made_in_the_loop(
+        tmp_path: Path, dataset: Path) -> None:
+    # 4 steps cross an epoch end, so a prefetch thread ends and another starts.
+    inline = train(TINY, options(tmp_path / 'inline', dataset, max_steps=4))
+    ahead = train(TINY, options(tmp_path / 'ahead', dataset, max_steps=4, prefetch=True))
+    assert ahead.rank_weight_digests == inline.rank_weight_digests
+    assert not any(t.name == 'ropnet-prefetch' for t in threading.enumerate())
+    log = read_csv(tmp_path / 'ahead' / 'train_log.csv')
+    assert [r['total'] for r in log] == [
+        r['total'] for r in read_csv(tmp_path / 'inline' / 'train_log.csv')]
+
+
+def test_prefetch_keeps_the_order_and_raises_where_the_items_failed() -> None:
+    assert list(prefetch(range(40), lambda x: 2 * x, depth=3)) == [2 * i for i in range(40)]
+
+    def items():
+        yield 1
+        yield 2
+        raise DatasetError('broken shape file')
+
+    got = []
+    with pytest.raises(DatasetError, match='broken shape file'):
+        for value in prefetch(items()):
+            got.append(value)
+    assert got == [1, 2]
+    with pytest.raises(InputError, match='depth'):
+        next(prefetch(range(3), depth=0))
+
+
+def test_leaving_a_prefetch_loop_early_stops_its_thread() -> None:
+    made: list[int] = []
+
+    def endless():
+        for i in itertools.count():
+            made.append(i)
+            yield i
+
+    values = prefetch(endless(), depth=2)
+    assert next(values) == 0
+    values.close()
+    assert not any(t.name == 'ropnet-prefetch' for t in threading.enumerate())
+    assert len(made) <= 5  # the queue bounds how far it ran ahead
 
 
 def test_resume_rewinds_logs_written_after_the_checkpoint(tmp_path: Path, dataset: Path) -> None:
