@@ -38,6 +38,7 @@ from ropnet_core.preprocess import (
     PreparedCloud,
     pair_similarity,
     prepare_cloud,
+    query_workers,
     similarity_to_metric,
 )
 from ropnet_core.refine import (
@@ -120,7 +121,8 @@ class RegistrarConfig:
     """Extra ICP starts around the first estimate, each turned by ``refine_start_angle_deg``
     about the moved source centroid (8 cube diagonals, then 6 face axes, then a spiral); all of
     them step together on ``refine_start_points`` source points and ICP goes on from the one
-    that explains most of the source. 0 = ICP from the first estimate only. It widens ICP's
+    that explains most of the pair (``refine_start_margin``). 0 = ICP from the first estimate
+    only. It widens ICP's
     basin past the network's larger errors; the values were chosen on pairs of the training
     families (benchmarks/bench_refine_pairs.py, MODEL_CARD.md)."""
     refine_start_angle_deg: float = 25.0
@@ -134,9 +136,9 @@ class RegistrarConfig:
     deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
     that happens to fit more points."""
     refine_start_margin: float = 0.05
-    """An extra start replaces the first estimate only when its fitness is higher by more than
-    this, so a pair the first estimate already solves is refined exactly as without
-    restarts."""
+    """An extra start replaces the first estimate only when its fitness, the mean of the
+    source's on the target and the target's on the source, is higher by more than this, so a
+    pair the first estimate already solves is refined exactly as without restarts."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
     min_condition_ratio: float = 0.02
@@ -526,12 +528,31 @@ class Registrar:
         cosine = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
         far = np.degrees(np.arccos(cosine)) > cfg.refine_start_reach_deg
         far[0] = False
+        # Judge each end pose from both sides: the source on the target and the target on the
+        # source (a wrong pose on a shape with near-symmetries can cover one side well).
+        fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
         fitness = np.where(far, -1.0, fitness)
         best = int(np.lexsort((rmse, -fitness))[0])
         if best == 0 or fitness[best] <= fitness[0] + cfg.refine_start_margin or \
                 rigidity_error(moved[best]) > RIGID_TOL:
             return T, False
         return project_to_rotation(moved[best]), True
+
+    def _reverse_fitness(self, source: PreparedCloud, target: PreparedCloud,
+                         T: np.ndarray) -> np.ndarray:
+        """(H,) fraction of ``refine_start_points`` fixed target points within the inlier
+        distance of the source moved by each of the (H, 4, 4) ``T``."""
+        cfg = self.config
+        dist = cfg.fitness_distance_voxels * max(source.voxel_size_m, target.voxel_size_m)
+        points = target.points
+        if points.shape[0] > cfg.refine_start_points:
+            rng = np.random.default_rng(cfg.seed + 2)
+            points = points[rng.choice(points.shape[0], cfg.refine_start_points, replace=False)]
+        R_inv = T[:, :3, :3].transpose(0, 2, 1)  # target -> source frame: R^T (q - t)
+        back = (points[None] - T[:, None, :3, 3]) @ R_inv.transpose(0, 2, 1)
+        found, _ = source.tree.query(back.reshape(-1, 3), k=1, distance_upper_bound=dist,
+                                     workers=query_workers(back.shape[0] * back.shape[1]))
+        return (found.reshape(T.shape[0], -1) <= dist).mean(axis=1)
 
     def _icp_subset(self, source: PreparedCloud) -> np.ndarray | slice:
         """(S,) indices of a fixed random subset of the dense source; the whole cloud (a slice,
