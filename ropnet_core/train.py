@@ -163,7 +163,10 @@ class RunOptions:
             Weights and checkpoints are unchanged by it.
         prefetch: make the next batch in a background thread during the step
             (:func:`ropnet_core.engine.prefetch`), off the critical path; the batches and hence
-            the training are the same either way (``ropnet-train`` turns it on).
+            the training are the same either way. Off by default: on this 2-core CPU, with both
+            cores in the step, the thread hid the 15 ms of pair generation but slowed the step
+            by more (interleaved A/B over 80 steps each: 622 / 600 ms with it, 612 / 582 ms
+            without).
     """
 
     run_dir: Path
@@ -995,9 +998,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='torch.compile the CG module and the transformer (about 1.4x '
                              'faster steps on a CPU after a one-off compilation of about a '
                              'minute; skipped with a warning when no C++ compiler is found)')
-    parser.add_argument('--prefetch', action=argparse.BooleanOptionalAction, default=True,
+    parser.add_argument('--prefetch', action=argparse.BooleanOptionalAction, default=False,
                         help='make the next batch in a background thread during the step (the '
-                             'same batches either way)')
+                             'same batches either way); for CPUs with idle cores: on 2 busy '
+                             'cores it cost 14 ms more per step than it hid')
     parser.add_argument('--log-level', default='INFO', help='logging level')
     return parser
 
