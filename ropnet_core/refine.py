@@ -202,6 +202,30 @@ def alignment_quality(source: np.ndarray, target_tree: cKDTree, T_target_source:
     return _quality(dist, fitness_dist)
 
 
+def _checked_clouds(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray,
+                    source_normals: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The ICP inputs as float64 arrays, their shapes checked.
+
+    Raises:
+        InputError: a cloud is not (N, 3) or a normal array does not match its cloud.
+    """
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    target_normals = np.asarray(target_normals, dtype=np.float64)
+    if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
+        raise InputError(f'source and target must be (N, 3), got {source.shape}, {target.shape}')
+    if target_normals.shape != target.shape:
+        raise InputError(f'target_normals must match target {target.shape}, got '
+                         f'{target_normals.shape}')
+    if source_normals is not None:
+        source_normals = np.asarray(source_normals, dtype=np.float64)
+        if source_normals.shape != source.shape:
+            raise InputError(f'source_normals must match source {source.shape}, got '
+                             f'{source_normals.shape}')
+    return source, target, target_normals, source_normals
+
+
 def point_to_plane_icp(
     source: np.ndarray,
     target: np.ndarray,
@@ -255,22 +279,11 @@ def point_to_plane_icp(
     Raises:
         InputError: inconsistent shapes or a non-finite ``T_init``.
     """
-    source = np.asarray(source, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    target_normals = np.asarray(target_normals, dtype=np.float64)
+    source, target, target_normals, source_normals = _checked_clouds(
+        source, target, target_normals, source_normals)
     T = np.array(T_init, dtype=np.float64)
-    if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
-        raise InputError(f'source and target must be (N, 3), got {source.shape}, {target.shape}')
-    if target_normals.shape != target.shape:
-        raise InputError(f'target_normals must match target {target.shape}, got '
-                         f'{target_normals.shape}')
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise InputError('T_init must be a finite (4, 4) matrix')
-    if source_normals is not None:
-        source_normals = np.asarray(source_normals, dtype=np.float64)
-        if source_normals.shape != source.shape:
-            raise InputError(f'source_normals must match source {source.shape}, got '
-                             f'{source_normals.shape}')
     final_gate = max_corr_dist if final_corr_dist is None else final_corr_dist
     if not (max_corr_dist > 0 and fitness_dist > 0 and final_gate > 0):
         raise InputError('max_corr_dist, final_corr_dist and fitness_dist must be positive')
@@ -379,8 +392,6 @@ def multi_start_icp(
     max_iters: int = 8,
     target_tree: cKDTree | None = None,
     source_normals: np.ndarray | None = None,
-    prune_after: int = 0,
-    prune_keep: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Point-to-plane ICP from several starts at once; the qualities tell which basin is right.
 
@@ -400,59 +411,34 @@ def multi_start_icp(
         target_tree: k-d tree over ``target`` (built here when None).
         source_normals: (N, 3) unit source normals: the symmetric objective (see
             :func:`point_to_plane_icp`); None = point-to-plane.
-        prune_after: after this many steps (0: never) only the ``prune_keep`` starts of the
-            highest fitness (then lowest RMSE) go on stepping; the others stay where they are.
-        prune_keep: starts kept by the pruning.
 
     Returns:
         ``(T (H, 4, 4), fitness (H,), rmse (H,))``, in the order of ``starts``; ``rmse`` is
-        ``inf`` for a start without inliers. A pruned start has the fitness and RMSE measured
-        where it stopped.
+        ``inf`` for a start without inliers.
 
     Raises:
         InputError: inconsistent shapes, a non-finite start or a non-positive distance.
     """
-    source = np.asarray(source, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    target_normals = np.asarray(target_normals, dtype=np.float64)
+    source, target, target_normals, source_normals = _checked_clouds(
+        source, target, target_normals, source_normals)
     T = np.array(starts, dtype=np.float64)
-    if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
-        raise InputError(f'source and target must be (N, 3), got {source.shape}, {target.shape}')
-    if target_normals.shape != target.shape:
-        raise InputError(f'target_normals must match target {target.shape}, got '
-                         f'{target_normals.shape}')
     if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
         raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
-    if source_normals is not None:
-        source_normals = np.asarray(source_normals, dtype=np.float64)
-        if source_normals.shape != source.shape:
-            raise InputError(f'source_normals must match source {source.shape}, got '
-                             f'{source_normals.shape}')
     if not (max_corr_dist > 0 and fitness_dist > 0):
         raise InputError('max_corr_dist and fitness_dist must be positive')
     tree = cKDTree(target) if target_tree is None else target_tree
     H, N = T.shape[0], source.shape[0]
     delta = max_corr_dist / 3.0
     bound = max(max_corr_dist, fitness_dist)
-    fitness, rmse = np.zeros(H), np.full(H, np.inf)
-    active = np.arange(H)  # the starts still stepping; T_all holds every start
-    T_all, T = T, T
+    workers = query_workers(H * N)
     for it in range(max_iters + 1):
         R, t = T[:, :3, :3], T[:, :3, 3]
-        moved = source @ R.transpose(0, 2, 1) + t[:, None, :]  # (H', N, 3)
+        moved = source @ R.transpose(0, 2, 1) + t[:, None, :]  # (H, N, 3)
         dist, idx = tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=bound,
-                               workers=query_workers(moved.shape[0] * N))
-        dist, idx = dist.reshape(-1, N), idx.reshape(-1, N)
-        fitness[active], rmse[active] = _qualities(dist, fitness_dist)
-        T_all[active] = T
+                               workers=workers)
+        dist, idx = dist.reshape(H, N), idx.reshape(H, N)
         if it == max_iters or N == 0:
             break
-        if prune_after and it == prune_after and active.size > prune_keep:
-            order = np.lexsort((rmse[active], -fitness[active]))[:prune_keep]
-            active, T, moved, dist, idx = (active[order], T[order], moved[order],
-                                           dist[order], idx[order])
-            R = T[:, :3, :3]
-        H = active.size
         matched = dist <= max_corr_dist  # (H, N)
         safe = np.where(matched, idx, 0)
         q, n = target[safe], target_normals[safe]  # (H, N, 3)
@@ -482,7 +468,8 @@ def multi_start_icp(
         step[:, :3, :3] = R_step
         step[:, :3, 3] = centre + x[:, 3:] - (R_step @ centre[..., None])[..., 0]
         T = step @ T
-    return T_all, fitness, rmse
+    fitness, rmse = _qualities(dist, fitness_dist)
+    return T, fitness, rmse
 
 
 def _qualities(dist: np.ndarray, fitness_dist: float) -> tuple[np.ndarray, np.ndarray]:

@@ -323,7 +323,7 @@ def test_one_start_steps_exactly_like_single_gate_icp(scan_pair, symmetric):
     assert rmse[0] == pytest.approx(single.inlier_rmse, rel=1e-3)
 
 
-def test_the_start_in_the_right_basin_fits_best_and_pruning_keeps_it(scan_pair):
+def test_the_start_in_the_right_basin_fits_best(scan_pair):
     source, target, T_gt = scan_pair
     src, tgt = prepare_cloud(source), prepare_cloud(target)
     voxel = max(src.voxel_size_m, tgt.voxel_size_m)
@@ -336,12 +336,11 @@ def test_the_start_in_the_right_basin_fits_best_and_pruning_keeps_it(scan_pair):
     assert int(np.argmax(fitness)) == 2 and fitness[2] > 0.9
     assert errors(T[2], T_gt)[0] < 0.2
     assert np.isfinite(rmse[2]) and rmse[2] < voxel
-    # Pruned after two steps: the same winner ends in the same place; the others stop early.
-    T_p, fitness_p, _ = multi_start_icp(subset, tgt.points, tgt.normals, starts,
-                                        prune_after=2, prune_keep=1, **kwargs)
-    np.testing.assert_allclose(T_p[2], T[2], atol=1e-9)
-    assert fitness_p[2] == fitness[2]
-    assert all(errors(T_p[i], starts[i])[0] > 0.0 for i in (0, 1, 3))
+    # The starts are independent: each alone steps exactly as it does among the others.
+    for i in range(len(starts)):
+        alone = multi_start_icp(subset, tgt.points, tgt.normals, starts[i:i + 1], **kwargs)
+        np.testing.assert_allclose(alone[0][0], T[i], atol=1e-9)
+        assert alone[1][0] == fitness[i]
 
 
 def test_multi_start_icp_rejects_bad_arguments():
