@@ -131,6 +131,11 @@ class RegistrarConfig:
     """Source points of the multi-start stage."""
     refine_start_iters: int = 6
     """Gauss-Newton steps of every start (at the coarse gate)."""
+    refine_start_below_fitness: float = 0.7
+    """The extra starts are tried only when ICP from the first estimate ends with a fitness
+    below this (1 = always): consecutive frames of a sequence that fit do not pay for them.
+    Sparse object scans fit below it even when aligned (0.4-0.6 on the held-out procedural
+    pairs), so they always get them."""
     refine_start_reach_deg: float = 30.0
     """An extra start that ends farther than this from the first estimate (rotation angle,
     deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
@@ -204,6 +209,7 @@ class RegistrarConfig:
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
         number('refine_start_reach_deg', 0.0)
+        number('refine_start_below_fitness', 0.0)
         integer('num_iters', 1, allow_none=True)
         integer('seed', 0)
         number('voxel_size_m', 0.0, allow_none=True)
@@ -427,23 +433,16 @@ class Registrar:
                 initial_fit = alignment_quality(icp_source, tgt.tree, initial, fitness_dist)
                 if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
                     T, start_name = initial, 'initial'
+        T_start = T
         information = None
-        if cfg.refine and cfg.refine_max_iters > 0 and cfg.refine_starts > 0:
-            T, restarted = self._best_start(src, tgt, icp_subset, T)
         if cfg.refine and cfg.refine_max_iters > 0:
-            icp = point_to_plane_icp(
-                icp_source, tgt.points, tgt.normals, T,
-                max_corr_dist=cfg.refine_max_corr_voxels * voxel, final_corr_dist=final_gate,
-                fitness_dist=fitness_dist, max_iters=cfg.refine_max_iters, target_tree=tgt.tree,
-                source_normals=src.normals[icp_subset] if cfg.refine_objective == 'symmetric'
-                else None)
-            # ICP can slide into a worse minimum; keep whichever explains more of the source.
-            if icp.fitness >= icp.initial_fitness and rigidity_error(icp.T_target_source) < \
-                    RIGID_TOL:
-                T, fitness, rmse = icp.T_target_source, icp.fitness, icp.inlier_rmse
-                information = icp.information
-            else:
-                fitness, rmse = icp.initial_fitness, icp.initial_rmse
+            T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T)
+            # Extra starts only where ICP from the first estimate left much of the frame
+            # unexplained (dense consecutive frames that fit do not pay for them).
+            if cfg.refine_starts > 0 and fitness < cfg.refine_start_below_fitness:
+                T_start, restarted = self._best_start(src, tgt, icp_subset, T_start)
+                if restarted:
+                    T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T_start)
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
         if information is None:
@@ -497,6 +496,31 @@ class Registrar:
         overlap = out.overlap_src[0].float().cpu().numpy()
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
+
+    def _refine(self, source: PreparedCloud, target: PreparedCloud,
+                icp_subset: np.ndarray | slice, T: np.ndarray
+                ) -> tuple[np.ndarray, float, float, np.ndarray | None]:
+        """Point-to-plane ICP from ``T`` on the dense clouds.
+
+        Returns:
+            ``(T (4, 4), fitness, inlier RMSE, information (6, 6) or None)``: ICP's result, or
+            ``T`` itself with its quality and no information matrix when ICP slid into a
+            minimum that explains less of the source or left the rotations.
+        """
+        cfg = self.config
+        voxel = max(source.voxel_size_m, target.voxel_size_m)
+        icp = point_to_plane_icp(
+            source.points[icp_subset], target.points, target.normals, T,
+            max_corr_dist=cfg.refine_max_corr_voxels * voxel,
+            final_corr_dist=cfg.refine_final_corr_voxels * voxel,
+            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_max_iters,
+            target_tree=target.tree,
+            source_normals=source.normals[icp_subset] if cfg.refine_objective == 'symmetric'
+            else None)
+        if icp.fitness >= icp.initial_fitness and \
+                rigidity_error(icp.T_target_source) < RIGID_TOL:
+            return icp.T_target_source, icp.fitness, icp.inlier_rmse, icp.information
+        return T, icp.initial_fitness, icp.initial_rmse, None
 
     def _best_start(self, source: PreparedCloud, target: PreparedCloud,
                     icp_subset: np.ndarray | slice, T: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -548,3 +548,21 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
         src, tgt)
     assert not near.restarted
     assert errors(near.T_target_source, T_gt)[0] > 10.0
+
+
+def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, monkeypatch):
+    source, target, _ = scan_pair
+    calls: list[bool] = []
+    best_start = Registrar._best_start
+
+    def spy(self, *args):
+        T, restarted = best_start(self, *args)
+        calls.append(restarted)
+        return T, restarted
+
+    monkeypatch.setattr(Registrar, '_best_start', spy)
+    fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
+    assert fits.fitness >= RegistrarConfig().refine_start_below_fitness and calls == []
+    Registrar(RegistrarConfig(refine_start_below_fitness=1.0), model=IcpNetwork()).register(
+        source, target)
+    assert calls == [False]
