@@ -9,7 +9,9 @@
    ROPNet, and bring its transform back to metres exactly (``T = S^-1 T_n S``);
 3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`), starting from
    the network's transform or, when the caller has one (``initial``, e.g. a constant-velocity
-   motion prior) and it explains more of the source, from that;
+   motion prior) and it explains more of the source, from that; when the result still leaves
+   much of the source unexplained, extra starts turned around that estimate are tried together
+   and ICP is run again from one that fits the pair clearly better;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -122,9 +124,8 @@ class RegistrarConfig:
     about the moved source centroid (8 cube diagonals, then 6 face axes, then a spiral); all of
     them step together on ``refine_start_points`` source points and ICP goes on from the one
     that explains most of the pair (``refine_start_margin``). 0 = ICP from the first estimate
-    only. It widens ICP's
-    basin past the network's larger errors; the values were chosen on pairs of the training
-    families (benchmarks/bench_refine_pairs.py, MODEL_CARD.md)."""
+    only. It widens ICP's basin past the network's larger errors; the values were chosen on
+    pairs of the training families (benchmarks/bench_refine_pairs.py, MODEL_CARD.md)."""
     refine_start_angle_deg: float = 25.0
     """How far each extra start is turned (deg)."""
     refine_start_points: int = 200
