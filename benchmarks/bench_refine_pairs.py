@@ -2,7 +2,9 @@
 
 The pairs (e.g. held-out procedural families, noise, crop 70 %) go through the same
 ``Registrar`` a user calls, once with ``refine=False`` and once with the default refinement, and
-are scored with the paper's metrics.
+are scored with the paper's metrics over all pairs; beside them the fraction of registrations
+the Registrar calls valid, the mean Error(R) over those, and the fraction where an extra ICP
+start won (``RegistrarConfig.refine_starts``).
 
     ropnet-make-pairs --dataset data/procedural --partition test --categories unseen_test \\
         --symmetric TO --noise --count 256 --output /tmp/pairs_unseen_noise_TO.npz
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for refine in (False, True):
         registrar = Registrar(RegistrarConfig(checkpoint=args.checkpoint, refine=refine))
-        T_pred, times = [], []
+        T_pred, times, valid, restarted = [], [], [], []
         for i in range(count):
             src = pairs.src[i] if pairs.src_normals is None else np.concatenate(
                 [pairs.src[i], pairs.src_normals[i]], axis=1)
@@ -50,17 +52,27 @@ def main(argv: list[str] | None = None) -> int:
             result = registrar.register(src, tgt)
             times.append(time.perf_counter() - start)
             T_pred.append(result.T_target_source)
+            valid.append(result.valid)
+            restarted.append(result.restarted)
         errors = registration_errors(torch.from_numpy(np.stack(T_pred)),
                                      torch.from_numpy(pairs.T_gt[:count].astype(np.float64)))
         name = 'network + refinement' if refine else 'network alone'
-        results[name] = {**summarise(errors), 'time_s_median': float(np.median(times))}
+        kept = np.array(valid)
+        results[name] = {**summarise(errors), 'time_s_median': float(np.median(times)),
+                         'valid_fraction': float(kept.mean()),
+                         'restarted_fraction': float(np.mean(restarted)),
+                         'valid_error_r_mean': float(errors.error_r_deg[kept].mean())
+                         if kept.any() else float('nan')}
     print(f'{count} pairs from {args.pairs}')
     print(f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
-          f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s}')
+          f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s} {"valid":>6s} '
+          f'{"valid mean":>10s} {"restarted":>9s}')
     for name, r in results.items():
         print(f'{name:22s} {r["error_r_mean"]:13.3f} {r["error_r_median"]:7.3f} '
               f'{r["error_t_mean"]:13.4f} {r["error_t_median"]:7.4f} {r["recall_1deg"]:6.2f} '
-              f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f}')
+              f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f} '
+              f'{r["valid_fraction"]:6.2f} {r["valid_error_r_mean"]:10.3f} '
+              f'{r["restarted_fraction"]:9.2f}')
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as handle:
             json.dump(results, handle, indent=2)
