@@ -124,7 +124,7 @@ class RegistrarConfig:
     about the moved source centroid (8 cube diagonals, then 6 face axes, then a spiral); all of
     them step together on ``refine_start_points`` source points and ICP goes on from the one
     that explains most of the pair (``refine_start_margin``). 0 = ICP from the first estimate
-    only. It widens ICP's basin past the network's larger errors; the values were chosen on
+    only. It widens ICP's basin past the network's larger errors; the values were settled on
     pairs of the training families (benchmarks/bench_refine_pairs.py, MODEL_CARD.md)."""
     refine_start_angle_deg: float = 25.0
     """How far each extra start is turned (deg)."""
