@@ -66,12 +66,7 @@ class ICPResult:
 
 def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of the rotation vector ``omega`` (rad), by Rodrigues' formula."""
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = omega / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+    return rotations_from_vectors(np.asarray(omega, dtype=np.float64)[None])[0]
 
 
 def _quality(dist: np.ndarray, fitness_dist: float) -> tuple[float, float]:
@@ -339,7 +334,8 @@ def point_to_plane_icp(
 def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     """(H, 3, 3) rotations of the (H, 3) rotation vectors ``omega`` (rad), by Rodrigues."""
     angle = np.linalg.norm(omega, axis=1)
-    k = omega / np.maximum(angle, 1e-12)[:, None]
+    # Below 1e-12 rad the rotation is the identity (the axis is left at zero).
+    k = np.where((angle >= 1e-12)[:, None], omega / np.maximum(angle, 1e-12)[:, None], 0.0)
     K = np.zeros((omega.shape[0], 3, 3))
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     K = K - K.transpose(0, 2, 1)

@@ -311,6 +311,14 @@ def project_to_rotation(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def _fixed_subset(count: int, size: int, seed: int) -> np.ndarray | slice:
+    """(size,) indices of a repeatable random subset of ``count`` points; all of them (a slice,
+    so nothing is copied) when there are no more than ``size``."""
+    if count <= size:
+        return slice(None)
+    return np.random.default_rng(seed).choice(count, size, replace=False)
+
+
 class Registrar:
     """Registers real point clouds with ROPNet and point-to-plane ICP.
 
@@ -535,10 +543,8 @@ class Registrar:
         voxel = max(source.voxel_size_m, target.voxel_size_m)
         points = source.points[icp_subset]
         normals = source.normals[icp_subset]
-        if points.shape[0] > cfg.refine_start_points:
-            rng = np.random.default_rng(cfg.seed + 1)
-            chosen = rng.choice(points.shape[0], cfg.refine_start_points, replace=False)
-            points, normals = points[chosen], normals[chosen]
+        chosen = _fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)
+        points, normals = points[chosen], normals[chosen]
         pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
         starts = perturbed_starts(T, pivot, cfg.refine_starts,
                                   np.deg2rad(cfg.refine_start_angle_deg))
@@ -569,10 +575,8 @@ class Registrar:
         distance of the source moved by each of the (H, 4, 4) ``T``."""
         cfg = self.config
         dist = cfg.fitness_distance_voxels * max(source.voxel_size_m, target.voxel_size_m)
-        points = target.points
-        if points.shape[0] > cfg.refine_start_points:
-            rng = np.random.default_rng(cfg.seed + 2)
-            points = points[rng.choice(points.shape[0], cfg.refine_start_points, replace=False)]
+        points = target.points[_fixed_subset(target.num_dense, cfg.refine_start_points,
+                                             cfg.seed + 2)]
         R_inv = T[:, :3, :3].transpose(0, 2, 1)  # target -> source frame: R^T (q - t)
         back = (points[None] - T[:, None, :3, 3]) @ R_inv.transpose(0, 2, 1)
         found, _ = source.tree.query(back.reshape(-1, 3), k=1, distance_upper_bound=dist,
@@ -580,9 +584,5 @@ class Registrar:
         return (found.reshape(T.shape[0], -1) <= dist).mean(axis=1)
 
     def _icp_subset(self, source: PreparedCloud) -> np.ndarray | slice:
-        """(S,) indices of a fixed random subset of the dense source; the whole cloud (a slice,
-        so nothing is copied) when it is small enough."""
-        if source.num_dense <= self.config.refine_max_points:
-            return slice(None)
-        rng = np.random.default_rng(self.config.seed)
-        return rng.choice(source.num_dense, self.config.refine_max_points, replace=False)
+        """(S,) indices of a fixed random subset of the dense source (``refine_max_points``)."""
+        return _fixed_subset(source.num_dense, self.config.refine_max_points, self.config.seed)
