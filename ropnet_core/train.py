@@ -25,8 +25,10 @@ The run folder holds::
 ``--resume`` continues from ``RUN_DIR/last.pt`` (model, optimiser, scheduler, epoch and position
 in it, RNG states, config) and starts a new run when there is none, so a session with a time cap
 can run the same command again and again: ``--time-budget-min`` stops cleanly, checkpoint
-written, when the budget is spent. Under ``torchrun`` the run is data-parallel
-(DistributedDataParallel; gloo on CPU, nccl on GPU); rank 0 writes the logs and checkpoints.
+written, when the budget is spent, and so does Ctrl-C or SIGTERM (at the end of the step in
+progress; a second signal aborts at once, leaving the last checkpoint as it was). Under
+``torchrun`` the run is data-parallel (DistributedDataParallel; gloo on CPU, nccl on GPU); rank 0
+writes the logs and checkpoints.
 """
 
 from __future__ import annotations
@@ -43,7 +45,9 @@ import math
 import os
 import random
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -92,6 +96,7 @@ __all__ = [
     'VALIDATION_SEED',
     'ExperimentConfig',
     'RunOptions',
+    'SignalStop',
     'TrainSummary',
     'build_parser',
     'config_from_args',
@@ -192,7 +197,8 @@ class TrainSummary:
     """Where a run stopped.
 
     Attributes:
-        stop_reason: ``epochs`` (all done), ``max_steps`` or ``time_budget``.
+        stop_reason: ``epochs`` (all done), ``max_steps``, ``time_budget`` or ``interrupted``
+            (the ``stop`` event of :func:`train` was set, e.g. by Ctrl-C or SIGTERM).
         global_step: optimiser steps taken in total.
         epoch: completed epochs.
         best_error_r: lowest validation mean Error(R) so far (deg; ``inf`` without validation).
@@ -366,13 +372,16 @@ def _write_text_atomic(path: Path, text: str) -> None:
 
 
 def _background_worker(worker_id: int) -> None:
-    """DataLoader worker set-up: one thread at the lowest priority.
+    """DataLoader worker set-up: one thread at the lowest priority, deaf to Ctrl-C.
 
     The workers share the machine with the training step's OpenMP threads; on a small CPU a
     worker at equal priority preempts one of them and the whole team waits for it (measured on
-    2 cores: 675 ms per step with one such worker, 544 ms with none).
+    2 cores: 675 ms per step with one such worker, 544 ms with none). A terminal's Ctrl-C
+    reaches the whole process group; a worker that quit on it would break the clean stop of the
+    main process (:class:`SignalStop`), which ends the workers itself.
     """
     del worker_id
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     with contextlib.suppress(OSError, AttributeError):
         os.nice(19)
@@ -438,10 +447,11 @@ class _Trainer:
     """State and loop of one training run (one rank)."""
 
     def __init__(self, config: ExperimentConfig, options: RunOptions,
-                 distributed: _Distributed) -> None:
+                 distributed: _Distributed, stop: threading.Event | None = None) -> None:
         self.config = config
         self.options = options
         self.dist = distributed
+        self.stop = stop
         self.start_time = time.monotonic()
         self.device = resolve_device(options.device, distributed.local_rank)
         self.run_dir = Path(options.run_dir)
@@ -675,14 +685,17 @@ class _Trainer:
         if self.options.max_steps is not None and self.global_step >= self.options.max_steps:
             return 'max_steps'
         budget = self.options.time_budget_min
-        if budget is None or self.steps_this_run == 0:
-            return None
-        spent = float(time.monotonic() - self.start_time >= 60.0 * budget)
+        spent = budget is not None and self.steps_this_run > 0 \
+            and time.monotonic() - self.start_time >= 60.0 * budget
+        requested = self.stop is not None and self.stop.is_set()
         if self.dist.enabled:
-            # Every rank must stop at the same step, so rank 0's clock decides for all.
-            flag = torch.tensor([spent], device=self.device)
-            dist.broadcast(flag, src=0)
-            spent = float(flag.item())
+            # Every rank must stop at the same step, so rank 0's clock and stop request decide
+            # for all.
+            flags = torch.tensor([float(spent), float(requested)], device=self.device)
+            dist.broadcast(flags, src=0)
+            spent, requested = bool(flags[0].item()), bool(flags[1].item())
+        if requested:
+            return 'interrupted'
         return 'time_budget' if spent else None
 
     def _set_lr(self) -> float:
@@ -781,7 +794,8 @@ class _Trainer:
         assert self.val_set is not None
         loader = DataLoader(self.val_set, batch_size=self.config.train.batch_size,
                             shuffle=False, num_workers=self.options.workers,
-                            generator=torch.Generator().manual_seed(VALIDATION_SEED))
+                            generator=torch.Generator().manual_seed(VALIDATION_SEED),
+                            worker_init_fn=_background_worker)
         local = predict(self.raw_model, loader, self.device, bf16=self.config.train.bf16)
         self.model.train()
         if self.dist.enabled:
@@ -901,12 +915,16 @@ class _Trainer:
         return summary
 
 
-def train(config: ExperimentConfig, options: RunOptions) -> TrainSummary:
+def train(config: ExperimentConfig, options: RunOptions,
+          stop: threading.Event | None = None) -> TrainSummary:
     """Train (or resume) a run; under torchrun every rank calls this.
 
     Args:
         config: the experiment; on resume its model section must equal the checkpoint's.
         options: run options.
+        stop: once set (from a signal handler or another thread), the run stops at the end of
+            the step in progress with ``last.pt`` written, ``stop_reason`` ``interrupted``; under
+            DDP rank 0's event decides for every rank.
 
     Returns:
         :class:`TrainSummary` (the same on every rank).
@@ -918,7 +936,7 @@ def train(config: ExperimentConfig, options: RunOptions) -> TrainSummary:
     """
     distributed = _init_distributed(options.device)
     try:
-        return _Trainer(config, options, distributed).run()
+        return _Trainer(config, options, distributed, stop).run()
     finally:
         if distributed.owns_group:
             dist.destroy_process_group()
@@ -1032,8 +1050,51 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
     return merge_config(base, {'train': {k: v for k, v in flags.items() if v is not None}})
 
 
+class SignalStop:
+    """Turns the first SIGINT or SIGTERM into a stop request for :func:`train`.
+
+    ``event`` is set by the first signal (training then stops after the step in progress,
+    checkpoint written); a second one raises :class:`KeyboardInterrupt` at once. Handlers are
+    installed only in the main thread, a signal the process was started ignoring stays ignored
+    (SIGINT of a job a non-interactive shell put in the background), and the previous handlers
+    come back on exit.
+
+    Attributes:
+        event: the stop request to pass to :func:`train`.
+        signum: the first signal received, or ``None``.
+    """
+
+    def __init__(self, signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
+                 ) -> None:
+        self.signals = signals
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._previous: dict[signal.Signals, Any] = {}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.event.set()
+        LOG.warning('%s: stopping after the step in progress and writing last.pt (--resume '
+                    'continues); send it again to abort at once', signal.Signals(signum).name)
+
+    def __enter__(self) -> SignalStop:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.signals:
+                if signal.getsignal(sig) is not signal.SIG_IGN:
+                    self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ropnet-train``; returns the exit status."""
+    """Entry point of ``ropnet-train``; returns the exit status (128 + the signal's number
+    after a stop by Ctrl-C or SIGTERM, as a shell reports a job the signal ended)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
@@ -1053,11 +1114,20 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint_every=args.checkpoint_every, num_points=args.num_points,
             train_categories=args.train_categories, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, compile=args.compile, prefetch=args.prefetch)
-        summary = train(config, options)
+        with SignalStop() as stopper:
+            summary = train(config, options, stopper.event)
     except RopnetError as err:
         print(f'ropnet-train: error: {err}', file=sys.stderr)
         return 2
-    return 0 if len(set(summary.rank_weight_digests)) == 1 else 1
+    except KeyboardInterrupt:
+        print(f'ropnet-train: aborted; {args.run_dir / "last.pt"} holds the last checkpoint '
+              'written', file=sys.stderr)
+        return 128 + signal.SIGINT
+    if len(set(summary.rank_weight_digests)) != 1:
+        return 1
+    if summary.stop_reason == 'interrupted' and stopper.signum is not None:
+        return 128 + stopper.signum
+    return 0
 
 
 if __name__ == '__main__':

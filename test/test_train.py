@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 import os
-import itertools
+import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,7 @@ import yaml
 from torch.utils.data import default_collate
 
 from ropnet_core import geometry
+from ropnet_core import train as train_module
 from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import (
     CGConfig,
@@ -39,6 +42,7 @@ from ropnet_core.train import (
     VALIDATION_SEED,
     ExperimentConfig,
     RunOptions,
+    SignalStop,
     export_weights,
     load_yaml_overrides,
     main,
@@ -198,6 +202,98 @@ def test_time_budget_stops_cleanly_with_a_checkpoint(tmp_path: Path, dataset: Pa
     # The next session picks the run up where it stopped.
     again = train(TINY, options(run, dataset, time_budget_min=0.0, resume=True))
     assert again.global_step == 2
+
+
+def test_a_stop_request_ends_the_step_in_progress_and_resumes_exactly(
+        tmp_path: Path, dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    whole = train(TINY, options(tmp_path / 'whole', dataset, max_steps=4))
+    stop = threading.Event()
+    real_step = train_module.train_step
+    calls = itertools.count(1)
+
+    def step_then_request_a_stop(*args: object, **kwargs: object) -> object:
+        result = real_step(*args, **kwargs)
+        if next(calls) == 2:
+            stop.set()  # what SignalStop does on Ctrl-C, here in the middle of step 2
+        return result
+
+    monkeypatch.setattr(train_module, 'train_step', step_then_request_a_stop)
+    run = tmp_path / 'run'
+    stopped = train(TINY, options(run, dataset, max_steps=4), stop)
+    assert (stopped.stop_reason, stopped.global_step) == ('interrupted', 2)
+    _, _, extra = load_checkpoint(run / 'last.pt')
+    assert (extra['global_step'], extra['step_in_epoch']) == (2, 2)
+    assert json.loads((run / 'summary.json').read_text())['stop_reason'] == 'interrupted'
+    monkeypatch.setattr(train_module, 'train_step', real_step)
+    resumed = train(TINY, options(run, dataset, max_steps=4, resume=True))
+    assert resumed.rank_weight_digests == whole.rank_weight_digests
+
+
+def test_signal_stop_sets_its_event_once_then_aborts_and_restores_the_handlers() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with SignalStop() as stopper:
+        assert not stopper.event.is_set()
+        signal.raise_signal(signal.SIGTERM)
+        assert stopper.event.is_set() and stopper.signum == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_signal_stop_leaves_an_ignored_sigint_ignored() -> None:
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with SignalStop():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)  # ignored: no stop, no exception
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+HEAR_SIGINT_THEN_TRAIN = (
+    'import runpy, signal; signal.signal(signal.SIGINT, signal.SIG_DFL); '
+    "runpy.run_module('ropnet_core.train', run_name='__main__')")
+"""``ropnet-train`` with SIGINT's default disposition, whatever the test runner was started with
+(a job a non-interactive shell put in the background starts with SIGINT ignored)."""
+
+
+@pytest.mark.parametrize(('signum', 'workers'), [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
+                         ids=['sigterm', 'ctrl-c-to-the-group-with-a-worker'])
+def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
+        tmp_path: Path, dataset: Path, signum: signal.Signals, workers: int) -> None:
+    config = tiny_yaml(tmp_path / 'tiny.yaml',
+                       dataclasses.replace(TINY, train=TrainConfig(batch_size=2, epochs=100000)))
+    run = tmp_path / 'run'
+    command = [sys.executable, '-c', HEAR_SIGINT_THEN_TRAIN, '--data', str(dataset), '--run-dir',
+               str(run), '--config', str(config), '--val-pairs', '0', '--checkpoint-every',
+               '0', '--workers', str(workers), '--device', 'cpu', '--no-progress',
+               '--no-tensorboard', '--no-compile']
+    # A session of its own, so that the signal can go to the whole group, as Ctrl-C does.
+    process = subprocess.Popen(command, env=dict(os.environ, OMP_NUM_THREADS='1'),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    try:
+        log = run / 'train_log.csv'
+        deadline = time.monotonic() + 120
+        # The log is flushed at epoch ends (3 steps each): wait until training is under way.
+        while not (log.is_file() and len(read_csv(log)) >= 3):
+            assert process.poll() is None, process.communicate()[1][-3000:]
+            assert time.monotonic() < deadline, 'training did not start'
+            time.sleep(0.2)
+        if signum == signal.SIGINT:
+            os.killpg(process.pid, signum)
+        else:
+            process.send_signal(signum)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 128 + signum, stderr[-3000:]
+    assert f'{signum.name}: stopping after the step in progress' in stderr
+    summary = json.loads((run / 'summary.json').read_text())
+    assert summary['stop_reason'] == 'interrupted'
+    _, _, extra = load_checkpoint(run / 'last.pt')
+    rows = read_csv(log)
+    assert extra['global_step'] == summary['global_step'] == int(rows[-1]['global_step'])
 
 
 def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path,
