@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import os
 import statistics
+import time
 
 import numpy as np
 import torch
@@ -130,7 +131,9 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
     for name, bf16 in (('fp32', False), ('bf16', True)):
         registrar = Registrar(dataclasses.replace(base, bf16=bf16, refine=False), model=model)
         times = []
+        start = time.perf_counter()
         registrar.register(src, tgt)
+        print(f'  {name}: first pair {time.perf_counter() - start:.1f} s (compilation, if any)')
         for _ in range(repeats):
             times.append(registrar.register(src, tgt).timings_s['network'])
         seconds = statistics.median(times)
@@ -194,10 +197,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=15)
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--skip-accuracy', action='store_true')
+    parser.add_argument('--compile', action='store_true',
+                        help='torch.compile the CG module and the transformer first')
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     model, origin = load_network(args.checkpoint)
+    if args.compile:
+        model.cg.compile()
+        model.transformer.compile()
+        origin += ', compiled (torch.compile)'
     base = RegistrarConfig(checkpoint=args.checkpoint)
 
     peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
