@@ -18,7 +18,7 @@ from ropnet_core.metrics import registration_errors
 
 MEAN_ERROR_R_MAX_DEG = 14.0
 """Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
-shipped weights give 11.11 deg and 0.072 (the three previous ones 10.18, 10.95 and 11.6 deg;
+shipped weights give 10.22 deg and 0.068 (the four previous ones 11.11, 10.18, 10.95 and 11.6 deg;
 eight pairs are too few to rank checkpoints, the model card's 448 pairs do), randomly
 initialised ones about 30 deg."""
 MEAN_ERROR_T_MAX = 0.1
