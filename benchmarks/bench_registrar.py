@@ -120,7 +120,8 @@ def bench_preprocess(registrar: Registrar, frame: np.ndarray, repeats: int) -> N
 
 
 def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
-                  tgt: PreparedCloud, repeats: int, peaks: dict[str, float]) -> None:
+                  tgt: PreparedCloud, repeats: int, peaks: dict[str, float],
+                  compile_model: bool = False) -> None:
     probe = Registrar(base, model=model)
     src_t, tgt_t, _, _ = probe.network_input(src, tgt)
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
@@ -128,6 +129,11 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
         model(src_t, tgt_t, num_iters=base.num_iters, target_overlap=False)
     flops = counter.get_total_flops()
     print(f'  FLOPs per pair ({src_t.shape[1]} + {tgt_t.shape[1]} points): {flops / 1e9:.2f} G')
+    if compile_model:
+        # Only now: a first compiled call under the FLOP counter's dispatch mode leaves the
+        # modules running eagerly.
+        model.cg.compile()
+        model.transformer.compile()
     for name, bf16 in (('fp32', False), ('bf16', True)):
         registrar = Registrar(dataclasses.replace(base, bf16=bf16, refine=False), model=model)
         times = []
@@ -204,9 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     model, origin = load_network(args.checkpoint)
     if args.compile:
-        model.cg.compile()
-        model.transformer.compile()
-        origin += ', compiled (torch.compile)'
+        origin += ', compiled (torch.compile) after the FLOP count'
     base = RegistrarConfig(checkpoint=args.checkpoint)
 
     peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
@@ -229,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print('network per pair (default: 2 TFMR iterations):')
     src, tgt = registrar.prepare(frame_b), registrar.prepare(frame_a)
-    bench_network(model, base, src, tgt, args.repeats, peaks)
+    bench_network(model, base, src, tgt, args.repeats, peaks, compile_model=args.compile)
 
     refine_times = [registrar.register(src, tgt).timings_s['refine']
                     for _ in range(args.repeats)]
