@@ -18,6 +18,8 @@ Tensors are channels-last, ``(B, N, C)``, so every per-point layer is a single m
 
 from __future__ import annotations
 
+import os
+import shutil
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -35,6 +37,7 @@ __all__ = [
     'PointTransformer',
     'ROPNet',
     'ROPNetOutput',
+    'compile_network',
     'validate_clouds',
 ]
 
@@ -464,3 +467,24 @@ class ROPNet(nn.Module):
             similarity=similarity if training else None,
             similarity_idx=idx1 if training else None,
         )
+
+
+def compile_network(model: ROPNet, device: torch.device) -> bool:
+    """Compile the CG module and the transformer in place with ``torch.compile`` (inductor).
+
+    ``nn.Module.compile`` keeps the parameters and state-dict keys, so checkpoints are the same
+    with and without it. The neighbour search (scipy) and the feature matching removal stay
+    eager. The first call of each compiled module compiles it (seconds to a minute; inductor
+    caches the kernels on disk for later processes). On a CPU inductor needs a C++ compiler;
+    without one nothing is compiled.
+
+    Returns:
+        Whether the modules were compiled.
+    """
+    if device.type == 'cpu' and not any(shutil.which(cxx) for cxx in
+                                        (os.environ.get('CXX', ''), 'g++', 'c++', 'clang++')
+                                        if cxx):
+        return False
+    model.cg.compile()
+    model.transformer.compile()
+    return True

@@ -33,7 +33,7 @@ import torch
 
 from ropnet_core.checkpoint import load_model
 from ropnet_core.errors import InputError
-from ropnet_core.model import ROPNet
+from ropnet_core.model import ROPNet, compile_network
 from ropnet_core.preprocess import (
     ORIENTATIONS,
     SAMPLINGS,
@@ -83,6 +83,13 @@ class RegistrarConfig:
     (:func:`native_bf16`: a CUDA GPU with bf16, a CPU with AVX512-BF16 or AMX), where it is
     faster and costs no accuracy (network 9.77 vs 9.75 deg on held-out pairs, the same after
     ICP; benchmarks/bench_registrar.py); elsewhere emulated bf16 is slower than fp32."""
+    compile: bool = False
+    """Compile the network's CG module and transformer with ``torch.compile``
+    (:func:`ropnet_core.model.compile_network`; the model is compiled in place). On the 2-core
+    CPU of the benchmarks this took 18-20 % off the network (bf16 57.4 -> 46.9 ms, fp32
+    66.0 -> 52.6 ms, back to back; ``benchmarks/bench_registrar.py --compile``), but the first
+    registration compiles (2-20 s) and a CPU needs a C++ compiler (without one the network
+    stays eager, see ``Registrar.compiled``). Off by default so that a node starts at once."""
     num_points: int = 717
     """Points per cloud given to the network (717 = 70 % of 1024, as in training)."""
     sampling: str = 'random'
@@ -196,8 +203,9 @@ class RegistrarConfig:
                              f'got {self.refine_objective!r}')
         if self.bf16 is not None and not isinstance(self.bf16, bool):
             raise InputError('RegistrarConfig.bf16 must be a bool or None (auto)')
-        if not isinstance(self.refine, bool):
-            raise InputError('RegistrarConfig.refine must be a bool')
+        for name in ('refine', 'compile'):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f'RegistrarConfig.{name} must be a bool')
         integer('num_points', 8)
         integer('max_dense_points', 8)
         integer('normal_neighbors', 3)
@@ -324,8 +332,9 @@ class Registrar:
 
     Args:
         config: behaviour; None = defaults.
-        model: the network to use (moved to ``config.device``, put in eval mode); None loads
-            ``config.checkpoint`` (or the packaged default).
+        model: the network to use (moved to ``config.device``, put in eval mode, compiled in
+            place with ``config.compile``); None loads ``config.checkpoint`` (or the packaged
+            default).
 
     Raises:
         CheckpointError: ``model`` is None and the checkpoint is missing or does not match.
@@ -340,6 +349,8 @@ class Registrar:
         self.model = model.to(self.device).eval()
         self.bf16 = native_bf16(self.device) if self.config.bf16 is None else self.config.bf16
         """Whether the network runs under bf16 autocast (``config.bf16`` resolved)."""
+        self.compiled = self.config.compile and compile_network(self.model, self.device)
+        """Whether the network was compiled (``config.compile`` and a compiler available)."""
 
     def prepare(self, cloud: np.ndarray) -> PreparedCloud:
         """Preprocess one frame for use as source or target (reusable).

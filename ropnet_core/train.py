@@ -44,7 +44,6 @@ import logging
 import math
 import os
 import random
-import shutil
 import signal
 import sys
 import threading
@@ -90,7 +89,7 @@ from ropnet_core.engine import (
 )
 from ropnet_core.errors import CheckpointError, InputError, RopnetError
 from ropnet_core.losses import ROPNetLoss
-from ropnet_core.model import ROPNet
+from ropnet_core.model import ROPNet, compile_network
 
 __all__ = [
     'VALIDATION_SEED',
@@ -388,24 +387,16 @@ def _background_worker(worker_id: int) -> None:
 
 
 def compile_model(model: ROPNet, device: torch.device) -> bool:
-    """Compile the network's CG module and transformer in place with ``torch.compile``.
-
-    ``nn.Module.compile`` keeps the parameters and state-dict keys, so checkpoints are the same
-    with and without it. The neighbour search (scipy) and the feature matching removal stay
-    eager. On a CPU inductor needs a C++ compiler; without one this logs a warning and leaves
-    the model eager.
+    """:func:`ropnet_core.model.compile_network` for training, with its log lines.
 
     Returns:
-        Whether the modules were compiled.
+        Whether the modules were compiled (without a C++ compiler on a CPU a warning is logged
+        and the model stays eager).
     """
-    if device.type == 'cpu' and not any(shutil.which(cxx) for cxx in
-                                        (os.environ.get('CXX', ''), 'g++', 'c++', 'clang++')
-                                        if cxx):
+    if not compile_network(model, device):
         LOG.warning('no C++ compiler found (g++, c++, clang++ or $CXX): training eagerly, '
                     'about 1.4x slower; install one or pass --no-compile to silence this')
         return False
-    model.cg.compile()
-    model.transformer.compile()
     LOG.info('compiling the CG module and the transformer (torch.compile); the first steps '
              'of training and of validation take about a minute longer')
     return True

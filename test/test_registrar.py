@@ -7,6 +7,9 @@ or a stand-in module that estimates the motion in the normalised frame by other 
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -153,6 +156,7 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'device': 'toaster'}, 'device'),
     ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
     ({'refine': 'yes'}, 'refine'),
+    ({'compile': 1}, 'compile'),
     ({'bf16': 'on'}, 'bf16'),
     ({'refine_objective': 'point'}, 'refine_objective'),
     ({'voxel': 0.1}, 'unknown keys'),
@@ -303,6 +307,25 @@ def test_registration_fields_with_a_ropnet(small_ropnet, scan_pair, bf16):
     assert set(registration.timings_s) == {'prepare', 'network', 'refine', 'total'}
     assert all(v >= 0 for v in registration.timings_s.values())
     assert registration.valid
+
+
+def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
+    source, target, _ = scan_pair
+    torch.manual_seed(0)
+    eager_model = ROPNet(SMALL_MODEL).eval()
+    config = RegistrarConfig(num_points=200, min_fitness=0.0, bf16=False, refine=False)
+    eager = Registrar(config, model=eager_model)
+    compiled = Registrar(dataclasses.replace(config, compile=True),
+                         model=copy.deepcopy(eager_model))
+    if not compiled.compiled:
+        pytest.skip('no C++ compiler for torch.compile on this machine')
+    assert not eager.compiled
+    expected = eager.register(source, target)
+    got = compiled.register(source, target)
+    # Fused kernels round differently; the FMR's top-k choices and the pose must not move.
+    np.testing.assert_array_equal(got.representative_idx, expected.representative_idx)
+    np.testing.assert_allclose(got.T_target_source, expected.T_target_source, atol=1e-4)
+    np.testing.assert_allclose(got.overlap_score, expected.overlap_score, atol=1e-4)
 
 
 def test_prepared_clouds_are_reused_unchanged(small_ropnet, scan_pair, monkeypatch):
