@@ -35,7 +35,7 @@ from ropnet_core.checkpoint import load_model
 from ropnet_core.config import ModelConfig
 from ropnet_core.errors import CheckpointError
 from ropnet_core.io import read_ply
-from ropnet_core.model import ROPNet
+from ropnet_core.model import ROPNet, compile_network
 from ropnet_core.preprocess import PreparedCloud
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import Registrar, RegistrarConfig, Registration
@@ -129,11 +129,10 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
         model(src_t, tgt_t, num_iters=base.num_iters, target_overlap=False)
     flops = counter.get_total_flops()
     print(f'  FLOPs per pair ({src_t.shape[1]} + {tgt_t.shape[1]} points): {flops / 1e9:.2f} G')
-    if compile_model:
-        # Only now: a first compiled call under the FLOP counter's dispatch mode leaves the
-        # modules running eagerly.
-        model.cg.compile()
-        model.transformer.compile()
+    # Only now: a first compiled call under the FLOP counter's dispatch mode leaves the modules
+    # running eagerly.
+    if compile_model and not compile_network(model, probe.device):
+        print('  no C++ compiler: the timings below are eager')
     for name, bf16 in (('fp32', False), ('bf16', True)):
         registrar = Registrar(dataclasses.replace(base, bf16=bf16, refine=False), model=model)
         times = []
@@ -204,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--skip-accuracy', action='store_true')
     parser.add_argument('--compile', action='store_true',
-                        help='torch.compile the CG module and the transformer first')
+                        help='torch.compile the CG module and the transformer '
+                             '(after the FLOP count)')
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -588,8 +588,8 @@ class Registrar:
         dist = cfg.fitness_distance_voxels * max(source.voxel_size_m, target.voxel_size_m)
         points = target.points[_fixed_subset(target.num_dense, cfg.refine_start_points,
                                              cfg.seed + 2)]
-        R_inv = T[:, :3, :3].transpose(0, 2, 1)  # target -> source frame: R^T (q - t)
-        back = (points[None] - T[:, None, :3, 3]) @ R_inv.transpose(0, 2, 1)
+        # Into the source frame: R^T (q - t) for every point, i.e. the row vectors (q - t) R.
+        back = (points[None] - T[:, None, :3, 3]) @ T[:, :3, :3]
         found, _ = source.tree.query(back.reshape(-1, 3), k=1, distance_upper_bound=dist,
                                      workers=query_workers(back.shape[0] * back.shape[1]))
         return (found.reshape(T.shape[0], -1) <= dist).mean(axis=1)
