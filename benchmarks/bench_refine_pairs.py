@@ -19,7 +19,9 @@ import time
 
 import numpy as np
 import torch
+import yaml
 
+from ropnet_core.config import config_from_dict
 from ropnet_core.data.pairs import load_pairs
 from ropnet_core.metrics import registration_errors, summarise
 from ropnet_core.registrar import Registrar, RegistrarConfig
@@ -32,6 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--count', type=int, default=0, help='first N pairs (0: all)')
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', default=None)
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        help='a RegistrarConfig field for both runs (YAML value), repeatable')
+    parser.add_argument('--refined-only', action='store_true',
+                        help='skip the network-alone run (e.g. when tuning refinement)')
+    parser.add_argument('--per-pair', action='store_true',
+                        help="also write every pair's errors, fitness and validity to --json")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -39,10 +47,19 @@ def main(argv: list[str] | None = None) -> int:
     count = len(pairs.src) if args.count <= 0 else min(args.count, len(pairs.src))
     if pairs.T_gt is None:
         parser.error(f'{args.pairs} has no T_gt')
+    overrides = {}
+    for item in args.set:
+        name, sep, value = item.partition('=')
+        if not sep:
+            parser.error(f'--set needs NAME=VALUE, got {item!r}')
+        if name in ('refine', 'checkpoint'):
+            parser.error(f'--set {name} is set by this script (see --refined-only, --checkpoint)')
+        overrides[name] = yaml.safe_load(value)
     results = {}
-    for refine in (False, True):
-        registrar = Registrar(RegistrarConfig(checkpoint=args.checkpoint, refine=refine))
-        T_pred, times, valid, restarted = [], [], [], []
+    for refine in (True,) if args.refined_only else (False, True):
+        registrar = Registrar(config_from_dict(RegistrarConfig, {
+            **overrides, 'checkpoint': args.checkpoint, 'refine': refine}))
+        T_pred, times, valid, restarted, fitness, reasons = [], [], [], [], [], []
         for i in range(count):
             src = pairs.src[i] if pairs.src_normals is None else np.concatenate(
                 [pairs.src[i], pairs.src_normals[i]], axis=1)
@@ -54,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
             T_pred.append(result.T_target_source)
             valid.append(result.valid)
             restarted.append(result.restarted)
+            fitness.append(result.fitness)
+            reasons.append(result.reason)
         errors = registration_errors(torch.from_numpy(np.stack(T_pred)),
                                      torch.from_numpy(pairs.T_gt[:count].astype(np.float64)))
         name = 'network + refinement' if refine else 'network alone'
@@ -63,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
                          'restarted_fraction': float(np.mean(restarted)),
                          'valid_error_r_mean': float(errors.error_r_deg[kept].mean())
                          if kept.any() else float('nan')}
+        if args.per_pair:
+            results[name]['per_pair'] = {
+                'error_r_deg': errors.error_r_deg.tolist(), 'error_t': errors.error_t.tolist(),
+                'fitness': fitness, 'valid': valid, 'reason': reasons, 'restarted': restarted}
     print(f'{count} pairs from {args.pairs}')
     print(f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
           f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s} {"valid":>6s} '

@@ -144,6 +144,12 @@ class RegistrarConfig:
     below this (1 = always): consecutive frames of a sequence that fit do not pay for them.
     Sparse object scans fit below it even when aligned (0.4-0.6 on the held-out procedural
     pairs), so they always get them."""
+    refine_start_candidates: int = 3
+    """How many of the best-fitting extra starts (distinct end poses within reach) are refined
+    to convergence like the first estimate; the registration keeps the converged pose that
+    explains most of the pair. After the few steps of the multi-start stage a wrong pose can
+    still fit better than the right one; converged, the right basin fits better in nine of
+    ten failures of the held-out training families (benchmarks/bench_refine_pairs.py)."""
     refine_start_reach_deg: float = 30.0
     """An extra start that ends farther than this from the first estimate (rotation angle,
     deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
@@ -215,6 +221,7 @@ class RegistrarConfig:
         integer('refine_starts', 0)
         integer('refine_start_points', 8)
         integer('refine_start_iters', 1)
+        integer('refine_start_candidates', 1)
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
         number('refine_start_reach_deg', 0.0)
@@ -317,6 +324,12 @@ def project_to_rotation(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = U @ D @ Vt
     out[3] = [0.0, 0.0, 0.0, 1.0]
     return out
+
+
+def _rotation_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle (deg) of the rotation between the rotation blocks of two (4, 4) transforms."""
+    cosine = (np.trace(T_a[:3, :3] @ T_b[:3, :3].T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 def _fixed_subset(count: int, size: int, seed: int) -> np.ndarray | slice:
@@ -459,10 +472,16 @@ class Registrar:
             T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T)
             # Extra starts only where ICP from the first estimate left much of the frame
             # unexplained (dense consecutive frames that fit do not pay for them).
+            # Each candidate is refined like the first estimate and must then explain clearly
+            # more of the pair than it (``refine_start_margin``).
             if cfg.refine_starts > 0 and fitness < cfg.refine_start_below_fitness:
-                T_start, restarted = self._best_start(src, tgt, icp_subset, T_start)
-                if restarted:
-                    T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T_start)
+                best = self._pair_fitness(src, tgt, T, fitness) + cfg.refine_start_margin
+                for candidate in self._start_candidates(src, tgt, icp_subset, T_start):
+                    refined = self._refine(src, tgt, icp_subset, candidate)
+                    score = self._pair_fitness(src, tgt, refined[0], refined[1])
+                    if score > best:
+                        best, restarted = score, True
+                        T, fitness, rmse, information = refined
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
         if information is None:
@@ -542,13 +561,18 @@ class Registrar:
             return icp.T_target_source, icp.fitness, icp.inlier_rmse, icp.information
         return T, icp.initial_fitness, icp.initial_rmse, None
 
-    def _best_start(self, source: PreparedCloud, target: PreparedCloud,
-                    icp_subset: np.ndarray | slice, T: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The estimate ICP should start from: ``T``, or the best of the extra starts around it
-        when it explains clearly more of the source (``refine_start_margin``).
+    def _start_candidates(self, source: PreparedCloud, target: PreparedCloud,
+                          icp_subset: np.ndarray | slice, T: np.ndarray) -> np.ndarray:
+        """The extra starts worth refining: end poses of the multi-start stage around ``T``.
+
+        All ``refine_starts`` turned copies of ``T`` step together on ``refine_start_points``
+        source points; those that end within ``refine_start_reach_deg`` of ``T`` are ranked by
+        how much of the pair they explain (the source on the target and the target on the
+        source, as a wrong pose on a shape with near-symmetries can cover one side well), and
+        the best ``refine_start_candidates`` distinct ones (more than 1 deg apart) come back.
 
         Returns:
-            ``(T (4, 4), restarted)``; ``T`` is returned unchanged when no start is better.
+            (C, 4, 4) rigid transforms, best first; C may be 0.
         """
         cfg = self.config
         voxel = max(source.voxel_size_m, target.voxel_size_m)
@@ -558,27 +582,31 @@ class Registrar:
         points, normals = points[chosen], normals[chosen]
         pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
         starts = perturbed_starts(T, pivot, cfg.refine_starts,
-                                  np.deg2rad(cfg.refine_start_angle_deg))
+                                  np.deg2rad(cfg.refine_start_angle_deg))[1:]
         moved, fitness, rmse = multi_start_icp(
             points, target.points, target.normals, starts,
             max_corr_dist=cfg.refine_max_corr_voxels * voxel,
             fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
             target_tree=target.tree,
             source_normals=normals if cfg.refine_objective == 'symmetric' else None)
-        # Rotation angle of each end pose from the first estimate.
-        relative = moved[:, :3, :3] @ T[:3, :3].T
-        cosine = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-        far = np.degrees(np.arccos(cosine)) > cfg.refine_start_reach_deg
-        far[0] = False
-        # Judge each end pose from both sides: the source on the target and the target on the
-        # source (a wrong pose on a shape with near-symmetries can cover one side well).
         fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
-        fitness = np.where(far, -1.0, fitness)
-        best = int(np.lexsort((rmse, -fitness))[0])
-        if best == 0 or fitness[best] <= fitness[0] + cfg.refine_start_margin or \
-                rigidity_error(moved[best]) > RIGID_TOL:
-            return T, False
-        return project_to_rotation(moved[best]), True
+        kept: list[np.ndarray] = []
+        for index in np.lexsort((rmse, -fitness)):
+            if len(kept) == cfg.refine_start_candidates:
+                break
+            pose = moved[index]
+            if rigidity_error(pose) > RIGID_TOL or \
+                    _rotation_angle_deg(pose, T) > cfg.refine_start_reach_deg or \
+                    any(_rotation_angle_deg(pose, other) < 1.0 for other in kept):
+                continue
+            kept.append(project_to_rotation(pose))
+        return np.array(kept).reshape(-1, 4, 4)
+
+    def _pair_fitness(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
+                      fitness: float) -> float:
+        """Mean of ``fitness`` (the source's on the target at ``T``) and the target's on the
+        source (:meth:`_reverse_fitness`)."""
+        return 0.5 * (fitness + float(self._reverse_fitness(source, target, T[None])[0]))
 
     def _reverse_fitness(self, source: PreparedCloud, target: PreparedCloud,
                          T: np.ndarray) -> np.ndarray:

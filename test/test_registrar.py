@@ -159,6 +159,7 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'compile': 1}, 'compile'),
     ({'bf16': 'on'}, 'bf16'),
     ({'refine_objective': 'point'}, 'refine_objective'),
+    ({'refine_start_candidates': 0}, 'refine_start_candidates'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
@@ -566,26 +567,52 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
-    # The winning start ends about 28 deg from the network's estimate: out of a 15 deg reach.
-    near = Registrar(RegistrarConfig(refine_start_reach_deg=15.0), model=network).register(
-        src, tgt)
-    assert not near.restarted
+    # The start that finds the right basin ends about 28 deg from the network's estimate: out
+    # of a 15 deg reach, so no candidate is that far and the pair stays unsolved.
+    registrar = Registrar(RegistrarConfig(refine_start_reach_deg=15.0), model=network)
+    near = registrar.register(src, tgt)
+    candidates = registrar._start_candidates(src, tgt, registrar._icp_subset(src),
+                                             near.T_coarse)
+    assert all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
     assert errors(near.T_target_source, T_gt)[0] > 10.0
+
+
+def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
+    # The multi-start stage ranks a wrong pose first and a pose near the truth second: each
+    # is refined to convergence, and the converged one that explains most of the pair is kept.
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    off = T_gt @ transform((28 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0))
+    wrong = T_gt @ transform((0.0, 0.0, 60.0), (0.0, 0.1, 0.0))
+    close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
+    ranked = np.stack([wrong, close])
+    monkeypatch.setattr(Registrar, '_start_candidates', lambda self, *args: ranked)
+    network = network_at(probe, src, tgt, off)
+    chosen = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    assert chosen.restarted and chosen.valid
+    assert errors(chosen.T_target_source, T_gt)[0] < 1.0
+    # A candidate that explains no more of the pair than the first estimate changes nothing.
+    monkeypatch.setattr(Registrar, '_start_candidates', lambda self, *args: ranked[:1])
+    kept = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    alone = Registrar(RegistrarConfig(refine_starts=0), model=network).register(src, tgt)
+    assert not kept.restarted
+    np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
 
 
 def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, monkeypatch):
     source, target, _ = scan_pair
-    calls: list[bool] = []
-    best_start = Registrar._best_start
+    calls: list[int] = []
+    start_candidates = Registrar._start_candidates
 
     def spy(self, *args):
-        T, restarted = best_start(self, *args)
-        calls.append(restarted)
-        return T, restarted
+        candidates = start_candidates(self, *args)
+        calls.append(len(candidates))
+        return candidates
 
-    monkeypatch.setattr(Registrar, '_best_start', spy)
+    monkeypatch.setattr(Registrar, '_start_candidates', spy)
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     assert fits.fitness >= RegistrarConfig().refine_start_below_fitness and calls == []
-    Registrar(RegistrarConfig(refine_start_below_fitness=1.0), model=IcpNetwork()).register(
-        source, target)
-    assert calls == [False]
+    always = Registrar(RegistrarConfig(refine_start_below_fitness=1.0),
+                       model=IcpNetwork()).register(source, target)
+    assert len(calls) == 1 and not always.restarted
