@@ -365,6 +365,31 @@ class Registrar:
         self.compiled = self.config.compile and compile_network(self.model, self.device)
         """Whether the network was compiled (``config.compile`` and a compiler available)."""
 
+    def warm_up(self) -> float:
+        """Run the network once on a random pair of ``num_points`` points, so that a compiled
+        network (``config.compile``) compiles now and not on the first real frame.
+
+        Inductor specialises on the point count: frames that keep fewer than ``num_points``
+        points after downsampling compile once more (then with dynamic sizes).
+
+        Returns:
+            Seconds it took (compilation included).
+        """
+        rng = np.random.default_rng(self.config.seed)
+        pair = []
+        for _ in range(2):
+            points = rng.normal(size=(self.config.num_points, 3))
+            points /= np.linalg.norm(points, axis=1).max()
+            normals = rng.normal(size=points.shape)
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            pair.append(torch.from_numpy(np.concatenate([points, normals], axis=1)
+                                         .astype(np.float32))[None].to(self.device))
+        start = time.perf_counter()
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                    enabled=self.bf16):
+            self.model(pair[0], pair[1], num_iters=self.config.num_iters, target_overlap=False)
+        return time.perf_counter() - start
+
     def prepare(self, cloud: np.ndarray) -> PreparedCloud:
         """Preprocess one frame for use as source or target (reusable).
 

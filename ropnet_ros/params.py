@@ -126,6 +126,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   'that fits clearly more of the frame wins (widens the basin for large '
                   'motions); 0: ICP from the network estimate only', read_only=True,
                   min_value=0, max_value=64),
+    ParameterSpec('registration.compile', False,
+                  'compile the network with torch.compile (faster registrations; the node '
+                  'compiles it at start, seconds to a minute, and needs a C++ compiler on a '
+                  'CPU)', read_only=True),
     ParameterSpec('registration.min_fitness', 0.3,
                   'registrations with a lower inlier fraction are invalid', read_only=True,
                   min_value=0.0, max_value=1.0),
@@ -171,6 +175,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.refine': 'refine',
     'registration.refine_objective': 'refine_objective',
     'registration.refine_starts': 'refine_starts',
+    'registration.compile': 'compile',
     'registration.min_fitness': 'min_fitness',
     'registration.min_condition_ratio': 'min_condition_ratio',
 }
@@ -290,7 +295,8 @@ def build_registrar(settings: NodeSettings) -> Registrar:
     """The ROPNet ``Registrar`` configured from the node's parameters (loads the network).
 
     The node and bag replay both build their registrar here, so one parameter file gives the
-    same registration in both.
+    same registration in both. With ``registration.compile`` (and a compiler) the network is
+    compiled here, before the first frame (:meth:`Registrar.warm_up`).
 
     Args:
         settings: validated parameters (``checkpoint``, ``device``, ``registration.*``).
@@ -302,7 +308,11 @@ def build_registrar(settings: NodeSettings) -> Registrar:
     from ropnet_core.registrar import Registrar, RegistrarConfig
 
     names = [f.name for f in dataclasses.fields(RegistrarConfig)]
-    return Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
+    registrar = Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
+    if registrar.compiled:
+        # Compile now: the first frame would otherwise wait for it.
+        registrar.warm_up()
+    return registrar
 
 
 def tracker_config(settings: NodeSettings) -> TrackerConfig:

@@ -550,6 +550,35 @@ def test_parameter_defaults_match_registrar_config() -> None:
             assert value == expected, name
 
 
+@pytest.mark.parametrize('compiler', [True, False])
+def test_registration_compile_compiles_before_the_first_frame(
+        context: Context, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, compiler: bool) -> None:
+    import torch
+
+    from ropnet_core import registrar as registrar_module
+    from ropnet_core.checkpoint import save_checkpoint
+    from ropnet_core.config import ModelConfig
+    from ropnet_core.model import ROPNet
+
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / 'random.pt', ROPNet(ModelConfig()))
+    warmed: list[int] = []
+    # Compilation itself is tested in test_registrar; here: the node asks for it and warms up.
+    monkeypatch.setattr(registrar_module, 'compile_network', lambda model, device: compiler)
+    monkeypatch.setattr(registrar_module.Registrar, 'warm_up',
+                        lambda self: warmed.append(self.config.num_points) or 0.0)
+    node = RegisterNode(context=context, namespace=f'/compile{int(compiler)}',
+                        tf_broadcaster=RecordingBroadcaster(),
+                        parameter_overrides=[Parameter('checkpoint', value=str(checkpoint)),
+                                             Parameter('registration.compile', value=True)])
+    try:
+        assert node.tracker.registrar.config.compile is True
+        assert node.tracker.registrar.compiled is compiler
+        assert warmed == ([717] if compiler else [])
+    finally:
+        node.destroy_node()
+
+
 def test_default_registrar_built_from_parameters(context: Context, tmp_path: Any) -> None:
     import torch
 

@@ -329,6 +329,21 @@ def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
     np.testing.assert_allclose(got.overlap_score, expected.overlap_score, atol=1e-4)
 
 
+def test_warm_up_runs_the_network_once_at_the_configured_size(small_ropnet, monkeypatch):
+    registrar = Registrar(RegistrarConfig(num_points=150), model=small_ropnet)
+    shapes = []
+    forward = ROPNet.forward
+
+    def spy(self, src, tgt, *args, **kwargs):
+        shapes.append((tuple(src.shape), tuple(tgt.shape), torch.is_inference_mode_enabled()))
+        return forward(self, src, tgt, *args, **kwargs)
+
+    monkeypatch.setattr(ROPNet, 'forward', spy)
+    seconds = registrar.warm_up()
+    assert shapes == [((1, 150, 6), (1, 150, 6), True)]
+    assert 0.0 <= seconds < 60.0
+
+
 def test_prepared_clouds_are_reused_unchanged(small_ropnet, scan_pair, monkeypatch):
     source, target, _ = scan_pair
     registrar = Registrar(RegistrarConfig(num_points=200), model=small_ropnet)
