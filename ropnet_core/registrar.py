@@ -148,8 +148,9 @@ class RegistrarConfig:
     """How many of the best-fitting extra starts (distinct end poses within reach) are refined
     to convergence like the first estimate; the registration keeps the converged pose that
     explains most of the pair. After the few steps of the multi-start stage a wrong pose can
-    still fit better than the right one; converged, the right basin fits better in nine of
-    ten failures of the held-out training families (benchmarks/bench_refine_pairs.py)."""
+    still fit better than the right one; converged, the right basin fitted better in nine of
+    ten failures on pairs of the training families (benchmarks/bench_refine_pairs.py,
+    MODEL_CARD.md)."""
     refine_start_reach_deg: float = 30.0
     """An extra start that ends farther than this from the first estimate (rotation angle,
     deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
