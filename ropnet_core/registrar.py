@@ -33,7 +33,7 @@ import torch
 
 from ropnet_core.checkpoint import load_model
 from ropnet_core.errors import InputError
-from ropnet_core.model import ROPNet, compile_network
+from ropnet_core.model import ROPNet, ROPNetOutput, compile_network
 from ropnet_core.preprocess import (
     ORIENTATIONS,
     SAMPLINGS,
@@ -386,9 +386,7 @@ class Registrar:
             pair.append(torch.from_numpy(np.concatenate([points, normals], axis=1)
                                          .astype(np.float32))[None].to(self.device))
         start = time.perf_counter()
-        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                                    enabled=self.bf16):
-            self.model(pair[0], pair[1], num_iters=self.config.num_iters, target_overlap=False)
+        self._forward(pair[0], pair[1])
         return time.perf_counter() - start
 
     def prepare(self, cloud: np.ndarray) -> PreparedCloud:
@@ -501,8 +499,10 @@ class Registrar:
             # Each candidate is refined like the first estimate and must then explain clearly
             # more of the pair than it (``refine_start_margin``).
             if cfg.refine_starts > 0 and fitness < cfg.refine_start_below_fitness:
-                best = self._pair_fitness(src, tgt, T, fitness) + cfg.refine_start_margin
-                for candidate in self._start_candidates(src, tgt, icp_subset, T_start):
+                candidates = self._start_candidates(src, tgt, icp_subset, T_start)
+                best = (self._pair_fitness(src, tgt, T, fitness) + cfg.refine_start_margin
+                        if len(candidates) else 0.0)
+                for candidate in candidates:
                     refined = self._refine(src, tgt, icp_subset, candidate)
                     score = self._pair_fitness(src, tgt, refined[0], refined[1])
                     if score > best:
@@ -554,13 +554,18 @@ class Registrar:
         """(T_n (4, 4), overlap (K,), representative (R,) indices into the sample, centre,
         scale)."""
         src, tgt, centre, scale = self.network_input(source, target)
-        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                                    enabled=self.bf16):
-            out = self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
+        out = self._forward(src, tgt)
         T_normalised = out.T_target_source[0].double().cpu().numpy()
         overlap = out.overlap_src[0].float().cpu().numpy()
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
+
+    def _forward(self, src: torch.Tensor, tgt: torch.Tensor) -> ROPNetOutput:
+        """The network on (1, K, 6) normalised clouds: inference mode, bf16 autocast as
+        configured, no target overlap."""
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                    enabled=self.bf16):
+            return self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
 
     def _refine(self, source: PreparedCloud, target: PreparedCloud,
                 icp_subset: np.ndarray | slice, T: np.ndarray

@@ -171,13 +171,13 @@ class RegisterNode(Node):
         self.stats = NodeStats()
         try:
             self._settings = self._declare_parameters()
-            compile_network = registrar is None and self._settings.values['registration.compile']
-            if compile_network:
+            compiling = registrar is None and self._settings.values['registration.compile']
+            if compiling:
                 self.get_logger().info('registration.compile: compiling the network '
                                        '(seconds to a minute)')
             self._registrar = (registrar if registrar is not None
                                else build_registrar(self._settings))
-            if compile_network and not getattr(self._registrar, 'compiled', False):
+            if compiling and not getattr(self._registrar, 'compiled', False):
                 self.get_logger().warning('registration.compile: no C++ compiler found, the '
                                           'network runs uncompiled')
         except BaseException:
