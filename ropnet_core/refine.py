@@ -370,11 +370,55 @@ def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: fl
         axes.append(np.array([r * np.cos(golden * i), r * np.sin(golden * i), z]))
     axes_arr = np.stack(axes[:count]) if count else np.zeros((0, 3))
     axes_arr /= np.linalg.norm(axes_arr, axis=1, keepdims=True).clip(1e-12)
-    R = rotations_from_vectors(axes_arr * angle_rad)  # (count, 3, 3)
-    starts = np.repeat(np.asarray(T, dtype=np.float64)[None], 1 + count, axis=0)
-    starts[1:, :3, :3] = R @ T[:3, :3]
-    starts[1:, :3, 3] = np.einsum('hij,j->hi', R, T[:3, 3] - pivot) + pivot
+    return np.concatenate([np.asarray(T, dtype=np.float64)[None],
+                           _turned(T, pivot, rotations_from_vectors(axes_arr * angle_rad))])
+
+
+def _turned(T: np.ndarray, pivot: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(H, 4, 4) copies of ``T`` (4, 4) followed by each rotation of ``R`` (H, 3, 3) about
+    ``pivot`` (3,)."""
+    starts = np.repeat(np.asarray(T, dtype=np.float64)[None], R.shape[0], axis=0)
+    starts[:, :3, :3] = R @ T[:3, :3]
+    starts[:, :3, 3] = np.einsum('hij,j->hi', R, T[:3, 3] - pivot) + pivot
     return starts
+
+
+def principal_axes(points: np.ndarray, max_points: int = 4096) -> np.ndarray:
+    """The principal axes of a cloud, largest spread first.
+
+    Args:
+        points: (N, 3), N >= 1.
+        max_points: an evenly strided subset of at most this many points is used.
+
+    Returns:
+        (3, 3) float64, one unit axis per row.
+    """
+    subset = points[::max(1, points.shape[0] // max_points)].astype(np.float64)
+    centred = subset - subset.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)  # ascending eigenvalues
+    return vectors[:, ::-1].T.copy()
+
+
+def turned_starts(T: np.ndarray, pivot: np.ndarray, axes: np.ndarray, angles_rad: np.ndarray
+                  ) -> np.ndarray:
+    """``T`` turned about ``pivot`` by each angle about each axis (axis-major order).
+
+    Far from ``T`` where :func:`perturbed_starts` stays near it: a turn about a principal axis
+    of the target (e.g. a gear's by one tooth, a bent pipe's along its bend) reaches the other
+    poses a nearly symmetric shape fits almost as well.
+
+    Args:
+        T: (4, 4) estimate of ``T_target_source``.
+        pivot: (3,) point of the target frame the rotations keep fixed.
+        axes: (A, 3) unit rotation axes, e.g. :func:`principal_axes` of the target.
+        angles_rad: (K,) turn angles.
+
+    Returns:
+        (A * K, 4, 4) float64.
+    """
+    angles = np.asarray(angles_rad, dtype=np.float64).reshape(-1)
+    vectors = (np.asarray(axes, dtype=np.float64)[:, None, :] * angles[None, :, None])
+    return _turned(T, pivot, rotations_from_vectors(vectors.reshape(-1, 3)))
 
 
 def multi_start_icp(

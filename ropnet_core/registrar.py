@@ -10,8 +10,10 @@
 3. refine with point-to-plane ICP on the dense clouds (:mod:`ropnet_core.refine`), starting from
    the network's transform or, when the caller has one (``initial``, e.g. a constant-velocity
    motion prior) and it explains more of the source, from that; when the result still leaves
-   much of the source unexplained, extra starts turned around that estimate are tried together
-   and ICP is run again from one that fits the pair clearly better;
+   much of the source unexplained, extra starts turned around that estimate (near ones, and
+   far turns about the target's principal axes for near-symmetric shapes) are tried together
+   and ICP is run again from the best of them; one that then fits the pair clearly better
+   replaces the estimate;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -50,6 +52,8 @@ from ropnet_core.refine import (
     perturbed_starts,
     point_to_plane_icp,
     point_to_plane_information,
+    principal_axes,
+    turned_starts,
 )
 
 __all__ = [
@@ -159,6 +163,27 @@ class RegistrarConfig:
     """An extra start replaces the first estimate only when its fitness, the mean of the
     source's on the target and the target's on the source, is higher by more than this, so a
     pair the first estimate already solves is refined exactly as without restarts."""
+    refine_turn_angles_deg: tuple[float, ...] = (30.0, -30.0, 60.0, -60.0)
+    """Far starts, beyond the reach of the ones above: the first estimate turned by each of
+    these angles (deg) about each principal axis of the target, through the moved source
+    centroid (12 starts). They step with the near starts in the same multi-start stage. A
+    nearly symmetric shape fits a wrong pose there almost as well as the right one (a gear
+    turned by one tooth, a bent pipe slid along its bend), and a network that picks the wrong
+    one is off by 30-70 deg, out of the near starts' reach."""
+    refine_turn_candidates: int = 2
+    """How many of the best-fitting far starts (distinct end poses, more than 5 deg from the
+    first estimate and the near candidates) are refined to convergence, after the near ones;
+    0 = no far starts. They are skipped when the geometry at the current estimate is
+    degenerate (``min_condition_ratio``): on a surface of revolution every turn about its axis
+    fits, and a flipped pose can fit better than the right one."""
+    refine_turn_margin: float = 0.1
+    """A far candidate replaces the current estimate only when it explains more of the pair
+    (as for ``refine_start_margin``) by more than this: a jump of 30 deg or more needs more
+    evidence than a nearby correction. One that explains less than the current estimate minus
+    this after the multi-start stage is not refined at all (it would have to gain twice the
+    margin in ICP's last steps). On pairs of the training families, wrong far poses
+    (a table turned over, a lamp) won by 0.05-0.07 with a margin of 0.05, while right ones
+    gained 0.11-0.27 (MODEL_CARD.md)."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
     min_condition_ratio: float = 0.02
@@ -223,6 +248,13 @@ class RegistrarConfig:
         integer('refine_start_points', 8)
         integer('refine_start_iters', 1)
         integer('refine_start_candidates', 1)
+        integer('refine_turn_candidates', 0)
+        number('refine_turn_margin', 0.0)
+        if not isinstance(self.refine_turn_angles_deg, tuple) or not all(
+                isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a)
+                for a in self.refine_turn_angles_deg):
+            raise InputError('RegistrarConfig.refine_turn_angles_deg must be a tuple of finite '
+                             f'numbers, got {self.refine_turn_angles_deg!r}')
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
         number('refine_start_reach_deg', 0.0)
@@ -271,7 +303,8 @@ class Registration:
         start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
             caller's guess, which had the higher fitness).
         restarted: True when one of the extra starts around that estimate
-            (``refine_starts``) explained clearly more of the source and ICP began there.
+            (``refine_starts``, ``refine_turn_candidates``), refined, explained clearly more of
+            the pair and replaced it.
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -495,18 +528,33 @@ class Registrar:
         if cfg.refine and cfg.refine_max_iters > 0:
             T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T)
             # Extra starts only where ICP from the first estimate left much of the frame
-            # unexplained (dense consecutive frames that fit do not pay for them).
-            # Each candidate is refined like the first estimate and must then explain clearly
-            # more of the pair than it (``refine_start_margin``).
-            if cfg.refine_starts > 0 and fitness < cfg.refine_start_below_fitness:
-                candidates = self._start_candidates(src, tgt, icp_subset, T_start)
-                best = (self._pair_fitness(src, tgt, T, fitness) + cfg.refine_start_margin
-                        if len(candidates) else 0.0)
-                for candidate in candidates:
+            # unexplained (dense consecutive frames that fit do not pay for them). Each
+            # candidate is refined like the first estimate and must then explain clearly more
+            # of the pair than it (``refine_start_margin``; a near candidate after a winning
+            # one only has to beat that one); a far one, more than the best so far by
+            # ``refine_turn_margin``. No far starts on degenerate geometry.
+            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0) and \
+                    fitness < cfg.refine_start_below_fitness:
+                if information is None:
+                    information = point_to_plane_information(
+                        icp_source, tgt.points, tgt.normals, T, max_corr_dist=final_gate,
+                        target_tree=tgt.tree)
+                turns = condition_ratio(information) >= cfg.min_condition_ratio
+                near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
+                score = (self._pair_fitness(src, tgt, T, fitness)
+                         if len(near) + len(far) else 0.0)
+                for candidate, is_far, before in [(c, False, 0.0) for c in near] + \
+                        [(c, True, f) for c, f in zip(far, far_fit)]:
+                    if is_far and before < score - cfg.refine_turn_margin:
+                        continue  # too far behind to end clearly ahead: not worth refining
                     refined = self._refine(src, tgt, icp_subset, candidate)
-                    score = self._pair_fitness(src, tgt, refined[0], refined[1])
-                    if score > best:
-                        best, restarted = score, True
+                    candidate_score = self._pair_fitness(src, tgt, refined[0], refined[1])
+                    if is_far:
+                        margin = cfg.refine_turn_margin
+                    else:
+                        margin = 0.0 if restarted else cfg.refine_start_margin
+                    if candidate_score > score + margin:
+                        score, restarted = candidate_score, True
                         T, fitness, rmse, information = refined
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
@@ -593,17 +641,23 @@ class Registrar:
         return T, icp.initial_fitness, icp.initial_rmse, None
 
     def _start_candidates(self, source: PreparedCloud, target: PreparedCloud,
-                          icp_subset: np.ndarray | slice, T: np.ndarray) -> np.ndarray:
+                          icp_subset: np.ndarray | slice, T: np.ndarray, turns: bool = True
+                          ) -> tuple[np.ndarray, np.ndarray]:
         """The extra starts worth refining: end poses of the multi-start stage around ``T``.
 
-        All ``refine_starts`` turned copies of ``T`` step together on ``refine_start_points``
-        source points; those that end within ``refine_start_reach_deg`` of ``T`` are ranked by
-        how much of the pair they explain (the source on the target and the target on the
-        source, as a wrong pose on a shape with near-symmetries can cover one side well), and
-        the best ``refine_start_candidates`` distinct ones (more than 1 deg apart) come back.
+        The ``refine_starts`` near copies of ``T`` (turned by ``refine_start_angle_deg``) and,
+        with ``turns``, the far ones of ``refine_turn_angles_deg`` step together on
+        ``refine_start_points`` source points. The end poses are ranked by how much of the
+        pair they explain (the source on the target and the target on the source, as a wrong
+        pose on a shape with near-symmetries can cover one side well). Near: the best
+        ``refine_start_candidates`` distinct ones (more than 1 deg apart) within
+        ``refine_start_reach_deg`` of ``T``. Far: the best ``refine_turn_candidates`` more than
+        5 deg from ``T``, the near ones and each other.
 
         Returns:
-            (C, 4, 4) rigid transforms, best first; C may be 0.
+            ``(near (C, 4, 4), far (F, 4, 4), far_fitness (F,))``: rigid transforms, best
+            first, and how much of the pair each far one explains after the multi-start
+            stage; C, F may be 0.
         """
         cfg = self.config
         voxel = max(source.voxel_size_m, target.voxel_size_m)
@@ -614,6 +668,11 @@ class Registrar:
         pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
         starts = perturbed_starts(T, pivot, cfg.refine_starts,
                                   np.deg2rad(cfg.refine_start_angle_deg))[1:]
+        if turns and cfg.refine_turn_candidates:
+            starts = np.concatenate([starts, turned_starts(
+                T, pivot, principal_axes(target.points), np.deg2rad(cfg.refine_turn_angles_deg))])
+        if not len(starts):
+            return np.zeros((0, 4, 4)), np.zeros((0, 4, 4)), np.zeros(0)
         moved, fitness, rmse = multi_start_icp(
             points, target.points, target.normals, starts,
             max_corr_dist=cfg.refine_max_corr_voxels * voxel,
@@ -621,17 +680,24 @@ class Registrar:
             target_tree=target.tree,
             source_normals=normals if cfg.refine_objective == 'symmetric' else None)
         fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
-        kept: list[np.ndarray] = []
-        for index in np.lexsort((rmse, -fitness)):
-            if len(kept) == cfg.refine_start_candidates:
-                break
+        ranked = [i for i in np.lexsort((rmse, -fitness)) if rigidity_error(moved[i]) <= RIGID_TOL]
+        near: list[np.ndarray] = []
+        for index in ranked:
             pose = moved[index]
-            if rigidity_error(pose) > RIGID_TOL or \
-                    _rotation_angle_deg(pose, T) > cfg.refine_start_reach_deg or \
-                    any(_rotation_angle_deg(pose, other) < 1.0 for other in kept):
-                continue
-            kept.append(project_to_rotation(pose))
-        return np.array(kept).reshape(-1, 4, 4)
+            if len(near) < cfg.refine_start_candidates and index < cfg.refine_starts and \
+                    _rotation_angle_deg(pose, T) <= cfg.refine_start_reach_deg and \
+                    all(_rotation_angle_deg(pose, other) >= 1.0 for other in near):
+                near.append(project_to_rotation(pose))
+        far: list[np.ndarray] = []
+        far_fitness: list[float] = []
+        for index in ranked:
+            pose = moved[index]
+            if len(far) < cfg.refine_turn_candidates and index >= cfg.refine_starts and \
+                    all(_rotation_angle_deg(pose, other) >= 5.0 for other in [T, *near, *far]):
+                far.append(project_to_rotation(pose))
+                far_fitness.append(float(fitness[index]))
+        return (np.array(near).reshape(-1, 4, 4), np.array(far).reshape(-1, 4, 4),
+                np.array(far_fitness))
 
     def _pair_fitness(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
                       fitness: float) -> float:

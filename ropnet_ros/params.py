@@ -126,6 +126,11 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   'that fits clearly more of the frame wins (widens the basin for large '
                   'motions); 0: ICP from the network estimate only', read_only=True,
                   min_value=0, max_value=64),
+    ParameterSpec('registration.refine_turn_candidates', 2,
+                  'far ICP starts refined when the frame fits poorly: the estimate turned '
+                  '30 or 60 deg about a principal axis of the target (near-symmetric shapes); '
+                  'one wins only when it fits much more of the pair; 0: none', read_only=True,
+                  min_value=0, max_value=12),
     ParameterSpec('registration.compile', False,
                   'compile the network with torch.compile (faster registrations; the node '
                   'compiles it at start, seconds to a minute, and needs a C++ compiler on a '
@@ -175,6 +180,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.refine': 'refine',
     'registration.refine_objective': 'refine_objective',
     'registration.refine_starts': 'refine_starts',
+    'registration.refine_turn_candidates': 'refine_turn_candidates',
     'registration.compile': 'compile',
     'registration.min_fitness': 'min_fitness',
     'registration.min_condition_ratio': 'min_condition_ratio',
@@ -209,6 +215,7 @@ class NodeSettings:
     refine: bool
     refine_objective: str
     refine_starts: int
+    refine_turn_candidates: int
     min_fitness: float
     min_condition_ratio: float
     max_invalid_in_row: int
@@ -262,6 +269,7 @@ class NodeSettings:
             num_points=v['registration.num_points'], refine=v['registration.refine'],
             refine_objective=v['registration.refine_objective'],
             refine_starts=v['registration.refine_starts'],
+            refine_turn_candidates=v['registration.refine_turn_candidates'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],

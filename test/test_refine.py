@@ -18,8 +18,10 @@ from ropnet_core.refine import (
     perturbed_starts,
     point_to_plane_icp,
     point_to_plane_information,
+    principal_axes,
     rotation_from_vector,
     rotations_from_vectors,
+    turned_starts,
 )
 
 
@@ -370,3 +372,27 @@ def test_multi_start_icp_without_correspondences_keeps_the_starts():
                                        fitness_dist=0.1, max_iters=4)
     np.testing.assert_array_equal(T, starts)
     assert (fitness == 0).all() and np.isinf(rmse).all()
+
+
+def test_turned_starts_turn_about_each_axis_by_each_angle():
+    T = transform((10.0, -20.0, 5.0), (1.0, 2.0, 3.0))
+    pivot = np.array([0.5, -1.0, 2.0])
+    axes = np.eye(3)[[2, 0]]
+    angles = np.deg2rad([30.0, -60.0])
+    starts = turned_starts(T, pivot, axes, angles)
+    assert starts.shape == (4, 4, 4)
+    for start, (axis, angle) in zip(starts, [(a, g) for a in axes for g in angles]):
+        relative = start @ np.linalg.inv(T)
+        np.testing.assert_allclose(Rotation.from_matrix(relative[:3, :3]).as_rotvec(),
+                                   axis * angle, atol=1e-12)
+        np.testing.assert_allclose(relative[:3, :3] @ pivot + relative[:3, 3], pivot, atol=1e-12)
+
+
+def test_principal_axes_come_largest_spread_first():
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix()
+    points = (rng.normal(size=(5000, 3)) * [0.2, 3.0, 1.0]) @ R.T + [4.0, -2.0, 1.0]
+    axes = principal_axes(points)
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-12)
+    expected = R[:, [1, 2, 0]].T
+    np.testing.assert_allclose(np.abs((axes * expected).sum(axis=1)), 1.0, atol=0.01)

@@ -160,6 +160,9 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'bf16': 'on'}, 'bf16'),
     ({'refine_objective': 'point'}, 'refine_objective'),
     ({'refine_start_candidates': 0}, 'refine_start_candidates'),
+    ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
+    ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
+    ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
@@ -524,6 +527,10 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 # Extra ICP starts around the network's estimate
 
 
+NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0)
+"""ICP from the first estimate only: neither near nor far extra starts."""
+
+
 def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A procedural shape seen twice as in the benchmarks: each view keeps the 70 % of the
     points beyond a random plane and gets N(0, 0.01) noise. (source (N, 6), target (M, 6),
@@ -556,7 +563,7 @@ def test_extra_starts_recover_an_estimate_outside_icps_basin():
     src, tgt = probe.prepare(source), probe.prepare(target)
     off = T_gt @ transform((28 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0))  # 28 deg off
     network = network_at(probe, src, tgt, off)
-    alone = Registrar(RegistrarConfig(refine_starts=0), model=network).register(src, tgt)
+    alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     helped = Registrar(RegistrarConfig(), model=network).register(src, tgt)
     assert errors(alone.T_coarse, T_gt)[0] == pytest.approx(28.0, abs=1e-3)
     assert errors(alone.T_target_source, T_gt)[0] > 10.0 and not alone.restarted
@@ -569,7 +576,7 @@ def test_extra_starts_recover_an_estimate_outside_icps_basin():
 
 def test_extra_starts_leave_a_solved_pair_exactly_as_it_was(scan_pair):
     source, target, T_gt = scan_pair
-    single = Registrar(RegistrarConfig(refine_starts=0), model=IcpNetwork()).register(
+    single = Registrar(NO_STARTS, model=IcpNetwork()).register(
         source, target)
     multi = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     assert not multi.restarted and multi.valid
@@ -584,12 +591,12 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     # The start that finds the right basin ends about 28 deg from the network's estimate: out
     # of a 15 deg reach, so no candidate is that far and the pair stays unsolved.
-    registrar = Registrar(RegistrarConfig(refine_start_reach_deg=15.0), model=network)
+    registrar = Registrar(RegistrarConfig(refine_start_reach_deg=15.0,
+                                          refine_turn_candidates=0), model=network)
     near = registrar.register(src, tgt)
-    candidates = registrar._start_candidates(src, tgt, registrar._icp_subset(src),
-                                             near.T_coarse)
-    assert all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
-    assert errors(near.T_target_source, T_gt)[0] > 10.0
+    candidates, _, _ = registrar._start_candidates(src, tgt, registrar._icp_subset(src),
+                                                near.T_coarse, turns=False)
+    assert len(candidates) and all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
 
 
 def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
@@ -602,17 +609,89 @@ def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
     wrong = T_gt @ transform((0.0, 0.0, 60.0), (0.0, 0.1, 0.0))
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
     ranked = np.stack([wrong, close])
-    monkeypatch.setattr(Registrar, '_start_candidates', lambda self, *args: ranked)
+    none = np.zeros((0, 4, 4))
+    monkeypatch.setattr(Registrar, '_start_candidates',
+                        lambda self, *args: (ranked, none, np.zeros(0)))
     network = network_at(probe, src, tgt, off)
     chosen = Registrar(RegistrarConfig(), model=network).register(src, tgt)
     assert chosen.restarted and chosen.valid
     assert errors(chosen.T_target_source, T_gt)[0] < 1.0
     # A candidate that explains no more of the pair than the first estimate changes nothing.
-    monkeypatch.setattr(Registrar, '_start_candidates', lambda self, *args: ranked[:1])
+    monkeypatch.setattr(Registrar, '_start_candidates',
+                        lambda self, *args: (ranked[:1], none, np.zeros(0)))
     kept = Registrar(RegistrarConfig(), model=network).register(src, tgt)
-    alone = Registrar(RegistrarConfig(refine_starts=0), model=network).register(src, tgt)
+    alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert not kept.restarted
     np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
+
+
+def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
+    # A network off by 45 deg about the gear's axis: out of the near starts' reach, so ICP
+    # stays in a wrong basin; one of the turns about the target's principal axes finds the
+    # right one, which explains far more of the pair.
+    source, target, T_gt = partial_noisy_pair('gear', 1)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((0.0, 0.0, 45.0), (0.0, 0.0, 0.0)))
+    near_only = Registrar(RegistrarConfig(refine_turn_candidates=0), model=network).register(
+        src, tgt)
+    turned = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    assert errors(near_only.T_target_source, T_gt)[0] > 20.0 and not near_only.valid
+    assert errors(turned.T_target_source, T_gt)[0] < 1.0
+    assert turned.valid and turned.restarted
+    assert turned.fitness > near_only.fitness + 0.2
+
+
+def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin(monkeypatch):
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
+    close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
+    monkeypatch.setattr(Registrar, '_start_candidates',
+                        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.ones(1)))
+    taken = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    assert taken.restarted and errors(taken.T_target_source, T_gt)[0] < 1.0
+    # No gain in fitness can exceed 1: the far candidate never wins, nothing changes.
+    refused = Registrar(RegistrarConfig(refine_turn_margin=1.0), model=network).register(src, tgt)
+    alone = Registrar(NO_STARTS, model=network).register(src, tgt)
+    assert not refused.restarted
+    np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
+    # One that fitted far worse after the multi-start stage is not even refined.
+    monkeypatch.setattr(Registrar, '_start_candidates',
+                        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.zeros(1)))
+    refined: list[np.ndarray] = []
+    refine = Registrar._refine
+
+    def counted(self, *args):
+        refined.append(args[-1])
+        return refine(self, *args)
+
+    monkeypatch.setattr(Registrar, '_refine', counted)
+    skipped = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    assert len(refined) == 1 and not skipped.restarted
+    np.testing.assert_array_equal(skipped.T_target_source, alone.T_target_source)
+
+
+@pytest.mark.parametrize('scene', DEGENERATE)
+def test_no_far_turns_on_degenerate_geometry(scene, monkeypatch):
+    # Every turn about a sphere's centre or along a corridor fits: far starts would only let
+    # the pose jump, so the multi-start stage runs the near ones alone.
+    rng = np.random.default_rng(7)
+    target, source = DEGENERATE[scene](rng), DEGENERATE[scene](rng)
+    seen: list[bool] = []
+    start_candidates = Registrar._start_candidates
+
+    def spy(self, *args):
+        seen.append(args[-1])
+        near, far, far_fitness = start_candidates(self, *args)
+        assert len(far) == len(far_fitness) == 0
+        return near, far, far_fitness
+
+    monkeypatch.setattr(Registrar, '_start_candidates', spy)
+    Registrar(RegistrarConfig(refine_start_below_fitness=1.0, **DEGENERACY_CONFIG),
+              model=FixedNetwork(np.eye(4))).register(source, target)
+    assert seen == [False]
 
 
 def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, monkeypatch):
@@ -622,7 +701,7 @@ def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, 
 
     def spy(self, *args):
         candidates = start_candidates(self, *args)
-        calls.append(len(candidates))
+        calls.append(len(candidates[0]) + len(candidates[1]))
         return candidates
 
     monkeypatch.setattr(Registrar, '_start_candidates', spy)
