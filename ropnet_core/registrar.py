@@ -642,7 +642,7 @@ class Registrar:
 
     def _start_candidates(self, source: PreparedCloud, target: PreparedCloud,
                           icp_subset: np.ndarray | slice, T: np.ndarray, turns: bool = True
-                          ) -> tuple[np.ndarray, np.ndarray]:
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The extra starts worth refining: end poses of the multi-start stage around ``T``.
 
         The ``refine_starts`` near copies of ``T`` (turned by ``refine_start_angle_deg``) and,
