@@ -524,6 +524,12 @@ class Registrar:
                 if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
                     T, start_name = initial, 'initial'
         T_start = T
+
+        def information_at(T: np.ndarray) -> np.ndarray:
+            # The point-to-plane information matrix at ``T`` with the final ICP gate.
+            return point_to_plane_information(icp_source, tgt.points, tgt.normals, T,
+                                              max_corr_dist=final_gate, target_tree=tgt.tree)
+
         information = None
         if cfg.refine and cfg.refine_max_iters > 0:
             T, fitness, rmse, information = self._refine(src, tgt, icp_subset, T)
@@ -536,9 +542,7 @@ class Registrar:
             if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0) and \
                     fitness < cfg.refine_start_below_fitness:
                 if information is None:
-                    information = point_to_plane_information(
-                        icp_source, tgt.points, tgt.normals, T, max_corr_dist=final_gate,
-                        target_tree=tgt.tree)
+                    information = information_at(T)
                 turns = condition_ratio(information) >= cfg.min_condition_ratio
                 near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
                 score = (self._pair_fitness(src, tgt, T, fitness)
@@ -561,9 +565,7 @@ class Registrar:
         if information is None:
             # Not refined (or refinement discarded): the same matrix at the kept estimate, with
             # the final ICP gate, so the degeneracy check does not depend on ``refine``.
-            information = point_to_plane_information(
-                icp_source, tgt.points, tgt.normals, T, max_corr_dist=final_gate,
-                target_tree=tgt.tree)
+            information = information_at(T)
         ratio = condition_ratio(information)
         timings['refine'] = time.perf_counter() - tick
 
