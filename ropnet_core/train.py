@@ -51,7 +51,7 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -90,6 +90,9 @@ from ropnet_core.engine import (
 from ropnet_core.errors import CheckpointError, InputError, RopnetError
 from ropnet_core.losses import ROPNetLoss
 from ropnet_core.model import ROPNet, compile_network
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = [
     'VALIDATION_SEED',
@@ -1070,7 +1073,7 @@ class SignalStop:
         LOG.warning('%s: stopping after the step in progress and writing last.pt (--resume '
                     'continues); send it again to abort at once', signal.Signals(signum).name)
 
-    def __enter__(self) -> SignalStop:
+    def __enter__(self) -> Self:
         if threading.current_thread() is threading.main_thread():
             for sig in self.signals:
                 if signal.getsignal(sig) is not signal.SIG_IGN:

@@ -332,8 +332,8 @@ def test_the_start_in_the_right_basin_fits_best(scan_pair):
     subset = src.points[::8]
     starts = np.stack([T_gt @ transform((0.0, 0.0, angle), (0.0, 0.0, 0.0))
                        for angle in (170.0, 90.0, 3.0, -120.0)])
-    kwargs = dict(max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=8,
-                  target_tree=tgt.tree)
+    kwargs = {'max_corr_dist': 3 * voxel, 'fitness_dist': voxel, 'max_iters': 8,
+              'target_tree': tgt.tree}
     T, fitness, rmse = multi_start_icp(subset, tgt.points, tgt.normals, starts, **kwargs)
     assert int(np.argmax(fitness)) == 2 and fitness[2] > 0.9
     assert errors(T[2], T_gt)[0] < 0.2

@@ -18,9 +18,9 @@ from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
 from torch import nn
 
 from ropnet_core.config import config_from_dict
+from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.model import ROPNet, ROPNetOutput
-from ropnet_core.data.procedural import generate_shape
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import (
     PreparedCloud,

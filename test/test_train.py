@@ -159,8 +159,7 @@ def test_prefetch_keeps_the_order_and_raises_where_the_items_failed() -> None:
 
     got = []
     with pytest.raises(DatasetError, match='broken shape file'):
-        for value in prefetch(items()):
-            got.append(value)
+        got.extend(prefetch(items()))  # keeps what came before the error
     assert got == [1, 2]
     with pytest.raises(InputError, match='depth'):
         next(prefetch(range(3), depth=0))
