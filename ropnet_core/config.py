@@ -47,6 +47,11 @@ class TFMRConfig:
     """k of the PPF neighbourhood (RPMNet's value; the paper does not state it)."""
     radius: float = 0.3
     """Ball-query radius of the PPF neighbourhood (RPMNet's value)."""
+    neighbour_dilation: int = 1
+    """Take every d-th of the ``d * num_neighbors`` nearest points (dilated kNN, as in DGCNN),
+    those beyond ``radius`` replaced by the nearest. 1 is the plain ball query. With fewer
+    neighbours than the paper's, a dilation keeps the neighbourhood's reach: at 717 points the
+    16th nearest lies about 0.15 away, the 64th about 0.28 (the radius)."""
     local_channels: tuple[int, ...] = (64, 128, 192)
     """Shared MLP mu_theta over [m_i, m_i - x, PPF_i]; the last is C_p."""
     attention_channels: int = 192

@@ -347,11 +347,15 @@ class ROPNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config or ModelConfig()
+        if self.config.tfmr.neighbour_dilation < 1:
+            raise InputError('tfmr.neighbour_dilation must be at least 1, got '
+                             f'{self.config.tfmr.neighbour_dilation}')
         self.cg = ContextGuidedModule(self.config.cg)
         self.transformer = PointTransformer(self.config.tfmr)
 
     def neighbours(self, xyz: torch.Tensor) -> torch.Tensor:
-        """Ball-query neighbour lists, computed once per cloud (rigid motions keep them).
+        """Ball-query neighbour lists, computed once per cloud (rigid motions keep them),
+        dilated by ``tfmr.neighbour_dilation``.
 
         Args:
             xyz: (B, N, 3).
@@ -359,11 +363,18 @@ class ROPNet(nn.Module):
         Returns:
             (B, N, k) long indices, k = min(num_neighbors, N).
         """
-        k = min(self.config.tfmr.num_neighbors, xyz.shape[1])
+        cfg = self.config.tfmr
+        n = xyz.shape[1]
+        k = min(cfg.num_neighbors, n)
+        span = min(k * cfg.neighbour_dilation, n)
         with _full_precision(xyz):
-            dist, idx = geometry.knn(xyz.float(), xyz.float(), k,
-                                     search=self.config.tfmr.neighbour_search)
-        return geometry.ball_query_from_knn(dist, idx, self.config.tfmr.radius)
+            dist, idx = geometry.knn(xyz.float(), xyz.float(), span,
+                                     search=cfg.neighbour_search)
+        if span > k:
+            # Ranks 0, d, 2d, ... (spread evenly over the span when the cloud is smaller).
+            ranks = torch.arange(k, device=xyz.device) * span // k
+            dist, idx = dist[..., ranks], idx[..., ranks]
+        return geometry.ball_query_from_knn(dist, idx, cfg.radius)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, num_iters: int | None = None,
                 neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,

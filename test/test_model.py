@@ -212,6 +212,34 @@ def test_neighbour_lists_survive_rigid_motion() -> None:
     assert torch.equal(model.neighbours(batch['src'][..., :3]), model.neighbours(moved))
 
 
+def test_dilated_neighbours_take_every_dth_nearest_within_the_radius() -> None:
+    # Points on a line at 0, 1, 2, ...: point 0's sorted neighbours are 0, 1, 2, ... at those
+    # distances.
+    xyz = torch.zeros(1, 20, 3)
+    xyz[0, :, 0] = torch.arange(20.0)
+    config = dataclasses.replace(SMALL, tfmr=dataclasses.replace(
+        SMALL.tfmr, num_neighbors=4, radius=6.5, neighbour_dilation=3))
+    nbrs = ROPNet(config).neighbours(xyz)
+    # Ranks 0, 3, 6, 9 of the 12 nearest; 9 lies beyond the radius, so it is the nearest (0).
+    assert nbrs[0, 0].tolist() == [0, 3, 6, 0]
+    plain = ROPNet(dataclasses.replace(config, tfmr=dataclasses.replace(
+        config.tfmr, neighbour_dilation=1))).neighbours(xyz)
+    assert torch.equal(plain, geometry.ball_query(xyz, xyz, radius=6.5, k=4))
+    assert plain[0, 0].tolist() == [0, 1, 2, 3]
+
+
+def test_dilated_neighbours_spread_over_a_cloud_smaller_than_the_span() -> None:
+    xyz = torch.zeros(1, 6, 3)
+    xyz[0, :, 0] = torch.arange(6.0)
+    config = dataclasses.replace(SMALL, tfmr=dataclasses.replace(
+        SMALL.tfmr, num_neighbors=3, radius=100.0, neighbour_dilation=4))
+    # Span min(3 * 4, 6) = 6: ranks 0, 2, 4.
+    assert ROPNet(config).neighbours(xyz)[0, 0].tolist() == [0, 2, 4]
+    with pytest.raises(InputError, match='neighbour_dilation must be at least 1'):
+        ROPNet(dataclasses.replace(config, tfmr=dataclasses.replace(
+            config.tfmr, neighbour_dilation=0)))
+
+
 def test_overfitting_one_batch_lowers_the_loss() -> None:
     torch.manual_seed(4)
     model = ROPNet(SMALL).train()
