@@ -495,8 +495,10 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
 def knn(query: Tensor, points: Tensor, k: int, search: str = 'auto') -> tuple[Tensor, Tensor]:
     """The k nearest neighbours of each query point.
 
-    Candidates are found without gradient; the returned distances are recomputed exactly from
-    the gathered neighbours, so they are differentiable and not subject to cancellation.
+    Candidates are found without gradient. Where a gradient can flow (grad mode on and an input
+    that requires it) the returned distances are recomputed exactly from the gathered
+    neighbours, so they are differentiable and not subject to cancellation; otherwise the k-d
+    tree's own float64 distances are returned, cast to the input's dtype.
 
     Args:
         query: (B, M, 3) query points.
@@ -515,13 +517,16 @@ def knn(query: Tensor, points: Tensor, k: int, search: str = 'auto') -> tuple[Te
         raise InputError(f'k must be in [1, N={sizes["N"]}], got {k}')
     if search not in ('auto', 'kdtree', 'matmul'):
         raise InputError(f"search must be 'auto', 'kdtree' or 'matmul', got {search!r}")
+    differentiable = torch.is_grad_enabled() and (query.requires_grad or points.requires_grad)
     with torch.no_grad():
         finite_cpu = points.device.type == 'cpu' and bool(torch.isfinite(points).all()) and \
             bool(torch.isfinite(query).all())
         if search == 'kdtree' and not finite_cpu:
             raise InputError('the k-d tree search needs finite points in CPU tensors')
         if search == 'kdtree' or (search == 'auto' and finite_cpu):
-            idx = _knn_indices_kdtree(query, points, k)
+            tree_dist, idx = _knn_kdtree(query, points, k)
+            if not differentiable:
+                return tree_dist.to(query.dtype), idx
         else:
             idx = _knn_indices_matmul(query, points, k)
     dist = torch.linalg.vector_norm(gather_points(points, idx) - query[..., None, :], dim=-1)
@@ -551,7 +556,12 @@ def _knn_indices_matmul(query: Tensor, points: Tensor, k: int) -> Tensor:
     return sq_dist.topk(k, dim=-1, largest=False, sorted=True).indices
 
 
-def _knn_indices_kdtree(query: Tensor, points: Tensor, k: int) -> Tensor:
+_KDTREE_QUERIES_PER_WORKER = 4096
+"""Below this many query points per extra thread, scipy's thread start-up costs more than the
+threads save (at 717 points: 1.4 ms with one worker, 1.8 ms with two)."""
+
+
+def _knn_kdtree(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """CPU candidate search of :func:`knn` with scipy's k-d tree, in float64.
 
     On a CPU this is 4-6x faster than the distance matmul and top-k for the network's 717-point
@@ -563,16 +573,19 @@ def _knn_indices_kdtree(query: Tensor, points: Tensor, k: int) -> Tensor:
         k: Number of neighbours, 1 <= k <= N.
 
     Returns:
-        (B, M, k) long indices, nearest first.
+        ``(dist (B, M, k) float64, idx (B, M, k) long)``, nearest first.
     """
     queries = query.detach().to(torch.float64).numpy()
     clouds = points.detach().to(torch.float64).numpy()
-    workers = max(1, torch.get_num_threads())
-    out = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.int64)
+    workers = max(1, min(torch.get_num_threads(),
+                         queries.shape[1] // _KDTREE_QUERIES_PER_WORKER))
+    out_dist = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.float64)
+    out_idx = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.int64)
     for b in range(queries.shape[0]):
-        _, nearest = cKDTree(clouds[b]).query(queries[b], k=k, workers=workers)
-        out[b] = np.asarray(nearest).reshape(queries.shape[1], k)
-    return torch.from_numpy(out)
+        dist, nearest = cKDTree(clouds[b]).query(queries[b], k=k, workers=workers)
+        out_dist[b] = np.asarray(dist).reshape(queries.shape[1], k)
+        out_idx[b] = np.asarray(nearest).reshape(queries.shape[1], k)
+    return torch.from_numpy(out_dist), torch.from_numpy(out_idx)
 
 
 def ball_query_from_knn(dist: Tensor, idx: Tensor, radius: float) -> Tensor:

@@ -340,6 +340,25 @@ def test_knn_candidate_searches_agree(offset: float) -> None:
         geo.knn(query, points, 6, search='brute')
 
 
+def test_knn_distances_are_differentiable_only_where_a_gradient_can_flow() -> None:
+    # Without a gradient the k-d tree's own distances come back (no gather, no sort); with one
+    # they are recomputed from the neighbours. Both give the same lists and distances.
+    rng = np.random.default_rng(17)
+    points = torch.tensor(rng.random((2, 200, 3)), dtype=torch.float32, requires_grad=True)
+    d_grad, i_grad = geo.knn(points, points, 5)
+    with torch.no_grad():
+        d_plain, i_plain = geo.knn(points, points, 5)
+    d_detached, i_detached = geo.knn(points.detach(), points.detach(), 5)
+    assert d_grad.requires_grad and not d_plain.requires_grad
+    assert d_plain.dtype == d_detached.dtype == torch.float32
+    assert torch.equal(i_grad, i_plain) and torch.equal(i_grad, i_detached)
+    torch.testing.assert_close(d_plain, d_grad.detach(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(d_detached, d_plain, atol=0, rtol=0)
+    d_grad[..., 1].sum().backward()
+    assert points.grad is not None and bool(torch.isfinite(points.grad).all())
+    assert float(points.grad.abs().sum()) > 0
+
+
 def test_knn_with_non_finite_points_does_not_raise() -> None:
     points = torch.rand(1, 20, 3)
     points[0, 3] = float('nan')
