@@ -557,8 +557,9 @@ def _knn_indices_matmul(query: Tensor, points: Tensor, k: int) -> Tensor:
 
 
 _KDTREE_QUERIES_PER_WORKER = 4096
-"""Below this many query points per extra thread, scipy's thread start-up costs more than the
-threads save (at 717 points: 1.4 ms with one worker, 1.8 ms with two)."""
+"""Query points per scipy worker thread (at least one, at most torch's threads): for fewer, the
+threads' start-up costs more than they save (at 717 points: 1.4 ms with one worker, 1.8 ms with
+two)."""
 
 
 def _knn_kdtree(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
