@@ -643,7 +643,7 @@ class Registrar:
         return T, icp.initial_fitness, icp.initial_rmse, None
 
     def _start_candidates(self, source: PreparedCloud, target: PreparedCloud,
-                          icp_subset: np.ndarray | slice, T: np.ndarray, turns: bool = True
+                          icp_subset: np.ndarray | slice, T: np.ndarray, turns: bool
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The extra starts worth refining: end poses of the multi-start stage around ``T``.
 
