@@ -3,8 +3,9 @@
 The pairs (e.g. held-out procedural families, noise, crop 70 %) go through the same
 ``Registrar`` a user calls, once with ``refine=False`` and once with the default refinement, and
 are scored with the paper's metrics over all pairs; beside them the fraction of registrations
-the Registrar calls valid, the mean Error(R) over those, and the fraction where an extra ICP
-start won (``RegistrarConfig.refine_starts``).
+the Registrar calls valid, the mean Error(R) over those, the fraction where an extra ICP
+start or the feature candidate won (``restarted``) and where the feature candidate won
+(``RegistrarConfig.refine_features``).
 
     ropnet-make-pairs --dataset data/procedural --partition test --categories unseen_test \\
         --symmetric TO --noise --count 256 --output /tmp/pairs_unseen_noise_TO.npz
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         registrar = Registrar(config_from_dict(RegistrarConfig, {
             **overrides, 'checkpoint': args.checkpoint, 'refine': refine}))
         T_pred, times, valid, restarted, fitness, reasons = [], [], [], [], [], []
+        candidates: list[str] = []
         for i in range(count):
             src = pairs.src[i] if pairs.src_normals is None else np.concatenate(
                 [pairs.src[i], pairs.src_normals[i]], axis=1)
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             restarted.append(result.restarted)
             fitness.append(result.fitness)
             reasons.append(result.reason)
+            candidates.append(result.candidate)
         errors = registration_errors(torch.from_numpy(np.stack(T_pred)),
                                      torch.from_numpy(pairs.T_gt[:count].astype(np.float64)))
         name = 'network + refinement' if refine else 'network alone'
@@ -80,22 +83,24 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {**summarise(errors), 'time_s_median': float(np.median(times)),
                          'valid_fraction': float(kept.mean()),
                          'restarted_fraction': float(np.mean(restarted)),
+                         'features_fraction': float(np.mean(np.array(candidates) == 'features')),
                          'valid_error_r_mean': float(errors.error_r_deg[kept].mean())
                          if kept.any() else float('nan')}
         if args.per_pair:
             results[name]['per_pair'] = {
                 'error_r_deg': errors.error_r_deg.tolist(), 'error_t': errors.error_t.tolist(),
-                'fitness': fitness, 'valid': valid, 'reason': reasons, 'restarted': restarted}
+                'fitness': fitness, 'valid': valid, 'reason': reasons, 'restarted': restarted,
+                'candidate': candidates}
     print(f'{count} pairs from {args.pairs}')
     print(f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
           f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s} {"valid":>6s} '
-          f'{"valid mean":>10s} {"restarted":>9s}')
+          f'{"valid mean":>10s} {"restarted":>9s} {"features":>8s}')
     for name, r in results.items():
         print(f'{name:22s} {r["error_r_mean"]:13.3f} {r["error_r_median"]:7.3f} '
               f'{r["error_t_mean"]:13.4f} {r["error_t_median"]:7.4f} {r["recall_1deg"]:6.2f} '
               f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f} '
               f'{r["valid_fraction"]:6.2f} {r["valid_error_r_mean"]:10.3f} '
-              f'{r["restarted_fraction"]:9.2f}')
+              f'{r["restarted_fraction"]:9.2f} {r["features_fraction"]:8.2f}')
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as handle:
             json.dump(results, handle, indent=2)

@@ -5,7 +5,8 @@ Prints, for this machine and the default ``RegistrarConfig``:
 * the matmul peak (fp32 and bf16, square 1024 matmul) measured in the same run;
 * per-stage medians: preprocessing of a 100k-point LiDAR frame (clean, voxel, normals, sample),
   the network per pair in fp32 and bf16 with its FLOPs (``FlopCounterMode``) and achieved
-  FLOP/s, and the refinement per pair;
+  FLOP/s, the refinement per pair, and the feature candidate of a LiDAR pair (which the
+  refinement computes only where a pair fits poorly);
 * accuracy on three benchmarks, a depth camera on a turntable and a LiDAR in a street (simulated
   by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real, /work/shared/data), for the
   network alone, the network + ICP, and ICP from identity; and how far bf16 moves the network's
@@ -147,6 +148,25 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
               f'(budget 50 ms: {"ok" if seconds <= 0.05 else "OVER"})')
 
 
+def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
+                   repeats: int) -> None:
+    """The feature candidate of a pair (run where a pair fits poorly): FPFH of both clouds,
+    matching and FGR; and with the target's descriptors already computed, as in a sequence."""
+    fresh, cached = [], []
+    for _ in range(repeats):
+        src_c, tgt_c = dataclasses.replace(src), dataclasses.replace(tgt)
+        start = time.perf_counter()
+        registrar.feature_candidates(src_c, tgt_c)
+        fresh.append(time.perf_counter() - start)
+        src_c = dataclasses.replace(src)
+        start = time.perf_counter()
+        registrar.feature_candidates(src_c, tgt_c)
+        cached.append(time.perf_counter() - start)
+    print(f'  {src.num_dense} + {tgt.num_dense} dense points: '
+          f'{1e3 * statistics.median(fresh):.1f} ms, '
+          f"{1e3 * statistics.median(cached):.1f} ms with the target's descriptors cached")
+
+
 def bench_accuracy(model: ROPNet, base: RegistrarConfig,
                    suites: dict[str, tuple[list[Pair], dict]]) -> list[float]:
     """Prints one row per benchmark; returns the refinement times (s)."""
@@ -237,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
 
     refine_times = [registrar.register(src, tgt).timings_s['refine']
                     for _ in range(args.repeats)]
+    print('feature candidate (FPFH + matching + FGR; only where a pair fits poorly):')
+    bench_features(registrar, src, tgt, args.repeats)
     if not args.skip_accuracy:
         print('accuracy (medians over pairs; errors against the ground truth, bf16-fp32 is the '
               'network estimate of bf16 against fp32):')

@@ -100,6 +100,9 @@ class PreparedCloud:
         num_input: rows of the input cloud.
         timings_s: seconds spent per stage: ``clean``, ``voxel``, ``normals``, ``sample``,
             ``total``.
+        cache: data derived from the cloud on demand and kept with it (e.g. the Registrar's
+            FPFH descriptors), keyed by what it depends on; a copy made with
+            ``dataclasses.replace`` starts with an empty one.
     """
 
     points: np.ndarray
@@ -112,6 +115,7 @@ class PreparedCloud:
     voxel_size_m: float
     num_input: int
     timings_s: dict[str, float] = field(default_factory=dict)
+    cache: dict[tuple, object] = field(default_factory=dict, init=False, repr=False)
 
     @property
     def num_dense(self) -> int:

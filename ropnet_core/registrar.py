@@ -13,7 +13,9 @@
    much of the source unexplained, extra starts turned around that estimate (near ones, and
    far turns about the target's principal axes for near-symmetric shapes) are tried together
    and ICP is run again from the best of them; one that then fits the pair clearly better
-   replaces the estimate;
+   replaces the estimate; so does, last, a candidate that owes nothing to the network: Fast
+   Global Registration on matched FPFH descriptors (:mod:`ropnet_core.global_registration`),
+   refined the same way and kept only near enough to the network's estimate;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -35,6 +37,12 @@ import torch
 
 from ropnet_core.checkpoint import load_model
 from ropnet_core.errors import InputError
+from ropnet_core.global_registration import (
+    descriptor_matches,
+    fast_global_registration,
+    fpfh_features,
+    tuple_test,
+)
 from ropnet_core.model import ROPNet, ROPNetOutput, compile_network
 from ropnet_core.preprocess import (
     ORIENTATIONS,
@@ -69,6 +77,9 @@ __all__ = [
 
 RIGID_TOL = 1e-3
 """Largest ``|R^T R - I|`` entry (and ``|det R - 1|``) accepted as a rotation."""
+
+FEATURE_MATCHES = ('union', 'mutual')
+"""Descriptor matching modes of ``RegistrarConfig.refine_features_matches``."""
 
 
 @dataclass(frozen=True)
@@ -142,7 +153,10 @@ class RegistrarConfig:
     refine_start_points: int = 200
     """Source points of the multi-start stage."""
     refine_start_iters: int = 6
-    """Gauss-Newton steps of every start (at the coarse gate)."""
+    """Gauss-Newton steps of every start."""
+    refine_start_corr_voxels: float | None = None
+    """Correspondence gate of the multi-start stage, in voxels; None = ``refine_max_corr_voxels``
+    (the coarse gate)."""
     refine_start_below_fitness: float = 0.7
     """The extra starts are tried only when ICP from the first estimate ends with a fitness
     below this (1 = always): consecutive frames of a sequence that fit do not pay for them.
@@ -184,6 +198,39 @@ class RegistrarConfig:
     margin in ICP's last steps). On pairs of the training families, wrong far poses
     (a table turned over, a lamp) won by 0.05-0.07 with a margin of 0.05, while right ones
     gained 0.11-0.27 (MODEL_CARD.md)."""
+    refine_features: bool = True
+    """A candidate from matched surface descriptors, independent of the network's estimate:
+    FPFH features of both dense clouds, nearest descriptors both ways filtered by FGR's tuple
+    test, and Fast Global Registration (:mod:`ropnet_core.global_registration`). Tried after
+    the near and far starts, where the pair is still below ``refine_start_below_fitness``;
+    refined like them, it replaces the estimate when it explains more of the pair by
+    ``refine_start_margin`` (ending within ``refine_start_reach_deg`` of the first estimate)
+    or by ``refine_turn_margin`` (farther, up to ``refine_features_reach_deg``). It reaches
+    the right basin where the network is 10-40 deg off."""
+    refine_features_radii_voxels: tuple[float, ...] = (6.0,)
+    """FPFH neighbourhood radii, in voxels: one set of descriptors (and FGR estimate per
+    matching mode) per radius."""
+    refine_features_matches: tuple[str, ...] = ('union',)
+    """How descriptors are matched, for each radius: 'union' (every point's nearest
+    descriptor in the other cloud, both ways) and / or 'mutual' (only pairs that are each
+    other's nearest); each mode gives one FGR estimate. On 1,024 pairs of the training
+    families, radii (6, 9) with both modes and two estimates refined gave 2.33 deg mean
+    against 2.40 for the default (paired 95 % interval -0.22 to +0.13) for a third more time
+    per pair (MODEL_CARD.md)."""
+    refine_features_candidates: int = 1
+    """How many of the FGR estimates (those that explain most of the pair as they are,
+    distinct by more than 1 deg) are refined to convergence and compared with the estimate."""
+    refine_features_max_neighbors: int = 100
+    """Most neighbours of an FPFH neighbourhood."""
+    refine_features_max_points: int = 2000
+    """Descriptors are computed and matched on a fixed random subset of at most this many
+    dense points of each cloud (bounds the time on large frames)."""
+    refine_features_corr_voxels: float = 1.0
+    """FGR's final robust-kernel scale, in voxels."""
+    refine_features_reach_deg: float = 75.0
+    """The feature candidate is discarded when it ends farther than this from the first
+    estimate (deg): on a shape with a symmetry a flipped pose (about 180 deg away) can fit
+    better than the right one, while the network is rarely that far off."""
     min_fitness: float = 0.3
     """A registration with a smaller inlier fraction is invalid."""
     min_condition_ratio: float = 0.02
@@ -235,7 +282,7 @@ class RegistrarConfig:
                              f'got {self.refine_objective!r}')
         if self.bf16 is not None and not isinstance(self.bf16, bool):
             raise InputError('RegistrarConfig.bf16 must be a bool or None (auto)')
-        for name in ('refine', 'compile'):
+        for name in ('refine', 'compile', 'refine_features'):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f'RegistrarConfig.{name} must be a bool')
         integer('num_points', 8)
@@ -250,6 +297,20 @@ class RegistrarConfig:
         integer('refine_start_candidates', 1)
         integer('refine_turn_candidates', 0)
         number('refine_turn_margin', 0.0)
+        integer('refine_features_candidates', 1)
+        if not isinstance(self.refine_features_radii_voxels, tuple) or not all(
+                isinstance(r, (int, float)) and not isinstance(r, bool) and np.isfinite(r)
+                and r > 0 for r in self.refine_features_radii_voxels):
+            raise InputError('RegistrarConfig.refine_features_radii_voxels must be a tuple of '
+                             f'positive numbers, got {self.refine_features_radii_voxels!r}')
+        if not isinstance(self.refine_features_matches, tuple) or not all(
+                m in FEATURE_MATCHES for m in self.refine_features_matches):
+            raise InputError('RegistrarConfig.refine_features_matches must be a tuple of '
+                             f'{FEATURE_MATCHES}, got {self.refine_features_matches!r}')
+        integer('refine_features_max_neighbors', 1)
+        integer('refine_features_max_points', 8)
+        number('refine_features_corr_voxels', 1e-6)
+        number('refine_features_reach_deg', 0.0)
         if not isinstance(self.refine_turn_angles_deg, tuple) or not all(
                 isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a)
                 for a in self.refine_turn_angles_deg):
@@ -257,6 +318,7 @@ class RegistrarConfig:
                              f'numbers, got {self.refine_turn_angles_deg!r}')
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
+        number('refine_start_corr_voxels', 1e-6, allow_none=True)
         number('refine_start_reach_deg', 0.0)
         number('refine_start_below_fitness', 0.0)
         integer('num_iters', 1, allow_none=True)
@@ -295,7 +357,8 @@ class Registration:
             ``fitness_distance_voxels`` of the target after alignment, in [0, 1].
         inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
         timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
-            ``refine``, ``total``.
+            ``refine``, ``total``; and ``features``, the part of ``refine`` that computed the
+            feature candidate, when it ran.
         valid: True when the transform is a finite rigid motion with enough inliers and the
             geometry is not degenerate.
         reason: why ``valid`` is False ('' otherwise).
@@ -303,8 +366,10 @@ class Registration:
         start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
             caller's guess, which had the higher fitness).
         restarted: True when one of the extra starts around that estimate
-            (``refine_starts``, ``refine_turn_candidates``), refined, explained clearly more of
-            the pair and replaced it.
+            (``refine_starts``, ``refine_turn_candidates``) or the feature candidate
+            (``refine_features``), refined, explained clearly more of the pair and replaced it.
+        candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
+            ``'near'`` or ``'far'`` (an extra start), or ``'features'`` (the feature candidate).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -322,6 +387,7 @@ class Registration:
     condition_ratio: float = 0.0
     start: str = 'network'
     restarted: bool = False
+    candidate: str = 'first'
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -490,6 +556,7 @@ class Registrar:
             else None
         start_name = 'network'
         restarted = False
+        winner = 'first'
 
         def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
                    ratio: float = 0.0) -> Registration:
@@ -499,7 +566,8 @@ class Registrar:
                 representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
                 timings_s=timings, valid=not reason, reason=reason,
                 T_coarse=np.eye(4) if T_network is None else T_network,
-                condition_ratio=ratio, start=start_name, restarted=restarted)
+                condition_ratio=ratio, start=start_name, restarted=restarted,
+                candidate=winner)
 
         if T_network is None and initial is None:
             timings['refine'] = 0.0
@@ -546,7 +614,7 @@ class Registrar:
                 turns = condition_ratio(information) >= cfg.min_condition_ratio
                 near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
                 score = (self._pair_fitness(src, tgt, T, fitness)
-                         if len(near) + len(far) else 0.0)
+                         if len(near) + len(far) or cfg.refine_features else 0.0)
                 for candidate, is_far, before in [(c, False, 0.0) for c in near] + \
                         [(c, True, f) for c, f in zip(far, far_fit)]:
                     if is_far and before < score - cfg.refine_turn_margin:
@@ -559,7 +627,37 @@ class Registrar:
                         margin = 0.0 if restarted else cfg.refine_start_margin
                     if candidate_score > score + margin:
                         score, restarted = candidate_score, True
+                        winner = 'far' if is_far else 'near'
                         T, fitness, rmse, information = refined
+                if cfg.refine_features and score < cfg.refine_start_below_fitness:
+                    tock = time.perf_counter()
+                    estimates = self.feature_candidates(src, tgt)
+                    if len(estimates) > cfg.refine_features_candidates:
+                        # Ranked as they are: FGR's estimates are already converged, and the
+                        # coarse steps of the multi-start stage would move the right ones off
+                        # the truth (partial overlap).
+                        explained = [self._pair_fitness(src, tgt, E, alignment_quality(
+                            icp_source, tgt.tree, E, fitness_dist)[0]) for E in estimates]
+                        chosen: list[np.ndarray] = []
+                        for index in np.argsort(explained)[::-1]:
+                            if len(chosen) < cfg.refine_features_candidates and all(
+                                    _rotation_angle_deg(estimates[index], other) >= 1.0
+                                    for other in chosen):
+                                chosen.append(estimates[index])
+                        estimates = np.array(chosen).reshape(-1, 4, 4)
+                    timings['features'] = time.perf_counter() - tock
+                    for candidate in estimates:
+                        refined = self._refine(src, tgt, icp_subset, candidate)
+                        candidate_score = self._pair_fitness(src, tgt, refined[0], refined[1])
+                        # As for the extra starts: a near pose must explain more of the pair by
+                        # the start margin, a far one (a jump) by the turn margin.
+                        jump = _rotation_angle_deg(refined[0], T_start)
+                        margin = (cfg.refine_start_margin if jump <= cfg.refine_start_reach_deg
+                                  else cfg.refine_turn_margin)
+                        if candidate_score > score + margin and \
+                                jump <= cfg.refine_features_reach_deg:
+                            score, restarted, winner = candidate_score, True, 'features'
+                            T, fitness, rmse, information = refined
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
         if information is None:
@@ -662,11 +760,8 @@ class Registrar:
             stage; C, F may be 0.
         """
         cfg = self.config
-        voxel = max(source.voxel_size_m, target.voxel_size_m)
         points = source.points[icp_subset]
-        normals = source.normals[icp_subset]
-        chosen = _fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)
-        points, normals = points[chosen], normals[chosen]
+        points = points[_fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)]
         pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
         starts = perturbed_starts(T, pivot, cfg.refine_starts,
                                   np.deg2rad(cfg.refine_start_angle_deg))[1:]
@@ -675,14 +770,7 @@ class Registrar:
                 T, pivot, principal_axes(target.points), np.deg2rad(cfg.refine_turn_angles_deg))])
         if not len(starts):
             return np.zeros((0, 4, 4)), np.zeros((0, 4, 4)), np.zeros(0)
-        moved, fitness, rmse = multi_start_icp(
-            points, target.points, target.normals, starts,
-            max_corr_dist=cfg.refine_max_corr_voxels * voxel,
-            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
-            target_tree=target.tree,
-            source_normals=normals if cfg.refine_objective == 'symmetric' else None)
-        fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
-        ranked = [i for i in np.lexsort((rmse, -fitness)) if rigidity_error(moved[i]) <= RIGID_TOL]
+        moved, fitness, ranked = self._multi_start(source, target, icp_subset, starts)
         near: list[np.ndarray] = []
         for index in ranked:
             pose = moved[index]
@@ -700,6 +788,88 @@ class Registrar:
                 far_fitness.append(float(fitness[index]))
         return (np.array(near).reshape(-1, 4, 4), np.array(far).reshape(-1, 4, 4),
                 np.array(far_fitness))
+
+    def _multi_start(self, source: PreparedCloud, target: PreparedCloud,
+                     icp_subset: np.ndarray | slice, starts: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """The multi-start stage: ``refine_start_iters`` coarse ICP steps of every (H, 4, 4)
+        start together on ``refine_start_points`` source points.
+
+        Returns:
+            ``(moved (H, 4, 4), fitness (H,), ranked)``: the end poses, how much of the pair
+            each explains (the source on the target and the target on the source, averaged)
+            and the indices of the rigid ones, best first.
+        """
+        cfg = self.config
+        voxel = max(source.voxel_size_m, target.voxel_size_m)
+        points = source.points[icp_subset]
+        normals = source.normals[icp_subset]
+        chosen = _fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)
+        moved, fitness, rmse = multi_start_icp(
+            points[chosen], target.points, target.normals, starts,
+            max_corr_dist=(cfg.refine_start_corr_voxels or cfg.refine_max_corr_voxels) * voxel,
+            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
+            target_tree=target.tree,
+            source_normals=normals[chosen] if cfg.refine_objective == 'symmetric' else None)
+        fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
+        ranked = [int(i) for i in np.lexsort((rmse, -fitness))
+                  if rigidity_error(moved[i]) <= RIGID_TOL]
+        return moved, fitness, ranked
+
+    def features(self, cloud: PreparedCloud, radius_m: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """FPFH descriptors of a prepared cloud at ``radius_m``, computed once per cloud and
+        radius (a sequence reuses a frame's as source and as target).
+
+        They are computed on a fixed random subset of at most ``refine_features_max_points``
+        dense points (neighbourhoods within the subset), which bounds the time on large frames.
+
+        Returns:
+            ``(points (F, 3), features (F, 33), valid (F,) bool)``: the subset and its
+            descriptors, see :func:`ropnet_core.global_registration.fpfh_features`.
+        """
+        cfg = self.config
+        key = ('fpfh', float(radius_m), cfg.refine_features_max_neighbors,
+               cfg.refine_features_max_points, cfg.seed)
+        if key not in cloud.cache:
+            subset = _fixed_subset(cloud.num_dense, cfg.refine_features_max_points, cfg.seed + 4)
+            points = cloud.points[subset]
+            features, valid = fpfh_features(
+                points, cloud.normals[subset], radius_m, cfg.refine_features_max_neighbors,
+                cloud.tree if isinstance(subset, slice) else None)
+            cloud.cache[key] = (points, features, valid)
+        return cloud.cache[key]
+
+    def feature_candidates(self, source: PreparedCloud, target: PreparedCloud) -> np.ndarray:
+        """FGR on FPFH matches of the two clouds, once per radius of
+        ``refine_features_radii_voxels`` and matching mode of ``refine_features_matches``.
+
+        Returns:
+            (H, 4, 4) rigid estimates of ``T_target_source``; H may be 0 (too few matches, or
+            no rotation came out).
+        """
+        cfg = self.config
+        voxel = max(source.voxel_size_m, target.voxel_size_m)
+        estimates = []
+        for radius_voxels in cfg.refine_features_radii_voxels:
+            radius = radius_voxels * voxel  # one radius for both: comparable descriptors
+            source_points, source_features, source_valid = self.features(source, radius)
+            target_points, target_features, target_valid = self.features(target, radius)
+            nearest, mutual = descriptor_matches(source_features, target_features,
+                                                 source_valid=source_valid,
+                                                 target_valid=target_valid)
+            for mode in cfg.refine_features_matches:
+                matches = tuple_test(nearest[mutual] if mode == 'mutual' else nearest,
+                                     source_points, target_points,
+                                     rng=np.random.default_rng(cfg.seed + 3))
+                if len(matches) < 3:
+                    continue
+                T = fast_global_registration(
+                    source_points, target_points, matches,
+                    max_corr_dist=cfg.refine_features_corr_voxels * voxel)
+                if np.isfinite(T).all() and rigidity_error(T) <= RIGID_TOL:
+                    estimates.append(project_to_rotation(T))
+        return np.array(estimates).reshape(-1, 4, 4)
 
     def _pair_fitness(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
                       fitness: float) -> float:

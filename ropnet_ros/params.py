@@ -131,6 +131,11 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   '30 or 60 deg about a principal axis of the target (near-symmetric shapes); '
                   'one wins only when it fits much more of the pair; 0: none', read_only=True,
                   min_value=0, max_value=12),
+    ParameterSpec('registration.refine_features', True,
+                  'when the frame still fits poorly, candidates from matched FPFH surface '
+                  'descriptors (Fast Global Registration), independent of the network; one '
+                  'wins when it fits clearly more of the pair within 75 deg of the network '
+                  'estimate', read_only=True),
     ParameterSpec('registration.compile', False,
                   'compile the network with torch.compile (faster registrations; the node '
                   'compiles it at start, seconds to a minute, and needs a C++ compiler on a '
@@ -181,6 +186,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.refine_objective': 'refine_objective',
     'registration.refine_starts': 'refine_starts',
     'registration.refine_turn_candidates': 'refine_turn_candidates',
+    'registration.refine_features': 'refine_features',
     'registration.compile': 'compile',
     'registration.min_fitness': 'min_fitness',
     'registration.min_condition_ratio': 'min_condition_ratio',
@@ -216,6 +222,7 @@ class NodeSettings:
     refine_objective: str
     refine_starts: int
     refine_turn_candidates: int
+    refine_features: bool
     min_fitness: float
     min_condition_ratio: float
     max_invalid_in_row: int
@@ -270,6 +277,7 @@ class NodeSettings:
             refine_objective=v['registration.refine_objective'],
             refine_starts=v['registration.refine_starts'],
             refine_turn_candidates=v['registration.refine_turn_candidates'],
+            refine_features=v['registration.refine_features'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],
             max_invalid_in_row=v['tracking.max_invalid_in_row'],

@@ -17,6 +17,7 @@ from icp_double import make_transform as transform
 from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
 from torch import nn
 
+from ropnet_core import registrar as registrar_module
 from ropnet_core.config import config_from_dict
 from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import CheckpointError, InputError
@@ -163,6 +164,13 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
     ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
     ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
+    ({'refine_start_corr_voxels': 0.0}, 'refine_start_corr_voxels'),
+    ({'refine_features': 'on'}, 'refine_features'),
+    ({'refine_features_radii_voxels': [6.0, 0.0]}, 'refine_features_radii_voxels'),
+    ({'refine_features_matches': ['nearest']}, 'refine_features_matches'),
+    ({'refine_features_candidates': 0}, 'refine_features_candidates'),
+    ({'refine_features_max_points': 4}, 'refine_features_max_points'),
+    ({'refine_features_reach_deg': -1.0}, 'refine_features_reach_deg'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
@@ -392,7 +400,9 @@ def test_unusable_clouds_raise_input_errors(scan_pair, cloud, message):
 @pytest.mark.parametrize('refine', [True, False])
 def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
     source, target, _ = scan_pair
-    registrar = Registrar(RegistrarConfig(refine=refine), model=FixedNetwork(np.eye(4)))
+    # Without the feature candidate (which finds this shift, see below) nothing reaches 50 m.
+    registrar = Registrar(RegistrarConfig(refine=refine, refine_features=False),
+                          model=FixedNetwork(np.eye(4)))
     registration = registrar.register(source + [50.0, 0.0, 0.0], target)
     assert not registration.valid
     assert registration.reason.startswith('fitness 0.000 < min_fitness 0.3')
@@ -472,7 +482,7 @@ def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
     source, target, _ = scan_pair
     broken = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
     assert broken.register(source, target).condition_ratio == 0.0
-    far = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    far = Registrar(STARTS_ONLY, model=FixedNetwork(np.eye(4)))
     registration = far.register(source + [50.0, 0.0, 0.0], target)
     assert registration.condition_ratio == 0.0
     assert registration.reason.startswith('fitness 0.000')
@@ -527,8 +537,11 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 # Extra ICP starts around the network's estimate
 
 
-NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0)
-"""ICP from the first estimate only: neither near nor far extra starts."""
+NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0, refine_features=False)
+"""ICP from the first estimate only: neither near nor far extra starts, nor features."""
+
+STARTS_ONLY = RegistrarConfig(refine_features=False)
+"""The near and far extra starts, without the feature candidate."""
 
 
 def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -613,13 +626,13 @@ def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
     monkeypatch.setattr(Registrar, '_start_candidates',
                         lambda self, *args: (ranked, none, np.zeros(0)))
     network = network_at(probe, src, tgt, off)
-    chosen = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    chosen = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert chosen.restarted and chosen.valid
     assert errors(chosen.T_target_source, T_gt)[0] < 1.0
     # A candidate that explains no more of the pair than the first estimate changes nothing.
     monkeypatch.setattr(Registrar, '_start_candidates',
                         lambda self, *args: (ranked[:1], none, np.zeros(0)))
-    kept = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    kept = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert not kept.restarted
     np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
@@ -633,9 +646,9 @@ def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((0.0, 0.0, 45.0), (0.0, 0.0, 0.0)))
-    near_only = Registrar(RegistrarConfig(refine_turn_candidates=0), model=network).register(
-        src, tgt)
-    turned = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    near_only = Registrar(dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0),
+                          model=network).register(src, tgt)
+    turned = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert errors(near_only.T_target_source, T_gt)[0] > 20.0 and not near_only.valid
     assert errors(turned.T_target_source, T_gt)[0] < 1.0
     assert turned.valid and turned.restarted
@@ -650,10 +663,11 @@ def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin(monkeypatch):
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
     monkeypatch.setattr(Registrar, '_start_candidates',
                         lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.ones(1)))
-    taken = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    taken = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert taken.restarted and errors(taken.T_target_source, T_gt)[0] < 1.0
     # No gain in fitness can exceed 1: the far candidate never wins, nothing changes.
-    refused = Registrar(RegistrarConfig(refine_turn_margin=1.0), model=network).register(src, tgt)
+    refused = Registrar(dataclasses.replace(STARTS_ONLY, refine_turn_margin=1.0),
+                        model=network).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
@@ -668,7 +682,7 @@ def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin(monkeypatch):
         return refine(self, *args)
 
     monkeypatch.setattr(Registrar, '_refine', counted)
-    skipped = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    skipped = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert len(refined) == 1 and not skipped.restarted
     np.testing.assert_array_equal(skipped.T_target_source, alone.T_target_source)
 
@@ -710,3 +724,86 @@ def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, 
     always = Registrar(RegistrarConfig(refine_start_below_fitness=1.0),
                        model=IcpNetwork()).register(source, target)
     assert len(calls) == 1 and not always.restarted
+
+
+# ------------------------------------------------------------------------------------------
+# The feature candidate (FPFH matches + FGR), independent of the network's estimate
+
+NO_TURNS = RegistrarConfig(refine_turn_candidates=0)
+"""Near starts and the feature candidate, no far turns."""
+
+
+@pytest.fixture(scope='module')
+def far_off_sofa():
+    """A sofa pair, prepared, and a network 60 deg off: beyond the near starts' reach."""
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((60 / np.sqrt(3),) * 3, (0, 0, 0)))
+    return src, tgt, T_gt, network
+
+
+def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
+    src, tgt, T_gt, network = far_off_sofa
+    starts = Registrar(dataclasses.replace(NO_TURNS, refine_features=False),
+                       model=network).register(src, tgt)
+    found = Registrar(NO_TURNS, model=network).register(src, tgt)
+    assert errors(starts.T_coarse, T_gt)[0] == pytest.approx(60.0, abs=1e-3)
+    assert errors(starts.T_target_source, T_gt)[0] > 20.0 and not starts.valid
+    assert found.candidate == 'features' and found.restarted and found.valid
+    rotation, translation = errors(found.T_target_source, T_gt)
+    assert rotation < 1.0 and translation < 0.02
+    assert found.fitness > starts.fitness + 0.1
+    assert found.timings_s['features'] > 0.0
+
+
+def test_the_feature_candidate_must_win_by_its_margin_within_its_reach(far_off_sofa):
+    src, tgt, _, network = far_off_sofa
+    alone = Registrar(dataclasses.replace(NO_TURNS, refine_features=False),
+                      model=network).register(src, tgt)
+    for refused in (dataclasses.replace(NO_TURNS, refine_start_margin=1.0, refine_turn_margin=1.0),
+                    dataclasses.replace(NO_TURNS, refine_features_reach_deg=45.0)):
+        kept = Registrar(refused, model=network).register(src, tgt)
+        assert kept.candidate != 'features'
+        np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
+
+
+def test_features_are_computed_once_per_prepared_cloud(far_off_sofa, monkeypatch):
+    src, tgt, _, network = far_off_sofa
+    computed: list[int] = []
+    fpfh = registrar_module.fpfh_features
+
+    def counted(points, *args):
+        computed.append(points.shape[0])
+        return fpfh(points, *args)
+
+    monkeypatch.setattr(registrar_module, 'fpfh_features', counted)
+    src, tgt = dataclasses.replace(src), dataclasses.replace(tgt)
+    registrar = Registrar(NO_TURNS, model=network)
+    first = registrar.register(src, tgt)
+    again = registrar.register(src, tgt)
+    radii = len(RegistrarConfig().refine_features_radii_voxels)
+    assert computed == [src.num_dense, tgt.num_dense] * radii
+    np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
+
+
+def test_no_feature_candidate_when_the_first_refinement_fits(scan_pair, monkeypatch):
+    source, target, _ = scan_pair
+    monkeypatch.setattr(Registrar, 'feature_candidates',
+                        lambda self, *args: pytest.fail('features computed for a fitting pair'))
+    fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
+    assert fits.valid and fits.candidate == 'first' and 'features' not in fits.timings_s
+
+
+def test_features_of_a_large_frame_use_a_bounded_subset(scan_pair):
+    source, _, _ = scan_pair
+    registrar = Registrar(RegistrarConfig(refine_features_max_points=500),
+                          model=FixedNetwork(np.eye(4)))
+    prepared = registrar.prepare(source)
+    assert prepared.num_dense > 500
+    points, features, valid = registrar.features(prepared, 6 * prepared.voxel_size_m)
+    assert points.shape == (500, 3) and features.shape == (500, 33) and valid.mean() > 0.9
+    dense = {tuple(p) for p in prepared.points}
+    assert all(tuple(p) in dense for p in points)
+    again = registrar.features(prepared, 6 * prepared.voxel_size_m)
+    assert all(a is b for a, b in zip(again, (points, features, valid)))
