@@ -153,10 +153,7 @@ class RegistrarConfig:
     refine_start_points: int = 200
     """Source points of the multi-start stage."""
     refine_start_iters: int = 6
-    """Gauss-Newton steps of every start."""
-    refine_start_corr_voxels: float | None = None
-    """Correspondence gate of the multi-start stage, in voxels; None = ``refine_max_corr_voxels``
-    (the coarse gate)."""
+    """Gauss-Newton steps of every start (at the coarse gate)."""
     refine_start_below_fitness: float = 0.7
     """The extra starts are tried only when ICP from the first estimate ends with a fitness
     below this (1 = always): consecutive frames of a sequence that fit do not pay for them.
@@ -318,7 +315,6 @@ class RegistrarConfig:
                              f'numbers, got {self.refine_turn_angles_deg!r}')
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
-        number('refine_start_corr_voxels', 1e-6, allow_none=True)
         number('refine_start_reach_deg', 0.0)
         number('refine_start_below_fitness', 0.0)
         integer('num_iters', 1, allow_none=True)
@@ -807,7 +803,7 @@ class Registrar:
         chosen = _fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)
         moved, fitness, rmse = multi_start_icp(
             points[chosen], target.points, target.normals, starts,
-            max_corr_dist=(cfg.refine_start_corr_voxels or cfg.refine_max_corr_voxels) * voxel,
+            max_corr_dist=cfg.refine_max_corr_voxels * voxel,
             fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
             target_tree=target.tree,
             source_normals=normals[chosen] if cfg.refine_objective == 'symmetric' else None)

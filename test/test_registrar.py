@@ -164,7 +164,6 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
     ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
     ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
-    ({'refine_start_corr_voxels': 0.0}, 'refine_start_corr_voxels'),
     ({'refine_features': 'on'}, 'refine_features'),
     ({'refine_features_radii_voxels': [6.0, 0.0]}, 'refine_features_radii_voxels'),
     ({'refine_features_matches': ['nearest']}, 'refine_features_matches'),
