@@ -109,8 +109,10 @@ def fpfh_features(points: np.ndarray, normals: np.ndarray, radius: float, max_ne
 
     # Darboux frame of each pair, the source chosen by the smaller normal-to-line angle.
     # Component arrays (3, P): the cross and dot products are a few vector operations each.
-    line = (points[j] - points[i]).T / d_ij
-    n_i, n_j = normals[i].T, normals[j].T
+    # Gathered from (3, N) copies, so every component row is contiguous.
+    points_t, normals_t = np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T)
+    line = (points_t[:, j] - points_t[:, i]) / d_ij
+    n_i, n_j = normals_t[:, i], normals_t[:, j]
     swap = _dot(n_i, line) < _dot(n_j, line)
     u = np.where(swap, n_j, n_i)
     n_t = np.where(swap, n_i, n_j)
