@@ -144,3 +144,18 @@ def test_fgr_without_enough_matches_is_the_identity_and_bad_input_is_refused():
         fast_global_registration(points, points, np.zeros(3, int), max_corr_dist=0.1)
     with pytest.raises(InputError, match='max_corr_dist'):
         fast_global_registration(points, points, np.zeros((3, 2), int), max_corr_dist=0.0)
+
+
+def test_degenerate_input_gives_finite_rigid_results():
+    # Points on a line: normals along the line have no Darboux frame, and matches cannot
+    # constrain the rotation about the line; nothing may come out NaN.
+    line = np.c_[np.linspace(0.0, 1.0, 200), np.zeros(200), np.zeros(200)]
+    features, valid = fpfh_features(line, np.tile([1.0, 0.0, 0.0], (200, 1)), RADIUS, 50)
+    assert np.isfinite(features).all() and not valid.any()
+    matches = np.c_[np.arange(200), np.arange(200)]
+    estimate = fast_global_registration(line, line + [0.0, 0.5, 0.0], matches,
+                                        max_corr_dist=0.01)
+    assert np.isfinite(estimate).all()
+    np.testing.assert_allclose(estimate[:3, :3].T @ estimate[:3, :3], np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(estimate[:3, :3] @ line.T + estimate[:3, 3:4],
+                               (line + [0.0, 0.5, 0.0]).T, atol=1e-6)
