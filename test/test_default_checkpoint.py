@@ -15,6 +15,7 @@ from ropnet_core.config import PairConfig
 from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import HELD_OUT_FAMILIES, generate_shape
 from ropnet_core.metrics import registration_errors
+from ropnet_core.registrar import Registrar
 
 MEAN_ERROR_R_MAX_DEG = 14.0
 """Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
@@ -22,6 +23,11 @@ shipped weights give 10.22 deg and 0.068 (the four previous ones 11.11, 10.18, 1
 eight pairs are too few to rank checkpoints, the model card's 448 pairs do), randomly
 initialised ones about 30 deg."""
 MEAN_ERROR_T_MAX = 0.1
+
+REFINED_MEDIAN_ERROR_R_MAX_DEG = 1.0
+"""Bound on the median rotation error of the same pairs through the default ``Registrar``
+(network + refinement); the shipped weights give 0.19-1.17 deg on seven of the eight pairs
+and 29.7 deg on one (median 0.23 deg, torch's lower median)."""
 
 
 def held_out_pairs(count: int = 8) -> dict[str, torch.Tensor]:
@@ -52,3 +58,14 @@ def test_packaged_checkpoint_registers_held_out_pairs() -> None:
     errors = registration_errors(T_pred.double(), batch['T_gt'].double())
     assert float(errors.error_r_deg.mean()) < MEAN_ERROR_R_MAX_DEG, errors.error_r_deg
     assert float(errors.error_t.mean()) < MEAN_ERROR_T_MAX, errors.error_t
+
+
+def test_default_registrar_refines_held_out_pairs_below_a_degree() -> None:
+    registrar = Registrar()  # the packaged checkpoint and the default refinement
+    batch = held_out_pairs()
+    T_pred = np.stack([
+        registrar.register(src.numpy().astype(np.float64), tgt.numpy().astype(np.float64))
+        .T_target_source for src, tgt in zip(batch['src'], batch['tgt'])])
+    errors = registration_errors(torch.from_numpy(T_pred), batch['T_gt'].double())
+    assert float(errors.error_r_deg.median()) < REFINED_MEDIAN_ERROR_R_MAX_DEG, errors.error_r_deg
+    assert int((errors.error_r_deg < 2.0).sum()) >= 6, errors.error_r_deg
