@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import query_workers
+from ropnet_core.refine import rotation_from_vector
 
 __all__ = [
     'FPFH_BINS',
@@ -347,14 +348,7 @@ def fast_global_registration(source_points: np.ndarray, target_points: np.ndarra
         A[3:, 3:] = total * np.eye(3)
         b = np.concatenate([np.cross(wm, residual).sum(axis=0), weight @ residual])
         x = -np.linalg.solve(A + (1e-12 * np.trace(A) + 1e-300) * np.eye(6), b)
-        angle = float(np.linalg.norm(x[:3]))
-        if angle > 1e-12:
-            axis = x[:3] / angle
-            K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
-                          [-axis[1], axis[0], 0.0]])
-            dR = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
-        else:
-            dR = np.eye(3)
+        dR = rotation_from_vector(x[:3])
         R, t = dR @ R, dR @ t + x[3:]
     T = np.eye(4)
     T[:3, :3] = R
