@@ -92,6 +92,11 @@ def condition_ratio(information: np.ndarray) -> float:
     return float(min(max(eigenvalues[0], 0.0) / eigenvalues[-1], 1.0))
 
 
+def _check_damping(step_damping: float) -> None:
+    if not (np.isfinite(step_damping) and step_damping >= 0.0):
+        raise InputError(f'step_damping must be finite and >= 0, got {step_damping}')
+
+
 def _plane_system(p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Gauss-Newton system of the point-to-plane residuals ``n . (p - q)``.
@@ -236,6 +241,7 @@ def point_to_plane_icp(
     rotation_tol_rad: float = 1e-4,
     translation_tol: float | None = None,
     source_normals: np.ndarray | None = None,
+    step_damping: float = 0.0,
 ) -> ICPResult:
     """Point-to-plane ICP from ``T_init``: minimise ``sum rho(n_j . (R p_i + t - q_j))``.
 
@@ -267,6 +273,13 @@ def point_to_plane_icp(
             final gate.
         source_normals: (N, 3) unit normals of ``source``: the symmetric objective; None =
             point-to-plane. The information matrix uses the target normals either way.
+        step_damping: Levenberg-Marquardt damping: this fraction of the largest eigenvalue of
+            each step's 6x6 system is added to its diagonal. A direction of eigenvalue
+            ``lam`` then moves by ``lam / (lam + step_damping * lam_max)`` of its Gauss-Newton
+            step per iteration: the directions the geometry constrains converge in a few
+            steps, while one it hardly constrains (the turn about the axis of a surface of
+            revolution, the slide along a tube) stays near the start instead of following the
+            noise. 0 = plain Gauss-Newton.
 
     Returns:
         :class:`ICPResult`; fitness and RMSE are measured at the returned transform.
@@ -282,6 +295,7 @@ def point_to_plane_icp(
     final_gate = max_corr_dist if final_corr_dist is None else final_corr_dist
     if not (max_corr_dist > 0 and fitness_dist > 0 and final_gate > 0):
         raise InputError('max_corr_dist, final_corr_dist and fitness_dist must be positive')
+    _check_damping(step_damping)
     tree = cKDTree(target) if target_tree is None else target_tree
     trans_tol = 1e-3 * final_gate if translation_tol is None else translation_tol
     workers = query_workers(source.shape[0])
@@ -314,6 +328,8 @@ def point_to_plane_icp(
         if source_normals is not None:
             n = _symmetric_normals(n, source_normals[matched] @ T[:3, :3].T)
         A, b, centre, spread = _plane_system(p, q, n, delta)
+        if step_damping > 0:
+            A = A + step_damping * float(np.linalg.eigvalsh(A)[-1]) * np.eye(6)
         # lstsq: a degenerate direction (a single plane, a corridor) gets no update.
         x = np.linalg.lstsq(A, -b, rcond=1e-10)[0]
         omega = x[:3] / spread
@@ -432,6 +448,7 @@ def multi_start_icp(
     max_iters: int = 8,
     target_tree: cKDTree | None = None,
     source_normals: np.ndarray | None = None,
+    step_damping: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Point-to-plane ICP from several starts at once; the qualities tell which basin is right.
 
@@ -451,6 +468,7 @@ def multi_start_icp(
         target_tree: k-d tree over ``target`` (built here when None).
         source_normals: (N, 3) unit source normals: the symmetric objective (see
             :func:`point_to_plane_icp`); None = point-to-plane.
+        step_damping: as for :func:`point_to_plane_icp`.
 
     Returns:
         ``(T (H, 4, 4), fitness (H,), rmse (H,))``, in the order of ``starts``; ``rmse`` is
@@ -466,6 +484,7 @@ def multi_start_icp(
         raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
     if not (max_corr_dist > 0 and fitness_dist > 0):
         raise InputError('max_corr_dist and fitness_dist must be positive')
+    _check_damping(step_damping)
     tree = cKDTree(target) if target_tree is None else target_tree
     H, N = T.shape[0], source.shape[0]
     delta = max_corr_dist / 3.0
@@ -501,6 +520,8 @@ def multi_start_icp(
         b = (Jw.transpose(0, 2, 1) @ residual[..., None])[..., 0]
         # A little damping stands in for lstsq's zero step along an unconstrained direction.
         damping = 1e-9 * np.trace(A, axis1=1, axis2=2) + 1e-300
+        if step_damping > 0:
+            damping = np.maximum(step_damping * np.linalg.eigvalsh(A)[:, -1], damping)
         x = -np.linalg.solve(A + damping[:, None, None] * np.eye(6), b[..., None])[..., 0]
         x[count < _MIN_CORRESPONDENCES] = 0.0
         R_step = rotations_from_vectors(x[:, :3] / spread[:, None])

@@ -139,6 +139,13 @@ class RegistrarConfig:
     refine_objective: str = 'symmetric'
     """'symmetric' (residuals along the mean of both normals, less bias on curved surfaces) or
     'plane' (classic point-to-plane, target normals only)."""
+    refine_step_damping: float = 0.0
+    """Levenberg-Marquardt damping of every ICP step, as a fraction of the largest eigenvalue
+    of its 6x6 system (see ``refine.point_to_plane_icp``): a direction the geometry hardly
+    constrains (a corridor's length, the turn about the axis of a surface of revolution) stays
+    near the start instead of drifting with the noise. 0 (plain Gauss-Newton) by default:
+    0.02 helped the tuning pairs but not the held-out ones, where weak directions often still
+    carry the answer (model card)."""
     refine_max_points: int = 2000
     """Source points used by ICP and the fitness (a fixed random subset of the dense cloud)."""
     refine_starts: int = 8
@@ -328,6 +335,7 @@ class RegistrarConfig:
         number('fitness_distance_voxels', 1e-6)
         number('min_fitness', 0.0)
         number('min_condition_ratio', 0.0)
+        number('refine_step_damping', 0.0)
         for name in ('min_fitness', 'min_condition_ratio'):
             if getattr(self, name) > 1:
                 raise InputError(f'RegistrarConfig.{name} must be in [0, 1], '
@@ -730,7 +738,7 @@ class Registrar:
             fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_max_iters,
             target_tree=target.tree,
             source_normals=source.normals[icp_subset] if cfg.refine_objective == 'symmetric'
-            else None)
+            else None, step_damping=cfg.refine_step_damping)
         if icp.fitness >= icp.initial_fitness and \
                 rigidity_error(icp.T_target_source) < RIGID_TOL:
             return icp.T_target_source, icp.fitness, icp.inlier_rmse, icp.information
@@ -806,7 +814,8 @@ class Registrar:
             max_corr_dist=cfg.refine_max_corr_voxels * voxel,
             fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
             target_tree=target.tree,
-            source_normals=normals[chosen] if cfg.refine_objective == 'symmetric' else None)
+            source_normals=normals[chosen] if cfg.refine_objective == 'symmetric' else None,
+            step_damping=cfg.refine_step_damping)
         fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
         ranked = [int(i) for i in np.lexsort((rmse, -fitness))
                   if rigidity_error(moved[i]) <= RIGID_TOL]

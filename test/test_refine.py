@@ -150,6 +150,10 @@ def test_icp_rejects_bad_arguments():
     with pytest.raises(InputError, match='positive'):
         point_to_plane_icp(pts, pts, pts, np.eye(4), max_corr_dist=1, fitness_dist=1,
                            final_corr_dist=-1.0)
+    for damping in (-0.1, float('nan')):
+        with pytest.raises(InputError, match='step_damping'):
+            point_to_plane_icp(pts, pts, pts, np.eye(4), max_corr_dist=1, fitness_dist=1,
+                               step_damping=damping)
 
 
 def test_alignment_quality_counts_inliers():
@@ -237,6 +241,52 @@ def _bumpy_ellipsoid(count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return points, normals
 
 
+def _vase(count: int, seed: int, noise: float = 0.003) -> np.ndarray:
+    """(count, 3) noisy samples of a surface of revolution about z (radius varies with z)."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(0.0, 1.0, count)
+    angle = rng.uniform(0.0, 2.0 * np.pi, count)
+    radius = 0.3 + 0.1 * np.sin(3.0 * z) + 0.05 * z
+    points = np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=1)
+    return points + rng.normal(0.0, noise, points.shape)
+
+
+def test_step_damping_keeps_the_start_along_a_direction_the_geometry_leaves_free():
+    # Source and target sample one vase independently: its turn about z is not observable,
+    # so the estimate should keep the start's 12 deg there and only correct the tilt.
+    target = prepare_cloud(_vase(20000, seed=2))
+    start = transform((0.0, 0.0, 12.0), (0.0, 0.0, 0.0)) @ transform((4.0, -3.0, 0.0),
+                                                                      (0.0, 0.0, 0.0))
+    drift = {0.0: [], 0.03: []}
+    for seed in (1, 10, 11):
+        source = prepare_cloud(_vase(20000, seed=seed))
+        voxel = max(source.voxel_size_m, target.voxel_size_m)
+        for damping, drifts in drift.items():
+            result = point_to_plane_icp(
+                source.points, target.points, target.normals, start,
+                max_corr_dist=6 * voxel, final_corr_dist=2 * voxel, fitness_dist=1.5 * voxel,
+                max_iters=10, target_tree=target.tree, source_normals=source.normals,
+                step_damping=damping)
+            R = result.T_target_source[:3, :3]
+            assert np.degrees(np.arccos(min(R[2, 2], 1.0))) < 0.2  # tilt corrected
+            drifts.append(abs(np.degrees(np.arctan2(R[1, 0], R[0, 0])) - 12.0))
+    assert max(drift[0.03]) < 0.3
+    assert sum(drift[0.0]) > 3 * sum(drift[0.03])  # Gauss-Newton follows the noise
+
+
+@pytest.mark.parametrize('damping', [0.03, 0.1])
+def test_step_damping_still_converges_where_the_geometry_constrains_all(scan_pair, damping):
+    source, target, T_gt = scan_pair
+    src, tgt = prepare_cloud(source), prepare_cloud(target)
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    T_init = T_gt @ transform((2.0, -1.0, 3.0), (0.1, -0.1, 0.05))
+    result = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
+                                max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=15,
+                                target_tree=tgt.tree, step_damping=damping)
+    rot, trans = errors(result.T_target_source, T_gt)
+    assert rot < 0.1 and trans < 0.01
+
+
 def test_symmetric_objective_drifts_less_from_the_truth_on_sparse_curved_samples():
     # Two independent sparse samples of one curved surface, already aligned: point-to-plane's
     # curvature bias moves the estimate away from the truth; the symmetric objective much less.
@@ -304,8 +354,8 @@ def test_perturbed_starts_turn_in_place_by_the_angle(count):
     np.testing.assert_array_equal(perturbed_starts(T, pivot, count, np.deg2rad(25.0)), starts)
 
 
-@pytest.mark.parametrize('symmetric', [False, True])
-def test_one_start_steps_exactly_like_single_gate_icp(scan_pair, symmetric):
+@pytest.mark.parametrize('symmetric, damping', [(False, 0.0), (True, 0.0), (True, 0.03)])
+def test_one_start_steps_exactly_like_single_gate_icp(scan_pair, symmetric, damping):
     source, target, T_gt = scan_pair
     src, tgt = prepare_cloud(source), prepare_cloud(target)
     voxel = max(src.voxel_size_m, tgt.voxel_size_m)
@@ -314,11 +364,12 @@ def test_one_start_steps_exactly_like_single_gate_icp(scan_pair, symmetric):
     single = point_to_plane_icp(src.points, tgt.points, tgt.normals, T_init,
                                 max_corr_dist=3 * voxel, fitness_dist=voxel, max_iters=6,
                                 target_tree=tgt.tree, rotation_tol_rad=0.0,
-                                translation_tol=0.0, source_normals=normals)
+                                translation_tol=0.0, source_normals=normals,
+                                step_damping=damping)
     T, fitness, rmse = multi_start_icp(src.points, tgt.points, tgt.normals, T_init[None],
                                        max_corr_dist=3 * voxel, fitness_dist=voxel,
                                        max_iters=6, target_tree=tgt.tree,
-                                       source_normals=normals)
+                                       source_normals=normals, step_damping=damping)
     assert single.num_iters == 6
     np.testing.assert_allclose(T[0], single.T_target_source, atol=1e-9)
     assert fitness[0] == pytest.approx(single.fitness, abs=1e-3)
@@ -360,6 +411,9 @@ def test_multi_start_icp_rejects_bad_arguments():
                         source_normals=pts[:3])
     with pytest.raises(InputError, match='positive'):
         multi_start_icp(pts, pts, pts, starts, max_corr_dist=0, fitness_dist=1)
+    with pytest.raises(InputError, match='step_damping'):
+        multi_start_icp(pts, pts, pts, starts, max_corr_dist=1, fitness_dist=1,
+                        step_damping=-1.0)
 
 
 def test_multi_start_icp_without_correspondences_keeps_the_starts():

@@ -160,6 +160,8 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'compile': 1}, 'compile'),
     ({'bf16': 'on'}, 'bf16'),
     ({'refine_objective': 'point'}, 'refine_objective'),
+    ({'refine_step_damping': -0.01}, 'refine_step_damping'),
+    ({'refine_step_damping': float('inf')}, 'refine_step_damping'),
     ({'refine_start_candidates': 0}, 'refine_start_candidates'),
     ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
     ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
@@ -758,12 +760,13 @@ def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
 
 def test_the_feature_candidate_must_win_by_its_margin_within_its_reach(far_off_sofa):
     src, tgt, _, network = far_off_sofa
-    alone = Registrar(dataclasses.replace(NO_TURNS, refine_features=False),
-                      model=network).register(src, tgt)
     for refused in (dataclasses.replace(NO_TURNS, refine_start_margin=1.0, refine_turn_margin=1.0),
                     dataclasses.replace(NO_TURNS, refine_features_reach_deg=45.0)):
         kept = Registrar(refused, model=network).register(src, tgt)
         assert kept.candidate != 'features'
+        # A refused candidate leaves the estimate as if it had never been computed.
+        alone = Registrar(dataclasses.replace(refused, refine_features=False),
+                          model=network).register(src, tgt)
         np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
 
 
