@@ -4,8 +4,9 @@ Correspondences come from a scipy ``cKDTree`` over the target (built once per pr
 large queries use all cores), gated coarse to fine. Each iteration linearises the rotation
 about the centroid of the matched target points (small-angle), weights residuals with Huber,
 solves the 6x6 normal equations (optionally Levenberg-Marquardt damped) and applies the exact
-rotation of the step, so the estimate stays a rigid motion. The same 6x6 system, at the returned estimate, is the information
-matrix that tells how well the matched geometry constrains each degree of freedom.
+rotation of the step, so the estimate stays a rigid motion. The same 6x6 system, at the
+returned estimate, is the information matrix that tells how well the matched geometry
+constrains each degree of freedom.
 """
 
 from __future__ import annotations
