@@ -267,6 +267,15 @@ class RegistrarConfig:
                 raise InputError(f'RegistrarConfig.{name} must be an integer >= {low}, '
                                  f'got {value!r}')
 
+        def numbers(name: str, positive: bool) -> None:
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                    and (v > 0 or not positive) for v in value):
+                kind = 'positive' if positive else 'finite'
+                raise InputError(f'RegistrarConfig.{name} must be a tuple of {kind} numbers, '
+                                 f'got {value!r}')
+
         if self.checkpoint is not None and not isinstance(self.checkpoint, str):
             raise InputError(f'RegistrarConfig.checkpoint must be a path or None, '
                              f'got {self.checkpoint!r}')
@@ -302,11 +311,7 @@ class RegistrarConfig:
         integer('refine_turn_candidates', 0)
         number('refine_turn_margin', 0.0)
         integer('refine_features_candidates', 1)
-        if not isinstance(self.refine_features_radii_voxels, tuple) or not all(
-                isinstance(r, (int, float)) and not isinstance(r, bool) and np.isfinite(r)
-                and r > 0 for r in self.refine_features_radii_voxels):
-            raise InputError('RegistrarConfig.refine_features_radii_voxels must be a tuple of '
-                             f'positive numbers, got {self.refine_features_radii_voxels!r}')
+        numbers('refine_features_radii_voxels', positive=True)
         if not isinstance(self.refine_features_matches, tuple) or not all(
                 m in FEATURE_MATCHES for m in self.refine_features_matches):
             raise InputError('RegistrarConfig.refine_features_matches must be a tuple of '
@@ -315,11 +320,7 @@ class RegistrarConfig:
         integer('refine_features_max_points', 8)
         number('refine_features_corr_voxels', 1e-6)
         number('refine_features_reach_deg', 0.0)
-        if not isinstance(self.refine_turn_angles_deg, tuple) or not all(
-                isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a)
-                for a in self.refine_turn_angles_deg):
-            raise InputError('RegistrarConfig.refine_turn_angles_deg must be a tuple of finite '
-                             f'numbers, got {self.refine_turn_angles_deg!r}')
+        numbers('refine_turn_angles_deg', positive=False)
         number('refine_start_angle_deg', 0.0)
         number('refine_start_margin', 0.0)
         number('refine_start_reach_deg', 0.0)
