@@ -157,6 +157,9 @@ class RunOptions:
         resume: continue from ``run_dir/last.pt`` when it exists.
         init_from: start a new run from these weights (fresh optimiser and schedule), e.g. to
             fine-tune at another point count or learning rate; ignored when resuming.
+        init_partial: with ``init_from``, let its model config differ and copy only the
+            tensors whose name and shape match (e.g. the CG module and the local features of
+            a narrower transformer); the rest keep their random initialisation.
         checkpoint_every: write ``last.pt`` every this many steps (0: only at epoch ends).
         num_points: points per training cloud, overriding ``pairs.num_points`` for training only
             (validation keeps the config's value).
@@ -185,6 +188,7 @@ class RunOptions:
     val_pairs: int = 256
     resume: bool = False
     init_from: Path | None = None
+    init_partial: bool = False
     checkpoint_every: int = 200
     num_points: int | None = None
     train_categories: str = 'unseen_train'
@@ -405,6 +409,28 @@ def compile_model(model: ROPNet, device: torch.device) -> bool:
     return True
 
 
+def _copy_matching_weights(model: torch.nn.Module, source: torch.nn.Module
+                           ) -> tuple[list[str], list[str]]:
+    """Copy into ``model`` every tensor of ``source`` with the same name and shape.
+
+    Returns:
+        ``(copied, kept)``: the names copied and the names of ``model`` left as they were.
+
+    Raises:
+        InputError: no tensor matches (the checkpoint is of another network altogether).
+    """
+    target = model.state_dict()
+    offered = source.state_dict()
+    copied = [k for k, v in target.items() if k in offered and offered[k].shape == v.shape]
+    if not copied:
+        raise InputError('--init-partial: no tensor of the checkpoint matches this model in '
+                         'name and shape')
+    with torch.no_grad():
+        for name in copied:
+            target[name].copy_(offered[name])
+    return copied, [k for k in target if k not in set(copied)]
+
+
 class _CsvLog:
     """Append-only CSV with a fixed header; on resume, rows past the resumed step are dropped
     (they were logged after the checkpoint that the run restarts from)."""
@@ -454,6 +480,8 @@ class _Trainer:
         train_cfg = config.train
         if train_cfg.batch_size < 1 or train_cfg.epochs < 0 or train_cfg.lr <= 0:
             raise InputError('train.batch_size must be >= 1, train.epochs >= 0 and train.lr > 0')
+        if options.init_partial and options.init_from is None:
+            raise InputError('--init-partial needs --init-from CKPT')
         if train_cfg.restart_first < 1 or train_cfg.restart_mult < 1:
             raise InputError('train.restart_first and train.restart_mult must be >= 1')
         if train_cfg.early_steps < 0 or train_cfg.early_num_points < 0 \
@@ -481,6 +509,14 @@ class _Trainer:
         self.epoch_loss = [0.0, 0]
         if resume_state is not None:
             self.raw_model.load_state_dict(resume_state[0])
+        elif options.init_from is not None and options.init_partial:
+            copied, kept = _copy_matching_weights(self.raw_model, load_model(options.init_from))
+            if self.dist.is_main:
+                LOG.info('new run initialised from %s: %d of %d tensors (%d parameters) copied, '
+                         '%d keep their initialisation (first: %s)', options.init_from,
+                         len(copied), len(copied) + len(kept),
+                         sum(self.raw_model.state_dict()[k].numel() for k in copied),
+                         len(kept), ', '.join(kept[:3]) or '-')
         elif options.init_from is not None:
             self.raw_model.load_state_dict(
                 load_model(options.init_from, config=config.model).state_dict())
@@ -1004,6 +1040,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='continue from RUN_DIR/last.pt if it exists')
     parser.add_argument('--init-from', type=Path, default=None, metavar='CKPT',
                         help='start a new run from these weights (fresh optimiser/schedule)')
+    parser.add_argument('--init-partial', action='store_true',
+                        help='with --init-from: copy only the tensors whose name and shape '
+                             'match (the checkpoint may be of another width)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--no-tensorboard', action='store_true', help='no TensorBoard logs')
     parser.add_argument('--compile', action=argparse.BooleanOptionalAction, default=True,
@@ -1105,6 +1144,7 @@ def main(argv: list[str] | None = None) -> int:
             run_dir=args.run_dir, data_dir=args.data, device=args.device, workers=args.workers,
             max_steps=args.max_steps, time_budget_min=args.time_budget_min,
             val_pairs=args.val_pairs, resume=args.resume, init_from=args.init_from,
+            init_partial=args.init_partial,
             checkpoint_every=args.checkpoint_every, num_points=args.num_points,
             train_categories=args.train_categories, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, compile=args.compile, prefetch=args.prefetch)

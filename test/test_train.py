@@ -545,3 +545,27 @@ def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path,
     assert weights_digest(load_model(run / 'last.pt')) == digests[0]
     _, _, extra = load_checkpoint(run / 'last.pt')
     assert extra['world_size'] == 2 and len(extra['rng']) == 2
+
+
+def test_init_partial_copies_the_matching_tensors_of_another_width(tmp_path: Path,
+                                                                   dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'narrow', dataset, max_steps=1))
+    narrow = load_model(tmp_path / 'narrow' / 'last.pt').state_dict()
+    wider = merge_config(TINY, {'model': {'tfmr': {
+        'attention_channels': 2 * TINY.model.tfmr.attention_channels}}})
+    with pytest.raises(CheckpointError, match='different model config'):
+        train(wider, options(tmp_path / 'strict', dataset, max_steps=1,
+                             init_from=tmp_path / 'narrow' / 'last.pt'))
+    with pytest.raises(InputError, match='--init-partial needs --init-from'):
+        train(wider, options(tmp_path / 'none', dataset, max_steps=1, init_partial=True))
+    fine = merge_config(wider, {'train': {'lr': 1e-9}})
+    train(fine, options(tmp_path / 'wide', dataset, max_steps=1,
+                        init_from=tmp_path / 'narrow' / 'last.pt', init_partial=True))
+    wide = load_model(tmp_path / 'wide' / 'last.pt').state_dict()
+    same = [k for k, v in wide.items() if k in narrow and narrow[k].shape == v.shape]
+    other = [k for k in wide if k not in same]
+    assert any(k.startswith('cg.') for k in same) and other
+    # With a vanishing learning rate the copied tensors stay the narrow run's.
+    for name in same:
+        if wide[name].is_floating_point():
+            assert torch.allclose(wide[name], narrow[name], atol=1e-6), name
