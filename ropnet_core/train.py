@@ -428,7 +428,8 @@ def _copy_matching_weights(model: torch.nn.Module, source: torch.nn.Module
     with torch.no_grad():
         for name in copied:
             target[name].copy_(offered[name])
-    return copied, [k for k in target if k not in set(copied)]
+    done = set(copied)
+    return copied, [k for k in target if k not in done]
 
 
 class _CsvLog:
