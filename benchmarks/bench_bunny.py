@@ -22,6 +22,10 @@ surface patch that bulges towards +z, and its PCA normals are mostly along z), o
 scan's centroid (``outward``, the registrar's rule for objects).
 
     python benchmarks/bench_bunny.py [--checkpoint PATH] [--json OUT] [--max-angle 60]
+        [--set NAME=VALUE ...]
+
+``--set`` changes a ``RegistrarConfig`` field of both runs (a YAML value), e.g. to compare the
+refinement with and without one of its stages on the same scans.
 """
 
 from __future__ import annotations
@@ -39,10 +43,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ropnet_core.checkpoint import default_checkpoint_path, load_model
+from ropnet_core.config import config_from_dict
 from ropnet_core.errors import DatasetError, RopnetError
 from ropnet_core.io import read_ply
 from ropnet_core.metrics import registration_errors
@@ -223,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--no-ransac', action='store_true', help='skip Open3D RANSAC-FPFH')
     parser.add_argument('--threads', type=int, default=1, help='torch/OpenMP threads')
     parser.add_argument('--json', type=Path, default=None, help='write the results here')
+    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                        help='a RegistrarConfig field of both runs (YAML value), '
+                             'repeatable')
     return parser
 
 
@@ -236,7 +245,18 @@ def main(argv: Sequence[str] | None = None) -> int:
               + (' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
                  if args.checkpoint is None else ''), file=sys.stderr)
         return 2
+    overrides = {}
+    for item in args.set:
+        name, sep, value = item.partition('=')
+        if not sep or name in ('checkpoint', 'refine', 'orient_normals'):
+            print(f'bench_bunny: error: --set needs NAME=VALUE for a RegistrarConfig field '
+                  f'other than checkpoint, refine and orient_normals, got {item!r}',
+                  file=sys.stderr)
+            return 2
+        overrides[name] = yaml.safe_load(value)
     try:
+        base = config_from_dict(RegistrarConfig, {
+            **overrides, 'checkpoint': str(checkpoint), 'orient_normals': 'outward'})
         model = load_model(checkpoint)
         clouds, pairs, convention, size = load_bunny(args.data, args.max_angle)
     except RopnetError as err:
@@ -255,7 +275,6 @@ def main(argv: Sequence[str] | None = None) -> int:
           f'{args.normals}; {args.threads} thread(s)')
 
     # The registrar's PCA normals; ``towards_scanner`` re-orients them for --normals scanner.
-    base = RegistrarConfig(checkpoint=str(checkpoint), orient_normals='outward')
     registrars = {'network': Registrar(dataclasses.replace(base, refine=False), model=model),
                   'network + refinement': Registrar(base, model=model)}
     prepare = registrars['network']
