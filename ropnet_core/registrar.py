@@ -177,6 +177,21 @@ class RegistrarConfig:
     """An extra start that ends farther than this from the first estimate (rotation angle,
     deg) is discarded: on a nearly symmetric shape ICP can slide a long way to a wrong pose
     that happens to fit more points."""
+    refine_tight_corr_voxels: float = 3.0
+    """A second ICP from the first estimate whose coarse gate is this many voxels instead of
+    ``refine_max_corr_voxels`` (0 = off), tried with the extra starts; it refines the same
+    start, so it replaces the first ICP whenever it scores higher (no margin). On a sparse
+    partial pair the wide gate can match the parts that do not overlap to the wrong surfaces
+    and drag a pose the network had within 5 deg 30 deg off, while a tight gate stays in the
+    basin (MODEL_CARD.md, session 12)."""
+    refine_drift_penalty: float = 0.002
+    """Where the first estimate's ICP, the tight-gate ICP, the near starts and the feature
+    candidate are compared, each one's share of the pair explained is lowered by this much per
+    degree its refined pose lies from the start (0 = off; 30 deg costs 0.06). The network's
+    estimate is a prior: on a partial pair with near-symmetries ICP can slide 30 deg to a
+    wrong pose that fits a few more points. Far turns keep their own margin
+    (``refine_turn_margin``) instead. With the tight-gate ICP it took 512 tuning pairs of the
+    training families from 2.47 to 2.04 deg mean Error(R) after refinement (MODEL_CARD.md)."""
     refine_start_margin: float = 0.05
     """An extra start replaces the first estimate only when its fitness, the mean of the
     source's on the target and the target's on the source, is higher by more than this, so a
@@ -333,6 +348,8 @@ class RegistrarConfig:
         number('max_range_m', 0.0)
         number('refine_max_corr_voxels', 1e-6)
         number('refine_final_corr_voxels', 1e-6)
+        number('refine_tight_corr_voxels', 0.0)
+        number('refine_drift_penalty', 0.0)
         number('fitness_distance_voxels', 1e-6)
         number('min_fitness', 0.0)
         number('min_condition_ratio', 0.0)
@@ -374,7 +391,8 @@ class Registration:
             (``refine_starts``, ``refine_turn_candidates``) or the feature candidate
             (``refine_features``), refined, explained clearly more of the pair and replaced it.
         candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
-            ``'near'`` or ``'far'`` (an extra start), or ``'features'`` (the feature candidate).
+            ``'tight'`` (``start`` with the tight gate, ``refine_tight_corr_voxels``), ``'near'``
+            or ``'far'`` (an extra start), or ``'features'`` (the feature candidate).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -612,39 +630,62 @@ class Registrar:
             # of the pair than it (``refine_start_margin``; a near candidate after a winning
             # one only has to beat that one); a far one, more than the best so far by
             # ``refine_turn_margin``. No far starts on degenerate geometry.
-            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0) and \
+            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or
+                    cfg.refine_tight_corr_voxels > 0) and \
                     fitness < cfg.refine_start_below_fitness:
                 if information is None:
                     information = information_at(T)
                 turns = condition_ratio(information) >= cfg.min_condition_ratio
                 near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
-                score = (self._pair_fitness(src, tgt, T, fitness)
-                         if len(near) + len(far) or cfg.refine_features else 0.0)
-                for candidate, is_far, before in [(c, False, 0.0) for c in near] + \
-                        [(c, True, f) for c, f in zip(far, far_fit)]:
-                    if is_far and before < score - cfg.refine_turn_margin:
+                # (start, kind, fitness after the multi-start stage, coarse gate in voxels)
+                tries: list[tuple[np.ndarray, str, float, float | None]] = \
+                    [(T_start, 'tight', 0.0, cfg.refine_tight_corr_voxels)] \
+                    if cfg.refine_tight_corr_voxels > 0 else []
+                tries += [(c, 'near', 0.0, None) for c in near]
+                tries += [(c, 'far', f, None) for c, f in zip(far, far_fit)]
+
+                def drift(T_candidate: np.ndarray) -> float:
+                    # The network's estimate is a prior: a pose that ended far from the start
+                    # needs more evidence (``refine_drift_penalty``).
+                    return cfg.refine_drift_penalty * _rotation_angle_deg(T_candidate, T_start)
+
+                # ``explained``: how much of the pair the current estimate explains; ``score``:
+                # that less its drift, what the first estimate, the tight-gate ICP, the near
+                # starts and the feature candidate are compared on. A far turn is a jump that
+                # its own margin already prices, so it is judged on ``explained``.
+                explained = (self._pair_fitness(src, tgt, T, fitness)
+                             if tries or cfg.refine_features else 0.0)
+                score = explained - drift(T)
+                for candidate, kind, before, gate in tries:
+                    if kind == 'far' and before < explained - cfg.refine_turn_margin:
                         continue  # too far behind to end clearly ahead: not worth refining
-                    refined = self._refine(src, tgt, icp_subset, candidate)
-                    candidate_score = self._pair_fitness(src, tgt, refined[0], refined[1])
-                    if is_far:
-                        margin = cfg.refine_turn_margin
+                    refined = self._refine(src, tgt, icp_subset, candidate, gate)
+                    candidate_explained = self._pair_fitness(src, tgt, refined[0], refined[1])
+                    candidate_score = candidate_explained - drift(refined[0])
+                    if kind == 'far':
+                        wins = candidate_explained > explained + cfg.refine_turn_margin
                     else:
-                        margin = 0.0 if restarted else cfg.refine_start_margin
-                    if candidate_score > score + margin:
-                        score, restarted = candidate_score, True
-                        winner = 'far' if is_far else 'near'
+                        # The tight-gate ICP refines the same start as the first: no margin.
+                        # A near start must beat the first estimate (or the tight one) by the
+                        # start margin, one after a winning near start only that one.
+                        margin = 0.0 if kind == 'tight' or winner in ('near', 'far') \
+                            else cfg.refine_start_margin
+                        wins = candidate_score > score + margin
+                    if wins:
+                        score, restarted, winner = candidate_score, True, kind
+                        explained = candidate_explained
                         T, fitness, rmse, information = refined
-                if cfg.refine_features and score < cfg.refine_start_below_fitness:
+                if cfg.refine_features and explained < cfg.refine_start_below_fitness:
                     tock = time.perf_counter()
                     estimates = self.feature_candidates(src, tgt)
                     if len(estimates) > cfg.refine_features_candidates:
                         # Ranked as they are: FGR's estimates are already converged, and the
                         # coarse steps of the multi-start stage would move the right ones off
                         # the truth (partial overlap).
-                        explained = [self._pair_fitness(src, tgt, E, alignment_quality(
+                        as_they_are = [self._pair_fitness(src, tgt, E, alignment_quality(
                             icp_source, tgt.tree, E, fitness_dist)[0]) for E in estimates]
                         chosen: list[np.ndarray] = []
-                        for index in np.argsort(explained)[::-1]:
+                        for index in np.argsort(as_they_are)[::-1]:
                             if len(chosen) < cfg.refine_features_candidates and all(
                                     _rotation_angle_deg(estimates[index], other) >= 1.0
                                     for other in chosen):
@@ -653,7 +694,9 @@ class Registrar:
                     timings['features'] = time.perf_counter() - tock
                     for candidate in estimates:
                         refined = self._refine(src, tgt, icp_subset, candidate)
-                        candidate_score = self._pair_fitness(src, tgt, refined[0], refined[1])
+                        candidate_explained = self._pair_fitness(src, tgt, refined[0],
+                                                                 refined[1])
+                        candidate_score = candidate_explained - drift(refined[0])
                         # As for the extra starts: a near pose must explain more of the pair by
                         # the start margin, a far one (a jump) by the turn margin.
                         jump = _rotation_angle_deg(refined[0], T_start)
@@ -662,6 +705,7 @@ class Registrar:
                         if candidate_score > score + margin and \
                                 jump <= cfg.refine_features_reach_deg:
                             score, restarted, winner = candidate_score, True, 'features'
+                            explained = candidate_explained
                             T, fitness, rmse, information = refined
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
@@ -721,9 +765,11 @@ class Registrar:
             return self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
 
     def _refine(self, source: PreparedCloud, target: PreparedCloud,
-                icp_subset: np.ndarray | slice, T: np.ndarray
+                icp_subset: np.ndarray | slice, T: np.ndarray,
+                max_corr_voxels: float | None = None
                 ) -> tuple[np.ndarray, float, float, np.ndarray | None]:
-        """Point-to-plane ICP from ``T`` on the dense clouds.
+        """Point-to-plane ICP from ``T`` on the dense clouds, its coarse gate
+        ``max_corr_voxels`` (default ``refine_max_corr_voxels``).
 
         Returns:
             ``(T (4, 4), fitness, inlier RMSE, information (6, 6) or None)``: ICP's result, or
@@ -734,7 +780,8 @@ class Registrar:
         voxel = max(source.voxel_size_m, target.voxel_size_m)
         icp = point_to_plane_icp(
             source.points[icp_subset], target.points, target.normals, T,
-            max_corr_dist=cfg.refine_max_corr_voxels * voxel,
+            max_corr_dist=(cfg.refine_max_corr_voxels if max_corr_voxels is None
+                           else max_corr_voxels) * voxel,
             final_corr_dist=cfg.refine_final_corr_voxels * voxel,
             fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_max_iters,
             target_tree=target.tree,

@@ -164,6 +164,8 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'refine_step_damping': float('inf')}, 'refine_step_damping'),
     ({'refine_start_candidates': 0}, 'refine_start_candidates'),
     ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
+    ({'refine_tight_corr_voxels': -1.0}, 'refine_tight_corr_voxels'),
+    ({'refine_drift_penalty': float('nan')}, 'refine_drift_penalty'),
     ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
     ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
     ({'refine_features': 'on'}, 'refine_features'),
@@ -538,11 +540,13 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 # Extra ICP starts around the network's estimate
 
 
-NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0, refine_features=False)
-"""ICP from the first estimate only: neither near nor far extra starts, nor features."""
+NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0, refine_features=False,
+                            refine_tight_corr_voxels=0.0)
+"""ICP from the first estimate only: neither near nor far extra starts, nor the tight-gate ICP,
+nor features."""
 
-STARTS_ONLY = RegistrarConfig(refine_features=False)
-"""The near and far extra starts, without the feature candidate."""
+STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0)
+"""The near and far extra starts, without the tight-gate ICP and the feature candidate."""
 
 
 def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -611,6 +615,45 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
     candidates, _, _ = registrar._start_candidates(src, tgt, registrar._icp_subset(src),
                                                 near.T_coarse, turns=False)
     assert len(candidates) and all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
+
+
+def test_a_tight_gate_keeps_an_estimate_that_the_wide_gate_drags_away():
+    # A bowl seen from two sides, the network within 4 deg: ICP's wide first gate matches the
+    # rims that do not overlap and slides 12 deg off; the same ICP with a gate of 3 voxels
+    # stays in the basin, explains more of the pair and replaces it.
+    source, target, T_gt = partial_noisy_pair('bowl', 0)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
+    wide = Registrar(NO_STARTS, model=network).register(src, tgt)
+    tight = Registrar(dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0),
+                      model=network).register(src, tgt)
+    assert errors(wide.T_coarse, T_gt)[0] < 4.5
+    assert errors(wide.T_target_source, T_gt)[0] > 10.0 and wide.candidate == 'first'
+    assert errors(tight.T_target_source, T_gt)[0] < 2.0
+    # (Valid or not: a bowl leaves the turn about its axis nearly unconstrained.)
+    assert tight.candidate == 'tight' and tight.restarted
+
+
+def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
+    # The 28 deg case the near starts solve: charged per degree the winner lies from the
+    # network's estimate, a gain in fitness below 28 x the penalty no longer replaces ICP's
+    # result from the first estimate, which is then returned exactly as without extra starts.
+    # (Far turns are priced by their own margin instead, so they are off here.)
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
+    plain = dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0)
+    helped = Registrar(dataclasses.replace(plain, refine_drift_penalty=0.001),
+                       model=network).register(src, tgt)
+    held = Registrar(dataclasses.replace(plain, refine_drift_penalty=0.05),
+                     model=network).register(src, tgt)
+    alone = Registrar(NO_STARTS, model=network).register(src, tgt)
+    assert helped.restarted and helped.candidate == 'near'
+    assert errors(helped.T_target_source, T_gt)[0] < 1.0
+    assert not held.restarted and held.candidate == 'first'
+    np.testing.assert_array_equal(held.T_target_source, alone.T_target_source)
 
 
 def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
