@@ -19,16 +19,15 @@ from ropnet_core.registrar import Registrar
 
 MEAN_ERROR_R_MAX_DEG = 12.0
 """Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
-shipped 192-channel weights give 7.87 deg and 0.059 (the five previous, 96-channel ones 10.22,
-11.11, 10.18, 10.95 and 11.6 deg; eight pairs are too few to rank checkpoints, the model card's
-448 pairs do), randomly initialised ones about 30 deg."""
+shipped 192-channel weights give 8.40 deg and 0.053 (session 11's 7.87 deg; the five 96-channel
+ones before 10.22, 11.11, 10.18, 10.95 and 11.6 deg; eight pairs are too few to rank
+checkpoints, the model card's 448 pairs do), randomly initialised ones about 30 deg."""
 MEAN_ERROR_T_MAX = 0.1
 
 REFINED_MEDIAN_ERROR_R_MAX_DEG = 1.0
 """Bound on the median rotation error of the same pairs through the default ``Registrar``
-(network + refinement); the shipped weights give 0.15-1.17 deg on seven of the eight pairs and
-4.97 deg on one (median 0.29 deg, torch's lower median; the previous weights 0.23 deg, with one
-pair at 29.7 deg)."""
+(network + refinement); the shipped weights give 0.20-1.15 deg on seven of the eight pairs and
+3.92 deg on one (median 0.22 deg, torch's lower median; session 11's weights 0.29 deg)."""
 
 
 def held_out_pairs(count: int = 8) -> dict[str, torch.Tensor]:
