@@ -6,7 +6,8 @@
 # noise on the 448 held-out pairs 5.48 / 2.43 deg mean / median, CG overlap precision 0.839,
 # against 6.92 / 3.97 deg and 0.841 for train_compact.yaml (6,913 steps). 0.64 s per step
 # against 0.58 s. See benchmarks/README.md.
-# Since session 11 the packaged default checkpoint is trained with this config (MODEL_CARD.md).
+# Since session 11 the packaged default checkpoint is trained with this config (MODEL_CARD.md),
+# and since session 12 fine-tuned after it with config/train_compact_width192_finetune.yaml.
 model:
   tfmr:
     num_neighbors: 16
