@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
+from overrides import parse_overrides
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -236,7 +236,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    overrides = parse_overrides(parser, '--set', args.set, {
+        'checkpoint': 'see --checkpoint', 'orient_normals': 'see --normals',
+        'refine': 'both runs are made'})
     os.environ['OMP_NUM_THREADS'] = str(args.threads)  # before open3d loads
     torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint if args.checkpoint is not None else default_checkpoint_path()
@@ -245,15 +249,6 @@ def main(argv: Sequence[str] | None = None) -> int:
               + (' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
                  if args.checkpoint is None else ''), file=sys.stderr)
         return 2
-    overrides = {}
-    for item in args.set:
-        name, sep, value = item.partition('=')
-        if not sep or name in ('checkpoint', 'refine', 'orient_normals'):
-            print(f'bench_bunny: error: --set needs NAME=VALUE for a RegistrarConfig field '
-                  f'other than checkpoint, refine and orient_normals, got {item!r}',
-                  file=sys.stderr)
-            return 2
-        overrides[name] = yaml.safe_load(value)
     try:
         base = config_from_dict(RegistrarConfig, {
             **overrides, 'checkpoint': str(checkpoint), 'orient_normals': 'outward'})

@@ -62,7 +62,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-import yaml
+from overrides import parse_overrides
 
 from ropnet_core.errors import CheckpointError, DatasetError, InputError, RopnetError
 from ropnet_ros.trajectory import (
@@ -437,12 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error('--frames must be >= 2 and --threads >= 1')
     if args.output.exists() and not args.overwrite:
         parser.error(f'{args.output} exists; pass --overwrite to reuse it')
-    parameters: dict[str, Any] = {}
-    for item in args.param:
-        name, sep, value = item.partition('=')
-        if not sep or not name:
-            parser.error(f'--param {item!r}: expected NAME=VALUE')
-        parameters[name] = yaml.safe_load(value)
+    parameters = parse_overrides(parser, '--param', args.param)
     # Before open3d is imported: its OpenMP pool reads this once.
     os.environ['OMP_NUM_THREADS'] = str(args.threads)
     import torch

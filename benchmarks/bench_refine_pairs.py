@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-import yaml
+from overrides import parse_overrides
 
 from ropnet_core.config import config_from_dict
 from ropnet_core.data.pairs import load_pairs
@@ -48,14 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     count = len(pairs.src) if args.count <= 0 else min(args.count, len(pairs.src))
     if pairs.T_gt is None:
         parser.error(f'{args.pairs} has no T_gt')
-    overrides = {}
-    for item in args.set:
-        name, sep, value = item.partition('=')
-        if not sep:
-            parser.error(f'--set needs NAME=VALUE, got {item!r}')
-        if name in ('refine', 'checkpoint'):
-            parser.error(f'--set {name} is set by this script (see --refined-only, --checkpoint)')
-        overrides[name] = yaml.safe_load(value)
+    overrides = parse_overrides(parser, '--set', args.set, {
+        'refine': 'see --refined-only', 'checkpoint': 'see --checkpoint'})
     results = {}
     for refine in (True,) if args.refined_only else (False, True):
         registrar = Registrar(config_from_dict(RegistrarConfig, {
