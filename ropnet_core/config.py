@@ -143,6 +143,11 @@ class TrainConfig:
     cg_first_steps: int = 0
     """Train the CG module alone (L_init + L_ol, TFMR skipped) for this many optimiser steps
     first (not in the paper; 0 = off)."""
+    final_decay_fraction: float = 0.0
+    """Warm-up, stable, decay (not in the paper; 0 = off): over the last this fraction of the
+    run the learning rate falls linearly from the schedule's value to zero. The run's length is
+    this invocation's ``--time-budget-min`` when one is given (rank 0's clock, so a resumed run
+    decays again at the end of its own budget), else ``--max-steps``, else ``epochs``."""
 
 
 _T = TypeVar('_T')

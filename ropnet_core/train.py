@@ -4,7 +4,8 @@ The recipe is App. B's: Adam with learning rate 1e-4, batch 8, one TFMR iteratio
 cosine annealing with warm restarts (first restart after 40, factor 2) over 600 epochs. The paper
 calls the restart period "iterations"; here they are epochs and the scheduler steps once per
 epoch, which makes the 600 epochs end exactly at a cycle's end (40 + 80 + 160 + 320). An optional
-linear warm-up (``train.warmup_steps``) scales the learning rate over the first optimiser steps.
+linear warm-up (``train.warmup_steps``) scales the learning rate over the first optimiser steps,
+and an optional final linear decay (``train.final_decay_fraction``) over the last part of the run.
 
 Data: the training split without the held-out categories (the paper's first 20 of ModelNet40;
 ``--train-categories all`` for all)
@@ -493,6 +494,9 @@ class _Trainer:
                 or not 0.0 <= train_cfg.rotation_curriculum_start <= 1.0:
             raise InputError('train.rotation_curriculum_steps and train.cg_first_steps must be '
                              '>= 0 and train.rotation_curriculum_start in [0, 1]')
+        if not 0.0 <= train_cfg.final_decay_fraction < 1.0:
+            raise InputError('train.final_decay_fraction must be in [0, 1), got '
+                             f'{train_cfg.final_decay_fraction}')
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -505,6 +509,7 @@ class _Trainer:
         self.step_in_epoch = 0
         self.global_step = 0
         self.steps_this_run = 0
+        self.elapsed_s = 0.0
         self.best_error_r = math.inf
         self.last_val: dict[str, float] = {}
         self.epoch_loss = [0.0, 0]
@@ -716,22 +721,37 @@ class _Trainer:
         if self.options.max_steps is not None and self.global_step >= self.options.max_steps:
             return 'max_steps'
         budget = self.options.time_budget_min
-        spent = budget is not None and self.steps_this_run > 0 \
-            and time.monotonic() - self.start_time >= 60.0 * budget
+        elapsed = time.monotonic() - self.start_time
+        spent = budget is not None and self.steps_this_run > 0 and elapsed >= 60.0 * budget
         requested = self.stop is not None and self.stop.is_set()
         if self.dist.enabled:
-            # Every rank must stop at the same step, so rank 0's clock and stop request decide
-            # for all.
-            flags = torch.tensor([float(spent), float(requested)], device=self.device)
+            # Every rank must stop at the same step (and decay its learning rate alike), so rank
+            # 0's clock and stop request decide for all.
+            flags = torch.tensor([float(spent), float(requested), elapsed],
+                                 dtype=torch.float64, device=self.device)
             dist.broadcast(flags, src=0)
             spent, requested = bool(flags[0].item()), bool(flags[1].item())
+            elapsed = float(flags[2].item())
+        self.elapsed_s = elapsed
         if requested:
             return 'interrupted'
         return 'time_budget' if spent else None
 
+    def _run_progress(self) -> float:
+        """How much of this run is done, in [0, 1]: of the time budget when there is one (as
+        of the last stop check), else of ``max_steps`` or all epochs' steps."""
+        budget = self.options.time_budget_min
+        if budget is not None:
+            return min(1.0, self.elapsed_s / (60.0 * budget)) if budget > 0 else 1.0
+        total = self.config.train.epochs * self.steps_per_epoch
+        if self.options.max_steps is not None:
+            total = min(total, self.options.max_steps)
+        return min(1.0, self.global_step / total) if total > 0 else 1.0
+
     def _set_lr(self) -> float:
         warmup = self.config.train.warmup_steps
         factor = 1.0 if warmup <= 0 else min(1.0, (self.global_step + 1) / warmup)
+        factor *= final_decay_factor(self._run_progress(), self.config.train.final_decay_fraction)
         for group, base_lr in zip(self.optimizer.param_groups, self.scheduler.get_last_lr()):
             group['lr'] = base_lr * factor
         return float(self.optimizer.param_groups[0]['lr'])
@@ -944,6 +964,19 @@ class _Trainer:
             LOG.info('stopped (%s) at epoch %d, global step %d; best val Error(R) %.3f deg',
                      reason, self.epoch, self.global_step, self.best_error_r)
         return summary
+
+
+def final_decay_factor(progress: float, fraction: float) -> float:
+    """Learning-rate factor of the final linear decay (``train.final_decay_fraction``).
+
+    Args:
+        progress: fraction of the run done, in [0, 1].
+        fraction: the last fraction of the run over which the factor falls from 1 to 0
+            (0: no decay, factor 1 throughout).
+    """
+    if fraction <= 0.0 or progress <= 1.0 - fraction:
+        return 1.0
+    return max(0.0, (1.0 - progress) / fraction)
 
 
 def train(config: ExperimentConfig, options: RunOptions,

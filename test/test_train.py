@@ -44,6 +44,7 @@ from ropnet_core.train import (
     RunOptions,
     SignalStop,
     export_weights,
+    final_decay_factor,
     load_yaml_overrides,
     main,
     merge_config,
@@ -341,6 +342,31 @@ def test_warmup_scales_the_first_steps(tmp_path: Path, dataset: Path) -> None:
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     assert [float(r['lr']) for r in rows] == pytest.approx([0.25e-4, 0.5e-4])
     assert not (tmp_path / 'run' / 'best.pt').exists()
+
+
+def test_final_decay_brings_the_learning_rate_down_to_zero_over_the_last_steps(
+        tmp_path: Path, dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'final_decay_fraction': 0.5}})
+    train(config, options(tmp_path / 'run', dataset, max_steps=4, val_pairs=0))
+    rows = read_csv(tmp_path / 'run' / 'train_log.csv')
+    # Progress before each step is 0, 1/4, 2/4, 3/4 of max_steps: flat, then linear to zero
+    # (the cosine's epoch steps move the base rate by under 0.2 % here).
+    assert [float(r['lr']) for r in rows] == pytest.approx([1e-4, 1e-4, 1e-4, 0.5e-4],
+                                                           rel=2e-3)
+
+
+def test_final_decay_factor_is_flat_then_linear() -> None:
+    assert final_decay_factor(0.3, 0.0) == 1.0
+    assert final_decay_factor(0.7, 0.25) == 1.0
+    assert final_decay_factor(0.875, 0.25) == pytest.approx(0.5)
+    assert final_decay_factor(1.0, 0.25) == 0.0
+
+
+def test_final_decay_fraction_outside_zero_to_one_is_refused(tmp_path: Path,
+                                                             dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'final_decay_fraction': 1.0}})
+    with pytest.raises(InputError, match='final_decay_fraction'):
+        train(config, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
 
 
 def test_rotation_curriculum_reposes_the_source_with_a_smaller_rotation(dataset: Path) -> None:

@@ -1,0 +1,19 @@
+# config/train_compact_width192.yaml with a final decay: the learning rate stays at 1e-3 (after
+# the 200-step warm-up) for the first 75 % of the run and then falls linearly to zero over the
+# last 25 % of the time budget (train.final_decay_fraction). Session 5's annealed hour
+# (train_compact_60min.yaml, a cosine over the whole hour) lost to a constant rate because it
+# gave up the high rate early; this keeps it until the last quarter (issue 9's 60-minute run).
+model:
+  tfmr:
+    num_neighbors: 16
+    local_channels: [32, 64, 96]
+    attention_channels: 192
+loss:
+  weight_similarity: 1.0
+train:
+  lr: 0.001
+  warmup_steps: 200
+  bf16: true
+  early_num_points: 512
+  early_steps: 1000
+  final_decay_fraction: 0.25
