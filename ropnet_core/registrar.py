@@ -183,7 +183,8 @@ class RegistrarConfig:
     start, so it replaces the first ICP whenever it scores higher (no margin). On a sparse
     partial pair the wide gate can match the parts that do not overlap to the wrong surfaces
     and drag a pose the network had within 5 deg 30 deg off, while a tight gate stays in the
-    basin (MODEL_CARD.md, session 12)."""
+    basin (MODEL_CARD.md, session 12). Equal to ``refine_max_corr_voxels`` it would repeat
+    the first ICP, so it is skipped then."""
     refine_drift_penalty: float = 0.002
     """Where the first estimate's ICP, the tight-gate ICP, the near starts and the feature
     candidate are compared, each one's share of the pair explained is lowered by this much per
@@ -630,8 +631,10 @@ class Registrar:
             # of the pair than it (``refine_start_margin``; a near candidate after a winning
             # one only has to beat that one); a far one, more than the best so far by
             # ``refine_turn_margin``. No far starts on degenerate geometry.
-            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or
-                    cfg.refine_tight_corr_voxels > 0) and \
+            # A tight gate equal to the wide one would repeat the first ICP exactly.
+            tight = cfg.refine_tight_corr_voxels > 0 and \
+                cfg.refine_tight_corr_voxels != cfg.refine_max_corr_voxels
+            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or tight) and \
                     fitness < cfg.refine_start_below_fitness:
                 if information is None:
                     information = information_at(T)
@@ -639,8 +642,7 @@ class Registrar:
                 near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
                 # (start, kind, fitness after the multi-start stage, coarse gate in voxels)
                 tries: list[tuple[np.ndarray, str, float, float | None]] = \
-                    [(T_start, 'tight', 0.0, cfg.refine_tight_corr_voxels)] \
-                    if cfg.refine_tight_corr_voxels > 0 else []
+                    [(T_start, 'tight', 0.0, cfg.refine_tight_corr_voxels)] if tight else []
                 tries += [(c, 'near', 0.0, None) for c in near]
                 tries += [(c, 'far', f, None) for c, f in zip(far, far_fit)]
 

@@ -635,6 +635,30 @@ def test_a_tight_gate_keeps_an_estimate_that_the_wide_gate_drags_away():
     assert tight.candidate == 'tight' and tight.restarted
 
 
+def test_a_tight_gate_equal_to_the_wide_one_is_not_run_again(monkeypatch):
+    # The same gate refines the same start to the same pose: no second ICP, and the result is
+    # the one without the tight-gate ICP.
+    source, target, T_gt = partial_noisy_pair('bowl', 0)
+    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(source), probe.prepare(target)
+    network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
+    gates: list[float | None] = []
+    original = Registrar._refine
+
+    def counting(self, src, tgt, subset, T, gate=None):
+        gates.append(gate)
+        return original(self, src, tgt, subset, T, gate)
+
+    monkeypatch.setattr(Registrar, '_refine', counting)
+    same = dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=NO_STARTS.refine_max_corr_voxels)
+    repeated = Registrar(same, model=network).register(src, tgt)
+    assert gates == [None] and repeated.candidate == 'first'
+    gates.clear()
+    Registrar(dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0),
+              model=network).register(src, tgt)
+    assert gates == [None, 3.0]
+
+
 def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
     # The 28 deg case the near starts solve: charged per degree the winner lies from the
     # network's estimate, a gain in fitness below 28 x the penalty no longer replaces ICP's
