@@ -18,6 +18,7 @@ Tensors are channels-last, ``(B, N, C)``, so every per-point layer is a single m
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ __all__ = [
     'PointTransformer',
     'ROPNet',
     'ROPNetOutput',
+    'bf16_inference_copy',
     'compile_network',
     'validate_clouds',
 ]
@@ -330,15 +332,19 @@ class PointTransformer(nn.Module):
             ppf: (B, 4, k * N) point pair features (:meth:`PPFEmbedding.point_pair_features`).
 
         Returns:
-            (B, N, blocks * C) unit-length features (a transposed view).
+            (B, N, blocks * C) unit-length features, contiguous.
         """
         x = self.input_proj(self.embedding(xyz, nbr_idx, ppf))
         outputs = []
         for block in self.blocks:
             x = block(x)
             outputs.append(x)
-        features = torch.cat(outputs, dim=1).float()
-        return F.normalize(features, dim=1).transpose(1, 2)
+        # Point-major before the norm: the concatenation writes the transposed blocks, the
+        # norm reduces the innermost dimension and the feature matching gathers whole rows
+        # (normalising the channels-first layout over its strided dimension cost twice as
+        # much; benchmarks/bench_registrar.py).
+        features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2).float()
+        return F.normalize(features, dim=-1)
 
 
 class ROPNet(nn.Module):
@@ -478,6 +484,29 @@ class ROPNet(nn.Module):
             similarity=similarity if training else None,
             similarity_idx=idx1 if training else None,
         )
+
+
+def bf16_inference_copy(model: nn.Module) -> nn.Module:
+    """A copy of ``model`` for inference under bf16 autocast, its linear layers stored in bf16.
+
+    Autocast casts every fp32 weight to bf16 on every call (about 7 % of a forward pass on a
+    CPU); stored in bf16 they are the same values cast once, so the copy's outputs under bf16
+    autocast are bit-identical to the original's. ``PPFEmbedding.first`` stays fp32: its
+    weight blocks are summed before use, and a sum of bf16 blocks would round differently.
+    Without autocast the copy cannot run (fp32 inputs, bf16 weights). ``model`` is unchanged;
+    it is returned itself when it has no fp32 linear layer to convert (e.g. a test double).
+    """
+    def convertible(root: nn.Module) -> list[nn.Linear]:
+        keep = {id(m.first) for m in root.modules() if isinstance(m, PPFEmbedding)}
+        return [m for m in root.modules() if isinstance(m, nn.Linear) and id(m) not in keep
+                and m.weight.dtype == torch.float32]
+
+    if not convertible(model):
+        return model
+    copied = copy.deepcopy(model)
+    for module in convertible(copied):
+        module.to(torch.bfloat16)
+    return copied
 
 
 def compile_network(model: ROPNet, device: torch.device) -> bool:

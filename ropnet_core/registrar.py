@@ -43,7 +43,7 @@ from ropnet_core.global_registration import (
     fpfh_features,
     tuple_test,
 )
-from ropnet_core.model import ROPNet, ROPNetOutput, compile_network
+from ropnet_core.model import ROPNet, ROPNetOutput, bf16_inference_copy, compile_network
 from ropnet_core.preprocess import (
     ORIENTATIONS,
     SAMPLINGS,
@@ -469,8 +469,9 @@ class Registrar:
 
     Args:
         config: behaviour; None = defaults.
-        model: the network to use (moved to ``config.device``, put in eval mode, compiled in
-            place with ``config.compile``); None loads ``config.checkpoint`` (or the packaged
+        model: the network to use (moved to ``config.device`` and put in eval mode; under
+            bf16 a copy with bf16 linear weights is run, :func:`bf16_inference_copy`; compiled
+            with ``config.compile``); None loads ``config.checkpoint`` (or the packaged
             default).
 
     Raises:
@@ -483,9 +484,12 @@ class Registrar:
         self.device = torch.device(self.config.device)
         if model is None:
             model = load_model(self.config.checkpoint, device=self.device)
-        self.model = model.to(self.device).eval()
         self.bf16 = native_bf16(self.device) if self.config.bf16 is None else self.config.bf16
         """Whether the network runs under bf16 autocast (``config.bf16`` resolved)."""
+        model = model.to(self.device).eval()
+        self.model = bf16_inference_copy(model) if self.bf16 else model
+        """The network run; under bf16 a copy with bf16 linear weights (the same results,
+        no per-call weight casts)."""
         self.compiled = self.config.compile and compile_network(self.model, self.device)
         """Whether the network was compiled (``config.compile`` and a compiler available)."""
 

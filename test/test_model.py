@@ -13,7 +13,7 @@ from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import CGConfig, LossConfig, ModelConfig, TFMRConfig
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.losses import ROPNetLoss
-from ropnet_core.model import PPFEmbedding, ROPNet, ROPNetOutput
+from ropnet_core.model import PPFEmbedding, ROPNet, ROPNetOutput, bf16_inference_copy
 
 SMALL = ModelConfig(
     cg=CGConfig(encoder_channels=(16, 16, 32), transform_decoder_channels=(32, 7),
@@ -296,6 +296,23 @@ def test_bf16_autocast_forward_is_close_to_fp32() -> None:
     assert out.T_target_source.dtype == torch.float32
     assert_proper_rotation(out.T_target_source)
     torch.testing.assert_close(out.transforms[0], ref, atol=0.05, rtol=0.05)
+
+
+def test_bf16_inference_copy_gives_bit_identical_outputs_and_leaves_the_model_alone() -> None:
+    torch.manual_seed(11)
+    model = ROPNet(SMALL).eval()
+    copied = bf16_inference_copy(model)
+    batch = make_batch(2, 64)
+    with torch.inference_mode(), torch.autocast('cpu', dtype=torch.bfloat16):
+        ref = model(batch['src'], batch['tgt'])
+        out = copied(batch['src'], batch['tgt'])
+    for a, b in ((ref.T_target_source, out.T_target_source), (ref.overlap_src, out.overlap_src)):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    assert copied.cg.encoder[0].weight.dtype == torch.bfloat16
+    assert copied.transformer.blocks[0].q.weight.dtype == torch.bfloat16
+    # The embedding's first layer is summed blockwise before use and stays fp32.
+    assert copied.transformer.embedding.first.weight.dtype == torch.float32
+    assert all(p.dtype == torch.float32 for p in model.parameters())
 
 
 @pytest.mark.parametrize('src, match', [
