@@ -3,6 +3,10 @@
 # last 25 % of the time budget (train.final_decay_fraction). Session 5's annealed hour
 # (train_compact_60min.yaml, a cosine over the whole hour) lost to a constant rate because it
 # gave up the high rate early; this keeps it until the last quarter (issue 9's 60-minute run).
+# Measured (session 13): from scratch, 60 minutes alone on the 2-core CPU on a day it ran 1.6x
+# slower (3,899 steps), TO with noise on the 448 held-out pairs 5.35 / 2.50 deg mean / median,
+# CG overlap precision 0.843, against 5.48 / 2.43 deg after 5,766 steps without the decay
+# (session 10). See benchmarks/README.md.
 model:
   tfmr:
     num_neighbors: 16
