@@ -5,8 +5,10 @@ Prints, for this machine and the default ``RegistrarConfig``:
 * the matmul peak (fp32 and bf16, square 1024 matmul) measured in the same run;
 * per-stage medians: preprocessing of a 100k-point LiDAR frame (clean, voxel, normals, sample),
   the network per pair in fp32 and bf16 with its FLOPs (``FlopCounterMode``) and achieved
-  FLOP/s, the refinement per pair, and the feature candidate of a LiDAR pair (which the
-  refinement computes only where a pair fits poorly);
+  FLOP/s (and in bf16, call by call in turn, the network with fp32 weights that autocast casts
+  on every call against the Registrar's copy with bf16 weights), the refinement per pair, and
+  the feature candidate of a LiDAR pair (which the refinement computes only where a pair fits
+  poorly);
 * accuracy on three benchmarks, a depth camera on a turntable and a LiDAR in a street (simulated
   by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real, /work/shared/data), for the
   network alone, the network + ICP, and ICP from identity; and how far bf16 moves the network's
@@ -146,6 +148,29 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
         print(f'  {name}: {seconds * 1e3:8.1f} ms/pair, {flops / seconds / 1e9:6.1f} GFLOP/s '
               f'= {100 * flops / seconds / peaks[name]:5.1f} % of the {name} matmul peak  '
               f'(budget 50 ms: {"ok" if seconds <= 0.05 else "OVER"})')
+    if not compile_model:
+        bench_bf16_weights(model, registrar, src_t, tgt_t, repeats)
+
+
+def bench_bf16_weights(model: ROPNet, registrar: Registrar, src_t: torch.Tensor,
+                       tgt_t: torch.Tensor, repeats: int) -> None:
+    """The bf16 network with fp32 weights (autocast casts them on every call) against the
+    Registrar's copy with bf16 linear weights, call by call in turn, so that a machine whose
+    speed drifts affects both alike."""
+    times: dict[str, list[float]] = {'fp32 weights': [], 'bf16 weights': []}
+    outputs = {}
+    for _ in range(2 * repeats):
+        for name, network in (('fp32 weights', model), ('bf16 weights', registrar.model)):
+            start = time.perf_counter()
+            with torch.inference_mode(), torch.autocast(registrar.device.type,
+                                                        dtype=torch.bfloat16):
+                outputs[name] = network(src_t, tgt_t, num_iters=registrar.config.num_iters,
+                                        target_overlap=False).T_target_source
+            times[name].append(time.perf_counter() - start)
+    same = torch.equal(outputs['fp32 weights'], outputs['bf16 weights'])
+    print('  bf16, interleaved: ' + ', '.join(
+        f'{name} {1e3 * statistics.median(values):.1f} ms' for name, values in times.items())
+        + f' (the Registrar runs the latter; same estimate: {"yes" if same else "NO"})')
 
 
 def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
