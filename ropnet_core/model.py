@@ -342,7 +342,7 @@ class PointTransformer(nn.Module):
         # Point-major before the norm: the concatenation writes the transposed blocks, the
         # norm reduces the innermost dimension and the feature matching gathers whole rows
         # (normalising the channels-first layout over its strided dimension cost twice as
-        # much; benchmarks/bench_registrar.py).
+        # much on a CPU; MODEL_CARD.md, session 13).
         features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2).float()
         return F.normalize(features, dim=-1)
 
@@ -489,8 +489,9 @@ class ROPNet(nn.Module):
 def bf16_inference_copy(model: nn.Module) -> nn.Module:
     """A copy of ``model`` for inference under bf16 autocast, its linear layers stored in bf16.
 
-    Autocast casts every fp32 weight to bf16 on every call (about 7 % of a forward pass on a
-    CPU); stored in bf16 they are the same values cast once, so the copy's outputs under bf16
+    Autocast casts every fp32 weight to bf16 on every call (1-5 % of a forward pass on a
+    2-core CPU, ``benchmarks/bench_registrar.py``); stored in bf16 they are the same values
+    cast once, so the copy's outputs under bf16
     autocast are bit-identical to the original's. ``PPFEmbedding.first`` stays fp32: its
     weight blocks are summed before use, and a sum of bf16 blocks would round differently.
     Without autocast the copy cannot run (fp32 inputs, bf16 weights). ``model`` is unchanged;
