@@ -491,8 +491,8 @@ def bf16_inference_copy(model: nn.Module) -> nn.Module:
 
     Autocast casts every fp32 weight to bf16 on every call (1-5 % of a forward pass on a
     2-core CPU, ``benchmarks/bench_registrar.py``); stored in bf16 they are the same values
-    cast once, so the copy's outputs under bf16
-    autocast are bit-identical to the original's. ``PPFEmbedding.first`` stays fp32: its
+    cast once, so the copy's outputs under bf16 autocast are bit-identical to the
+    original's. ``PPFEmbedding.first`` stays fp32: its
     weight blocks are summed before use, and a sum of bf16 blocks would round differently.
     Without autocast the copy cannot run (fp32 inputs, bf16 weights). ``model`` is unchanged;
     it is returned itself when it has no fp32 linear layer to convert (e.g. a test double).
