@@ -489,11 +489,11 @@ class ROPNet(nn.Module):
 def bf16_inference_copy(model: nn.Module) -> nn.Module:
     """A copy of ``model`` for inference under bf16 autocast, its linear layers stored in bf16.
 
-    Autocast casts every fp32 weight to bf16 on every call (1-5 % of a forward pass on a
-    2-core CPU, ``benchmarks/bench_registrar.py``); stored in bf16 they are the same values
-    cast once, so the copy's outputs under bf16 autocast are bit-identical to the
-    original's. ``PPFEmbedding.first`` stays fp32: its
-    weight blocks are summed before use, and a sum of bf16 blocks would round differently.
+    Autocast casts every fp32 weight to bf16 on every call (about 3 % of a forward pass in a
+    profile on a 2-core CPU; ``benchmarks/bench_registrar.py`` times both); stored in bf16 they
+    are the same values cast once, so the copy's outputs under bf16 autocast are bit-identical
+    to the original's. ``PPFEmbedding.first`` stays fp32: its weight blocks are summed before
+    use, and a sum of bf16 blocks would round differently.
     Without autocast the copy cannot run (fp32 inputs, bf16 weights). ``model`` is unchanged;
     it is returned itself when it has no fp32 linear layer to convert (e.g. a test double).
     """
