@@ -743,10 +743,15 @@ class _Trainer:
         budget = self.options.time_budget_min
         if budget is not None:
             return min(1.0, self.elapsed_s / (60.0 * budget)) if budget > 0 else 1.0
+        total = self._total_steps()
+        return min(1.0, self.global_step / total) if total > 0 else 1.0
+
+    def _total_steps(self) -> int:
+        """Optimiser steps of the whole run: all epochs', or ``max_steps`` if fewer."""
         total = self.config.train.epochs * self.steps_per_epoch
         if self.options.max_steps is not None:
             total = min(total, self.options.max_steps)
-        return min(1.0, self.global_step / total) if total > 0 else 1.0
+        return total
 
     def _set_lr(self) -> float:
         warmup = self.config.train.warmup_steps
@@ -923,10 +928,7 @@ class _Trainer:
 
     def run(self) -> TrainSummary:
         """Train until the epochs, ``max_steps`` or the time budget are used up."""
-        cfg = self.config.train
-        total = cfg.epochs * self.steps_per_epoch
-        if self.options.max_steps is not None:
-            total = min(total, self.options.max_steps)
+        total = self._total_steps()
         show = self.dist.is_main and self.options.progress
         bar_context = logging_redirect_tqdm() if show else contextlib.nullcontext()
         try:
