@@ -7,8 +7,8 @@ Prints, for this machine and the default ``RegistrarConfig``:
   the network per pair in fp32 and bf16 with its FLOPs (``FlopCounterMode``) and achieved
   FLOP/s (and in bf16, call by call in turn, the network with fp32 weights that autocast casts
   on every call against the Registrar's copy with bf16 weights), the refinement per pair, and
-  the feature candidate of a LiDAR pair (which the refinement computes only where a pair fits
-  poorly);
+  the feature candidate of a LiDAR pair and the network on turned copies of its source (which
+  the refinement computes only where a pair fits poorly);
 * accuracy on three benchmarks, a depth camera on a turntable and a LiDAR in a street (simulated
   by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real, /work/shared/data), for the
   network alone, the network + ICP, and ICP from identity; and how far bf16 moves the network's
@@ -192,6 +192,28 @@ def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
           f"{1e3 * statistics.median(cached):.1f} ms with the target's descriptors cached")
 
 
+def bench_network_turns(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
+                        repeats: int) -> None:
+    """The network's estimates for ``network_turns`` turned copies of the source in one batch
+    (:meth:`Registrar.network_turn_estimates`), against one pass on the pair as it is."""
+    turns = registrar.config.network_turns
+    if not turns:
+        print('  off (network_turns = 0)')
+        return
+    network_input = registrar.network_input(src, tgt)[:2]
+    single, batch = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        registrar._forward(*network_input)
+        single.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        registrar.network_turn_estimates(src, tgt)
+        batch.append(time.perf_counter() - start)
+    print(f'  {turns} copies turned {registrar.config.network_turn_deg:g} deg: '
+          f'{1e3 * statistics.median(batch):.1f} ms per batch, against '
+          f'{1e3 * statistics.median(single):.1f} ms for one pass (called in turn)')
+
+
 def bench_accuracy(model: ROPNet, base: RegistrarConfig,
                    suites: dict[str, tuple[list[Pair], dict]]) -> list[float]:
     """Prints one row per benchmark; returns the refinement times (s)."""
@@ -284,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
                     for _ in range(args.repeats)]
     print('feature candidate (FPFH + matching + FGR; only where a pair fits poorly):')
     bench_features(registrar, src, tgt, args.repeats)
+    print('network on turned copies of the source (one batch; only where a pair still fits '
+          'poorly):')
+    bench_network_turns(registrar, src, tgt, args.repeats)
     if not args.skip_accuracy:
         print('accuracy (medians over pairs; errors against the ground truth, bf16-fp32 is the '
               'network estimate of bf16 against fp32):')

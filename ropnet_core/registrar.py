@@ -13,9 +13,11 @@
    much of the source unexplained, extra starts turned around that estimate (near ones, and
    far turns about the target's principal axes for near-symmetric shapes) are tried together
    and ICP is run again from the best of them; one that then fits the pair clearly better
-   replaces the estimate; so does, last, a candidate that owes nothing to the network: Fast
-   Global Registration on matched FPFH descriptors (:mod:`ropnet_core.global_registration`),
-   refined the same way and kept only near enough to the network's estimate;
+   replaces the estimate; so does a candidate that owes nothing to the network: Fast Global
+   Registration on matched FPFH descriptors (:mod:`ropnet_core.global_registration`), refined
+   the same way and kept only near enough to the network's estimate; and, last, the network's
+   own estimates for copies of the source turned about its centre (one batch), refined the
+   same way;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -218,6 +220,25 @@ class RegistrarConfig:
     margin in ICP's last steps). On pairs of the training families, wrong far poses
     (a table turned over, a lamp) won by 0.05-0.07 with a margin of 0.05, while right ones
     gained 0.11-0.27 (MODEL_CARD.md)."""
+    network_turns: int = 6
+    """Extra network passes on copies of the source turned by ``network_turn_deg`` about its
+    centroid (the axes of ``refine.perturbed_starts``), run as one batch where the estimate
+    refined so far still explains less of the pair than ``refine_start_below_fitness``; 0 =
+    off. The network's error depends on how the source happens to be posed: where it is
+    20-30 deg off, a turned copy often lands in the right basin. Tried after the near and far
+    starts and the feature candidate, last: tried first, a copy's estimate could win on a pair
+    the feature candidate solves better (five such pairs of 384 of the training families,
+    MODEL_CARD.md)."""
+    network_turn_deg: float = 30.0
+    """How far each copy of ``network_turns`` is turned (deg)."""
+    network_turn_candidates: int = 2
+    """How many of the turned copies' estimates (those that explain most of the pair as they
+    are, distinct by more than 2 deg from each other and from the first estimate) are refined
+    to convergence."""
+    network_turn_margin: float = 0.02
+    """A turned copy's refined estimate replaces the current one when it explains more of the
+    pair by more than this, its drift (``refine_drift_penalty``) counted from its own network
+    estimate: it is a network estimate as much as the first one is."""
     refine_features: bool = True
     """A candidate from matched surface descriptors, independent of the network's estimate:
     FPFH features of both dense clouds, nearest descriptors both ways filtered by FGR's tuple
@@ -327,6 +348,10 @@ class RegistrarConfig:
         integer('refine_turn_candidates', 0)
         number('refine_turn_margin', 0.0)
         integer('refine_features_candidates', 1)
+        integer('network_turns', 0)
+        integer('network_turn_candidates', 1)
+        number('network_turn_deg', 0.0)
+        number('network_turn_margin', 0.0)
         numbers('refine_features_radii_voxels', positive=True)
         if not isinstance(self.refine_features_matches, tuple) or not all(
                 m in FEATURE_MATCHES for m in self.refine_features_matches):
@@ -380,8 +405,9 @@ class Registration:
             ``fitness_distance_voxels`` of the target after alignment, in [0, 1].
         inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
         timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
-            ``refine``, ``total``; and ``features``, the part of ``refine`` that computed the
-            feature candidate, when it ran.
+            ``refine``, ``total``; and ``features`` and ``network_turns``, the parts of
+            ``refine`` that computed the feature candidate and ran the network on the turned
+            copies of the source, when they ran.
         valid: True when the transform is a finite rigid motion with enough inliers and the
             geometry is not degenerate.
         reason: why ``valid`` is False ('' otherwise).
@@ -389,11 +415,13 @@ class Registration:
         start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
             caller's guess, which had the higher fitness).
         restarted: True when one of the extra starts around that estimate
-            (``refine_starts``, ``refine_turn_candidates``) or the feature candidate
+            (``refine_starts``, ``refine_turn_candidates``), the network's estimate from a
+            turned copy of the source (``network_turns``) or the feature candidate
             (``refine_features``), refined, explained clearly more of the pair and replaced it.
         candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
             ``'tight'`` (``start`` with the tight gate, ``refine_tight_corr_voxels``), ``'near'``
-            or ``'far'`` (an extra start), or ``'features'`` (the feature candidate).
+            or ``'far'`` (an extra start), ``'network_turn'`` (a turned copy's network
+            estimate) or ``'features'`` (the feature candidate).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -638,7 +666,8 @@ class Registrar:
             # A tight gate equal to the wide one would repeat the first ICP exactly.
             tight = cfg.refine_tight_corr_voxels > 0 and \
                 cfg.refine_tight_corr_voxels != cfg.refine_max_corr_voxels
-            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or tight) and \
+            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or tight or
+                    cfg.network_turns > 0 or cfg.refine_features) and \
                     fitness < cfg.refine_start_below_fitness:
                 if information is None:
                     information = information_at(T)
@@ -660,7 +689,7 @@ class Registrar:
                 # starts and the feature candidate are compared on. A far turn is a jump that
                 # its own margin already prices, so it is judged on ``explained``.
                 explained = (self._pair_fitness(src, tgt, T, fitness)
-                             if tries or cfg.refine_features else 0.0)
+                             if tries or cfg.refine_features or cfg.network_turns else 0.0)
                 score = explained - drift(T)
                 for candidate, kind, before, gate in tries:
                     if kind == 'far' and before < explained - cfg.refine_turn_margin:
@@ -713,6 +742,28 @@ class Registrar:
                             score, restarted, winner = candidate_score, True, 'features'
                             explained = candidate_explained
                             T, fitness, rmse, information = refined
+                if cfg.network_turns and explained < cfg.refine_start_below_fitness:
+                    tock = time.perf_counter()
+                    estimates = self.network_turn_estimates(src, tgt)
+                    as_they_are = [self._pair_fitness(src, tgt, E, alignment_quality(
+                        icp_source, tgt.tree, E, fitness_dist)[0]) for E in estimates]
+                    chosen = []
+                    for index in np.argsort(as_they_are)[::-1]:
+                        if len(chosen) < cfg.network_turn_candidates and all(
+                                _rotation_angle_deg(estimates[index], other) > 2.0
+                                for other in [T_start, *chosen]):
+                            chosen.append(estimates[index])
+                    timings['network_turns'] = time.perf_counter() - tock
+                    for candidate in chosen:
+                        refined = self._refine(src, tgt, icp_subset, candidate)
+                        candidate_explained = self._pair_fitness(src, tgt, refined[0],
+                                                                 refined[1])
+                        candidate_score = candidate_explained - cfg.refine_drift_penalty * \
+                            _rotation_angle_deg(refined[0], candidate)
+                        if candidate_score > score + cfg.network_turn_margin:
+                            score, restarted, winner = candidate_score, True, 'network_turn'
+                            explained = candidate_explained
+                            T, fitness, rmse, information = refined
         else:
             fitness, rmse = alignment_quality(icp_source, tgt.tree, T, fitness_dist)
         if information is None:
@@ -763,8 +814,35 @@ class Registrar:
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
 
+    def network_turn_estimates(self, source: PreparedCloud, target: PreparedCloud
+                               ) -> np.ndarray:
+        """The network's estimates from ``network_turns`` copies of the source sample, each
+        turned by ``network_turn_deg`` about its centroid, in one batch.
+
+        Returns:
+            (H, 4, 4) rigid estimates of ``T_target_source`` (m), the turn undone; H may be
+            less than ``network_turns`` (a non-rigid estimate is dropped).
+        """
+        cfg = self.config
+        src, tgt, centre, scale = self.network_input(source, target)
+        sample = src[0].double().cpu().numpy()
+        turns = perturbed_starts(np.eye(4), sample[:, :3].mean(axis=0), cfg.network_turns,
+                                 np.deg2rad(cfg.network_turn_deg))[1:]  # (H, 4, 4)
+        rotations = turns[:, :3, :3]
+        turned = np.concatenate([
+            sample[None, :, :3] @ rotations.transpose(0, 2, 1) + turns[:, None, :3, 3],
+            sample[None, :, 3:] @ rotations.transpose(0, 2, 1)], axis=2)
+        out = self._forward(torch.from_numpy(turned.astype(np.float32)).to(self.device),
+                            tgt.expand(len(turns), -1, -1))
+        estimates = []
+        for T_turned, turn in zip(out.T_target_source.double().cpu().numpy(), turns):
+            T = similarity_to_metric(T_turned @ turn, centre, scale)
+            if rigidity_error(T) <= RIGID_TOL:
+                estimates.append(project_to_rotation(T))
+        return np.array(estimates).reshape(-1, 4, 4)
+
     def _forward(self, src: torch.Tensor, tgt: torch.Tensor) -> ROPNetOutput:
-        """The network on (1, K, 6) normalised clouds: inference mode, bf16 autocast as
+        """The network on (B, K, 6) normalised clouds: inference mode, bf16 autocast as
         configured, no target overlap."""
         with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
                                                     enabled=self.bf16):

@@ -131,6 +131,12 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   '30 or 60 deg about a principal axis of the target (near-symmetric shapes); '
                   'one wins only when it fits much more of the pair; 0: none', read_only=True,
                   min_value=0, max_value=12),
+    ParameterSpec('registration.network_turns', 6,
+                  'when the frame still fits poorly after the extra starts and the feature '
+                  'candidate, the network runs again on this many copies of the source turned '
+                  '30 deg about its centre (one batch); the refined estimate of a copy wins '
+                  'when it fits more of the pair; 0: none', read_only=True, min_value=0,
+                  max_value=64),
     ParameterSpec('registration.refine_features', True,
                   'when the frame still fits poorly, candidates from matched FPFH surface '
                   'descriptors (Fast Global Registration), independent of the network; one '
@@ -186,6 +192,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.refine_objective': 'refine_objective',
     'registration.refine_starts': 'refine_starts',
     'registration.refine_turn_candidates': 'refine_turn_candidates',
+    'registration.network_turns': 'network_turns',
     'registration.refine_features': 'refine_features',
     'registration.compile': 'compile',
     'registration.min_fitness': 'min_fitness',
@@ -222,6 +229,7 @@ class NodeSettings:
     refine_objective: str
     refine_starts: int
     refine_turn_candidates: int
+    network_turns: int
     refine_features: bool
     min_fitness: float
     min_condition_ratio: float
@@ -277,6 +285,7 @@ class NodeSettings:
             refine_objective=v['registration.refine_objective'],
             refine_starts=v['registration.refine_starts'],
             refine_turn_candidates=v['registration.refine_turn_candidates'],
+            network_turns=v['registration.network_turns'],
             refine_features=v['registration.refine_features'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],

@@ -21,6 +21,7 @@ from ropnet_core import registrar as registrar_module
 from ropnet_core.config import config_from_dict
 from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.geometry import weighted_kabsch
 from ropnet_core.model import ROPNet, ROPNetOutput
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import (
@@ -77,13 +78,18 @@ class FixedNetwork(nn.Module):
 
 class IcpNetwork(nn.Module):
     """Stands in for a trained network: estimates the motion in the normalised frame by
-    point-to-plane ICP from identity between the two network samples."""
+    point-to-plane ICP from identity between the two network samples of every pair of the
+    batch."""
 
     def forward(self, src, tgt, num_iters=None, target_overlap=True) -> ROPNetOutput:
-        s, t = src[0].double().numpy(), tgt[0].double().numpy()
-        icp = point_to_plane_icp(s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3,
-                                 fitness_dist=0.05, max_iters=40, rotation_tol_rad=1e-6)
-        return network_output(icp.T_target_source, src.shape[1], tgt.shape[1])
+        estimates = []
+        for s, t in zip(src.double().numpy(), tgt.double().numpy()):
+            estimates.append(point_to_plane_icp(
+                s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3, fitness_dist=0.05,
+                max_iters=40, rotation_tol_rad=1e-6).T_target_source)
+        out = network_output(estimates[0], src.shape[1], tgt.shape[1])
+        return dataclasses.replace(out, T_target_source=torch.as_tensor(
+            np.stack(estimates), dtype=torch.float32))
 
 
 @pytest.fixture(scope='module')
@@ -174,6 +180,10 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'refine_features_candidates': 0}, 'refine_features_candidates'),
     ({'refine_features_max_points': 4}, 'refine_features_max_points'),
     ({'refine_features_reach_deg': -1.0}, 'refine_features_reach_deg'),
+    ({'network_turns': -1}, 'network_turns'),
+    ({'network_turn_candidates': 0}, 'network_turn_candidates'),
+    ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
+    ({'network_turn_margin': -0.1}, 'network_turn_margin'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
@@ -541,12 +551,14 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 
 
 NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0, refine_features=False,
-                            refine_tight_corr_voxels=0.0)
+                            refine_tight_corr_voxels=0.0, network_turns=0)
 """ICP from the first estimate only: neither near nor far extra starts, nor the tight-gate ICP,
-nor features."""
+nor the network on turned copies, nor features."""
 
-STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0)
-"""The near and far extra starts, without the tight-gate ICP and the feature candidate."""
+STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0,
+                              network_turns=0)
+"""The near and far extra starts, without the tight-gate ICP, the network on turned copies and
+the feature candidate."""
 
 
 def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -795,10 +807,96 @@ def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, 
 
 
 # ------------------------------------------------------------------------------------------
+# The network on turned copies of the source
+
+NETWORK_TURNS_ONLY = dataclasses.replace(NO_STARTS, network_turns=6)
+"""ICP from the first estimate, then the network on turned copies of the source; nothing else."""
+
+
+class UndoingNetwork(nn.Module):
+    """Returns ``T`` for the first source it sees and, for a rigidly moved copy ``A x`` of
+    it (same points, same order), ``T A^-1``: the estimate a perfect network would give."""
+
+    def __init__(self, T: np.ndarray) -> None:
+        super().__init__()
+        self.T = torch.as_tensor(T, dtype=torch.float64)
+        self.first: torch.Tensor | None = None
+        self.calls: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def forward(self, src, tgt, num_iters=None, target_overlap=True) -> ROPNetOutput:
+        self.calls.append((src.clone(), tgt.clone()))
+        if self.first is None:
+            self.first = src[0, :, :3].double()
+        copies = src[..., :3].double()
+        back_r, back_t = weighted_kabsch(copies, self.first.expand_as(copies))  # A^-1
+        back = torch.eye(4, dtype=torch.float64).repeat(len(src), 1, 1)
+        back[:, :3, :3], back[:, :3, 3] = back_r, back_t
+        out = network_output(np.eye(4), src.shape[1], tgt.shape[1])
+        return dataclasses.replace(out, T_target_source=(self.T @ back).float())
+
+
+def test_turned_copies_undo_their_turn_exactly(scan_pair):
+    source, target, _ = scan_pair
+    T_network = transform((4.0, -3.0, 2.0), (0.05, 0.02, -0.01))
+    network = UndoingNetwork(T_network)
+    registrar = Registrar(RegistrarConfig(network_turns=4, network_turn_deg=30.0),
+                          model=network)
+    src, tgt = registrar.prepare(source), registrar.prepare(target)
+    first = registrar.register(src, tgt)
+    estimates = registrar.network_turn_estimates(src, tgt)
+    (src0, tgt0), (copies, targets) = network.calls[0], network.calls[-1]
+    assert copies.shape == (4, *src0.shape[1:]) and targets.shape == (4, *tgt0.shape[1:])
+    torch.testing.assert_close(targets, tgt0.expand_as(targets), rtol=0, atol=0)
+    centroid = src0[0, :, :3].double().mean(dim=0)
+    for copy in copies.double():
+        # Each copy is the sample turned by 30 deg about its centroid, normals with it.
+        rot, trans = weighted_kabsch(src0[:, :, :3].double(), copy[None, :, :3])
+        angle = np.degrees(np.arccos(np.clip((torch.trace(rot[0]).item() - 1) / 2, -1, 1)))
+        assert angle == pytest.approx(30.0, abs=1e-3)
+        torch.testing.assert_close(rot[0] @ centroid + trans[0], centroid, rtol=0, atol=1e-5)
+        torch.testing.assert_close(copy[:, 3:], src0[0, :, 3:].double() @ rot[0].T,
+                                   rtol=0, atol=1e-5)
+    # The network's estimate for each copy, the turn undone, is the first estimate (m).
+    assert estimates.shape == (4, 4, 4)
+    for estimate in estimates:
+        np.testing.assert_allclose(estimate, first.T_coarse, atol=1e-4)
+
+
+def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
+    # A chair turned 40 deg about y: the stand-in network (ICP from identity in the normalised
+    # frame) ends 80 deg off on the pair as it is, but a copy turned 30 deg sets it in the
+    # right basin; that estimate, refined, explains far more of the pair.
+    source, target, T_gt = partial_noisy_pair('chair', 0)
+    turn = transform((0.0, 40.0, 0.0), (0.0, 0.0, 0.0))
+    source = np.c_[source[:, :3] @ turn[:3, :3].T, source[:, 3:] @ turn[:3, :3].T]
+    T_gt = T_gt @ np.linalg.inv(turn)
+    alone = Registrar(NO_STARTS, model=IcpNetwork()).register(source, target)
+    found = Registrar(NETWORK_TURNS_ONLY, model=IcpNetwork()).register(source, target)
+    assert errors(alone.T_target_source, T_gt)[0] > 45.0 and not alone.valid
+    assert found.candidate == 'network_turn' and found.restarted and found.valid
+    assert errors(found.T_target_source, T_gt)[0] < 1.0
+    assert found.fitness > alone.fitness + 0.1 and found.timings_s['network_turns'] > 0.0
+    np.testing.assert_allclose(found.T_coarse, alone.T_coarse, atol=1e-12)
+    # With a margin no gain can reach, the turned copies change nothing.
+    refused = Registrar(dataclasses.replace(NETWORK_TURNS_ONLY, network_turn_margin=1.0),
+                        model=IcpNetwork()).register(source, target)
+    assert refused.candidate == 'first' and not refused.restarted
+    np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
+
+
+def test_no_turned_copies_when_the_first_refinement_fits(scan_pair, monkeypatch):
+    source, target, _ = scan_pair
+    monkeypatch.setattr(Registrar, 'network_turn_estimates',
+                        lambda self, *args: pytest.fail('turned copies run for a fitting pair'))
+    fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
+    assert fits.valid and fits.candidate == 'first' and 'network_turns' not in fits.timings_s
+
+
+# ------------------------------------------------------------------------------------------
 # The feature candidate (FPFH matches + FGR), independent of the network's estimate
 
-NO_TURNS = RegistrarConfig(refine_turn_candidates=0)
-"""Near starts and the feature candidate, no far turns."""
+NO_TURNS = RegistrarConfig(refine_turn_candidates=0, network_turns=0)
+"""Near starts and the feature candidate; no far turns, no network on turned copies."""
 
 
 @pytest.fixture(scope='module')
