@@ -26,6 +26,7 @@ import dataclasses
 import os
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -173,6 +174,13 @@ def bench_bf16_weights(model: ROPNet, registrar: Registrar, src_t: torch.Tensor,
         + f' (the Registrar runs the latter; same estimate: {"yes" if same else "NO"})')
 
 
+def seconds(call: Callable[..., object], *args: object) -> float:
+    """Wall time of one ``call(*args)`` (s)."""
+    start = time.perf_counter()
+    call(*args)
+    return time.perf_counter() - start
+
+
 def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
                    repeats: int) -> None:
     """The feature candidate of a pair (run where a pair fits poorly): FPFH of both clouds,
@@ -180,13 +188,8 @@ def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
     fresh, cached = [], []
     for _ in range(repeats):
         src_c, tgt_c = dataclasses.replace(src), dataclasses.replace(tgt)
-        start = time.perf_counter()
-        registrar.feature_candidates(src_c, tgt_c)
-        fresh.append(time.perf_counter() - start)
-        src_c = dataclasses.replace(src)
-        start = time.perf_counter()
-        registrar.feature_candidates(src_c, tgt_c)
-        cached.append(time.perf_counter() - start)
+        fresh.append(seconds(registrar.feature_candidates, src_c, tgt_c))
+        cached.append(seconds(registrar.feature_candidates, dataclasses.replace(src), tgt_c))
     print(f'  {src.num_dense} + {tgt.num_dense} dense points: '
           f'{1e3 * statistics.median(fresh):.1f} ms, '
           f"{1e3 * statistics.median(cached):.1f} ms with the target's descriptors cached")
@@ -203,12 +206,8 @@ def bench_network_turns(registrar: Registrar, src: PreparedCloud, tgt: PreparedC
     network_input = registrar.network_input(src, tgt)[:2]
     single, batch = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
-        registrar._forward(*network_input)
-        single.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        registrar.network_turn_estimates(src, tgt)
-        batch.append(time.perf_counter() - start)
+        single.append(seconds(registrar._forward, *network_input))
+        batch.append(seconds(registrar.network_turn_estimates, src, tgt))
     print(f'  {turns} copies turned {registrar.config.network_turn_deg:g} deg: '
           f'{1e3 * statistics.median(batch):.1f} ms per batch, against '
           f'{1e3 * statistics.median(single):.1f} ms for one pass (called in turn)')

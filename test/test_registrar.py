@@ -884,14 +884,6 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
 
 
-def test_no_turned_copies_when_the_first_refinement_fits(scan_pair, monkeypatch):
-    source, target, _ = scan_pair
-    monkeypatch.setattr(Registrar, 'network_turn_estimates',
-                        lambda self, *args: pytest.fail('turned copies run for a fitting pair'))
-    fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
-    assert fits.valid and fits.candidate == 'first' and 'network_turns' not in fits.timings_s
-
-
 # ------------------------------------------------------------------------------------------
 # The feature candidate (FPFH matches + FGR), independent of the network's estimate
 
@@ -954,12 +946,15 @@ def test_features_are_computed_once_per_prepared_cloud(far_off_sofa, monkeypatch
     np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
 
 
-def test_no_feature_candidate_when_the_first_refinement_fits(scan_pair, monkeypatch):
+@pytest.mark.parametrize('method, stage', [('feature_candidates', 'features'),
+                                           ('network_turn_estimates', 'network_turns')])
+def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, monkeypatch, method,
+                                                           stage):
     source, target, _ = scan_pair
-    monkeypatch.setattr(Registrar, 'feature_candidates',
-                        lambda self, *args: pytest.fail('features computed for a fitting pair'))
+    monkeypatch.setattr(Registrar, method,
+                        lambda self, *args: pytest.fail(f'{method} ran for a fitting pair'))
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
-    assert fits.valid and fits.candidate == 'first' and 'features' not in fits.timings_s
+    assert fits.valid and fits.candidate == 'first' and stage not in fits.timings_s
 
 
 def test_features_of_a_large_frame_use_a_bounded_subset(scan_pair):
