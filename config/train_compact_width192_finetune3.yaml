@@ -1,0 +1,26 @@
+# A third training cycle of the packaged 192-channel default, longer and at a higher rate than
+# the second (config/train_compact_width192_finetune_wsd.yaml: 2e-4, 55 minutes, no gain on the
+# held-out pairs): --init-from the packaged weights, a 100-step warm-up to 5e-4 (a little above
+# the first cycle's 4e-4, which gave the packaged weights their last gain), held flat
+# (restart_first = epochs: the cosine hardly moves), then a linear decay to zero over the last
+# half of --time-budget-min (train.final_decay_fraction). The flat half is meant to learn
+# more, not only to re-anneal. Sizes and losses are those of train_compact_width192.yaml.
+# Measured (session 14, 92 minutes of decay-carrying budget after 30 flat minutes, 5,078
+# steps, 1 thread beside benchmarks): last.pt 4.54 deg on the validation pairs (the packaged
+# weights: 4.71 in the same run) and, on the 448 held-out pairs TO with noise, 4.16 / 1.67 deg
+# mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; not yet shipped (the card's
+# other benchmarks were not rerun with it).
+model:
+  tfmr:
+    num_neighbors: 16
+    local_channels: [32, 64, 96]
+    attention_channels: 192
+loss:
+  weight_similarity: 1.0
+train:
+  lr: 0.0005
+  warmup_steps: 100
+  bf16: true
+  restart_first: 600
+  restart_mult: 1
+  final_decay_fraction: 0.5
