@@ -5,11 +5,11 @@
 # (restart_first = epochs: the cosine hardly moves), then a linear decay to zero over the last
 # half of --time-budget-min (train.final_decay_fraction). The flat half is meant to learn
 # more, not only to re-anneal. Sizes and losses are those of train_compact_width192.yaml.
-# Measured (session 14, three invocations of 15, 29 and 92 minutes, the decay over the last 46; 5,078
-# steps, 1 thread beside benchmarks): last.pt 4.54 deg on the validation pairs (the packaged
-# weights: 4.71 in the same run) and, on the 448 held-out pairs TO with noise, 4.16 / 1.67 deg
-# mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; not yet shipped (the card's
-# other benchmarks were not rerun with it).
+# Measured (session 14; three invocations of 15, 29 and 92 minutes, the decay over the last
+# 46; 5,078 steps, 1 thread beside benchmarks): last.pt 4.54 deg on the validation pairs (the
+# packaged weights: 4.71 in the same run) and, on the 448 held-out pairs TO with noise,
+# 4.16 / 1.67 deg mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; not yet shipped
+# (the card's other benchmarks were not rerun with it).
 model:
   tfmr:
     num_neighbors: 16
