@@ -717,15 +717,8 @@ class Registrar:
                         # Ranked as they are: FGR's estimates are already converged, and the
                         # coarse steps of the multi-start stage would move the right ones off
                         # the truth (partial overlap).
-                        as_they_are = [self._pair_fitness(src, tgt, E, alignment_quality(
-                            icp_source, tgt.tree, E, fitness_dist)[0]) for E in estimates]
-                        chosen: list[np.ndarray] = []
-                        for index in np.argsort(as_they_are)[::-1]:
-                            if len(chosen) < cfg.refine_features_candidates and all(
-                                    _rotation_angle_deg(estimates[index], other) >= 1.0
-                                    for other in chosen):
-                                chosen.append(estimates[index])
-                        estimates = np.array(chosen).reshape(-1, 4, 4)
+                        estimates = self._best_distinct(src, tgt, icp_source, estimates,
+                                                        cfg.refine_features_candidates, 1.0)
                     timings['features'] = time.perf_counter() - tock
                     for candidate in estimates:
                         refined = self._refine(src, tgt, icp_subset, candidate)
@@ -744,15 +737,9 @@ class Registrar:
                             T, fitness, rmse, information = refined
                 if cfg.network_turns and explained < cfg.refine_start_below_fitness:
                     tock = time.perf_counter()
-                    estimates = self.network_turn_estimates(src, tgt)
-                    as_they_are = [self._pair_fitness(src, tgt, E, alignment_quality(
-                        icp_source, tgt.tree, E, fitness_dist)[0]) for E in estimates]
-                    chosen = []
-                    for index in np.argsort(as_they_are)[::-1]:
-                        if len(chosen) < cfg.network_turn_candidates and all(
-                                _rotation_angle_deg(estimates[index], other) > 2.0
-                                for other in [T_start, *chosen]):
-                            chosen.append(estimates[index])
+                    chosen = self._best_distinct(
+                        src, tgt, icp_source, self.network_turn_estimates(src, tgt),
+                        cfg.network_turn_candidates, 2.0, apart_from=T_start)
                     timings['network_turns'] = time.perf_counter() - tock
                     for candidate in chosen:
                         refined = self._refine(src, tgt, icp_subset, candidate)
@@ -1007,6 +994,26 @@ class Registrar:
                 if np.isfinite(T).all() and rigidity_error(T) <= RIGID_TOL:
                     estimates.append(project_to_rotation(T))
         return np.array(estimates).reshape(-1, 4, 4)
+
+    def _best_distinct(self, source: PreparedCloud, target: PreparedCloud,
+                       icp_source: np.ndarray, estimates: np.ndarray, count: int,
+                       min_angle_deg: float, apart_from: np.ndarray | None = None
+                       ) -> np.ndarray:
+        """Up to ``count`` of the (H, 4, 4) ``estimates`` that explain most of the pair as they
+        are (no ICP), each at least ``min_angle_deg`` from those chosen before it and from
+        ``apart_from`` when given. Returns (C, 4, 4), best first."""
+        dist = self.config.fitness_distance_voxels * max(source.voxel_size_m,
+                                                        target.voxel_size_m)
+        as_they_are = [self._pair_fitness(source, target, E, alignment_quality(
+            icp_source, target.tree, E, dist)[0]) for E in estimates]
+        chosen: list[np.ndarray] = []
+        for index in np.argsort(as_they_are)[::-1]:
+            others = chosen if apart_from is None else [apart_from, *chosen]
+            if len(chosen) < count and all(
+                    _rotation_angle_deg(estimates[index], other) >= min_angle_deg
+                    for other in others):
+                chosen.append(estimates[index])
+        return np.array(chosen).reshape(-1, 4, 4)
 
     def _pair_fitness(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
                       fitness: float) -> float:
