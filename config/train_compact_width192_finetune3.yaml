@@ -8,8 +8,8 @@
 # Measured (session 14; three invocations of 15, 29 and 92 minutes, the decay over the last
 # 46; 5,078 steps, 1 thread beside benchmarks): last.pt 4.54 deg on the validation pairs (the
 # packaged weights: 4.71 in the same run) and, on the 448 held-out pairs TO with noise,
-# 4.16 / 1.67 deg mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; not yet shipped
-# (the card's other benchmarks were not rerun with it).
+# 4.16 / 1.67 deg mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; shipped as the
+# default checkpoint at the end of session 14 (model card, "Session 14 weights").
 model:
   tfmr:
     num_neighbors: 16

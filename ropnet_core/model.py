@@ -78,7 +78,8 @@ class ROPNetOutput:
 
 
 def validate_clouds(src: torch.Tensor, tgt: torch.Tensor) -> None:
-    """Raise :class:`InputError` unless both clouds are finite (B, N, 6) tensors of one batch."""
+    """Raise :class:`InputError` unless both clouds are finite (B, N, 6) tensors of one batch,
+    or the target is one (1, M, 6) cloud shared by every source."""
     for name, cloud in (('source', src), ('target', tgt)):
         if not isinstance(cloud, torch.Tensor):
             raise InputError(f'{name} must be a torch.Tensor, got {type(cloud).__name__}')
@@ -90,8 +91,9 @@ def validate_clouds(src: torch.Tensor, tgt: torch.Tensor) -> None:
                 f'{name} has {cloud.shape[1]} points; ROPNet needs at least {MIN_POINTS}')
         if not torch.isfinite(cloud).all():
             raise InputError(f'{name} contains NaN or Inf values')
-    if src.shape[0] != tgt.shape[0]:
-        raise InputError(f'batch sizes differ: source {src.shape[0]}, target {tgt.shape[0]}')
+    if src.shape[0] != tgt.shape[0] and tgt.shape[0] != 1:
+        raise InputError(f'batch sizes differ: source {src.shape[0]}, target {tgt.shape[0]} '
+                         '(a target batch of 1 is shared by every source)')
 
 
 def _full_precision(like: torch.Tensor) -> torch.autocast:
@@ -170,19 +172,22 @@ class ContextGuidedModule(nn.Module):
 
         Args:
             src_xyz: (B, N, 3) source points X.
-            tgt_xyz: (B, M, 3) target points Y.
+            tgt_xyz: (B, M, 3) target points Y, or (1, M, 3): one target for every source,
+                encoded once.
             target_overlap: also decode the target's overlap logits (the loss needs them; the
                 pose does not).
 
         Returns:
             R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2) or None.
         """
+        batch = src_xyz.shape[0]
         f_src = self.encoder(src_xyz)
         f_tgt = self.encoder(tgt_xyz)
         # max(), not amax(): amax's backward divides by the count of elements equal to the
         # maximum, and a compiled graph that recomputes them in another precision can count none.
         g_src = f_src.max(dim=1).values
-        g_tgt = f_tgt.max(dim=1).values
+        g_tgt = f_tgt.max(dim=1).values.expand(batch, -1)
+        f_tgt = f_tgt.expand(batch, -1, -1)
         v = self.transform_decoder(torch.cat([g_src, g_tgt], dim=-1)).float()
         quat = v[:, :4] / v[:, :4].norm(dim=-1, keepdim=True).clamp_min(1e-8)
         with _full_precision(quat):
@@ -389,7 +394,9 @@ class ROPNet(nn.Module):
 
         Args:
             src: (B, N, 6) source points X with unit normals.
-            tgt: (B, M, 6) target points Y with unit normals.
+            tgt: (B, M, 6) target points Y with unit normals, or (1, M, 6): one target shared
+                by every source, whose encoding, neighbours and transformer features are then
+                computed once (e.g. several copies of one source against one target).
             num_iters: TFMR iterations; default 1 in training mode, 2 in eval mode (paper).
                 0 runs the CG module alone (``transforms`` holds T0 only), e.g. to train it
                 first.
@@ -440,6 +447,9 @@ class ROPNet(nn.Module):
         tgt_feats = self.transformer(
             tgt_xyz, tgt_nbrs, PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs))
 
+        # A shared target's features stay a batch of one (the similarity's matmul broadcasts);
+        # its points are gathered per source.
+        tgt_xyz = tgt_xyz.expand(src.shape[0], -1, -1)
         n2 = max(1, round(top_prob * n1))
         k = min(top_k, tgt.shape[1])
         similarity = None

@@ -819,8 +819,8 @@ class Registrar:
         turned = np.concatenate([
             sample[None, :, :3] @ rotations.transpose(0, 2, 1) + turns[:, None, :3, 3],
             sample[None, :, 3:] @ rotations.transpose(0, 2, 1)], axis=2)
-        out = self._forward(torch.from_numpy(turned.astype(np.float32)).to(self.device),
-                            tgt.expand(len(turns), -1, -1))
+        # One target for every copy: encoded and run through the transformer once.
+        out = self._forward(torch.from_numpy(turned.astype(np.float32)).to(self.device), tgt)
         estimates = []
         for T_turned, turn in zip(out.T_target_source.double().cpu().numpy(), turns):
             T = similarity_to_metric(T_turned @ turn, centre, scale)

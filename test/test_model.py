@@ -205,6 +205,24 @@ def test_precomputed_neighbours_give_the_same_output() -> None:
         model(batch['src'], batch['tgt'], neighbours=(nbrs[0][:, :10], nbrs[1]))
 
 
+def test_a_shared_target_gives_what_its_copies_give() -> None:
+    torch.manual_seed(17)
+    model = ROPNet(SMALL).eval()
+    batch = make_batch(3, 64)
+    one_target = batch['tgt'][:1]
+    with torch.inference_mode():
+        shared = model(batch['src'], one_target)
+        copied = model(batch['src'], one_target.expand(3, -1, -1).contiguous())
+    for a, b in ((shared.T_target_source, copied.T_target_source),
+                 (shared.overlap_src, copied.overlap_src),
+                 (shared.overlap_tgt, copied.overlap_tgt)):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+    assert shared.overlap_tgt.shape == (3, one_target.shape[1])
+    assert torch.equal(shared.representative_idx, copied.representative_idx)
+    with pytest.raises(InputError, match='batch sizes differ'):
+        model(batch['src'], batch['tgt'][:2])
+
+
 def test_neighbour_lists_survive_rigid_motion() -> None:
     model = ROPNet(SMALL)
     batch = make_batch(2, 64)
