@@ -79,11 +79,12 @@ class FixedNetwork(nn.Module):
 class IcpNetwork(nn.Module):
     """Stands in for a trained network: estimates the motion in the normalised frame by
     point-to-plane ICP from identity between the two network samples of every pair of the
-    batch."""
+    batch (a target batch of one is shared by every source, as in ROPNet)."""
 
     def forward(self, src, tgt, num_iters=None, target_overlap=True) -> ROPNetOutput:
         estimates = []
-        for s, t in zip(src.double().numpy(), tgt.double().numpy()):
+        targets = tgt.expand(len(src), -1, -1)
+        for s, t in zip(src.double().numpy(), targets.double().numpy()):
             estimates.append(point_to_plane_icp(
                 s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3, fitness_dist=0.05,
                 max_iters=40, rotation_tol_rad=1e-6).T_target_source)
@@ -845,8 +846,9 @@ def test_turned_copies_undo_their_turn_exactly(scan_pair):
     first = registrar.register(src, tgt)
     estimates = registrar.network_turn_estimates(src, tgt)
     (src0, tgt0), (copies, targets) = network.calls[0], network.calls[-1]
-    assert copies.shape == (4, *src0.shape[1:]) and targets.shape == (4, *tgt0.shape[1:])
-    torch.testing.assert_close(targets, tgt0.expand_as(targets), rtol=0, atol=0)
+    # One batch of copies against the one target, which the network shares between them.
+    assert copies.shape == (4, *src0.shape[1:])
+    torch.testing.assert_close(targets, tgt0, rtol=0, atol=0)
     centroid = src0[0, :, :3].double().mean(dim=0)
     for copy in copies.double():
         # Each copy is the sample turned by 30 deg about its centroid, normals with it.
