@@ -212,10 +212,17 @@ class ChannelsFirstLinear(nn.Linear):
 class PPFEmbedding(nn.Module):
     """Local features ``max_k mu([m_i, m_i - x, PPF_i])`` (Sec. 3.3, after RPMNet).
 
-    The per-neighbour tensors are channels-first and neighbour-major, ``(B, C, k * N)``: Group
-    Normalisation runs as torch's fused kernel, and the max over the k neighbours reduces k
-    contiguous rows of N (vectorised) instead of runs of k (about 5x faster on a CPU). They are
-    the largest activations of the network.
+    The per-neighbour tensors, the largest activations of the network, are neighbour-major in
+    one of two layouts, the same function in each:
+
+    - in training (gradients enabled), channels-first ``(B, C, k * N)``: Group Normalisation
+      runs as torch's contiguous kernel, whose backward is about three times faster on a CPU
+      than the channels-last one's, and the max over the k neighbours reduces k contiguous rows
+      of N;
+    - at inference, channels-last ``(B, k, N, C)``: the layers are row-major GEMMs, in bf16 about
+      twice as fast on a CPU as ``W @ X`` with a broadcast bias; Group Normalisation runs as the
+      channels-last kernel on a ``(B, C, k, N)`` view, and the max reduces k contiguous blocks
+      of ``N * C`` (the network's forward pass about 10 % faster; MODEL_CARD.md, session 15).
     """
 
     def __init__(self, config: TFMRConfig) -> None:
@@ -234,7 +241,7 @@ class PPFEmbedding(nn.Module):
     @staticmethod
     def point_pair_features(xyz: torch.Tensor, normals: torch.Tensor,
                             nbr_idx: torch.Tensor) -> torch.Tensor:
-        """PPF of every point with its neighbours, channels-first.
+        """PPF of every point with its neighbours, neighbour-major rows.
 
         PPFs are invariant under rigid motions, so they are computed once per cloud and reused by
         every TFMR iteration.
@@ -244,14 +251,13 @@ class PPFEmbedding(nn.Module):
             nbr_idx: (B, N, k).
 
         Returns:
-            (B, 4, k * N) float32, neighbour-major (``[..., j * N + i]`` is point i's j-th).
+            (B, k, N, 4) float32 (``[:, j, i]`` is point i with its j-th neighbour).
         """
         with _full_precision(xyz), torch.no_grad():
             ppf = geometry.point_pair_features(
                 xyz.float(), normals.float(), geometry.gather_points(xyz.float(), nbr_idx),
                 geometry.gather_points(normals.float(), nbr_idx))
-        batch, n, k, _ = ppf.shape
-        return ppf.permute(0, 3, 2, 1).reshape(batch, 4, k * n)
+        return ppf.transpose(1, 2).contiguous()
 
     def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
                 ppf: torch.Tensor) -> torch.Tensor:
@@ -260,29 +266,56 @@ class PPFEmbedding(nn.Module):
         Args:
             xyz: (B, N, 3) points in the current frame.
             nbr_idx: (B, N, k) neighbour indices (ball query).
-            ppf: (B, 4, k * N) from :meth:`point_pair_features`.
+            ppf: (B, k, N, 4) from :meth:`point_pair_features`.
 
         Returns:
-            (B, C_p, N) features, channels-first.
+            (B, C_p, N) features, channels-first (at inference a transposed view).
         """
-        batch, n, k = nbr_idx.shape
         # The first layer is linear in [m, m - x, ppf]:
         # W_m m + W_d (m - x) = (W_m + W_d) m - W_d x, so the coordinate terms are projected once
         # per point and gathered, not once per neighbour pair.
         w_m, w_d, w_p = self.first.weight.split([3, 3, 4], dim=1)
-        per_point = F.linear(xyz, w_m + w_d).transpose(1, 2)
-        centre = F.linear(xyz, w_d, -self.first.bias).transpose(1, 2)
+        per_point = F.linear(xyz, w_m + w_d)  # (B, N, C)
+        centre = F.linear(xyz, w_d, -self.first.bias)
+        if torch.is_grad_enabled():
+            return self._channels_first(per_point, centre, nbr_idx, ppf, w_p)
+        batch, n, k = nbr_idx.shape
+        channels = per_point.shape[-1]
+        flat_idx = nbr_idx.transpose(1, 2).reshape(batch, k * n, 1).expand(-1, -1, channels)
+        h = torch.gather(per_point, 1, flat_idx).view(batch, k, n, channels) - centre[:, None]
+        h = h + F.linear(ppf.to(h.dtype), w_p.to(h.dtype))
+        h = F.relu(self._norm_rows(self.first_norm, h), inplace=True)
+        for layer in self.rest:
+            if isinstance(layer, nn.GroupNorm):
+                h = self._norm_rows(layer, h)
+            elif isinstance(layer, nn.Linear):
+                h = F.linear(h, layer.weight, layer.bias)
+            else:
+                h = layer(h)
+        return h.amax(dim=1).transpose(1, 2)  # max()'s values, faster without the indices
+
+    def _channels_first(self, per_point: torch.Tensor, centre: torch.Tensor,
+                        nbr_idx: torch.Tensor, ppf: torch.Tensor, w_p: torch.Tensor
+                        ) -> torch.Tensor:
+        """The training layout: per_point, centre (B, N, C) first-layer terms, ppf (B, k, N, 4),
+        w_p (C, 4) -> (B, C_p, N)."""
+        batch, n, k = nbr_idx.shape
+        per_point, centre = per_point.transpose(1, 2), centre.transpose(1, 2)
         channels = per_point.shape[1]
         flat_idx = nbr_idx.transpose(1, 2).reshape(batch, 1, k * n).expand(-1, channels, -1)
         h = torch.gather(per_point, 2, flat_idx).view(batch, channels, k, n) - centre[:, :, None]
+        ppf = ppf.permute(0, 3, 1, 2).reshape(batch, 4, k * n)
         h = h + torch.matmul(w_p.to(h.dtype), ppf.to(h.dtype)).view(batch, channels, k, n)
         h = F.relu(self.first_norm(h.view(batch, channels, k * n)), inplace=True)
         h = self.rest(h)
-        h = h.view(batch, h.shape[1], k, n)
-        if not torch.is_grad_enabled():
-            return h.amax(dim=2)  # the same values as max(), faster without the indices
         # max() rather than amax() under autograd: see ContextGuidedModule.forward.
-        return h.max(dim=2).values
+        return h.view(batch, h.shape[1], k, n).max(dim=2).values
+
+    @staticmethod
+    def _norm_rows(norm: nn.GroupNorm, h: torch.Tensor) -> torch.Tensor:
+        """Group Normalisation of (B, k, N, C) rows over their channels, through the
+        channels-last (B, C, k, N) view; the result is (B, k, N, C) again."""
+        return norm(h.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
 
 
 class OffsetAttention(nn.Module):
@@ -334,7 +367,7 @@ class PointTransformer(nn.Module):
         Args:
             xyz: (B, N, 3) points in the current frame.
             nbr_idx: (B, N, k) neighbour indices.
-            ppf: (B, 4, k * N) point pair features (:meth:`PPFEmbedding.point_pair_features`).
+            ppf: (B, k, N, 4) point pair features (:meth:`PPFEmbedding.point_pair_features`).
 
         Returns:
             (B, N, blocks * C) unit-length features, contiguous.

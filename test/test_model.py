@@ -139,7 +139,9 @@ def test_factorised_overlap_decoder_equals_plain_form() -> None:
     torch.testing.assert_close(logits_fast, logits_plain, atol=1e-5, rtol=1e-5)
 
 
-def test_ppf_embedding_factorisation_equals_concatenated_input() -> None:
+@pytest.mark.parametrize('training_layout', [True, False])
+def test_ppf_embedding_factorisation_equals_concatenated_input(training_layout: bool) -> None:
+    # Gradients select the channels-first layout; inference the channels-last one.
     torch.manual_seed(2)
     model = ROPNet(SMALL)
     emb = model.transformer.embedding
@@ -160,7 +162,9 @@ def test_ppf_embedding_factorisation_equals_concatenated_input() -> None:
         else:
             h = layer(h)
     expected = h.max(dim=2).values
-    fast = emb(xyz, idx, emb.point_pair_features(xyz, normals, idx)).transpose(1, 2)
+    with torch.set_grad_enabled(training_layout):
+        fast = emb(xyz, idx, emb.point_pair_features(xyz, normals, idx)).transpose(1, 2)
+    assert fast.requires_grad == training_layout
     torch.testing.assert_close(fast, expected, atol=1e-5, rtol=1e-5)
 
 
