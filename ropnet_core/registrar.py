@@ -141,6 +141,13 @@ class RegistrarConfig:
     refine_objective: str = 'symmetric'
     """'symmetric' (residuals along the mean of both normals, less bias on curved surfaces) or
     'plane' (classic point-to-plane, target normals only)."""
+    refine_fitness_tolerance: float = 0.01
+    """ICP's result is kept when it explains at least the share of the source that its start
+    did, or nearly that share (less this) at a lower inlier RMSE; otherwise the start is kept
+    (ICP slid into a minimum that explains less). The share counts points within
+    ``fitness_distance_voxels``, a gate too wide to see a start a few centimetres off on a
+    coarse voxel, so a start 4 cm off a still sensor's true pose lost 0.1 % of it to ICP's
+    correct result and was kept (session 15); 0 keeps only results that explain no less."""
     refine_step_damping: float = 0.0
     """Levenberg-Marquardt damping of every ICP step, as a fraction of the largest eigenvalue
     of its 6x6 system (see ``refine.point_to_plane_icp``): a direction the geometry hardly
@@ -380,7 +387,8 @@ class RegistrarConfig:
         number('min_fitness', 0.0)
         number('min_condition_ratio', 0.0)
         number('refine_step_damping', 0.0)
-        for name in ('min_fitness', 'min_condition_ratio'):
+        number('refine_fitness_tolerance', 0.0)
+        for name in ('min_fitness', 'min_condition_ratio', 'refine_fitness_tolerance'):
             if getattr(self, name) > 1:
                 raise InputError(f'RegistrarConfig.{name} must be in [0, 1], '
                                  f'got {getattr(self, name)}')
@@ -845,7 +853,8 @@ class Registrar:
         Returns:
             ``(T (4, 4), fitness, inlier RMSE, information (6, 6) or None)``: ICP's result, or
             ``T`` itself with its quality and no information matrix when ICP slid into a
-            minimum that explains less of the source or left the rotations.
+            minimum that explains less of the source (beyond ``refine_fitness_tolerance``, or
+            within it without a lower inlier RMSE) or left the rotations.
         """
         cfg = self.config
         voxel = max(source.voxel_size_m, target.voxel_size_m)
@@ -858,8 +867,10 @@ class Registrar:
             target_tree=target.tree,
             source_normals=source.normals[icp_subset] if cfg.refine_objective == 'symmetric'
             else None, step_damping=cfg.refine_step_damping)
-        if icp.fitness >= icp.initial_fitness and \
-                rigidity_error(icp.T_target_source) < RIGID_TOL:
+        explains_as_much = icp.fitness >= icp.initial_fitness or (
+            icp.fitness >= icp.initial_fitness - cfg.refine_fitness_tolerance
+            and icp.inlier_rmse < icp.initial_rmse)
+        if explains_as_much and rigidity_error(icp.T_target_source) < RIGID_TOL:
             return icp.T_target_source, icp.fitness, icp.inlier_rmse, icp.information
         return T, icp.initial_fitness, icp.initial_rmse, None
 

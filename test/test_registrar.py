@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from icp_double import make_transform as transform
+from icp_double import synthetic_scene
 from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
 from torch import nn
 
@@ -185,6 +186,8 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'network_turn_candidates': 0}, 'network_turn_candidates'),
     ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
     ({'network_turn_margin': -0.1}, 'network_turn_margin'),
+    ({'refine_fitness_tolerance': -0.01}, 'refine_fitness_tolerance'),
+    ({'refine_fitness_tolerance': 1.5}, 'refine_fitness_tolerance'),
     ({'voxel': 0.1}, 'unknown keys'),
 ])
 def test_config_rejects_bad_values(data, message):
@@ -490,6 +493,24 @@ def test_well_posed_room_passes_the_degeneracy_check(scan_pair, refine):
                     model=FixedNetwork(np.eye(4))).register(box_scene(rng), box_scene(rng))
     assert box.valid, box.reason
     assert box.condition_ratio > 0.06
+
+
+def test_icp_corrects_a_start_whose_error_the_fitness_gate_cannot_see():
+    # A still sensor in a 12 m room on a 23 cm voxel, two samplings of the same surfaces, the
+    # network 4 cm off: ICP finds the true pose at a lower RMSE, but loses 0.7 % of the inliers
+    # counted within one voxel, which cannot see 4 cm.
+    rng = np.random.default_rng(1)
+    source = synthetic_scene(3000, seed=1) + rng.normal(0, 0.005, (3000, 3))
+    target = synthetic_scene(3000, seed=2) + rng.normal(0, 0.005, (3000, 3))
+    config = RegistrarConfig(num_points=256, max_dense_points=2000)
+    src, tgt = Registrar(config).prepare(source), Registrar(config).prepare(target)
+    network = network_at(Registrar(config), src, tgt, transform((0, 0, 0), (0.04, 0.0, 0.0)))
+    corrected = Registrar(config, model=network).register(src, tgt)
+    assert corrected.valid and np.linalg.norm(corrected.T_target_source[:3, 3]) < 0.01
+    strict = dataclasses.replace(config, refine_fitness_tolerance=0.0)
+    kept = Registrar(strict, model=network).register(src, tgt)
+    np.testing.assert_allclose(kept.T_target_source, kept.T_coarse, atol=1e-9)
+    assert np.linalg.norm(kept.T_target_source[:3, 3]) == pytest.approx(0.04, abs=1e-6)
 
 
 def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
