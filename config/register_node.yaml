@@ -23,6 +23,7 @@ register_node:
       refine_starts: 8        # extra ICP starts 25 deg around the network estimate; 0: off
       refine_turn_candidates: 2  # far starts (30/60 deg about the target's axes); 0: off
       network_turns: 6        # network on turned copies of the source (poor fit only); 0: off
+      refine_fitness_tolerance: 0.01  # ICP kept at up to 1 % less fitness when its RMSE is lower
       refine_features: true   # FPFH + FGR candidate where the frame still fits poorly
       compile: false          # torch.compile the network at start (needs a C++ compiler)
       min_fitness: 0.3

@@ -137,6 +137,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   '30 deg about its centre (one batch); the refined estimate of a copy wins '
                   'when it fits more of the pair; 0: none', read_only=True, min_value=0,
                   max_value=64),
+    ParameterSpec('registration.refine_fitness_tolerance', 0.01,
+                  'ICP\'s result replaces its start when it explains no less of the frame, or '
+                  'nearly as much (less this share) at a lower inlier RMSE; 0: no less only',
+                  read_only=True, min_value=0.0, max_value=1.0),
     ParameterSpec('registration.refine_features', True,
                   'when the frame still fits poorly, candidates from matched FPFH surface '
                   'descriptors (Fast Global Registration), independent of the network; one '
@@ -193,6 +197,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.refine_starts': 'refine_starts',
     'registration.refine_turn_candidates': 'refine_turn_candidates',
     'registration.network_turns': 'network_turns',
+    'registration.refine_fitness_tolerance': 'refine_fitness_tolerance',
     'registration.refine_features': 'refine_features',
     'registration.compile': 'compile',
     'registration.min_fitness': 'min_fitness',
@@ -230,6 +235,7 @@ class NodeSettings:
     refine_starts: int
     refine_turn_candidates: int
     network_turns: int
+    refine_fitness_tolerance: float
     refine_features: bool
     min_fitness: float
     min_condition_ratio: float
@@ -286,6 +292,7 @@ class NodeSettings:
             refine_starts=v['registration.refine_starts'],
             refine_turn_candidates=v['registration.refine_turn_candidates'],
             network_turns=v['registration.network_turns'],
+            refine_fitness_tolerance=v['registration.refine_fitness_tolerance'],
             refine_features=v['registration.refine_features'],
             min_fitness=v['registration.min_fitness'],
             min_condition_ratio=v['registration.min_condition_ratio'],
