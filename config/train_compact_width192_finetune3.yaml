@@ -9,7 +9,9 @@
 # 46; 5,078 steps, 1 thread beside benchmarks): last.pt 4.54 deg on the validation pairs (the
 # packaged weights: 4.71 in the same run) and, on the 448 held-out pairs TO with noise,
 # 4.16 / 1.67 deg mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; shipped as the
-# default checkpoint at the end of session 14 (model card, "Session 14 weights").
+# default checkpoint at the end of session 14 (model card, "Session 14 weights"). Session 15
+# ran it again on those weights (130 minutes, 4,843 steps): 4.05 / 1.59 deg held out, the
+# default checkpoint since (model card, "Session 15 weights").
 model:
   tfmr:
     num_neighbors: 16
