@@ -503,8 +503,9 @@ def test_icp_corrects_a_start_whose_error_the_fitness_gate_cannot_see():
     source = synthetic_scene(3000, seed=1) + rng.normal(0, 0.005, (3000, 3))
     target = synthetic_scene(3000, seed=2) + rng.normal(0, 0.005, (3000, 3))
     config = RegistrarConfig(num_points=256, max_dense_points=2000)
-    src, tgt = Registrar(config).prepare(source), Registrar(config).prepare(target)
-    network = network_at(Registrar(config), src, tgt, transform((0, 0, 0), (0.04, 0.0, 0.0)))
+    preparer = Registrar(config, model=FixedNetwork(np.eye(4)))
+    src, tgt = preparer.prepare(source), preparer.prepare(target)
+    network = network_at(preparer, src, tgt, transform((0, 0, 0), (0.04, 0.0, 0.0)))
     corrected = Registrar(config, model=network).register(src, tgt)
     assert corrected.valid and np.linalg.norm(corrected.T_target_source[:3, 3]) < 0.01
     strict = dataclasses.replace(config, refine_fitness_tolerance=0.0)
