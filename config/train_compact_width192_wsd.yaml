@@ -6,7 +6,8 @@
 # Measured (session 13): from scratch, 60 minutes alone on the 2-core CPU on a day it ran 1.6x
 # slower (3,899 steps), TO with noise on the 448 held-out pairs 5.35 / 2.50 deg mean / median,
 # CG overlap precision 0.843, against 5.48 / 2.43 deg after 5,766 steps without the decay
-# (session 10). See benchmarks/README.md.
+# (session 10). Session 16, on a faster day (6,339 steps): 5.13 / 2.35 deg, precision 0.844.
+# See benchmarks/README.md.
 model:
   tfmr:
     num_neighbors: 16
