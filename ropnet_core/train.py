@@ -38,6 +38,7 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import gc
 import hashlib
 import itertools
 import json
@@ -1001,10 +1002,18 @@ def train(config: ExperimentConfig, options: RunOptions,
         CheckpointError: ``last.pt`` cannot be resumed with this config.
     """
     distributed = _init_distributed(options.device)
+    trainer: _Trainer | None = None
     try:
-        return _Trainer(config, options, distributed, stop).run()
+        trainer = _Trainer(config, options, distributed, stop)
+        return trainer.run()
     finally:
         if distributed.owns_group:
+            # The DistributedDataParallel wrapper must be freed before its process group:
+            # one that outlives it is destroyed at interpreter exit, and gloo then aborts the
+            # process ("terminate called without an active exception"; 4-5 runs in 40 of a
+            # two-rank CPU job, none in 40 with the wrapper freed first).
+            trainer = None
+            gc.collect()
             dist.destroy_process_group()
 
 
