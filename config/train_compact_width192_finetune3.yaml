@@ -11,7 +11,9 @@
 # 4.16 / 1.67 deg mean / median, Error(t) 0.042, against 4.27 / 1.70 / 0.043; shipped as the
 # default checkpoint at the end of session 14 (model card, "Session 14 weights"). Session 15
 # ran it again on those weights (130 minutes, 4,843 steps): 4.05 / 1.59 deg held out, the
-# default checkpoint since (model card, "Session 15 weights").
+# default checkpoint in sessions 15 and 16 (model card, "Session 15 weights"). Session 17 ran
+# a fifth cycle (45 minutes at one thread, then resumed for 58 at two; 7,784 steps): 3.96 /
+# 1.50 deg held out, the default checkpoint since (model card, "Session 17 weights").
 model:
   tfmr:
     num_neighbors: 16
