@@ -148,6 +148,12 @@ class TrainConfig:
     run the learning rate falls linearly from the schedule's value to zero. The run's length is
     this invocation's ``--time-budget-min`` when one is given (rank 0's clock, so a resumed run
     decays again at the end of its own budget), else ``--max-steps``, else ``epochs``."""
+    ema_decay: float = 0.0
+    """Exponential moving average of the weights (not in the paper; 0 = off): after every
+    optimiser step ``ema = d * ema + (1 - d) * weights`` with ``d = min(ema_decay,
+    (1 + n) / (10 + n))`` after ``n`` updates. The average is validated beside the weights
+    (``ema_*`` columns of ``val_log.csv``) and written as ``last_ema.pt``; it never feeds back
+    into training."""
 
 
 _T = TypeVar('_T')

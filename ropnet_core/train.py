@@ -129,7 +129,13 @@ curriculum, logging)."""
 VAL_FIELDS = ('epoch', 'global_step', 'train_loss', 'count', 'error_r_mean', 'error_r_median',
               'error_t_mean', 'error_t_median', 'mae_r_mean', 'mae_t_mean', 'recall_1deg',
               'recall_5deg', 'overlap_precision_cg', 'overlap_recall_cg',
-              'overlap_precision_tfmr', 'overlap_recall_tfmr', 'time_s_mean', 'lr')
+              'overlap_precision_tfmr', 'overlap_recall_tfmr', 'time_s_mean', 'lr',
+              'ema_error_r_mean', 'ema_error_r_median', 'ema_error_t_mean',
+              'ema_overlap_precision_cg')
+"""Columns of ``val_log.csv``: the validation metrics of the weights, then (``ema_*``, empty
+when ``train.ema_decay`` is 0) those of their moving average."""
+EMA_NAME = 'last_ema.pt'
+"""Weights-only checkpoint of the moving average, written beside ``last.pt``."""
 
 
 @dataclass(frozen=True)
@@ -464,6 +470,56 @@ class _CsvLog:
         self.handle.close()
 
 
+class _WeightAverage:
+    """Exponential moving average of a network's parameters (``train.ema_decay``).
+
+    The average is kept in fp32 on the network's device; :meth:`model` returns an eager
+    :class:`ROPNet` that holds it (for validation and ``last_ema.pt``).
+    """
+
+    def __init__(self, model: ROPNet, decay: float) -> None:
+        self.source = model
+        self.decay = decay
+        self.updates = 0
+        self.names = [name for name, _ in model.named_parameters()]
+        self.params = [p for _, p in model.named_parameters()]
+        self.average = [p.detach().clone().float() for p in self.params]
+        self._model: ROPNet | None = None
+
+    def update(self) -> None:
+        """Move the average towards the current weights (after an optimiser step)."""
+        decay = min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
+        with torch.no_grad():
+            torch._foreach_lerp_(self.average, [p.detach().float() for p in self.params],
+                                 1.0 - decay)
+        self.updates += 1
+
+    def model(self) -> ROPNet:
+        """An eager network holding the average (buffers copied from the source)."""
+        if self._model is None:
+            self._model = ROPNet(self.source.config).to(self.average[0].device)
+        state = dict(self.source.state_dict())
+        state.update(zip(self.names, self.average))
+        self._model.load_state_dict(state)
+        return self._model
+
+    def state_dict(self) -> dict[str, Any]:
+        return {'updates': self.updates, 'decay': self.decay,
+                'average': {name: t.detach().cpu().clone()
+                            for name, t in zip(self.names, self.average)}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        stored = state['average']
+        missing = sorted(set(self.names) - set(stored))
+        if missing:
+            raise CheckpointError(f'the stored moving average lacks {len(missing)} parameters '
+                                  f'(first: {missing[0]})')
+        with torch.no_grad():
+            for name, tensor in zip(self.names, self.average):
+                tensor.copy_(stored[name])
+        self.updates = int(state['updates'])
+
+
 # -- the trainer ------------------------------------------------------------------------------
 
 class _Trainer:
@@ -498,6 +554,8 @@ class _Trainer:
         if not 0.0 <= train_cfg.final_decay_fraction < 1.0:
             raise InputError('train.final_decay_fraction must be in [0, 1), got '
                              f'{train_cfg.final_decay_fraction}')
+        if not 0.0 <= train_cfg.ema_decay < 1.0:
+            raise InputError(f'train.ema_decay must be in [0, 1), got {train_cfg.ema_decay}')
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -530,6 +588,11 @@ class _Trainer:
             if self.dist.is_main:
                 LOG.info('new run initialised from the weights of %s', options.init_from)
         self.raw_model.to(self.device)
+        self.ema: _WeightAverage | None = None
+        if train_cfg.ema_decay > 0.0:
+            self.ema = _WeightAverage(self.raw_model, train_cfg.ema_decay)
+            if resume_state is not None and 'ema' in resume_state[1]:
+                self.ema.load_state_dict(resume_state[1]['ema'])
         if options.compile:
             compile_model(self.raw_model, self.device)
         self.model: torch.nn.Module = self.raw_model
@@ -796,6 +859,8 @@ class _Trainer:
             self.step_in_epoch += 1
             self.steps_this_run += 1
             losses = self._mean_over_ranks(result.losses)
+            if not result.skipped and self.ema is not None:
+                self.ema.update()
             if not result.skipped:
                 self.epoch_loss[0] += losses['total']
                 self.epoch_loss[1] += 1
@@ -846,14 +911,15 @@ class _Trainer:
             self.tb.add_scalar('train/lr', lr, self.global_step)
             self.tb.add_scalar('train/grad_norm', result.grad_norm, self.global_step)
 
-    def _validate(self) -> dict[str, float]:
-        """The paper's metrics on the validation pairs; every rank takes part, all get them."""
+    def _validate(self, model: ROPNet) -> dict[str, float]:
+        """The paper's metrics of ``model`` on the validation pairs; every rank takes part, all
+        get them."""
         assert self.val_set is not None
         loader = DataLoader(self.val_set, batch_size=self.config.train.batch_size,
                             shuffle=False, num_workers=self.options.workers,
                             generator=torch.Generator().manual_seed(VALIDATION_SEED),
                             worker_init_fn=_background_worker)
-        local = predict(self.raw_model, loader, self.device, bf16=self.config.train.bf16)
+        local = predict(model, loader, self.device, bf16=self.config.train.bf16)
         self.model.train()
         if self.dist.enabled:
             parts: list[Any] = [None] * self.dist.world_size
@@ -862,7 +928,11 @@ class _Trainer:
         return summarise_predictions(local)
 
     def _end_epoch(self) -> None:
-        metrics = self._validate() if self.val_set is not None else {}
+        metrics = self._validate(self.raw_model) if self.val_set is not None else {}
+        ema_metrics: dict[str, float] = {}
+        if self.val_set is not None and self.ema is not None:
+            ema_metrics = {f'ema_{name}': value
+                           for name, value in self._validate(self.ema.model()).items()}
         train_loss = self.epoch_loss[0] / max(1, self.epoch_loss[1])
         lr = float(self.optimizer.param_groups[0]['lr'])
         finished = self.epoch
@@ -876,13 +946,13 @@ class _Trainer:
         self.last_val = metrics
         if self.dist.is_main:
             row = {'epoch': finished, 'global_step': self.global_step,
-                   'train_loss': train_loss, 'lr': lr, **metrics}
+                   'train_loss': train_loss, 'lr': lr, **metrics, **ema_metrics}
             assert self.val_log is not None
             self.val_log.write(row)
             self.val_log.flush()
             if self.tb is not None:
                 self.tb.add_scalar('train/epoch_loss', train_loss, self.global_step)
-                for name, value in metrics.items():
+                for name, value in {**metrics, **ema_metrics}.items():
                     self.tb.add_scalar(f'val/{name}', value, self.global_step)
             if metrics:
                 LOG.info('epoch %d: loss %.4f, val Error(R) %.3f deg (median %.3f), Error(t) '
@@ -892,6 +962,12 @@ class _Trainer:
                          metrics['overlap_precision_cg'], ' (best)' if improved else '')
             else:
                 LOG.info('epoch %d: loss %.4f', finished, train_loss)
+            if ema_metrics:
+                LOG.info('epoch %d: moving average of the weights: val Error(R) %.3f deg '
+                         '(median %.3f), Error(t) %.4f, overlap precision CG %.3f', finished,
+                         ema_metrics['ema_error_r_mean'], ema_metrics['ema_error_r_median'],
+                         ema_metrics['ema_error_t_mean'],
+                         ema_metrics['ema_overlap_precision_cg'])
         self._save(best=improved)
 
     def _save(self, best: bool) -> None:
@@ -918,9 +994,17 @@ class _Trainer:
             'epoch_loss_count': self.epoch_loss[1],
             'rng': rng,
         }
+        if self.ema is not None:
+            extra['ema'] = self.ema.state_dict()
         save_checkpoint(self.last_path, self.raw_model, extra)
         if best:
             save_checkpoint(self.best_path, self.raw_model, extra)
+        if self.ema is not None:
+            save_checkpoint(self.run_dir / EMA_NAME, self.ema.model(),
+                            {'kind': 'ropnet-weights', 'config': extra['config'],
+                             'epoch': self.epoch, 'global_step': self.global_step,
+                             'ema_decay': self.ema.decay, 'ema_updates': self.ema.updates,
+                             'source': str(self.last_path)})
         for log in (self.train_log, self.val_log):
             if log is not None:
                 log.flush()

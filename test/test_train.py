@@ -369,6 +369,59 @@ def test_final_decay_fraction_outside_zero_to_one_is_refused(tmp_path: Path,
         train(config, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
 
 
+def test_weight_average_follows_the_warmed_up_decay() -> None:
+    model = ROPNet(TINY_MODEL)
+    first = [p.detach().clone() for p in model.parameters()]
+    average = train_module._WeightAverage(model, decay=0.5)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    average.update()  # decay min(0.5, 1 / 10)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    average.update()  # decay min(0.5, 2 / 11)
+    held = dict(average.model().named_parameters())
+    for (name, p), start in zip(model.named_parameters(), first):
+        after_one = 0.1 * start + 0.9 * (start + 1.0)
+        expected = 2 / 11 * after_one + 9 / 11 * (start + 2.0)
+        assert torch.allclose(held[name], expected, atol=1e-6), name
+    assert average.updates == 2
+
+
+def test_moving_average_is_validated_written_and_resumed_exactly(tmp_path: Path,
+                                                                 dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'ema_decay': 0.9}})
+    train(config, options(tmp_path / 'whole', dataset, max_steps=4))
+    train(config, options(tmp_path / 'split', dataset, max_steps=2))
+    train(config, options(tmp_path / 'split', dataset, max_steps=4, resume=True))
+
+    rows = read_csv(tmp_path / 'whole' / 'val_log.csv')
+    assert len(rows) == 1 and 0.0 <= float(rows[0]['ema_error_r_mean']) <= 180.0
+    assert 0.0 <= float(rows[0]['ema_overlap_precision_cg']) <= 1.0
+    average = load_model(tmp_path / 'whole' / 'last_ema.pt')
+    weights = load_model(tmp_path / 'whole' / 'last.pt')
+    assert weights_digest(average) != weights_digest(weights)
+    # The average is part of the training state: a resumed run ends with the same one.
+    assert weights_digest(load_model(tmp_path / 'split' / 'last_ema.pt')) == \
+        weights_digest(average)
+    _, _, extra = load_checkpoint(tmp_path / 'whole' / 'last_ema.pt')
+    assert (extra['global_step'], extra['ema_updates']) == (4, 4)
+
+
+def test_no_moving_average_leaves_its_columns_empty(tmp_path: Path, dataset: Path) -> None:
+    train(TINY, options(tmp_path / 'run', dataset, max_steps=3))
+    rows = read_csv(tmp_path / 'run' / 'val_log.csv')
+    assert rows[0]['ema_error_r_mean'] == ''
+    assert not (tmp_path / 'run' / 'last_ema.pt').exists()
+
+
+def test_ema_decay_outside_zero_to_one_is_refused(tmp_path: Path, dataset: Path) -> None:
+    config = merge_config(TINY, {'train': {'ema_decay': 1.0}})
+    with pytest.raises(InputError, match='ema_decay'):
+        train(config, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
+
+
 def test_rotation_curriculum_reposes_the_source_with_a_smaller_rotation(dataset: Path) -> None:
     shapes = load_split(dataset, 'train')
     pairs = PairDataset(shapes, dataclasses.replace(TINY.pairs, noise=False), train=False)
