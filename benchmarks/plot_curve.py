@@ -3,7 +3,8 @@
 Reads each run folder's ``train_log.csv`` (per-step times) and ``val_log.csv`` (per-epoch
 validation) and draws validation Error(R) mean and median and the CG head's overlap precision
 against the minutes spent in training steps (validation and checkpoint writing excluded), with
-issue 9's 60-minute targets as dashed lines. Also prints the points as a table.
+issue 9's 60-minute targets as dashed lines. A run trained with ``train.ema_decay`` gets a
+second curve, ``(moving average)``, from the ``ema_*`` columns. Also prints the points as a table.
 
     python benchmarks/plot_curve.py runs/scratch3 --output runs/figures/s5/curve.png
 """
@@ -46,8 +47,9 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def curve(run_dir: Path) -> list[CurvePoint]:
-    """The validation points of ``run_dir``, in training order."""
+def curve(run_dir: Path, prefix: str = '') -> list[CurvePoint]:
+    """The validation points of ``run_dir``, in training order; ``prefix='ema_'`` reads those
+    of the moving average of the weights (none when the run kept no average)."""
     steps = read_rows(run_dir / 'train_log.csv')
     elapsed: dict[int, float] = {}
     total = 0.0
@@ -57,11 +59,11 @@ def curve(run_dir: Path) -> list[CurvePoint]:
     points = []
     for row in read_rows(run_dir / 'val_log.csv'):
         step = int(row['global_step'])
-        if step not in elapsed or not row.get('error_r_mean'):
+        if step not in elapsed or not row.get(f'{prefix}error_r_mean'):
             continue
-        points.append(CurvePoint(elapsed[step], step, float(row['error_r_mean']),
-                                 float(row['error_r_median']),
-                                 float(row['overlap_precision_cg'])))
+        points.append(CurvePoint(elapsed[step], step, float(row[f'{prefix}error_r_mean']),
+                                 float(row[f'{prefix}error_r_median']),
+                                 float(row[f'{prefix}overlap_precision_cg'])))
     return points
 
 
@@ -103,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--output', type=Path, default=Path('runs/figures/curve.png'),
                         help='PNG to write')
     args = parser.parse_args(argv)
-    curves = {str(run): curve(run) for run in args.runs}
+    curves: dict[str, list[CurvePoint]] = {}
+    for run in args.runs:
+        curves[str(run)] = curve(run)
+        if average := curve(run, prefix='ema_'):
+            curves[f'{run} (moving average)'] = average
     for label, points in curves.items():
         print(f'{label}:\n  minutes   step   Error(R) mean  median   CG precision')
         for p in points:
