@@ -13,7 +13,10 @@
 # ran it again on those weights (130 minutes, 4,843 steps): 4.05 / 1.59 deg held out, the
 # default checkpoint in sessions 15 and 16 (model card, "Session 15 weights"). Session 17 ran
 # a fifth cycle (45 minutes at one thread, then resumed for 58 at two; 7,784 steps): 3.96 /
-# 1.50 deg held out, the default checkpoint since (model card, "Session 17 weights").
+# 1.50 deg held out, the default checkpoint in session 17 (model card, "Session 17 weights").
+# Session 18 ran a sixth (train_compact_width192_finetune3_ema.yaml: this config plus a moving
+# average of the weights; 80 minutes alone at two threads, 7,489 steps): 3.87 / 1.45 deg held
+# out, the default checkpoint since (model card, "Session 18 weights").
 model:
   tfmr:
     num_neighbors: 16
