@@ -5,7 +5,7 @@
 # of config/train_compact_width192_wsd.yaml with the same seed.
 # Measured (session 18): 60 minutes from scratch alone, 6,045 steps; on the 448 held-out pairs
 # (TO, noise) the weights 5.15 / 2.44 deg and the average 5.17 / 2.38 deg mean / median. The
-# average leads by 0.3-0.7 deg while the rate is flat; the final decay catches it up. See
+# average leads by 0.3-1.0 deg while the rate is flat; the final decay catches it up. See
 # benchmarks/README.md.
 model:
   tfmr:

@@ -115,6 +115,8 @@ __all__ = [
 LOG = logging.getLogger('ropnet_core.train')
 
 STATE_KIND = 'ropnet-train-state'
+WEIGHTS_KIND = 'ropnet-weights'
+"""``extra['kind']`` of a weights-only checkpoint (:func:`export_weights`, ``last_ema.pt``)."""
 VALIDATION_SEED = 20240
 """Seed of the fixed validation pairs, independent of the training seed so runs compare."""
 TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'points', 'rot_scale', 'total', 'fin', 'init', 'ol',
@@ -473,7 +475,8 @@ class _CsvLog:
 class _WeightAverage:
     """Exponential moving average of a network's parameters (``train.ema_decay``).
 
-    The average is kept in fp32 on the network's device; :meth:`model` returns an eager
+    The average is kept in the parameters' dtype (fp32; bf16 autocast leaves them so) on the
+    network's device; :meth:`model` returns an eager
     :class:`ROPNet` that holds it (for validation and ``last_ema.pt``).
     """
 
@@ -483,15 +486,14 @@ class _WeightAverage:
         self.updates = 0
         self.names = [name for name, _ in model.named_parameters()]
         self.params = [p for _, p in model.named_parameters()]
-        self.average = [p.detach().clone().float() for p in self.params]
+        self.average = [p.detach().clone() for p in self.params]
         self._model: ROPNet | None = None
 
     def update(self) -> None:
         """Move the average towards the current weights (after an optimiser step)."""
         decay = min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
         with torch.no_grad():
-            torch._foreach_lerp_(self.average, [p.detach().float() for p in self.params],
-                                 1.0 - decay)
+            torch._foreach_lerp_(self.average, self.params, 1.0 - decay)
         self.updates += 1
 
     def model(self) -> ROPNet:
@@ -1001,7 +1003,7 @@ class _Trainer:
             save_checkpoint(self.best_path, self.raw_model, extra)
         if self.ema is not None:
             save_checkpoint(self.run_dir / EMA_NAME, self.ema.model(),
-                            {'kind': 'ropnet-weights', 'config': extra['config'],
+                            {'kind': WEIGHTS_KIND, 'config': extra['config'],
                              'epoch': self.epoch, 'global_step': self.global_step,
                              'ema_decay': self.ema.decay, 'ema_updates': self.ema.updates,
                              'source': str(self.last_path)})
@@ -1120,7 +1122,7 @@ def export_weights(checkpoint: str | os.PathLike[str], destination: str | os.Pat
     model.load_state_dict(state)
     kept = {key: extra[key] for key in ('config', 'epoch', 'global_step', 'best_error_r', 'val')
             if key in extra}
-    kept.update(kind='ropnet-weights', source=str(checkpoint))
+    kept.update(kind=WEIGHTS_KIND, source=str(checkpoint))
     return save_checkpoint(destination, model, kept, half=half)
 
 
