@@ -488,8 +488,17 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
                          f'got {shape}')
     if idx.dtype not in (torch.long, torch.int32):
         raise InputError(f'idx must be an integer tensor, got {idx.dtype}')
-    rows = torch.arange(points.shape[0], device=points.device).view(-1, *[1] * (idx.ndim - 1))
-    return points[rows, idx]
+    batch, n, channels = points.shape
+    # (Not inside torch.compile: the check would break the graph.)
+    if idx.numel() and not torch.compiler.is_compiling() and (
+            int(idx.min()) < 0 or int(idx.max()) >= n):
+        raise InputError(f'idx must lie in [0, {n}), got values in '
+                         f'[{int(idx.min())}, {int(idx.max())}]')
+    # One index_select of rows of the flattened (B * N, C) points: on a CPU many times faster
+    # than advanced indexing or torch.gather with an expanded index (MODEL_CARD.md, session 19).
+    offsets = torch.arange(batch, device=points.device).view(-1, *[1] * (idx.ndim - 1)) * n
+    flat = (idx.long() + offsets).reshape(-1)
+    return points.reshape(batch * n, channels).index_select(0, flat).view(*idx.shape, channels)
 
 
 def knn(query: Tensor, points: Tensor, k: int, search: str = 'auto') -> tuple[Tensor, Tensor]:

@@ -279,10 +279,7 @@ class PPFEmbedding(nn.Module):
         centre = F.linear(xyz, w_d, -self.first.bias)
         if torch.is_grad_enabled():
             return self._channels_first(per_point, centre, nbr_idx, ppf, w_p)
-        batch, n, k = nbr_idx.shape
-        channels = per_point.shape[-1]
-        flat_idx = nbr_idx.transpose(1, 2).reshape(batch, k * n, 1).expand(-1, -1, channels)
-        h = torch.gather(per_point, 1, flat_idx).view(batch, k, n, channels) - centre[:, None]
+        h = geometry.gather_points(per_point, nbr_idx.transpose(1, 2)) - centre[:, None]
         h = h + F.linear(ppf.to(h.dtype), w_p.to(h.dtype))
         h = F.relu(self._norm_rows(self.first_norm, h), inplace=True)
         for layer in self.rest:
@@ -360,29 +357,40 @@ class PointTransformer(nn.Module):
             OffsetAttention(c, max(1, c // config.qk_reduction), config.group_norm_groups)
             for _ in range(config.num_attention_blocks))
 
-    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
-                ppf: torch.Tensor) -> torch.Tensor:
+    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor, ppf: torch.Tensor,
+                unit: bool = True) -> torch.Tensor:
         """Per-point features of one cloud.
 
         Args:
             xyz: (B, N, 3) points in the current frame.
             nbr_idx: (B, N, k) neighbour indices.
             ppf: (B, k, N, 4) point pair features (:meth:`PPFEmbedding.point_pair_features`).
+            unit: L2-normalise the features in float32; False returns the blocks' outputs as
+                they are, in the compute dtype (bf16 under autocast).
 
         Returns:
-            (B, N, blocks * C) unit-length features, contiguous.
+            (B, N, blocks * C) features, contiguous; unit-length float32 when ``unit``.
         """
         x = self.input_proj(self.embedding(xyz, nbr_idx, ppf))
         outputs = []
         for block in self.blocks:
             x = block(x)
             outputs.append(x)
-        # Point-major before the norm: the concatenation writes the transposed blocks, the
-        # norm reduces the innermost dimension and the feature matching gathers whole rows
-        # (normalising the channels-first layout over its strided dimension cost twice as
-        # much on a CPU; MODEL_CARD.md, session 13).
-        features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2).float()
-        return F.normalize(features, dim=-1)
+        # Point-major: the concatenation writes the transposed blocks, the norm reduces the
+        # innermost dimension and the feature matching gathers whole rows (normalising the
+        # channels-first layout over its strided dimension cost twice as much on a CPU;
+        # MODEL_CARD.md, session 13).
+        features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2)
+        return F.normalize(features.float(), dim=-1) if unit else features
+
+
+def _inverse_norms(features: torch.Tensor) -> torch.Tensor:
+    """1 / max(|f|, 1e-12) of every row, as ``F.normalize`` divides, in float32. The norm is
+    accumulated in float32 and rounded to the features' dtype once (bf16 under autocast: the
+    same relative rounding, 2^-9, as the similarity's own), which spares a float32 copy of the
+    features. Args: (B, N, C). Returns: (B, N) float32."""
+    norms = torch.linalg.vector_norm(features, dim=-1).float()
+    return norms.clamp_min(1e-12).reciprocal()
 
 
 class ROPNet(nn.Module):
@@ -477,8 +485,20 @@ class ROPNet(nn.Module):
                 raise InputError(f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
                                  f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})')
         src_ppf = PPFEmbedding.point_pair_features(src_xyz, src_normals, src_nbrs)
-        tgt_feats = self.transformer(
-            tgt_xyz, tgt_nbrs, PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs))
+        tgt_ppf = PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs)
+        # Without gradients the features stay in the compute dtype and the similarity is scaled
+        # by their inverse norms afterwards: cos = (f_x . f_y) / (|f_x| |f_y|), the same matrix
+        # up to rounding without the float32 copies and divisions of the whole (N, blocks * C)
+        # features (the forward pass about 10 % faster on a CPU in bf16; MODEL_CARD.md, session
+        # 19). Training keeps the unit features, numerically as before.
+        scaled = not torch.is_grad_enabled()
+        if scaled:
+            tgt_feats = self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf, unit=False)
+            tgt_inv = _inverse_norms(tgt_feats)
+            # Columns once for every iteration's product (the matmul would copy them each time).
+            tgt_cols = tgt_feats.transpose(1, 2).contiguous()
+        else:
+            tgt_feats = self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf)
 
         # A shared target's features stay a batch of one (the similarity's matmul broadcasts);
         # its points are gathered per source.
@@ -488,17 +508,22 @@ class ROPNet(nn.Module):
         similarity = None
         representative = idx1
         for _ in range(num_iters):
-            # Transformer features of the currently transformed source X'.
+            # Transformer features of the currently transformed source X', then feature matching
+            # removal: top-N1 by O_X, then top-prob by best similarity.
             with _full_precision(src_xyz):
                 moved_xyz = geometry.transform_points((rot, trans), src_xyz)
-            src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
-
-            # Feature matching removal: top-N1 by O_X, then top-prob by best similarity.
-            sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)
+            if scaled:
+                src_feats = geometry.gather_points(
+                    self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), idx1)
+                sim1 = ((src_feats @ tgt_cols)
+                        * _inverse_norms(src_feats)[..., None] * tgt_inv[:, None])
+            else:
+                src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
+                sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)
             best = sim1.detach().amax(dim=-1)
             keep = best.topk(n2, dim=1).indices
             representative = torch.gather(idx1, 1, keep)
-            sim2 = torch.gather(sim1, 1, keep[..., None].expand(-1, -1, sim1.shape[-1]))
+            sim2 = geometry.gather_points(sim1, keep)
 
             # Top-k weighted correspondences in the complete target.
             weights, cols = sim2.topk(k, dim=-1)

@@ -406,6 +406,23 @@ def test_gather_points() -> None:
     torch.testing.assert_close(nested[1, 0, 2], points[1, 1])
     with pytest.raises(InputError, match='idx must be an integer tensor'):
         geo.gather_points(points, idx.float())
+    # The rows are gathered from the flattened batch, so an index past its own cloud must be
+    # refused rather than read from the next one.
+    for bad in (torch.tensor([[0, 5], [1, 1]]), torch.tensor([[0, 1], [-1, 1]])):
+        with pytest.raises(InputError, match=r'idx must lie in \[0, 5\)'):
+            geo.gather_points(points, bad)
+
+
+def test_gather_points_gradient_sums_repeated_indices() -> None:
+    points = torch.randn(2, 5, 3, requires_grad=True)
+    idx = torch.tensor([[4, 4, 0], [1, 2, 1]])
+    weights = torch.randn(2, 3, 3)
+    (geo.gather_points(points, idx) * weights).sum().backward()
+    expected = torch.zeros(2, 5, 3)
+    for b in range(2):
+        for m in range(3):
+            expected[b, idx[b, m]] += weights[b, m]
+    torch.testing.assert_close(points.grad, expected)
 
 
 # --------------------------------------------------------------------------------------------

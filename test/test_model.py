@@ -209,6 +209,32 @@ def test_precomputed_neighbours_give_the_same_output() -> None:
         model(batch['src'], batch['tgt'], neighbours=(nbrs[0][:, :10], nbrs[1]))
 
 
+def test_inference_similarity_scaled_by_norms_equals_unit_features() -> None:
+    """Without gradients the similarity is the product of the raw features scaled by their
+    inverse norms; with them, the product of unit features. Same matrix, same registration."""
+    torch.manual_seed(19)
+    model = ROPNet(SMALL).eval()
+    batch = make_batch(2, 64)
+    with torch.no_grad():
+        scaled = model(batch['src'], batch['tgt'])
+    with torch.enable_grad():
+        unit = model(batch['src'], batch['tgt'])
+    torch.testing.assert_close(scaled.T_target_source, unit.T_target_source.detach(),
+                               atol=1e-5, rtol=0)
+    assert torch.equal(scaled.representative_idx, unit.representative_idx)
+    with torch.no_grad():
+        nbrs, ppf = [], []
+        for cloud in (batch['src'], batch['tgt']):
+            nbrs.append(model.neighbours(cloud[..., :3]))
+            ppf.append(PPFEmbedding.point_pair_features(cloud[..., :3], cloud[..., 3:], nbrs[-1]))
+        raw = [model.transformer(c[..., :3], n, p, unit=False)
+               for c, n, p in zip((batch['src'], batch['tgt']), nbrs, ppf)]
+        units = [model.transformer(c[..., :3], n, p)
+                 for c, n, p in zip((batch['src'], batch['tgt']), nbrs, ppf)]
+    torch.testing.assert_close(units[0], F.normalize(raw[0], dim=-1))
+    torch.testing.assert_close(units[0].norm(dim=-1), torch.ones(2, 64))
+
+
 def test_a_shared_target_gives_what_its_copies_give() -> None:
     torch.manual_seed(17)
     model = ROPNet(SMALL).eval()
