@@ -16,7 +16,9 @@
 # 1.50 deg held out, the default checkpoint in session 17 (model card, "Session 17 weights").
 # Session 18 ran a sixth (train_compact_width192_finetune3_ema.yaml: this config plus a moving
 # average of the weights; 80 minutes alone at two threads, 7,489 steps): 3.87 / 1.45 deg held
-# out, the default checkpoint since (model card, "Session 18 weights").
+# out, the default checkpoint in session 18 (model card, "Session 18 weights"). Session 19 ran a
+# seventh with this config (85 minutes alone at two threads, 7,483 steps): 3.88 / 1.43 deg held
+# out, the default checkpoint since (model card, "Session 19 weights").
 model:
   tfmr:
     num_neighbors: 16
