@@ -489,7 +489,7 @@ class ROPNet(nn.Module):
         # Without gradients the features stay in the compute dtype and the similarity is scaled
         # by their inverse norms afterwards: cos = (f_x . f_y) / (|f_x| |f_y|), the same matrix
         # up to rounding without the float32 copies and divisions of the whole (N, blocks * C)
-        # features (the forward pass about 10 % faster on a CPU in bf16; MODEL_CARD.md, session
+        # features (the forward pass about 8 % faster on a CPU in bf16; MODEL_CARD.md, session
         # 19). Training keeps the unit features, numerically as before.
         scaled = not torch.is_grad_enabled()
         if scaled:
