@@ -490,10 +490,10 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
         raise InputError(f'idx must be an integer tensor, got {idx.dtype}')
     batch, n, channels = points.shape
     # (Not inside torch.compile: the check would break the graph.)
-    if idx.numel() and not torch.compiler.is_compiling() and (
-            int(idx.min()) < 0 or int(idx.max()) >= n):
-        raise InputError(f'idx must lie in [0, {n}), got values in '
-                         f'[{int(idx.min())}, {int(idx.max())}]')
+    if idx.numel() and not torch.compiler.is_compiling():
+        low, high = (int(v) for v in torch.aminmax(idx))
+        if low < 0 or high >= n:
+            raise InputError(f'idx must lie in [0, {n}), got values in [{low}, {high}]')
     # One index_select of rows of the flattened (B * N, C) points: on a CPU many times faster
     # than advanced indexing or torch.gather with an expanded index (MODEL_CARD.md, session 19).
     offsets = torch.arange(batch, device=points.device).view(-1, *[1] * (idx.ndim - 1)) * n

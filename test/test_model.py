@@ -222,17 +222,14 @@ def test_inference_similarity_scaled_by_norms_equals_unit_features() -> None:
     torch.testing.assert_close(scaled.T_target_source, unit.T_target_source.detach(),
                                atol=1e-5, rtol=0)
     assert torch.equal(scaled.representative_idx, unit.representative_idx)
+    xyz, normals = batch['src'][..., :3], batch['src'][..., 3:]
     with torch.no_grad():
-        nbrs, ppf = [], []
-        for cloud in (batch['src'], batch['tgt']):
-            nbrs.append(model.neighbours(cloud[..., :3]))
-            ppf.append(PPFEmbedding.point_pair_features(cloud[..., :3], cloud[..., 3:], nbrs[-1]))
-        raw = [model.transformer(c[..., :3], n, p, unit=False)
-               for c, n, p in zip((batch['src'], batch['tgt']), nbrs, ppf)]
-        units = [model.transformer(c[..., :3], n, p)
-                 for c, n, p in zip((batch['src'], batch['tgt']), nbrs, ppf)]
-    torch.testing.assert_close(units[0], F.normalize(raw[0], dim=-1))
-    torch.testing.assert_close(units[0].norm(dim=-1), torch.ones(2, 64))
+        nbrs = model.neighbours(xyz)
+        ppf = PPFEmbedding.point_pair_features(xyz, normals, nbrs)
+        raw = model.transformer(xyz, nbrs, ppf, unit=False)
+        units = model.transformer(xyz, nbrs, ppf)
+    torch.testing.assert_close(units, F.normalize(raw, dim=-1))
+    torch.testing.assert_close(units.norm(dim=-1), torch.ones(2, 64))
 
 
 def test_a_shared_target_gives_what_its_copies_give() -> None:
