@@ -18,7 +18,9 @@
 # average of the weights; 80 minutes alone at two threads, 7,489 steps): 3.87 / 1.45 deg held
 # out, the default checkpoint in session 18 (model card, "Session 18 weights"). Session 19 ran a
 # seventh with this config (85 minutes alone at two threads, 7,483 steps): 3.88 / 1.43 deg held
-# out, the default checkpoint since (model card, "Session 19 weights").
+# out (model card, "Session 19 weights"). Session 20 ran an eighth with --seed 8 (new crops,
+# rotations and noise; 65 minutes alone, 7,473 steps): 3.74 / 1.39 deg held out, the default
+# checkpoint since (model card, "Session 20 weights").
 model:
   tfmr:
     num_neighbors: 16
