@@ -7,8 +7,8 @@
 # slower (3,899 steps), TO with noise on the 448 held-out pairs 5.35 / 2.50 deg mean / median,
 # CG overlap precision 0.843, against 5.48 / 2.43 deg after 5,766 steps without the decay
 # (session 10). Session 16, on a faster day (6,339 steps): 5.13 / 2.35 deg, precision 0.844.
-# Session 20, on a fast day with session 19's faster feature matching (6,999 steps): 4.997 / 2.04 deg,
-# precision 0.846, the 60-minute targets met (the mean by 0.003 deg).
+# Session 20, on a fast day with session 19's faster feature matching (6,999 steps): 4.997 /
+# 2.04 deg, precision 0.846, the 60-minute targets met (the mean by 0.003 deg).
 # See benchmarks/README.md.
 model:
   tfmr:
