@@ -17,7 +17,8 @@
    Registration on matched FPFH descriptors (:mod:`ropnet_core.global_registration`), refined
    the same way and kept only near enough to the network's estimate; and, last, the network's
    own estimates for copies of the source turned about its centre (one batch), refined the
-   same way;
+   same way, and where the pair would still be rejected for its fitness, copies turned
+   farther;
 4. check the result: a finite rigid motion with enough inliers on geometry that constrains all
    six degrees of freedom, else ``valid`` is False with the reason. No field is ever NaN.
 
@@ -246,6 +247,13 @@ class RegistrarConfig:
     """A turned copy's refined estimate replaces the current one when it explains more of the
     pair by more than this, its drift (``refine_drift_penalty``) counted from its own network
     estimate: it is a network estimate as much as the first one is."""
+    rescue_turn_deg: float = 60.0
+    """Where the registration would still be invalid for its fitness (below ``min_fitness``)
+    after every stage above, the network runs once more on ``network_turns`` copies of the
+    source turned this far (deg), and their estimates are refined and compared exactly as
+    those of ``network_turns`` (``candidate`` 'rescue'); 0 = off. The network is sometimes
+    40-60 deg off on a pair, out of reach of the 30 deg copies; only pairs that would
+    otherwise be rejected pay for it (MODEL_CARD.md, session 21)."""
     refine_features: bool = True
     """A candidate from matched surface descriptors, independent of the network's estimate:
     FPFH features of both dense clouds, nearest descriptors both ways filtered by FGR's tuple
@@ -359,6 +367,7 @@ class RegistrarConfig:
         integer('network_turn_candidates', 1)
         number('network_turn_deg', 0.0)
         number('network_turn_margin', 0.0)
+        number('rescue_turn_deg', 0.0)
         numbers('refine_features_radii_voxels', positive=True)
         if not isinstance(self.refine_features_matches, tuple) or not all(
                 m in FEATURE_MATCHES for m in self.refine_features_matches):
@@ -413,9 +422,10 @@ class Registration:
             ``fitness_distance_voxels`` of the target after alignment, in [0, 1].
         inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
         timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
-            ``refine``, ``total``; and ``features`` and ``network_turns``, the parts of
-            ``refine`` that computed the feature candidate and ran the network on the turned
-            copies of the source, when they ran.
+            ``refine``, ``total``; and ``features``, ``network_turns`` and ``rescue``, the
+            parts of ``refine`` that computed the feature candidate and ran the network on the
+            turned copies of the source (``network_turn_deg``, ``rescue_turn_deg``), when they
+            ran.
         valid: True when the transform is a finite rigid motion with enough inliers and the
             geometry is not degenerate.
         reason: why ``valid`` is False ('' otherwise).
@@ -424,12 +434,14 @@ class Registration:
             caller's guess, which had the higher fitness).
         restarted: True when one of the extra starts around that estimate
             (``refine_starts``, ``refine_turn_candidates``), the network's estimate from a
-            turned copy of the source (``network_turns``) or the feature candidate
-            (``refine_features``), refined, explained clearly more of the pair and replaced it.
+            turned copy of the source (``network_turns``, ``rescue_turn_deg``) or the feature
+            candidate (``refine_features``), refined, explained clearly more of the pair and
+            replaced it.
         candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
             ``'tight'`` (``start`` with the tight gate, ``refine_tight_corr_voxels``), ``'near'``
-            or ``'far'`` (an extra start), ``'network_turn'`` (a turned copy's network
-            estimate) or ``'features'`` (the feature candidate).
+            or ``'far'`` (an extra start), ``'network_turn'`` or ``'rescue'`` (the network's
+            estimate for a copy turned ``network_turn_deg`` or ``rescue_turn_deg``) or
+            ``'features'`` (the feature candidate).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
@@ -743,12 +755,23 @@ class Registrar:
                             score, restarted, winner = candidate_score, True, 'features'
                             explained = candidate_explained
                             T, fitness, rmse, information = refined
-                if cfg.network_turns and explained < cfg.refine_start_below_fitness:
+                # The network on turned copies of the source: 30 deg ones where the pair still
+                # fits poorly, then farther ones only where it would be rejected for its
+                # fitness. A copy's drift is counted from its own network estimate.
+                stages = ((cfg.network_turn_deg, 'network_turn', 'network_turns'),
+                          (cfg.rescue_turn_deg, 'rescue', 'rescue'))
+                for angle, kind, timing in stages:
+                    if kind == 'network_turn':
+                        wanted = explained < cfg.refine_start_below_fitness
+                    else:
+                        wanted = angle > 0 and fitness < cfg.min_fitness
+                    if not cfg.network_turns or not wanted:
+                        continue
                     tock = time.perf_counter()
                     chosen = self._best_distinct(
-                        src, tgt, icp_source, self.network_turn_estimates(src, tgt),
+                        src, tgt, icp_source, self.network_turn_estimates(src, tgt, angle),
                         cfg.network_turn_candidates, 2.0, apart_from=T_start)
-                    timings['network_turns'] = time.perf_counter() - tock
+                    timings[timing] = time.perf_counter() - tock
                     for candidate in chosen:
                         refined = self._refine(src, tgt, icp_subset, candidate)
                         candidate_explained = self._pair_fitness(src, tgt, refined[0],
@@ -756,7 +779,7 @@ class Registrar:
                         candidate_score = candidate_explained - cfg.refine_drift_penalty * \
                             _rotation_angle_deg(refined[0], candidate)
                         if candidate_score > score + cfg.network_turn_margin:
-                            score, restarted, winner = candidate_score, True, 'network_turn'
+                            score, restarted, winner = candidate_score, True, kind
                             explained = candidate_explained
                             T, fitness, rmse, information = refined
         else:
@@ -809,10 +832,11 @@ class Registrar:
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
 
-    def network_turn_estimates(self, source: PreparedCloud, target: PreparedCloud
-                               ) -> np.ndarray:
+    def network_turn_estimates(self, source: PreparedCloud, target: PreparedCloud,
+                               angle_deg: float | None = None) -> np.ndarray:
         """The network's estimates from ``network_turns`` copies of the source sample, each
-        turned by ``network_turn_deg`` about its centroid, in one batch.
+        turned by ``angle_deg`` (default ``network_turn_deg``) about its centroid, in one
+        batch.
 
         Returns:
             (H, 4, 4) rigid estimates of ``T_target_source`` (m), the turn undone; H may be
@@ -822,7 +846,8 @@ class Registrar:
         src, tgt, centre, scale = self.network_input(source, target)
         sample = src[0].double().cpu().numpy()
         turns = perturbed_starts(np.eye(4), sample[:, :3].mean(axis=0), cfg.network_turns,
-                                 np.deg2rad(cfg.network_turn_deg))[1:]  # (H, 4, 4)
+                                 np.deg2rad(cfg.network_turn_deg if angle_deg is None
+                                            else angle_deg))[1:]  # (H, 4, 4)
         rotations = turns[:, :3, :3]
         turned = np.concatenate([
             sample[None, :, :3] @ rotations.transpose(0, 2, 1) + turns[:, None, :3, 3],

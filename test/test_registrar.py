@@ -186,6 +186,7 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     ({'network_turn_candidates': 0}, 'network_turn_candidates'),
     ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
     ({'network_turn_margin': -0.1}, 'network_turn_margin'),
+    ({'rescue_turn_deg': -1.0}, 'rescue_turn_deg'),
     ({'refine_fitness_tolerance': -0.01}, 'refine_fitness_tolerance'),
     ({'refine_fitness_tolerance': 1.5}, 'refine_fitness_tolerance'),
     ({'voxel': 0.1}, 'unknown keys'),
@@ -900,12 +901,37 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     assert found.candidate == 'network_turn' and found.restarted and found.valid
     assert errors(found.T_target_source, T_gt)[0] < 1.0
     assert found.fitness > alone.fitness + 0.1 and found.timings_s['network_turns'] > 0.0
+    assert 'rescue' not in found.timings_s  # valid after the 30 deg copies: no farther ones
     np.testing.assert_allclose(found.T_coarse, alone.T_coarse, atol=1e-12)
     # With a margin no gain can reach, the turned copies change nothing.
     refused = Registrar(dataclasses.replace(NETWORK_TURNS_ONLY, network_turn_margin=1.0),
                         model=IcpNetwork()).register(source, target)
     assert refused.candidate == 'first' and not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
+
+
+def test_farther_copies_rescue_a_pair_that_would_be_rejected():
+    # The chair turned 100 deg about y: the stand-in network ends 80 deg off, no copy turned
+    # 30 deg reaches the right basin and the pair would be rejected for its fitness; the
+    # copies turned rescue_turn_deg (60 deg) do reach it.
+    source, target, T_gt = partial_noisy_pair('chair', 0)
+    turn = transform((0.0, 100.0, 0.0), (0.0, 0.0, 0.0))
+    source = np.c_[source[:, :3] @ turn[:3, :3].T, source[:, 3:] @ turn[:3, :3].T]
+    T_gt = T_gt @ np.linalg.inv(turn)
+    config = dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=0.0)
+    without = Registrar(config, model=IcpNetwork()).register(source, target)
+    assert errors(without.T_target_source, T_gt)[0] > 45.0 and not without.valid
+    assert without.fitness < config.min_fitness and 'rescue' not in without.timings_s
+    rescued = Registrar(NETWORK_TURNS_ONLY, model=IcpNetwork()).register(source, target)
+    assert NETWORK_TURNS_ONLY.rescue_turn_deg == 60.0
+    assert rescued.candidate == 'rescue' and rescued.restarted and rescued.valid
+    assert errors(rescued.T_target_source, T_gt)[0] < 1.0
+    assert rescued.fitness > config.min_fitness and rescued.timings_s['rescue'] > 0.0
+    # The copies are turned by rescue_turn_deg: at 30 deg they are the first copies again.
+    same = Registrar(dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=30.0),
+                     model=IcpNetwork()).register(source, target)
+    assert not same.valid and same.candidate == without.candidate
+    np.testing.assert_array_equal(same.T_target_source, without.T_target_source)
 
 
 # ------------------------------------------------------------------------------------------
