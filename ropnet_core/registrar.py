@@ -251,9 +251,10 @@ class RegistrarConfig:
     """Where the registration would still be invalid for its fitness (below ``min_fitness``)
     after every stage above, the network runs once more on ``network_turns`` copies of the
     source turned this far (deg), and their estimates are refined and compared exactly as
-    those of ``network_turns`` (``candidate`` 'rescue'); 0 = off. The network is sometimes
-    40-60 deg off on a pair, out of reach of the 30 deg copies; only pairs that would
-    otherwise be rejected pay for it (MODEL_CARD.md, session 21)."""
+    those of ``network_turns`` (``candidate`` 'rescue'), one winning only where it also brings
+    the fitness to ``min_fitness``; 0 = off. The network is sometimes 40-60 deg off on a pair,
+    out of reach of the 30 deg copies; only pairs that would otherwise be rejected pay for it
+    (MODEL_CARD.md, session 21)."""
     refine_features: bool = True
     """A candidate from matched surface descriptors, independent of the network's estimate:
     FPFH features of both dense clouds, nearest descriptors both ways filtered by FGR's tuple
@@ -778,7 +779,9 @@ class Registrar:
                                                                  refined[1])
                         candidate_score = candidate_explained - cfg.refine_drift_penalty * \
                             _rotation_angle_deg(refined[0], candidate)
-                        if candidate_score > score + cfg.network_turn_margin:
+                        # A rescue is of use only where it makes the pair acceptable.
+                        if candidate_score > score + cfg.network_turn_margin and (
+                                kind != 'rescue' or refined[1] >= cfg.min_fitness):
                             score, restarted, winner = candidate_score, True, kind
                             explained = candidate_explained
                             T, fitness, rmse, information = refined

@@ -932,6 +932,11 @@ def test_farther_copies_rescue_a_pair_that_would_be_rejected():
                      model=IcpNetwork()).register(source, target)
     assert not same.valid and same.candidate == without.candidate
     np.testing.assert_array_equal(same.T_target_source, without.T_target_source)
+    # A rescue that would leave the pair rejected changes nothing: here no pose reaches 0.9.
+    strict = dataclasses.replace(NETWORK_TURNS_ONLY, min_fitness=0.9)
+    kept = Registrar(strict, model=IcpNetwork()).register(source, target)
+    assert kept.timings_s['rescue'] > 0.0 and kept.candidate == without.candidate
+    np.testing.assert_array_equal(kept.T_target_source, without.T_target_source)
 
 
 # ------------------------------------------------------------------------------------------
