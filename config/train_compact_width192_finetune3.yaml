@@ -20,7 +20,8 @@
 # seventh with this config (85 minutes alone at two threads, 7,483 steps): 3.88 / 1.43 deg held
 # out (model card, "Session 19 weights"). Session 20 ran an eighth with --seed 8 (new crops,
 # rotations and noise; 65 minutes alone, 7,473 steps): 3.74 / 1.39 deg held out, the default
-# checkpoint since (model card, "Session 20 weights").
+# checkpoint since (model card, "Session 20 weights"). Session 21 ran a ninth with --seed 9 (95
+# minutes alone on a slow day, 5,236 steps): 3.85 / 1.39 deg held out, not shipped.
 model:
   tfmr:
     num_neighbors: 16
