@@ -252,9 +252,10 @@ class RegistrarConfig:
     after every stage above, the network runs once more on ``network_turns`` copies of the
     source turned this far (deg), and their estimates are refined and compared exactly as
     those of ``network_turns`` (``candidate`` 'rescue'), one winning only where it also brings
-    the fitness to ``min_fitness``; 0 = off. The network is sometimes 40-60 deg off on a pair,
-    out of reach of the 30 deg copies; only pairs that would otherwise be rejected pay for it
-    (MODEL_CARD.md, session 21)."""
+    the fitness to ``min_fitness``; 0 = off (equal to ``network_turn_deg``, it is skipped where
+    those copies already ran). The network is sometimes 40-60 deg off on a pair, out of reach
+    of the 30 deg copies; only pairs that would otherwise be rejected pay for it (MODEL_CARD.md,
+    session 21)."""
     refine_features: bool = True
     """A candidate from matched surface descriptors, independent of the network's estimate:
     FPFH features of both dense clouds, nearest descriptors both ways filtered by FGR's tuple
@@ -758,16 +759,19 @@ class Registrar:
                             T, fitness, rmse, information = refined
                 # The network on turned copies of the source: 30 deg ones where the pair still
                 # fits poorly, then farther ones only where it would be rejected for its
-                # fitness. A copy's drift is counted from its own network estimate.
+                # fitness (not again at an angle already run). A copy's drift is counted from
+                # its own network estimate.
                 stages = ((cfg.network_turn_deg, 'network_turn', 'network_turns'),
                           (cfg.rescue_turn_deg, 'rescue', 'rescue'))
+                turned: list[float] = []
                 for angle, kind, timing in stages:
                     if kind == 'network_turn':
                         wanted = explained < cfg.refine_start_below_fitness
                     else:
-                        wanted = angle > 0 and fitness < cfg.min_fitness
+                        wanted = angle > 0 and fitness < cfg.min_fitness and angle not in turned
                     if not cfg.network_turns or not wanted:
                         continue
+                    turned.append(angle)
                     tock = time.perf_counter()
                     chosen = self._best_distinct(
                         src, tgt, icp_source, self.network_turn_estimates(src, tgt, angle),
