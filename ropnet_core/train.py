@@ -50,7 +50,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -104,6 +104,7 @@ __all__ = [
     'TrainSummary',
     'build_parser',
     'config_from_args',
+    'average_weights',
     'export_weights',
     'load_yaml_overrides',
     'main',
@@ -1124,6 +1125,43 @@ def export_weights(checkpoint: str | os.PathLike[str], destination: str | os.Pat
             if key in extra}
     kept.update(kind=WEIGHTS_KIND, source=str(checkpoint))
     return save_checkpoint(destination, model, kept, half=half)
+
+
+def average_weights(checkpoints: Sequence[str | os.PathLike[str]],
+                    destination: str | os.PathLike[str], half: bool = True) -> Path:
+    """Weights-only checkpoint whose weights are the uniform mean of ``checkpoints``' (a soup).
+
+    Meant for runs that share one ancestor (fine-tuning cycles ``--init-from`` the same weights),
+    whose averages stay in one basin. Floating-point tensors are averaged in fp32; integer ones
+    (batch-norm step counters) are taken from the first checkpoint.
+
+    Args:
+        checkpoints: two or more checkpoints of one model config (training or weights-only).
+        destination: the file to write (atomically).
+        half: store the weights as fp16.
+
+    Raises:
+        InputError: fewer than two checkpoints.
+        CheckpointError: one is missing or unreadable, or their model configs differ.
+    """
+    if len(checkpoints) < 2:
+        raise InputError(f'averaging needs two or more checkpoints, got {len(checkpoints)}')
+    first_state, model_config, _ = load_checkpoint(checkpoints[0])
+    total = {k: v.clone() for k, v in first_state.items()}
+    for path in checkpoints[1:]:
+        state, config, _ = load_checkpoint(path)
+        if config != model_config:
+            raise CheckpointError(f'{path} has another model config than {checkpoints[0]}; '
+                                  'only checkpoints of one architecture can be averaged')
+        for key, value in total.items():
+            if value.is_floating_point():
+                value += state[key]
+    model = ROPNet(model_config)
+    model.load_state_dict({k: v / len(checkpoints) if v.is_floating_point() else v
+                           for k, v in total.items()})
+    extra = {'kind': WEIGHTS_KIND, 'source': ', '.join(str(p) for p in checkpoints),
+             'averaged': len(checkpoints)}
+    return save_checkpoint(destination, model, extra, half=half)
 
 
 # -- command line -----------------------------------------------------------------------------

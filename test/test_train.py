@@ -43,6 +43,7 @@ from ropnet_core.train import (
     ExperimentConfig,
     RunOptions,
     SignalStop,
+    average_weights,
     export_weights,
     final_decay_factor,
     load_yaml_overrides,
@@ -555,6 +556,34 @@ def test_export_weights_drops_the_training_state(tmp_path: Path, dataset: Path) 
     reference = load_model(tmp_path / 'run' / 'best.pt')
     for name, tensor in model.state_dict().items():
         assert torch.allclose(tensor, reference.state_dict()[name], rtol=1e-3, atol=1e-4)
+
+
+def test_average_weights_is_the_mean_of_the_checkpoints(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    first, second = ROPNet(TINY_MODEL), ROPNet(TINY_MODEL)
+    save_checkpoint(tmp_path / 'a.pt', first)
+    save_checkpoint(tmp_path / 'b.pt', second)
+    averaged = load_model(average_weights([tmp_path / 'a.pt', tmp_path / 'b.pt'],
+                                          tmp_path / 'soup.pt', half=False))
+    floats = [k for k, v in first.state_dict().items() if v.is_floating_point()]
+    assert any(not torch.equal(first.state_dict()[k], second.state_dict()[k]) for k in floats)
+    for key in floats:
+        expected = (first.state_dict()[key] + second.state_dict()[key]) / 2
+        assert torch.allclose(averaged.state_dict()[key], expected, atol=1e-6)
+    _, _, extra = load_checkpoint(tmp_path / 'soup.pt')
+    assert extra['averaged'] == 2
+
+
+def test_average_weights_refuses_one_checkpoint_or_two_architectures(tmp_path: Path) -> None:
+    save_checkpoint(tmp_path / 'a.pt', ROPNet(TINY_MODEL))
+    with pytest.raises(InputError, match='two or more'):
+        average_weights([tmp_path / 'a.pt'], tmp_path / 'soup.pt')
+    wider = dataclasses.replace(TINY_MODEL, tfmr=dataclasses.replace(TINY_MODEL.tfmr,
+                                                                     attention_channels=32))
+    save_checkpoint(tmp_path / 'b.pt', ROPNet(wider))
+    with pytest.raises(CheckpointError, match='another model config'):
+        average_weights([tmp_path / 'a.pt', tmp_path / 'b.pt'], tmp_path / 'soup.pt')
+    assert not (tmp_path / 'soup.pt').exists()
 
 
 def test_init_from_starts_a_fresh_run_from_trained_weights(tmp_path: Path,
