@@ -21,7 +21,10 @@
 # out (model card, "Session 19 weights"). Session 20 ran an eighth with --seed 8 (new crops,
 # rotations and noise; 65 minutes alone, 7,473 steps): 3.74 / 1.39 deg held out, the default
 # checkpoint since (model card, "Session 20 weights"). Session 21 ran a ninth with --seed 9 (95
-# minutes alone on a slow day, 5,236 steps): 3.85 / 1.39 deg held out, not shipped.
+# minutes alone on a slow day, 5,236 steps): 3.85 / 1.39 deg held out, not shipped. Session 22
+# ran a tenth with --seed 10 (110 minutes alone, 7,372 steps): 3.82 / 1.41 deg held out, and
+# the average of the packaged weights and the last two cycles (train.average_weights) 3.77 /
+# 1.32 deg; neither shipped (model card, "A tenth cycle and a three-way average").
 model:
   tfmr:
     num_neighbors: 16
