@@ -102,9 +102,9 @@ __all__ = [
     'RunOptions',
     'SignalStop',
     'TrainSummary',
+    'average_weights',
     'build_parser',
     'config_from_args',
-    'average_weights',
     'export_weights',
     'load_yaml_overrides',
     'main',
@@ -1132,8 +1132,8 @@ def average_weights(checkpoints: Sequence[str | os.PathLike[str]],
     """Weights-only checkpoint whose weights are the uniform mean of ``checkpoints``' (a soup).
 
     Meant for runs that share one ancestor (fine-tuning cycles ``--init-from`` the same weights),
-    whose averages stay in one basin. Floating-point tensors are averaged in fp32; integer ones
-    (batch-norm step counters) are taken from the first checkpoint.
+    whose averages stay in one basin. Floating-point tensors are averaged in fp32; integer ones,
+    if a config has any, are taken from the first checkpoint.
 
     Args:
         checkpoints: two or more checkpoints of one model config (training or weights-only).
