@@ -1142,23 +1142,20 @@ def average_weights(checkpoints: Sequence[str | os.PathLike[str]],
 
     Raises:
         InputError: fewer than two checkpoints.
-        CheckpointError: one is missing or unreadable, or their model configs differ.
+        CheckpointError: one is missing, unreadable or not a valid network (see
+            :func:`~ropnet_core.checkpoint.load_model`), or their model configs differ.
     """
     if len(checkpoints) < 2:
         raise InputError(f'averaging needs two or more checkpoints, got {len(checkpoints)}')
-    first_state, model_config, _ = load_checkpoint(checkpoints[0])
-    total = {k: v.clone() for k, v in first_state.items()}
-    for path in checkpoints[1:]:
-        state, config, _ = load_checkpoint(path)
-        if config != model_config:
+    models = [load_model(path) for path in checkpoints]
+    for path, other in zip(checkpoints[1:], models[1:]):
+        if other.config != models[0].config:
             raise CheckpointError(f'{path} has another model config than {checkpoints[0]}; '
                                   'only checkpoints of one architecture can be averaged')
-        for key, value in total.items():
-            if value.is_floating_point():
-                value += state[key]
-    model = ROPNet(model_config)
-    model.load_state_dict({k: v / len(checkpoints) if v.is_floating_point() else v
-                           for k, v in total.items()})
+    states = [m.state_dict() for m in models]
+    model = models[0]
+    model.load_state_dict({k: sum(s[k] for s in states) / len(states)
+                           if v.is_floating_point() else v for k, v in states[0].items()})
     extra = {'kind': WEIGHTS_KIND, 'source': ', '.join(str(p) for p in checkpoints),
              'averaged': len(checkpoints)}
     return save_checkpoint(destination, model, extra, half=half)
