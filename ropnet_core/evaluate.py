@@ -11,7 +11,9 @@ Two inputs:
 It prints Error(R), Error(t), MAE(R), MAE(t) (means, as in the paper's tables) with the medians
 of the isotropic errors, recall at 1 and 5 degrees, the overlap precision and recall (d = 0.05)
 of the CG head and of TFMR where labels exist, and the per-pair latency of the forward pass
-(batch size 1 by default, after an untimed warm-up). ``--output PRED.npz`` writes ``T_pred``
+(batch size 1 by default, after an untimed warm-up). On a dataset split, ``--by-category``
+adds the registration metrics of each category (which families carry the mean).
+``--output PRED.npz`` writes ``T_pred``
 (P, 4, 4), mapping each source into its target, and ``time_s`` (P,), in input order;
 ``--json PATH`` writes the summary. Missing or malformed files give a message and exit status 2.
 """
@@ -48,24 +50,28 @@ from ropnet_core.engine import (
     summarise_predictions,
 )
 from ropnet_core.errors import InputError, RopnetError
+from ropnet_core.metrics import registration_errors, summarise
 from ropnet_core.model import ROPNet
 
 __all__ = [
     'build_parser',
     'evaluate',
-    'format_table',
+    'format_category_table',
     'main',
+    'summarise_by_category',
     'write_predictions',
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class _PairSource:
-    """Batches of pairs plus a one-line description for the table header."""
+    """Batches of pairs plus a one-line description for the table header and, for a dataset
+    split, each pair's category name (input order)."""
 
     batches: Iterable[Mapping[str, Any]]
     first_batch: Mapping[str, Any]
     description: str
+    categories: list[str] | None = None
 
 
 def _with_normals(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
@@ -105,10 +111,12 @@ def _split_source(args: argparse.Namespace) -> _PairSource:
                         shuffle=False, num_workers=args.workers,
                         generator=torch.Generator().manual_seed(args.seed))
     first = next(iter(DataLoader(Subset(dataset, [0]), batch_size=1)))
+    # PairDataset draws pair i from shape i mod S.
+    pair_categories = [shapes.names[int(shapes.labels[i % len(shapes)])] for i in range(count)]
     description = (f'{count} pairs of {root} ({args.partition}, '
                    f'{"unseen categories" if args.unseen else "all categories"}, '
                    f'{args.symmetric}, {"noise" if args.noise else "clean"})')
-    return _PairSource(loader, first, description)
+    return _PairSource(loader, first, description, pair_categories)
 
 
 def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.device,
@@ -146,6 +154,55 @@ def write_predictions(path: str | os.PathLike[str], predictions: Predictions) ->
     with atomic_open(path) as handle:
         np.savez(handle, T_pred=predictions.T_pred, time_s=predictions.time_s)
     return path
+
+
+def summarise_by_category(predictions: Predictions, categories: list[str]
+                          ) -> dict[str, dict[str, float]]:
+    """The registration metrics of :func:`ropnet_core.metrics.summarise` per category.
+
+    Args:
+        predictions: with ground truth, P pairs.
+        categories: P category names, the pairs' categories in input order.
+
+    Returns:
+        One summary per category, in order of first appearance.
+
+    Raises:
+        InputError: no ground truth, or not one category per prediction.
+    """
+    if predictions.T_gt is None:
+        raise InputError('per-category metrics need ground-truth transforms (T_gt)')
+    if len(categories) != len(predictions):
+        raise InputError(f'{len(categories)} categories for {len(predictions)} predictions')
+    errors = registration_errors(torch.from_numpy(predictions.T_pred),
+                                 torch.from_numpy(predictions.T_gt))
+    names = np.asarray(categories)
+    result = {}
+    for name in dict.fromkeys(categories):
+        mask = torch.from_numpy(names == name)
+        result[name] = summarise(dataclasses.replace(
+            errors, **{field.name: getattr(errors, field.name)[mask]
+                       for field in dataclasses.fields(errors)}))
+    return result
+
+
+def format_category_table(by_category: Mapping[str, Mapping[str, float]]) -> str:
+    """One row per category: pairs, Error(R) mean and median, Error(t) mean, recall at 5 deg."""
+    header = (f'{"category":16}{"pairs":>6}{"Error(R)":>10}{"median":>9}{"Error(t)":>10}'
+              f'{"< 5 deg":>9}')
+    lines = [header]
+    for name, row in by_category.items():
+        lines.append(f'{name:16}{int(row["count"]):6d}{row["error_r_mean"]:10.3f}'
+                     f'{row["error_r_median"]:9.3f}{row["error_t_mean"]:10.4f}'
+                     f'{100 * row["recall_5deg"]:8.1f}%')
+    return '\n'.join(lines)
+
+
+def _finite_or_none(value: Any) -> Any:
+    """JSON has no NaN or infinity: such floats become null, also inside nested mappings."""
+    if isinstance(value, Mapping):
+        return {key: _finite_or_none(item) for key, item in value.items()}
+    return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
 def _cell(summary: Mapping[str, float], key: str, digits: int) -> str:
@@ -225,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--workers', type=int, default=0, help='DataLoader workers')
     parser.add_argument('--bf16', action='store_true', help='bfloat16 autocast')
     parser.add_argument('--warmup', type=int, default=1, help='untimed forward passes first')
+    parser.add_argument('--by-category', action='store_true',
+                        help='with --data: also the metrics of each category')
     parser.add_argument('--output', type=Path, default=None,
                         help='write T_pred (P, 4, 4) and time_s (P,) to this NPZ')
     parser.add_argument('--json', type=Path, default=None,
@@ -238,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.workers < 0 or args.warmup < 0:
         parser.error('--workers and --warmup must be >= 0')
+    if args.by_category and args.pairs is not None:
+        parser.error('--by-category needs a dataset split (--data): a pairs file names no '
+                     'categories')
     try:
         device = resolve_device(args.device)
         model = load_model(args.checkpoint, device=device)
@@ -248,19 +310,21 @@ def main(argv: list[str] | None = None) -> int:
         predictions = evaluate(model, source.batches, device, num_iters=args.iters,
                                bf16=args.bf16, warmup=args.warmup,
                                warmup_batch=source.first_batch)
-        summary = summarise_predictions(predictions)
+        summary: dict[str, Any] = dict(summarise_predictions(predictions))
+        if args.by_category and source.categories is not None:
+            summary['by_category'] = summarise_by_category(predictions, source.categories)
         checkpoint = args.checkpoint or default_checkpoint_path()
         iters = args.iters or model.config.tfmr.iters_test
         print(format_table(summary, f'{source.description}\ncheckpoint {checkpoint}, '
                                     f'{iters} TFMR iterations, {device}, batch size '
                                     f'{args.batch_size}'))
+        if 'by_category' in summary:
+            print(format_category_table(summary['by_category']))
         if args.output is not None:
             write_predictions(args.output, predictions)
             print(f'predictions written to {args.output}')
         if args.json is not None:
-            record = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
-                      for k, v in summary.items()}
-            text = json.dumps(record, indent=2) + '\n'
+            text = json.dumps(_finite_or_none(summary), indent=2) + '\n'
             if str(args.json) == '-':
                 sys.stdout.write(text)
             else:

@@ -15,7 +15,8 @@ from ropnet_core.checkpoint import save_checkpoint
 from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset, save_pairs
 from ropnet_core.engine import Predictions, summarise_predictions
-from ropnet_core.evaluate import format_table, main
+from ropnet_core.errors import InputError
+from ropnet_core.evaluate import format_table, main, summarise_by_category
 from ropnet_core.model import ROPNet
 
 
@@ -146,6 +147,50 @@ def test_eval_on_a_dataset_split(tmp_path: Path, checkpoint: Path, dataset: Path
     summary = json.loads(summary_path.read_text())
     assert summary['count'] == 3
     assert 0.0 <= summary['overlap_precision_cg'] <= 1.0
+
+
+def test_summary_by_category_scores_each_category_alone() -> None:
+    turned = np.eye(4)
+    turned[:3, :3] = Rotation.from_euler('z', 10.0, degrees=True).as_matrix()
+    shifted = np.eye(4)
+    shifted[:3, 3] = [0.0, 0.3, 0.4]
+    predictions = Predictions(T_pred=np.stack([turned, np.eye(4), turned, shifted]),
+                              time_s=np.zeros(4), T_gt=np.stack([np.eye(4)] * 4))
+    by_category = summarise_by_category(predictions, ['cup', 'sofa', 'cup', 'sofa'])
+    assert list(by_category) == ['cup', 'sofa']
+    assert by_category['cup']['count'] == 2
+    assert by_category['cup']['error_r_mean'] == pytest.approx(10.0, abs=1e-6)
+    assert by_category['cup']['error_t_mean'] == pytest.approx(0.0, abs=1e-9)
+    assert by_category['sofa']['error_r_mean'] == pytest.approx(0.0, abs=1e-4)
+    assert by_category['sofa']['error_t_mean'] == pytest.approx(0.25)
+    with pytest.raises(InputError, match='3 categories for 4 predictions'):
+        summarise_by_category(predictions, ['cup', 'sofa', 'cup'])
+    with pytest.raises(InputError, match='ground-truth'):
+        summarise_by_category(Predictions(T_pred=predictions.T_pred, time_s=np.zeros(4)),
+                              ['cup'] * 4)
+
+
+def test_eval_by_category_on_a_split_adds_up_to_the_whole(
+        tmp_path: Path, checkpoint: Path, dataset: Path, pairs_file: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    summary_path = tmp_path / 'summary.json'
+    assert main(['--checkpoint', str(checkpoint), '--data', str(dataset), '--count', '4',
+                 '--num-points', '64', '--iters', '1', '--batch-size', '3', '--device', 'cpu',
+                 '--by-category', '--json', str(summary_path)]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads(summary_path.read_text())
+    by_category = summary['by_category']
+    names = load_split(dataset, 'test').names
+    assert set(by_category) == {names[2], names[3]}
+    assert all(name in printed for name in by_category)
+    assert sum(row['count'] for row in by_category.values()) == summary['count'] == 4
+    weighted = sum(row['count'] * row['error_r_mean'] for row in by_category.values()) / 4
+    assert weighted == pytest.approx(summary['error_r_mean'])
+
+    with pytest.raises(SystemExit) as usage:
+        main(['--checkpoint', str(checkpoint), '--pairs', str(pairs_file), '--by-category'])
+    assert usage.value.code == 2
+    assert '--by-category needs a dataset split' in capsys.readouterr().err
 
 
 def test_missing_and_malformed_inputs_fail_clearly(tmp_path: Path, checkpoint: Path,
