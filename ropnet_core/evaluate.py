@@ -12,7 +12,8 @@ It prints Error(R), Error(t), MAE(R), MAE(t) (means, as in the paper's tables) w
 of the isotropic errors, recall at 1 and 5 degrees, the overlap precision and recall (d = 0.05)
 of the CG head and of TFMR where labels exist, and the per-pair latency of the forward pass
 (batch size 1 by default, after an untimed warm-up). On a dataset split, ``--by-category``
-adds the registration metrics of each category (which families carry the mean).
+adds the registration metrics of each category (which families carry the mean) and, for the
+symmetric ones, Error(R) left after the best turn about their axis (+y), which no method can see.
 ``--output PRED.npz`` writes ``T_pred``
 (P, 4, 4), mapping each source into its target, and ``time_s`` (P,), in input order;
 ``--json PATH`` writes the summary. Missing or malformed files give a message and exit status 2.
@@ -26,7 +27,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ from ropnet_core.engine import (
     summarise_predictions,
 )
 from ropnet_core.errors import InputError, RopnetError
-from ropnet_core.metrics import registration_errors, summarise
+from ropnet_core.metrics import registration_errors, rotation_error_about_axis, summarise
 from ropnet_core.model import ROPNet
 
 __all__ = [
@@ -66,12 +67,13 @@ __all__ = [
 @dataclasses.dataclass(frozen=True)
 class _PairSource:
     """Batches of pairs plus a one-line description for the table header and, for a dataset
-    split, each pair's category name (input order)."""
+    split, each pair's category name (input order) and the names of the symmetric ones."""
 
     batches: Iterable[Mapping[str, Any]]
     first_batch: Mapping[str, Any]
     description: str
     categories: list[str] | None = None
+    symmetric: frozenset[str] = frozenset()
 
 
 def _with_normals(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
@@ -113,10 +115,12 @@ def _split_source(args: argparse.Namespace) -> _PairSource:
     first = next(iter(DataLoader(Subset(dataset, [0]), batch_size=1)))
     # PairDataset draws pair i from shape i mod S.
     pair_categories = [shapes.names[int(shapes.labels[i % len(shapes)])] for i in range(count)]
+    symmetric = frozenset(shapes.names[int(label)]
+                          for label in np.unique(shapes.labels[shapes.symmetric_mask]))
     description = (f'{count} pairs of {root} ({args.partition}, '
                    f'{"unseen categories" if args.unseen else "all categories"}, '
                    f'{args.symmetric}, {"noise" if args.noise else "clean"})')
-    return _PairSource(loader, first, description, pair_categories)
+    return _PairSource(loader, first, description, pair_categories, symmetric)
 
 
 def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.device,
@@ -156,13 +160,17 @@ def write_predictions(path: str | os.PathLike[str], predictions: Predictions) ->
     return path
 
 
-def summarise_by_category(predictions: Predictions, categories: list[str]
-                          ) -> dict[str, dict[str, float]]:
+def summarise_by_category(predictions: Predictions, categories: list[str],
+                          symmetric: Collection[str] = ()) -> dict[str, dict[str, float]]:
     """The registration metrics of :func:`ropnet_core.metrics.summarise` per category.
 
     Args:
         predictions: with ground truth, P pairs.
         categories: P category names, the pairs' categories in input order.
+        symmetric: the names of categories symmetric about the target frame's +y axis (surfaces
+            of revolution); theirs also get ``error_r_axis_mean`` and ``error_r_axis_median``,
+            Error(R) after the best turn about that axis
+            (:func:`ropnet_core.metrics.rotation_error_about_axis`).
 
     Returns:
         One summary per category, in order of first appearance.
@@ -174,8 +182,8 @@ def summarise_by_category(predictions: Predictions, categories: list[str]
         raise InputError('per-category metrics need ground-truth transforms (T_gt)')
     if len(categories) != len(predictions):
         raise InputError(f'{len(categories)} categories for {len(predictions)} predictions')
-    errors = registration_errors(torch.from_numpy(predictions.T_pred),
-                                 torch.from_numpy(predictions.T_gt))
+    T_pred, T_gt = torch.from_numpy(predictions.T_pred), torch.from_numpy(predictions.T_gt)
+    errors = registration_errors(T_pred, T_gt)
     names = np.asarray(categories)
     result = {}
     for name in dict.fromkeys(categories):
@@ -183,18 +191,27 @@ def summarise_by_category(predictions: Predictions, categories: list[str]
         result[name] = summarise(dataclasses.replace(
             errors, **{field.name: getattr(errors, field.name)[mask]
                        for field in dataclasses.fields(errors)}))
+        if name in symmetric:
+            about_axis = rotation_error_about_axis(T_pred[mask], T_gt[mask])
+            result[name]['error_r_axis_mean'] = float(about_axis.mean())
+            result[name]['error_r_axis_median'] = float(about_axis.median())
     return result
 
 
 def format_category_table(by_category: Mapping[str, Mapping[str, float]]) -> str:
-    """One row per category: pairs, Error(R) mean and median, Error(t) mean, recall at 5 deg."""
+    """One row per category: pairs, Error(R) mean and median, Error(t) mean, recall at 5 deg
+    and, for symmetric categories, the mean Error(R) after the best turn about the axis."""
     header = (f'{"category":16}{"pairs":>6}{"Error(R)":>10}{"median":>9}{"Error(t)":>10}'
-              f'{"< 5 deg":>9}')
+              f'{"< 5 deg":>9}{"about axis":>12}')
     lines = [header]
     for name, row in by_category.items():
+        axis = (f'{row["error_r_axis_mean"]:12.3f}' if 'error_r_axis_mean' in row
+                else f'{"-":>12}')
         lines.append(f'{name:16}{int(row["count"]):6d}{row["error_r_mean"]:10.3f}'
                      f'{row["error_r_median"]:9.3f}{row["error_t_mean"]:10.4f}'
-                     f'{100 * row["recall_5deg"]:8.1f}%')
+                     f'{100 * row["recall_5deg"]:8.1f}%{axis}')
+    lines.append('(about axis: mean Error(R) after the best turn about +y, for the symmetric '
+                 'categories, whose turn about it the clouds do not show)')
     return '\n'.join(lines)
 
 
@@ -312,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
                                warmup_batch=source.first_batch)
         summary: dict[str, Any] = dict(summarise_predictions(predictions))
         if args.by_category and source.categories is not None:
-            summary['by_category'] = summarise_by_category(predictions, source.categories)
+            summary['by_category'] = summarise_by_category(predictions, source.categories,
+                                                           source.symmetric)
         checkpoint = args.checkpoint or default_checkpoint_path()
         iters = args.iters or model.config.tfmr.iters_test
         print(format_table(summary, f'{source.description}\ncheckpoint {checkpoint}, '

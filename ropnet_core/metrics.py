@@ -19,6 +19,7 @@ __all__ = [
     'RegistrationErrors',
     'overlap_precision_recall',
     'registration_errors',
+    'rotation_error_about_axis',
     'summarise',
 ]
 
@@ -68,6 +69,43 @@ def registration_errors(T_pred: Tensor, T_gt: Tensor) -> RegistrationErrors:
     mae_r_deg = euler_diff.abs().mean(dim=-1)
     mae_t = (t_pred - t_gt).abs().mean(dim=-1)
     return RegistrationErrors(error_r_deg, error_t, mae_r_deg, mae_t)
+
+
+def rotation_error_about_axis(T_pred: Tensor, T_gt: Tensor, axis: Tensor | None = None
+                              ) -> Tensor:
+    """Error(R) of a shape symmetric about ``axis``: the angle left after the best turn about it.
+
+    A surface of revolution looks the same after any turn about its axis, so the clouds cannot
+    show that part of the rotation. This is ``min_theta angle((S(theta) R_gt)^T R_pred)`` with
+    S(theta) a turn about ``axis`` in the target frame, in closed form: with Q = R_pred R_gt^T
+    and a the unit axis, ``trace(S^T Q) = a^T Q a + cos(theta) (tr Q - a^T Q a) + sin(theta)
+    a . vee(Q - Q^T)``, whose maximum over theta is ``a^T Q a + sqrt(A^2 + B^2)`` for those two
+    coefficients A and B. At most :func:`registration_errors`'s ``error_r_deg``.
+
+    Args:
+        T_pred: (B, 4, 4) predicted ``T_target_source`` (only the rotation is read).
+        T_gt: (B, 4, 4) ground truth.
+        axis: (3,) symmetry axis in the target frame (need not be unit length); default +y,
+            the axis of revolution of the procedural families (and ModelNet40's up axis).
+
+    Returns:
+        (B,) float64 angles in degrees.
+    """
+    check_shapes(('T_pred', T_pred, 'B 4 4'), ('T_gt', T_gt, 'B 4 4'))
+    axis = torch.tensor([0.0, 1.0, 0.0]) if axis is None else axis
+    axis = axis.detach().to(torch.float64).reshape(-1)
+    norm = float(torch.linalg.vector_norm(axis)) if axis.numel() == 3 else 0.0
+    if not norm > 0.0 or not np.isfinite(norm):
+        raise InputError(f'axis must be a finite non-zero 3-vector, got {axis.tolist()}')
+    a = axis / norm
+    Q = T_pred.detach().to(torch.float64)[:, :3, :3] @ \
+        T_gt.detach().to(torch.float64)[:, :3, :3].transpose(-1, -2)
+    along = torch.einsum('i,bij,j->b', a, Q, a)
+    A = Q.diagonal(dim1=-2, dim2=-1).sum(dim=-1) - along
+    skew = Q - Q.transpose(-1, -2)
+    B = (a * torch.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], dim=-1)).sum(dim=-1)
+    best_trace = along + torch.sqrt(A ** 2 + B ** 2)
+    return torch.rad2deg(torch.arccos(((best_trace - 1) / 2).clamp(-1.0, 1.0)))
 
 
 def summarise(errors: RegistrationErrors | list[RegistrationErrors]) -> dict[str, float]:

@@ -150,17 +150,24 @@ def test_eval_on_a_dataset_split(tmp_path: Path, checkpoint: Path, dataset: Path
 
 
 def test_summary_by_category_scores_each_category_alone() -> None:
-    turned = np.eye(4)
-    turned[:3, :3] = Rotation.from_euler('z', 10.0, degrees=True).as_matrix()
+    def turned(axis: str) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler(axis, 10.0, degrees=True).as_matrix()
+        return T
+
     shifted = np.eye(4)
     shifted[:3, 3] = [0.0, 0.3, 0.4]
-    predictions = Predictions(T_pred=np.stack([turned, np.eye(4), turned, shifted]),
+    predictions = Predictions(T_pred=np.stack([turned('z'), np.eye(4), turned('y'), shifted]),
                               time_s=np.zeros(4), T_gt=np.stack([np.eye(4)] * 4))
-    by_category = summarise_by_category(predictions, ['cup', 'sofa', 'cup', 'sofa'])
+    by_category = summarise_by_category(predictions, ['cup', 'sofa', 'cup', 'sofa'],
+                                        symmetric={'cup'})
     assert list(by_category) == ['cup', 'sofa']
     assert by_category['cup']['count'] == 2
     assert by_category['cup']['error_r_mean'] == pytest.approx(10.0, abs=1e-6)
     assert by_category['cup']['error_t_mean'] == pytest.approx(0.0, abs=1e-9)
+    # A cup turned about its axis (+y) is not wrong; one turned about z is.
+    assert by_category['cup']['error_r_axis_mean'] == pytest.approx(5.0, abs=1e-4)
+    assert 'error_r_axis_mean' not in by_category['sofa']
     assert by_category['sofa']['error_r_mean'] == pytest.approx(0.0, abs=1e-4)
     assert by_category['sofa']['error_t_mean'] == pytest.approx(0.25)
     with pytest.raises(InputError, match='3 categories for 4 predictions'):

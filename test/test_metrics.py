@@ -15,6 +15,7 @@ from ropnet_core.metrics import (
     RegistrationErrors,
     overlap_precision_recall,
     registration_errors,
+    rotation_error_about_axis,
     summarise,
 )
 
@@ -96,6 +97,47 @@ def test_registration_errors_shape_errors() -> None:
         registration_errors(torch.eye(4).expand(2, 4, 4), torch.eye(4)[None])
     with pytest.raises(InputError, match='must be a torch.Tensor'):
         registration_errors(np.eye(4)[None], torch.eye(4)[None])  # type: ignore[arg-type]
+
+
+def batch_of(rotations: np.ndarray) -> torch.Tensor:
+    """(B, 4, 4) float64 transforms with these (B, 3, 3) rotations and zero translation."""
+    T = np.tile(np.eye(4), (len(rotations), 1, 1))
+    T[:, :3, :3] = rotations
+    return torch.from_numpy(T)
+
+
+def test_rotation_error_about_axis_ignores_turns_about_the_axis_only() -> None:
+    R_gt = Rotation.random(4, random_state=3)
+    about_y = Rotation.from_rotvec([[0.0, np.deg2rad(a), 0.0] for a in (0.0, 30.0, 90.0, 179.0)])
+    # A turn about the target frame's +y after the ground truth is invisible on a shape of
+    # revolution about +y.
+    axial = rotation_error_about_axis(batch_of((about_y * R_gt).as_matrix()),
+                                      batch_of(R_gt.as_matrix()))
+    assert axial.numpy() == pytest.approx(np.zeros(4), abs=1e-5)
+    # A turn about a perpendicular axis is not, and is all that is left of a combined one.
+    tilt = Rotation.from_rotvec([np.deg2rad(12.0), 0.0, 0.0])
+    mixed = rotation_error_about_axis(batch_of((tilt * about_y * R_gt).as_matrix()),
+                                      batch_of(R_gt.as_matrix()))
+    plain = registration_errors(batch_of((tilt * about_y * R_gt).as_matrix()),
+                                batch_of(R_gt.as_matrix())).error_r_deg
+    assert mixed.numpy() == pytest.approx(np.full(4, 12.0), abs=1e-4)
+    assert (plain[1:] > mixed[1:] + 10.0).all()
+
+
+def test_rotation_error_about_axis_is_the_minimum_over_turns() -> None:
+    R_pred = Rotation.random(20, random_state=1).as_matrix()
+    R_gt = Rotation.random(20, random_state=2).as_matrix()
+    axis = np.array([0.3, 1.0, -0.2])
+    closed_form = rotation_error_about_axis(batch_of(R_pred), batch_of(R_gt),
+                                            torch.from_numpy(axis)).numpy()
+    turns = Rotation.from_rotvec(np.outer(np.deg2rad(np.arange(0.0, 360.0, 0.02)),
+                                          axis / np.linalg.norm(axis))).as_matrix()
+    for i in range(20):
+        residual = np.einsum('kji,jl->kil', turns @ R_gt[i], R_pred[i])
+        cos = np.clip((np.trace(residual, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+        assert closed_form[i] == pytest.approx(np.degrees(np.arccos(cos)).min(), abs=1e-3)
+    with pytest.raises(InputError, match='non-zero 3-vector'):
+        rotation_error_about_axis(batch_of(R_pred), batch_of(R_gt), torch.zeros(3))
 
 
 def test_summarise_values_and_batches() -> None:
