@@ -13,10 +13,10 @@ of the isotropic errors, recall at 1 and 5 degrees, the overlap precision and re
 of the CG head and of TFMR where labels exist, and the per-pair latency of the forward pass
 (batch size 1 by default, after an untimed warm-up). On a dataset split, ``--by-category``
 adds the registration metrics of each category (which families carry the mean) and, for the
-symmetric ones, Error(R) left after the best turn about their axis (+y), which no method can see.
-``--output PRED.npz`` writes ``T_pred``
-(P, 4, 4), mapping each source into its target, and ``time_s`` (P,), in input order;
-``--json PATH`` writes the summary. Missing or malformed files give a message and exit status 2.
+symmetric ones, the Error(R) left after the best turn about their axis (+y), a turn that no
+cloud shows. ``--output PRED.npz`` writes ``T_pred`` (P, 4, 4), mapping each source into its
+target, and ``time_s`` (P,), in input order; ``--json PATH`` writes the summary. Missing or
+malformed files give a message and exit status 2.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ __all__ = [
     'build_parser',
     'evaluate',
     'format_category_table',
+    'format_table',
     'main',
     'summarise_by_category',
     'write_predictions',

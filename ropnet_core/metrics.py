@@ -86,7 +86,7 @@ def rotation_error_about_axis(T_pred: Tensor, T_gt: Tensor, axis: Tensor | None 
         T_pred: (B, 4, 4) predicted ``T_target_source`` (only the rotation is read).
         T_gt: (B, 4, 4) ground truth.
         axis: (3,) symmetry axis in the target frame (need not be unit length); default +y,
-            the axis of revolution of the procedural families (and ModelNet40's up axis).
+            the axis of revolution of the procedural families.
 
     Returns:
         (B,) float64 angles in degrees.
