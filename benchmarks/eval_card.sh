@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # The model card's accuracy figures: network alone, unseen procedural families, crop 70 %,
-# TO and AO, with and without noise. Usage: benchmarks/eval_card.sh [CHECKPOINT] [OUT_DIR]
+# TO and AO, with and without noise, each also per held-out family (--by-category).
+# Usage: benchmarks/eval_card.sh [CHECKPOINT] [OUT_DIR]
 set -euo pipefail
 checkpoint=${1:-}
 out=${2:-runs/card}
 mkdir -p "$out"
-args=(--data "${ROPNET_DATA:-data/procedural}" --unseen --batch-size 16)
+args=(--data "${ROPNET_DATA:-data/procedural}" --unseen --batch-size 16 --by-category)
 [ -n "$checkpoint" ] && args+=(--checkpoint "$checkpoint")
 for sym in TO AO; do
   for noise in noise clean; do
