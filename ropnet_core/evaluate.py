@@ -211,8 +211,9 @@ def format_category_table(by_category: Mapping[str, Mapping[str, float]]) -> str
         lines.append(f'{name:16}{int(row["count"]):6d}{row["error_r_mean"]:10.3f}'
                      f'{row["error_r_median"]:9.3f}{row["error_t_mean"]:10.4f}'
                      f'{100 * row["recall_5deg"]:8.1f}%{axis}')
-    lines.append('(about axis: mean Error(R) after the best turn about +y, for the symmetric '
-                 'categories, whose turn about it the clouds do not show)')
+    if any('error_r_axis_mean' in row for row in by_category.values()):
+        lines.append('(about axis: mean Error(R) after the best turn about +y, for the symmetric '
+                     'categories, whose turn about it the clouds do not show)')
     return '\n'.join(lines)
 
 
