@@ -14,7 +14,6 @@ metrics per iteration count and a PNG of Error(R) mean and median and Error(t) m
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -24,10 +23,8 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from ropnet_core.checkpoint import default_checkpoint_path, load_model
-from ropnet_core.config import PairConfig
-from ropnet_core.data.modelnet import load_split
-from ropnet_core.data.pairs import PairDataset
 from ropnet_core.errors import RopnetError
+from ropnet_core.evaluate import split_dataset
 from ropnet_core.metrics import registration_errors, summarise
 
 
@@ -112,10 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        shapes = load_split(args.data, 'test', categories='all' if args.seen else 'unseen_test',
-                            symmetric=args.symmetric)
-        dataset = PairDataset(shapes, dataclasses.replace(PairConfig(), noise=args.noise),
-                              train=False, seed=0)
+        dataset = split_dataset(args.data, 'test', unseen=not args.seen,
+                                symmetric=args.symmetric, noise=args.noise)
         count = len(dataset) if args.count == 0 else min(args.count, len(dataset))
         loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size)
         checkpoints = args.checkpoint or [default_checkpoint_path()]

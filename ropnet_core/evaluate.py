@@ -60,6 +60,7 @@ __all__ = [
     'format_category_table',
     'format_table',
     'main',
+    'split_dataset',
     'summarise_by_category',
     'write_predictions',
 ]
@@ -98,14 +99,35 @@ def _pairs_file_source(path: Path, batch_size: int) -> _PairSource:
     return _PairSource(batches, batches[0], f'{len(pairs)} pairs from {path} ({normals})')
 
 
+def split_dataset(root: str | os.PathLike[str], partition: str = 'test', unseen: bool = True,
+                  symmetric: str = 'TO', noise: bool = False, seed: int = 0,
+                  num_points: int | None = None) -> PairDataset:
+    """The test pairs ``ropnet-eval --data`` scores: RPMNet's protocol on a split, pair i from
+    shape i mod S, each depending only on (seed, i).
+
+    Args:
+        root: dataset root in the ModelNet40 layout.
+        partition: ``train`` or ``test``.
+        unseen: only the held-out categories.
+        symmetric: ``AO`` drops the symmetric categories, ``TO`` keeps them.
+        noise: Gaussian noise on the clouds.
+        seed: seed of the pairs.
+        num_points: points per cloud before cropping (default the protocol's 1024).
+    """
+    shapes = load_split(root, partition, categories='unseen_test' if unseen else 'all',
+                        symmetric=symmetric)
+    config = dataclasses.replace(PairConfig(), noise=noise)
+    if num_points is not None:
+        config = dataclasses.replace(config, num_points=num_points)
+    return PairDataset(shapes, config, train=False, seed=seed)
+
+
 def _split_source(args: argparse.Namespace) -> _PairSource:
     root = ensure_dataset(progress=True) if args.data is None else args.data
     categories = 'unseen_test' if args.unseen else 'all'
-    shapes = load_split(root, args.partition, categories=categories, symmetric=args.symmetric)
-    config = dataclasses.replace(PairConfig(), noise=args.noise)
-    if args.num_points is not None:
-        config = dataclasses.replace(config, num_points=args.num_points)
-    dataset = PairDataset(shapes, config, train=False, seed=args.seed)
+    dataset = split_dataset(root, args.partition, args.unseen, args.symmetric, args.noise,
+                            args.seed, args.num_points)
+    shapes = dataset.shapes
     count = len(dataset) if args.count is None else min(args.count, len(dataset))
     if count == 0:
         raise InputError(f'{root}: the {args.partition} split ({categories}, {args.symmetric}) '
