@@ -25,8 +25,9 @@ from pathlib import Path
 
 import yaml
 
-COMPACT_MODEL = {'tfmr': {'num_neighbors': 16, 'local_channels': [32, 64, 96],
-                          'attention_channels': 96}}
+COMPACT_MODEL = {
+    'tfmr': {'num_neighbors': 16, 'local_channels': [32, 64, 96], 'attention_channels': 96}
+}
 
 Phases = tuple[tuple[float, list[str]], ...]
 """(fraction of the budget, extra ropnet-train arguments) per phase; phases after the first
@@ -34,25 +35,55 @@ resume the run."""
 WHOLE: Phases = ((1.0, []),)
 
 ROWS: dict[str, tuple[str, dict, Phases]] = {
-    'paper': ("paper's losses, Adam 1e-4", {
-        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-4, 'warmup_steps': 0}}, WHOLE),
-    'lr': ('+ lr 1e-3 with 200-step warm-up', {
-        'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
-    'dense': ('+ dense similarity supervision (InfoNCE, w = 1)', {
-        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
-    'balance': ('+ overlap class balance (positive weight 0.5)', {
-        'loss': {'weight_similarity': 1.0, 'overlap_pos_weight': 0.5},
-        'train': {'lr': 1e-3, 'warmup_steps': 200}}, WHOLE),
-    'fewpts': ('+ fewer points early (512 sampled -> 358 after crop), then 717', {
-        'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
-        ((0.5, ['--num-points', '512']), (0.5, []))),
-    'curriculum': ('+ rotation curriculum (angles x0.25 -> x1 over 300 steps)', {
-        'loss': {'weight_similarity': 1.0},
-        'train': {'lr': 1e-3, 'warmup_steps': 200, 'rotation_curriculum_steps': 300,
-                  'rotation_curriculum_start': 0.25}}, WHOLE),
-    'cgfirst': ('+ CG module alone for the first 150 steps', {
-        'loss': {'weight_similarity': 1.0},
-        'train': {'lr': 1e-3, 'warmup_steps': 200, 'cg_first_steps': 150}}, WHOLE),
+    'paper': (
+        "paper's losses, Adam 1e-4",
+        {'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-4, 'warmup_steps': 0}},
+        WHOLE,
+    ),
+    'lr': (
+        '+ lr 1e-3 with 200-step warm-up',
+        {'loss': {'weight_similarity': 0.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
+        WHOLE,
+    ),
+    'dense': (
+        '+ dense similarity supervision (InfoNCE, w = 1)',
+        {'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
+        WHOLE,
+    ),
+    'balance': (
+        '+ overlap class balance (positive weight 0.5)',
+        {
+            'loss': {'weight_similarity': 1.0, 'overlap_pos_weight': 0.5},
+            'train': {'lr': 1e-3, 'warmup_steps': 200},
+        },
+        WHOLE,
+    ),
+    'fewpts': (
+        '+ fewer points early (512 sampled -> 358 after crop), then 717',
+        {'loss': {'weight_similarity': 1.0}, 'train': {'lr': 1e-3, 'warmup_steps': 200}},
+        ((0.5, ['--num-points', '512']), (0.5, [])),
+    ),
+    'curriculum': (
+        '+ rotation curriculum (angles x0.25 -> x1 over 300 steps)',
+        {
+            'loss': {'weight_similarity': 1.0},
+            'train': {
+                'lr': 1e-3,
+                'warmup_steps': 200,
+                'rotation_curriculum_steps': 300,
+                'rotation_curriculum_start': 0.25,
+            },
+        },
+        WHOLE,
+    ),
+    'cgfirst': (
+        '+ CG module alone for the first 150 steps',
+        {
+            'loss': {'weight_similarity': 1.0},
+            'train': {'lr': 1e-3, 'warmup_steps': 200, 'cg_first_steps': 150},
+        },
+        WHOLE,
+    ),
 }
 """Row key -> (label, YAML overrides, phases). Rows after ``lr`` add one choice each to the
 ``dense`` row (config/train_compact.yaml's losses and optimiser)."""
@@ -67,8 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--data', required=True)
     parser.add_argument('--run-root', required=True, type=Path)
-    parser.add_argument('--steps', type=int, default=300,
-                        help='optimiser steps per row (0: no step limit, --budget-min decides)')
+    parser.add_argument(
+        '--steps',
+        type=int,
+        default=300,
+        help='optimiser steps per row (0: no step limit, --budget-min decides)',
+    )
     parser.add_argument('--budget-min', type=float, default=0.0, help='0: no time limit')
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--eval-count', type=int, default=128)
@@ -95,20 +130,58 @@ def main(argv: list[str] | None = None) -> int:
             marker = run_dir / f'phase{number}.done'
             if marker.exists() or (len(phases) == 1 and (run_dir / 'last.pt').exists()):
                 continue
-            run([str(bindir / 'ropnet-train'), '--data', args.data, '--run-dir', str(run_dir),
-                 '--config', str(cfg_path), *(['--resume'] if number else []),
-                 *(['--max-steps', str(steps_done)] if args.steps > 0 else []),
-                 *(['--time-budget-min', f'{fraction * args.budget_min:g}']
-                   if args.budget_min else []),
-                 '--val-pairs', '0', '--workers', '0', '--no-progress', '--no-tensorboard',
-                 '--checkpoint-every', '50', *extra], env,
-                run_dir.parent / f'{key}.train{number or ""}.log')
+            run(
+                [
+                    str(bindir / 'ropnet-train'),
+                    '--data',
+                    args.data,
+                    '--run-dir',
+                    str(run_dir),
+                    '--config',
+                    str(cfg_path),
+                    *(['--resume'] if number else []),
+                    *(['--max-steps', str(steps_done)] if args.steps > 0 else []),
+                    *(
+                        ['--time-budget-min', f'{fraction * args.budget_min:g}']
+                        if args.budget_min
+                        else []
+                    ),
+                    '--val-pairs',
+                    '0',
+                    '--workers',
+                    '0',
+                    '--no-progress',
+                    '--no-tensorboard',
+                    '--checkpoint-every',
+                    '50',
+                    *extra,
+                ],
+                env,
+                run_dir.parent / f'{key}.train{number or ""}.log',
+            )
             marker.touch()
         summary = run_dir.parent / f'{key}.eval.json'
-        run([str(bindir / 'ropnet-eval'), '--checkpoint', str(run_dir / 'last.pt'),
-             '--data', args.data, '--unseen', '--noise', '--symmetric', 'TO',
-             '--count', str(args.eval_count), '--batch-size', '16', '--json', str(summary)],
-            env, run_dir.parent / f'{key}.eval.log')
+        run(
+            [
+                str(bindir / 'ropnet-eval'),
+                '--checkpoint',
+                str(run_dir / 'last.pt'),
+                '--data',
+                args.data,
+                '--unseen',
+                '--noise',
+                '--symmetric',
+                'TO',
+                '--count',
+                str(args.eval_count),
+                '--batch-size',
+                '16',
+                '--json',
+                str(summary),
+            ],
+            env,
+            run_dir.parent / f'{key}.eval.log',
+        )
         print(key, summary.read_text(encoding='utf-8'), flush=True)
     # The table holds every row evaluated under this run root, in ROWS order.
     results = []
@@ -120,21 +193,37 @@ def main(argv: list[str] | None = None) -> int:
         with (args.run_root / key / 'train_log.csv').open(encoding='utf-8') as handle:
             rows = list(csv.DictReader(handle))
         wall_min = sum(float(r['step_time_s']) + float(r['data_time_s']) for r in rows) / 60
-        results.append({'row': key, 'label': label, 'steps': len(rows), 'train_min': wall_min,
-                        **metrics})
+        results.append(
+            {'row': key, 'label': label, 'steps': len(rows), 'train_min': wall_min, **metrics}
+        )
     (args.run_root / 'ablation.json').write_text(json.dumps(results, indent=2), encoding='utf-8')
-    budget = ' and '.join(part for part in (
-        f'{args.steps} steps' if args.steps > 0 else '',
-        f'{args.budget_min:g} min' if args.budget_min > 0 else '') if part)
-    lines = [(f'Budget {budget} per row, {args.threads} thread(s), batch 8, bf16; '
-             f'{args.eval_count} held-out pairs (unseen families, noise, TO).'), '',
-             ('| row | steps | train min | Error(R) mean | median | Error(t) mean | recall@5° '
-             '| CG OP |'), '|---|---|---|---|---|---|---|---|']
+    budget = ' and '.join(
+        part
+        for part in (
+            f'{args.steps} steps' if args.steps > 0 else '',
+            f'{args.budget_min:g} min' if args.budget_min > 0 else '',
+        )
+        if part
+    )
+    lines = [
+        (
+            f'Budget {budget} per row, {args.threads} thread(s), batch 8, bf16; '
+            f'{args.eval_count} held-out pairs (unseen families, noise, TO).'
+        ),
+        '',
+        (
+            '| row | steps | train min | Error(R) mean | median | Error(t) mean | recall@5° '
+            '| CG OP |'
+        ),
+        '|---|---|---|---|---|---|---|---|',
+    ]
     for r in results:
-        lines.append(f"| {r['label']} | {r['steps']} | {r['train_min']:.1f} | "
-                     f"{r['error_r_mean']:.2f} | "
-                     f"{r['error_r_median']:.2f} | {r['error_t_mean']:.4f} | "
-                     f"{r['recall_5deg']:.2f} | {r['overlap_precision_cg']:.3f} |")
+        lines.append(
+            f'| {r["label"]} | {r["steps"]} | {r["train_min"]:.1f} | '
+            f'{r["error_r_mean"]:.2f} | '
+            f'{r["error_r_median"]:.2f} | {r["error_t_mean"]:.4f} | '
+            f'{r["recall_5deg"]:.2f} | {r["overlap_precision_cg"]:.3f} |'
+        )
     (args.run_root / 'ablation.md').write_text('\n'.join(lines) + '\n', encoding='utf-8')
     print('\n'.join(lines))
     return 0

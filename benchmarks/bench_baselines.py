@@ -62,9 +62,10 @@ def load_open3d() -> ModuleType:
     try:
         import open3d
     except ImportError as err:  # also OSError-like failures of its shared libraries
-        raise ImportError(f'open3d cannot be imported ({type(err).__name__}: {err}); install '
-                          f"it with pip install -e '.[benchmark]' (Debian needs libusb-1.0-0)"
-                          ) from err
+        raise ImportError(
+            f'open3d cannot be imported ({type(err).__name__}: {err}); install '
+            f"it with pip install -e '.[benchmark]' (Debian needs libusb-1.0-0)"
+        ) from err
     return open3d
 
 
@@ -114,18 +115,23 @@ class Open3DBaselines:
         cloud = self.o3d.geometry.PointCloud()
         cloud.points = self.o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
         if normals is None:
-            cloud.estimate_normals(self.o3d.geometry.KDTreeSearchParamHybrid(
-                radius=self.params.normal_radius, max_nn=self.params.normal_max_nn))
+            cloud.estimate_normals(
+                self.o3d.geometry.KDTreeSearchParamHybrid(
+                    radius=self.params.normal_radius, max_nn=self.params.normal_max_nn
+                )
+            )
         else:
-            cloud.normals = self.o3d.utility.Vector3dVector(np.asarray(normals,
-                                                                       dtype=np.float64))
+            cloud.normals = self.o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
         return cloud
 
     def fpfh(self, cloud: Any) -> Any:
         """FPFH features (33, N) of a cloud with normals."""
         return self.o3d.pipelines.registration.compute_fpfh_feature(
-            cloud, self.o3d.geometry.KDTreeSearchParamHybrid(radius=self.params.fpfh_radius,
-                                                             max_nn=self.params.fpfh_max_nn))
+            cloud,
+            self.o3d.geometry.KDTreeSearchParamHybrid(
+                radius=self.params.fpfh_radius, max_nn=self.params.fpfh_max_nn
+            ),
+        )
 
     def _features(self, cloud: Any, features: Any | None) -> Any:
         return self.fpfh(cloud) if features is None else features
@@ -134,36 +140,64 @@ class Open3DBaselines:
         """Point-to-plane ICP from ``init`` (identity by default); (4, 4) float64."""
         reg = self.o3d.pipelines.registration
         result = reg.registration_icp(
-            source, target, self.params.icp_max_corr, np.eye(4) if init is None else init,
+            source,
+            target,
+            self.params.icp_max_corr,
+            np.eye(4) if init is None else init,
             reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=self.params.icp_max_iters))
+            reg.ICPConvergenceCriteria(max_iteration=self.params.icp_max_iters),
+        )
         return np.asarray(result.transformation, dtype=np.float64)
 
-    def fgr(self, source: Any, target: Any, source_fpfh: Any | None = None,
-            target_fpfh: Any | None = None) -> np.ndarray:
+    def fgr(
+        self,
+        source: Any,
+        target: Any,
+        source_fpfh: Any | None = None,
+        target_fpfh: Any | None = None,
+    ) -> np.ndarray:
         """Fast Global Registration on FPFH matches (computed when not given)."""
         reg = self.o3d.pipelines.registration
         option = reg.FastGlobalRegistrationOption(
-            use_absolute_scale=True, decrease_mu=True,
+            use_absolute_scale=True,
+            decrease_mu=True,
             maximum_correspondence_distance=self.params.fgr_max_corr,
-            iteration_number=self.params.fgr_iters)
+            iteration_number=self.params.fgr_iters,
+        )
         result = reg.registration_fgr_based_on_feature_matching(
-            source, target, self._features(source, source_fpfh),
-            self._features(target, target_fpfh), option)
+            source,
+            target,
+            self._features(source, source_fpfh),
+            self._features(target, target_fpfh),
+            option,
+        )
         return np.asarray(result.transformation, dtype=np.float64)
 
-    def ransac_fpfh(self, source: Any, target: Any, source_fpfh: Any | None = None,
-                    target_fpfh: Any | None = None) -> np.ndarray:
+    def ransac_fpfh(
+        self,
+        source: Any,
+        target: Any,
+        source_fpfh: Any | None = None,
+        target_fpfh: Any | None = None,
+    ) -> np.ndarray:
         """RANSAC (3-point, edge-length and distance checkers) on FPFH matches."""
         reg = self.o3d.pipelines.registration
         p = self.params
         result = reg.registration_ransac_based_on_feature_matching(
-            source, target, self._features(source, source_fpfh),
-            self._features(target, target_fpfh), False, p.ransac_max_corr,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(p.ransac_edge_ratio),
-             reg.CorrespondenceCheckerBasedOnDistance(p.ransac_max_corr)],
-            reg.RANSACConvergenceCriteria(p.ransac_max_iters, p.ransac_confidence))
+            source,
+            target,
+            self._features(source, source_fpfh),
+            self._features(target, target_fpfh),
+            False,
+            p.ransac_max_corr,
+            reg.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                reg.CorrespondenceCheckerBasedOnEdgeLength(p.ransac_edge_ratio),
+                reg.CorrespondenceCheckerBasedOnDistance(p.ransac_max_corr),
+            ],
+            reg.RANSACConvergenceCriteria(p.ransac_max_iters, p.ransac_confidence),
+        )
         return np.asarray(result.transformation, dtype=np.float64)
 
     def method(self, name: str) -> Callable[[Any, Any], np.ndarray]:
@@ -180,30 +214,41 @@ def run_method(baselines: Open3DBaselines, name: str, pairs: PairsFile) -> Predi
     time_s = np.empty(len(pairs))
     for i in range(len(pairs)):
         start = time.perf_counter()
-        source = baselines.cloud(pairs.src[i], None if pairs.src_normals is None
-                                 else pairs.src_normals[i])
-        target = baselines.cloud(pairs.tgt[i], None if pairs.tgt_normals is None
-                                 else pairs.tgt_normals[i])
+        source = baselines.cloud(
+            pairs.src[i], None if pairs.src_normals is None else pairs.src_normals[i]
+        )
+        target = baselines.cloud(
+            pairs.tgt[i], None if pairs.tgt_normals is None else pairs.tgt_normals[i]
+        )
         T_pred[i] = register(source, target)
         time_s[i] = time.perf_counter() - start
-    return Predictions(T_pred=T_pred, time_s=time_s,
-                       T_gt=None if pairs.T_gt is None else pairs.T_gt.astype(np.float64))
+    return Predictions(
+        T_pred=T_pred,
+        time_s=time_s,
+        T_gt=None if pairs.T_gt is None else pairs.T_gt.astype(np.float64),
+    )
 
 
 def markdown_table(summaries: dict[str, dict[str, float]], title: str) -> str:
     """One row per method: the paper's means, medians, recalls and the time per pair."""
-    lines = [f'**{title}**', '',
-             ('| method | Error(R) deg | Error(t) | MAE(R) deg | MAE(t) | median Error(R) '
-              '| median Error(t) | recall < 1 deg | recall < 5 deg '
-              '| time/pair ms (mean / median) |'),
-             '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
+    lines = [
+        f'**{title}**',
+        '',
+        (
+            '| method | Error(R) deg | Error(t) | MAE(R) deg | MAE(t) | median Error(R) '
+            '| median Error(t) | recall < 1 deg | recall < 5 deg '
+            '| time/pair ms (mean / median) |'
+        ),
+        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
+    ]
     for name, s in summaries.items():
         lines.append(
             f'| {name} | {s["error_r_mean"]:.3f} | {s["error_t_mean"]:.4f} | '
             f'{s["mae_r_mean"]:.3f} | {s["mae_t_mean"]:.4f} | {s["error_r_median"]:.3f} | '
             f'{s["error_t_median"]:.4f} | {100 * s["recall_1deg"]:.1f} % | '
             f'{100 * s["recall_5deg"]:.1f} % | {1e3 * s["time_s_mean"]:.1f} / '
-            f'{1e3 * s["time_s_median"]:.1f} |')
+            f'{1e3 * s["time_s_median"]:.1f} |'
+        )
     return '\n'.join(lines) + '\n'
 
 
@@ -214,16 +259,32 @@ def _write_text(path: Path, text: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        description='Open3D ICP, FGR and RANSAC-FPFH on a pairs file, with the paper metrics.')
-    parser.add_argument('--pairs', type=Path, required=True,
-                        help='pairs NPZ with T_gt (ropnet-make-pairs writes them)')
-    parser.add_argument('--output-dir', type=Path, default=None,
-                        help='write METHOD.npz, results.md and results.json here')
-    parser.add_argument('--methods', default=','.join(METHODS),
-                        help=f'comma-separated subset of {",".join(METHODS)}')
+        description='Open3D ICP, FGR and RANSAC-FPFH on a pairs file, with the paper metrics.'
+    )
+    parser.add_argument(
+        '--pairs',
+        type=Path,
+        required=True,
+        help='pairs NPZ with T_gt (ropnet-make-pairs writes them)',
+    )
+    parser.add_argument(
+        '--output-dir',
+        type=Path,
+        default=None,
+        help='write METHOD.npz, results.md and results.json here',
+    )
+    parser.add_argument(
+        '--methods',
+        default=','.join(METHODS),
+        help=f'comma-separated subset of {",".join(METHODS)}',
+    )
     parser.add_argument('--count', type=int, default=None, help='only the first N pairs')
-    parser.add_argument('--threads', type=int, default=1,
-                        help='OpenMP/torch threads (set before open3d loads; default 1)')
+    parser.add_argument(
+        '--threads',
+        type=int,
+        default=1,
+        help='OpenMP/torch threads (set before open3d loads; default 1)',
+    )
     return parser
 
 
@@ -232,8 +293,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m.strip() for m in args.methods.split(',') if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown or not methods:
-        print(f'bench_baselines: error: unknown methods {unknown}; choose from {METHODS}',
-              file=sys.stderr)
+        print(
+            f'bench_baselines: error: unknown methods {unknown}; choose from {METHODS}',
+            file=sys.stderr,
+        )
         return 2
     if args.count is not None and args.count < 1:
         print('bench_baselines: error: --count must be >= 1', file=sys.stderr)
@@ -246,42 +309,66 @@ def main(argv: Sequence[str] | None = None) -> int:
         if pairs.T_gt is None:
             raise RopnetError(f'{args.pairs}: has no T_gt, so nothing can be scored')
         if args.count is not None:
-            pairs = PairsFile(**{k: None if v is None else v[:args.count]
-                                 for k, v in dataclasses.asdict(pairs).items()})
+            pairs = PairsFile(
+                **{
+                    k: None if v is None else v[: args.count]
+                    for k, v in dataclasses.asdict(pairs).items()
+                }
+            )
         baselines = Open3DBaselines()
     except (RopnetError, ImportError) as err:
         print(f'bench_baselines: error: {err}', file=sys.stderr)
         return 2
 
     params = dataclasses.asdict(baselines.params)
-    print(f'{len(pairs)} pairs from {args.pairs}; open3d {baselines.o3d.__version__}, '
-          f'{args.threads} thread(s); normals: '
-          f'{"from the file" if pairs.src_normals is not None else "estimated"}')
+    print(
+        f'{len(pairs)} pairs from {args.pairs}; open3d {baselines.o3d.__version__}, '
+        f'{args.threads} thread(s); normals: '
+        f'{"from the file" if pairs.src_normals is not None else "estimated"}'
+    )
     print('parameters: ' + ', '.join(f'{k}={v}' for k, v in params.items()))
     summaries: dict[str, dict[str, float]] = {}
     predictions: dict[str, Predictions] = {}
     for name in methods:
         predictions[name] = run_method(baselines, name, pairs)
-        errors = registration_errors(torch.from_numpy(predictions[name].T_pred),
-                                     torch.from_numpy(predictions[name].T_gt))
+        errors = registration_errors(
+            torch.from_numpy(predictions[name].T_pred), torch.from_numpy(predictions[name].T_gt)
+        )
         summaries[name] = summarise(errors) | {
             'time_s_mean': float(predictions[name].time_s.mean()),
-            'time_s_median': float(np.median(predictions[name].time_s))}
-    table = markdown_table(summaries, f'{args.pairs.name}: {len(pairs)} pairs, from identity, '
-                                      f'open3d {baselines.o3d.__version__}, '
-                                      f'{args.threads} thread(s)')
+            'time_s_median': float(np.median(predictions[name].time_s)),
+        }
+    table = markdown_table(
+        summaries,
+        f'{args.pairs.name}: {len(pairs)} pairs, from identity, '
+        f'open3d {baselines.o3d.__version__}, '
+        f'{args.threads} thread(s)',
+    )
     print(table)
     if args.output_dir is not None:
         args.output_dir.mkdir(parents=True, exist_ok=True)
         for name, prediction in predictions.items():
             write_predictions(args.output_dir / f'{name}.npz', prediction)
         _write_text(args.output_dir / 'results.md', table)
-        _write_text(args.output_dir / 'results.json', json.dumps(
-            {'pairs': str(args.pairs), 'count': len(pairs), 'threads': args.threads,
-             'open3d': baselines.o3d.__version__, 'parameters': params,
-             'summaries': summaries}, indent=2) + '\n')
-        print(f'wrote {", ".join(f"{n}.npz" for n in predictions)}, results.md and '
-              f'results.json to {args.output_dir}')
+        _write_text(
+            args.output_dir / 'results.json',
+            json.dumps(
+                {
+                    'pairs': str(args.pairs),
+                    'count': len(pairs),
+                    'threads': args.threads,
+                    'open3d': baselines.o3d.__version__,
+                    'parameters': params,
+                    'summaries': summaries,
+                },
+                indent=2,
+            )
+            + '\n',
+        )
+        print(
+            f'wrote {", ".join(f"{n}.npz" for n in predictions)}, results.md and '
+            f'results.json to {args.output_dir}'
+        )
     return 0
 
 

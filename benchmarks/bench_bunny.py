@@ -112,9 +112,11 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def check_convention(clouds: dict[str, np.ndarray],
-                     poses: dict[str, tuple[np.ndarray, np.ndarray]],
-                     pair: tuple[str, str] = ('bun045', 'bun000')) -> dict[str, float]:
+def check_convention(
+    clouds: dict[str, np.ndarray],
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    pair: tuple[str, str] = ('bun045', 'bun000'),
+) -> dict[str, float]:
     """Median nearest-neighbour distance (m) between two overlapping scans in the world under
     both conventions.
 
@@ -128,14 +130,17 @@ def check_convention(clouds: dict[str, np.ndarray],
         distance, _ = tree.query(apply(world_pose(*poses[source], transpose), clouds[source]))
         out[name] = float(np.median(distance))
     if out['R^T p + t'] >= out['R p + t']:
-        raise DatasetError(f'bun.conf convention check failed: median NN distance of {source} '
-                           f'to {target} is {out["R^T p + t"]:.4g} m under R^T p + t and '
-                           f'{out["R p + t"]:.4g} m under R p + t')
+        raise DatasetError(
+            f'bun.conf convention check failed: median NN distance of {source} '
+            f'to {target} is {out["R^T p + t"]:.4g} m under R^T p + t and '
+            f'{out["R p + t"]:.4g} m under R p + t'
+        )
     return out
 
 
-def load_bunny(root: Path, max_angle_deg: float
-               ) -> tuple[dict[str, np.ndarray], list[BunnyPair], dict[str, float], float]:
+def load_bunny(
+    root: Path, max_angle_deg: float
+) -> tuple[dict[str, np.ndarray], list[BunnyPair], dict[str, float], float]:
     """Scans, the ordered pairs within ``max_angle_deg``, the convention check, and the
     bunny's size (bounding-box diagonal of all scans in the world, m)."""
     poses = read_poses(root / 'bun.conf')
@@ -188,70 +193,116 @@ def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
 def print_table(name: str, rows: list[Row]) -> dict[str, float]:
     """Print one method's per-pair table and its means/medians; returns them."""
     print(f'\n{name}')
-    print(f'  {"pair":20s} {"GT deg":>7s} {"Err(R) deg":>10s} {"Err(t) mm":>10s} '
-          f'{"Err(t) %":>9s} {"fitness":>7s} {"valid":>5s} {"time ms":>8s}')
+    print(
+        f'  {"pair":20s} {"GT deg":>7s} {"Err(R) deg":>10s} {"Err(t) mm":>10s} '
+        f'{"Err(t) %":>9s} {"fitness":>7s} {"valid":>5s} {"time ms":>8s}'
+    )
     for r in rows:
-        print(f'  {r.pair:20s} {r.angle_deg:7.1f} {r.error_r_deg:10.3f} '
-              f'{1e3 * r.error_t_m:10.2f} {100 * r.error_t_fraction:9.2f} {r.fitness:7.3f} '
-              f'{"yes" if r.valid else "no":>5s} {1e3 * r.time_s:8.1f}')
+        print(
+            f'  {r.pair:20s} {r.angle_deg:7.1f} {r.error_r_deg:10.3f} '
+            f'{1e3 * r.error_t_m:10.2f} {100 * r.error_t_fraction:9.2f} {r.fitness:7.3f} '
+            f'{"yes" if r.valid else "no":>5s} {1e3 * r.time_s:8.1f}'
+        )
     summary: dict[str, float] = {}
     for label, reduce in (('mean', statistics.fmean), ('median', statistics.median)):
-        values = {key: reduce([getattr(r, key) for r in rows])
-                  for key in ('error_r_deg', 'error_t_m', 'error_t_fraction', 'fitness',
-                              'time_s')}
+        values = {
+            key: reduce([getattr(r, key) for r in rows])
+            for key in ('error_r_deg', 'error_t_m', 'error_t_fraction', 'fitness', 'time_s')
+        }
         summary |= {f'{key}_{label}': value for key, value in values.items()}
-        print(f'  {label:20s} {"":7s} {values["error_r_deg"]:10.3f} '
-              f'{1e3 * values["error_t_m"]:10.2f} {100 * values["error_t_fraction"]:9.2f} '
-              f'{values["fitness"]:7.3f} {"":5s} {1e3 * values["time_s"]:8.1f}')
+        print(
+            f'  {label:20s} {"":7s} {values["error_r_deg"]:10.3f} '
+            f'{1e3 * values["error_t_m"]:10.2f} {100 * values["error_t_fraction"]:9.2f} '
+            f'{values["fitness"]:7.3f} {"":5s} {1e3 * values["time_s"]:8.1f}'
+        )
     summary['valid_fraction'] = sum(r.valid for r in rows) / len(rows)
     summary['recall_5deg'] = sum(r.error_r_deg < 5.0 for r in rows) / len(rows)
-    stages = {stage: statistics.fmean(r.stages_s[stage] for r in rows)
-              for stage in rows[0].stages_s}
+    stages = {
+        stage: statistics.fmean(r.stages_s[stage] for r in rows) for stage in rows[0].stages_s
+    }
     summary |= {f'{stage}_s_mean': value for stage, value in stages.items()}
-    print(f'  valid {sum(r.valid for r in rows)}/{len(rows)}, Error(R) < 5 deg: '
-          f'{100 * summary["recall_5deg"]:.0f} %; mean ms per stage: '
-          + ', '.join(f'{stage} {1e3 * value:.1f}' for stage, value in stages.items()))
+    print(
+        f'  valid {sum(r.valid for r in rows)}/{len(rows)}, Error(R) < 5 deg: '
+        f'{100 * summary["recall_5deg"]:.0f} %; mean ms per stage: '
+        + ', '.join(f'{stage} {1e3 * value:.1f}' for stage, value in stages.items())
+    )
     return summary
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description='ROPNet (network, network + refinement) and RANSAC-FPFH on the Stanford '
-                    'bunny scans.')
-    parser.add_argument('--data', type=Path, default=DEFAULT_DATA,
-                        help=f'folder with bun.conf and the scans (default {DEFAULT_DATA})')
-    parser.add_argument('--checkpoint', type=Path, default=None,
-                        help=f'checkpoint (default: the packaged {default_checkpoint_path()})')
-    parser.add_argument('--max-angle', type=float, default=60.0,
-                        help='largest GT relative rotation of a pair (deg, default 60)')
-    parser.add_argument('--normals', choices=('scanner', 'outward'), default='scanner',
-                        help='normal orientation (see the module docstring)')
+        'bunny scans.'
+    )
+    parser.add_argument(
+        '--data',
+        type=Path,
+        default=DEFAULT_DATA,
+        help=f'folder with bun.conf and the scans (default {DEFAULT_DATA})',
+    )
+    parser.add_argument(
+        '--checkpoint',
+        type=Path,
+        default=None,
+        help=f'checkpoint (default: the packaged {default_checkpoint_path()})',
+    )
+    parser.add_argument(
+        '--max-angle',
+        type=float,
+        default=60.0,
+        help='largest GT relative rotation of a pair (deg, default 60)',
+    )
+    parser.add_argument(
+        '--normals',
+        choices=('scanner', 'outward'),
+        default='scanner',
+        help='normal orientation (see the module docstring)',
+    )
     parser.add_argument('--no-ransac', action='store_true', help='skip Open3D RANSAC-FPFH')
     parser.add_argument('--threads', type=int, default=1, help='torch/OpenMP threads')
     parser.add_argument('--json', type=Path, default=None, help='write the results here')
-    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
-                        help='a RegistrarConfig field of both runs (YAML value), '
-                             'repeatable')
+    parser.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='a RegistrarConfig field of both runs (YAML value), repeatable',
+    )
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    overrides = parse_overrides(parser, '--set', args.set, {
-        'checkpoint': 'see --checkpoint', 'orient_normals': 'see --normals',
-        'refine': 'both runs are made'})
+    overrides = parse_overrides(
+        parser,
+        '--set',
+        args.set,
+        {
+            'checkpoint': 'see --checkpoint',
+            'orient_normals': 'see --normals',
+            'refine': 'both runs are made',
+        },
+    )
     os.environ['OMP_NUM_THREADS'] = str(args.threads)  # before open3d loads
     torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint if args.checkpoint is not None else default_checkpoint_path()
     if not checkpoint.is_file():
-        print(f'bench_bunny: error: checkpoint {checkpoint} does not exist'
-              + (' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
-                 if args.checkpoint is None else ''), file=sys.stderr)
+        print(
+            f'bench_bunny: error: checkpoint {checkpoint} does not exist'
+            + (
+                ' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
+                if args.checkpoint is None
+                else ''
+            ),
+            file=sys.stderr,
+        )
         return 2
     try:
-        base = config_from_dict(RegistrarConfig, {
-            **overrides, 'checkpoint': str(checkpoint), 'orient_normals': 'outward'})
+        base = config_from_dict(
+            RegistrarConfig,
+            {**overrides, 'checkpoint': str(checkpoint), 'orient_normals': 'outward'},
+        )
         model = load_model(checkpoint)
         clouds, pairs, convention, size = load_bunny(args.data, args.max_angle)
     except RopnetError as err:
@@ -262,16 +313,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     print(f'checkpoint: {checkpoint}')
-    print(f'bun.conf convention: median NN distance bun045 -> bun000 in the world: '
-          f'{1e3 * convention["R^T p + t"]:.3f} mm under R(q)^T p + t (used), '
-          f'{1e3 * convention["R p + t"]:.3f} mm under R(q) p + t')
-    print(f'{len(clouds)} scans, {len(pairs)} ordered pairs within {args.max_angle} deg; '
-          f'bunny size (world bounding-box diagonal) {1e3 * size:.1f} mm; normals: '
-          f'{args.normals}; {args.threads} thread(s)')
+    print(
+        f'bun.conf convention: median NN distance bun045 -> bun000 in the world: '
+        f'{1e3 * convention["R^T p + t"]:.3f} mm under R(q)^T p + t (used), '
+        f'{1e3 * convention["R p + t"]:.3f} mm under R(q) p + t'
+    )
+    print(
+        f'{len(clouds)} scans, {len(pairs)} ordered pairs within {args.max_angle} deg; '
+        f'bunny size (world bounding-box diagonal) {1e3 * size:.1f} mm; normals: '
+        f'{args.normals}; {args.threads} thread(s)'
+    )
 
     # The registrar's PCA normals; ``towards_scanner`` re-orients them for --normals scanner.
-    registrars = {'network': Registrar(dataclasses.replace(base, refine=False), model=model),
-                  'network + refinement': Registrar(base, model=model)}
+    registrars = {
+        'network': Registrar(dataclasses.replace(base, refine=False), model=model),
+        'network + refinement': Registrar(base, model=model),
+    }
     prepare = registrars['network']
     prepared: dict[str, PreparedCloud] = {}
     prepare_s: dict[str, float] = {}
@@ -288,6 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.no_ransac:
         try:
             from bench_baselines import Open3DBaselines, Open3DParams, load_open3d
+
             load_open3d()
             ransac, ransac_note = Open3DBaselines, ''
         except ImportError as err:
@@ -303,45 +361,79 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, registrar in registrars.items():
             result = registrar.register(src, tgt)
             rot, trans = errors(result.T_target_source, pair.T_gt)
-            rows[name].append(Row(
-                label, pair.angle_deg, rot, trans, trans / size, result.fitness, result.valid,
-                prep + result.timings_s['total'],
-                {'prepare': prep, 'network': result.timings_s['network'],
-                 'refine': result.timings_s['refine']}))
+            rows[name].append(
+                Row(
+                    label,
+                    pair.angle_deg,
+                    rot,
+                    trans,
+                    trans / size,
+                    result.fitness,
+                    result.valid,
+                    prep + result.timings_s['total'],
+                    {
+                        'prepare': prep,
+                        'network': result.timings_s['network'],
+                        'refine': result.timings_s['refine'],
+                    },
+                )
+            )
         if ransac is not None:
             # Distances in voxels of the coarser cloud, as the registrar measures them.
             voxel = max(src.voxel_size_m, tgt.voxel_size_m)
-            baselines = ransac(Open3DParams(fpfh_radius=5 * voxel,
-                                            ransac_max_corr=1.5 * voxel, seed=0))
+            baselines = ransac(
+                Open3DParams(fpfh_radius=5 * voxel, ransac_max_corr=1.5 * voxel, seed=0)
+            )
             start = time.perf_counter()
-            T = baselines.ransac_fpfh(baselines.cloud(src.points, src.normals),
-                                      baselines.cloud(tgt.points, tgt.normals))
+            T = baselines.ransac_fpfh(
+                baselines.cloud(src.points, src.normals), baselines.cloud(tgt.points, tgt.normals)
+            )
             elapsed = time.perf_counter() - start
-            fitness, _ = alignment_quality(src.points, tgt.tree, T,
-                                           base.fitness_distance_voxels * voxel)
+            fitness, _ = alignment_quality(
+                src.points, tgt.tree, T, base.fitness_distance_voxels * voxel
+            )
             rot, trans = errors(T, pair.T_gt)
-            rows['RANSAC-FPFH (Open3D)'].append(Row(
-                label, pair.angle_deg, rot, trans, trans / size, fitness,
-                bool(fitness >= base.min_fitness), prep + elapsed,
-                {'prepare': prep, 'fpfh_ransac': elapsed}))
+            rows['RANSAC-FPFH (Open3D)'].append(
+                Row(
+                    label,
+                    pair.angle_deg,
+                    rot,
+                    trans,
+                    trans / size,
+                    fitness,
+                    bool(fitness >= base.min_fitness),
+                    prep + elapsed,
+                    {'prepare': prep, 'fpfh_ransac': elapsed},
+                )
+            )
 
     summaries = {name: print_table(name, method_rows) for name, method_rows in rows.items()}
     if ransac_note:
         print(f'\nRANSAC-FPFH (Open3D): {ransac_note}')
     else:
-        print('\nRANSAC-FPFH: on the dense clouds and normals the registrar prepared, FPFH '
-              'radius 5 voxels, inlier distance 1.5 voxels; fitness over all dense source points, '
-              'valid = fitness >= min_fitness')
+        print(
+            '\nRANSAC-FPFH: on the dense clouds and normals the registrar prepared, FPFH '
+            'radius 5 voxels, inlier distance 1.5 voxels; fitness over all dense source points, '
+            'valid = fitness >= min_fitness'
+        )
 
     if args.json is not None:
         payload = {
-            'checkpoint': str(checkpoint), 'data': str(args.data), 'normals': args.normals,
-            'max_angle_deg': args.max_angle, 'bunny_size_m': size,
-            'convention_median_nn_m': convention, 'threads': args.threads,
+            'checkpoint': str(checkpoint),
+            'data': str(args.data),
+            'normals': args.normals,
+            'max_angle_deg': args.max_angle,
+            'bunny_size_m': size,
+            'convention_median_nn_m': convention,
+            'threads': args.threads,
             'ransac': ransac_note or 'run',
-            'methods': {name: {'summary': summaries[name],
-                               'pairs': [dataclasses.asdict(r) for r in method_rows]}
-                        for name, method_rows in rows.items()},
+            'methods': {
+                name: {
+                    'summary': summaries[name],
+                    'pairs': [dataclasses.asdict(r) for r in method_rows],
+                }
+                for name, method_rows in rows.items()
+            },
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=2, default=float) + '\n')

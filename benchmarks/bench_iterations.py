@@ -28,8 +28,9 @@ from ropnet_core.evaluate import split_dataset
 from ropnet_core.metrics import registration_errors, summarise
 
 
-def iteration_errors(model: torch.nn.Module, loader: DataLoader, max_iters: int
-                     ) -> tuple[list[dict[str, float]], float]:
+def iteration_errors(
+    model: torch.nn.Module, loader: DataLoader, max_iters: int
+) -> tuple[list[dict[str, float]], float]:
     """The paper's metrics after each of 0..``max_iters`` TFMR iterations.
 
     Args:
@@ -47,8 +48,7 @@ def iteration_errors(model: torch.nn.Module, loader: DataLoader, max_iters: int
     with torch.inference_mode():
         for batch in loader:
             start = time.perf_counter()
-            output = model(batch['src'], batch['tgt'], num_iters=max_iters,
-                           target_overlap=False)
+            output = model(batch['src'], batch['tgt'], num_iters=max_iters, target_overlap=False)
             seconds += time.perf_counter() - start
             for errors, T_pred in zip(per_iteration, output.transforms):
                 errors.append(registration_errors(T_pred, batch['T_gt']))
@@ -66,16 +66,35 @@ def plot(curves: dict[str, list[dict[str, float]]], default_iters: int, output: 
     for index, (label, rows) in enumerate(curves.items()):
         counts = list(range(len(rows)))
         colour = f'C{index}'
-        rotation_axes.plot(counts, [r['error_r_mean'] for r in rows], '-o', color=colour, ms=3,
-                           label=f'{label} mean')
-        rotation_axes.plot(counts, [r['error_r_median'] for r in rows], '--s', color=colour,
-                           ms=3, label=f'{label} median')
-        translation_axes.plot(counts, [r['error_t_mean'] for r in rows], '-o', color=colour,
-                              ms=3, label=label)
-    rotation_axes.set(xlabel='TFMR iterations (0: CG module alone)', ylabel='Error(R) (deg)',
-                      title='rotation error')
-    translation_axes.set(xlabel='TFMR iterations (0: CG module alone)', ylabel='Error(t)',
-                         title='translation error (mean)')
+        rotation_axes.plot(
+            counts,
+            [r['error_r_mean'] for r in rows],
+            '-o',
+            color=colour,
+            ms=3,
+            label=f'{label} mean',
+        )
+        rotation_axes.plot(
+            counts,
+            [r['error_r_median'] for r in rows],
+            '--s',
+            color=colour,
+            ms=3,
+            label=f'{label} median',
+        )
+        translation_axes.plot(
+            counts, [r['error_t_mean'] for r in rows], '-o', color=colour, ms=3, label=label
+        )
+    rotation_axes.set(
+        xlabel='TFMR iterations (0: CG module alone)',
+        ylabel='Error(R) (deg)',
+        title='rotation error',
+    )
+    translation_axes.set(
+        xlabel='TFMR iterations (0: CG module alone)',
+        ylabel='Error(t)',
+        title='translation error (mean)',
+    )
     for axes in (rotation_axes, translation_axes):
         axes.axvline(default_iters, color='grey', ls=':', lw=1)
         axes.set_yscale('log')
@@ -87,30 +106,41 @@ def plot(curves: dict[str, list[dict[str, float]]], default_iters: int, output: 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--checkpoint', type=Path, action='append', default=[],
-                        help='checkpoint to score, repeatable (default: the packaged one)')
-    parser.add_argument('--data', type=Path, default=Path('data/procedural'),
-                        help='dataset root in the ModelNet40 layout')
+    parser.add_argument(
+        '--checkpoint',
+        type=Path,
+        action='append',
+        default=[],
+        help='checkpoint to score, repeatable (default: the packaged one)',
+    )
+    parser.add_argument(
+        '--data',
+        type=Path,
+        default=Path('data/procedural'),
+        help='dataset root in the ModelNet40 layout',
+    )
     parser.add_argument('--symmetric', choices=('AO', 'TO'), default='TO')
     parser.add_argument('--noise', action='store_true', help='Gaussian noise on the clouds')
-    parser.add_argument('--seen', action='store_true',
-                        help='all test categories instead of the held-out ones')
+    parser.add_argument(
+        '--seen', action='store_true', help='all test categories instead of the held-out ones'
+    )
     parser.add_argument('--count', type=int, default=0, help='first N pairs (0: all)')
     parser.add_argument('--max-iters', type=int, default=6)
     parser.add_argument('--batch-size', type=int, default=16)
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
-    parser.add_argument('--json', type=Path, default=None,
-                        help='default: the PNG path with .json')
-    parser.add_argument('--output', type=Path, default=Path('runs/figures/iterations.png'),
-                        help='PNG to write')
+    parser.add_argument('--json', type=Path, default=None, help='default: the PNG path with .json')
+    parser.add_argument(
+        '--output', type=Path, default=Path('runs/figures/iterations.png'), help='PNG to write'
+    )
     args = parser.parse_args(argv)
     if args.max_iters < 1 or args.batch_size < 1 or args.count < 0:
         parser.error('--max-iters and --batch-size must be >= 1, --count >= 0')
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        dataset = split_dataset(args.data, 'test', unseen=not args.seen,
-                                symmetric=args.symmetric, noise=args.noise)
+        dataset = split_dataset(
+            args.data, 'test', unseen=not args.seen, symmetric=args.symmetric, noise=args.noise
+        )
         count = len(dataset) if args.count == 0 else min(args.count, len(dataset))
         loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size)
         checkpoints = args.checkpoint or [default_checkpoint_path()]
@@ -121,23 +151,38 @@ def main(argv: list[str] | None = None) -> int:
             default_iters = model.config.tfmr.iters_test
             rows, seconds = iteration_errors(model, loader, args.max_iters)
             curves[str(checkpoint)] = rows
-            print(f'{checkpoint}: {count} pairs ({args.symmetric}, '
-                  f'{"noise" if args.noise else "clean"}), {args.max_iters} iterations in '
-                  f'{1e3 * seconds / count:.1f} ms per pair\n'
-                  '  iters  Error(R) mean  median  Error(t) mean  recall 1 / 5 deg')
+            print(
+                f'{checkpoint}: {count} pairs ({args.symmetric}, '
+                f'{"noise" if args.noise else "clean"}), {args.max_iters} iterations in '
+                f'{1e3 * seconds / count:.1f} ms per pair\n'
+                '  iters  Error(R) mean  median  Error(t) mean  recall 1 / 5 deg'
+            )
             for iters, row in enumerate(rows):
-                print(f'  {iters:5d} {row["error_r_mean"]:14.3f} {row["error_r_median"]:7.3f} '
-                      f'{row["error_t_mean"]:14.4f}  {100 * row["recall_1deg"]:5.1f} / '
-                      f'{100 * row["recall_5deg"]:5.1f} %')
+                print(
+                    f'  {iters:5d} {row["error_r_mean"]:14.3f} {row["error_r_median"]:7.3f} '
+                    f'{row["error_t_mean"]:14.4f}  {100 * row["recall_1deg"]:5.1f} / '
+                    f'{100 * row["recall_5deg"]:5.1f} %'
+                )
     except RopnetError as err:
         print(f'bench_iterations: error: {err}', file=sys.stderr)
         return 2
     plot(curves, default_iters, args.output)
     json_path = args.json or args.output.with_suffix('.json')
-    json_path.write_text(json.dumps(
-        {'split': {'symmetric': args.symmetric, 'noise': args.noise, 'seen': args.seen,
-                   'count': count},
-         'curves': curves}, indent=2) + '\n')
+    json_path.write_text(
+        json.dumps(
+            {
+                'split': {
+                    'symmetric': args.symmetric,
+                    'noise': args.noise,
+                    'seen': args.seen,
+                    'count': count,
+                },
+                'curves': curves,
+            },
+            indent=2,
+        )
+        + '\n'
+    )
     print(f'wrote {args.output} and {json_path}')
     return 0
 

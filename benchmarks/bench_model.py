@@ -33,15 +33,22 @@ def random_pairs(batch: int, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
 
     angles = torch.rand(batch, 3, generator=gen) * 45
     T = geometry.se3_from_rt(geometry.euler_to_rotmat(angles), torch.rand(batch, 3) - 0.5)
-    return {'src': cloud(), 'tgt': cloud(), 'T_gt': T,
-            'overlap_src': torch.rand(batch, n, generator=gen) > 0.3,
-            'overlap_tgt': torch.rand(batch, n, generator=gen) > 0.3}
+    return {
+        'src': cloud(),
+        'tgt': cloud(),
+        'T_gt': T,
+        'overlap_src': torch.rand(batch, n, generator=gen) > 0.3,
+        'overlap_tgt': torch.rand(batch, n, generator=gen) > 0.3,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--config', help='YAML with a ModelConfig, or a training YAML with a '
-                        'model section (default: the paper sizes)')
+    parser.add_argument(
+        '--config',
+        help='YAML with a ModelConfig, or a training YAML with a '
+        'model section (default: the paper sizes)',
+    )
     parser.add_argument('--points', type=int, default=717)
     parser.add_argument('--batch', type=int, default=8, help='training batch size')
     parser.add_argument('--repeats', type=int, default=10)
@@ -71,12 +78,18 @@ def main(argv: list[str] | None = None) -> int:
     flops_train = counter.get_total_flops() / args.batch
 
     peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
-    print(f'threads: {torch.get_num_threads()}  points: {args.points}  '
-          f'params: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M')
-    print(f'matmul peak: fp32 {peaks["fp32"] / 1e9:.0f} GFLOP/s, '
-          f'bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s')
-    print(f'FLOPs per pair: forward (2 TFMR iterations) {flops_fwd / 1e9:.2f} G, '
-          f'training step (1 iteration, fwd+bwd) {flops_train / 1e9:.2f} G')
+    print(
+        f'threads: {torch.get_num_threads()}  points: {args.points}  '
+        f'params: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M'
+    )
+    print(
+        f'matmul peak: fp32 {peaks["fp32"] / 1e9:.0f} GFLOP/s, '
+        f'bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s'
+    )
+    print(
+        f'FLOPs per pair: forward (2 TFMR iterations) {flops_fwd / 1e9:.2f} G, '
+        f'training step (1 iteration, fwd+bwd) {flops_train / 1e9:.2f} G'
+    )
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
     for name in ('fp32', 'bf16'):
         bf16 = name == 'bf16'
@@ -99,10 +112,12 @@ def main(argv: list[str] | None = None) -> int:
         fwd = median_seconds(forward, args.repeats, warmup=2)
         model.train()
         step = median_seconds(train_step, max(3, args.repeats // 3), warmup=1)
-        print(f'{name}: forward {fwd * 1e3:7.1f} ms/pair ({flops_fwd / fwd / 1e9:6.1f} GFLOP/s, '
-              f'{100 * flops_fwd / fwd / peaks[name]:4.1f} % of peak) | training step '
-              f'{step / args.batch * 1e3:7.1f} ms/pair = {args.batch / step:5.2f} pairs/s '
-              f'({100 * flops_train * args.batch / step / peaks[name]:4.1f} % of peak)')
+        print(
+            f'{name}: forward {fwd * 1e3:7.1f} ms/pair ({flops_fwd / fwd / 1e9:6.1f} GFLOP/s, '
+            f'{100 * flops_fwd / fwd / peaks[name]:4.1f} % of peak) | training step '
+            f'{step / args.batch * 1e3:7.1f} ms/pair = {args.batch / step:5.2f} pairs/s '
+            f'({100 * flops_train * args.batch / step / peaks[name]:4.1f} % of peak)'
+        )
     return 0
 
 

@@ -74,6 +74,7 @@ DISCOVERY_TIMEOUT_S = 10.0
 # Frames
 # ---------------------------------------------------------------------------------------------
 
+
 def lidar_for(size: int, seed: int) -> SpinningLidar:
     """A spinning LiDAR whose street scans hold at least about ``size`` points.
 
@@ -82,8 +83,9 @@ def lidar_for(size: int, seed: int) -> SpinningLidar:
         seed: street layout seed of the probe scan.
     """
     beams = 32 if size < 60_000 else 64
-    probe = street_scenario(seed, duration_s=1.0, sensor=SpinningLidar(num_beams=beams,
-                                                                      num_azimuths=512))
+    probe = street_scenario(
+        seed, duration_s=1.0, sensor=SpinningLidar(num_beams=beams, num_azimuths=512)
+    )
     hits = len(scan(probe.scene, probe.sensor, probe.pose_at(0.0), np.random.default_rng(seed)))
     hit_fraction = max(hits / (beams * 512), 0.05)
     # 5 % spare: the hit fraction changes along the drive.
@@ -112,8 +114,7 @@ def street_frames(size: int, count: int, rate_hz: float, seed: int) -> list[np.n
 
 def cloud_message(points: np.ndarray, stamp_ns: int) -> PointCloud2:
     """An rclpy ``PointCloud2`` (x, y, z float32) of (N, 3) points stamped ``stamp_ns``."""
-    cloud = np.zeros(len(points), dtype=[('x', np.float32), ('y', np.float32),
-                                         ('z', np.float32)])
+    cloud = np.zeros(len(points), dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32)])
     cloud['x'], cloud['y'], cloud['z'] = points.T
     sec, nanosec = ns_to_stamp_parts(stamp_ns)
     header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=FRAME_ID)
@@ -130,14 +131,19 @@ def ping_pong(count: int) -> list[int]:
 # Statistics
 # ---------------------------------------------------------------------------------------------
 
+
 def summary(values: Sequence[float]) -> dict[str, float | int | None]:
     """``count``, ``median``, ``p95``, ``mean``, ``max`` of ``values`` (None when empty)."""
     if not len(values):
         return {'count': 0, 'median': None, 'p95': None, 'mean': None, 'max': None}
     array = np.asarray(values, dtype=np.float64)
-    return {'count': len(array), 'median': float(np.median(array)),
-            'p95': float(np.percentile(array, 95)), 'mean': float(array.mean()),
-            'max': float(array.max())}
+    return {
+        'count': len(array),
+        'median': float(np.median(array)),
+        'p95': float(np.percentile(array, 95)),
+        'mean': float(array.mean()),
+        'max': float(array.max()),
+    }
 
 
 def ms(value: float | None) -> str:
@@ -148,6 +154,7 @@ def ms(value: float | None) -> str:
 # ---------------------------------------------------------------------------------------------
 # The node
 # ---------------------------------------------------------------------------------------------
+
 
 def make_node(context: Context, checkpoint: str, threaded: bool) -> RegisterNode:
     """``register_node`` with its default registrar; ``checkpoint`` '' is the packaged one.
@@ -191,8 +198,9 @@ class StageTimer:
         return registration
 
 
-def measure_latency(context: Context, checkpoint: str, frames: list[np.ndarray],
-                    rate_hz: float) -> dict[str, Any]:
+def measure_latency(
+    context: Context, checkpoint: str, frames: list[np.ndarray], rate_hz: float
+) -> dict[str, Any]:
     """Synchronous ``process_cloud`` on ``frames``; the first only becomes the reference.
 
     Args:
@@ -215,9 +223,11 @@ def measure_latency(context: Context, checkpoint: str, frames: list[np.ndarray],
             start = time.perf_counter()
             result = node.process_cloud(msg)
             callback_s = time.perf_counter() - start
-            record: dict[str, Any] = {'points': len(points), 'callback_s': callback_s,
-                                      'status': 'refused' if result is None
-                                      else result.status.value}
+            record: dict[str, Any] = {
+                'points': len(points),
+                'callback_s': callback_s,
+                'status': 'refused' if result is None else result.status.value,
+            }
             if len(timer.prepare_s) > prepare_calls:
                 record['prepare_s'] = timer.prepare_s[-1]
                 record['prepare_stages_s'] = timer.prepare_stages_s[-1]
@@ -239,10 +249,12 @@ def measure_latency(context: Context, checkpoint: str, frames: list[np.ndarray],
     timed = [r for r in records[1:] if 'register_s' in r]
     stages: dict[str, Any] = {
         name: summary([r[name] for r in timed if name in r])
-        for name in ('prepare_s', 'network_s', 'refine_s', 'register_s', 'other_s')}
+        for name in ('prepare_s', 'network_s', 'refine_s', 'register_s', 'other_s')
+    }
     for stage in ('clean', 'voxel', 'normals', 'sample'):
-        stages[f'prepare_{stage}_s'] = summary([r['prepare_stages_s'][stage] for r in timed
-                                                if stage in r.get('prepare_stages_s', {})])
+        stages[f'prepare_{stage}_s'] = summary(
+            [r['prepare_stages_s'][stage] for r in timed if stage in r.get('prepare_stages_s', {})]
+        )
     statuses: dict[str, int] = {}
     for record in records[1:]:
         statuses[record['status']] = statuses.get(record['status'], 0) + 1
@@ -269,8 +281,9 @@ class LiveRun:
         rate_hz: publishing rate (Hz).
     """
 
-    def __init__(self, context: Context, node: RegisterNode, messages: list[PointCloud2],
-                 rate_hz: float) -> None:
+    def __init__(
+        self, context: Context, node: RegisterNode, messages: list[PointCloud2], rate_hz: float
+    ) -> None:
         self.node = node
         self.messages = messages
         self.order = ping_pong(len(messages))
@@ -282,16 +295,19 @@ class LiveRun:
         self.publishing = False
         self.source = Node('bench_points_publisher', context=context)
         self.publisher = self.source.create_publisher(
-            PointCloud2, node.subscription.topic_name, qos_profile_sensor_data)
+            PointCloud2, node.subscription.topic_name, qos_profile_sensor_data
+        )
         self.probe = Node('bench_odometry_probe', context=context)
-        self.probe.create_subscription(Odometry, node.odometry_pub.topic_name,
-                                       self._on_odometry, 10)
+        self.probe.create_subscription(
+            Odometry, node.odometry_pub.topic_name, self._on_odometry, 10
+        )
         self.timer = self.source.create_timer(1.0 / rate_hz, self._publish)
         self.executor = MultiThreadedExecutor(num_threads=3, context=context)
         for member in (node, self.source, self.probe):
             self.executor.add_node(member)
-        self.spinner = threading.Thread(target=self.executor.spin, name='bench_executor',
-                                        daemon=True)
+        self.spinner = threading.Thread(
+            target=self.executor.spin, name='bench_executor', daemon=True
+        )
 
     def _publish(self) -> None:
         if not self.publishing:
@@ -328,12 +344,18 @@ class LiveRun:
         """Publish for ``duration_s``, let the node finish, and return the figures."""
         self.spinner.start()
         try:
-            connected = self._wait(lambda: self.publisher.get_subscription_count() > 0
-                                   and self.node.odometry_pub.get_subscription_count() > 0,
-                                   DISCOVERY_TIMEOUT_S)
+            connected = self._wait(
+                lambda: (
+                    self.publisher.get_subscription_count() > 0
+                    and self.node.odometry_pub.get_subscription_count() > 0
+                ),
+                DISCOVERY_TIMEOUT_S,
+            )
             if not connected:
-                raise InputError('the publisher, node and probe did not discover each other '
-                                 f'within {DISCOVERY_TIMEOUT_S} s')
+                raise InputError(
+                    'the publisher, node and probe did not discover each other '
+                    f'within {DISCOVERY_TIMEOUT_S} s'
+                )
             start = time.monotonic()
             self.publishing = True
             time.sleep(duration_s)
@@ -344,6 +366,7 @@ class LiveRun:
             def drained() -> bool:
                 handled = stats.processed + stats.dropped + stats.malformed + stats.rejected
                 return handled >= stats.received
+
             drained_in_time = self._wait(drained, DRAIN_TIMEOUT_S)
             time.sleep(0.5)  # the last odometry message on its way to the probe
         finally:
@@ -358,7 +381,8 @@ class LiveRun:
             'duration_s': publish_s,
             'published': len(stamps),
             'publish_rate_hz': (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
-            if len(stamps) > 1 else None,
+            if len(stamps) > 1
+            else None,
             'largest_publish_gap_s': float(intervals_s.max()) if len(intervals_s) else None,
             'received': node_stats['received'],
             'lost_in_transport': len(stamps) - node_stats['received'],
@@ -380,8 +404,9 @@ class LiveRun:
         self.node.destroy_node()
 
 
-def measure_live(context: Context, checkpoint: str, frames: list[np.ndarray], duration_s: float,
-                 rate_hz: float) -> dict[str, Any]:
+def measure_live(
+    context: Context, checkpoint: str, frames: list[np.ndarray], duration_s: float, rate_hz: float
+) -> dict[str, Any]:
     """One live run (see :class:`LiveRun`) with the node in threaded mode."""
     messages = [cloud_message(points, START_STAMP_NS) for points in frames]
     node = make_node(context, checkpoint, threaded=True)
@@ -396,40 +421,51 @@ def measure_live(context: Context, checkpoint: str, frames: list[np.ndarray], du
 # Report
 # ---------------------------------------------------------------------------------------------
 
+
 def print_latency(results: dict[int, dict[str, Any]]) -> None:
     """The latency table (ms)."""
     print('callback latency, process_cloud synchronously (ms; stages are medians):')
-    header = (f'{"points":>8} {"frames":>6} {"median":>8} {"p95":>8} {"max":>8} | '
-              f'{"prepare":>8} {"clean":>6} {"voxel":>6} {"normals":>7} {"sample":>6} '
-              f'{"network":>8} {"refine":>7} {"other":>6} | statuses')
+    header = (
+        f'{"points":>8} {"frames":>6} {"median":>8} {"p95":>8} {"max":>8} | '
+        f'{"prepare":>8} {"clean":>6} {"voxel":>6} {"normals":>7} {"sample":>6} '
+        f'{"network":>8} {"refine":>7} {"other":>6} | statuses'
+    )
     print(header)
     for size, result in results.items():
         callback, stages = result['callback_s'], result['stages_s']
         statuses = ', '.join(f'{k} {v}' for k, v in sorted(result['statuses'].items()))
-        print(f'{size:>8} {result["frames_timed"]:>6} {ms(callback["median"]):>8} '
-              f'{ms(callback["p95"]):>8} {ms(callback["max"]):>8} | '
-              f'{ms(stages["prepare_s"]["median"]):>8} '
-              f'{ms(stages["prepare_clean_s"]["median"]):>6} '
-              f'{ms(stages["prepare_voxel_s"]["median"]):>6} '
-              f'{ms(stages["prepare_normals_s"]["median"]):>7} '
-              f'{ms(stages["prepare_sample_s"]["median"]):>6} '
-              f'{ms(stages["network_s"]["median"]):>8} {ms(stages["refine_s"]["median"]):>7} '
-              f'{ms(stages["other_s"]["median"]):>6} | {statuses}')
+        print(
+            f'{size:>8} {result["frames_timed"]:>6} {ms(callback["median"]):>8} '
+            f'{ms(callback["p95"]):>8} {ms(callback["max"]):>8} | '
+            f'{ms(stages["prepare_s"]["median"]):>8} '
+            f'{ms(stages["prepare_clean_s"]["median"]):>6} '
+            f'{ms(stages["prepare_voxel_s"]["median"]):>6} '
+            f'{ms(stages["prepare_normals_s"]["median"]):>7} '
+            f'{ms(stages["prepare_sample_s"]["median"]):>6} '
+            f'{ms(stages["network_s"]["median"]):>8} {ms(stages["refine_s"]["median"]):>7} '
+            f'{ms(stages["other_s"]["median"]):>6} | {statuses}'
+        )
 
 
 def print_live(results: dict[int, dict[str, Any]], rate_hz: float) -> None:
     """The live-run table."""
-    print(f'live run, publisher at {rate_hz:g} Hz, threaded node (delay: odometry receive time '
-          '- input stamp, ms):')
-    print(f'{"points":>8} {"secs":>5} {"rate":>5} {"pub":>5} {"recv":>5} {"proc":>5} '
-          f'{"drop":>5} {"inval":>5} {"odom":>5} {"median":>8} {"p95":>8} {"max":>8}')
+    print(
+        f'live run, publisher at {rate_hz:g} Hz, threaded node (delay: odometry receive time '
+        '- input stamp, ms):'
+    )
+    print(
+        f'{"points":>8} {"secs":>5} {"rate":>5} {"pub":>5} {"recv":>5} {"proc":>5} '
+        f'{"drop":>5} {"inval":>5} {"odom":>5} {"median":>8} {"p95":>8} {"max":>8}'
+    )
     for size, r in results.items():
         delay = r['delay_s']
         rate = '-' if r['publish_rate_hz'] is None else f'{r["publish_rate_hz"]:.1f}'
-        print(f'{size:>8} {r["duration_s"]:>5.0f} {rate:>5} {r["published"]:>5} '
-              f'{r["received"]:>5} {r["processed"]:>5} {r["dropped"]:>5} {r["invalid"]:>5} '
-              f'{r["odometry_received"]:>5} {ms(delay["median"]):>8} {ms(delay["p95"]):>8} '
-              f'{ms(delay["max"]):>8}')
+        print(
+            f'{size:>8} {r["duration_s"]:>5.0f} {rate:>5} {r["published"]:>5} '
+            f'{r["received"]:>5} {r["processed"]:>5} {r["dropped"]:>5} {r["invalid"]:>5} '
+            f'{r["odometry_received"]:>5} {ms(delay["median"]):>8} {ms(delay["p95"]):>8} '
+            f'{ms(delay["max"]):>8}'
+        )
 
 
 def parse_sizes(text: str) -> list[int]:
@@ -446,18 +482,30 @@ def parse_sizes(text: str) -> list[int]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns 0, or 1 on an error (e.g. no checkpoint)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--checkpoint', default='',
-                        help='checkpoint (node parameter checkpoint; default: the packaged one)')
+    parser.add_argument(
+        '--checkpoint',
+        default='',
+        help='checkpoint (node parameter checkpoint; default: the packaged one)',
+    )
     parser.add_argument('--sizes', default='30000,120000', help='points per frame, comma list')
-    parser.add_argument('--frames', type=int, default=30,
-                        help='timed frames per size (one more is simulated as the reference)')
-    parser.add_argument('--duration', type=float, default=60.0,
-                        help='live run per size (s); 0 skips it')
+    parser.add_argument(
+        '--frames',
+        type=int,
+        default=30,
+        help='timed frames per size (one more is simulated as the reference)',
+    )
+    parser.add_argument(
+        '--duration', type=float, default=60.0, help='live run per size (s); 0 skips it'
+    )
     parser.add_argument('--rate-hz', type=float, default=10.0, help='frame rate (Hz)')
     parser.add_argument('--seed', type=int, default=0, help='street layout and noise seed')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
-    parser.add_argument('--domain-id', type=int, default=200 + os.getpid() % 30,
-                        help='ROS domain of the private context')
+    parser.add_argument(
+        '--domain-id',
+        type=int,
+        default=200 + os.getpid() % 30,
+        help='ROS domain of the private context',
+    )
     parser.add_argument('--json', type=Path, help='write the figures to this JSON file')
     args = parser.parse_args(argv)
     try:
@@ -471,28 +519,42 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     report: dict[str, Any] = {
         'checkpoint': args.checkpoint or 'packaged default',
-        'sizes': sizes, 'frames': args.frames, 'duration_s': args.duration,
-        'rate_hz': args.rate_hz, 'seed': args.seed, 'torch_threads': torch.get_num_threads(),
-        'cpus': os.cpu_count(), 'load_average_start': os.getloadavg()[0],
-        'platform': platform.platform(), 'parameters': 'defaults but checkpoint',
-        'latency': {}, 'live': {},
+        'sizes': sizes,
+        'frames': args.frames,
+        'duration_s': args.duration,
+        'rate_hz': args.rate_hz,
+        'seed': args.seed,
+        'torch_threads': torch.get_num_threads(),
+        'cpus': os.cpu_count(),
+        'load_average_start': os.getloadavg()[0],
+        'platform': platform.platform(),
+        'parameters': 'defaults but checkpoint',
+        'latency': {},
+        'live': {},
     }
-    print(f'register_node benchmark: checkpoint {report["checkpoint"]}, default parameters, '
-          f'torch threads {report["torch_threads"]}, load average '
-          f'{report["load_average_start"]:.1f} on {report["cpus"]} CPUs')
+    print(
+        f'register_node benchmark: checkpoint {report["checkpoint"]}, default parameters, '
+        f'torch threads {report["torch_threads"]}, load average '
+        f'{report["load_average_start"]:.1f} on {report["cpus"]} CPUs'
+    )
     context = Context()
     rclpy.init(context=context, domain_id=args.domain_id)
     try:
         for size in sizes:
             start = time.perf_counter()
             frames = street_frames(size, args.frames + 1, args.rate_hz, args.seed)
-            print(f'{size} points: {len(frames)} street frames simulated in '
-                  f'{time.perf_counter() - start:.1f} s', flush=True)
-            report['latency'][size] = measure_latency(context, args.checkpoint, frames,
-                                                      args.rate_hz)
+            print(
+                f'{size} points: {len(frames)} street frames simulated in '
+                f'{time.perf_counter() - start:.1f} s',
+                flush=True,
+            )
+            report['latency'][size] = measure_latency(
+                context, args.checkpoint, frames, args.rate_hz
+            )
             if args.duration > 0:
-                report['live'][size] = measure_live(context, args.checkpoint, frames,
-                                                    args.duration, args.rate_hz)
+                report['live'][size] = measure_live(
+                    context, args.checkpoint, frames, args.duration, args.rate_hz
+                )
     except RopnetError as err:
         print(f'bench_node: error: {err}', file=sys.stderr)
         return 1

@@ -97,13 +97,25 @@ class BaselineSettings:
 
 SCENE_SETTINGS = {
     'turntable': BaselineSettings(
-        kiss_min_range_m=0.2, kiss_max_range_m=3.0, kiss_voxel_size_m=0.01,
-        kiss_initial_threshold_m=0.05, kiss_min_motion_m=0.005, open3d_voxel_m=0.01,
-        open3d_normal_radius_m=0.03, open3d_max_corr_m=0.05),
+        kiss_min_range_m=0.2,
+        kiss_max_range_m=3.0,
+        kiss_voxel_size_m=0.01,
+        kiss_initial_threshold_m=0.05,
+        kiss_min_motion_m=0.005,
+        open3d_voxel_m=0.01,
+        open3d_normal_radius_m=0.03,
+        open3d_max_corr_m=0.05,
+    ),
     'street': BaselineSettings(
-        kiss_min_range_m=0.5, kiss_max_range_m=40.0, kiss_voxel_size_m=0.4,
-        kiss_initial_threshold_m=2.0, kiss_min_motion_m=0.1, open3d_voxel_m=0.3,
-        open3d_normal_radius_m=1.0, open3d_max_corr_m=1.0),
+        kiss_min_range_m=0.5,
+        kiss_max_range_m=40.0,
+        kiss_voxel_size_m=0.4,
+        kiss_initial_threshold_m=2.0,
+        kiss_min_motion_m=0.1,
+        open3d_voxel_m=0.3,
+        open3d_normal_radius_m=1.0,
+        open3d_max_corr_m=1.0,
+    ),
 }
 
 
@@ -123,6 +135,7 @@ class MethodRun:
 # ---------------------------------------------------------------------------------------------
 # Frames
 # ---------------------------------------------------------------------------------------------
+
 
 def read_frames(bag_path: Path, topic: str = POINTS_TOPIC) -> tuple[np.ndarray, list[np.ndarray]]:
     """The clouds of ``topic`` in a rosbag2.
@@ -160,6 +173,7 @@ def read_frames(bag_path: Path, topic: str = POINTS_TOPIC) -> tuple[np.ndarray, 
 # Methods
 # ---------------------------------------------------------------------------------------------
 
+
 def import_module(name: str) -> ModuleType:
     """Import ``name``; ImportError says what failed (shared-library failures included)."""
     import importlib
@@ -170,8 +184,9 @@ def import_module(name: str) -> ModuleType:
         raise ImportError(f'{name} cannot be imported: {type(err).__name__}: {err}') from err
 
 
-def run_kiss_icp(stamps_ns: np.ndarray, frames: list[np.ndarray], settings: BaselineSettings,
-                 threads: int) -> MethodRun:
+def run_kiss_icp(
+    stamps_ns: np.ndarray, frames: list[np.ndarray], settings: BaselineSettings, threads: int
+) -> MethodRun:
     """KISS-ICP's Python pipeline on the frames (pose of the first frame: identity).
 
     Raises:
@@ -197,8 +212,9 @@ def run_kiss_icp(stamps_ns: np.ndarray, frames: list[np.ndarray], settings: Base
     return MethodRun(Trajectory(stamps_ns, np.stack(poses)), seconds)
 
 
-def run_open3d_icp(stamps_ns: np.ndarray, frames: list[np.ndarray],
-                   settings: BaselineSettings) -> MethodRun:
+def run_open3d_icp(
+    stamps_ns: np.ndarray, frames: list[np.ndarray], settings: BaselineSettings
+) -> MethodRun:
     """Open3D point-to-plane ICP of each frame onto the previous one, from the identity.
 
     Raises:
@@ -207,8 +223,9 @@ def run_open3d_icp(stamps_ns: np.ndarray, frames: list[np.ndarray],
     o3d = import_module('open3d')
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     registration = o3d.pipelines.registration
-    normals = o3d.geometry.KDTreeSearchParamHybrid(radius=settings.open3d_normal_radius_m,
-                                                   max_nn=settings.open3d_normal_neighbors)
+    normals = o3d.geometry.KDTreeSearchParamHybrid(
+        radius=settings.open3d_normal_radius_m, max_nn=settings.open3d_normal_neighbors
+    )
     criteria = registration.ICPConvergenceCriteria(max_iteration=settings.open3d_max_iters)
     estimation = registration.TransformationEstimationPointToPlane()
 
@@ -223,8 +240,9 @@ def run_open3d_icp(stamps_ns: np.ndarray, frames: list[np.ndarray],
     poses = [np.eye(4)]
     for points in frames[1:]:
         current = downsampled(points)
-        result = registration.registration_icp(current, previous, settings.open3d_max_corr_m,
-                                               np.eye(4), estimation, criteria)
+        result = registration.registration_icp(
+            current, previous, settings.open3d_max_corr_m, np.eye(4), estimation, criteria
+        )
         # transformation maps the current frame into the previous one: T_prev_current.
         poses.append(poses[-1] @ np.asarray(result.transformation))
         previous = current
@@ -232,8 +250,13 @@ def run_open3d_icp(stamps_ns: np.ndarray, frames: list[np.ndarray],
     return MethodRun(Trajectory(stamps_ns, np.stack(poses)), seconds)
 
 
-def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str,
-               parameters: dict[str, Any] | None = None) -> tuple[MethodRun, dict[str, Any]]:
+def run_ropnet(
+    bag_path: Path,
+    truth_path: Path,
+    output: Path,
+    checkpoint: str,
+    parameters: dict[str, Any] | None = None,
+) -> tuple[MethodRun, dict[str, Any]]:
     """``ropnet_ros.replay.replay`` with the node's defaults, ``checkpoint`` and the node
     ``parameters`` given (dotted names, e.g. ``registration.refine_starts``).
 
@@ -245,8 +268,13 @@ def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str,
     """
     from ropnet_ros.replay import replay
 
-    summary = replay(bag_path, output, parameters={**(parameters or {}), 'checkpoint': checkpoint},
-                     ground_truth=truth_path, overwrite=True)
+    summary = replay(
+        bag_path,
+        output,
+        parameters={**(parameters or {}), 'checkpoint': checkpoint},
+        ground_truth=truth_path,
+        overwrite=True,
+    )
     trajectory = read_tum(summary.files['trajectory'])
     return MethodRun(trajectory, summary.wall_time_s), asdict(summary)
 
@@ -254,6 +282,7 @@ def run_ropnet(bag_path: Path, truth_path: Path, output: Path, checkpoint: str,
 # ---------------------------------------------------------------------------------------------
 # Metrics
 # ---------------------------------------------------------------------------------------------
+
 
 def score(estimate: Trajectory, truth: Trajectory) -> dict[str, Any]:
     """ATE / RPE (delta 1 frame) of ``estimate`` with :mod:`ropnet_ros.trajectory`."""
@@ -263,9 +292,12 @@ def score(estimate: Trajectory, truth: Trajectory) -> dict[str, Any]:
     matched, reference = estimate.subset(index_estimate), truth.subset(index_truth)
     ate = absolute_trajectory_error(matched, reference)
     rpe = relative_pose_error(matched, reference)
-    return {'matched_frames': len(index_estimate), 'ate_m': asdict(ate.stats),
-            'rpe_translation_m': asdict(rpe.translation),
-            'rpe_rotation_deg': asdict(rpe.rotation)}
+    return {
+        'matched_frames': len(index_estimate),
+        'ate_m': asdict(ate.stats),
+        'rpe_translation_m': asdict(rpe.translation),
+        'rpe_rotation_deg': asdict(rpe.rotation),
+    }
 
 
 def score_evo(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
@@ -283,7 +315,8 @@ def score_evo(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
     def evo_poses(trajectory: Trajectory, indices: np.ndarray) -> Any:
         return evo_trajectory.PoseTrajectory3D(
             poses_se3=list(trajectory.poses[indices]),
-            timestamps=trajectory.stamps_ns[indices] * 1e-9)
+            timestamps=trajectory.stamps_ns[indices] * 1e-9,
+        )
 
     est, ref = evo_poses(estimate, index_estimate), evo_poses(truth, index_truth)
     aligned = copy.deepcopy(est)
@@ -292,8 +325,10 @@ def score_evo(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, aligned))
     figures = {'ate_rmse_m': float(ape.get_statistic(rmse))}
-    for key, relation in (('rpe_translation_rmse_m', metrics.PoseRelation.translation_part),
-                          ('rpe_rotation_rmse_deg', metrics.PoseRelation.rotation_angle_deg)):
+    for key, relation in (
+        ('rpe_translation_rmse_m', metrics.PoseRelation.translation_part),
+        ('rpe_rotation_rmse_deg', metrics.PoseRelation.rotation_angle_deg),
+    ):
         rpe = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
         rpe.process_data((ref, est))
         figures[key] = float(rpe.get_statistic(rmse))
@@ -302,9 +337,13 @@ def score_evo(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
 
 def evaluate(name: str, run: MethodRun, truth: Trajectory, frames: int) -> dict[str, Any]:
     """The row of one method: metrics, evo cross-check, frames/s."""
-    row: dict[str, Any] = {'method': name, 'available': True, 'frames': frames,
-                           'seconds': run.seconds,
-                           'frames_per_s': frames / run.seconds if run.seconds > 0 else None}
+    row: dict[str, Any] = {
+        'method': name,
+        'available': True,
+        'frames': frames,
+        'seconds': run.seconds,
+        'frames_per_s': frames / run.seconds if run.seconds > 0 else None,
+    }
     row.update(score(run.trajectory, truth))
     try:
         row['evo'] = score_evo(run.trajectory, truth)
@@ -317,38 +356,57 @@ def evaluate(name: str, run: MethodRun, truth: Trajectory, frames: int) -> dict[
 # Scenes
 # ---------------------------------------------------------------------------------------------
 
-def bench_scene(scene: str, output: Path, frames: int, seed: int, checkpoint: str,
-                threads: int, parameters: dict[str, Any] | None = None) -> dict[str, Any]:
+
+def bench_scene(
+    scene: str,
+    output: Path,
+    frames: int,
+    seed: int,
+    checkpoint: str,
+    threads: int,
+    parameters: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Simulate ``scene``, run the three odometries, score them; returns the scene's report."""
     from ropnet_ros.simulate import write_simulation
 
     settings = SCENE_SETTINGS[scene]
     start = time.perf_counter()
-    simulation = write_simulation(output / 'simulation', scene=scene, num_frames=frames,
-                                  seed=seed, overwrite=True)
+    simulation = write_simulation(
+        output / 'simulation', scene=scene, num_frames=frames, seed=seed, overwrite=True
+    )
     report: dict[str, Any] = {
-        'scene': scene, 'frames': simulation.num_frames,
+        'scene': scene,
+        'frames': simulation.num_frames,
         'points_per_frame': simulation.num_points / max(simulation.num_frames, 1),
         'simulation_s': time.perf_counter() - start,
-        'baseline_settings': asdict(settings), 'rows': []}
+        'baseline_settings': asdict(settings),
+        'rows': [],
+    }
     truth = read_tum(simulation.tum_path)
     stamps_ns, clouds = read_frames(simulation.bag_path)
 
     try:
-        ropnet, summary = run_ropnet(simulation.bag_path, simulation.tum_path,
-                                     output / 'ropnet', checkpoint, parameters)
+        ropnet, summary = run_ropnet(
+            simulation.bag_path, simulation.tum_path, output / 'ropnet', checkpoint, parameters
+        )
     except CheckpointError as err:
         report['rows'].append({'method': 'ropnet', 'available': False, 'error': str(err)})
     else:
         row = evaluate('ropnet', ropnet, truth, summary['frames'])
         row['frames_per_s'] = summary['frames_per_s']
-        row.update(latency_s=summary['latency_s'], registered=summary['registered'],
-                   invalid=summary['invalid'], reinitialisations=summary['reinitialisations'],
-                   replay_ground_truth=summary['ground_truth'])
+        row.update(
+            latency_s=summary['latency_s'],
+            registered=summary['registered'],
+            invalid=summary['invalid'],
+            reinitialisations=summary['reinitialisations'],
+            replay_ground_truth=summary['ground_truth'],
+        )
         report['rows'].append(row)
 
-    baselines = (('kiss_icp', lambda: run_kiss_icp(stamps_ns, clouds, settings, threads)),
-                 ('open3d_icp', lambda: run_open3d_icp(stamps_ns, clouds, settings)))
+    baselines = (
+        ('kiss_icp', lambda: run_kiss_icp(stamps_ns, clouds, settings, threads)),
+        ('open3d_icp', lambda: run_open3d_icp(stamps_ns, clouds, settings)),
+    )
     for name, runner in baselines:
         try:
             run = runner()
@@ -367,10 +425,14 @@ def number(value: float | None, digits: int = 4) -> str:
 
 def table_lines(report: dict[str, Any]) -> list[str]:
     """Markdown table of one scene."""
-    title = (f'### {report["scene"]} ({report["frames"]} frames, '
-             f'{report["points_per_frame"]:.0f} points per frame)')
-    header = ('| method | ATE RMSE (m) | RPE trans RMSE (m) | RPE rot RMSE (deg) | frames/s | '
-              'evo ATE / RPE t / RPE r |')
+    title = (
+        f'### {report["scene"]} ({report["frames"]} frames, '
+        f'{report["points_per_frame"]:.0f} points per frame)'
+    )
+    header = (
+        '| method | ATE RMSE (m) | RPE trans RMSE (m) | RPE rot RMSE (deg) | frames/s | '
+        'evo ATE / RPE t / RPE r |'
+    )
     lines = [title, '', header, '|---|---|---|---|---|---|']
     for row in report['rows']:
         label = LABELS[row['method']]
@@ -379,20 +441,25 @@ def table_lines(report: dict[str, Any]) -> list[str]:
             lines.append(f'| {label} | unavailable: {error} | | | | |')
             continue
         evo = row.get('evo', {})
-        evo_text = (f'{number(evo["ate_rmse_m"])} / {number(evo["rpe_translation_rmse_m"])} / '
-                    f'{number(evo["rpe_rotation_rmse_deg"])}' if 'ate_rmse_m' in evo
-                    else 'evo unavailable')
+        evo_text = (
+            f'{number(evo["ate_rmse_m"])} / {number(evo["rpe_translation_rmse_m"])} / '
+            f'{number(evo["rpe_rotation_rmse_deg"])}'
+            if 'ate_rmse_m' in evo
+            else 'evo unavailable'
+        )
         lines.append(
             f'| {label} | {number(row["ate_m"]["rmse"])} | '
             f'{number(row["rpe_translation_m"]["rmse"])} | '
             f'{number(row["rpe_rotation_deg"]["rmse"])} | {number(row["frames_per_s"], 3)} | '
-            f'{evo_text} |')
-    ropnet = next((r for r in report['rows'] if r['method'] == 'ropnet' and r['available']),
-                  None)
+            f'{evo_text} |'
+        )
+    ropnet = next((r for r in report['rows'] if r['method'] == 'ropnet' and r['available']), None)
     if ropnet is not None:
-        note = (f'ROPNet: {ropnet["registered"]} registered, {ropnet["invalid"]} invalid, '
-                f'{ropnet["reinitialisations"]} re-initialisations; latency median '
-                f'{number(1e3 * (ropnet["latency_s"]["median"] or 0.0))} ms.')
+        note = (
+            f'ROPNet: {ropnet["registered"]} registered, {ropnet["invalid"]} invalid, '
+            f'{ropnet["reinitialisations"]} re-initialisations; latency median '
+            f'{number(1e3 * (ropnet["latency_s"]["median"] or 0.0))} ms.'
+        )
         lines += ['', note]
     return lines
 
@@ -400,12 +467,14 @@ def table_lines(report: dict[str, Any]) -> list[str]:
 def markdown(results: dict[str, Any]) -> str:
     """The whole report as markdown."""
     changed = ', '.join(f'{k}={v}' for k, v in results.get('parameters', {}).items())
-    intro = (f'Checkpoint: {results["checkpoint"]}; node parameters: '
-             f'{changed or "defaults"}; {results["threads"]} thread(s) per method; '
-             f'load average {results["load_average_start"]:.1f} on {results["cpus"]} CPUs. '
-             'ATE after SE(3) Umeyama alignment; RPE over consecutive frames. Frames/s: ROPNet '
-             'the replay (read, register, write the output bag), the baselines their per-frame '
-             'calls.')
+    intro = (
+        f'Checkpoint: {results["checkpoint"]}; node parameters: '
+        f'{changed or "defaults"}; {results["threads"]} thread(s) per method; '
+        f'load average {results["load_average_start"]:.1f} on {results["cpus"]} CPUs. '
+        'ATE after SE(3) Umeyama alignment; RPE over consecutive frames. Frames/s: ROPNet '
+        'the replay (read, register, write the output bag), the baselines their per-frame '
+        'calls.'
+    )
     lines = ['## Odometry on the simulated scenes', '', intro, '']
     for report in results['scenes']:
         lines += table_lines(report) + ['']
@@ -419,13 +488,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--scenes', default='turntable,street', help='comma list of scenes')
     parser.add_argument('--frames', type=int, default=60, help='frames per scene')
     parser.add_argument('--seed', type=int, default=0, help='scene layout and noise seed')
-    parser.add_argument('--checkpoint', default='',
-                        help='ROPNet checkpoint (node parameter; default: the packaged one)')
-    parser.add_argument('--threads', type=int, default=1,
-                        help='threads of torch, KISS-ICP and Open3D (OpenMP)')
-    parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
-                        help='a register_node parameter for the ROPNet replay, e.g. '
-                             'registration.refine_starts=0 (repeatable; YAML values)')
+    parser.add_argument(
+        '--checkpoint',
+        default='',
+        help='ROPNet checkpoint (node parameter; default: the packaged one)',
+    )
+    parser.add_argument(
+        '--threads', type=int, default=1, help='threads of torch, KISS-ICP and Open3D (OpenMP)'
+    )
+    parser.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='a register_node parameter for the ROPNet replay, e.g. '
+        'registration.refine_starts=0 (repeatable; YAML values)',
+    )
     parser.add_argument('--json', type=Path, help='JSON report (default: OUTPUT/results.json)')
     parser.add_argument('--overwrite', action='store_true', help='reuse an existing --output')
     args = parser.parse_args(argv)
@@ -445,17 +523,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     results: dict[str, Any] = {
-        'checkpoint': args.checkpoint or 'packaged default', 'parameters': parameters,
+        'checkpoint': args.checkpoint or 'packaged default',
+        'parameters': parameters,
         'threads': args.threads,
-        'frames': args.frames, 'seed': args.seed, 'cpus': os.cpu_count(),
-        'load_average_start': os.getloadavg()[0], 'platform': platform.platform(),
-        'scenes': []}
+        'frames': args.frames,
+        'seed': args.seed,
+        'cpus': os.cpu_count(),
+        'load_average_start': os.getloadavg()[0],
+        'platform': platform.platform(),
+        'scenes': [],
+    }
     try:
         for scene in scenes:
-            print(f'{scene}: simulating {args.frames} frames and running the odometries',
-                  flush=True)
-            report = bench_scene(scene, args.output / scene, args.frames, args.seed,
-                                 args.checkpoint, args.threads, parameters)
+            print(
+                f'{scene}: simulating {args.frames} frames and running the odometries', flush=True
+            )
+            report = bench_scene(
+                scene,
+                args.output / scene,
+                args.frames,
+                args.seed,
+                args.checkpoint,
+                args.threads,
+                parameters,
+            )
             results['scenes'].append(report)
             print('\n'.join(table_lines(report)) + '\n', flush=True)
     except RopnetError as err:

@@ -35,12 +35,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--count', type=int, default=0, help='first N pairs (0: all)')
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', default=None)
-    parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
-                        help='a RegistrarConfig field for both runs (YAML value), repeatable')
-    parser.add_argument('--refined-only', action='store_true',
-                        help='skip the network-alone run (e.g. when tuning refinement)')
-    parser.add_argument('--per-pair', action='store_true',
-                        help="also write every pair's errors, fitness and validity to --json")
+    parser.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='a RegistrarConfig field for both runs (YAML value), repeatable',
+    )
+    parser.add_argument(
+        '--refined-only',
+        action='store_true',
+        help='skip the network-alone run (e.g. when tuning refinement)',
+    )
+    parser.add_argument(
+        '--per-pair',
+        action='store_true',
+        help="also write every pair's errors, fitness and validity to --json",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -48,19 +59,32 @@ def main(argv: list[str] | None = None) -> int:
     count = len(pairs.src) if args.count <= 0 else min(args.count, len(pairs.src))
     if pairs.T_gt is None:
         parser.error(f'{args.pairs} has no T_gt')
-    overrides = parse_overrides(parser, '--set', args.set, {
-        'refine': 'see --refined-only', 'checkpoint': 'see --checkpoint'})
+    overrides = parse_overrides(
+        parser,
+        '--set',
+        args.set,
+        {'refine': 'see --refined-only', 'checkpoint': 'see --checkpoint'},
+    )
     results = {}
     for refine in (True,) if args.refined_only else (False, True):
-        registrar = Registrar(config_from_dict(RegistrarConfig, {
-            **overrides, 'checkpoint': args.checkpoint, 'refine': refine}))
+        registrar = Registrar(
+            config_from_dict(
+                RegistrarConfig, {**overrides, 'checkpoint': args.checkpoint, 'refine': refine}
+            )
+        )
         T_pred, times, valid, restarted, fitness, reasons = [], [], [], [], [], []
         candidates: list[str] = []
         for i in range(count):
-            src = pairs.src[i] if pairs.src_normals is None else np.concatenate(
-                [pairs.src[i], pairs.src_normals[i]], axis=1)
-            tgt = pairs.tgt[i] if pairs.tgt_normals is None else np.concatenate(
-                [pairs.tgt[i], pairs.tgt_normals[i]], axis=1)
+            src = (
+                pairs.src[i]
+                if pairs.src_normals is None
+                else np.concatenate([pairs.src[i], pairs.src_normals[i]], axis=1)
+            )
+            tgt = (
+                pairs.tgt[i]
+                if pairs.tgt_normals is None
+                else np.concatenate([pairs.tgt[i], pairs.tgt_normals[i]], axis=1)
+            )
             start = time.perf_counter()
             result = registrar.register(src, tgt)
             times.append(time.perf_counter() - start)
@@ -70,31 +94,46 @@ def main(argv: list[str] | None = None) -> int:
             fitness.append(result.fitness)
             reasons.append(result.reason)
             candidates.append(result.candidate)
-        errors = registration_errors(torch.from_numpy(np.stack(T_pred)),
-                                     torch.from_numpy(pairs.T_gt[:count].astype(np.float64)))
+        errors = registration_errors(
+            torch.from_numpy(np.stack(T_pred)),
+            torch.from_numpy(pairs.T_gt[:count].astype(np.float64)),
+        )
         name = 'network + refinement' if refine else 'network alone'
         kept = np.array(valid)
-        results[name] = {**summarise(errors), 'time_s_median': float(np.median(times)),
-                         'valid_fraction': float(kept.mean()),
-                         'restarted_fraction': float(np.mean(restarted)),
-                         'features_fraction': float(np.mean(np.array(candidates) == 'features')),
-                         'valid_error_r_mean': float(errors.error_r_deg[kept].mean())
-                         if kept.any() else float('nan')}
+        results[name] = {
+            **summarise(errors),
+            'time_s_median': float(np.median(times)),
+            'valid_fraction': float(kept.mean()),
+            'restarted_fraction': float(np.mean(restarted)),
+            'features_fraction': float(np.mean(np.array(candidates) == 'features')),
+            'valid_error_r_mean': float(errors.error_r_deg[kept].mean())
+            if kept.any()
+            else float('nan'),
+        }
         if args.per_pair:
             results[name]['per_pair'] = {
-                'error_r_deg': errors.error_r_deg.tolist(), 'error_t': errors.error_t.tolist(),
-                'fitness': fitness, 'valid': valid, 'reason': reasons, 'restarted': restarted,
-                'candidate': candidates}
+                'error_r_deg': errors.error_r_deg.tolist(),
+                'error_t': errors.error_t.tolist(),
+                'fitness': fitness,
+                'valid': valid,
+                'reason': reasons,
+                'restarted': restarted,
+                'candidate': candidates,
+            }
     print(f'{count} pairs from {args.pairs}')
-    print(f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
-          f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s} {"valid":>6s} '
-          f'{"valid mean":>10s} {"restarted":>9s} {"features":>8s}')
+    print(
+        f'{"method":22s} {"Error(R) mean":>13s} {"median":>7s} {"Error(t) mean":>13s} '
+        f'{"median":>7s} {"rec@1°":>6s} {"rec@5°":>6s} {"ms/pair":>8s} {"valid":>6s} '
+        f'{"valid mean":>10s} {"restarted":>9s} {"features":>8s}'
+    )
     for name, r in results.items():
-        print(f'{name:22s} {r["error_r_mean"]:13.3f} {r["error_r_median"]:7.3f} '
-              f'{r["error_t_mean"]:13.4f} {r["error_t_median"]:7.4f} {r["recall_1deg"]:6.2f} '
-              f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f} '
-              f'{r["valid_fraction"]:6.2f} {r["valid_error_r_mean"]:10.3f} '
-              f'{r["restarted_fraction"]:9.2f} {r["features_fraction"]:8.2f}')
+        print(
+            f'{name:22s} {r["error_r_mean"]:13.3f} {r["error_r_median"]:7.3f} '
+            f'{r["error_t_mean"]:13.4f} {r["error_t_median"]:7.4f} {r["recall_1deg"]:6.2f} '
+            f'{r["recall_5deg"]:6.2f} {r["time_s_median"] * 1e3:8.1f} '
+            f'{r["valid_fraction"]:6.2f} {r["valid_error_r_mean"]:10.3f} '
+            f'{r["restarted_fraction"]:9.2f} {r["features_fraction"]:8.2f}'
+        )
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as handle:
             json.dump(results, handle, indent=2)

@@ -45,8 +45,12 @@ from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registrar import Registrar, RegistrarConfig, Registration
 from ropnet_ros.scenes import DepthCamera, SpinningLidar, scan, street_scenario, turntable_scenario
 
-BUNNY_PAIRS = (('bun045', 'bun000'), ('bun090', 'bun045'), ('bun000', 'bun315'),
-               ('bun315', 'bun270'))
+BUNNY_PAIRS = (
+    ('bun045', 'bun000'),
+    ('bun090', 'bun045'),
+    ('bun000', 'bun315'),
+    ('bun315', 'bun270'),
+)
 """(source, target) scans about 45 degrees apart."""
 
 Pair = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -57,8 +61,9 @@ Pair = tuple[np.ndarray, np.ndarray, np.ndarray]
 # Benchmark data
 
 
-def scenario_pairs(scenario, gaps_s: tuple[float, ...], starts_s: tuple[float, ...],
-                   seed: int = 0) -> list[Pair]:
+def scenario_pairs(
+    scenario, gaps_s: tuple[float, ...], starts_s: tuple[float, ...], seed: int = 0
+) -> list[Pair]:
     """Frames ``gap`` apart: the later frame is the source, the earlier one the target."""
     rng = np.random.default_rng(seed)
     pairs = []
@@ -75,8 +80,9 @@ def scenario_pairs(scenario, gaps_s: tuple[float, ...], starts_s: tuple[float, .
 def bunny_pairs() -> list[Pair]:
     """Stanford bunny scans about 45 degrees apart, with bench_bunny's reading of bun.conf."""
     poses = {name: world_pose(*pose) for name, pose in read_poses(BUNNY / 'bun.conf').items()}
-    clouds = {name: read_ply(BUNNY / f'{name}.ply').points for pair in BUNNY_PAIRS
-              for name in pair}
+    clouds = {
+        name: read_ply(BUNNY / f'{name}.ply').points for pair in BUNNY_PAIRS for name in pair
+    }
     return [(clouds[s], clouds[t], np.linalg.inv(poses[t]) @ poses[s]) for s, t in BUNNY_PAIRS]
 
 
@@ -115,17 +121,26 @@ def bench_preprocess(registrar: Registrar, frame: np.ndarray, repeats: int) -> N
         for name, value in prepared.timings_s.items():
             stages.setdefault(name, []).append(value)
     med = {name: 1e3 * statistics.median(values) for name, values in stages.items()}
-    parts = ', '.join(f'{name} {med[name]:.1f}' for name in ('clean', 'voxel', 'normals',
-                                                             'sample'))
-    print(f'  {frame.shape[0]} points -> {prepared.num_dense} dense '
-          f'(voxel {prepared.voxel_size_m:.3g} m), sample {prepared.sample_idx.shape[0]}: '
-          f'total {med["total"]:.1f} ms [{parts}]  (budget 30 ms: '
-          f'{"ok" if med["total"] <= 30 else "OVER"})')
+    parts = ', '.join(
+        f'{name} {med[name]:.1f}' for name in ('clean', 'voxel', 'normals', 'sample')
+    )
+    print(
+        f'  {frame.shape[0]} points -> {prepared.num_dense} dense '
+        f'(voxel {prepared.voxel_size_m:.3g} m), sample {prepared.sample_idx.shape[0]}: '
+        f'total {med["total"]:.1f} ms [{parts}]  (budget 30 ms: '
+        f'{"ok" if med["total"] <= 30 else "OVER"})'
+    )
 
 
-def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
-                  tgt: PreparedCloud, repeats: int, peaks: dict[str, float],
-                  compile_model: bool = False) -> None:
+def bench_network(
+    model: ROPNet,
+    base: RegistrarConfig,
+    src: PreparedCloud,
+    tgt: PreparedCloud,
+    repeats: int,
+    peaks: dict[str, float],
+    compile_model: bool = False,
+) -> None:
     probe = Registrar(base, model=model)
     src_t, tgt_t, _, _ = probe.network_input(src, tgt)
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
@@ -146,15 +161,18 @@ def bench_network(model: ROPNet, base: RegistrarConfig, src: PreparedCloud,
         for _ in range(repeats):
             times.append(registrar.register(src, tgt).timings_s['network'])
         seconds = statistics.median(times)
-        print(f'  {name}: {seconds * 1e3:8.1f} ms/pair, {flops / seconds / 1e9:6.1f} GFLOP/s '
-              f'= {100 * flops / seconds / peaks[name]:5.1f} % of the {name} matmul peak  '
-              f'(budget 50 ms: {"ok" if seconds <= 0.05 else "OVER"})')
+        print(
+            f'  {name}: {seconds * 1e3:8.1f} ms/pair, {flops / seconds / 1e9:6.1f} GFLOP/s '
+            f'= {100 * flops / seconds / peaks[name]:5.1f} % of the {name} matmul peak  '
+            f'(budget 50 ms: {"ok" if seconds <= 0.05 else "OVER"})'
+        )
     if not compile_model:
         bench_bf16_weights(model, registrar, src_t, tgt_t, repeats)
 
 
-def bench_bf16_weights(model: ROPNet, registrar: Registrar, src_t: torch.Tensor,
-                       tgt_t: torch.Tensor, repeats: int) -> None:
+def bench_bf16_weights(
+    model: ROPNet, registrar: Registrar, src_t: torch.Tensor, tgt_t: torch.Tensor, repeats: int
+) -> None:
     """The bf16 network with fp32 weights (autocast casts them on every call) against the
     Registrar's copy with bf16 linear weights, call by call in turn, so that a machine whose
     speed drifts affects both alike."""
@@ -163,15 +181,22 @@ def bench_bf16_weights(model: ROPNet, registrar: Registrar, src_t: torch.Tensor,
     for _ in range(2 * repeats):
         for name, network in (('fp32 weights', model), ('bf16 weights', registrar.model)):
             start = time.perf_counter()
-            with torch.inference_mode(), torch.autocast(registrar.device.type,
-                                                        dtype=torch.bfloat16):
-                outputs[name] = network(src_t, tgt_t, num_iters=registrar.config.num_iters,
-                                        target_overlap=False).T_target_source
+            with (
+                torch.inference_mode(),
+                torch.autocast(registrar.device.type, dtype=torch.bfloat16),
+            ):
+                outputs[name] = network(
+                    src_t, tgt_t, num_iters=registrar.config.num_iters, target_overlap=False
+                ).T_target_source
             times[name].append(time.perf_counter() - start)
     same = torch.equal(outputs['fp32 weights'], outputs['bf16 weights'])
-    print('  bf16, interleaved: ' + ', '.join(
-        f'{name} {1e3 * statistics.median(values):.1f} ms' for name, values in times.items())
-        + f' (the Registrar runs the latter; same estimate: {"yes" if same else "NO"})')
+    print(
+        '  bf16, interleaved: '
+        + ', '.join(
+            f'{name} {1e3 * statistics.median(values):.1f} ms' for name, values in times.items()
+        )
+        + f' (the Registrar runs the latter; same estimate: {"yes" if same else "NO"})'
+    )
 
 
 def seconds(call: Callable[..., object], *args: object) -> float:
@@ -181,8 +206,9 @@ def seconds(call: Callable[..., object], *args: object) -> float:
     return time.perf_counter() - start
 
 
-def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
-                   repeats: int) -> None:
+def bench_features(
+    registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud, repeats: int
+) -> None:
     """The feature candidate of a pair (run where a pair fits poorly): FPFH of both clouds,
     matching and FGR; and with the target's descriptors already computed, as in a sequence."""
     fresh, cached = [], []
@@ -190,13 +216,16 @@ def bench_features(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
         src_c, tgt_c = dataclasses.replace(src), dataclasses.replace(tgt)
         fresh.append(seconds(registrar.feature_candidates, src_c, tgt_c))
         cached.append(seconds(registrar.feature_candidates, dataclasses.replace(src), tgt_c))
-    print(f'  {src.num_dense} + {tgt.num_dense} dense points: '
-          f'{1e3 * statistics.median(fresh):.1f} ms, '
-          f"{1e3 * statistics.median(cached):.1f} ms with the target's descriptors cached")
+    print(
+        f'  {src.num_dense} + {tgt.num_dense} dense points: '
+        f'{1e3 * statistics.median(fresh):.1f} ms, '
+        f"{1e3 * statistics.median(cached):.1f} ms with the target's descriptors cached"
+    )
 
 
-def bench_network_turns(registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud,
-                        repeats: int) -> None:
+def bench_network_turns(
+    registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud, repeats: int
+) -> None:
     """The network's estimates for ``network_turns`` turned copies of the source in one batch
     (:meth:`Registrar.network_turn_estimates`), against one pass on the pair as it is."""
     turns = registrar.config.network_turns
@@ -208,25 +237,31 @@ def bench_network_turns(registrar: Registrar, src: PreparedCloud, tgt: PreparedC
     for _ in range(repeats):
         single.append(seconds(registrar._forward, *network_input))
         batch.append(seconds(registrar.network_turn_estimates, src, tgt))
-    print(f'  {turns} copies turned {registrar.config.network_turn_deg:g} deg: '
-          f'{1e3 * statistics.median(batch):.1f} ms per batch, against '
-          f'{1e3 * statistics.median(single):.1f} ms for one pass (called in turn)')
+    print(
+        f'  {turns} copies turned {registrar.config.network_turn_deg:g} deg: '
+        f'{1e3 * statistics.median(batch):.1f} ms per batch, against '
+        f'{1e3 * statistics.median(single):.1f} ms for one pass (called in turn)'
+    )
 
 
-def bench_accuracy(model: ROPNet, base: RegistrarConfig,
-                   suites: dict[str, tuple[list[Pair], dict]]) -> list[float]:
+def bench_accuracy(
+    model: ROPNet, base: RegistrarConfig, suites: dict[str, tuple[list[Pair], dict]]
+) -> list[float]:
     """Prints one row per benchmark; returns the refinement times (s)."""
     refine_times: list[float] = []
-    print(f'  {"benchmark":22s} {"pairs":>5s} {"points":>7s} | '
-          f'{"network: rot deg / trans m":>27s} | {"network+ICP":>19s} | '
-          f'{"ICP from identity":>19s} | {"fitness":>7s} {"valid":>5s} | '
-          f'{"bf16-fp32: rot / trans":>23s} | {"bf16+ICP":>17s}')
+    print(
+        f'  {"benchmark":22s} {"pairs":>5s} {"points":>7s} | '
+        f'{"network: rot deg / trans m":>27s} | {"network+ICP":>19s} | '
+        f'{"ICP from identity":>19s} | {"fitness":>7s} {"valid":>5s} | '
+        f'{"bf16-fp32: rot / trans":>23s} | {"bf16+ICP":>17s}'
+    )
     for name, (pairs, overrides) in suites.items():
         config = dataclasses.replace(base, **overrides)
         fp32 = Registrar(dataclasses.replace(config, bf16=False), model=model)
         bf16 = Registrar(dataclasses.replace(config, bf16=True), model=model)
-        rows: dict[str, list[tuple[float, float]]] = {k: [] for k in (
-            'net', 'icp', 'ident', 'dbf', 'bficp')}
+        rows: dict[str, list[tuple[float, float]]] = {
+            k: [] for k in ('net', 'icp', 'ident', 'dbf', 'bficp')
+        }
         fitness, valid, points = [], 0, []
         for source, target, T_gt in pairs:
             src, tgt = fp32.prepare(source), fp32.prepare(target)
@@ -239,12 +274,17 @@ def bench_accuracy(model: ROPNet, base: RegistrarConfig,
             valid += result.valid
             voxel = max(src.voxel_size_m, tgt.voxel_size_m)
             ident = point_to_plane_icp(
-                src.points, tgt.points, tgt.normals, np.eye(4),
+                src.points,
+                tgt.points,
+                tgt.normals,
+                np.eye(4),
                 max_corr_dist=config.refine_max_corr_voxels * voxel,
                 final_corr_dist=config.refine_final_corr_voxels * voxel,
                 fitness_dist=config.fitness_distance_voxels * voxel,
-                max_iters=config.refine_max_iters, target_tree=tgt.tree,
-                source_normals=src.normals if config.refine_objective == 'symmetric' else None)
+                max_iters=config.refine_max_iters,
+                target_tree=tgt.tree,
+                source_normals=src.normals if config.refine_objective == 'symmetric' else None,
+            )
             rows['ident'].append(errors(ident.T_target_source, T_gt))
             low = bf16.register(src, tgt)
             rows['dbf'].append(errors(low.T_coarse, result.T_coarse))
@@ -255,10 +295,12 @@ def bench_accuracy(model: ROPNet, base: RegistrarConfig,
             trans = statistics.median(t for _, t in rows[key])
             return f'{rot:8.3f} / {trans:8.4f}'
 
-        print(f'  {name:22s} {len(pairs):5d} {int(statistics.median(points)):7d} | '
-              f'{cell("net"):>27s} | {cell("icp"):>19s} | {cell("ident"):>19s} | '
-              f'{statistics.median(fitness):7.3f} {valid:2d}/{len(pairs):<2d} | '
-              f'{cell("dbf"):>23s} | {cell("bficp"):>17s}')
+        print(
+            f'  {name:22s} {len(pairs):5d} {int(statistics.median(points)):7d} | '
+            f'{cell("net"):>27s} | {cell("icp"):>19s} | {cell("ident"):>19s} | '
+            f'{statistics.median(fitness):7.3f} {valid:2d}/{len(pairs):<2d} | '
+            f'{cell("dbf"):>23s} | {cell("bficp"):>17s}'
+        )
     return refine_times
 
 
@@ -268,9 +310,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=15)
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     parser.add_argument('--skip-accuracy', action='store_true')
-    parser.add_argument('--compile', action='store_true',
-                        help='torch.compile the CG module and the transformer '
-                             '(after the FLOP count)')
+    parser.add_argument(
+        '--compile',
+        action='store_true',
+        help='torch.compile the CG module and the transformer (after the FLOP count)',
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -280,11 +324,15 @@ def main(argv: list[str] | None = None) -> int:
     base = RegistrarConfig(checkpoint=args.checkpoint)
 
     peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
-    print(f'torch threads: {torch.get_num_threads()}; matmul peak: fp32 '
-          f'{peaks["fp32"] / 1e9:.0f} GFLOP/s, bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s')
+    print(
+        f'torch threads: {torch.get_num_threads()}; matmul peak: fp32 '
+        f'{peaks["fp32"] / 1e9:.0f} GFLOP/s, bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s'
+    )
     print(f'network: {origin}')
-    print(f'medians over --repeats runs; default RegistrarConfig; load average '
-          f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (other jobs inflate wall times)')
+    print(
+        f'medians over --repeats runs; default RegistrarConfig; load average '
+        f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (other jobs inflate wall times)'
+    )
 
     print('preprocessing (one frame):')
     rng = np.random.default_rng(0)
@@ -294,28 +342,33 @@ def main(argv: list[str] | None = None) -> int:
     registrar = Registrar(base, model=model)
     bench_preprocess(registrar, frame_a, args.repeats)
     depth = turntable_scenario(0, sensor=DepthCamera(width=960, height=720))
-    bench_preprocess(registrar, scan(depth.scene, depth.sensor, depth.pose_at(0.0), rng)[
-        :100_000], args.repeats)
+    bench_preprocess(
+        registrar, scan(depth.scene, depth.sensor, depth.pose_at(0.0), rng)[:100_000], args.repeats
+    )
 
     print('network per pair (default: 2 TFMR iterations):')
     src, tgt = registrar.prepare(frame_b), registrar.prepare(frame_a)
     bench_network(model, base, src, tgt, args.repeats, peaks, compile_model=args.compile)
 
-    refine_times = [registrar.register(src, tgt).timings_s['refine']
-                    for _ in range(args.repeats)]
+    refine_times = [registrar.register(src, tgt).timings_s['refine'] for _ in range(args.repeats)]
     print('feature candidate (FPFH + matching + FGR; only where a pair fits poorly):')
     bench_features(registrar, src, tgt, args.repeats)
-    print('network on turned copies of the source (one batch; only where a pair still fits '
-          'poorly):')
+    print(
+        'network on turned copies of the source (one batch; only where a pair still fits poorly):'
+    )
     bench_network_turns(registrar, src, tgt, args.repeats)
     if not args.skip_accuracy:
-        print('accuracy (medians over pairs; errors against the ground truth, bf16-fp32 is the '
-              'network estimate of bf16 against fp32):')
+        print(
+            'accuracy (medians over pairs; errors against the ground truth, bf16-fp32 is the '
+            'network estimate of bf16 against fp32):'
+        )
         refine_times += bench_accuracy(model, base, benchmarks())
     seconds = statistics.median(refine_times)
-    print(f'refinement per pair: {seconds * 1e3:.1f} ms over {len(refine_times)} pairs '
-          f'(budget 20 ms: {"ok" if seconds <= 0.02 else "OVER"}); load average '
-          f'{os.getloadavg()[0]:.1f}')
+    print(
+        f'refinement per pair: {seconds * 1e3:.1f} ms over {len(refine_times)} pairs '
+        f'(budget 20 ms: {"ok" if seconds <= 0.02 else "OVER"}); load average '
+        f'{os.getloadavg()[0]:.1f}'
+    )
     return 0
 
 

@@ -38,8 +38,9 @@ def read_log(run_dir: Path) -> dict[int, dict[str, float]]:
     return rows
 
 
-def window_means(log: dict[int, dict[str, float]], first: int, last: int
-                 ) -> dict[str, float] | None:
+def window_means(
+    log: dict[int, dict[str, float]], first: int, last: int
+) -> dict[str, float] | None:
     """Mean of every term over steps ``first..last`` (inclusive); None if the run has none."""
     rows = [log[s] for s in range(first, last + 1) if s in log]
     if not rows:
@@ -51,8 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('runs', nargs='+', type=Path, help='run folders of ropnet-train')
     parser.add_argument('--window', type=int, default=100, help='steps per window')
-    parser.add_argument('--last', type=int, default=0,
-                        help='last step shown (0: the shortest run\'s last step)')
+    parser.add_argument(
+        '--last', type=int, default=0, help="last step shown (0: the shortest run's last step)"
+    )
     args = parser.parse_args(argv)
     if args.window < 1:
         parser.error('--window must be at least 1')
@@ -73,8 +75,11 @@ def main(argv: list[str] | None = None) -> int:
             means = window_means(log, first, end)
             if means is None:
                 continue
-            print(f'{first:5d}-{end:<5d}  {str(run):{width}}  '
-                  + '  '.join(f'{means[t]:6.3f}' for t in TERMS) + f'  {means["lr"]:.2e}')
+            print(
+                f'{first:5d}-{end:<5d}  {run!s:{width}}  '
+                + '  '.join(f'{means[t]:6.3f}' for t in TERMS)
+                + f'  {means["lr"]:.2e}'
+            )
     return 0
 
 

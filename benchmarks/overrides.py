@@ -10,8 +10,12 @@ from typing import Any
 import yaml
 
 
-def parse_overrides(parser: argparse.ArgumentParser, option: str, items: Iterable[str],
-                    reserved: dict[str, str] | None = None) -> dict[str, Any]:
+def parse_overrides(
+    parser: argparse.ArgumentParser,
+    option: str,
+    items: Iterable[str],
+    reserved: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """``['a=1', 'b=[2, 3]']`` -> ``{'a': 1, 'b': [2, 3]}`` (values parsed as YAML).
 
     A malformed item, or a name in ``reserved`` (name -> why the script sets it itself), ends

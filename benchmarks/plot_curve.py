@@ -61,9 +61,15 @@ def curve(run_dir: Path, prefix: str = '') -> list[CurvePoint]:
         step = int(row['global_step'])
         if step not in elapsed or not row.get(f'{prefix}error_r_mean'):
             continue
-        points.append(CurvePoint(elapsed[step], step, float(row[f'{prefix}error_r_mean']),
-                                 float(row[f'{prefix}error_r_median']),
-                                 float(row[f'{prefix}overlap_precision_cg'])))
+        points.append(
+            CurvePoint(
+                elapsed[step],
+                step,
+                float(row[f'{prefix}error_r_mean']),
+                float(row[f'{prefix}error_r_median']),
+                float(row[f'{prefix}overlap_precision_cg']),
+            )
+        )
     return points
 
 
@@ -78,19 +84,46 @@ def plot(curves: dict[str, list[CurvePoint]], output: Path) -> None:
     for index, (label, points) in enumerate(curves.items()):
         minutes = [p.minutes for p in points]
         colour = f'C{index}'
-        error_axes.plot(minutes, [p.error_r_mean for p in points], '-o', color=colour, ms=3,
-                        label=f'{label} mean')
-        error_axes.plot(minutes, [p.error_r_median for p in points], '--s', color=colour, ms=3,
-                        label=f'{label} median')
-        precision_axes.plot(minutes, [p.overlap_precision_cg for p in points], '-o',
-                            color=colour, ms=3, label=label)
-    for name, axes in (('error_r_mean', error_axes), ('error_r_median', error_axes),
-                       ('overlap_precision_cg', precision_axes)):
+        error_axes.plot(
+            minutes,
+            [p.error_r_mean for p in points],
+            '-o',
+            color=colour,
+            ms=3,
+            label=f'{label} mean',
+        )
+        error_axes.plot(
+            minutes,
+            [p.error_r_median for p in points],
+            '--s',
+            color=colour,
+            ms=3,
+            label=f'{label} median',
+        )
+        precision_axes.plot(
+            minutes,
+            [p.overlap_precision_cg for p in points],
+            '-o',
+            color=colour,
+            ms=3,
+            label=label,
+        )
+    for name, axes in (
+        ('error_r_mean', error_axes),
+        ('error_r_median', error_axes),
+        ('overlap_precision_cg', precision_axes),
+    ):
         axes.axhline(TARGETS[name], color='grey', ls=':', lw=1)
-    error_axes.set(xlabel='training minutes (steps only)', ylabel='validation Error(R) (deg)',
-                   title='rotation error (targets at 60 min: 5 / 3 deg)')
-    precision_axes.set(xlabel='training minutes (steps only)', ylabel='precision at d = 0.05',
-                       title='CG overlap precision (target 0.8)')
+    error_axes.set(
+        xlabel='training minutes (steps only)',
+        ylabel='validation Error(R) (deg)',
+        title='rotation error (targets at 60 min: 5 / 3 deg)',
+    )
+    precision_axes.set(
+        xlabel='training minutes (steps only)',
+        ylabel='precision at d = 0.05',
+        title='CG overlap precision (target 0.8)',
+    )
     for axes in (error_axes, precision_axes):
         axes.axvline(60.0, color='grey', ls=':', lw=1)
         axes.grid(alpha=0.3)
@@ -102,8 +135,9 @@ def plot(curves: dict[str, list[CurvePoint]], output: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('runs', type=Path, nargs='+', help='ropnet-train run folders')
-    parser.add_argument('--output', type=Path, default=Path('runs/figures/curve.png'),
-                        help='PNG to write')
+    parser.add_argument(
+        '--output', type=Path, default=Path('runs/figures/curve.png'), help='PNG to write'
+    )
     args = parser.parse_args(argv)
     curves: dict[str, list[CurvePoint]] = {}
     for run in args.runs:
@@ -113,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     for label, points in curves.items():
         print(f'{label}:\n  minutes   step   Error(R) mean  median   CG precision')
         for p in points:
-            print(f'  {p.minutes:7.1f} {p.global_step:6d} {p.error_r_mean:14.2f} '
-                  f'{p.error_r_median:7.2f} {p.overlap_precision_cg:14.3f}')
+            print(
+                f'  {p.minutes:7.1f} {p.global_step:6d} {p.error_r_mean:14.2f} '
+                f'{p.error_r_median:7.2f} {p.overlap_precision_cg:14.3f}'
+            )
     if not any(curves.values()):
         sys.exit('plot_curve: no validation rows to plot')
     plot(curves, args.output)

@@ -55,17 +55,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--batch', type=int, default=8)
     parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--fp32', action='store_true', help='no bf16 autocast')
-    parser.add_argument('--knn-search', choices=('auto', 'kdtree', 'matmul'), default='auto',
-                        help='neighbour search (matmul: the search before the k-d tree)')
-    parser.add_argument('--compile', action='store_true',
-                        help='torch.compile the CG module and the transformer as ropnet-train '
-                             'does (affects the CG and whole-step lines; the embedding and '
-                             'attention lines call submodules and stay eager)')
+    parser.add_argument(
+        '--knn-search',
+        choices=('auto', 'kdtree', 'matmul'),
+        default='auto',
+        help='neighbour search (matmul: the search before the k-d tree)',
+    )
+    parser.add_argument(
+        '--compile',
+        action='store_true',
+        help='torch.compile the CG module and the transformer as ropnet-train '
+        'does (affects the CG and whole-step lines; the embedding and '
+        'attention lines call submodules and stay eager)',
+    )
     args = parser.parse_args(argv)
     with open(args.config, encoding='utf-8') as handle:
         model_cfg = config_from_dict(ModelConfig, (yaml.safe_load(handle) or {}).get('model'))
     model_cfg = dataclasses.replace(
-        model_cfg, tfmr=dataclasses.replace(model_cfg.tfmr, neighbour_search=args.knn_search))
+        model_cfg, tfmr=dataclasses.replace(model_cfg.tfmr, neighbour_search=args.knn_search)
+    )
     bf16 = not args.fp32
     torch.manual_seed(0)
     model = ROPNet(model_cfg).train()
@@ -80,18 +88,26 @@ def main(argv: list[str] | None = None) -> int:
     data_s = time.perf_counter() - start
     src = torch.from_numpy(np.stack([p.src for p in pairs]))
     tgt = torch.from_numpy(np.stack([p.tgt for p in pairs]))
-    batch = {'src': src, 'tgt': tgt, 'T_gt': torch.from_numpy(np.stack([p.T_gt for p in pairs])),
-             'overlap_src': torch.from_numpy(np.stack([p.overlap_src for p in pairs])),
-             'overlap_tgt': torch.from_numpy(np.stack([p.overlap_tgt for p in pairs]))}
+    batch = {
+        'src': src,
+        'tgt': tgt,
+        'T_gt': torch.from_numpy(np.stack([p.T_gt for p in pairs])),
+        'overlap_src': torch.from_numpy(np.stack([p.overlap_src for p in pairs])),
+        'overlap_tgt': torch.from_numpy(np.stack([p.overlap_tgt for p in pairs])),
+    }
     xyz, nrm = src[..., :3], src[..., 3:]
     nbrs = model.neighbours(xyz)
     ppf = PPFEmbedding.point_pair_features(xyz, nrm, nbrs)
     feats_cf = model.transformer.embedding(xyz, nbrs, ppf).detach()
     tf = model.transformer
     feats = tf(xyz, nbrs, ppf).detach().requires_grad_()
-    tgt_feats = tf(tgt[..., :3], model.neighbours(tgt[..., :3]),
-                   PPFEmbedding.point_pair_features(tgt[..., :3], tgt[..., 3:],
-                                                    model.neighbours(tgt[..., :3]))).detach()
+    tgt_feats = tf(
+        tgt[..., :3],
+        model.neighbours(tgt[..., :3]),
+        PPFEmbedding.point_pair_features(
+            tgt[..., :3], tgt[..., 3:], model.neighbours(tgt[..., :3])
+        ),
+    ).detach()
     n1, cfg = min(model_cfg.tfmr.top_n1, src.shape[1]), model_cfg.tfmr
 
     def attention() -> torch.Tensor:
@@ -123,16 +139,21 @@ def main(argv: list[str] | None = None) -> int:
     stages = [
         ('neighbour lists (kNN + ball query)', lambda: model.neighbours(xyz), 2),
         ('point pair features', lambda: PPFEmbedding.point_pair_features(xyz, nrm, nbrs), 2),
-        ('CG module (encoder + both decoders, both clouds)',
-         lambda: sum(o.float().sum() for o in model.cg(xyz, tgt[..., :3])), 1),
+        (
+            'CG module (encoder + both decoders, both clouds)',
+            lambda: sum(o.float().sum() for o in model.cg(xyz, tgt[..., :3])),
+            1,
+        ),
         ('PPF embedding MLP', lambda: model.transformer.embedding(xyz, nbrs, ppf), 2),
         ('attention blocks', attention, 2),
         ('FMR (similarity, top-k, gathers) + weighted SVD', fmr_svd, 1),
         ('whole training step (fwd + loss + bwd)', whole, 1),
     ]
-    print(f'batch {args.batch}, {src.shape[1]} points per cloud, '
-          f'{"bf16" if bf16 else "fp32"}, threads {torch.get_num_threads()}, '
-          f'knn {args.knn_search}, {"compiled" if args.compile else "eager"}; ms per batch')
+    print(
+        f'batch {args.batch}, {src.shape[1]} points per cloud, '
+        f'{"bf16" if bf16 else "fp32"}, threads {torch.get_num_threads()}, '
+        f'knn {args.knn_search}, {"compiled" if args.compile else "eager"}; ms per batch'
+    )
     print(f'{"pair generation (numpy; runs in DataLoader workers)":52s} {data_s * 1e3:8.1f}')
     step_s = 0.0
     for name, fn, times in stages:
@@ -149,11 +170,12 @@ def main(argv: list[str] | None = None) -> int:
     peak = matmul_peak(torch.bfloat16 if bf16 else torch.float32, repeats=20)
     pairs_s = args.batch / step_s
     roofline = args.batch / (flops / peak)
-    print(f'training pairs/s {pairs_s:.1f}; step {flops / 1e9:.1f} GFLOP (fwd + bwd matmuls); '
-          f'matmul peak {peak / 1e9:.0f} GFLOP/s; roofline {roofline:.1f} pairs/s '
-          f'({roofline / pairs_s:.1f}x away)')
+    print(
+        f'training pairs/s {pairs_s:.1f}; step {flops / 1e9:.1f} GFLOP (fwd + bwd matmuls); '
+        f'matmul peak {peak / 1e9:.0f} GFLOP/s; roofline {roofline:.1f} pairs/s '
+        f'({roofline / pairs_s:.1f}x away)'
+    )
     return 0
-
 
 
 if __name__ == '__main__':

@@ -97,8 +97,12 @@ class CentroidRegistrar:
             raise InputError(f'too few points: {points.shape[0]}')
         step = max(1, points.shape[0] // self.max_points)
         kept = points[::step]
-        return PreparedFrame(points=kept, centroid=points.mean(axis=0), tree=cKDTree(kept),
-                             num_input=points.shape[0])
+        return PreparedFrame(
+            points=kept,
+            centroid=points.mean(axis=0),
+            tree=cKDTree(kept),
+            num_input=points.shape[0],
+        )
 
     def register(self, source: PreparedFrame, target: PreparedFrame) -> CentroidRegistration:
         start = time.perf_counter()
@@ -110,9 +114,13 @@ class CentroidRegistrar:
         rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else float('inf')
         num_input = source.num_input
         return CentroidRegistration(
-            T_target_source=T, overlap_score=np.full(num_input, fitness, np.float32),
-            representative_idx=np.arange(min(32, num_input)), fitness=fitness,
-            inlier_rmse=rmse, timings_s={'register': time.perf_counter() - start})
+            T_target_source=T,
+            overlap_score=np.full(num_input, fitness, np.float32),
+            representative_idx=np.arange(min(32, num_input)),
+            fitness=fitness,
+            inlier_rmse=rmse,
+            timings_s={'register': time.perf_counter() - start},
+        )
 
 
 def rss_mib() -> float:
@@ -151,8 +159,9 @@ def frame_message(points: np.ndarray, index: int, rng: np.random.Generator) -> P
     T[:3, :3] = Rotation.from_euler('z', 10 * np.sin(angle), degrees=True).as_matrix()
     T[:3, 3] = [np.cos(angle), np.sin(angle), 0.0]
     local = (points - T[:3, 3]) @ T[:3, :3] + rng.normal(0, 0.005, points.shape)
-    cloud = np.zeros(len(local), dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4'),
-                                        ('intensity', 'f4')])
+    cloud = np.zeros(
+        len(local), dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4'), ('intensity', 'f4')]
+    )
     cloud['x'], cloud['y'], cloud['z'] = local.T
     cloud['intensity'] = rng.random(len(local))
     header = Header(frame_id='lidar')
@@ -162,21 +171,31 @@ def frame_message(points: np.ndarray, index: int, rng: np.random.Generator) -> P
 
 def malformed_message(index: int) -> PointCloud2:
     """A message whose data is shorter than it declares."""
-    msg = PointCloud2(height=1, width=100, point_step=12, row_step=1200,
-                      fields=[PointField(name=n, offset=4 * i, datatype=7, count=1)
-                              for i, n in enumerate('xyz')], data=bytes(600))
+    msg = PointCloud2(
+        height=1,
+        width=100,
+        point_step=12,
+        row_step=1200,
+        fields=[
+            PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate('xyz')
+        ],
+        data=bytes(600),
+    )
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(10**18 + index * 10**8, 10**9)
     return msg
 
 
 def window_stats(latencies_ms: np.ndarray) -> dict[str, float]:
-    return {'median_ms': float(np.median(latencies_ms)),
-            'p95_ms': float(np.percentile(latencies_ms, 95)),
-            'mean_ms': float(latencies_ms.mean())}
+    return {
+        'median_ms': float(np.median(latencies_ms)),
+        'p95_ms': float(np.percentile(latencies_ms, 95)),
+        'mean_ms': float(latencies_ms.mean()),
+    }
 
 
-def soak(frames: int, num_points: int, malformed_every: int, warmup: int,
-         trace_python: bool = False) -> dict[str, Any]:
+def soak(
+    frames: int, num_points: int, malformed_every: int, warmup: int, trace_python: bool = False
+) -> dict[str, Any]:
     """Run the soak; returns the figures (see the module docstring).
 
     Args:
@@ -190,8 +209,7 @@ def soak(frames: int, num_points: int, malformed_every: int, warmup: int,
         raise SystemExit(f'--frames must be at least warm-up + {2 * WINDOW}')
     context = Context()
     rclpy.init(context=context, domain_id=150 + os.getpid() % 50)
-    node = RegisterNode(CentroidRegistrar(), threaded=False, context=context,
-                        namespace='/soak')
+    node = RegisterNode(CentroidRegistrar(), threaded=False, context=context, namespace='/soak')
     rng = np.random.default_rng(0)
     points = scene(num_points)
     # Preallocated: a growing list of floats would itself add 32 bytes per frame to the RSS.
@@ -222,8 +240,7 @@ def soak(frames: int, num_points: int, malformed_every: int, warmup: int,
                 rss.append((index, rss_mib()))
         gc.collect()
         end_rss, end_objects = rss_mib(), len(gc.get_objects())
-        python_heap_growth = (tracemalloc.get_traced_memory()[0] / 2**20 if trace_python
-                              else None)
+        python_heap_growth = tracemalloc.get_traced_memory()[0] / 2**20 if trace_python else None
         tracemalloc.stop()
         trimmed = trimmed_rss_mib()
     finally:
@@ -231,27 +248,41 @@ def soak(frames: int, num_points: int, malformed_every: int, warmup: int,
         rclpy.shutdown(context=context)
     wall_s = time.perf_counter() - start
     latency_ms = latencies * 1e3
-    first = window_stats(latency_ms[warmup:warmup + WINDOW])
+    first = window_stats(latency_ms[warmup : warmup + WINDOW])
     last = window_stats(latency_ms[-WINDOW:])
     slope = np.polyfit(np.arange(frames - warmup), latency_ms[warmup:], 1)[0]
     return {
-        'frames': frames, 'points_per_frame': num_points, 'warmup_frames': warmup,
-        'malformed_every': malformed_every, 'statuses': statuses,
+        'frames': frames,
+        'points_per_frame': num_points,
+        'warmup_frames': warmup,
+        'malformed_every': malformed_every,
+        'statuses': statuses,
         'registrar': 'CentroidRegistrar (centroid difference, k-d tree fitness)',
         'wall_s': wall_s,
-        'rss_mib': {'after_warmup': start_rss, 'end': end_rss, 'growth': end_rss - start_rss,
-                    'max_during_run': max(r for _, r in rss),
-                    'end_after_malloc_trim': trimmed,
-                    'python_heap_growth': python_heap_growth,
-                    'peak_maxrss': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},
+        'rss_mib': {
+            'after_warmup': start_rss,
+            'end': end_rss,
+            'growth': end_rss - start_rss,
+            'max_during_run': max(r for _, r in rss),
+            'end_after_malloc_trim': trimmed,
+            'python_heap_growth': python_heap_growth,
+            'peak_maxrss': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        },
         'rss_trace_mib': rss,
         'python_objects': {'after_warmup': start_objects, 'end': end_objects},
-        'latency': {'first_window': first, 'last_window': last,
-                    'median_ratio_last_first': last['median_ms'] / first['median_ms'],
-                    'slope_ms_per_1000_frames': float(slope * 1000)},
-        'node_stats': {'received': node.stats.received, 'processed': node.stats.processed,
-                       'malformed': node.stats.malformed, 'rejected': node.stats.rejected,
-                       'invalid': node.stats.invalid},
+        'latency': {
+            'first_window': first,
+            'last_window': last,
+            'median_ratio_last_first': last['median_ms'] / first['median_ms'],
+            'slope_ms_per_1000_frames': float(slope * 1000),
+        },
+        'node_stats': {
+            'received': node.stats.received,
+            'processed': node.stats.processed,
+            'malformed': node.stats.malformed,
+            'rejected': node.stats.rejected,
+            'invalid': node.stats.invalid,
+        },
     }
 
 
@@ -259,36 +290,52 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--frames', type=int, default=10_000, help='frames to process')
     parser.add_argument('--points', type=int, default=2000, help='points per frame')
-    parser.add_argument('--malformed-every', type=int, default=100,
-                        help='every N-th message is malformed (0: never)')
-    parser.add_argument('--warmup', type=int, default=500,
-                        help='frames before the memory baseline and the first window')
-    parser.add_argument('--trace-python', action='store_true',
-                        help='measure the Python heap growth with tracemalloc (slower)')
+    parser.add_argument(
+        '--malformed-every',
+        type=int,
+        default=100,
+        help='every N-th message is malformed (0: never)',
+    )
+    parser.add_argument(
+        '--warmup',
+        type=int,
+        default=500,
+        help='frames before the memory baseline and the first window',
+    )
+    parser.add_argument(
+        '--trace-python',
+        action='store_true',
+        help='measure the Python heap growth with tracemalloc (slower)',
+    )
     parser.add_argument('--output', type=Path, help='write the figures as JSON')
     args = parser.parse_args(argv)
-    report = soak(args.frames, args.points, args.malformed_every, args.warmup,
-                  args.trace_python)
+    report = soak(args.frames, args.points, args.malformed_every, args.warmup, args.trace_python)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(json.dumps(report, indent=2) + '\n', encoding='utf-8')
     memory, latency = report['rss_mib'], report['latency']
-    print(f"{report['frames']} frames of {report['points_per_frame']} points in "
-          f"{report['wall_s']:.1f} s; statuses {report['statuses']}")
-    print(f"RSS {memory['after_warmup']:.1f} MiB after {report['warmup_frames']} frames -> "
-          f"{memory['end']:.1f} MiB at the end (growth {memory['growth']:+.2f} MiB, "
-          f"max {memory['max_during_run']:.1f} MiB); Python objects "
-          f"{report['python_objects']['after_warmup']} -> {report['python_objects']['end']}")
+    print(
+        f'{report["frames"]} frames of {report["points_per_frame"]} points in '
+        f'{report["wall_s"]:.1f} s; statuses {report["statuses"]}'
+    )
+    print(
+        f'RSS {memory["after_warmup"]:.1f} MiB after {report["warmup_frames"]} frames -> '
+        f'{memory["end"]:.1f} MiB at the end (growth {memory["growth"]:+.2f} MiB, '
+        f'max {memory["max_during_run"]:.1f} MiB); Python objects '
+        f'{report["python_objects"]["after_warmup"]} -> {report["python_objects"]["end"]}'
+    )
     if memory['end_after_malloc_trim'] is not None:
-        print(f"RSS after malloc_trim: {memory['end_after_malloc_trim']:.1f} MiB")
+        print(f'RSS after malloc_trim: {memory["end_after_malloc_trim"]:.1f} MiB')
     if memory['python_heap_growth'] is not None:
-        print(f"Python heap growth (tracemalloc): {memory['python_heap_growth']:.3f} MiB")
-    print(f"latency first {WINDOW}: median {latency['first_window']['median_ms']:.3f} ms, "
-          f"p95 {latency['first_window']['p95_ms']:.3f} ms; last {WINDOW}: median "
-          f"{latency['last_window']['median_ms']:.3f} ms, p95 "
-          f"{latency['last_window']['p95_ms']:.3f} ms; ratio "
-          f"{latency['median_ratio_last_first']:.3f}; slope "
-          f"{latency['slope_ms_per_1000_frames']:+.4f} ms / 1000 frames")
+        print(f'Python heap growth (tracemalloc): {memory["python_heap_growth"]:.3f} MiB')
+    print(
+        f'latency first {WINDOW}: median {latency["first_window"]["median_ms"]:.3f} ms, '
+        f'p95 {latency["first_window"]["p95_ms"]:.3f} ms; last {WINDOW}: median '
+        f'{latency["last_window"]["median_ms"]:.3f} ms, p95 '
+        f'{latency["last_window"]["p95_ms"]:.3f} ms; ratio '
+        f'{latency["median_ratio_last_first"]:.3f}; slope '
+        f'{latency["slope_ms_per_1000_frames"]:+.4f} ms / 1000 frames'
+    )
     return 0
 
 

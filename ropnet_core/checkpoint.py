@@ -48,8 +48,12 @@ def default_checkpoint_path() -> Path:
     return Path(str(resources.files('ropnet_core') / 'weights' / DEFAULT_CHECKPOINT_NAME))
 
 
-def save_checkpoint(path: str | os.PathLike[str], model: ROPNet,
-                    extra: dict[str, Any] | None = None, half: bool = False) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: ROPNet,
+    extra: dict[str, Any] | None = None,
+    half: bool = False,
+) -> Path:
     """Write ``model`` (and ``extra``) atomically: a crash never leaves a half-written file.
 
     Args:
@@ -62,12 +66,19 @@ def save_checkpoint(path: str | os.PathLike[str], model: ROPNet,
         The path written.
     """
     path = Path(path)
-    state = {name: (t.detach().cpu().half() if half and t.is_floating_point()
-                    else t.detach().cpu().clone())
-             for name, t in model.state_dict().items()}
-    payload = {'format': FORMAT, 'version': VERSION,
-               'model_config': config_to_dict(model.config), 'state_dict': state,
-               'extra': extra or {}}
+    state = {
+        name: (
+            t.detach().cpu().half() if half and t.is_floating_point() else t.detach().cpu().clone()
+        )
+        for name, t in model.state_dict().items()
+    }
+    payload = {
+        'format': FORMAT,
+        'version': VERSION,
+        'model_config': config_to_dict(model.config),
+        'state_dict': state,
+        'extra': extra or {},
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path) as handle:
         torch.save(payload, handle)
@@ -91,8 +102,10 @@ def validate_checkpoint_path(path: str | os.PathLike[str]) -> Path:
     if not path.is_file():
         raise CheckpointError(f'checkpoint {path} is not a regular file')
     if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
-        raise CheckpointError(f'checkpoint {path} has the suffix {path.suffix!r}; a checkpoint '
-                              f'file ends in {" or ".join(CHECKPOINT_SUFFIXES)}')
+        raise CheckpointError(
+            f'checkpoint {path} has the suffix {path.suffix!r}; a checkpoint '
+            f'file ends in {" or ".join(CHECKPOINT_SUFFIXES)}'
+        )
     return path
 
 
@@ -106,13 +119,17 @@ def _read_error(path: Path, err: Exception) -> CheckpointError:
     if isinstance(err, pickle.UnpicklingError) and 'Unsupported global' in detail:
         return CheckpointError(
             f'checkpoint {path} cannot be read: it holds pickled objects other than tensors '
-            f'and plain data, which are never loaded (weights_only=True): {detail}')
-    return CheckpointError(f'checkpoint {path} cannot be read ({type(err).__name__}: {detail}); '
-                           'it is truncated, damaged or not a torch file')
+            f'and plain data, which are never loaded (weights_only=True): {detail}'
+        )
+    return CheckpointError(
+        f'checkpoint {path} cannot be read ({type(err).__name__}: {detail}); '
+        'it is truncated, damaged or not a torch file'
+    )
 
 
-def load_checkpoint(path: str | os.PathLike[str]
-                    ) -> tuple[dict[str, torch.Tensor], ModelConfig, dict[str, Any]]:
+def load_checkpoint(
+    path: str | os.PathLike[str],
+) -> tuple[dict[str, torch.Tensor], ModelConfig, dict[str, Any]]:
     """Read a checkpoint without executing pickled code.
 
     Returns:
@@ -133,25 +150,33 @@ def load_checkpoint(path: str | os.PathLike[str]
     if not isinstance(payload, dict) or payload.get('format') != FORMAT:
         raise CheckpointError(f'{path} is not a ROPNet checkpoint (no "format": "{FORMAT}")')
     if payload.get('version') != VERSION:
-        raise CheckpointError(f'{path} has checkpoint version {payload.get("version")}, '
-                              f'this package reads version {VERSION}')
+        raise CheckpointError(
+            f'{path} has checkpoint version {payload.get("version")}, '
+            f'this package reads version {VERSION}'
+        )
     stored_config = payload.get('model_config')
     if not isinstance(stored_config, dict):
-        raise CheckpointError(f'{path}: model_config must be a mapping, got '
-                              f'{type(stored_config).__name__}')
+        raise CheckpointError(
+            f'{path}: model_config must be a mapping, got {type(stored_config).__name__}'
+        )
     try:
         config = config_from_dict(ModelConfig, stored_config)
     except (InputError, TypeError, ValueError) as err:
-        raise CheckpointError(f'{path}: its model config does not match this package: {err}'
-                              ) from err
+        raise CheckpointError(
+            f'{path}: its model config does not match this package: {err}'
+        ) from err
     state = payload.get('state_dict')
     if not isinstance(state, dict):
         raise CheckpointError(f'{path} holds no state_dict')
-    not_tensors = sorted(str(k) for k, v in state.items()
-                         if not isinstance(k, str) or not isinstance(v, torch.Tensor))
+    not_tensors = sorted(
+        str(k)
+        for k, v in state.items()
+        if not isinstance(k, str) or not isinstance(v, torch.Tensor)
+    )
     if not_tensors:
-        raise CheckpointError(f'{path}: state_dict entries that are not named tensors: '
-                              f'{not_tensors[:5]}')
+        raise CheckpointError(
+            f'{path}: state_dict entries that are not named tensors: {not_tensors[:5]}'
+        )
     extra = payload.get('extra')
     if extra is not None and not isinstance(extra, dict):
         raise CheckpointError(f'{path}: extra must be a mapping, got {type(extra).__name__}')
@@ -164,16 +189,20 @@ def _config_differences(stored: Any, expected: Any, prefix: str = '') -> list[st
     if isinstance(stored, dict) and isinstance(expected, dict):
         out: list[str] = []
         for key in sorted(set(stored) | set(expected)):
-            out += _config_differences(stored.get(key, '<missing>'),
-                                       expected.get(key, '<missing>'), f'{prefix}{key}.')
+            out += _config_differences(
+                stored.get(key, '<missing>'), expected.get(key, '<missing>'), f'{prefix}{key}.'
+            )
         return out
     if stored == expected:
         return []
     return [f'{prefix.rstrip(".")}: {stored!r} in the file, {expected!r} expected']
 
 
-def load_model(path: str | os.PathLike[str] | None = None, device: str | torch.device = 'cpu',
-               config: ModelConfig | None = None) -> ROPNet:
+def load_model(
+    path: str | os.PathLike[str] | None = None,
+    device: str | torch.device = 'cpu',
+    config: ModelConfig | None = None,
+) -> ROPNet:
     """Build the network from a checkpoint, in eval mode.
 
     Args:
@@ -190,30 +219,38 @@ def load_model(path: str | os.PathLike[str] | None = None, device: str | torch.d
     if path is None:
         path = default_checkpoint_path()
         if not path.is_file():
-            raise CheckpointError(f'checkpoint {path} does not exist (no default checkpoint is '
-                                  'packaged)')
+            raise CheckpointError(
+                f'checkpoint {path} does not exist (no default checkpoint is packaged)'
+            )
     path = Path(path)
     state, stored_config, _ = load_checkpoint(path)
     if config is not None and config != stored_config:
         differences = _config_differences(config_to_dict(stored_config), config_to_dict(config))
-        raise CheckpointError(f'{path} was trained with a different model config: '
-                              + '; '.join(differences[:8]))
+        raise CheckpointError(
+            f'{path} was trained with a different model config: ' + '; '.join(differences[:8])
+        )
     try:
         model = ROPNet(stored_config)
     except Exception as err:  # a config of the right types can still describe no network
-        raise CheckpointError(f'{path}: its model config cannot build a ROPNet '
-                              f'({type(err).__name__}: {err})') from err
+        raise CheckpointError(
+            f'{path}: its model config cannot build a ROPNet ({type(err).__name__}: {err})'
+        ) from err
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
-    wrong = sorted(f'{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}'
-                   for k, v in expected.items() if k in state and state[k].shape != v.shape)
+    wrong = sorted(
+        f'{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}'
+        for k, v in expected.items()
+        if k in state and state[k].shape != v.shape
+    )
     if missing or unexpected or wrong:
         raise CheckpointError(
             f'{path} does not match the ROPNet architecture: missing {missing[:5]}, '
-            f'unexpected {unexpected[:5]}, shape mismatches {wrong[:5]}')
-    non_finite = sorted(k for k, v in state.items()
-                        if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+            f'unexpected {unexpected[:5]}, shape mismatches {wrong[:5]}'
+        )
+    non_finite = sorted(
+        k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())
+    )
     if non_finite:
         raise CheckpointError(f'{path} holds non-finite (NaN/Inf) weights in {non_finite[:5]}')
     model.load_state_dict(state)

@@ -161,12 +161,14 @@ _T = TypeVar('_T')
 
 def config_to_dict(config: Any) -> dict[str, Any]:
     """Nested plain dict of a config dataclass (tuples become lists)."""
+
     def convert(value: Any) -> Any:
         if dataclasses.is_dataclass(value):
             return {f.name: convert(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, tuple):
             return [convert(v) for v in value]
         return value
+
     return convert(config)
 
 

@@ -63,8 +63,9 @@ def batch_to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str,
     return moved
 
 
-def scale_pair_rotations(batch: Mapping[str, torch.Tensor], factor: float
-                         ) -> dict[str, torch.Tensor]:
+def scale_pair_rotations(
+    batch: Mapping[str, torch.Tensor], factor: float
+) -> dict[str, torch.Tensor]:
     """The same pairs with every ground-truth rotation angle scaled by ``factor`` (a rotation
     curriculum): the target, the translation and the overlap labels are unchanged and the source
     is re-posed so that ``tgt ~ R' @ src' + t`` with ``R' = scale_rotation(R, factor)``.
@@ -87,8 +88,9 @@ def scale_pair_rotations(batch: Mapping[str, torch.Tensor], factor: float
     # src' = R'^T R src: the source points (and normals) seen from the smaller rotation.
     move = (scaled.transpose(1, 2) @ rot).to(batch['src'].dtype)
     src = batch['src']
-    out['src'] = torch.cat([src[..., :3] @ move.transpose(1, 2),
-                            src[..., 3:] @ move.transpose(1, 2)], dim=-1)
+    out['src'] = torch.cat(
+        [src[..., :3] @ move.transpose(1, 2), src[..., 3:] @ move.transpose(1, 2)], dim=-1
+    )
     T_new = T_gt.clone()
     T_new[:, :3, :3] = scaled.to(T_gt.dtype)
     out['T_gt'] = T_new
@@ -113,8 +115,9 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
         return torch.device('cpu')
     if name == 'cuda' or name.startswith('cuda:'):
         if not torch.cuda.is_available():
-            raise InputError(f'device {name!r} asked for, but this torch build or machine has '
-                             'no CUDA device')
+            raise InputError(
+                f'device {name!r} asked for, but this torch build or machine has no CUDA device'
+            )
         if name == 'cuda':
             return torch.device('cuda', local_rank)
         try:
@@ -208,9 +211,16 @@ def prefetch(items: Iterable[Any], transform: Any = None, depth: int = 2) -> Ite
         thread.join()
 
 
-def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Optimizer,
-               batch: Mapping[str, torch.Tensor], device: torch.device, bf16: bool = False,
-               grad_clip: float = 0.0, num_iters: int | None = None) -> StepResult:
+def train_step(
+    model: nn.Module,
+    loss_fn: ROPNetLoss,
+    optimizer: torch.optim.Optimizer,
+    batch: Mapping[str, torch.Tensor],
+    device: torch.device,
+    bf16: bool = False,
+    grad_clip: float = 0.0,
+    num_iters: int | None = None,
+) -> StepResult:
     """Forward, loss, backward and update on one batch (already on ``device``).
 
     A step whose gradients are not finite is skipped rather than applied. Under
@@ -244,10 +254,14 @@ def train_step(model: nn.Module, loss_fn: ROPNetLoss, optimizer: torch.optim.Opt
         optimizer.zero_grad(set_to_none=True)
     else:
         optimizer.step()
-    times = {'forward': forward_done - start, 'backward': backward_done - forward_done,
-             'update': time.perf_counter() - backward_done}
-    return StepResult(losses=terms.as_floats(), grad_norm=grad_norm, skipped=skipped,
-                      times_s=times)
+    times = {
+        'forward': forward_done - start,
+        'backward': backward_done - forward_done,
+        'update': time.perf_counter() - backward_done,
+    }
+    return StepResult(
+        losses=terms.as_floats(), grad_norm=grad_norm, skipped=skipped, times_s=times
+    )
 
 
 @dataclass
@@ -290,9 +304,14 @@ class Predictions:
                 arrays = [np.pad(a, ((0, 0), (0, width - a.shape[1]))) for a in arrays]
             return np.concatenate(arrays)
 
-        return Predictions(T_pred=join('T_pred'), time_s=join('time_s'), T_gt=join('T_gt'),
-                           overlap_gt=join('overlap_gt'), overlap_cg=join('overlap_cg'),
-                           overlap_tfmr=join('overlap_tfmr'))
+        return Predictions(
+            T_pred=join('T_pred'),
+            time_s=join('time_s'),
+            T_gt=join('T_gt'),
+            overlap_gt=join('overlap_gt'),
+            overlap_cg=join('overlap_cg'),
+            overlap_tfmr=join('overlap_tfmr'),
+        )
 
 
 def _index_mask(idx: torch.Tensor, num_points: int) -> torch.Tensor:
@@ -301,8 +320,13 @@ def _index_mask(idx: torch.Tensor, num_points: int) -> torch.Tensor:
     return mask.scatter_(1, idx, True)
 
 
-def predict(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.device,
-            num_iters: int | None = None, bf16: bool = False) -> Predictions:
+def predict(
+    model: ROPNet,
+    batches: Iterable[Mapping[str, Any]],
+    device: torch.device,
+    num_iters: int | None = None,
+    bf16: bool = False,
+) -> Predictions:
     """Run the network in eval mode over batches, timing each forward pass.
 
     Args:
@@ -325,14 +349,16 @@ def predict(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.d
             synchronize(device)
             start = time.perf_counter()
             with autocast(device, bf16):
-                output = model(batch['src'], batch['tgt'], num_iters=num_iters,
-                               target_overlap=False)
+                output = model(
+                    batch['src'], batch['tgt'], num_iters=num_iters, target_overlap=False
+                )
             T_pred = output.T_target_source.float()
             synchronize(device)
             elapsed = time.perf_counter() - start
             size, num_points = batch['src'].shape[:2]
-            part = Predictions(T_pred=T_pred.double().cpu().numpy(),
-                               time_s=np.full(size, elapsed / size))
+            part = Predictions(
+                T_pred=T_pred.double().cpu().numpy(), time_s=np.full(size, elapsed / size)
+            )
             if 'T_gt' in batch:
                 part.T_gt = batch['T_gt'].double().cpu().numpy()
             if 'overlap_src' in batch:
@@ -340,8 +366,9 @@ def predict(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.d
                 cg_idx = output.overlap_src.float().topk(min(top_n1, num_points), dim=1).indices
                 part.overlap_gt = batch['overlap_src'].bool().cpu().numpy()
                 part.overlap_cg = _index_mask(cg_idx, num_points).cpu().numpy()
-                part.overlap_tfmr = _index_mask(output.representative_idx,
-                                                num_points).cpu().numpy()
+                part.overlap_tfmr = (
+                    _index_mask(output.representative_idx, num_points).cpu().numpy()
+                )
             parts.append(part)
     return Predictions.concatenate(parts)
 
@@ -368,8 +395,9 @@ def summarise_predictions(predictions: Predictions) -> dict[str, float]:
         'time_s_median': float(np.median(predictions.time_s)),
     }
     if predictions.T_gt is not None:
-        errors = registration_errors(torch.from_numpy(predictions.T_pred),
-                                     torch.from_numpy(predictions.T_gt))
+        errors = registration_errors(
+            torch.from_numpy(predictions.T_pred), torch.from_numpy(predictions.T_gt)
+        )
         summary.update(summarise(errors))
         summary['mae_r_median'] = float(errors.mae_r_deg.median())
         summary['mae_t_median'] = float(errors.mae_t.median())
@@ -383,8 +411,9 @@ def summarise_predictions(predictions: Predictions) -> dict[str, float]:
     return summary
 
 
-def iterate_in_batches(arrays: Mapping[str, np.ndarray], batch_size: int
-                       ) -> Iterator[dict[str, np.ndarray]]:
+def iterate_in_batches(
+    arrays: Mapping[str, np.ndarray], batch_size: int
+) -> Iterator[dict[str, np.ndarray]]:
     """Slice equally long arrays into consecutive batches (the last may be smaller).
 
     Args:
@@ -395,4 +424,4 @@ def iterate_in_batches(arrays: Mapping[str, np.ndarray], batch_size: int
         raise InputError(f'batch size must be at least 1, got {batch_size}')
     count = len(next(iter(arrays.values())))
     for start in range(0, count, batch_size):
-        yield {name: value[start:start + batch_size] for name, value in arrays.items()}
+        yield {name: value[start : start + batch_size] for name, value in arrays.items()}

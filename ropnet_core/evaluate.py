@@ -81,27 +81,40 @@ class _PairSource:
 def _with_normals(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
     """(P, N, 3) points and normals -> (P, N, 6); missing normals are estimated (PCA, k = 16)."""
     if normals is None:
-        chunks = [geometry.estimate_normals(torch.from_numpy(points[i:i + 64])).numpy()
-                  for i in range(0, len(points), 64)]
+        chunks = [
+            geometry.estimate_normals(torch.from_numpy(points[i : i + 64])).numpy()
+            for i in range(0, len(points), 64)
+        ]
         normals = np.concatenate(chunks)
     return np.concatenate([points, normals], axis=-1).astype(np.float32)
 
 
 def _pairs_file_source(path: Path, batch_size: int) -> _PairSource:
     pairs = load_pairs(path)
-    arrays: dict[str, np.ndarray] = {'src': _with_normals(pairs.src, pairs.src_normals),
-                                     'tgt': _with_normals(pairs.tgt, pairs.tgt_normals)}
+    arrays: dict[str, np.ndarray] = {
+        'src': _with_normals(pairs.src, pairs.src_normals),
+        'tgt': _with_normals(pairs.tgt, pairs.tgt_normals),
+    }
     if pairs.T_gt is not None:
         arrays['T_gt'] = pairs.T_gt
     batches = list(iterate_in_batches(arrays, batch_size))
-    normals = 'normals from the file' if pairs.src_normals is not None and \
-        pairs.tgt_normals is not None else 'estimated normals where missing'
+    normals = (
+        'normals from the file'
+        if pairs.src_normals is not None and pairs.tgt_normals is not None
+        else 'estimated normals where missing'
+    )
     return _PairSource(batches, batches[0], f'{len(pairs)} pairs from {path} ({normals})')
 
 
-def split_dataset(root: str | os.PathLike[str], partition: str = 'test', unseen: bool = True,
-                  symmetric: str = 'TO', noise: bool = False, seed: int = 0,
-                  num_points: int | None = None) -> PairDataset:
+def split_dataset(
+    root: str | os.PathLike[str],
+    partition: str = 'test',
+    unseen: bool = True,
+    symmetric: str = 'TO',
+    noise: bool = False,
+    seed: int = 0,
+    num_points: int | None = None,
+) -> PairDataset:
     """The test pairs ``ropnet-eval --data`` scores: RPMNet's protocol on a split, pair i from
     shape i mod S, each depending only on (seed, i).
 
@@ -114,8 +127,9 @@ def split_dataset(root: str | os.PathLike[str], partition: str = 'test', unseen:
         seed: seed of the pairs.
         num_points: points per cloud before cropping (default the protocol's 1024).
     """
-    shapes = load_split(root, partition, categories='unseen_test' if unseen else 'all',
-                        symmetric=symmetric)
+    shapes = load_split(
+        root, partition, categories='unseen_test' if unseen else 'all', symmetric=symmetric
+    )
     config = dataclasses.replace(PairConfig(), noise=noise)
     if num_points is not None:
         config = dataclasses.replace(config, num_points=num_points)
@@ -125,30 +139,45 @@ def split_dataset(root: str | os.PathLike[str], partition: str = 'test', unseen:
 def _split_source(args: argparse.Namespace) -> _PairSource:
     root = ensure_dataset(progress=True) if args.data is None else args.data
     categories = 'unseen_test' if args.unseen else 'all'
-    dataset = split_dataset(root, args.partition, args.unseen, args.symmetric, args.noise,
-                            args.seed, args.num_points)
+    dataset = split_dataset(
+        root, args.partition, args.unseen, args.symmetric, args.noise, args.seed, args.num_points
+    )
     shapes = dataset.shapes
     count = len(dataset) if args.count is None else min(args.count, len(dataset))
     if count == 0:
-        raise InputError(f'{root}: the {args.partition} split ({categories}, {args.symmetric}) '
-                         'holds no shapes')
-    loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size,
-                        shuffle=False, num_workers=args.workers,
-                        generator=torch.Generator().manual_seed(args.seed))
+        raise InputError(
+            f'{root}: the {args.partition} split ({categories}, {args.symmetric}) holds no shapes'
+        )
+    loader = DataLoader(
+        Subset(dataset, range(count)),
+        batch_size=args.batch_size,
+        shuffle=False,
+        num_workers=args.workers,
+        generator=torch.Generator().manual_seed(args.seed),
+    )
     first = next(iter(DataLoader(Subset(dataset, [0]), batch_size=1)))
     # PairDataset draws pair i from shape i mod S.
     pair_categories = [shapes.names[int(shapes.labels[i % len(shapes)])] for i in range(count)]
-    symmetric = frozenset(shapes.names[int(label)]
-                          for label in np.unique(shapes.labels[shapes.symmetric_mask]))
-    description = (f'{count} pairs of {root} ({args.partition}, '
-                   f'{"unseen categories" if args.unseen else "all categories"}, '
-                   f'{args.symmetric}, {"noise" if args.noise else "clean"})')
+    symmetric = frozenset(
+        shapes.names[int(label)] for label in np.unique(shapes.labels[shapes.symmetric_mask])
+    )
+    description = (
+        f'{count} pairs of {root} ({args.partition}, '
+        f'{"unseen categories" if args.unseen else "all categories"}, '
+        f'{args.symmetric}, {"noise" if args.noise else "clean"})'
+    )
     return _PairSource(loader, first, description, pair_categories, symmetric)
 
 
-def evaluate(model: ROPNet, batches: Iterable[Mapping[str, Any]], device: torch.device,
-             num_iters: int | None = None, bf16: bool = False, warmup: int = 1,
-             warmup_batch: Mapping[str, Any] | None = None) -> Predictions:
+def evaluate(
+    model: ROPNet,
+    batches: Iterable[Mapping[str, Any]],
+    device: torch.device,
+    num_iters: int | None = None,
+    bf16: bool = False,
+    warmup: int = 1,
+    warmup_batch: Mapping[str, Any] | None = None,
+) -> Predictions:
     """Predict every pair after ``warmup`` untimed forward passes on ``warmup_batch``.
 
     Args:
@@ -183,8 +212,9 @@ def write_predictions(path: str | os.PathLike[str], predictions: Predictions) ->
     return path
 
 
-def summarise_by_category(predictions: Predictions, categories: list[str],
-                          symmetric: Collection[str] = ()) -> dict[str, dict[str, float]]:
+def summarise_by_category(
+    predictions: Predictions, categories: list[str], symmetric: Collection[str] = ()
+) -> dict[str, dict[str, float]]:
     """The registration metrics of :func:`ropnet_core.metrics.summarise` per category.
 
     Args:
@@ -211,9 +241,15 @@ def summarise_by_category(predictions: Predictions, categories: list[str],
     result = {}
     for name in dict.fromkeys(categories):
         mask = torch.from_numpy(names == name)
-        result[name] = summarise(dataclasses.replace(
-            errors, **{field.name: getattr(errors, field.name)[mask]
-                       for field in dataclasses.fields(errors)}))
+        result[name] = summarise(
+            dataclasses.replace(
+                errors,
+                **{
+                    field.name: getattr(errors, field.name)[mask]
+                    for field in dataclasses.fields(errors)
+                },
+            )
+        )
         if name in symmetric:
             about_axis = rotation_error_about_axis(T_pred[mask], T_gt[mask])
             result[name]['error_r_axis_mean'] = float(about_axis.mean())
@@ -224,18 +260,23 @@ def summarise_by_category(predictions: Predictions, categories: list[str],
 def format_category_table(by_category: Mapping[str, Mapping[str, float]]) -> str:
     """One row per category: pairs, Error(R) mean and median, Error(t) mean, recall at 5 deg
     and, for symmetric categories, the mean Error(R) after the best turn about the axis."""
-    header = (f'{"category":16}{"pairs":>6}{"Error(R)":>10}{"median":>9}{"Error(t)":>10}'
-              f'{"< 5 deg":>9}{"about axis":>12}')
+    header = (
+        f'{"category":16}{"pairs":>6}{"Error(R)":>10}{"median":>9}{"Error(t)":>10}'
+        f'{"< 5 deg":>9}{"about axis":>12}'
+    )
     lines = [header]
     for name, row in by_category.items():
-        axis = (f'{row["error_r_axis_mean"]:12.3f}' if 'error_r_axis_mean' in row
-                else f'{"-":>12}')
-        lines.append(f'{name:16}{int(row["count"]):6d}{row["error_r_mean"]:10.3f}'
-                     f'{row["error_r_median"]:9.3f}{row["error_t_mean"]:10.4f}'
-                     f'{100 * row["recall_5deg"]:8.1f}%{axis}')
+        axis = f'{row["error_r_axis_mean"]:12.3f}' if 'error_r_axis_mean' in row else f'{"-":>12}'
+        lines.append(
+            f'{name:16}{int(row["count"]):6d}{row["error_r_mean"]:10.3f}'
+            f'{row["error_r_median"]:9.3f}{row["error_t_mean"]:10.4f}'
+            f'{100 * row["recall_5deg"]:8.1f}%{axis}'
+        )
     if any('error_r_axis_mean' in row for row in by_category.values()):
-        lines.append('(about axis: mean Error(R) after the best turn about +y, for the symmetric '
-                     'categories, whose turn about it the clouds do not show)')
+        lines.append(
+            '(about axis: mean Error(R) after the best turn about +y, for the symmetric '
+            'categories, whose turn about it the clouds do not show)'
+        )
     return '\n'.join(lines)
 
 
@@ -262,14 +303,30 @@ def format_table(summary: Mapping[str, float], description: str = '') -> str:
     if 'error_r_mean' in summary:
         lines += [
             f'{"":8}{"Error(R)":>10}{"Error(t)":>10}{"MAE(R)":>10}{"MAE(t)":>10}',
-            f'{"mean":8}' + ''.join(_cell(summary, k, d) for k, d in (
-                ('error_r_mean', 4), ('error_t_mean', 5), ('mae_r_mean', 4),
-                ('mae_t_mean', 5))),
-            f'{"median":8}' + ''.join(_cell(summary, k, d) for k, d in (
-                ('error_r_median', 4), ('error_t_median', 5), ('mae_r_median', 4),
-                ('mae_t_median', 5))),
-            (f'recall: {100 * summary["recall_1deg"]:.1f} % under 1 deg, '
-             f'{100 * summary["recall_5deg"]:.1f} % under 5 deg (Error(R) in deg)'),
+            f'{"mean":8}'
+            + ''.join(
+                _cell(summary, k, d)
+                for k, d in (
+                    ('error_r_mean', 4),
+                    ('error_t_mean', 5),
+                    ('mae_r_mean', 4),
+                    ('mae_t_mean', 5),
+                )
+            ),
+            f'{"median":8}'
+            + ''.join(
+                _cell(summary, k, d)
+                for k, d in (
+                    ('error_r_median', 4),
+                    ('error_t_median', 5),
+                    ('mae_r_median', 4),
+                    ('mae_t_median', 5),
+                )
+            ),
+            (
+                f'recall: {100 * summary["recall_1deg"]:.1f} % under 1 deg, '
+                f'{100 * summary["recall_5deg"]:.1f} % under 5 deg (Error(R) in deg)'
+            ),
         ]
     else:
         lines.append('no ground truth (T_gt) for these pairs: predictions only')
@@ -277,9 +334,12 @@ def format_table(summary: Mapping[str, float], description: str = '') -> str:
         lines.append(
             f'overlap precision / recall (d = 0.05): CG {summary["overlap_precision_cg"]:.3f} / '
             f'{summary["overlap_recall_cg"]:.3f}, TFMR {summary["overlap_precision_tfmr"]:.3f}'
-            f' / {summary["overlap_recall_tfmr"]:.3f}')
-    lines.append(f'latency per pair: mean {1e3 * summary["time_s_mean"]:.2f} ms, median '
-                 f'{1e3 * summary["time_s_median"]:.2f} ms ({int(summary["count"])} pairs)')
+            f' / {summary["overlap_recall_tfmr"]:.3f}'
+        )
+    lines.append(
+        f'latency per pair: mean {1e3 * summary["time_s_mean"]:.2f} ms, median '
+        f'{1e3 * summary["time_s_median"]:.2f} ms ({int(summary["count"])} pairs)'
+    )
     return '\n'.join(lines)
 
 
@@ -293,42 +353,79 @@ def _positive_int(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """Arguments of ``ropnet-eval``."""
     parser = argparse.ArgumentParser(
-        prog='ropnet-eval',
-        description="Evaluate a ROPNet checkpoint with the paper's metrics.")
-    parser.add_argument('--checkpoint', type=Path, default=None,
-                        help='checkpoint file (default: the packaged '
-                             f'{default_checkpoint_path().name})')
+        prog='ropnet-eval', description="Evaluate a ROPNet checkpoint with the paper's metrics."
+    )
+    parser.add_argument(
+        '--checkpoint',
+        type=Path,
+        default=None,
+        help=f'checkpoint file (default: the packaged {default_checkpoint_path().name})',
+    )
     source = parser.add_mutually_exclusive_group()
-    source.add_argument('--pairs', type=Path, default=None,
-                        help='pairs NPZ (src, tgt, optional normals and T_gt)')
-    source.add_argument('--data', type=Path, default=None,
-                        help='dataset root in the ModelNet40 layout (default without --pairs: '
-                             'the procedural dataset)')
+    source.add_argument(
+        '--pairs', type=Path, default=None, help='pairs NPZ (src, tgt, optional normals and T_gt)'
+    )
+    source.add_argument(
+        '--data',
+        type=Path,
+        default=None,
+        help='dataset root in the ModelNet40 layout (default without --pairs: '
+        'the procedural dataset)',
+    )
     parser.add_argument('--partition', choices=('train', 'test'), default='test')
-    parser.add_argument('--unseen', action='store_true',
-                        help='only the held-out categories (unseen-category protocol)')
-    parser.add_argument('--symmetric', choices=('AO', 'TO'), default='TO',
-                        help='AO drops symmetric categories, TO keeps all objects')
+    parser.add_argument(
+        '--unseen',
+        action='store_true',
+        help='only the held-out categories (unseen-category protocol)',
+    )
+    parser.add_argument(
+        '--symmetric',
+        choices=('AO', 'TO'),
+        default='TO',
+        help='AO drops symmetric categories, TO keeps all objects',
+    )
     parser.add_argument('--noise', action='store_true', help='Gaussian noise on the clouds')
-    parser.add_argument('--count', type=_positive_int, default=None,
-                        help='evaluate the first N pairs of the split')
+    parser.add_argument(
+        '--count', type=_positive_int, default=None, help='evaluate the first N pairs of the split'
+    )
     parser.add_argument('--seed', type=int, default=0, help='seed of the split pairs')
-    parser.add_argument('--num-points', type=_positive_int, default=None,
-                        help='points per cloud before cropping (default 1024)')
-    parser.add_argument('--iters', type=_positive_int, default=None,
-                        help='TFMR iterations (default: the test-time value, 2)')
+    parser.add_argument(
+        '--num-points',
+        type=_positive_int,
+        default=None,
+        help='points per cloud before cropping (default 1024)',
+    )
+    parser.add_argument(
+        '--iters',
+        type=_positive_int,
+        default=None,
+        help='TFMR iterations (default: the test-time value, 2)',
+    )
     parser.add_argument('--device', default='auto', help='auto, cpu, cuda or cuda:N')
-    parser.add_argument('--batch-size', type=_positive_int, default=1,
-                        help='pairs per forward pass (latency is per pair)')
+    parser.add_argument(
+        '--batch-size',
+        type=_positive_int,
+        default=1,
+        help='pairs per forward pass (latency is per pair)',
+    )
     parser.add_argument('--workers', type=int, default=0, help='DataLoader workers')
     parser.add_argument('--bf16', action='store_true', help='bfloat16 autocast')
     parser.add_argument('--warmup', type=int, default=1, help='untimed forward passes first')
-    parser.add_argument('--by-category', action='store_true',
-                        help='with --data: also the metrics of each category')
-    parser.add_argument('--output', type=Path, default=None,
-                        help='write T_pred (P, 4, 4) and time_s (P,) to this NPZ')
-    parser.add_argument('--json', type=Path, default=None,
-                        help="write the summary as JSON to this file ('-': standard output)")
+    parser.add_argument(
+        '--by-category', action='store_true', help='with --data: also the metrics of each category'
+    )
+    parser.add_argument(
+        '--output',
+        type=Path,
+        default=None,
+        help='write T_pred (P, 4, 4) and time_s (P,) to this NPZ',
+    )
+    parser.add_argument(
+        '--json',
+        type=Path,
+        default=None,
+        help="write the summary as JSON to this file ('-': standard output)",
+    )
     return parser
 
 
@@ -339,8 +436,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 0 or args.warmup < 0:
         parser.error('--workers and --warmup must be >= 0')
     if args.by_category and args.pairs is not None:
-        parser.error('--by-category needs a dataset split (--data): a pairs file names no '
-                     'categories')
+        parser.error(
+            '--by-category needs a dataset split (--data): a pairs file names no categories'
+        )
     try:
         device = resolve_device(args.device)
         model = load_model(args.checkpoint, device=device)
@@ -348,18 +446,30 @@ def main(argv: list[str] | None = None) -> int:
             source = _pairs_file_source(args.pairs, args.batch_size)
         else:
             source = _split_source(args)
-        predictions = evaluate(model, source.batches, device, num_iters=args.iters,
-                               bf16=args.bf16, warmup=args.warmup,
-                               warmup_batch=source.first_batch)
+        predictions = evaluate(
+            model,
+            source.batches,
+            device,
+            num_iters=args.iters,
+            bf16=args.bf16,
+            warmup=args.warmup,
+            warmup_batch=source.first_batch,
+        )
         summary: dict[str, Any] = dict(summarise_predictions(predictions))
         if args.by_category and source.categories is not None:
-            summary['by_category'] = summarise_by_category(predictions, source.categories,
-                                                           source.symmetric)
+            summary['by_category'] = summarise_by_category(
+                predictions, source.categories, source.symmetric
+            )
         checkpoint = args.checkpoint or default_checkpoint_path()
         iters = args.iters or model.config.tfmr.iters_test
-        print(format_table(summary, f'{source.description}\ncheckpoint {checkpoint}, '
-                                    f'{iters} TFMR iterations, {device}, batch size '
-                                    f'{args.batch_size}'))
+        print(
+            format_table(
+                summary,
+                f'{source.description}\ncheckpoint {checkpoint}, '
+                f'{iters} TFMR iterations, {device}, batch size '
+                f'{args.batch_size}',
+            )
+        )
         if 'by_category' in summary:
             print(format_category_table(summary['by_category']))
         if args.output is not None:

@@ -99,9 +99,15 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
     x, y, z, w = q.unbind(-1)
     rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - z * w),
+        2 * (x * z + y * w),
+        2 * (x * y + z * w),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - x * w),
+        2 * (x * z - y * w),
+        2 * (y * z + x * w),
+        1 - 2 * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
 
@@ -119,19 +125,25 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
     m = R.reshape(*R.shape[:-2], 9).unbind(-1)
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
     # 4 * q_c^2 for each component c in (x, y, z, w); the largest gives the best-conditioned row.
-    diag = torch.stack([
-        1 + m00 - m11 - m22,
-        1 - m00 + m11 - m22,
-        1 - m00 - m11 + m22,
-        1 + m00 + m11 + m22,
-    ], dim=-1)
+    diag = torch.stack(
+        [
+            1 + m00 - m11 - m22,
+            1 - m00 + m11 - m22,
+            1 - m00 - m11 + m22,
+            1 + m00 + m11 + m22,
+        ],
+        dim=-1,
+    )
     # Row c holds 4 * q_c * (x, y, z, w).
-    candidates = torch.stack([
-        torch.stack([diag[..., 0], m01 + m10, m02 + m20, m21 - m12], dim=-1),
-        torch.stack([m01 + m10, diag[..., 1], m12 + m21, m02 - m20], dim=-1),
-        torch.stack([m02 + m20, m12 + m21, diag[..., 2], m10 - m01], dim=-1),
-        torch.stack([m21 - m12, m02 - m20, m10 - m01, diag[..., 3]], dim=-1),
-    ], dim=-2)
+    candidates = torch.stack(
+        [
+            torch.stack([diag[..., 0], m01 + m10, m02 + m20, m21 - m12], dim=-1),
+            torch.stack([m01 + m10, diag[..., 1], m12 + m21, m02 - m20], dim=-1),
+            torch.stack([m02 + m20, m12 + m21, diag[..., 2], m10 - m01], dim=-1),
+            torch.stack([m21 - m12, m02 - m20, m10 - m01, diag[..., 3]], dim=-1),
+        ],
+        dim=-2,
+    )
     best = diag.argmax(dim=-1)[..., None, None].expand(*diag.shape[:-1], 1, 4)
     q = candidates.gather(-2, best).squeeze(-2)
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
@@ -154,8 +166,9 @@ def scale_rotation(R: Tensor, factor: Tensor | float) -> Tensor:
     half = torch.atan2(torch.linalg.vector_norm(q[:, :3], dim=-1), q[:, 3])
     axis = q[:, :3] / torch.sin(half).clamp_min(1e-12)[:, None]
     scaled = torch.as_tensor(factor, dtype=R.dtype, device=R.device) * half
-    return quat_to_rotmat(torch.cat([axis * torch.sin(scaled)[:, None],
-                                     torch.cos(scaled)[:, None]], dim=-1))
+    return quat_to_rotmat(
+        torch.cat([axis * torch.sin(scaled)[:, None], torch.cos(scaled)[:, None]], dim=-1)
+    )
 
 
 def _parse_seq(seq: str) -> tuple[tuple[int, int, int], bool]:
@@ -457,9 +470,7 @@ def farthest_point_sample(
         current = torch.zeros(batch, dtype=torch.long, device=device)
     else:
         draw_device = generator.device if generator is not None else device
-        current = torch.randint(
-            n, (batch,), generator=generator, device=draw_device
-        ).to(device)
+        current = torch.randint(n, (batch,), generator=generator, device=draw_device).to(device)
     rows = torch.arange(batch, device=device)
     picked = torch.empty(batch, m, dtype=torch.long, device=device)
     min_sq_dist = torch.full((batch, n), math.inf, dtype=pts.dtype, device=device)
@@ -484,8 +495,9 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
     check_shapes(('points', points, 'B N C'))
     if not isinstance(idx, Tensor) or idx.ndim not in (2, 3) or idx.shape[0] != points.shape[0]:
         shape = tuple(idx.shape) if isinstance(idx, Tensor) else type(idx).__name__
-        raise InputError(f'idx must have shape (B, M) or (B, M, k) with B={points.shape[0]}, '
-                         f'got {shape}')
+        raise InputError(
+            f'idx must have shape (B, M) or (B, M, k) with B={points.shape[0]}, got {shape}'
+        )
     if idx.dtype not in (torch.long, torch.int32):
         raise InputError(f'idx must be an integer tensor, got {idx.dtype}')
     batch, n, channels = points.shape
@@ -528,8 +540,11 @@ def knn(query: Tensor, points: Tensor, k: int, search: str = 'auto') -> tuple[Te
         raise InputError(f"search must be 'auto', 'kdtree' or 'matmul', got {search!r}")
     differentiable = torch.is_grad_enabled() and (query.requires_grad or points.requires_grad)
     with torch.no_grad():
-        finite_cpu = points.device.type == 'cpu' and bool(torch.isfinite(points).all()) and \
-            bool(torch.isfinite(query).all())
+        finite_cpu = (
+            points.device.type == 'cpu'
+            and bool(torch.isfinite(points).all())
+            and bool(torch.isfinite(query).all())
+        )
         if search == 'kdtree' and not finite_cpu:
             raise InputError('the k-d tree search needs finite points in CPU tensors')
         if search == 'kdtree' or (search == 'auto' and finite_cpu):
@@ -587,8 +602,7 @@ def _knn_kdtree(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """
     queries = query.detach().to(torch.float64).numpy()
     clouds = points.detach().to(torch.float64).numpy()
-    workers = max(1, min(torch.get_num_threads(),
-                         queries.shape[1] // _KDTREE_QUERIES_PER_WORKER))
+    workers = max(1, min(torch.get_num_threads(), queries.shape[1] // _KDTREE_QUERIES_PER_WORKER))
     out_dist = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.float64)
     out_idx = np.empty((queries.shape[0], queries.shape[1], k), dtype=np.int64)
     for b in range(queries.shape[0]):
@@ -694,17 +708,22 @@ def point_pair_features(p: Tensor, n: Tensor, nbr_p: Tensor, nbr_n: Tensor) -> T
         (B, N, k, 4) features: three angles (rad, in [0, pi]) and a distance (points' unit).
     """
     check_shapes(
-        ('p', p, 'B N 3'), ('n', n, 'B N 3'),
-        ('nbr_p', nbr_p, 'B N k 3'), ('nbr_n', nbr_n, 'B N k 3'),
+        ('p', p, 'B N 3'),
+        ('n', n, 'B N 3'),
+        ('nbr_p', nbr_p, 'B N k 3'),
+        ('nbr_n', nbr_n, 'B N k 3'),
     )
     d = nbr_p - p[..., None, :]
     n_p = n[..., None, :].expand_as(nbr_n)
-    return torch.stack([
-        _angle(n_p, d),
-        _angle(nbr_n, d),
-        _angle(n_p, nbr_n),
-        torch.linalg.vector_norm(d, dim=-1),
-    ], dim=-1)
+    return torch.stack(
+        [
+            _angle(n_p, d),
+            _angle(nbr_n, d),
+            _angle(n_p, nbr_n),
+            torch.linalg.vector_norm(d, dim=-1),
+        ],
+        dim=-1,
+    )
 
 
 def chamfer_distance(a: Tensor, b: Tensor) -> Tensor:

@@ -56,12 +56,18 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(3, P) cross products of (3, P) component arrays."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
-def fpfh_features(points: np.ndarray, normals: np.ndarray, radius: float, max_neighbors: int,
-                  tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
+def fpfh_features(
+    points: np.ndarray,
+    normals: np.ndarray,
+    radius: float,
+    max_neighbors: int,
+    tree: cKDTree | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """FPFH descriptors of every point.
 
     For a point p_i and a neighbour p_j (within ``radius``, at most ``max_neighbors`` nearest),
@@ -90,19 +96,20 @@ def fpfh_features(points: np.ndarray, normals: np.ndarray, radius: float, max_ne
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or normals.shape != points.shape:
-        raise InputError(f'points and normals must both be (N, 3), got {points.shape} and '
-                         f'{normals.shape}')
+        raise InputError(
+            f'points and normals must both be (N, 3), got {points.shape} and {normals.shape}'
+        )
     if not radius > 0 or max_neighbors < 1:
-        raise InputError(f'radius must be > 0 and max_neighbors >= 1, got {radius} and '
-                         f'{max_neighbors}')
+        raise InputError(
+            f'radius must be > 0 and max_neighbors >= 1, got {radius} and {max_neighbors}'
+        )
     n = points.shape[0]
     bins = 3 * FPFH_BINS
     if n == 0:
         return np.zeros((0, bins)), np.zeros(0, dtype=bool)
     tree = cKDTree(points) if tree is None else tree
     k = min(max_neighbors + 1, n)
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius,
-                           workers=query_workers(n))
+    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=query_workers(n))
     dist, idx = dist.reshape(n, k), idx.reshape(n, k)
     rows = np.broadcast_to(np.arange(n)[:, None], idx.shape)
     pair = (idx < n) & (idx != rows) & (dist > 0)
@@ -130,11 +137,19 @@ def fpfh_features(points: np.ndarray, normals: np.ndarray, radius: float, max_ne
     # rounding: one bin for both, so the histogram does not depend on it.
     theta[theta < -np.pi + 1e-6] = np.pi
     i, j, d_ij = i[usable], j[usable], d_ij[usable]
-    columns = np.stack([_histogram_index(alpha[usable], -1.0, 1.0),
-                        FPFH_BINS + _histogram_index(phi[usable], -1.0, 1.0),
-                        2 * FPFH_BINS + _histogram_index(theta[usable], -np.pi, np.pi)], 1)
-    spfh = np.bincount((i[:, None] * bins + columns).ravel(),
-                       minlength=n * bins).astype(np.float64).reshape(n, bins)
+    columns = np.stack(
+        [
+            _histogram_index(alpha[usable], -1.0, 1.0),
+            FPFH_BINS + _histogram_index(phi[usable], -1.0, 1.0),
+            2 * FPFH_BINS + _histogram_index(theta[usable], -np.pi, np.pi),
+        ],
+        1,
+    )
+    spfh = (
+        np.bincount((i[:, None] * bins + columns).ravel(), minlength=n * bins)
+        .astype(np.float64)
+        .reshape(n, bins)
+    )
     count = np.bincount(i, minlength=n).astype(np.float64)
     valid = count > 0
     spfh /= np.maximum(count, 1.0)[:, None]
@@ -150,10 +165,13 @@ def fpfh_features(points: np.ndarray, normals: np.ndarray, radius: float, max_ne
     return features, valid
 
 
-def descriptor_matches(source_features: np.ndarray, target_features: np.ndarray, *,
-                       source_valid: np.ndarray | None = None,
-                       target_valid: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def descriptor_matches(
+    source_features: np.ndarray,
+    target_features: np.ndarray,
+    *,
+    source_valid: np.ndarray | None = None,
+    target_valid: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest descriptors both ways: each source point's nearest target descriptor and each
     target point's nearest source descriptor.
 
@@ -166,15 +184,21 @@ def descriptor_matches(source_features: np.ndarray, target_features: np.ndarray,
         ``(matches (C, 2) int64, mutual (C,) bool)``: the union of both directions as
         (source index, target index) pairs, sorted, and which pairs are each other's nearest.
     """
-    src_ids = np.flatnonzero(np.ones(len(source_features), bool) if source_valid is None
-                             else source_valid)
-    tgt_ids = np.flatnonzero(np.ones(len(target_features), bool) if target_valid is None
-                             else target_valid)
+    src_ids = np.flatnonzero(
+        np.ones(len(source_features), bool) if source_valid is None else source_valid
+    )
+    tgt_ids = np.flatnonzero(
+        np.ones(len(target_features), bool) if target_valid is None else target_valid
+    )
     if len(src_ids) == 0 or len(tgt_ids) == 0:
         return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=bool)
     forward, backward = _nearest_both_ways(source_features[src_ids], target_features[tgt_ids])
-    matches = np.unique(np.concatenate([np.stack([src_ids, tgt_ids[forward]], 1),
-                                        np.stack([src_ids[backward], tgt_ids], 1)]), axis=0)
+    matches = np.unique(
+        np.concatenate(
+            [np.stack([src_ids, tgt_ids[forward]], 1), np.stack([src_ids[backward], tgt_ids], 1)]
+        ),
+        axis=0,
+    )
     # A pair is mutual when it is in both directions: its source's forward match is its
     # target and its target's backward match is its source.
     source_pos = np.searchsorted(src_ids, matches[:, 0])
@@ -183,9 +207,15 @@ def descriptor_matches(source_features: np.ndarray, target_features: np.ndarray,
     return matches.astype(np.int64), mutual
 
 
-def tuple_test(matches: np.ndarray, source_points: np.ndarray, target_points: np.ndarray, *,
-               tuple_scale: float = 0.9, max_tuples: int = 1000,
-               rng: np.random.Generator | None = None) -> np.ndarray:
+def tuple_test(
+    matches: np.ndarray,
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    *,
+    tuple_scale: float = 0.9,
+    max_tuples: int = 1000,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """FGR's tuple test: the matches of random triples whose three point distances agree.
 
     Args:
@@ -205,7 +235,7 @@ def tuple_test(matches: np.ndarray, source_points: np.ndarray, target_points: np
         return matches
     rng = np.random.default_rng(0) if rng is None else rng
     p_all, q_all = source_points[matches[:, 0]], target_points[matches[:, 1]]
-    scale2 = tuple_scale ** 2
+    scale2 = tuple_scale**2
     passing: list[np.ndarray] = []
     found = 0
     # Draw in chunks until ``max_tuples`` passed or 100 draws per match were made.
@@ -226,12 +256,19 @@ def tuple_test(matches: np.ndarray, source_points: np.ndarray, target_points: np
     return matches[np.unique(kept.ravel())]
 
 
-def feature_matches(source_features: np.ndarray, target_features: np.ndarray,
-                    source_points: np.ndarray, target_points: np.ndarray, *,
-                    source_valid: np.ndarray | None = None,
-                    target_valid: np.ndarray | None = None, mutual: bool = False,
-                    tuple_scale: float = 0.9, max_tuples: int = 1000,
-                    rng: np.random.Generator | None = None) -> np.ndarray:
+def feature_matches(
+    source_features: np.ndarray,
+    target_features: np.ndarray,
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    *,
+    source_valid: np.ndarray | None = None,
+    target_valid: np.ndarray | None = None,
+    mutual: bool = False,
+    tuple_scale: float = 0.9,
+    max_tuples: int = 1000,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """Putative correspondences: :func:`descriptor_matches` (all of them, or with ``mutual``
     only the mutual ones), then :func:`tuple_test`.
 
@@ -245,17 +282,24 @@ def feature_matches(source_features: np.ndarray, target_features: np.ndarray,
     Returns:
         (C, 2) int64 pairs (source index, target index).
     """
-    matches, is_mutual = descriptor_matches(source_features, target_features,
-                                            source_valid=source_valid,
-                                            target_valid=target_valid)
+    matches, is_mutual = descriptor_matches(
+        source_features, target_features, source_valid=source_valid, target_valid=target_valid
+    )
     if mutual:
         matches = matches[is_mutual]
-    return tuple_test(matches, source_points, target_points, tuple_scale=tuple_scale,
-                      max_tuples=max_tuples, rng=rng)
+    return tuple_test(
+        matches,
+        source_points,
+        target_points,
+        tuple_scale=tuple_scale,
+        max_tuples=max_tuples,
+        rng=rng,
+    )
 
 
-def _nearest_both_ways(a: np.ndarray, b: np.ndarray, block: int = 1024
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def _nearest_both_ways(
+    a: np.ndarray, b: np.ndarray, block: int = 1024
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest row of ``b`` (M, F) for each row of ``a`` (N, F) and of ``a`` for each of ``b``.
 
     Brute force in blocks of ``block`` rows of ``a``: in descriptor dimensions (33) a k-d tree
@@ -269,10 +313,10 @@ def _nearest_both_ways(a: np.ndarray, b: np.ndarray, block: int = 1024
     best = np.full(len(b), np.inf)
     backward = np.zeros(len(b), dtype=np.int64)
     for start in range(0, len(a), block):
-        rows = a[start:start + block]
+        rows = a[start : start + block]
         # |a|^2 is constant along a row and does not change its argmin; it does the columns'.
         d2 = (rows * rows).sum(axis=1)[:, None] - 2.0 * rows @ b.T + b_norm[None]
-        forward[start:start + len(rows)] = d2.argmin(axis=1)
+        forward[start : start + len(rows)] = d2.argmin(axis=1)
         column = d2.argmin(axis=0)
         column_best = d2[column, np.arange(len(b))]
         better = column_best < best
@@ -281,10 +325,16 @@ def _nearest_both_ways(a: np.ndarray, b: np.ndarray, block: int = 1024
     return forward, backward
 
 
-def fast_global_registration(source_points: np.ndarray, target_points: np.ndarray,
-                             matches: np.ndarray, *, max_corr_dist: float, iterations: int = 64,
-                             decrease_every: int = 4, division_factor: float = 2.0
-                             ) -> np.ndarray:
+def fast_global_registration(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    matches: np.ndarray,
+    *,
+    max_corr_dist: float,
+    iterations: int = 64,
+    decrease_every: int = 4,
+    division_factor: float = 2.0,
+) -> np.ndarray:
     """Fast Global Registration of matched points (Zhou, Park and Koltun, ECCV 2016).
 
     Minimises sum_k mu * r_k^2 / (mu + r_k^2) over the matches (r_k = |q_k - T p_k|, the
@@ -314,8 +364,7 @@ def fast_global_registration(source_points: np.ndarray, target_points: np.ndarra
     if matches.ndim != 2 or matches.shape[1] != 2:
         raise InputError(f'matches must be (C, 2), got shape {matches.shape}')
     if not max_corr_dist > 0 or not division_factor > 1 or decrease_every < 1:
-        raise InputError('max_corr_dist must be > 0, division_factor > 1 and '
-                         'decrease_every >= 1')
+        raise InputError('max_corr_dist must be > 0, division_factor > 1 and decrease_every >= 1')
     if len(matches) < 3:
         return np.eye(4)
     p = np.asarray(source_points, dtype=np.float64)[matches[:, 0]]
@@ -324,11 +373,11 @@ def fast_global_registration(source_points: np.ndarray, target_points: np.ndarra
     target_centre = np.asarray(target_points, dtype=np.float64).mean(axis=0)
     p, q = p - source_centre, q - target_centre
     extent = np.asarray(target_points, dtype=np.float64) - target_centre
-    mu = max(float(4.0 * (extent * extent).sum(axis=1).max()), max_corr_dist ** 2)
+    mu = max(float(4.0 * (extent * extent).sum(axis=1).max()), max_corr_dist**2)
     R, t = np.eye(3), np.zeros(3)
     for step in range(iterations):
-        if step and step % decrease_every == 0 and mu > max_corr_dist ** 2:
-            mu = max(mu / division_factor, max_corr_dist ** 2)
+        if step and step % decrease_every == 0 and mu > max_corr_dist**2:
+            mu = max(mu / division_factor, max_corr_dist**2)
         moved = p @ R.T + t
         residual = moved - q  # (C, 3)
         weight = (mu / (mu + np.einsum('ij,ij->i', residual, residual))) ** 2
@@ -339,8 +388,13 @@ def fast_global_registration(source_points: np.ndarray, target_points: np.ndarra
         wm = moved * weight[:, None]
         total, centre = weight.sum(), wm.sum(axis=0)
         second = wm.T @ moved  # sum w m m^T
-        cx = np.array([[0.0, -centre[2], centre[1]], [centre[2], 0.0, -centre[0]],
-                       [-centre[1], centre[0], 0.0]])
+        cx = np.array(
+            [
+                [0.0, -centre[2], centre[1]],
+                [centre[2], 0.0, -centre[0]],
+                [-centre[1], centre[0], 0.0],
+            ]
+        )
         A = np.empty((6, 6))
         A[:3, :3] = np.trace(second) * np.eye(3) - second
         A[:3, 3:] = cx

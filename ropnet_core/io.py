@@ -25,14 +25,34 @@ from ropnet_core.errors import DatasetError, InputError
 __all__ = ['PlyCloud', 'read_ply', 'write_ply']
 
 _TYPES = {
-    'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
-    'short': 'i2', 'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2',
-    'int': 'i4', 'int32': 'i4', 'uint': 'u4', 'uint32': 'u4',
-    'float': 'f4', 'float32': 'f4', 'double': 'f8', 'float64': 'f8',
+    'char': 'i1',
+    'int8': 'i1',
+    'uchar': 'u1',
+    'uint8': 'u1',
+    'short': 'i2',
+    'int16': 'i2',
+    'ushort': 'u2',
+    'uint16': 'u2',
+    'int': 'i4',
+    'int32': 'i4',
+    'uint': 'u4',
+    'uint32': 'u4',
+    'float': 'f4',
+    'float32': 'f4',
+    'double': 'f8',
+    'float64': 'f8',
 }
 """PLY type name -> numpy type code (without byte order)."""
-_STRUCT_CODES = {'i1': 'b', 'u1': 'B', 'i2': 'h', 'u2': 'H', 'i4': 'i', 'u4': 'I', 'f4': 'f',
-                 'f8': 'd'}
+_STRUCT_CODES = {
+    'i1': 'b',
+    'u1': 'B',
+    'i2': 'h',
+    'u2': 'H',
+    'i4': 'i',
+    'u4': 'I',
+    'f4': 'f',
+    'f8': 'd',
+}
 _FORMATS = {'ascii': '', 'binary_little_endian': '<', 'binary_big_endian': '>'}
 """PLY format -> numpy byte-order prefix ('' for ASCII)."""
 _MAX_HEADER_BYTES = 1 << 20
@@ -109,8 +129,9 @@ def read_ply(path: str | os.PathLike[str]) -> PlyCloud:
     try:
         with path.open('rb') as handle:
             header = _read_header(handle, path)
-            vertex_index = next((i for i, e in enumerate(header.elements) if e.name == 'vertex'),
-                                None)
+            vertex_index = next(
+                (i for i, e in enumerate(header.elements) if e.name == 'vertex'), None
+            )
             if vertex_index is None:
                 raise DatasetError(f'{path}: PLY header declares no vertex element')
             vertex = header.elements[vertex_index]
@@ -118,14 +139,18 @@ def read_ply(path: str | os.PathLike[str]) -> PlyCloud:
             scalar_names = {p.name for p in vertex.properties if p.count_dtype is None}
             missing = [name for name in _POINT_NAMES if name not in scalar_names]
             if missing:
-                raise DatasetError(f'{path}: PLY vertex element has no scalar property '
-                                   f'{", ".join(missing)}')
+                raise DatasetError(
+                    f'{path}: PLY vertex element has no scalar property {", ".join(missing)}'
+                )
             if header.order and not any(e.has_lists for e in before):
                 # Fixed-size records before the vertices: read exactly the vertex bytes.
                 skip = sum(e.count * _scalar_dtype(e, header.order).itemsize for e in before)
                 handle.seek(header.size + skip)
-                body = handle.read(vertex.count * _scalar_dtype(vertex, header.order).itemsize
-                                   if not vertex.has_lists else -1)
+                body = handle.read(
+                    vertex.count * _scalar_dtype(vertex, header.order).itemsize
+                    if not vertex.has_lists
+                    else -1
+                )
                 before = ()
             else:
                 handle.seek(header.size)
@@ -142,8 +167,12 @@ def read_ply(path: str | os.PathLike[str]) -> PlyCloud:
     return _cloud(values, vertex)
 
 
-def write_ply(path: str | os.PathLike[str], points: np.ndarray, normals: np.ndarray | None = None,
-              dtype: str = 'float32') -> Path:
+def write_ply(
+    path: str | os.PathLike[str],
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    dtype: str = 'float32',
+) -> Path:
     """Write a point cloud as a binary little-endian PLY file, atomically.
 
     Args:
@@ -169,17 +198,23 @@ def write_ply(path: str | os.PathLike[str], points: np.ndarray, normals: np.ndar
         array = np.asarray(array)
         if array.ndim != 2 or array.shape[1] != 3:
             raise InputError(f'{name} must be (N, 3), got {array.shape}')
-        if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype,
-                                                                          np.integer)):
+        if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
             raise InputError(f'{name} must be numeric, got dtype {array.dtype}')
         arrays.append(array)
     if len(arrays) == 2 and arrays[1].shape != arrays[0].shape:
         raise InputError(f'normals {arrays[1].shape} must match points {arrays[0].shape}')
     names = _POINT_NAMES + (_NORMAL_NAMES if len(arrays) == 2 else ())
     ply_type = 'float' if dtype == 'float32' else 'double'
-    header = ''.join(['ply\n', 'format binary_little_endian 1.0\n', 'comment ropnet_ros\n',
-                      f'element vertex {arrays[0].shape[0]}\n',
-                      *(f'property {ply_type} {name}\n' for name in names), 'end_header\n'])
+    header = ''.join(
+        [
+            'ply\n',
+            'format binary_little_endian 1.0\n',
+            'comment ropnet_ros\n',
+            f'element vertex {arrays[0].shape[0]}\n',
+            *(f'property {ply_type} {name}\n' for name in names),
+            'end_header\n',
+        ]
+    )
     body = np.ascontiguousarray(np.concatenate(arrays, axis=1), dtype='<' + _TYPES[ply_type])
 
     try:
@@ -231,8 +266,7 @@ def _read_header(handle: BinaryIO, path: Path) -> _Header:
         where = f'{path}: PLY header line {number} ({line.strip()!r})'
         if words[0] == 'format':
             if len(words) != 3 or words[1] not in _FORMATS:
-                raise DatasetError(f'{where}: unknown format, expected one of '
-                                   f'{sorted(_FORMATS)}')
+                raise DatasetError(f'{where}: unknown format, expected one of {sorted(_FORMATS)}')
             if words[2] != '1.0':
                 raise DatasetError(f'{where}: unsupported PLY version {words[2]}')
             order = _FORMATS[words[1]]
@@ -249,14 +283,20 @@ def _read_header(handle: BinaryIO, path: Path) -> _Header:
                 raise DatasetError(f'{where}: property before any element')
             if len(words) == 3 and words[1] in _TYPES:
                 prop = _Property(words[2], _TYPES[words[1]])
-            elif len(words) == 5 and words[1] == 'list' and words[2] in _TYPES and \
-                    words[3] in _TYPES:
+            elif (
+                len(words) == 5
+                and words[1] == 'list'
+                and words[2] in _TYPES
+                and words[3] in _TYPES
+            ):
                 if _TYPES[words[2]][0] == 'f':
                     raise DatasetError(f'{where}: a list length must have an integer type')
                 prop = _Property(words[4], _TYPES[words[3]], _TYPES[words[2]])
             else:
-                raise DatasetError(f'{where}: expected "property TYPE NAME" or "property list '
-                                   f'COUNT_TYPE ITEM_TYPE NAME" with types in {sorted(_TYPES)}')
+                raise DatasetError(
+                    f'{where}: expected "property TYPE NAME" or "property list '
+                    f'COUNT_TYPE ITEM_TYPE NAME" with types in {sorted(_TYPES)}'
+                )
             if any(p.name == prop.name for p in properties):
                 raise DatasetError(f'{where}: property {prop.name!r} declared twice')
             properties.append(prop)
@@ -277,8 +317,9 @@ def _scalar_dtype(element: _Element, order: str) -> np.dtype:
 # Data
 
 
-def _ascii_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element, path: Path
-                    ) -> dict[str, np.ndarray]:
+def _ascii_vertices(
+    body: bytes, before: tuple[_Element, ...], vertex: _Element, path: Path
+) -> dict[str, np.ndarray]:
     """Scalar vertex properties of an ASCII body (one element instance per line)."""
     skip = sum(e.count for e in before)
     try:
@@ -286,10 +327,11 @@ def _ascii_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element,
     except UnicodeDecodeError as err:
         raise DatasetError(f'{path}: ASCII PLY data holds non-ASCII bytes') from err
     lines = [line for line in text.splitlines() if line.strip()]
-    rows = lines[skip:skip + vertex.count]
+    rows = lines[skip : skip + vertex.count]
     if len(rows) < vertex.count:
-        raise DatasetError(f'{path}: PLY data is truncated: {vertex.count} vertices declared, '
-                           f'{len(rows)} found')
+        raise DatasetError(
+            f'{path}: PLY data is truncated: {vertex.count} vertices declared, {len(rows)} found'
+        )
     scalars = [p for p in vertex.properties if p.count_dtype is None]
     if vertex.count == 0:
         return {p.name: np.zeros(0, p.dtype) for p in scalars}
@@ -299,8 +341,10 @@ def _ascii_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element,
         except ValueError as err:
             raise DatasetError(f'{path}: malformed ASCII vertex data: {err}') from err
         if table.shape[1] != len(vertex.properties):
-            raise DatasetError(f'{path}: ASCII vertex rows have {table.shape[1]} values, the '
-                               f'header declares {len(vertex.properties)} properties')
+            raise DatasetError(
+                f'{path}: ASCII vertex rows have {table.shape[1]} values, the '
+                f'header declares {len(vertex.properties)} properties'
+            )
         return {p.name: table[:, i].astype(p.dtype) for i, p in enumerate(vertex.properties)}
 
     # Vertex list properties (rare): tokenise each row to find the scalars.
@@ -318,13 +362,15 @@ def _ascii_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element,
         except (IndexError, ValueError) as err:
             raise DatasetError(f'{path}: malformed ASCII vertex row {number}: {row!r}') from err
         if position != len(words):
-            raise DatasetError(f'{path}: ASCII vertex row {number} has {len(words)} values, '
-                               f'expected {position}')
+            raise DatasetError(
+                f'{path}: ASCII vertex row {number} has {len(words)} values, expected {position}'
+            )
     return {p.name: np.asarray(values[p.name]).astype(p.dtype) for p in scalars}
 
 
-def _binary_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element, order: str,
-                     path: Path) -> dict[str, np.ndarray]:
+def _binary_vertices(
+    body: bytes, before: tuple[_Element, ...], vertex: _Element, order: str, path: Path
+) -> dict[str, np.ndarray]:
     """Scalar vertex properties of a binary body that starts with the elements ``before``."""
     offset = 0
     for element in before:
@@ -333,8 +379,9 @@ def _binary_vertices(body: bytes, before: tuple[_Element, ...], vertex: _Element
     return {p.name: records[p.name] for p in vertex.properties if p.count_dtype is None}
 
 
-def _binary_element(body: bytes, offset: int, element: _Element, order: str, path: Path
-                    ) -> tuple[np.ndarray, int]:
+def _binary_element(
+    body: bytes, offset: int, element: _Element, order: str, path: Path
+) -> tuple[np.ndarray, int]:
     """(structured array of the element's scalar properties, offset just after it)."""
     truncated = f'{path}: PLY data is truncated in element {element.name!r}'
     if not element.has_lists:
@@ -362,8 +409,10 @@ def _binary_element(body: bytes, offset: int, element: _Element, order: str, pat
             raise DatasetError(truncated)
         length = int(np.frombuffer(body, order + prop.count_dtype, 1, position)[0])
         lengths[f'#count{index}'] = length
-        layout += [(f'#count{index}', order + prop.count_dtype),
-                   (f'#items{index}', order + prop.dtype, (max(length, 0),))]
+        layout += [
+            (f'#count{index}', order + prop.count_dtype),
+            (f'#items{index}', order + prop.dtype, (max(length, 0),)),
+        ]
         position += size + max(length, 0) * np.dtype(prop.dtype).itemsize
     dtype = np.dtype(layout)
     end = offset + element.count * dtype.itemsize
@@ -377,17 +426,26 @@ def _binary_element(body: bytes, offset: int, element: _Element, order: str, pat
 
 
 def _scalars_only(element: _Element) -> _Element:
-    return _Element(element.name, element.count,
-                    tuple(p for p in element.properties if p.count_dtype is None))
+    return _Element(
+        element.name, element.count, tuple(p for p in element.properties if p.count_dtype is None)
+    )
 
 
-def _binary_element_slow(body: bytes, offset: int, element: _Element, order: str, path: Path
-                         ) -> tuple[np.ndarray, int]:
+def _binary_element_slow(
+    body: bytes, offset: int, element: _Element, order: str, path: Path
+) -> tuple[np.ndarray, int]:
     """Record by record, for lists of varying lengths (e.g. a range grid's 0 or 1 index)."""
     scalars = _scalars_only(element)
     out = np.zeros(element.count, _scalar_dtype(scalars, order))
-    codes = [(p, struct.Struct(('<' if order == '<' else '>') + _STRUCT_CODES[
-        p.count_dtype or p.dtype])) for p in element.properties]
+    codes = [
+        (
+            p,
+            struct.Struct(
+                ('<' if order == '<' else '>') + _STRUCT_CODES[p.count_dtype or p.dtype]
+            ),
+        )
+        for p in element.properties
+    ]
     try:
         for record in range(element.count):
             for prop, code in codes:
@@ -397,8 +455,9 @@ def _binary_element_slow(body: bytes, offset: int, element: _Element, order: str
                     out[prop.name][record] = value
                 else:
                     if value < 0:
-                        raise DatasetError(f'{path}: negative list length in element '
-                                           f'{element.name!r}')
+                        raise DatasetError(
+                            f'{path}: negative list length in element {element.name!r}'
+                        )
                     offset += value * np.dtype(prop.dtype).itemsize
     except struct.error as err:
         raise DatasetError(f'{path}: PLY data is truncated in element {element.name!r}') from err
@@ -409,6 +468,7 @@ def _binary_element_slow(body: bytes, offset: int, element: _Element, order: str
 
 def _cloud(values: dict[str, np.ndarray], vertex: _Element) -> PlyCloud:
     """Split the vertex properties (x, y, z among them) into points, normals and the rest."""
+
     def stack(names: tuple[str, ...]) -> np.ndarray:
         return np.stack([np.asarray(values[name], dtype=np.float64) for name in names], axis=1)
 
@@ -417,6 +477,9 @@ def _cloud(values: dict[str, np.ndarray], vertex: _Element) -> PlyCloud:
     return PlyCloud(
         points=stack(_POINT_NAMES).reshape(vertex.count, 3),
         normals=stack(_NORMAL_NAMES).reshape(vertex.count, 3) if has_normals else None,
-        extra={name: np.array(value, dtype=value.dtype.newbyteorder('='))
-               for name, value in values.items() if name not in used},
+        extra={
+            name: np.array(value, dtype=value.dtype.newbyteorder('='))
+            for name, value in values.items()
+            if name not in used
+        },
     )

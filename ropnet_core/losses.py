@@ -35,12 +35,15 @@ class LossTerms:
 
     def as_floats(self) -> dict[str, float]:
         """Detached values for logging."""
-        return {name: float(getattr(self, name).detach())
-                for name in ('total', 'fin', 'init', 'ol', 'sim')}
+        return {
+            name: float(getattr(self, name).detach())
+            for name in ('total', 'fin', 'init', 'ol', 'sim')
+        }
 
 
-def transform_loss(T_pred: torch.Tensor, T_gt: torch.Tensor, src_xyz: torch.Tensor
-                   ) -> torch.Tensor:
+def transform_loss(
+    T_pred: torch.Tensor, T_gt: torch.Tensor, src_xyz: torch.Tensor
+) -> torch.Tensor:
     """``mean |X R^T - X R_gt^T| + mean |t - t_gt|`` (the paper's L_fin / L_init).
 
     Args:
@@ -65,12 +68,18 @@ class ROPNetLoss(nn.Module):
 
     def _overlap_loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         weight = torch.tensor([1.0, self.config.overlap_pos_weight], device=logits.device)
-        return F.cross_entropy(logits.reshape(-1, 2).float(), labels.reshape(-1).long(),
-                               weight=weight)
+        return F.cross_entropy(
+            logits.reshape(-1, 2).float(), labels.reshape(-1).long(), weight=weight
+        )
 
-    def _similarity_loss(self, output: ROPNetOutput, src_xyz: torch.Tensor,
-                         tgt_xyz: torch.Tensor, T_gt: torch.Tensor,
-                         overlap_src: torch.Tensor) -> torch.Tensor:
+    def _similarity_loss(
+        self,
+        output: ROPNetOutput,
+        src_xyz: torch.Tensor,
+        tgt_xyz: torch.Tensor,
+        T_gt: torch.Tensor,
+        overlap_src: torch.Tensor,
+    ) -> torch.Tensor:
         """InfoNCE of the top-N1 rows of the similarity matrix against GT nearest neighbours."""
         if output.similarity is None or output.similarity_idx is None:
             return src_xyz.new_zeros(())
@@ -79,8 +88,9 @@ class ROPNetLoss(nn.Module):
         _, nearest = geometry.knn(rows_in_tgt, tgt_xyz, 1)
         positive = torch.gather(overlap_src, 1, output.similarity_idx).float()
         logits = output.similarity.float() / self.config.similarity_temperature
-        per_row = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), nearest.reshape(-1),
-                                  reduction='none').reshape(positive.shape)
+        per_row = F.cross_entropy(
+            logits.reshape(-1, logits.shape[-1]), nearest.reshape(-1), reduction='none'
+        ).reshape(positive.shape)
         return (per_row * positive).sum() / positive.sum().clamp_min(1.0)
 
     def forward(self, output: ROPNetOutput, batch: dict[str, torch.Tensor]) -> LossTerms:
@@ -102,17 +112,25 @@ class ROPNetLoss(nn.Module):
         T_gt = batch['T_gt'].float()
         init = transform_loss(output.transforms[0], T_gt, src_xyz)
         if len(output.transforms) > 1:
-            fin = torch.stack([transform_loss(T, T_gt, src_xyz)
-                               for T in output.transforms[1:]]).mean()
+            fin = torch.stack(
+                [transform_loss(T, T_gt, src_xyz) for T in output.transforms[1:]]
+            ).mean()
         else:  # the CG module alone (num_iters=0): there is no final transform to supervise
             fin = src_xyz.new_zeros(())
-        ol = 0.5 * (self._overlap_loss(output.overlap_logits_src, batch['overlap_src']) +
-                    self._overlap_loss(output.overlap_logits_tgt, batch['overlap_tgt']))
+        ol = 0.5 * (
+            self._overlap_loss(output.overlap_logits_src, batch['overlap_src'])
+            + self._overlap_loss(output.overlap_logits_tgt, batch['overlap_tgt'])
+        )
         if cfg.weight_similarity > 0:
-            sim = self._similarity_loss(output, src_xyz, batch['tgt'][..., :3].float(), T_gt,
-                                        batch['overlap_src'])
+            sim = self._similarity_loss(
+                output, src_xyz, batch['tgt'][..., :3].float(), T_gt, batch['overlap_src']
+            )
         else:
             sim = src_xyz.new_zeros(())
-        total = cfg.weight_fin * fin + cfg.weight_ol * ol + cfg.weight_init * init + \
-            cfg.weight_similarity * sim
+        total = (
+            cfg.weight_fin * fin
+            + cfg.weight_ol * ol
+            + cfg.weight_init * init
+            + cfg.weight_similarity * sim
+        )
         return LossTerms(total=total, fin=fin, init=init, ol=ol, sim=sim)

@@ -71,8 +71,7 @@ def registration_errors(T_pred: Tensor, T_gt: Tensor) -> RegistrationErrors:
     return RegistrationErrors(error_r_deg, error_t, mae_r_deg, mae_t)
 
 
-def rotation_error_about_axis(T_pred: Tensor, T_gt: Tensor, axis: Tensor | None = None
-                              ) -> Tensor:
+def rotation_error_about_axis(T_pred: Tensor, T_gt: Tensor, axis: Tensor | None = None) -> Tensor:
     """Error(R) of a shape symmetric about ``axis``: the angle left after the best turn about it.
 
     A surface of revolution looks the same after any turn about its axis, so the clouds cannot
@@ -98,13 +97,14 @@ def rotation_error_about_axis(T_pred: Tensor, T_gt: Tensor, axis: Tensor | None 
     if not norm > 0.0 or not np.isfinite(norm):
         raise InputError(f'axis must be a finite non-zero 3-vector, got {axis.tolist()}')
     a = axis / norm
-    Q = T_pred.detach().to(torch.float64)[:, :3, :3] @ \
-        T_gt.detach().to(torch.float64)[:, :3, :3].transpose(-1, -2)
+    Q = T_pred.detach().to(torch.float64)[:, :3, :3] @ T_gt.detach().to(torch.float64)[
+        :, :3, :3
+    ].transpose(-1, -2)
     along = torch.einsum('i,bij,j->b', a, Q, a)
     A = Q.diagonal(dim1=-2, dim2=-1).sum(dim=-1) - along
     skew = Q - Q.transpose(-1, -2)
     B = (a * torch.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], dim=-1)).sum(dim=-1)
-    best_trace = along + torch.sqrt(A ** 2 + B ** 2)
+    best_trace = along + torch.sqrt(A**2 + B**2)
     return torch.rad2deg(torch.arccos(((best_trace - 1) / 2).clamp(-1.0, 1.0)))
 
 
@@ -131,10 +131,12 @@ def summarise(errors: RegistrationErrors | list[RegistrationErrors]) -> dict[str
         raise InputError('cannot summarise zero registration pairs')
 
     def column(name: str) -> np.ndarray:
-        return np.concatenate([
-            getattr(batch, name).detach().cpu().to(torch.float64).reshape(-1).numpy()
-            for batch in batches
-        ])
+        return np.concatenate(
+            [
+                getattr(batch, name).detach().cpu().to(torch.float64).reshape(-1).numpy()
+                for batch in batches
+            ]
+        )
 
     error_r, error_t = column('error_r_deg'), column('error_t')
     if error_r.size == 0:

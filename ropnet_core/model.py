@@ -85,15 +85,19 @@ def validate_clouds(src: torch.Tensor, tgt: torch.Tensor) -> None:
             raise InputError(f'{name} must be a torch.Tensor, got {type(cloud).__name__}')
         if cloud.dim() != 3 or cloud.shape[-1] != 6:
             raise InputError(
-                f'{name} must have shape (B, N, 6) (xyz + normals), got {tuple(cloud.shape)}')
+                f'{name} must have shape (B, N, 6) (xyz + normals), got {tuple(cloud.shape)}'
+            )
         if cloud.shape[1] < MIN_POINTS:
             raise InputError(
-                f'{name} has {cloud.shape[1]} points; ROPNet needs at least {MIN_POINTS}')
+                f'{name} has {cloud.shape[1]} points; ROPNet needs at least {MIN_POINTS}'
+            )
         if not torch.isfinite(cloud).all():
             raise InputError(f'{name} contains NaN or Inf values')
     if src.shape[0] != tgt.shape[0] and tgt.shape[0] != 1:
-        raise InputError(f'batch sizes differ: source {src.shape[0]}, target {tgt.shape[0]} '
-                         '(a target batch of 1 is shared by every source)')
+        raise InputError(
+            f'batch sizes differ: source {src.shape[0]}, target {tgt.shape[0]} '
+            '(a target batch of 1 is shared by every source)'
+        )
 
 
 def _full_precision(like: torch.Tensor) -> torch.autocast:
@@ -129,8 +133,7 @@ class ContextGuidedModule(nn.Module):
         self.config = config
         self.encoder = _mlp(config.encoder_channels, config.in_channels, last_relu=True)
         feat = config.encoder_channels[-1]
-        self.transform_decoder = _mlp(config.transform_decoder_channels, 2 * feat,
-                                      last_relu=False)
+        self.transform_decoder = _mlp(config.transform_decoder_channels, 2 * feat, last_relu=False)
         self.overlap_decoder = _mlp(config.overlap_decoder_channels, 4 * feat, last_relu=False)
         # Start from the identity pose: a random quaternion would make the first updates fight
         # the TFMR module's correspondences.
@@ -139,8 +142,9 @@ class ContextGuidedModule(nn.Module):
         with torch.no_grad():
             last.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
 
-    def _overlap_logits(self, feats: torch.Tensor, g_self: torch.Tensor,
-                        g_other: torch.Tensor) -> torch.Tensor:
+    def _overlap_logits(
+        self, feats: torch.Tensor, g_self: torch.Tensor, g_other: torch.Tensor
+    ) -> torch.Tensor:
         """Overlap decoder on ``[F, r(g_self), r(g_other), r(g_self - g_other)]``.
 
         Args:
@@ -154,20 +158,30 @@ class ContextGuidedModule(nn.Module):
         rest = self.overlap_decoder[1:]
         if not self.config.factorized_overlap_decoder:
             n = feats.shape[1]
-            fused = torch.cat([feats, g_self[:, None].expand(-1, n, -1),
-                               g_other[:, None].expand(-1, n, -1),
-                               (g_self - g_other)[:, None].expand(-1, n, -1)], dim=-1)
+            fused = torch.cat(
+                [
+                    feats,
+                    g_self[:, None].expand(-1, n, -1),
+                    g_other[:, None].expand(-1, n, -1),
+                    (g_self - g_other)[:, None].expand(-1, n, -1),
+                ],
+                dim=-1,
+            )
             return rest(first(fused))
         # Exact split of the first layer: W [F; g1; g2; g1 - g2] = W_F F + (W_1 g1 + ...), so the
         # per-cloud part is computed once instead of once per point.
         c = feats.shape[-1]
         w_f, w_s, w_o, w_d = first.weight.split(c, dim=1)
-        per_cloud = F.linear(g_self, w_s) + F.linear(g_other, w_o) + \
-            F.linear(g_self - g_other, w_d, first.bias)
+        per_cloud = (
+            F.linear(g_self, w_s)
+            + F.linear(g_other, w_o)
+            + F.linear(g_self - g_other, w_d, first.bias)
+        )
         return rest(F.linear(feats, w_f) + per_cloud[:, None])
 
-    def forward(self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool = True
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Initial pose and overlap logits.
 
         Args:
@@ -233,14 +247,17 @@ class PPFEmbedding(nn.Module):
         self.first_norm = nn.GroupNorm(config.group_norm_groups, channels[0])
         layers: list[nn.Module] = []
         for c_in, c_out in pairwise(channels):
-            layers += [ChannelsFirstLinear(c_in, c_out),
-                       nn.GroupNorm(config.group_norm_groups, c_out),
-                       nn.ReLU(inplace=True)]
+            layers += [
+                ChannelsFirstLinear(c_in, c_out),
+                nn.GroupNorm(config.group_norm_groups, c_out),
+                nn.ReLU(inplace=True),
+            ]
         self.rest = nn.Sequential(*layers)
 
     @staticmethod
-    def point_pair_features(xyz: torch.Tensor, normals: torch.Tensor,
-                            nbr_idx: torch.Tensor) -> torch.Tensor:
+    def point_pair_features(
+        xyz: torch.Tensor, normals: torch.Tensor, nbr_idx: torch.Tensor
+    ) -> torch.Tensor:
         """PPF of every point with its neighbours, neighbour-major rows.
 
         PPFs are invariant under rigid motions, so they are computed once per cloud and reused by
@@ -255,12 +272,14 @@ class PPFEmbedding(nn.Module):
         """
         with _full_precision(xyz), torch.no_grad():
             ppf = geometry.point_pair_features(
-                xyz.float(), normals.float(), geometry.gather_points(xyz.float(), nbr_idx),
-                geometry.gather_points(normals.float(), nbr_idx))
+                xyz.float(),
+                normals.float(),
+                geometry.gather_points(xyz.float(), nbr_idx),
+                geometry.gather_points(normals.float(), nbr_idx),
+            )
         return ppf.transpose(1, 2).contiguous()
 
-    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor,
-                ppf: torch.Tensor) -> torch.Tensor:
+    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor, ppf: torch.Tensor) -> torch.Tensor:
         """Per-point local feature.
 
         Args:
@@ -291,9 +310,14 @@ class PPFEmbedding(nn.Module):
                 h = layer(h)
         return h.amax(dim=1).transpose(1, 2)  # max()'s values, faster without the indices
 
-    def _channels_first(self, per_point: torch.Tensor, centre: torch.Tensor,
-                        nbr_idx: torch.Tensor, ppf: torch.Tensor, w_p: torch.Tensor
-                        ) -> torch.Tensor:
+    def _channels_first(
+        self,
+        per_point: torch.Tensor,
+        centre: torch.Tensor,
+        nbr_idx: torch.Tensor,
+        ppf: torch.Tensor,
+        w_p: torch.Tensor,
+    ) -> torch.Tensor:
         """The training layout: per_point, centre (B, N, C) first-layer terms, ppf (B, k, N, 4),
         w_p (C, 4) -> (B, C_p, N)."""
         batch, n, k = nbr_idx.shape
@@ -355,10 +379,12 @@ class PointTransformer(nn.Module):
         self.input_proj = nn.Identity() if c_in == c else ChannelsFirstLinear(c_in, c)
         self.blocks = nn.ModuleList(
             OffsetAttention(c, max(1, c // config.qk_reduction), config.group_norm_groups)
-            for _ in range(config.num_attention_blocks))
+            for _ in range(config.num_attention_blocks)
+        )
 
-    def forward(self, xyz: torch.Tensor, nbr_idx: torch.Tensor, ppf: torch.Tensor,
-                unit: bool = True) -> torch.Tensor:
+    def forward(
+        self, xyz: torch.Tensor, nbr_idx: torch.Tensor, ppf: torch.Tensor, unit: bool = True
+    ) -> torch.Tensor:
         """Per-point features of one cloud.
 
         Args:
@@ -400,8 +426,10 @@ class ROPNet(nn.Module):
         super().__init__()
         self.config = config or ModelConfig()
         if self.config.tfmr.neighbour_dilation < 1:
-            raise InputError('tfmr.neighbour_dilation must be at least 1, got '
-                             f'{self.config.tfmr.neighbour_dilation}')
+            raise InputError(
+                'tfmr.neighbour_dilation must be at least 1, got '
+                f'{self.config.tfmr.neighbour_dilation}'
+            )
         self.cg = ContextGuidedModule(self.config.cg)
         self.transformer = PointTransformer(self.config.tfmr)
 
@@ -420,17 +448,21 @@ class ROPNet(nn.Module):
         k = min(cfg.num_neighbors, n)
         span = min(k * cfg.neighbour_dilation, n)
         with _full_precision(xyz):
-            dist, idx = geometry.knn(xyz.float(), xyz.float(), span,
-                                     search=cfg.neighbour_search)
+            dist, idx = geometry.knn(xyz.float(), xyz.float(), span, search=cfg.neighbour_search)
         if span > k:
             # Ranks 0, d, 2d, ... (spread evenly over the span when the cloud is smaller).
             ranks = torch.arange(k, device=xyz.device) * span // k
             dist, idx = dist[..., ranks], idx[..., ranks]
         return geometry.ball_query_from_knn(dist, idx, cfg.radius)
 
-    def forward(self, src: torch.Tensor, tgt: torch.Tensor, num_iters: int | None = None,
-                neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
-                target_overlap: bool = True) -> ROPNetOutput:
+    def forward(
+        self,
+        src: torch.Tensor,
+        tgt: torch.Tensor,
+        num_iters: int | None = None,
+        neighbours: tuple[torch.Tensor, torch.Tensor] | None = None,
+        target_overlap: bool = True,
+    ) -> ROPNetOutput:
         """Register source to target.
 
         Args:
@@ -471,9 +503,14 @@ class ROPNet(nn.Module):
         idx1 = overlap_src.detach().topk(n1, dim=1).indices
         if num_iters == 0:
             return ROPNetOutput(
-                T_target_source=transforms[0], transforms=transforms, overlap_src=overlap_src,
-                overlap_tgt=overlap_tgt, overlap_logits_src=logits_src,
-                overlap_logits_tgt=logits_tgt, representative_idx=idx1)
+                T_target_source=transforms[0],
+                transforms=transforms,
+                overlap_src=overlap_src,
+                overlap_tgt=overlap_tgt,
+                overlap_logits_src=logits_src,
+                overlap_logits_tgt=logits_tgt,
+                representative_idx=idx1,
+            )
 
         # Target features once; neighbour lists and PPFs once per cloud (rigid motions keep them).
         if neighbours is None:
@@ -482,8 +519,10 @@ class ROPNet(nn.Module):
             src_nbrs, tgt_nbrs = neighbours
             k = min(cfg.num_neighbors, src.shape[1])
             if src_nbrs.shape != (*src.shape[:2], k) or tgt_nbrs.shape[:2] != tgt.shape[:2]:
-                raise InputError(f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
-                                 f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})')
+                raise InputError(
+                    f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
+                    f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})'
+                )
         src_ppf = PPFEmbedding.point_pair_features(src_xyz, src_normals, src_nbrs)
         tgt_ppf = PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs)
         # Without gradients the features stay in the compute dtype and the similarity is scaled
@@ -514,9 +553,13 @@ class ROPNet(nn.Module):
                 moved_xyz = geometry.transform_points((rot, trans), src_xyz)
             if scaled:
                 src_feats = geometry.gather_points(
-                    self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), idx1)
-                sim1 = ((src_feats @ tgt_cols)
-                        * _inverse_norms(src_feats)[..., None] * tgt_inv[:, None])
+                    self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), idx1
+                )
+                sim1 = (
+                    (src_feats @ tgt_cols)
+                    * _inverse_norms(src_feats)[..., None]
+                    * tgt_inv[:, None]
+                )
             else:
                 src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
                 sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)
@@ -534,8 +577,10 @@ class ROPNet(nn.Module):
 
                 # Weighted SVD with the overlap scores as correspondence weights.
                 rot_i, trans_i = geometry.weighted_kabsch(
-                    geometry.gather_points(moved_xyz, representative), matched,
-                    torch.gather(overlap_src, 1, representative))
+                    geometry.gather_points(moved_xyz, representative),
+                    matched,
+                    torch.gather(overlap_src, 1, representative),
+                )
                 rot = rot_i @ rot
                 trans = (rot_i @ trans[..., None])[..., 0] + trans_i
             transforms.append(geometry.se3_from_rt(rot, trans))
@@ -565,10 +610,14 @@ def bf16_inference_copy(model: nn.Module) -> nn.Module:
     Without autocast the copy cannot run (fp32 inputs, bf16 weights). ``model`` is unchanged;
     it is returned itself when it has no fp32 linear layer to convert (e.g. a test double).
     """
+
     def convertible(root: nn.Module) -> list[nn.Linear]:
         keep = {id(m.first) for m in root.modules() if isinstance(m, PPFEmbedding)}
-        return [m for m in root.modules() if isinstance(m, nn.Linear) and id(m) not in keep
-                and m.weight.dtype == torch.float32]
+        return [
+            m
+            for m in root.modules()
+            if isinstance(m, nn.Linear) and id(m) not in keep and m.weight.dtype == torch.float32
+        ]
 
     if not convertible(model):
         return model
@@ -590,9 +639,9 @@ def compile_network(model: ROPNet, device: torch.device) -> bool:
     Returns:
         Whether the modules were compiled.
     """
-    if device.type == 'cpu' and not any(shutil.which(cxx) for cxx in
-                                        (os.environ.get('CXX', ''), 'g++', 'c++', 'clang++')
-                                        if cxx):
+    if device.type == 'cpu' and not any(
+        shutil.which(cxx) for cxx in (os.environ.get('CXX', ''), 'g++', 'c++', 'clang++') if cxx
+    ):
         return False
     model.cg.compile()
     model.transformer.compile()

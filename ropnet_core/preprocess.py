@@ -139,8 +139,10 @@ class PreparedCloud:
         """
         sample_values = np.asarray(sample_values)
         if sample_values.shape != self.sample_idx.shape:
-            raise InputError(f'expected {self.sample_idx.shape[0]} sample values, got '
-                             f'shape {sample_values.shape}')
+            raise InputError(
+                f'expected {self.sample_idx.shape[0]} sample values, got '
+                f'shape {sample_values.shape}'
+            )
         per_dense = sample_values[self.dense_to_sample]
         out = np.full(self.num_input, fill, dtype=sample_values.dtype)
         kept = self.input_to_dense >= 0
@@ -161,8 +163,9 @@ def as_cloud(cloud: object) -> np.ndarray:
     if array.dtype.kind not in 'fiu':
         raise InputError(f'cloud must hold real numbers, got dtype {array.dtype}')
     if array.ndim != 2 or array.shape[1] not in (3, 6):
-        raise InputError('cloud must have shape (N, 3) (xyz) or (N, 6) (xyz + normals), got '
-                         f'{array.shape}')
+        raise InputError(
+            f'cloud must have shape (N, 3) (xyz) or (N, 6) (xyz + normals), got {array.shape}'
+        )
     return array
 
 
@@ -220,8 +223,12 @@ def auto_voxel_size(xyz: np.ndarray, fraction: float) -> float:
     return diagonal * fraction
 
 
-def voxel_downsample(xyz: np.ndarray, voxel_size: float, normals: np.ndarray | None = None,
-                     weights: np.ndarray | None = None) -> VoxelGrid:
+def voxel_downsample(
+    xyz: np.ndarray,
+    voxel_size: float,
+    normals: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+) -> VoxelGrid:
     """Mean of the points of each occupied voxel (no Python loop).
 
     Voxels are numbered in key order by an occupancy table when the grid's bounding box is
@@ -244,12 +251,15 @@ def voxel_downsample(xyz: np.ndarray, voxel_size: float, normals: np.ndarray | N
     """
     # Column by column: reductions over axis 0 of an (N, 3) array are several times slower.
     # Every coordinate is >= half a voxel above the origin, so truncation is the floor.
-    cells = [((xyz[:, i] - (xyz[:, i].min() - 0.5 * voxel_size)) * (1.0 / voxel_size)
-              ).astype(np.int64) for i in range(3)]
+    cells = [
+        ((xyz[:, i] - (xyz[:, i].min() - 0.5 * voxel_size)) * (1.0 / voxel_size)).astype(np.int64)
+        for i in range(3)
+    ]
     dims = [int(c.max()) + 1 for c in cells]
     if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
-        raise InputError(f'voxel size {voxel_size:g} m is too small for the extent '
-                         f'{np.ptp(xyz, axis=0)} m')
+        raise InputError(
+            f'voxel size {voxel_size:g} m is too small for the extent {np.ptp(xyz, axis=0)} m'
+        )
     keys = cells[0] + dims[0] * (cells[1] + dims[1] * cells[2])
     num_cells = dims[0] * dims[1] * dims[2]
     if num_cells <= max(_DENSE_CELLS_PER_POINT * xyz.shape[0], 1 << 20):
@@ -277,19 +287,33 @@ def voxel_downsample(xyz: np.ndarray, voxel_size: float, normals: np.ndarray | N
     def voxel_mean(values: np.ndarray) -> np.ndarray:
         if weights is not None:
             values = values * weights[:, None]
-        sums = np.stack([np.bincount(point_voxel, values[:, i], num_voxels)
-                         for i in range(values.shape[1])], axis=1)
+        sums = np.stack(
+            [np.bincount(point_voxel, values[:, i], num_voxels) for i in range(values.shape[1])],
+            axis=1,
+        )
         return sums / counts[:, None]
 
-    counts = (np.bincount(point_voxel, minlength=num_voxels).astype(np.float64)
-              if weights is None else np.bincount(point_voxel, weights, num_voxels))
-    return VoxelGrid(points=voxel_mean(xyz),
-                     normals=None if normals is None else voxel_mean(normals),
-                     counts=counts, point_voxel=point_voxel, first_point=first_point)
+    counts = (
+        np.bincount(point_voxel, minlength=num_voxels).astype(np.float64)
+        if weights is None
+        else np.bincount(point_voxel, weights, num_voxels)
+    )
+    return VoxelGrid(
+        points=voxel_mean(xyz),
+        normals=None if normals is None else voxel_mean(normals),
+        counts=counts,
+        point_voxel=point_voxel,
+        first_point=first_point,
+    )
 
 
-def estimate_normals(points: np.ndarray, tree: cKDTree, k: int, orient: str = 'sensor',
-                     subset: np.ndarray | None = None) -> np.ndarray:
+def estimate_normals(
+    points: np.ndarray,
+    tree: cKDTree,
+    k: int,
+    orient: str = 'sensor',
+    subset: np.ndarray | None = None,
+) -> np.ndarray:
     """Unit normals by PCA over the k nearest neighbours (smallest covariance eigenvector).
 
     Args:
@@ -416,11 +440,13 @@ def prepare_cloud(
             keep &= range_mask(xyz, min_range_m, max_range_m)
     kept_idx = np.flatnonzero(keep)
     if kept_idx.shape[0] < min_points:
-        raise InputError(f'too few usable points: {kept_idx.shape[0]} of {num_input} are finite '
-                         f'and in range, need at least {min_points}')
+        raise InputError(
+            f'too few usable points: {kept_idx.shape[0]} of {num_input} are finite '
+            f'and in range, need at least {min_points}'
+        )
     if kept_idx.shape[0] < num_input:
         xyz = xyz[kept_idx]
-    input_normals = (array[kept_idx, 3:].astype(np.float64) if array.shape[1] == 6 else None)
+    input_normals = array[kept_idx, 3:].astype(np.float64) if array.shape[1] == 6 else None
     timings['clean'] = time.perf_counter() - start
 
     # Voxel downsampling; the voxel grows (regrouping the voxels) if the cloud stays too large.
@@ -438,8 +464,10 @@ def prepare_cloud(
     points = grid.points
     num_dense = points.shape[0]
     if num_dense < min_points:
-        raise InputError(f'too few points after voxel downsampling ({voxel:.4g} m voxels): '
-                         f'{num_dense}, need at least {min_points}')
+        raise InputError(
+            f'too few points after voxel downsampling ({voxel:.4g} m voxels): '
+            f'{num_dense}, need at least {min_points}'
+        )
     eigenvalues = np.linalg.eigvalsh(np.cov(points.T))
     if eigenvalues[1] <= _COLLINEAR_RATIO * eigenvalues[2]:
         raise InputError(f'the points are collinear (covariance eigenvalues {eigenvalues})')
@@ -456,8 +484,9 @@ def prepare_cloud(
         missing = np.flatnonzero(length[:, 0] < 1e-3)
         normals = grid.normals / np.maximum(length, 1e-3)
         if missing.size:
-            normals[missing] = estimate_normals(points, tree, normal_neighbors, orient_normals,
-                                                subset=missing)
+            normals[missing] = estimate_normals(
+                points, tree, normal_neighbors, orient_normals, subset=missing
+            )
     timings['normals'] = time.perf_counter() - tick
 
     # Network sample and the dense -> sample map for overlap interpolation.
@@ -471,16 +500,25 @@ def prepare_cloud(
         dense_to_sample = np.argsort(sample_idx)
     else:
         _, dense_to_sample = cKDTree(points[sample_idx]).query(
-            points, k=1, workers=query_workers(num_dense))
+            points, k=1, workers=query_workers(num_dense)
+        )
     input_to_dense = np.full(num_input, -1, dtype=np.int64)
     input_to_dense[kept_idx] = point_voxel
     timings['sample'] = time.perf_counter() - tick
     timings['total'] = time.perf_counter() - start
 
-    return PreparedCloud(points=points, normals=normals, tree=tree, sample_idx=sample_idx,
-                         input_to_dense=input_to_dense, dense_to_input=kept_idx[first_point],
-                         dense_to_sample=np.asarray(dense_to_sample, dtype=np.int64),
-                         voxel_size_m=voxel, num_input=num_input, timings_s=timings)
+    return PreparedCloud(
+        points=points,
+        normals=normals,
+        tree=tree,
+        sample_idx=sample_idx,
+        input_to_dense=input_to_dense,
+        dense_to_input=kept_idx[first_point],
+        dense_to_sample=np.asarray(dense_to_sample, dtype=np.int64),
+        voxel_size_m=voxel,
+        num_input=num_input,
+        timings_s=timings,
+    )
 
 
 def pair_similarity(source_xyz: np.ndarray, target_xyz: np.ndarray) -> tuple[np.ndarray, float]:
@@ -503,15 +541,16 @@ def pair_similarity(source_xyz: np.ndarray, target_xyz: np.ndarray) -> tuple[np.
     if source_xyz.shape[0] == 0 or target_xyz.shape[0] == 0:
         raise InputError('pair_similarity needs non-empty clouds')
     centre = 0.5 * (source_xyz.mean(axis=0) + target_xyz.mean(axis=0))
-    radius = max(float(np.sqrt(np.max(np.sum((source_xyz - centre) ** 2, axis=1)))),
-                 float(np.sqrt(np.max(np.sum((target_xyz - centre) ** 2, axis=1)))))
+    radius = max(
+        float(np.sqrt(np.max(np.sum((source_xyz - centre) ** 2, axis=1)))),
+        float(np.sqrt(np.max(np.sum((target_xyz - centre) ** 2, axis=1)))),
+    )
     if not radius > 0:
         raise InputError('the points of both clouds coincide; no scale can normalise them')
     return centre, 1.0 / radius
 
 
-def similarity_to_metric(T_normalised: np.ndarray, centre: np.ndarray,
-                         scale: float) -> np.ndarray:
+def similarity_to_metric(T_normalised: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
     """Bring a rigid transform estimated on normalised clouds back to metres.
 
     With ``S = [[s I, -s c], [0, 1]]`` applied to both clouds, ``T = S^-1 T_n S``:

@@ -98,8 +98,9 @@ def _check_damping(step_damping: float) -> None:
         raise InputError(f'step_damping must be finite and >= 0, got {step_damping}')
 
 
-def _plane_system(p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _plane_system(
+    p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Gauss-Newton system of the point-to-plane residuals ``n . (p - q)``.
 
     Rotation is about the centroid of ``q``, its columns scaled by the RMS arm so the 6x6
@@ -173,16 +174,22 @@ def point_to_plane_information(
     T = np.asarray(T_target_source, dtype=np.float64)
     tree = cKDTree(target) if target_tree is None else target_tree
     moved = source @ T[:3, :3].T + T[:3, 3]
-    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_corr_dist,
-                           workers=query_workers(moved.shape[0]))
+    dist, idx = tree.query(
+        moved, k=1, distance_upper_bound=max_corr_dist, workers=query_workers(moved.shape[0])
+    )
     matched = dist <= max_corr_dist
     delta = max_corr_dist / 3.0 if huber_delta is None else huber_delta
-    return _information(moved[matched], np.asarray(target, dtype=np.float64)[idx[matched]],
-                        np.asarray(target_normals, dtype=np.float64)[idx[matched]], delta)
+    return _information(
+        moved[matched],
+        np.asarray(target, dtype=np.float64)[idx[matched]],
+        np.asarray(target_normals, dtype=np.float64)[idx[matched]],
+        delta,
+    )
 
 
-def alignment_quality(source: np.ndarray, target_tree: cKDTree, T_target_source: np.ndarray,
-                      fitness_dist: float) -> tuple[float, float]:
+def alignment_quality(
+    source: np.ndarray, target_tree: cKDTree, T_target_source: np.ndarray, fitness_dist: float
+) -> tuple[float, float]:
     """Fitness and inlier RMSE of ``source`` moved by ``T_target_source`` against the target.
 
     Args:
@@ -198,14 +205,18 @@ def alignment_quality(source: np.ndarray, target_tree: cKDTree, T_target_source:
     if source.shape[0] == 0:
         return 0.0, float('inf')
     moved = source @ T_target_source[:3, :3].T + T_target_source[:3, 3]
-    dist, _ = target_tree.query(moved, k=1, distance_upper_bound=fitness_dist,
-                                workers=query_workers(moved.shape[0]))
+    dist, _ = target_tree.query(
+        moved, k=1, distance_upper_bound=fitness_dist, workers=query_workers(moved.shape[0])
+    )
     return _quality(dist, fitness_dist)
 
 
-def _checked_clouds(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray,
-                    source_normals: np.ndarray | None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def _checked_clouds(
+    source: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    source_normals: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """The ICP inputs as float64 arrays, their shapes checked.
 
     Raises:
@@ -217,13 +228,15 @@ def _checked_clouds(source: np.ndarray, target: np.ndarray, target_normals: np.n
     if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
         raise InputError(f'source and target must be (N, 3), got {source.shape}, {target.shape}')
     if target_normals.shape != target.shape:
-        raise InputError(f'target_normals must match target {target.shape}, got '
-                         f'{target_normals.shape}')
+        raise InputError(
+            f'target_normals must match target {target.shape}, got {target_normals.shape}'
+        )
     if source_normals is not None:
         source_normals = np.asarray(source_normals, dtype=np.float64)
         if source_normals.shape != source.shape:
-            raise InputError(f'source_normals must match source {source.shape}, got '
-                             f'{source_normals.shape}')
+            raise InputError(
+                f'source_normals must match source {source.shape}, got {source_normals.shape}'
+            )
     return source, target, target_normals, source_normals
 
 
@@ -289,7 +302,8 @@ def point_to_plane_icp(
         InputError: inconsistent shapes or a non-finite ``T_init``.
     """
     source, target, target_normals, source_normals = _checked_clouds(
-        source, target, target_normals, source_normals)
+        source, target, target_normals, source_normals
+    )
     T = np.array(T_init, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise InputError('T_init must be a finite (4, 4) matrix')
@@ -313,8 +327,9 @@ def point_to_plane_icp(
         if gate != final_gate and (converged or 2 * it >= max_iters):
             gate, converged = final_gate, False
         moved = source @ T[:3, :3].T + T[:3, 3]
-        dist, idx = tree.query(moved, k=1, distance_upper_bound=max(gate, fitness_dist),
-                               workers=workers)
+        dist, idx = tree.query(
+            moved, k=1, distance_upper_bound=max(gate, fitness_dist), workers=workers
+        )
         quality = _quality(dist, fitness_dist) if source.shape[0] else initial
         if it == 0:
             initial = quality
@@ -341,11 +356,20 @@ def point_to_plane_icp(
         step[:3, 3] = centre + tau - R_step @ centre
         T = step @ T
         steps += 1
-        converged = (float(np.linalg.norm(omega)) < rotation_tol_rad
-                     and float(np.linalg.norm(tau)) < trans_tol)
-    return ICPResult(T_target_source=T, fitness=quality[0], inlier_rmse=quality[1],
-                     initial_fitness=initial[0], initial_rmse=initial[1], num_iters=steps,
-                     converged=converged, information=information)
+        converged = (
+            float(np.linalg.norm(omega)) < rotation_tol_rad
+            and float(np.linalg.norm(tau)) < trans_tol
+        )
+    return ICPResult(
+        T_target_source=T,
+        fitness=quality[0],
+        inlier_rmse=quality[1],
+        initial_fitness=initial[0],
+        initial_rmse=initial[1],
+        num_iters=steps,
+        converged=converged,
+        information=information,
+    )
 
 
 def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
@@ -360,8 +384,7 @@ def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + c * (K @ K)
 
 
-def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: float
-                     ) -> np.ndarray:
+def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: float) -> np.ndarray:
     """``T`` and ``count`` copies of it turned by ``angle_rad`` about ``pivot``.
 
     The axes are fixed and spread over the sphere (the first ``count`` of the 8 cube diagonals,
@@ -377,8 +400,10 @@ def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: fl
     Returns:
         (1 + count, 4, 4) float64; row 0 is ``T``.
     """
-    axes = [np.array(v, dtype=np.float64) for v in
-            np.array(np.meshgrid([1, -1], [1, -1], [1, -1], indexing='ij')).reshape(3, -1).T]
+    axes = [
+        np.array(v, dtype=np.float64)
+        for v in np.array(np.meshgrid([1, -1], [1, -1], [1, -1], indexing='ij')).reshape(3, -1).T
+    ]
     axes += [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
     golden = np.pi * (3.0 - np.sqrt(5.0))
     for i in range(max(0, count - len(axes))):
@@ -387,8 +412,12 @@ def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: fl
         axes.append(np.array([r * np.cos(golden * i), r * np.sin(golden * i), z]))
     axes_arr = np.stack(axes[:count]) if count else np.zeros((0, 3))
     axes_arr /= np.linalg.norm(axes_arr, axis=1, keepdims=True).clip(1e-12)
-    return np.concatenate([np.asarray(T, dtype=np.float64)[None],
-                           _turned(T, pivot, rotations_from_vectors(axes_arr * angle_rad))])
+    return np.concatenate(
+        [
+            np.asarray(T, dtype=np.float64)[None],
+            _turned(T, pivot, rotations_from_vectors(axes_arr * angle_rad)),
+        ]
+    )
 
 
 def _turned(T: np.ndarray, pivot: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -410,14 +439,15 @@ def principal_axes(points: np.ndarray, max_points: int = 4096) -> np.ndarray:
     Returns:
         (3, 3) float64, one unit axis per row.
     """
-    subset = points[::max(1, points.shape[0] // max_points)].astype(np.float64)
+    subset = points[:: max(1, points.shape[0] // max_points)].astype(np.float64)
     centred = subset - subset.mean(axis=0)
     _, vectors = np.linalg.eigh(centred.T @ centred)  # ascending eigenvalues
     return vectors[:, ::-1].T.copy()
 
 
-def turned_starts(T: np.ndarray, pivot: np.ndarray, axes: np.ndarray, angles_rad: np.ndarray
-                  ) -> np.ndarray:
+def turned_starts(
+    T: np.ndarray, pivot: np.ndarray, axes: np.ndarray, angles_rad: np.ndarray
+) -> np.ndarray:
     """``T`` turned about ``pivot`` by each angle about each axis (axis-major order).
 
     Far from ``T`` where :func:`perturbed_starts` stays near it: a turn about a principal axis
@@ -434,7 +464,7 @@ def turned_starts(T: np.ndarray, pivot: np.ndarray, axes: np.ndarray, angles_rad
         (A * K, 4, 4) float64.
     """
     angles = np.asarray(angles_rad, dtype=np.float64).reshape(-1)
-    vectors = (np.asarray(axes, dtype=np.float64)[:, None, :] * angles[None, :, None])
+    vectors = np.asarray(axes, dtype=np.float64)[:, None, :] * angles[None, :, None]
     return _turned(T, pivot, rotations_from_vectors(vectors.reshape(-1, 3)))
 
 
@@ -479,7 +509,8 @@ def multi_start_icp(
         InputError: inconsistent shapes, a non-finite start or a non-positive distance.
     """
     source, target, target_normals, source_normals = _checked_clouds(
-        source, target, target_normals, source_normals)
+        source, target, target_normals, source_normals
+    )
     T = np.array(starts, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
         raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
@@ -494,8 +525,9 @@ def multi_start_icp(
     for it in range(max_iters + 1):
         R, t = T[:, :3, :3], T[:, :3, 3]
         moved = source @ R.transpose(0, 2, 1) + t[:, None, :]  # (H, N, 3)
-        dist, idx = tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=bound,
-                               workers=workers)
+        dist, idx = tree.query(
+            moved.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=workers
+        )
         dist, idx = dist.reshape(H, N), idx.reshape(H, N)
         if it == max_iters or N == 0:
             break
@@ -503,8 +535,9 @@ def multi_start_icp(
         safe = np.where(matched, idx, 0)
         q, n = target[safe], target_normals[safe]  # (H, N, 3)
         if source_normals is not None:
-            n = _symmetric_normals(n.reshape(-1, 3), (source_normals @ R.transpose(0, 2, 1))
-                                   .reshape(-1, 3)).reshape(H, N, 3)
+            n = _symmetric_normals(
+                n.reshape(-1, 3), (source_normals @ R.transpose(0, 2, 1)).reshape(-1, 3)
+            ).reshape(H, N, 3)
         residual = ((moved - q) * n).sum(axis=2)
         abs_r = np.abs(residual)
         weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300)) * matched
@@ -512,8 +545,7 @@ def multi_start_icp(
         mask = matched.astype(np.float64)[:, None, :]  # (H, 1, N)
         centre = (mask @ q)[:, 0] / np.maximum(count, 1)[:, None]
         arm = moved - centre[:, None, :]
-        spread = np.sqrt((mask[:, 0] * (arm * arm).sum(axis=2)).sum(axis=1)
-                         / np.maximum(count, 1))
+        spread = np.sqrt((mask[:, 0] * (arm * arm).sum(axis=2)).sum(axis=1) / np.maximum(count, 1))
         spread = np.where(spread > 0, spread, 1.0)
         J = np.concatenate([np.cross(arm, n) / spread[:, None, None], n], axis=2)  # (H, N, 6)
         Jw = J * weight[..., None]

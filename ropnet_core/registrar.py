@@ -308,45 +308,63 @@ class RegistrarConfig:
             value = getattr(self, name)
             if value is None and allow_none:
                 return
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                    not np.isfinite(value) or value < low:
-                raise InputError(f'RegistrarConfig.{name} must be a number >= {low}, '
-                                 f'got {value!r}')
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not np.isfinite(value)
+                or value < low
+            ):
+                raise InputError(
+                    f'RegistrarConfig.{name} must be a number >= {low}, got {value!r}'
+                )
 
         def integer(name: str, low: int, allow_none: bool = False) -> None:
             value = getattr(self, name)
             if value is None and allow_none:
                 return
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise InputError(f'RegistrarConfig.{name} must be an integer >= {low}, '
-                                 f'got {value!r}')
+                raise InputError(
+                    f'RegistrarConfig.{name} must be an integer >= {low}, got {value!r}'
+                )
 
         def numbers(name: str, positive: bool) -> None:
             value = getattr(self, name)
             if not isinstance(value, tuple) or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-                    and (v > 0 or not positive) for v in value):
+                isinstance(v, (int, float))
+                and not isinstance(v, bool)
+                and np.isfinite(v)
+                and (v > 0 or not positive)
+                for v in value
+            ):
                 kind = 'positive' if positive else 'finite'
-                raise InputError(f'RegistrarConfig.{name} must be a tuple of {kind} numbers, '
-                                 f'got {value!r}')
+                raise InputError(
+                    f'RegistrarConfig.{name} must be a tuple of {kind} numbers, got {value!r}'
+                )
 
         if self.checkpoint is not None and not isinstance(self.checkpoint, str):
-            raise InputError(f'RegistrarConfig.checkpoint must be a path or None, '
-                             f'got {self.checkpoint!r}')
+            raise InputError(
+                f'RegistrarConfig.checkpoint must be a path or None, got {self.checkpoint!r}'
+            )
         try:
             torch.device(self.device)
         except (RuntimeError, TypeError) as err:
-            raise InputError(f'RegistrarConfig.device {self.device!r} is not a torch device'
-                             ) from err
+            raise InputError(
+                f'RegistrarConfig.device {self.device!r} is not a torch device'
+            ) from err
         if self.sampling not in SAMPLINGS:
-            raise InputError(f'RegistrarConfig.sampling must be one of {SAMPLINGS}, '
-                             f'got {self.sampling!r}')
+            raise InputError(
+                f'RegistrarConfig.sampling must be one of {SAMPLINGS}, got {self.sampling!r}'
+            )
         if self.orient_normals not in ORIENTATIONS:
-            raise InputError(f'RegistrarConfig.orient_normals must be one of {ORIENTATIONS}, '
-                             f'got {self.orient_normals!r}')
+            raise InputError(
+                f'RegistrarConfig.orient_normals must be one of {ORIENTATIONS}, '
+                f'got {self.orient_normals!r}'
+            )
         if self.refine_objective not in ('symmetric', 'plane'):
-            raise InputError(f"RegistrarConfig.refine_objective must be 'symmetric' or 'plane', "
-                             f'got {self.refine_objective!r}')
+            raise InputError(
+                f"RegistrarConfig.refine_objective must be 'symmetric' or 'plane', "
+                f'got {self.refine_objective!r}'
+            )
         if self.bf16 is not None and not isinstance(self.bf16, bool):
             raise InputError('RegistrarConfig.bf16 must be a bool or None (auto)')
         for name in ('refine', 'compile', 'refine_features'):
@@ -372,9 +390,12 @@ class RegistrarConfig:
         number('rescue_turn_deg', 0.0)
         numbers('refine_features_radii_voxels', positive=True)
         if not isinstance(self.refine_features_matches, tuple) or not all(
-                m in FEATURE_MATCHES for m in self.refine_features_matches):
-            raise InputError('RegistrarConfig.refine_features_matches must be a tuple of '
-                             f'{FEATURE_MATCHES}, got {self.refine_features_matches!r}')
+            m in FEATURE_MATCHES for m in self.refine_features_matches
+        ):
+            raise InputError(
+                'RegistrarConfig.refine_features_matches must be a tuple of '
+                f'{FEATURE_MATCHES}, got {self.refine_features_matches!r}'
+            )
         integer('refine_features_max_neighbors', 1)
         integer('refine_features_max_points', 8)
         number('refine_features_corr_voxels', 1e-6)
@@ -401,11 +422,14 @@ class RegistrarConfig:
         number('refine_fitness_tolerance', 0.0)
         for name in ('min_fitness', 'min_condition_ratio', 'refine_fitness_tolerance'):
             if getattr(self, name) > 1:
-                raise InputError(f'RegistrarConfig.{name} must be in [0, 1], '
-                                 f'got {getattr(self, name)}')
+                raise InputError(
+                    f'RegistrarConfig.{name} must be in [0, 1], got {getattr(self, name)}'
+                )
         if self.max_range_m and self.max_range_m <= self.min_range_m:
-            raise InputError(f'RegistrarConfig.max_range_m ({self.max_range_m}) must exceed '
-                             f'min_range_m ({self.min_range_m})')
+            raise InputError(
+                f'RegistrarConfig.max_range_m ({self.max_range_m}) must exceed '
+                f'min_range_m ({self.min_range_m})'
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -474,8 +498,10 @@ def native_bf16(device: torch.device) -> bool:
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if device.type != 'cpu':
         return False
-    probes = [getattr(torch.cpu, name, None)
-              for name in ('_is_avx512_bf16_supported', '_is_amx_tile_supported')]
+    probes = [
+        getattr(torch.cpu, name, None)
+        for name in ('_is_avx512_bf16_supported', '_is_amx_tile_supported')
+    ]
     return any(bool(probe()) for probe in probes if callable(probe))
 
 
@@ -486,8 +512,13 @@ def rigidity_error(T: np.ndarray) -> float:
     if T.shape != (4, 4) or not np.isfinite(T).all():
         return float('inf')
     R = T[:3, :3]
-    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0),
-                     np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max()))
+    return float(
+        max(
+            np.abs(R.T @ R - np.eye(3)).max(),
+            abs(np.linalg.det(R) - 1.0),
+            np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max(),
+        )
+    )
 
 
 def project_to_rotation(T: np.ndarray) -> np.ndarray:
@@ -528,8 +559,7 @@ class Registrar:
         CheckpointError: ``model`` is None and the checkpoint is missing or does not match.
     """
 
-    def __init__(self, config: RegistrarConfig | None = None, model: ROPNet | None = None
-                 ) -> None:
+    def __init__(self, config: RegistrarConfig | None = None, model: ROPNet | None = None) -> None:
         self.config = config or RegistrarConfig()
         self.device = torch.device(self.config.device)
         if model is None:
@@ -560,8 +590,11 @@ class Registrar:
             points /= np.linalg.norm(points, axis=1).max()
             normals = rng.normal(size=points.shape)
             normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-            pair.append(torch.from_numpy(np.concatenate([points, normals], axis=1)
-                                         .astype(np.float32))[None].to(self.device))
+            pair.append(
+                torch.from_numpy(np.concatenate([points, normals], axis=1).astype(np.float32))[
+                    None
+                ].to(self.device)
+            )
         start = time.perf_counter()
         self._forward(pair[0], pair[1])
         return time.perf_counter() - start
@@ -578,15 +611,26 @@ class Registrar:
         """
         c = self.config
         return prepare_cloud(
-            cloud, num_points=c.num_points, sampling=c.sampling, voxel_size_m=c.voxel_size_m,
-            voxel_auto_fraction=c.voxel_auto_fraction, max_dense_points=c.max_dense_points,
-            min_range_m=c.min_range_m, max_range_m=c.max_range_m,
-            normal_neighbors=c.normal_neighbors, orient_normals=c.orient_normals,
-            min_points=c.min_points, seed=c.seed)
+            cloud,
+            num_points=c.num_points,
+            sampling=c.sampling,
+            voxel_size_m=c.voxel_size_m,
+            voxel_auto_fraction=c.voxel_auto_fraction,
+            max_dense_points=c.max_dense_points,
+            min_range_m=c.min_range_m,
+            max_range_m=c.max_range_m,
+            normal_neighbors=c.normal_neighbors,
+            orient_normals=c.orient_normals,
+            min_points=c.min_points,
+            seed=c.seed,
+        )
 
-    def register(self, source: np.ndarray | PreparedCloud,
-                 target: np.ndarray | PreparedCloud,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self,
+        source: np.ndarray | PreparedCloud,
+        target: np.ndarray | PreparedCloud,
+        initial: np.ndarray | None = None,
+    ) -> Registration:
         """Estimate ``T_target_source`` (see the module docstring).
 
         Args:
@@ -610,8 +654,10 @@ class Registrar:
         if initial is not None:
             initial = np.asarray(initial, dtype=np.float64)
             if rigidity_error(initial) > RIGID_TOL:
-                raise InputError('initial must be a finite (4, 4) rigid transform, got '
-                                 f'{np.array2string(initial, precision=3)}')
+                raise InputError(
+                    'initial must be a finite (4, 4) rigid transform, got '
+                    f'{np.array2string(initial, precision=3)}'
+                )
             initial = project_to_rotation(initial)
 
         # Prepare (work already done for a PreparedCloud is not repeated).
@@ -630,27 +676,41 @@ class Registrar:
         representative_idx = src.dense_to_input[src.sample_idx[representative]]
 
         # The network's estimate as a rotation, or None when it is not a rigid motion.
-        T_network = project_to_rotation(T_coarse) if rigidity_error(T_coarse) <= RIGID_TOL \
-            else None
+        T_network = (
+            project_to_rotation(T_coarse) if rigidity_error(T_coarse) <= RIGID_TOL else None
+        )
         start_name = 'network'
         restarted = False
         winner = 'first'
 
-        def result(T: np.ndarray, fitness: float, rmse: float, reason: str,
-                   ratio: float = 0.0) -> Registration:
+        def result(
+            T: np.ndarray, fitness: float, rmse: float, reason: str, ratio: float = 0.0
+        ) -> Registration:
             timings['total'] = time.perf_counter() - start
             return Registration(
-                T_target_source=T, overlap_score=overlap_score,
-                representative_idx=representative_idx, fitness=fitness, inlier_rmse=rmse,
-                timings_s=timings, valid=not reason, reason=reason,
+                T_target_source=T,
+                overlap_score=overlap_score,
+                representative_idx=representative_idx,
+                fitness=fitness,
+                inlier_rmse=rmse,
+                timings_s=timings,
+                valid=not reason,
+                reason=reason,
                 T_coarse=np.eye(4) if T_network is None else T_network,
-                condition_ratio=ratio, start=start_name, restarted=restarted,
-                candidate=winner)
+                condition_ratio=ratio,
+                start=start_name,
+                restarted=restarted,
+                candidate=winner,
+            )
 
         if T_network is None and initial is None:
             timings['refine'] = 0.0
-            return result(np.eye(4), 0.0, float('inf'),
-                          'the network returned a non-finite or non-rigid transform')
+            return result(
+                np.eye(4),
+                0.0,
+                float('inf'),
+                'the network returned a non-finite or non-rigid transform',
+            )
 
         # Refinement on the dense clouds; distances in voxels of the coarser cloud.
         tick = time.perf_counter()
@@ -673,8 +733,14 @@ class Registrar:
 
         def information_at(T: np.ndarray) -> np.ndarray:
             # The point-to-plane information matrix at ``T`` with the final ICP gate.
-            return point_to_plane_information(icp_source, tgt.points, tgt.normals, T,
-                                              max_corr_dist=final_gate, target_tree=tgt.tree)
+            return point_to_plane_information(
+                icp_source,
+                tgt.points,
+                tgt.normals,
+                T,
+                max_corr_dist=final_gate,
+                target_tree=tgt.tree,
+            )
 
         information = None
         if cfg.refine and cfg.refine_max_iters > 0:
@@ -686,18 +752,25 @@ class Registrar:
             # one only has to beat that one); a far one, more than the best so far by
             # ``refine_turn_margin``. No far starts on degenerate geometry.
             # A tight gate equal to the wide one would repeat the first ICP exactly.
-            tight = cfg.refine_tight_corr_voxels > 0 and \
-                cfg.refine_tight_corr_voxels != cfg.refine_max_corr_voxels
-            if (cfg.refine_starts > 0 or cfg.refine_turn_candidates > 0 or tight or
-                    cfg.network_turns > 0 or cfg.refine_features) and \
-                    fitness < cfg.refine_start_below_fitness:
+            tight = (
+                cfg.refine_tight_corr_voxels > 0
+                and cfg.refine_tight_corr_voxels != cfg.refine_max_corr_voxels
+            )
+            if (
+                cfg.refine_starts > 0
+                or cfg.refine_turn_candidates > 0
+                or tight
+                or cfg.network_turns > 0
+                or cfg.refine_features
+            ) and fitness < cfg.refine_start_below_fitness:
                 if information is None:
                     information = information_at(T)
                 turns = condition_ratio(information) >= cfg.min_condition_ratio
                 near, far, far_fit = self._start_candidates(src, tgt, icp_subset, T_start, turns)
                 # (start, kind, fitness after the multi-start stage, coarse gate in voxels)
-                tries: list[tuple[np.ndarray, str, float, float | None]] = \
+                tries: list[tuple[np.ndarray, str, float, float | None]] = (
                     [(T_start, 'tight', 0.0, cfg.refine_tight_corr_voxels)] if tight else []
+                )
                 tries += [(c, 'near', 0.0, None) for c in near]
                 tries += [(c, 'far', f, None) for c, f in zip(far, far_fit)]
 
@@ -710,8 +783,11 @@ class Registrar:
                 # that less its drift, what the first estimate, the tight-gate ICP, the near
                 # starts and the feature candidate are compared on. A far turn is a jump that
                 # its own margin already prices, so it is judged on ``explained``.
-                explained = (self._pair_fitness(src, tgt, T, fitness)
-                             if tries or cfg.refine_features or cfg.network_turns else 0.0)
+                explained = (
+                    self._pair_fitness(src, tgt, T, fitness)
+                    if tries or cfg.refine_features or cfg.network_turns
+                    else 0.0
+                )
                 score = explained - drift(T)
                 for candidate, kind, before, gate in tries:
                     if kind == 'far' and before < explained - cfg.refine_turn_margin:
@@ -725,8 +801,11 @@ class Registrar:
                         # The tight-gate ICP refines the same start as the first: no margin.
                         # A near start must beat the first estimate (or the tight one) by the
                         # start margin, one after a winning near start only that one.
-                        margin = 0.0 if kind == 'tight' or winner in ('near', 'far') \
+                        margin = (
+                            0.0
+                            if kind == 'tight' or winner in ('near', 'far')
                             else cfg.refine_start_margin
+                        )
                         wins = candidate_score > score + margin
                     if wins:
                         score, restarted, winner = candidate_score, True, kind
@@ -739,21 +818,26 @@ class Registrar:
                         # Ranked as they are: FGR's estimates are already converged, and the
                         # coarse steps of the multi-start stage would move the right ones off
                         # the truth (partial overlap).
-                        estimates = self._best_distinct(src, tgt, icp_source, estimates,
-                                                        cfg.refine_features_candidates, 1.0)
+                        estimates = self._best_distinct(
+                            src, tgt, icp_source, estimates, cfg.refine_features_candidates, 1.0
+                        )
                     timings['features'] = time.perf_counter() - tock
                     for candidate in estimates:
                         refined = self._refine(src, tgt, icp_subset, candidate)
-                        candidate_explained = self._pair_fitness(src, tgt, refined[0],
-                                                                 refined[1])
+                        candidate_explained = self._pair_fitness(src, tgt, refined[0], refined[1])
                         candidate_score = candidate_explained - drift(refined[0])
                         # As for the extra starts: a near pose must explain more of the pair by
                         # the start margin, a far one (a jump) by the turn margin.
                         jump = _rotation_angle_deg(refined[0], T_start)
-                        margin = (cfg.refine_start_margin if jump <= cfg.refine_start_reach_deg
-                                  else cfg.refine_turn_margin)
-                        if candidate_score > score + margin and \
-                                jump <= cfg.refine_features_reach_deg:
+                        margin = (
+                            cfg.refine_start_margin
+                            if jump <= cfg.refine_start_reach_deg
+                            else cfg.refine_turn_margin
+                        )
+                        if (
+                            candidate_score > score + margin
+                            and jump <= cfg.refine_features_reach_deg
+                        ):
                             score, restarted, winner = candidate_score, True, 'features'
                             explained = candidate_explained
                             T, fitness, rmse, information = refined
@@ -761,8 +845,10 @@ class Registrar:
                 # fits poorly, then farther ones only where it would be rejected for its
                 # fitness (not again at an angle already run). A copy's drift is counted from
                 # its own network estimate.
-                stages = ((cfg.network_turn_deg, 'network_turn', 'network_turns'),
-                          (cfg.rescue_turn_deg, 'rescue', 'rescue'))
+                stages = (
+                    (cfg.network_turn_deg, 'network_turn', 'network_turns'),
+                    (cfg.rescue_turn_deg, 'rescue', 'rescue'),
+                )
                 turned: list[float] = []
                 for angle, kind, timing in stages:
                     if kind == 'network_turn':
@@ -774,18 +860,26 @@ class Registrar:
                     turned.append(angle)
                     tock = time.perf_counter()
                     chosen = self._best_distinct(
-                        src, tgt, icp_source, self.network_turn_estimates(src, tgt, angle),
-                        cfg.network_turn_candidates, 2.0, apart_from=T_start)
+                        src,
+                        tgt,
+                        icp_source,
+                        self.network_turn_estimates(src, tgt, angle),
+                        cfg.network_turn_candidates,
+                        2.0,
+                        apart_from=T_start,
+                    )
                     timings[timing] = time.perf_counter() - tock
                     for candidate in chosen:
                         refined = self._refine(src, tgt, icp_subset, candidate)
-                        candidate_explained = self._pair_fitness(src, tgt, refined[0],
-                                                                 refined[1])
-                        candidate_score = candidate_explained - cfg.refine_drift_penalty * \
-                            _rotation_angle_deg(refined[0], candidate)
+                        candidate_explained = self._pair_fitness(src, tgt, refined[0], refined[1])
+                        candidate_score = (
+                            candidate_explained
+                            - cfg.refine_drift_penalty * _rotation_angle_deg(refined[0], candidate)
+                        )
                         # A rescue is of use only where it makes the pair acceptable.
                         if candidate_score > score + cfg.network_turn_margin and (
-                                kind != 'rescue' or refined[1] >= cfg.min_fitness):
+                            kind != 'rescue' or refined[1] >= cfg.min_fitness
+                        ):
                             score, restarted, winner = candidate_score, True, kind
                             explained = candidate_explained
                             T, fitness, rmse, information = refined
@@ -803,16 +897,21 @@ class Registrar:
         if not overlap_ok:
             reason = 'the network returned non-finite overlap scores'
         elif fitness < cfg.min_fitness:
-            reason = (f'fitness {fitness:.3f} < min_fitness {cfg.min_fitness} '
-                      f'(inliers within {fitness_dist:.3g} m)')
+            reason = (
+                f'fitness {fitness:.3f} < min_fitness {cfg.min_fitness} '
+                f'(inliers within {fitness_dist:.3g} m)'
+            )
         elif ratio < cfg.min_condition_ratio:
-            reason = (f'degenerate geometry: the matched surfaces leave a motion unconstrained '
-                      f'(plane, corridor, sphere?), condition ratio {ratio:.2g} < '
-                      f'min_condition_ratio {cfg.min_condition_ratio}')
+            reason = (
+                f'degenerate geometry: the matched surfaces leave a motion unconstrained '
+                f'(plane, corridor, sphere?), condition ratio {ratio:.2g} < '
+                f'min_condition_ratio {cfg.min_condition_ratio}'
+            )
         return result(project_to_rotation(T), float(fitness), float(rmse), reason, ratio)
 
-    def network_input(self, source: PreparedCloud, target: PreparedCloud
-                      ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:
+    def network_input(
+        self, source: PreparedCloud, target: PreparedCloud
+    ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:
         """The pair as the network sees it: both samples under one similarity.
 
         Returns:
@@ -828,8 +927,9 @@ class Registrar:
 
         return normalised(src), normalised(tgt), centre, scale
 
-    def _run_network(self, source: PreparedCloud, target: PreparedCloud
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    def _run_network(
+        self, source: PreparedCloud, target: PreparedCloud
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         """(T_n (4, 4), overlap (K,), representative (R,) indices into the sample, centre,
         scale)."""
         src, tgt, centre, scale = self.network_input(source, target)
@@ -839,8 +939,9 @@ class Registrar:
         representative = out.representative_idx[0].cpu().numpy().astype(np.int64)
         return T_normalised, overlap, representative, centre, scale
 
-    def network_turn_estimates(self, source: PreparedCloud, target: PreparedCloud,
-                               angle_deg: float | None = None) -> np.ndarray:
+    def network_turn_estimates(
+        self, source: PreparedCloud, target: PreparedCloud, angle_deg: float | None = None
+    ) -> np.ndarray:
         """The network's estimates from ``network_turns`` copies of the source sample, each
         turned by ``angle_deg`` (default ``network_turn_deg``) about its centroid, in one
         batch.
@@ -852,13 +953,20 @@ class Registrar:
         cfg = self.config
         src, tgt, centre, scale = self.network_input(source, target)
         sample = src[0].double().cpu().numpy()
-        turns = perturbed_starts(np.eye(4), sample[:, :3].mean(axis=0), cfg.network_turns,
-                                 np.deg2rad(cfg.network_turn_deg if angle_deg is None
-                                            else angle_deg))[1:]  # (H, 4, 4)
+        turns = perturbed_starts(
+            np.eye(4),
+            sample[:, :3].mean(axis=0),
+            cfg.network_turns,
+            np.deg2rad(cfg.network_turn_deg if angle_deg is None else angle_deg),
+        )[1:]  # (H, 4, 4)
         rotations = turns[:, :3, :3]
-        turned = np.concatenate([
-            sample[None, :, :3] @ rotations.transpose(0, 2, 1) + turns[:, None, :3, 3],
-            sample[None, :, 3:] @ rotations.transpose(0, 2, 1)], axis=2)
+        turned = np.concatenate(
+            [
+                sample[None, :, :3] @ rotations.transpose(0, 2, 1) + turns[:, None, :3, 3],
+                sample[None, :, 3:] @ rotations.transpose(0, 2, 1),
+            ],
+            axis=2,
+        )
         # One target for every copy: encoded and run through the transformer once.
         out = self._forward(torch.from_numpy(turned.astype(np.float32)).to(self.device), tgt)
         estimates = []
@@ -871,14 +979,20 @@ class Registrar:
     def _forward(self, src: torch.Tensor, tgt: torch.Tensor) -> ROPNetOutput:
         """The network on (B, K, 6) normalised clouds: inference mode, bf16 autocast as
         configured, no target overlap."""
-        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                                    enabled=self.bf16):
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16),
+        ):
             return self.model(src, tgt, num_iters=self.config.num_iters, target_overlap=False)
 
-    def _refine(self, source: PreparedCloud, target: PreparedCloud,
-                icp_subset: np.ndarray | slice, T: np.ndarray,
-                max_corr_voxels: float | None = None
-                ) -> tuple[np.ndarray, float, float, np.ndarray | None]:
+    def _refine(
+        self,
+        source: PreparedCloud,
+        target: PreparedCloud,
+        icp_subset: np.ndarray | slice,
+        T: np.ndarray,
+        max_corr_voxels: float | None = None,
+    ) -> tuple[np.ndarray, float, float, np.ndarray | None]:
         """Point-to-plane ICP from ``T`` on the dense clouds, its coarse gate
         ``max_corr_voxels`` (default ``refine_max_corr_voxels``).
 
@@ -891,24 +1005,39 @@ class Registrar:
         cfg = self.config
         voxel = max(source.voxel_size_m, target.voxel_size_m)
         icp = point_to_plane_icp(
-            source.points[icp_subset], target.points, target.normals, T,
-            max_corr_dist=(cfg.refine_max_corr_voxels if max_corr_voxels is None
-                           else max_corr_voxels) * voxel,
+            source.points[icp_subset],
+            target.points,
+            target.normals,
+            T,
+            max_corr_dist=(
+                cfg.refine_max_corr_voxels if max_corr_voxels is None else max_corr_voxels
+            )
+            * voxel,
             final_corr_dist=cfg.refine_final_corr_voxels * voxel,
-            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_max_iters,
+            fitness_dist=cfg.fitness_distance_voxels * voxel,
+            max_iters=cfg.refine_max_iters,
             target_tree=target.tree,
-            source_normals=source.normals[icp_subset] if cfg.refine_objective == 'symmetric'
-            else None, step_damping=cfg.refine_step_damping)
+            source_normals=source.normals[icp_subset]
+            if cfg.refine_objective == 'symmetric'
+            else None,
+            step_damping=cfg.refine_step_damping,
+        )
         explains_as_much = icp.fitness >= icp.initial_fitness or (
             icp.fitness >= icp.initial_fitness - cfg.refine_fitness_tolerance
-            and icp.inlier_rmse < icp.initial_rmse)
+            and icp.inlier_rmse < icp.initial_rmse
+        )
         if explains_as_much and rigidity_error(icp.T_target_source) < RIGID_TOL:
             return icp.T_target_source, icp.fitness, icp.inlier_rmse, icp.information
         return T, icp.initial_fitness, icp.initial_rmse, None
 
-    def _start_candidates(self, source: PreparedCloud, target: PreparedCloud,
-                          icp_subset: np.ndarray | slice, T: np.ndarray, turns: bool
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _start_candidates(
+        self,
+        source: PreparedCloud,
+        target: PreparedCloud,
+        icp_subset: np.ndarray | slice,
+        T: np.ndarray,
+        turns: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The extra starts worth refining: end poses of the multi-start stage around ``T``.
 
         The ``refine_starts`` near copies of ``T`` (turned by ``refine_start_angle_deg``) and,
@@ -929,35 +1058,58 @@ class Registrar:
         points = source.points[icp_subset]
         points = points[_fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)]
         pivot = T[:3, :3] @ points.mean(axis=0) + T[:3, 3]
-        starts = perturbed_starts(T, pivot, cfg.refine_starts,
-                                  np.deg2rad(cfg.refine_start_angle_deg))[1:]
+        starts = perturbed_starts(
+            T, pivot, cfg.refine_starts, np.deg2rad(cfg.refine_start_angle_deg)
+        )[1:]
         if turns and cfg.refine_turn_candidates:
-            starts = np.concatenate([starts, turned_starts(
-                T, pivot, principal_axes(target.points), np.deg2rad(cfg.refine_turn_angles_deg))])
+            starts = np.concatenate(
+                [
+                    starts,
+                    turned_starts(
+                        T,
+                        pivot,
+                        principal_axes(target.points),
+                        np.deg2rad(cfg.refine_turn_angles_deg),
+                    ),
+                ]
+            )
         if not len(starts):
             return np.zeros((0, 4, 4)), np.zeros((0, 4, 4)), np.zeros(0)
         moved, fitness, ranked = self._multi_start(source, target, icp_subset, starts)
         near: list[np.ndarray] = []
         for index in ranked:
             pose = moved[index]
-            if len(near) < cfg.refine_start_candidates and index < cfg.refine_starts and \
-                    _rotation_angle_deg(pose, T) <= cfg.refine_start_reach_deg and \
-                    all(_rotation_angle_deg(pose, other) >= 1.0 for other in near):
+            if (
+                len(near) < cfg.refine_start_candidates
+                and index < cfg.refine_starts
+                and _rotation_angle_deg(pose, T) <= cfg.refine_start_reach_deg
+                and all(_rotation_angle_deg(pose, other) >= 1.0 for other in near)
+            ):
                 near.append(project_to_rotation(pose))
         far: list[np.ndarray] = []
         far_fitness: list[float] = []
         for index in ranked:
             pose = moved[index]
-            if len(far) < cfg.refine_turn_candidates and index >= cfg.refine_starts and \
-                    all(_rotation_angle_deg(pose, other) >= 5.0 for other in [T, *near, *far]):
+            if (
+                len(far) < cfg.refine_turn_candidates
+                and index >= cfg.refine_starts
+                and all(_rotation_angle_deg(pose, other) >= 5.0 for other in [T, *near, *far])
+            ):
                 far.append(project_to_rotation(pose))
                 far_fitness.append(float(fitness[index]))
-        return (np.array(near).reshape(-1, 4, 4), np.array(far).reshape(-1, 4, 4),
-                np.array(far_fitness))
+        return (
+            np.array(near).reshape(-1, 4, 4),
+            np.array(far).reshape(-1, 4, 4),
+            np.array(far_fitness),
+        )
 
-    def _multi_start(self, source: PreparedCloud, target: PreparedCloud,
-                     icp_subset: np.ndarray | slice, starts: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    def _multi_start(
+        self,
+        source: PreparedCloud,
+        target: PreparedCloud,
+        icp_subset: np.ndarray | slice,
+        starts: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """The multi-start stage: ``refine_start_iters`` coarse ICP steps of every (H, 4, 4)
         start together on ``refine_start_points`` source points.
 
@@ -972,19 +1124,26 @@ class Registrar:
         normals = source.normals[icp_subset]
         chosen = _fixed_subset(points.shape[0], cfg.refine_start_points, cfg.seed + 1)
         moved, fitness, rmse = multi_start_icp(
-            points[chosen], target.points, target.normals, starts,
+            points[chosen],
+            target.points,
+            target.normals,
+            starts,
             max_corr_dist=cfg.refine_max_corr_voxels * voxel,
-            fitness_dist=cfg.fitness_distance_voxels * voxel, max_iters=cfg.refine_start_iters,
+            fitness_dist=cfg.fitness_distance_voxels * voxel,
+            max_iters=cfg.refine_start_iters,
             target_tree=target.tree,
             source_normals=normals[chosen] if cfg.refine_objective == 'symmetric' else None,
-            step_damping=cfg.refine_step_damping)
+            step_damping=cfg.refine_step_damping,
+        )
         fitness = 0.5 * (fitness + self._reverse_fitness(source, target, moved))
-        ranked = [int(i) for i in np.lexsort((rmse, -fitness))
-                  if rigidity_error(moved[i]) <= RIGID_TOL]
+        ranked = [
+            int(i) for i in np.lexsort((rmse, -fitness)) if rigidity_error(moved[i]) <= RIGID_TOL
+        ]
         return moved, fitness, ranked
 
-    def features(self, cloud: PreparedCloud, radius_m: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def features(
+        self, cloud: PreparedCloud, radius_m: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """FPFH descriptors of a prepared cloud at ``radius_m``, computed once per cloud and
         radius (a sequence reuses a frame's as source and as target).
 
@@ -996,14 +1155,23 @@ class Registrar:
             descriptors, see :func:`ropnet_core.global_registration.fpfh_features`.
         """
         cfg = self.config
-        key = ('fpfh', float(radius_m), cfg.refine_features_max_neighbors,
-               cfg.refine_features_max_points, cfg.seed)
+        key = (
+            'fpfh',
+            float(radius_m),
+            cfg.refine_features_max_neighbors,
+            cfg.refine_features_max_points,
+            cfg.seed,
+        )
         if key not in cloud.cache:
             subset = _fixed_subset(cloud.num_dense, cfg.refine_features_max_points, cfg.seed + 4)
             points = cloud.points[subset]
             features, valid = fpfh_features(
-                points, cloud.normals[subset], radius_m, cfg.refine_features_max_neighbors,
-                cloud.tree if isinstance(subset, slice) else None)
+                points,
+                cloud.normals[subset],
+                radius_m,
+                cfg.refine_features_max_neighbors,
+                cloud.tree if isinstance(subset, slice) else None,
+            )
             cloud.cache[key] = (points, features, valid)
         return cloud.cache[key]
 
@@ -1022,60 +1190,85 @@ class Registrar:
             radius = radius_voxels * voxel  # one radius for both: comparable descriptors
             source_points, source_features, source_valid = self.features(source, radius)
             target_points, target_features, target_valid = self.features(target, radius)
-            nearest, mutual = descriptor_matches(source_features, target_features,
-                                                 source_valid=source_valid,
-                                                 target_valid=target_valid)
+            nearest, mutual = descriptor_matches(
+                source_features,
+                target_features,
+                source_valid=source_valid,
+                target_valid=target_valid,
+            )
             for mode in cfg.refine_features_matches:
-                matches = tuple_test(nearest[mutual] if mode == 'mutual' else nearest,
-                                     source_points, target_points,
-                                     rng=np.random.default_rng(cfg.seed + 3))
+                matches = tuple_test(
+                    nearest[mutual] if mode == 'mutual' else nearest,
+                    source_points,
+                    target_points,
+                    rng=np.random.default_rng(cfg.seed + 3),
+                )
                 if len(matches) < 3:
                     continue
                 T = fast_global_registration(
-                    source_points, target_points, matches,
-                    max_corr_dist=cfg.refine_features_corr_voxels * voxel)
+                    source_points,
+                    target_points,
+                    matches,
+                    max_corr_dist=cfg.refine_features_corr_voxels * voxel,
+                )
                 if np.isfinite(T).all() and rigidity_error(T) <= RIGID_TOL:
                     estimates.append(project_to_rotation(T))
         return np.array(estimates).reshape(-1, 4, 4)
 
-    def _best_distinct(self, source: PreparedCloud, target: PreparedCloud,
-                       icp_source: np.ndarray, estimates: np.ndarray, count: int,
-                       min_angle_deg: float, apart_from: np.ndarray | None = None
-                       ) -> np.ndarray:
+    def _best_distinct(
+        self,
+        source: PreparedCloud,
+        target: PreparedCloud,
+        icp_source: np.ndarray,
+        estimates: np.ndarray,
+        count: int,
+        min_angle_deg: float,
+        apart_from: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Up to ``count`` of the (H, 4, 4) ``estimates`` that explain most of the pair as they
         are (no ICP), each at least ``min_angle_deg`` from those chosen before it and from
         ``apart_from`` when given. Returns (C, 4, 4), best first."""
-        dist = self.config.fitness_distance_voxels * max(source.voxel_size_m,
-                                                        target.voxel_size_m)
-        as_they_are = [self._pair_fitness(source, target, E, alignment_quality(
-            icp_source, target.tree, E, dist)[0]) for E in estimates]
+        dist = self.config.fitness_distance_voxels * max(source.voxel_size_m, target.voxel_size_m)
+        as_they_are = [
+            self._pair_fitness(
+                source, target, E, alignment_quality(icp_source, target.tree, E, dist)[0]
+            )
+            for E in estimates
+        ]
         chosen: list[np.ndarray] = []
         for index in np.argsort(as_they_are)[::-1]:
             others = chosen if apart_from is None else [apart_from, *chosen]
             if len(chosen) < count and all(
-                    _rotation_angle_deg(estimates[index], other) >= min_angle_deg
-                    for other in others):
+                _rotation_angle_deg(estimates[index], other) >= min_angle_deg for other in others
+            ):
                 chosen.append(estimates[index])
         return np.array(chosen).reshape(-1, 4, 4)
 
-    def _pair_fitness(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
-                      fitness: float) -> float:
+    def _pair_fitness(
+        self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, fitness: float
+    ) -> float:
         """Mean of ``fitness`` (the source's on the target at ``T``) and the target's on the
         source (:meth:`_reverse_fitness`)."""
         return 0.5 * (fitness + float(self._reverse_fitness(source, target, T[None])[0]))
 
-    def _reverse_fitness(self, source: PreparedCloud, target: PreparedCloud,
-                         T: np.ndarray) -> np.ndarray:
+    def _reverse_fitness(
+        self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray
+    ) -> np.ndarray:
         """(H,) fraction of ``refine_start_points`` fixed target points within the inlier
         distance of the source moved by each of the (H, 4, 4) ``T``."""
         cfg = self.config
         dist = cfg.fitness_distance_voxels * max(source.voxel_size_m, target.voxel_size_m)
-        points = target.points[_fixed_subset(target.num_dense, cfg.refine_start_points,
-                                             cfg.seed + 2)]
+        points = target.points[
+            _fixed_subset(target.num_dense, cfg.refine_start_points, cfg.seed + 2)
+        ]
         # Into the source frame: R^T (q - t) for every point, i.e. the row vectors (q - t) R.
         back = (points[None] - T[:, None, :3, 3]) @ T[:, :3, :3]
-        found, _ = source.tree.query(back.reshape(-1, 3), k=1, distance_upper_bound=dist,
-                                     workers=query_workers(back.shape[0] * back.shape[1]))
+        found, _ = source.tree.query(
+            back.reshape(-1, 3),
+            k=1,
+            distance_upper_bound=dist,
+            workers=query_workers(back.shape[0] * back.shape[1]),
+        )
         return (found.reshape(T.shape[0], -1) <= dist).mean(axis=1)
 
     def _icp_subset(self, source: PreparedCloud) -> np.ndarray | slice:

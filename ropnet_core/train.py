@@ -120,21 +120,55 @@ WEIGHTS_KIND = 'ropnet-weights'
 """``extra['kind']`` of a weights-only checkpoint (:func:`export_weights`, ``last_ema.pt``)."""
 VALIDATION_SEED = 20240
 """Seed of the fixed validation pairs, independent of the training seed so runs compare."""
-TRAIN_FIELDS = ('global_step', 'epoch', 'lr', 'points', 'rot_scale', 'total', 'fin', 'init', 'ol',
-                'sim', 'grad_norm', 'skipped', 'step_time_s', 'data_time_s', 'forward_s',
-                'backward_s', 'update_s')
+TRAIN_FIELDS = (
+    'global_step',
+    'epoch',
+    'lr',
+    'points',
+    'rot_scale',
+    'total',
+    'fin',
+    'init',
+    'ol',
+    'sim',
+    'grad_norm',
+    'skipped',
+    'step_time_s',
+    'data_time_s',
+    'forward_s',
+    'backward_s',
+    'update_s',
+)
 """Columns of ``train_log.csv``; ``points`` is the source points per cloud of the batch,
 ``rot_scale`` the rotation curriculum's angle scale (1 when it is off), ``data_time_s`` the wait
 for the batch (0 when the loader keeps up), ``step_time_s`` the rest of the step, of which
 ``forward_s`` (forward and loss), ``backward_s`` and ``update_s`` (clipping and the optimiser)
 are :func:`train_step`'s parts and the remainder is the loop's own work (moving the batch, the
 curriculum, logging)."""
-VAL_FIELDS = ('epoch', 'global_step', 'train_loss', 'count', 'error_r_mean', 'error_r_median',
-              'error_t_mean', 'error_t_median', 'mae_r_mean', 'mae_t_mean', 'recall_1deg',
-              'recall_5deg', 'overlap_precision_cg', 'overlap_recall_cg',
-              'overlap_precision_tfmr', 'overlap_recall_tfmr', 'time_s_mean', 'lr',
-              'ema_error_r_mean', 'ema_error_r_median', 'ema_error_t_mean',
-              'ema_overlap_precision_cg')
+VAL_FIELDS = (
+    'epoch',
+    'global_step',
+    'train_loss',
+    'count',
+    'error_r_mean',
+    'error_r_median',
+    'error_t_mean',
+    'error_t_median',
+    'mae_r_mean',
+    'mae_t_mean',
+    'recall_1deg',
+    'recall_5deg',
+    'overlap_precision_cg',
+    'overlap_recall_cg',
+    'overlap_precision_tfmr',
+    'overlap_recall_tfmr',
+    'time_s_mean',
+    'lr',
+    'ema_error_r_mean',
+    'ema_error_r_median',
+    'ema_error_t_mean',
+    'ema_overlap_precision_cg',
+)
 """Columns of ``val_log.csv``: the validation metrics of the weights, then (``ema_*``, empty
 when ``train.ema_decay`` is 0) those of their moving average."""
 EMA_NAME = 'last_ema.pt'
@@ -239,6 +273,7 @@ class TrainSummary:
 
 # -- configuration ----------------------------------------------------------------------------
 
+
 def _deep_merge(base: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     merged = dict(base)
     for key, value in overrides.items():
@@ -277,8 +312,9 @@ def load_yaml_overrides(path: str | os.PathLike[str]) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise InputError(f'config file {path} must be a mapping of sections, got '
-                         f'{type(data).__name__}')
+        raise InputError(
+            f'config file {path} must be a mapping of sections, got {type(data).__name__}'
+        )
     data.pop('run', None)
     return data
 
@@ -293,6 +329,7 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 
 # -- distributed ------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class _Distributed:
@@ -319,8 +356,9 @@ def _init_distributed(device_name: str) -> _Distributed:
     local_rank = int(os.environ.get('LOCAL_RANK', rank))
     if dist.is_initialized():
         return _Distributed(rank, local_rank, world_size, owns_group=False)
-    use_cuda = device_name.startswith('cuda') or (device_name == 'auto'
-                                                  and torch.cuda.is_available())
+    use_cuda = device_name.startswith('cuda') or (
+        device_name == 'auto' and torch.cuda.is_available()
+    )
     if use_cuda:
         torch.cuda.set_device(local_rank)
     dist.init_process_group('nccl' if use_cuda else 'gloo')
@@ -328,6 +366,7 @@ def _init_distributed(device_name: str) -> _Distributed:
 
 
 # -- small helpers ----------------------------------------------------------------------------
+
 
 class _SkipSampler(Sampler[int]):
     """The indices of a sampler after the first ``skip`` (resuming inside an epoch)."""
@@ -358,8 +397,13 @@ def _rng_state() -> dict[str, Any]:
     name, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         'python': random.getstate(),
-        'numpy': {'name': str(name), 'keys': torch.from_numpy(keys.astype(np.int64)),
-                  'pos': int(pos), 'has_gauss': int(has_gauss), 'cached': float(cached)},
+        'numpy': {
+            'name': str(name),
+            'keys': torch.from_numpy(keys.astype(np.int64)),
+            'pos': int(pos),
+            'has_gauss': int(has_gauss),
+            'cached': float(cached),
+        },
         'torch': torch.get_rng_state(),
         'cuda': torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
     }
@@ -369,11 +413,21 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
     version, internal, gauss = state['python']
     random.setstate((version, tuple(internal), gauss))
     np_state = state['numpy']
-    np.random.set_state((np_state['name'], np_state['keys'].numpy().astype(np.uint32),
-                         np_state['pos'], np_state['has_gauss'], np_state['cached']))
+    np.random.set_state(
+        (
+            np_state['name'],
+            np_state['keys'].numpy().astype(np.uint32),
+            np_state['pos'],
+            np_state['has_gauss'],
+            np_state['cached'],
+        )
+    )
     torch.set_rng_state(state['torch'])
-    if state['cuda'] and torch.cuda.is_available() \
-            and len(state['cuda']) == torch.cuda.device_count():
+    if (
+        state['cuda']
+        and torch.cuda.is_available()
+        and len(state['cuda']) == torch.cuda.device_count()
+    ):
         torch.cuda.set_rng_state_all(state['cuda'])
 
 
@@ -412,16 +466,21 @@ def compile_model(model: ROPNet, device: torch.device) -> bool:
         and the model stays eager).
     """
     if not compile_network(model, device):
-        LOG.warning('no C++ compiler found (g++, c++, clang++ or $CXX): training eagerly, '
-                    'about 1.4x slower; install one or pass --no-compile to silence this')
+        LOG.warning(
+            'no C++ compiler found (g++, c++, clang++ or $CXX): training eagerly, '
+            'about 1.4x slower; install one or pass --no-compile to silence this'
+        )
         return False
-    LOG.info('compiling the CG module and the transformer (torch.compile); the first steps '
-             'of training and of validation take about a minute longer')
+    LOG.info(
+        'compiling the CG module and the transformer (torch.compile); the first steps '
+        'of training and of validation take about a minute longer'
+    )
     return True
 
 
-def _copy_matching_weights(model: torch.nn.Module, source: torch.nn.Module
-                           ) -> tuple[list[str], list[str]]:
+def _copy_matching_weights(
+    model: torch.nn.Module, source: torch.nn.Module
+) -> tuple[list[str], list[str]]:
     """Copy into ``model`` every tensor of ``source`` with the same name and shape.
 
     Returns:
@@ -434,8 +493,9 @@ def _copy_matching_weights(model: torch.nn.Module, source: torch.nn.Module
     offered = source.state_dict()
     copied = [k for k, v in target.items() if k in offered and offered[k].shape == v.shape]
     if not copied:
-        raise InputError('--init-partial: no tensor of the checkpoint matches this model in '
-                         'name and shape')
+        raise InputError(
+            '--init-partial: no tensor of the checkpoint matches this model in name and shape'
+        )
     with torch.no_grad():
         for name in copied:
             target[name].copy_(offered[name])
@@ -453,9 +513,12 @@ class _CsvLog:
         rows: list[dict[str, str]] = []
         if keep_until_step is not None and path.is_file():
             with path.open(newline='', encoding='utf-8') as handle:
-                rows = [row for row in csv.DictReader(handle)
-                        if row.get('global_step', '').isdigit()
-                        and int(row['global_step']) <= keep_until_step]
+                rows = [
+                    row
+                    for row in csv.DictReader(handle)
+                    if row.get('global_step', '').isdigit()
+                    and int(row['global_step']) <= keep_until_step
+                ]
         self.handle = path.open('w', newline='', encoding='utf-8')
         self.writer = csv.DictWriter(self.handle, fieldnames=fields, extrasaction='ignore')
         self.writer.writeheader()
@@ -463,8 +526,9 @@ class _CsvLog:
         self.handle.flush()
 
     def write(self, row: Mapping[str, Any]) -> None:
-        self.writer.writerow({k: (f'{v:.6g}' if isinstance(v, float) else v)
-                              for k, v in row.items()})
+        self.writer.writerow(
+            {k: (f'{v:.6g}' if isinstance(v, float) else v) for k, v in row.items()}
+        )
 
     def flush(self) -> None:
         self.handle.flush()
@@ -507,16 +571,21 @@ class _WeightAverage:
         return self._model
 
     def state_dict(self) -> dict[str, Any]:
-        return {'updates': self.updates, 'decay': self.decay,
-                'average': {name: t.detach().cpu().clone()
-                            for name, t in zip(self.names, self.average)}}
+        return {
+            'updates': self.updates,
+            'decay': self.decay,
+            'average': {
+                name: t.detach().cpu().clone() for name, t in zip(self.names, self.average)
+            },
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         stored = state['average']
         missing = sorted(set(self.names) - set(stored))
         if missing:
-            raise CheckpointError(f'the stored moving average lacks {len(missing)} parameters '
-                                  f'(first: {missing[0]})')
+            raise CheckpointError(
+                f'the stored moving average lacks {len(missing)} parameters (first: {missing[0]})'
+            )
         with torch.no_grad():
             for name, tensor in zip(self.names, self.average):
                 tensor.copy_(stored[name])
@@ -525,11 +594,17 @@ class _WeightAverage:
 
 # -- the trainer ------------------------------------------------------------------------------
 
+
 class _Trainer:
     """State and loop of one training run (one rank)."""
 
-    def __init__(self, config: ExperimentConfig, options: RunOptions,
-                 distributed: _Distributed, stop: threading.Event | None = None) -> None:
+    def __init__(
+        self,
+        config: ExperimentConfig,
+        options: RunOptions,
+        distributed: _Distributed,
+        stop: threading.Event | None = None,
+    ) -> None:
         self.config = config
         self.options = options
         self.dist = distributed
@@ -546,17 +621,28 @@ class _Trainer:
             raise InputError('--init-partial needs --init-from CKPT')
         if train_cfg.restart_first < 1 or train_cfg.restart_mult < 1:
             raise InputError('train.restart_first and train.restart_mult must be >= 1')
-        if train_cfg.early_steps < 0 or train_cfg.early_num_points < 0 \
-                or (train_cfg.early_steps > 0) != (train_cfg.early_num_points > 0):
-            raise InputError('train.early_steps and train.early_num_points must be both 0 '
-                             '(off) or both > 0')
-        if train_cfg.rotation_curriculum_steps < 0 or train_cfg.cg_first_steps < 0 \
-                or not 0.0 <= train_cfg.rotation_curriculum_start <= 1.0:
-            raise InputError('train.rotation_curriculum_steps and train.cg_first_steps must be '
-                             '>= 0 and train.rotation_curriculum_start in [0, 1]')
+        if (
+            train_cfg.early_steps < 0
+            or train_cfg.early_num_points < 0
+            or (train_cfg.early_steps > 0) != (train_cfg.early_num_points > 0)
+        ):
+            raise InputError(
+                'train.early_steps and train.early_num_points must be both 0 (off) or both > 0'
+            )
+        if (
+            train_cfg.rotation_curriculum_steps < 0
+            or train_cfg.cg_first_steps < 0
+            or not 0.0 <= train_cfg.rotation_curriculum_start <= 1.0
+        ):
+            raise InputError(
+                'train.rotation_curriculum_steps and train.cg_first_steps must be '
+                '>= 0 and train.rotation_curriculum_start in [0, 1]'
+            )
         if not 0.0 <= train_cfg.final_decay_fraction < 1.0:
-            raise InputError('train.final_decay_fraction must be in [0, 1), got '
-                             f'{train_cfg.final_decay_fraction}')
+            raise InputError(
+                'train.final_decay_fraction must be in [0, 1), got '
+                f'{train_cfg.final_decay_fraction}'
+            )
         if not 0.0 <= train_cfg.ema_decay < 1.0:
             raise InputError(f'train.ema_decay must be in [0, 1), got {train_cfg.ema_decay}')
         if self.dist.is_main:
@@ -580,14 +666,20 @@ class _Trainer:
         elif options.init_from is not None and options.init_partial:
             copied, kept = _copy_matching_weights(self.raw_model, load_model(options.init_from))
             if self.dist.is_main:
-                LOG.info('new run initialised from %s: %d of %d tensors (%d parameters) copied, '
-                         '%d keep their initialisation (first: %s)', options.init_from,
-                         len(copied), len(copied) + len(kept),
-                         sum(self.raw_model.state_dict()[k].numel() for k in copied),
-                         len(kept), ', '.join(kept[:3]) or '-')
+                LOG.info(
+                    'new run initialised from %s: %d of %d tensors (%d parameters) copied, '
+                    '%d keep their initialisation (first: %s)',
+                    options.init_from,
+                    len(copied),
+                    len(copied) + len(kept),
+                    sum(self.raw_model.state_dict()[k].numel() for k in copied),
+                    len(kept),
+                    ', '.join(kept[:3]) or '-',
+                )
         elif options.init_from is not None:
             self.raw_model.load_state_dict(
-                load_model(options.init_from, config=config.model).state_dict())
+                load_model(options.init_from, config=config.model).state_dict()
+            )
             if self.dist.is_main:
                 LOG.info('new run initialised from the weights of %s', options.init_from)
         self.raw_model.to(self.device)
@@ -604,16 +696,21 @@ class _Trainer:
             self.model = DistributedDataParallel(
                 self.raw_model,
                 device_ids=[self.device.index] if self.device.type == 'cuda' else None,
-                find_unused_parameters=train_cfg.cg_first_steps > 0)
+                find_unused_parameters=train_cfg.cg_first_steps > 0,
+            )
         self.loss_fn = ROPNetLoss(config.loss)
         # The fused kernel updates all parameters in one pass (24 ms -> 3 ms per step for the
         # compact network on one CPU core); same algorithm and state, so checkpoints resume
         # either way.
-        self.optimizer = torch.optim.Adam(self.raw_model.parameters(), lr=train_cfg.lr,
-                                          weight_decay=train_cfg.weight_decay,
-                                          fused=self.device.type in ('cpu', 'cuda'))
+        self.optimizer = torch.optim.Adam(
+            self.raw_model.parameters(),
+            lr=train_cfg.lr,
+            weight_decay=train_cfg.weight_decay,
+            fused=self.device.type in ('cpu', 'cuda'),
+        )
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
-            self.optimizer, T_0=train_cfg.restart_first, T_mult=train_cfg.restart_mult)
+            self.optimizer, T_0=train_cfg.restart_first, T_mult=train_cfg.restart_mult
+        )
         if resume_state is not None:
             self._restore(resume_state[1])
         if self.dist.is_main:
@@ -625,8 +722,10 @@ class _Trainer:
     def _read_resume_state(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:
         if not self.options.resume:
             if self.last_path.exists():
-                raise InputError(f'{self.run_dir} already holds a run ({self.last_path.name}); '
-                                 'pass --resume to continue it or choose another --run-dir')
+                raise InputError(
+                    f'{self.run_dir} already holds a run ({self.last_path.name}); '
+                    'pass --resume to continue it or choose another --run-dir'
+                )
             return None
         if not self.last_path.is_file():
             if self.dist.is_main:
@@ -634,13 +733,16 @@ class _Trainer:
             return None
         state, model_config, extra = load_checkpoint(self.last_path)
         if extra.get('kind') != STATE_KIND:
-            raise CheckpointError(f'{self.last_path} holds no training state (it is a '
-                                  'weights-only checkpoint); start a new run in another folder')
+            raise CheckpointError(
+                f'{self.last_path} holds no training state (it is a '
+                'weights-only checkpoint); start a new run in another folder'
+            )
         if model_config != self.config.model:
             raise CheckpointError(
                 f'{self.last_path} was trained with another model config; resume with the '
                 f'same one: {config_to_dict(model_config)} != '
-                f'{config_to_dict(self.config.model)}')
+                f'{config_to_dict(self.config.model)}'
+            )
         return state, extra
 
     def _build_data(self) -> None:
@@ -656,22 +758,30 @@ class _Trainer:
                 data_dir = ensure_dataset()
         self.data_dir = Path(data_dir)
         if options.train_categories not in ('unseen_train', 'all'):
-            raise InputError(f'train categories must be unseen_train or all, got '
-                             f'{options.train_categories!r}')
+            raise InputError(
+                f'train categories must be unseen_train or all, got {options.train_categories!r}'
+            )
         pairs_cfg = self.config.pairs
-        train_pairs = pairs_cfg if options.num_points is None else \
-            dataclasses.replace(pairs_cfg, num_points=options.num_points)
-        train_shapes = load_split(self.data_dir, 'train', categories=options.train_categories,
-                                  symmetric='TO')
-        self.train_set = PairDataset(train_shapes, train_pairs, train=True,
-                                     seed=self.config.train.seed)
+        train_pairs = (
+            pairs_cfg
+            if options.num_points is None
+            else dataclasses.replace(pairs_cfg, num_points=options.num_points)
+        )
+        train_shapes = load_split(
+            self.data_dir, 'train', categories=options.train_categories, symmetric='TO'
+        )
+        self.train_set = PairDataset(
+            train_shapes, train_pairs, train=True, seed=self.config.train.seed
+        )
         # The same pairs at fewer points for the first train.early_steps steps.
         self.early_set = None
         if self.config.train.early_steps > 0:
             self.early_set = PairDataset(
                 train_shapes,
                 dataclasses.replace(train_pairs, num_points=self.config.train.early_num_points),
-                train=True, seed=self.config.train.seed)
+                train=True,
+                seed=self.config.train.seed,
+            )
         if len(self.train_set) == 0:
             raise InputError(f'the training split of {self.data_dir} holds no shapes')
         per_rank = math.ceil(len(self.train_set) / self.dist.world_size)
@@ -679,14 +789,21 @@ class _Trainer:
 
         self.val_set: Dataset[Any] | None = None
         if options.val_pairs > 0:
-            val_shapes = load_split(self.data_dir, 'test', categories='unseen_test',
-                                    symmetric='TO')
-            val_pairs = PairDataset(val_shapes, dataclasses.replace(pairs_cfg, noise=True),
-                                    train=False, seed=VALIDATION_SEED)
+            val_shapes = load_split(
+                self.data_dir, 'test', categories='unseen_test', symmetric='TO'
+            )
+            val_pairs = PairDataset(
+                val_shapes,
+                dataclasses.replace(pairs_cfg, noise=True),
+                train=False,
+                seed=VALIDATION_SEED,
+            )
             count = min(options.val_pairs, len(val_pairs))
             if count == 0:
-                raise InputError(f'the test split of {self.data_dir} holds no unseen-category '
-                                 'shapes to validate on; pass --val-pairs 0 to train without')
+                raise InputError(
+                    f'the test split of {self.data_dir} holds no unseen-category '
+                    'shapes to validate on; pass --val-pairs 0 to train without'
+                )
             self.val_set = Subset(val_pairs, range(self.dist.rank, count, self.dist.world_size))
 
     def _restore(self, extra: dict[str, Any]) -> None:
@@ -697,25 +814,39 @@ class _Trainer:
         self.global_step = int(extra['global_step'])
         self.best_error_r = float(extra['best_error_r'])
         self.last_val = dict(extra.get('val') or {})
-        self.epoch_loss = [float(extra.get('epoch_loss_sum', 0.0)),
-                           int(extra.get('epoch_loss_count', 0))]
-        same_layout = (int(extra['batch_size']) == self.config.train.batch_size
-                       and int(extra['world_size']) == self.dist.world_size)
+        self.epoch_loss = [
+            float(extra.get('epoch_loss_sum', 0.0)),
+            int(extra.get('epoch_loss_count', 0)),
+        ]
+        same_layout = (
+            int(extra['batch_size']) == self.config.train.batch_size
+            and int(extra['world_size']) == self.dist.world_size
+        )
         if self.step_in_epoch and not same_layout:
-            LOG.warning('batch size or world size changed since the checkpoint: epoch %d restarts '
-                        'from its first batch', self.epoch)
+            LOG.warning(
+                'batch size or world size changed since the checkpoint: epoch %d restarts '
+                'from its first batch',
+                self.epoch,
+            )
             self.step_in_epoch = 0
         rng = extra['rng']
         _set_rng_state(rng[self.dist.rank] if len(rng) == self.dist.world_size else rng[0])
         stored = extra.get('config', {})
-        changed = sorted(f'{section}.{key}' for section, values in
-                         config_to_dict(self.config).items()
-                         for key, value in values.items()
-                         if stored.get(section, {}).get(key, value) != value)
+        changed = sorted(
+            f'{section}.{key}'
+            for section, values in config_to_dict(self.config).items()
+            for key, value in values.items()
+            if stored.get(section, {}).get(key, value) != value
+        )
         if self.dist.is_main:
-            LOG.info('resumed %s at epoch %d, step %d (global step %d)%s', self.last_path,
-                     self.epoch, self.step_in_epoch, self.global_step,
-                     f'; changed settings: {", ".join(changed)}' if changed else '')
+            LOG.info(
+                'resumed %s at epoch %d, step %d (global step %d)%s',
+                self.last_path,
+                self.epoch,
+                self.step_in_epoch,
+                self.global_step,
+                f'; changed settings: {", ".join(changed)}' if changed else '',
+            )
 
     def _write_config(self) -> None:
         record = config_to_dict(self.config)
@@ -745,11 +876,16 @@ class _Trainer:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError as err:
-                LOG.warning('TensorBoard logging disabled (%s); pip install tensorboard, or the '
-                            "package's [train] extra, to enable it", err)
+                LOG.warning(
+                    'TensorBoard logging disabled (%s); pip install tensorboard, or the '
+                    "package's [train] extra, to enable it",
+                    err,
+                )
             else:
-                self.tb = SummaryWriter(str(self.run_dir / 'tensorboard'),
-                                        purge_step=self.global_step + 1 if resumed else None)
+                self.tb = SummaryWriter(
+                    str(self.run_dir / 'tensorboard'),
+                    purge_step=self.global_step + 1 if resumed else None,
+                )
 
     def _close_logs(self) -> None:
         for log in (self.train_log, self.val_log):
@@ -768,17 +904,27 @@ class _Trainer:
 
     def _train_loader(self) -> DataLoader[Any]:
         train_set = self._current_train_set()
-        base = DistributedSampler(train_set, num_replicas=self.dist.world_size,
-                                  rank=self.dist.rank, shuffle=True, seed=self.config.train.seed)
+        base = DistributedSampler(
+            train_set,
+            num_replicas=self.dist.world_size,
+            rank=self.dist.rank,
+            shuffle=True,
+            seed=self.config.train.seed,
+        )
         base.set_epoch(self.epoch)
         sampler = _SkipSampler(base, self.step_in_epoch * self.config.train.batch_size)
         # A generator of our own keeps the worker seeds off the global RNG, so a resumed run
         # draws exactly what an uninterrupted one does.
         generator = torch.Generator().manual_seed(self.config.train.seed * 100003 + self.epoch)
-        return DataLoader(train_set, batch_size=self.config.train.batch_size,
-                          sampler=sampler, num_workers=self.options.workers,
-                          pin_memory=self.device.type == 'cuda', generator=generator,
-                          worker_init_fn=_background_worker)
+        return DataLoader(
+            train_set,
+            batch_size=self.config.train.batch_size,
+            sampler=sampler,
+            num_workers=self.options.workers,
+            pin_memory=self.device.type == 'cuda',
+            generator=generator,
+            worker_init_fn=_background_worker,
+        )
 
     def _stop_reason(self) -> str | None:
         """Why to stop now, or ``None``. The time budget counts only after this invocation's
@@ -794,8 +940,9 @@ class _Trainer:
         if self.dist.enabled:
             # Every rank must stop at the same step (and decay its learning rate alike), so rank
             # 0's clock and stop request decide for all.
-            flags = torch.tensor([float(spent), float(requested), elapsed],
-                                 dtype=torch.float64, device=self.device)
+            flags = torch.tensor(
+                [float(spent), float(requested), elapsed], dtype=torch.float64, device=self.device
+            )
             dist.broadcast(flags, src=0)
             spent, requested = bool(flags[0].item()), bool(flags[1].item())
             elapsed = float(flags[2].item())
@@ -854,10 +1001,16 @@ class _Trainer:
             rot_scale = self._rotation_scale()
             batch = scale_pair_rotations(batch_to_device(raw, self.device), rot_scale)
             cg_only = self.global_step < self.config.train.cg_first_steps
-            result = train_step(self.model, self.loss_fn, self.optimizer, batch, self.device,
-                                bf16=self.config.train.bf16,
-                                grad_clip=self.config.train.grad_clip,
-                                num_iters=0 if cg_only else None)
+            result = train_step(
+                self.model,
+                self.loss_fn,
+                self.optimizer,
+                batch,
+                self.device,
+                bf16=self.config.train.bf16,
+                grad_clip=self.config.train.grad_clip,
+                num_iters=0 if cg_only else None,
+            )
             self.global_step += 1
             self.step_in_epoch += 1
             self.steps_this_run += 1
@@ -869,11 +1022,18 @@ class _Trainer:
                 self.epoch_loss[1] += 1
             else:
                 LOG.warning('step %d: non-finite gradients, update skipped', self.global_step)
-            self._log_step(losses, {'lr': lr, 'points': int(batch['src'].shape[1]),
-                                    'rot_scale': rot_scale}, result,
-                           time.perf_counter() - start, data_time, bar)
-            if self.options.checkpoint_every > 0 \
-                    and self.global_step % self.options.checkpoint_every == 0:
+            self._log_step(
+                losses,
+                {'lr': lr, 'points': int(batch['src'].shape[1]), 'rot_scale': rot_scale},
+                result,
+                time.perf_counter() - start,
+                data_time,
+                bar,
+            )
+            if (
+                self.options.checkpoint_every > 0
+                and self.global_step % self.options.checkpoint_every == 0
+            ):
                 self._save(best=False)
             if self._stop_reason() is not None:
                 return
@@ -886,13 +1046,19 @@ class _Trainer:
         if not self.dist.enabled:
             return values
         names = sorted(values)
-        packed = torch.tensor([values[n] for n in names], dtype=torch.float64,
-                              device=self.device)
+        packed = torch.tensor([values[n] for n in names], dtype=torch.float64, device=self.device)
         dist.all_reduce(packed)
         return dict(zip(names, (packed / self.dist.world_size).tolist()))
 
-    def _log_step(self, losses: dict[str, float], state: dict[str, float], result: StepResult,
-                  step_time: float, data_time: float, bar: tqdm) -> None:
+    def _log_step(
+        self,
+        losses: dict[str, float],
+        state: dict[str, float],
+        result: StepResult,
+        step_time: float,
+        data_time: float,
+        bar: tqdm,
+    ) -> None:
         """One row of train_log.csv (and TensorBoard); ``state`` holds ``lr``, ``points`` and
         ``rot_scale`` of the step."""
         lr = state['lr']
@@ -900,14 +1066,27 @@ class _Trainer:
         if not self.dist.is_main:
             return
         mean = self.epoch_loss[0] / max(1, self.epoch_loss[1])
-        bar.set_postfix(epoch=self.epoch, loss=f'{losses["total"]:.4f}', mean=f'{mean:.4f}',
-                        lr=f'{lr:.2e}', refresh=False)
+        bar.set_postfix(
+            epoch=self.epoch,
+            loss=f'{losses["total"]:.4f}',
+            mean=f'{mean:.4f}',
+            lr=f'{lr:.2e}',
+            refresh=False,
+        )
         assert self.train_log is not None
-        self.train_log.write({'global_step': self.global_step, 'epoch': self.epoch, **state,
-                              **losses,
-                              'grad_norm': result.grad_norm, 'skipped': int(result.skipped),
-                              'step_time_s': step_time, 'data_time_s': data_time,
-                              **{f'{name}_s': value for name, value in result.times_s.items()}})
+        self.train_log.write(
+            {
+                'global_step': self.global_step,
+                'epoch': self.epoch,
+                **state,
+                **losses,
+                'grad_norm': result.grad_norm,
+                'skipped': int(result.skipped),
+                'step_time_s': step_time,
+                'data_time_s': data_time,
+                **{f'{name}_s': value for name, value in result.times_s.items()},
+            }
+        )
         if self.tb is not None:
             for name, value in losses.items():
                 self.tb.add_scalar(f'train/loss_{name}', value, self.global_step)
@@ -918,10 +1097,14 @@ class _Trainer:
         """The paper's metrics of ``model`` on the validation pairs; every rank takes part, all
         get them."""
         assert self.val_set is not None
-        loader = DataLoader(self.val_set, batch_size=self.config.train.batch_size,
-                            shuffle=False, num_workers=self.options.workers,
-                            generator=torch.Generator().manual_seed(VALIDATION_SEED),
-                            worker_init_fn=_background_worker)
+        loader = DataLoader(
+            self.val_set,
+            batch_size=self.config.train.batch_size,
+            shuffle=False,
+            num_workers=self.options.workers,
+            generator=torch.Generator().manual_seed(VALIDATION_SEED),
+            worker_init_fn=_background_worker,
+        )
         local = predict(model, loader, self.device, bf16=self.config.train.bf16)
         self.model.train()
         if self.dist.enabled:
@@ -934,8 +1117,9 @@ class _Trainer:
         metrics = self._validate(self.raw_model) if self.val_set is not None else {}
         ema_metrics: dict[str, float] = {}
         if self.val_set is not None and self.ema is not None:
-            ema_metrics = {f'ema_{name}': value
-                           for name, value in self._validate(self.ema.model()).items()}
+            ema_metrics = {
+                f'ema_{name}': value for name, value in self._validate(self.ema.model()).items()
+            }
         train_loss = self.epoch_loss[0] / max(1, self.epoch_loss[1])
         lr = float(self.optimizer.param_groups[0]['lr'])
         finished = self.epoch
@@ -948,8 +1132,14 @@ class _Trainer:
             self.best_error_r = metrics['error_r_mean']
         self.last_val = metrics
         if self.dist.is_main:
-            row = {'epoch': finished, 'global_step': self.global_step,
-                   'train_loss': train_loss, 'lr': lr, **metrics, **ema_metrics}
+            row = {
+                'epoch': finished,
+                'global_step': self.global_step,
+                'train_loss': train_loss,
+                'lr': lr,
+                **metrics,
+                **ema_metrics,
+            }
             assert self.val_log is not None
             self.val_log.write(row)
             self.val_log.flush()
@@ -958,19 +1148,30 @@ class _Trainer:
                 for name, value in {**metrics, **ema_metrics}.items():
                     self.tb.add_scalar(f'val/{name}', value, self.global_step)
             if metrics:
-                LOG.info('epoch %d: loss %.4f, val Error(R) %.3f deg (median %.3f), Error(t) '
-                         '%.4f, recall@5deg %.3f, overlap precision CG %.3f%s', finished,
-                         train_loss, metrics['error_r_mean'], metrics['error_r_median'],
-                         metrics['error_t_mean'], metrics['recall_5deg'],
-                         metrics['overlap_precision_cg'], ' (best)' if improved else '')
+                LOG.info(
+                    'epoch %d: loss %.4f, val Error(R) %.3f deg (median %.3f), Error(t) '
+                    '%.4f, recall@5deg %.3f, overlap precision CG %.3f%s',
+                    finished,
+                    train_loss,
+                    metrics['error_r_mean'],
+                    metrics['error_r_median'],
+                    metrics['error_t_mean'],
+                    metrics['recall_5deg'],
+                    metrics['overlap_precision_cg'],
+                    ' (best)' if improved else '',
+                )
             else:
                 LOG.info('epoch %d: loss %.4f', finished, train_loss)
             if ema_metrics:
-                LOG.info('epoch %d: moving average of the weights: val Error(R) %.3f deg '
-                         '(median %.3f), Error(t) %.4f, overlap precision CG %.3f', finished,
-                         ema_metrics['ema_error_r_mean'], ema_metrics['ema_error_r_median'],
-                         ema_metrics['ema_error_t_mean'],
-                         ema_metrics['ema_overlap_precision_cg'])
+                LOG.info(
+                    'epoch %d: moving average of the weights: val Error(R) %.3f deg '
+                    '(median %.3f), Error(t) %.4f, overlap precision CG %.3f',
+                    finished,
+                    ema_metrics['ema_error_r_mean'],
+                    ema_metrics['ema_error_r_median'],
+                    ema_metrics['ema_error_t_mean'],
+                    ema_metrics['ema_overlap_precision_cg'],
+                )
         self._save(best=improved)
 
     def _save(self, best: bool) -> None:
@@ -1003,11 +1204,19 @@ class _Trainer:
         if best:
             save_checkpoint(self.best_path, self.raw_model, extra)
         if self.ema is not None:
-            save_checkpoint(self.run_dir / EMA_NAME, self.ema.model(),
-                            {'kind': WEIGHTS_KIND, 'config': extra['config'],
-                             'epoch': self.epoch, 'global_step': self.global_step,
-                             'ema_decay': self.ema.decay, 'ema_updates': self.ema.updates,
-                             'source': str(self.last_path)})
+            save_checkpoint(
+                self.run_dir / EMA_NAME,
+                self.ema.model(),
+                {
+                    'kind': WEIGHTS_KIND,
+                    'config': extra['config'],
+                    'epoch': self.epoch,
+                    'global_step': self.global_step,
+                    'ema_decay': self.ema.decay,
+                    'ema_updates': self.ema.updates,
+                    'source': str(self.last_path),
+                },
+            )
         for log in (self.train_log, self.val_log):
             if log is not None:
                 log.flush()
@@ -1020,9 +1229,18 @@ class _Trainer:
         show = self.dist.is_main and self.options.progress
         bar_context = logging_redirect_tqdm() if show else contextlib.nullcontext()
         try:
-            with bar_context, tqdm(total=total, initial=min(self.global_step, total),
-                                   unit='step', desc='train', disable=not show,
-                                   dynamic_ncols=True, mininterval=1.0) as bar:
+            with (
+                bar_context,
+                tqdm(
+                    total=total,
+                    initial=min(self.global_step, total),
+                    unit='step',
+                    desc='train',
+                    disable=not show,
+                    dynamic_ncols=True,
+                    mininterval=1.0,
+                ) as bar,
+            ):
                 while (reason := self._stop_reason()) is None:
                     self._train_epoch(bar)
                     if self.step_in_epoch >= self.steps_per_epoch:
@@ -1036,23 +1254,36 @@ class _Trainer:
             digests = [None] * self.dist.world_size  # type: ignore[list-item]
             dist.all_gather_object(digests, weights_digest(self.raw_model))
         summary = TrainSummary(
-            stop_reason=reason, global_step=self.global_step, epoch=self.epoch,
-            best_error_r=self.best_error_r, last_val=self.last_val,
-            world_size=self.dist.world_size, rank_weight_digests=list(digests),
+            stop_reason=reason,
+            global_step=self.global_step,
+            epoch=self.epoch,
+            best_error_r=self.best_error_r,
+            last_val=self.last_val,
+            world_size=self.dist.world_size,
+            rank_weight_digests=list(digests),
             last_checkpoint=self.last_path,
-            best_checkpoint=self.best_path if self.best_path.is_file() else None)
+            best_checkpoint=self.best_path if self.best_path.is_file() else None,
+        )
         if self.dist.is_main:
             if len(set(digests)) > 1:
                 LOG.error('the ranks ended with different weights: %s', digests)
             record = dataclasses.asdict(summary)
-            record.update(last_checkpoint=str(summary.last_checkpoint),
-                          best_checkpoint=str(summary.best_checkpoint or ''),
-                          best_error_r=(summary.best_error_r
-                                        if math.isfinite(summary.best_error_r) else None),
-                          elapsed_s=time.monotonic() - self.start_time)
+            record.update(
+                last_checkpoint=str(summary.last_checkpoint),
+                best_checkpoint=str(summary.best_checkpoint or ''),
+                best_error_r=(
+                    summary.best_error_r if math.isfinite(summary.best_error_r) else None
+                ),
+                elapsed_s=time.monotonic() - self.start_time,
+            )
             _write_text_atomic(self.run_dir / 'summary.json', json.dumps(record, indent=2))
-            LOG.info('stopped (%s) at epoch %d, global step %d; best val Error(R) %.3f deg',
-                     reason, self.epoch, self.global_step, self.best_error_r)
+            LOG.info(
+                'stopped (%s) at epoch %d, global step %d; best val Error(R) %.3f deg',
+                reason,
+                self.epoch,
+                self.global_step,
+                self.best_error_r,
+            )
         return summary
 
 
@@ -1069,8 +1300,9 @@ def final_decay_factor(progress: float, fraction: float) -> float:
     return max(0.0, (1.0 - progress) / fraction)
 
 
-def train(config: ExperimentConfig, options: RunOptions,
-          stop: threading.Event | None = None) -> TrainSummary:
+def train(
+    config: ExperimentConfig, options: RunOptions, stop: threading.Event | None = None
+) -> TrainSummary:
     """Train (or resume) a run; under torchrun every rank calls this.
 
     Args:
@@ -1104,8 +1336,9 @@ def train(config: ExperimentConfig, options: RunOptions,
             dist.destroy_process_group()
 
 
-def export_weights(checkpoint: str | os.PathLike[str], destination: str | os.PathLike[str],
-                   half: bool = True) -> Path:
+def export_weights(
+    checkpoint: str | os.PathLike[str], destination: str | os.PathLike[str], half: bool = True
+) -> Path:
     """Weights-only copy of a training checkpoint (no optimiser or RNG state), e.g. to package.
 
     The config, epoch, global step and validation metrics are kept in ``extra``.
@@ -1121,14 +1354,20 @@ def export_weights(checkpoint: str | os.PathLike[str], destination: str | os.Pat
     state, model_config, extra = load_checkpoint(checkpoint)
     model = ROPNet(model_config)
     model.load_state_dict(state)
-    kept = {key: extra[key] for key in ('config', 'epoch', 'global_step', 'best_error_r', 'val')
-            if key in extra}
+    kept = {
+        key: extra[key]
+        for key in ('config', 'epoch', 'global_step', 'best_error_r', 'val')
+        if key in extra
+    }
     kept.update(kind=WEIGHTS_KIND, source=str(checkpoint))
     return save_checkpoint(destination, model, kept, half=half)
 
 
-def average_weights(checkpoints: Sequence[str | os.PathLike[str]],
-                    destination: str | os.PathLike[str], half: bool = True) -> Path:
+def average_weights(
+    checkpoints: Sequence[str | os.PathLike[str]],
+    destination: str | os.PathLike[str],
+    half: bool = True,
+) -> Path:
     """Weights-only checkpoint whose weights are the uniform mean of ``checkpoints``' (a soup).
 
     Meant for runs that share one ancestor (fine-tuning cycles ``--init-from`` the same weights),
@@ -1150,75 +1389,139 @@ def average_weights(checkpoints: Sequence[str | os.PathLike[str]],
     models = [load_model(path) for path in checkpoints]
     for path, other in zip(checkpoints[1:], models[1:]):
         if other.config != models[0].config:
-            raise CheckpointError(f'{path} has another model config than {checkpoints[0]}; '
-                                  'only checkpoints of one architecture can be averaged')
+            raise CheckpointError(
+                f'{path} has another model config than {checkpoints[0]}; '
+                'only checkpoints of one architecture can be averaged'
+            )
     states = [m.state_dict() for m in models]
     model = models[0]
-    model.load_state_dict({k: sum(s[k] for s in states) / len(states)
-                           if v.is_floating_point() else v for k, v in states[0].items()})
-    extra = {'kind': WEIGHTS_KIND, 'source': ', '.join(str(p) for p in checkpoints),
-             'averaged': len(checkpoints)}
+    model.load_state_dict(
+        {
+            k: sum(s[k] for s in states) / len(states) if v.is_floating_point() else v
+            for k, v in states[0].items()
+        }
+    )
+    extra = {
+        'kind': WEIGHTS_KIND,
+        'source': ', '.join(str(p) for p in checkpoints),
+        'averaged': len(checkpoints),
+    }
     return save_checkpoint(destination, model, extra, half=half)
 
 
 # -- command line -----------------------------------------------------------------------------
 
+
 def build_parser() -> argparse.ArgumentParser:
     """Arguments of ``ropnet-train``."""
     parser = argparse.ArgumentParser(
         prog='ropnet-train',
-        description='Train ROPNet (paper defaults). Resumable; data-parallel under torchrun.')
-    parser.add_argument('--data', type=Path, default=None,
-                        help='dataset root in the ModelNet40 HDF5 layout (default: the procedural '
-                             'dataset, generated if missing)')
-    parser.add_argument('--run-dir', type=Path, required=True,
-                        help='folder of checkpoints (last.pt, best.pt) and logs')
-    parser.add_argument('--config', type=Path, default=None,
-                        help='YAML with model/loss/pairs/train sections overriding the defaults')
+        description='Train ROPNet (paper defaults). Resumable; data-parallel under torchrun.',
+    )
+    parser.add_argument(
+        '--data',
+        type=Path,
+        default=None,
+        help='dataset root in the ModelNet40 HDF5 layout (default: the procedural '
+        'dataset, generated if missing)',
+    )
+    parser.add_argument(
+        '--run-dir',
+        type=Path,
+        required=True,
+        help='folder of checkpoints (last.pt, best.pt) and logs',
+    )
+    parser.add_argument(
+        '--config',
+        type=Path,
+        default=None,
+        help='YAML with model/loss/pairs/train sections overriding the defaults',
+    )
     parser.add_argument('--epochs', type=int, default=None, help='train.epochs (paper: 600)')
     parser.add_argument('--batch-size', type=int, default=None, help='train.batch_size (8)')
     parser.add_argument('--lr', type=float, default=None, help='train.lr (1e-4)')
     parser.add_argument('--seed', type=int, default=None, help='train.seed')
-    parser.add_argument('--bf16', action=argparse.BooleanOptionalAction, default=None,
-                        help='bfloat16 autocast for forward and loss (train.bf16)')
+    parser.add_argument(
+        '--bf16',
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help='bfloat16 autocast for forward and loss (train.bf16)',
+    )
     parser.add_argument('--device', default='auto', help='auto, cpu, cuda or cuda:N')
     cpus = os.cpu_count() or 1
-    parser.add_argument('--workers', type=int, default=0 if cpus <= 2 else min(4, cpus - 1),
-                        help='DataLoader worker processes per rank (default: 0 on a CPU with '
-                             'at most 2 cores, where a worker slows the step more than pair '
-                             'generation costs in-process, else min(4, cores - 1))')
-    parser.add_argument('--max-steps', type=int, default=None,
-                        help='stop after this many optimiser steps in total')
-    parser.add_argument('--time-budget-min', type=float, default=None,
-                        help='stop cleanly, checkpoint written, after this many minutes')
-    parser.add_argument('--val-pairs', type=int, default=256,
-                        help='validation pairs per epoch (0: no validation)')
-    parser.add_argument('--checkpoint-every', type=int, default=200,
-                        help='write last.pt every N steps (0: only at epoch ends)')
-    parser.add_argument('--num-points', type=int, default=None,
-                        help='points per training cloud (overrides pairs.num_points for '
-                             'training only, e.g. fewer points early)')
-    parser.add_argument('--train-categories', choices=('unseen_train', 'all'),
-                        default='unseen_train',
-                        help='train on the categories not held out (paper: the first 20) or on '
-                             'all')
-    parser.add_argument('--resume', action='store_true',
-                        help='continue from RUN_DIR/last.pt if it exists')
-    parser.add_argument('--init-from', type=Path, default=None, metavar='CKPT',
-                        help='start a new run from these weights (fresh optimiser/schedule)')
-    parser.add_argument('--init-partial', action='store_true',
-                        help='with --init-from: copy only the tensors whose name and shape '
-                             'match (the checkpoint may be of another width)')
+    parser.add_argument(
+        '--workers',
+        type=int,
+        default=0 if cpus <= 2 else min(4, cpus - 1),
+        help='DataLoader worker processes per rank (default: 0 on a CPU with '
+        'at most 2 cores, where a worker slows the step more than pair '
+        'generation costs in-process, else min(4, cores - 1))',
+    )
+    parser.add_argument(
+        '--max-steps', type=int, default=None, help='stop after this many optimiser steps in total'
+    )
+    parser.add_argument(
+        '--time-budget-min',
+        type=float,
+        default=None,
+        help='stop cleanly, checkpoint written, after this many minutes',
+    )
+    parser.add_argument(
+        '--val-pairs', type=int, default=256, help='validation pairs per epoch (0: no validation)'
+    )
+    parser.add_argument(
+        '--checkpoint-every',
+        type=int,
+        default=200,
+        help='write last.pt every N steps (0: only at epoch ends)',
+    )
+    parser.add_argument(
+        '--num-points',
+        type=int,
+        default=None,
+        help='points per training cloud (overrides pairs.num_points for '
+        'training only, e.g. fewer points early)',
+    )
+    parser.add_argument(
+        '--train-categories',
+        choices=('unseen_train', 'all'),
+        default='unseen_train',
+        help='train on the categories not held out (paper: the first 20) or on all',
+    )
+    parser.add_argument(
+        '--resume', action='store_true', help='continue from RUN_DIR/last.pt if it exists'
+    )
+    parser.add_argument(
+        '--init-from',
+        type=Path,
+        default=None,
+        metavar='CKPT',
+        help='start a new run from these weights (fresh optimiser/schedule)',
+    )
+    parser.add_argument(
+        '--init-partial',
+        action='store_true',
+        help='with --init-from: copy only the tensors whose name and shape '
+        'match (the checkpoint may be of another width)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--no-tensorboard', action='store_true', help='no TensorBoard logs')
-    parser.add_argument('--compile', action=argparse.BooleanOptionalAction, default=True,
-                        help='torch.compile the CG module and the transformer (about 1.4x '
-                             'faster steps on a CPU after a one-off compilation of about a '
-                             'minute; skipped with a warning when no C++ compiler is found)')
-    parser.add_argument('--prefetch', action=argparse.BooleanOptionalAction, default=False,
-                        help='make the next batch in a background thread during the step (the '
-                             'same batches either way); for CPUs with idle cores: on 2 busy '
-                             'cores it cost 14 ms more per step than it hid')
+    parser.add_argument(
+        '--compile',
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help='torch.compile the CG module and the transformer (about 1.4x '
+        'faster steps on a CPU after a one-off compilation of about a '
+        'minute; skipped with a warning when no C++ compiler is found)',
+    )
+    parser.add_argument(
+        '--prefetch',
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help='make the next batch in a background thread during the step (the '
+        'same batches either way); for CPUs with idle cores: on 2 busy '
+        'cores it cost 14 ms more per step than it hid',
+    )
     parser.add_argument('--log-level', default='INFO', help='logging level')
     return parser
 
@@ -1244,8 +1547,13 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             base = merge_config(base, stored)
     if args.config is not None:
         base = merge_config(base, load_yaml_overrides(args.config))
-    flags = {'epochs': args.epochs, 'batch_size': args.batch_size, 'lr': args.lr,
-             'seed': args.seed, 'bf16': args.bf16}
+    flags = {
+        'epochs': args.epochs,
+        'batch_size': args.batch_size,
+        'lr': args.lr,
+        'seed': args.seed,
+        'bf16': args.bf16,
+    }
     return merge_config(base, {'train': {k: v for k, v in flags.items() if v is not None}})
 
 
@@ -1263,8 +1571,9 @@ class SignalStop:
         signum: the first signal received, or ``None``.
     """
 
-    def __init__(self, signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
-                 ) -> None:
+    def __init__(
+        self, signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
+    ) -> None:
         self.signals = signals
         self.event = threading.Event()
         self.signum: int | None = None
@@ -1275,8 +1584,11 @@ class SignalStop:
             raise KeyboardInterrupt
         self.signum = signum
         self.event.set()
-        LOG.warning('%s: stopping after the step in progress and writing last.pt (--resume '
-                    'continues); send it again to abort at once', signal.Signals(signum).name)
+        LOG.warning(
+            '%s: stopping after the step in progress and writing last.pt (--resume '
+            'continues); send it again to abort at once',
+            signal.Signals(signum).name,
+        )
 
     def __enter__(self) -> Self:
         if threading.current_thread() is threading.main_thread():
@@ -1296,10 +1608,14 @@ def main(argv: list[str] | None = None) -> int:
     after a stop by Ctrl-C or SIGTERM, as a shell reports a job the signal ended)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
-                        format='%(asctime)s %(levelname)s %(name)s: %(message)s')
-    for name, value in (('--workers', args.workers), ('--val-pairs', args.val_pairs),
-                        ('--checkpoint-every', args.checkpoint_every)):
+    logging.basicConfig(
+        level=args.log_level.upper(), format='%(asctime)s %(levelname)s %(name)s: %(message)s'
+    )
+    for name, value in (
+        ('--workers', args.workers),
+        ('--val-pairs', args.val_pairs),
+        ('--checkpoint-every', args.checkpoint_every),
+    ):
         if value < 0:
             parser.error(f'{name} must be >= 0')
     if args.num_points is not None and args.num_points < 1:
@@ -1307,21 +1623,34 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         options = RunOptions(
-            run_dir=args.run_dir, data_dir=args.data, device=args.device, workers=args.workers,
-            max_steps=args.max_steps, time_budget_min=args.time_budget_min,
-            val_pairs=args.val_pairs, resume=args.resume, init_from=args.init_from,
+            run_dir=args.run_dir,
+            data_dir=args.data,
+            device=args.device,
+            workers=args.workers,
+            max_steps=args.max_steps,
+            time_budget_min=args.time_budget_min,
+            val_pairs=args.val_pairs,
+            resume=args.resume,
+            init_from=args.init_from,
             init_partial=args.init_partial,
-            checkpoint_every=args.checkpoint_every, num_points=args.num_points,
-            train_categories=args.train_categories, progress=not args.no_progress,
-            tensorboard=not args.no_tensorboard, compile=args.compile, prefetch=args.prefetch)
+            checkpoint_every=args.checkpoint_every,
+            num_points=args.num_points,
+            train_categories=args.train_categories,
+            progress=not args.no_progress,
+            tensorboard=not args.no_tensorboard,
+            compile=args.compile,
+            prefetch=args.prefetch,
+        )
         with SignalStop() as stopper:
             summary = train(config, options, stopper.event)
     except RopnetError as err:
         print(f'ropnet-train: error: {err}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f'ropnet-train: aborted; {args.run_dir / "last.pt"} holds the last checkpoint '
-              'written', file=sys.stderr)
+        print(
+            f'ropnet-train: aborted; {args.run_dir / "last.pt"} holds the last checkpoint written',
+            file=sys.stderr,
+        )
         return 128 + signal.SIGINT
     if len(set(summary.rank_weight_digests)) != 1:
         return 1

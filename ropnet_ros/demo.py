@@ -61,13 +61,16 @@ DEFAULT_FAMILY = 'airplane'
 SIMULATION_DIR = 'simulation'
 REPLAY_DIR = 'replay'
 MAX_FOLDER_SUFFIX = 10_000
-TABLE_HEADER = (f'{"frame":>5}  {"time (s)":>8}  {"status":<9}  {"fitness":>7}  '
-                f'{"RPE t (mm)":>10}  {"RPE R (deg)":>11}  {"latency (ms)":>12}')
+TABLE_HEADER = (
+    f'{"frame":>5}  {"time (s)":>8}  {"status":<9}  {"fitness":>7}  '
+    f'{"RPE t (mm)":>10}  {"RPE R (deg)":>11}  {"latency (ms)":>12}'
+)
 
 
 # ---------------------------------------------------------------------------------------------
 # Checkpoint and output folder
 # ---------------------------------------------------------------------------------------------
+
 
 def resolve_checkpoint(path: str | Path | None) -> Path:
     """The checkpoint to use: ``path``, or the packaged default when None.
@@ -83,7 +86,8 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
         raise CheckpointError(
             f'no trained checkpoint is packaged yet: {default} does not exist. Train one '
             '(ropnet-train, see the README) and export it there, or pass --checkpoint PATH '
-            "(e.g. a training run's best.pt)")
+            "(e.g. a training run's best.pt)"
+        )
     return default
 
 
@@ -98,8 +102,7 @@ def fresh_output_dir(requested: str | Path) -> Path:
     """
     requested = Path(requested)
     for suffix in range(1, MAX_FOLDER_SUFFIX + 1):
-        candidate = requested if suffix == 1 else requested.with_name(
-            f'{requested.name}_{suffix}')
+        candidate = requested if suffix == 1 else requested.with_name(f'{requested.name}_{suffix}')
         try:
             candidate.mkdir(parents=True)
         except FileExistsError:
@@ -107,13 +110,16 @@ def fresh_output_dir(requested: str | Path) -> Path:
         except OSError as err:
             raise DatasetError(f'cannot create the output folder {candidate}: {err}') from err
         return candidate
-    raise DatasetError(f'{requested} and {MAX_FOLDER_SUFFIX - 1} numbered folders beside it '
-                       'exist; pass another --output')
+    raise DatasetError(
+        f'{requested} and {MAX_FOLDER_SUFFIX - 1} numbered folders beside it '
+        'exist; pass another --output'
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Sequence mode
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class FrameRow:
@@ -141,14 +147,17 @@ class FrameRow:
 
     def format(self) -> str:
         """The row aligned under :data:`TABLE_HEADER`."""
+
         def number(value: float | None, scale: float, digits: int, width: int) -> str:
             return f'{"-":>{width}}' if value is None else f'{value * scale:>{width}.{digits}f}'
 
-        return (f'{self.index:>5}  {self.time_s:>8.3f}  {self.status:<9}  '
-                f'{number(self.fitness, 1.0, 3, 7)}  '
-                f'{number(self.rpe_translation_m, 1e3, 2, 10)}  '
-                f'{number(self.rpe_rotation_deg, 1.0, 3, 11)}  '
-                f'{number(self.latency_s, 1e3, 1, 12)}')
+        return (
+            f'{self.index:>5}  {self.time_s:>8.3f}  {self.status:<9}  '
+            f'{number(self.fitness, 1.0, 3, 7)}  '
+            f'{number(self.rpe_translation_m, 1e3, 2, 10)}  '
+            f'{number(self.rpe_rotation_deg, 1.0, 3, 11)}  '
+            f'{number(self.latency_s, 1e3, 1, 12)}'
+        )
 
 
 class _FrameTable:
@@ -173,24 +182,31 @@ class _FrameTable:
             if self._previous is not None and frame.stamp_ns > self._previous[0]:
                 rpe_t, rpe_r = self._relative_error(frame.stamp_ns, result.T_odom_current)
             self._previous = (frame.stamp_ns, result.T_odom_current)
-        row = FrameRow(index=frame.index, time_s=(frame.stamp_ns - self._first_stamp_ns) * 1e-9,
-                       status=frame.status, fitness=fitness, rpe_translation_m=rpe_t,
-                       rpe_rotation_deg=rpe_r, latency_s=frame.latency_s)
+        row = FrameRow(
+            index=frame.index,
+            time_s=(frame.stamp_ns - self._first_stamp_ns) * 1e-9,
+            status=frame.status,
+            fitness=fitness,
+            rpe_translation_m=rpe_t,
+            rpe_rotation_deg=rpe_r,
+            latency_s=frame.latency_s,
+        )
         self.rows.append(row)
         print(row.format(), file=self.stream, flush=True)
 
-    def _relative_error(self, stamp_ns: int, pose: np.ndarray
-                        ) -> tuple[float | None, float | None]:
+    def _relative_error(
+        self, stamp_ns: int, pose: np.ndarray
+    ) -> tuple[float | None, float | None]:
         """RPE of the motion since the previous tracked frame, as ``ropnet-replay`` measures it
         over the whole trajectory."""
         previous_stamp, previous_pose = self._previous
-        estimate = Trajectory(np.array([previous_stamp, stamp_ns], dtype=np.int64),
-                              np.stack([previous_pose, pose]))
+        estimate = Trajectory(
+            np.array([previous_stamp, stamp_ns], dtype=np.int64), np.stack([previous_pose, pose])
+        )
         index_estimate, index_truth = associate(estimate, self.truth)
         if len(index_estimate) < 2:
             return None, None
-        rpe = relative_pose_error(estimate.subset(index_estimate),
-                                  self.truth.subset(index_truth))
+        rpe = relative_pose_error(estimate.subset(index_estimate), self.truth.subset(index_truth))
         return float(rpe.translation_errors_m[0]), float(rpe.rotation_errors_deg[0])
 
 
@@ -211,9 +227,16 @@ class SequenceDemo:
     rows: list[FrameRow] = field(default_factory=list)
 
 
-def sequence_demo(output: str | Path, checkpoint: str | Path, *, scene: str = 'turntable',
-                  num_frames: int = DEFAULT_FRAMES, seed: int = 0, device: str = 'cpu',
-                  stream: TextIO | None = None) -> SequenceDemo:
+def sequence_demo(
+    output: str | Path,
+    checkpoint: str | Path,
+    *,
+    scene: str = 'turntable',
+    num_frames: int = DEFAULT_FRAMES,
+    seed: int = 0,
+    device: str = 'cpu',
+    stream: TextIO | None = None,
+) -> SequenceDemo:
     """Simulate ``num_frames`` of ``scene`` into ``OUT/simulation`` and replay them through the
     node's tracking into ``OUT/replay``, printing the per-frame table to ``stream``.
 
@@ -242,15 +265,25 @@ def sequence_demo(output: str | Path, checkpoint: str | Path, *, scene: str = 't
     output = fresh_output_dir(requested)
     if output != requested:
         print(f'{requested} exists; writing to {output} instead', file=stream)
-    print(f"simulating {num_frames} {scene} frames (seed {seed}) into {output}, replaying them "
-          "through register_node's tracking", file=stream, flush=True)
-    simulation = write_simulation(output / SIMULATION_DIR, scene=scene, num_frames=num_frames,
-                                  seed=seed)
+    print(
+        f'simulating {num_frames} {scene} frames (seed {seed}) into {output}, replaying them '
+        "through register_node's tracking",
+        file=stream,
+        flush=True,
+    )
+    simulation = write_simulation(
+        output / SIMULATION_DIR, scene=scene, num_frames=num_frames, seed=seed
+    )
     table = _FrameTable(read_tum(simulation.tum_path), stream)
-    summary = replay(simulation.bag_path, output / REPLAY_DIR, registrar,
-                     parameters=parameters, ground_truth=simulation.tum_path, on_frame=table)
-    return SequenceDemo(output=output, simulation=simulation, summary=summary,
-                        rows=table.rows)
+    summary = replay(
+        simulation.bag_path,
+        output / REPLAY_DIR,
+        registrar,
+        parameters=parameters,
+        ground_truth=simulation.tum_path,
+        on_frame=table,
+    )
+    return SequenceDemo(output=output, simulation=simulation, summary=summary, rows=table.rows)
 
 
 def _stat(truth: dict[str, Any], key: str, name: str) -> float | None:
@@ -262,26 +295,37 @@ def format_sequence_summary(demo: SequenceDemo) -> str:
     """The summary printed after the table: counts, ATE, RPE, speed and the files written."""
     summary = demo.summary
     truth = summary.ground_truth or {}
-    lines = [(f'{summary.frames} frames: {summary.registered} registered, {summary.invalid} '
-              f'invalid, {summary.resets} resets, {summary.refused} refused')]
+    lines = [
+        (
+            f'{summary.frames} frames: {summary.registered} registered, {summary.invalid} '
+            f'invalid, {summary.resets} resets, {summary.refused} refused'
+        )
+    ]
     ate = _stat(truth, 'ate_m', 'rmse')
     rpe_t = _stat(truth, 'rpe_translation_m', 'rmse')
     rpe_r = _stat(truth, 'rpe_rotation_deg', 'rmse')
     if ate is not None:
-        lines.append(f'ATE rmse {ate * 1e3:.2f} mm (SE(3)-aligned, {truth["matched_frames"]} '
-                     f'frames); RPE rmse {rpe_t * 1e3:.2f} mm / {rpe_r:.3f} deg per frame')
+        lines.append(
+            f'ATE rmse {ate * 1e3:.2f} mm (SE(3)-aligned, {truth["matched_frames"]} '
+            f'frames); RPE rmse {rpe_t * 1e3:.2f} mm / {rpe_r:.3f} deg per frame'
+        )
     else:
         lines.append(f'no trajectory error: {truth.get("note", "no ground truth matched")}')
     speed = summary.frames_per_s
     median = summary.latency_s.get('median')
     lines.append(f'speed {speed:.2f} frames/s' if speed is not None else 'speed: no frames')
     if median is not None:
-        lines[-1] += (f', latency median {median * 1e3:.1f} ms, '
-                      f'p95 {summary.latency_s["p95"] * 1e3:.1f} ms')
+        lines[-1] += (
+            f', latency median {median * 1e3:.1f} ms, p95 {summary.latency_s["p95"] * 1e3:.1f} ms'
+        )
     lines.append(f'written to {demo.output}/:')
     files = {'input bag': demo.simulation.bag_path, 'ground truth': demo.simulation.tum_path}
-    files.update({('output bag' if name == 'bag' else name.replace('_', ' ')): Path(path)
-                  for name, path in summary.files.items()})
+    files.update(
+        {
+            ('output bag' if name == 'bag' else name.replace('_', ' ')): Path(path)
+            for name, path in summary.files.items()
+        }
+    )
     width = max(len(name) for name in files)
     lines.extend(f'  {name:<{width}}  {path}' for name, path in files.items())
     return '\n'.join(lines)
@@ -290,6 +334,7 @@ def format_sequence_summary(demo: SequenceDemo) -> str:
 # ---------------------------------------------------------------------------------------------
 # Pair mode
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PairDemo:
@@ -322,8 +367,9 @@ class PairDemo:
     seconds: float
 
 
-def pair_demo(checkpoint: str | Path, *, family: str = DEFAULT_FAMILY, seed: int = 0,
-              device: str = 'cpu') -> PairDemo:
+def pair_demo(
+    checkpoint: str | Path, *, family: str = DEFAULT_FAMILY, seed: int = 0, device: str = 'cpu'
+) -> PairDemo:
     """Register one procedural sample pair (paper test-time protocol) with the network alone.
 
     Args:
@@ -346,8 +392,7 @@ def pair_demo(checkpoint: str | Path, *, family: str = DEFAULT_FAMILY, seed: int
 
     model = load_model(checkpoint, device=device)
     points, normals = generate_shape(family, seed)
-    pair = make_pair(points, normals, PairConfig(), np.random.default_rng([seed, 1]),
-                     train=False)
+    pair = make_pair(points, normals, PairConfig(), np.random.default_rng([seed, 1]), train=False)
     target_device = next(model.parameters()).device
     src = torch.from_numpy(pair.src)[None].to(target_device)
     tgt = torch.from_numpy(pair.tgt)[None].to(target_device)
@@ -358,11 +403,19 @@ def pair_demo(checkpoint: str | Path, *, family: str = DEFAULT_FAMILY, seed: int
     T_pred = out.T_target_source[0].double().cpu()
     T_gt = torch.from_numpy(pair.T_gt).double()
     errors = registration_errors(T_pred[None], T_gt[None])
-    return PairDemo(family=family, seed=seed, num_source=len(pair.src), num_target=len(pair.tgt),
-                    T_pred=T_pred.numpy(), T_gt=T_gt.numpy(),
-                    error_r_deg=float(errors.error_r_deg[0]), error_t=float(errors.error_t[0]),
-                    mae_r_deg=float(errors.mae_r_deg[0]), mae_t=float(errors.mae_t[0]),
-                    seconds=seconds)
+    return PairDemo(
+        family=family,
+        seed=seed,
+        num_source=len(pair.src),
+        num_target=len(pair.tgt),
+        T_pred=T_pred.numpy(),
+        T_gt=T_gt.numpy(),
+        error_r_deg=float(errors.error_r_deg[0]),
+        error_t=float(errors.error_t[0]),
+        mae_r_deg=float(errors.mae_r_deg[0]),
+        mae_t=float(errors.mae_t[0]),
+        seconds=seconds,
+    )
 
 
 def _matrix_lines(T: np.ndarray) -> list[str]:
@@ -378,23 +431,35 @@ def _euler_xyz_deg(T: np.ndarray) -> str:
 
 def format_pair(demo: PairDemo) -> str:
     """The transforms and the errors of a :class:`PairDemo`, as printed."""
-    header = (f'sample pair: procedural {demo.family!r}, seed {demo.seed}, {demo.num_source} '
-              f'source and {demo.num_target} target points (unit sphere, paper test protocol '
-              'with noise)')
-    lines = [header, 'recovered T_target_source (network only):', *_matrix_lines(demo.T_pred),
-             'ground truth T_target_source:', *_matrix_lines(demo.T_gt)]
+    header = (
+        f'sample pair: procedural {demo.family!r}, seed {demo.seed}, {demo.num_source} '
+        f'source and {demo.num_target} target points (unit sphere, paper test protocol '
+        'with noise)'
+    )
+    lines = [
+        header,
+        'recovered T_target_source (network only):',
+        *_matrix_lines(demo.T_pred),
+        'ground truth T_target_source:',
+        *_matrix_lines(demo.T_gt),
+    ]
     for name, T in (('recovered', demo.T_pred), ('ground truth', demo.T_gt)):
-        lines.append(f'{name:>12}: euler xyz ({_euler_xyz_deg(T)}) deg, translation '
-                     f'({", ".join(f"{v:+.4f}" for v in T[:3, 3])})')
-    lines.append(f'Error(R) {demo.error_r_deg:.3f} deg, Error(t) {demo.error_t:.5f}, '
-                 f'MAE(R) {demo.mae_r_deg:.3f} deg, MAE(t) {demo.mae_t:.5f} '
-                 f'({demo.seconds * 1e3:.0f} ms)')
+        lines.append(
+            f'{name:>12}: euler xyz ({_euler_xyz_deg(T)}) deg, translation '
+            f'({", ".join(f"{v:+.4f}" for v in T[:3, 3])})'
+        )
+    lines.append(
+        f'Error(R) {demo.error_r_deg:.3f} deg, Error(t) {demo.error_t:.5f}, '
+        f'MAE(R) {demo.mae_r_deg:.3f} deg, MAE(t) {demo.mae_t:.5f} '
+        f'({demo.seconds * 1e3:.0f} ms)'
+    )
     return '\n'.join(lines)
 
 
 # ---------------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------------
+
 
 def _frames(text: str) -> int:
     value = int(text)
@@ -409,30 +474,59 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='ropnet-demo',
         description="Simulate a short scan sequence, replay it through register_node's "
-                    'tracking with the packaged ROPNet checkpoint and print per-frame and '
-                    'summary errors against the ground truth (outputs in a fresh folder); '
-                    'or, with --pair, register one built-in sample pair with the network.')
-    parser.add_argument('--pair', action='store_true',
-                        help='register one procedural sample pair with the network alone and '
-                             'print the transform and its errors (writes nothing)')
-    parser.add_argument('--checkpoint', type=Path, default=None,
-                        help=f'ROPNet checkpoint (default: the packaged '
-                             f'ropnet_core/weights/{default_checkpoint_path().name})')
-    parser.add_argument('--output', type=Path, default=DEFAULT_OUTPUT,
-                        help='output folder; when it exists, the first free OUTPUT_2, '
-                             'OUTPUT_3, ... is used (default: ./ropnet_demo)')
-    parser.add_argument('--frames', type=_frames, default=DEFAULT_FRAMES,
-                        help=f'frames of the sequence (default {DEFAULT_FRAMES})')
-    parser.add_argument('--scene', choices=SCENARIOS, default='turntable',
-                        help='turntable (depth camera, objects) or street (LiDAR); '
-                             'default turntable')
-    parser.add_argument('--seed', type=int, default=0,
-                        help='seed of the scene and noise (or of the shape and pair)')
-    parser.add_argument('--family', choices=family_names(), default=DEFAULT_FAMILY,
-                        help=f'shape family of the --pair sample (default {DEFAULT_FAMILY})')
-    parser.add_argument('--device', default='cpu',
-                        help="torch device of the network: 'cpu', 'cuda' or 'cuda:N' "
-                             '(default cpu)')
+        'tracking with the packaged ROPNet checkpoint and print per-frame and '
+        'summary errors against the ground truth (outputs in a fresh folder); '
+        'or, with --pair, register one built-in sample pair with the network.',
+    )
+    parser.add_argument(
+        '--pair',
+        action='store_true',
+        help='register one procedural sample pair with the network alone and '
+        'print the transform and its errors (writes nothing)',
+    )
+    parser.add_argument(
+        '--checkpoint',
+        type=Path,
+        default=None,
+        help=f'ROPNet checkpoint (default: the packaged '
+        f'ropnet_core/weights/{default_checkpoint_path().name})',
+    )
+    parser.add_argument(
+        '--output',
+        type=Path,
+        default=DEFAULT_OUTPUT,
+        help='output folder; when it exists, the first free OUTPUT_2, '
+        'OUTPUT_3, ... is used (default: ./ropnet_demo)',
+    )
+    parser.add_argument(
+        '--frames',
+        type=_frames,
+        default=DEFAULT_FRAMES,
+        help=f'frames of the sequence (default {DEFAULT_FRAMES})',
+    )
+    parser.add_argument(
+        '--scene',
+        choices=SCENARIOS,
+        default='turntable',
+        help='turntable (depth camera, objects) or street (LiDAR); default turntable',
+    )
+    parser.add_argument(
+        '--seed',
+        type=int,
+        default=0,
+        help='seed of the scene and noise (or of the shape and pair)',
+    )
+    parser.add_argument(
+        '--family',
+        choices=family_names(),
+        default=DEFAULT_FAMILY,
+        help=f'shape family of the --pair sample (default {DEFAULT_FAMILY})',
+    )
+    parser.add_argument(
+        '--device',
+        default='cpu',
+        help="torch device of the network: 'cpu', 'cuda' or 'cuda:N' (default cpu)",
+    )
     return parser
 
 
@@ -450,11 +544,20 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint = resolve_checkpoint(args.checkpoint)
         print(f'checkpoint: {checkpoint}', flush=True)
         if args.pair:
-            print(format_pair(pair_demo(checkpoint, family=args.family, seed=args.seed,
-                                        device=device)))
+            print(
+                format_pair(
+                    pair_demo(checkpoint, family=args.family, seed=args.seed, device=device)
+                )
+            )
             return 0
-        demo = sequence_demo(args.output, checkpoint, scene=args.scene, num_frames=args.frames,
-                             seed=args.seed, device=device)
+        demo = sequence_demo(
+            args.output,
+            checkpoint,
+            scene=args.scene,
+            num_frames=args.frames,
+            seed=args.seed,
+            device=device,
+        )
     except RopnetError as err:
         print(f'ropnet-demo: error: {err}', file=sys.stderr)
         return 1

@@ -84,11 +84,22 @@ def rclpy_message_types() -> MessageTypes:
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
 
-    return MessageTypes(Time=Time, Header=Header, Vector3=Vector3, Quaternion=Quaternion,
-                        Transform=Transform, TransformStamped=TransformStamped, Point=Point,
-                        Pose=Pose, PoseWithCovariance=PoseWithCovariance, Twist=Twist,
-                        TwistWithCovariance=TwistWithCovariance, Odometry=Odometry,
-                        PointCloud2=PointCloud2, PointField=PointField)
+    return MessageTypes(
+        Time=Time,
+        Header=Header,
+        Vector3=Vector3,
+        Quaternion=Quaternion,
+        Transform=Transform,
+        TransformStamped=TransformStamped,
+        Point=Point,
+        Pose=Pose,
+        PoseWithCovariance=PoseWithCovariance,
+        Twist=Twist,
+        TwistWithCovariance=TwistWithCovariance,
+        Odometry=Odometry,
+        PointCloud2=PointCloud2,
+        PointField=PointField,
+    )
 
 
 def rosbags_message_types(typestore: Any) -> MessageTypes:
@@ -125,8 +136,9 @@ def ns_to_stamp_parts(stamp_ns: int) -> tuple[int, int]:
 
 def make_header(types: MessageTypes, stamp: Any, frame_id: str) -> Any:
     """A ``std_msgs/Header`` with a copy of ``stamp`` (a Time of the same family)."""
-    return types.Header(stamp=types.Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec)),
-                        frame_id=str(frame_id))
+    return types.Header(
+        stamp=types.Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec)), frame_id=str(frame_id)
+    )
 
 
 def _check_transform(T: np.ndarray) -> np.ndarray:
@@ -141,8 +153,9 @@ def _quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
-def make_transform_stamped(T: np.ndarray, header: Any, child_frame_id: str,
-                           types: MessageTypes) -> Any:
+def make_transform_stamped(
+    T: np.ndarray, header: Any, child_frame_id: str, types: MessageTypes
+) -> Any:
     """``geometry_msgs/TransformStamped`` of ``T_header_child``.
 
     Args:
@@ -155,9 +168,11 @@ def make_transform_stamped(T: np.ndarray, header: Any, child_frame_id: str,
     q = _quaternion_xyzw(T[:3, :3])
     transform = types.Transform(
         translation=types.Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        rotation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
-    return types.TransformStamped(header=header, child_frame_id=str(child_frame_id),
-                                  transform=transform)
+        rotation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+    )
+    return types.TransformStamped(
+        header=header, child_frame_id=str(child_frame_id), transform=transform
+    )
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
@@ -173,7 +188,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
         V_inv = np.eye(3) - 0.5 * K
     else:
         half = theta / 2
-        V_inv = np.eye(3) - 0.5 * K + (1 - half / np.tan(half)) / theta ** 2 * (K @ K)
+        V_inv = np.eye(3) - 0.5 * K + (1 - half / np.tan(half)) / theta**2 * (K @ K)
     return np.concatenate([V_inv @ T[:3, 3], w])
 
 
@@ -210,10 +225,15 @@ def covariance_matrix(variances: np.ndarray, fitness: float | None = None) -> np
     return np.diag(variances * scale)
 
 
-def make_odometry(T_odom_child: np.ndarray, header: Any, child_frame_id: str,
-                  types: MessageTypes, twist: np.ndarray | None = None,
-                  pose_covariance: np.ndarray | None = None,
-                  twist_covariance: np.ndarray | None = None) -> Any:
+def make_odometry(
+    T_odom_child: np.ndarray,
+    header: Any,
+    child_frame_id: str,
+    types: MessageTypes,
+    twist: np.ndarray | None = None,
+    pose_covariance: np.ndarray | None = None,
+    twist_covariance: np.ndarray | None = None,
+) -> Any:
     """``nav_msgs/Odometry`` of a pose and a body twist.
 
     Args:
@@ -239,20 +259,27 @@ def make_odometry(T_odom_child: np.ndarray, header: Any, child_frame_id: str,
 
     pose = types.Pose(
         position=types.Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        orientation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                     w=float(q[3])))
+        orientation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+    )
     velocity = types.Twist(
         linear=types.Vector3(x=float(twist[0]), y=float(twist[1]), z=float(twist[2])),
-        angular=types.Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])))
+        angular=types.Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])),
+    )
     return types.Odometry(
-        header=header, child_frame_id=str(child_frame_id),
+        header=header,
+        child_frame_id=str(child_frame_id),
         pose=types.PoseWithCovariance(pose=pose, covariance=flat(pose_covariance)),
-        twist=types.TwistWithCovariance(twist=velocity, covariance=flat(twist_covariance)))
+        twist=types.TwistWithCovariance(twist=velocity, covariance=flat(twist_covariance)),
+    )
 
 
-def make_overlap_cloud(points: np.ndarray, overlap_score: np.ndarray,
-                       representative_idx: np.ndarray, header: Any,
-                       types: MessageTypes) -> Any:
+def make_overlap_cloud(
+    points: np.ndarray,
+    overlap_score: np.ndarray,
+    representative_idx: np.ndarray,
+    header: Any,
+    types: MessageTypes,
+) -> Any:
     """``sensor_msgs/PointCloud2`` of a frame coloured by its overlap score.
 
     Fields: ``x, y, z`` float32 (m), ``overlap`` float32 in [0, 1], ``rgb`` packed float32
@@ -271,14 +298,23 @@ def make_overlap_cloud(points: np.ndarray, overlap_score: np.ndarray,
     if points.ndim != 2 or points.shape[1] < 3 or score.shape[0] != points.shape[0]:
         raise RopnetRosError(
             f'points (N, 3) and overlap_score (N,) must match, got {points.shape} and '
-            f'{score.shape}')
+            f'{score.shape}'
+        )
     idx = np.asarray(representative_idx, dtype=np.int64).reshape(-1)
     if idx.size and (idx.min() < 0 or idx.max() >= points.shape[0]):
         raise RopnetRosError(f'representative_idx out of range [0, {points.shape[0]})')
     score = np.clip(np.nan_to_num(score, nan=0.0), 0.0, 1.0)
-    cloud = np.zeros(points.shape[0], dtype=[('x', np.float32), ('y', np.float32),
-                                             ('z', np.float32), ('overlap', np.float32),
-                                             ('rgb', np.float32), ('representative', np.uint8)])
+    cloud = np.zeros(
+        points.shape[0],
+        dtype=[
+            ('x', np.float32),
+            ('y', np.float32),
+            ('z', np.float32),
+            ('overlap', np.float32),
+            ('rgb', np.float32),
+            ('representative', np.uint8),
+        ],
+    )
     cloud['x'], cloud['y'], cloud['z'] = points[:, 0], points[:, 1], points[:, 2]
     cloud['overlap'] = score
     cloud['rgb'] = pack_rgb(overlap_colormap(score))
@@ -289,6 +325,7 @@ def make_overlap_cloud(points: np.ndarray, overlap_score: np.ndarray,
 # ---------------------------------------------------------------------------------------------
 # The node's publishing policy
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class FrameOutputs:
@@ -317,14 +354,24 @@ class FrameOutputs:
     def messages(self) -> dict[str, Any]:
         """The messages built, in publishing order: name (``relative``, ``odometry``, ``tf``,
         ``overlap``) -> message."""
-        named = (('relative', self.relative), ('odometry', self.odometry), ('tf', self.tf),
-                 ('overlap', self.overlap))
+        named = (
+            ('relative', self.relative),
+            ('odometry', self.odometry),
+            ('tf', self.tf),
+            ('overlap', self.overlap),
+        )
         return {name: message for name, message in named if message is not None}
 
 
-def build_frame_outputs(result: TrackResult, points: np.ndarray, stamp: Any, cloud_frame: str,
-                        previous_frame: str, settings: NodeSettings,
-                        types: MessageTypes) -> FrameOutputs:
+def build_frame_outputs(
+    result: TrackResult,
+    points: np.ndarray,
+    stamp: Any,
+    cloud_frame: str,
+    previous_frame: str,
+    settings: NodeSettings,
+    types: MessageTypes,
+) -> FrameOutputs:
     """The messages ``register_node`` publishes for a tracked frame, all stamped ``stamp``.
 
     Policy:
@@ -350,27 +397,46 @@ def build_frame_outputs(result: TrackResult, points: np.ndarray, stamp: Any, clo
     overlap_error = ''
     if result.status is TrackStatus.OK:
         relative = make_transform_stamped(
-            result.T_prev_current, make_header(types, stamp, previous_frame or cloud_frame),
-            cloud_frame, types)
+            result.T_prev_current,
+            make_header(types, stamp, previous_frame or cloud_frame),
+            cloud_frame,
+            types,
+        )
     if result.status is not TrackStatus.INVALID:
-        fitness = (registration.fitness if registration is not None
-                   and settings.scale_covariance_by_quality else None)
+        fitness = (
+            registration.fitness
+            if registration is not None and settings.scale_covariance_by_quality
+            else None
+        )
         header = make_header(types, stamp, settings.odom_frame)
         odometry = make_odometry(
-            result.T_odom_current, header, child_frame, types,
+            result.T_odom_current,
+            header,
+            child_frame,
+            types,
             twist=twist_from_relative(result.T_prev_current, result.dt_s),
             pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
-            twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness))
+            twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness),
+        )
         if settings.publish_tf:
             tf = make_transform_stamped(result.T_odom_current, header, child_frame, types)
     if settings.publish_overlap_cloud and registration is not None:
         try:
-            overlap = make_overlap_cloud(points, registration.overlap_score,
-                                         registration.representative_idx,
-                                         make_header(types, stamp, cloud_frame), types)
+            overlap = make_overlap_cloud(
+                points,
+                registration.overlap_score,
+                registration.representative_idx,
+                make_header(types, stamp, cloud_frame),
+                types,
+            )
         except RopnetRosError as err:
             overlap_error = str(err)
     keeps_reference = result.status is TrackStatus.INVALID and not result.reinitialised
-    return FrameOutputs(relative=relative, odometry=odometry, tf=tf, overlap=overlap,
-                        overlap_error=overlap_error,
-                        reference_frame=previous_frame if keeps_reference else cloud_frame)
+    return FrameOutputs(
+        relative=relative,
+        odometry=odometry,
+        tf=tf,
+        overlap=overlap,
+        overlap_error=overlap_error,
+        reference_frame=previous_frame if keeps_reference else cloud_frame,
+    )

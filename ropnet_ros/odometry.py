@@ -69,8 +69,9 @@ class RegistrarLike(Protocol):
         """Preprocess one cloud ``(N, 3)`` or ``(N, 6)`` so that it can be reused."""
         ...
 
-    def register(self, source: Any, target: Any,
-                 initial: np.ndarray | None = None) -> RegistrationLike:
+    def register(
+        self, source: Any, target: Any, initial: np.ndarray | None = None
+    ) -> RegistrationLike:
         """Register ``source`` onto ``target`` (both prepared); ``initial`` is an optional
         (4, 4) guess of ``T_target_source``."""
         ...
@@ -85,8 +86,9 @@ dropped frames); farther than that it is a guess no better than the network's.""
 def _left_jacobian(rotvec: np.ndarray) -> np.ndarray:
     """(3, 3) ``V`` of the SE(3) exponential: ``exp([w, u]) = [R(w) | V(w) u]``."""
     theta = float(np.linalg.norm(rotvec))
-    K = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]],
-                  [-rotvec[1], rotvec[0], 0.0]])
+    K = np.array(
+        [[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]]
+    )
     if theta < 1e-6:  # series: 1/2 - theta^2/24 and 1/6 - theta^2/120
         a, b = 0.5 - theta**2 / 24.0, 1.0 / 6.0 - theta**2 / 120.0
     else:
@@ -148,8 +150,9 @@ class TrackerConfig:
         if int(self.max_invalid_in_row) < 1:
             raise InputError(f'max_invalid_in_row must be >= 1, got {self.max_invalid_in_row}')
         if self.motion_prior not in MOTION_PRIORS:
-            raise InputError(f'motion_prior must be one of {MOTION_PRIORS}, '
-                             f'got {self.motion_prior!r}')
+            raise InputError(
+                f'motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}'
+            )
 
 
 @dataclass(frozen=True)
@@ -219,8 +222,9 @@ class FrameTracker:
             restart_pose: restart the pose at identity; None uses
                 ``config.restart_pose_on_reset``.
         """
-        self._pending_reset = (self.config.restart_pose_on_reset if restart_pose is None
-                               else bool(restart_pose))
+        self._pending_reset = (
+            self.config.restart_pose_on_reset if restart_pose is None else bool(restart_pose)
+        )
 
     def process(self, points: np.ndarray, stamp_ns: int) -> TrackResult:
         """Track one frame.
@@ -247,8 +251,9 @@ class FrameTracker:
         if self._pending_reset is not None and self._reference is not None:
             reset_reason, restart_pose = 'reset requested', self._pending_reset
         elif self._last_stamp_ns is not None and stamp_ns < self._last_stamp_ns:
-            reset_reason = (f'stamp went backwards by {(self._last_stamp_ns - stamp_ns) / 1e9:.3f}'
-                            ' s')
+            reset_reason = (
+                f'stamp went backwards by {(self._last_stamp_ns - stamp_ns) / 1e9:.3f} s'
+            )
         self._pending_reset = None
         if self._reference is None or reset_reason:
             if reset_reason:
@@ -257,10 +262,13 @@ class FrameTracker:
                     self._T_odom = np.eye(4)
             self._take_reference(prepared, stamp_ns)
             return TrackResult(
-                T_odom_current=self._T_odom.copy(), T_prev_current=np.eye(4),
-                registration=None, stamp_ns=stamp_ns,
+                T_odom_current=self._T_odom.copy(),
+                T_prev_current=np.eye(4),
+                registration=None,
+                stamp_ns=stamp_ns,
                 status=TrackStatus.RESET if reset_reason else TrackStatus.FIRST,
-                reason=reset_reason)
+                reason=reset_reason,
+            )
 
         # Register current (source) onto the reference (target).
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
@@ -272,8 +280,7 @@ class FrameTracker:
             if prior is None:
                 registration = self.registrar.register(prepared, self._reference)
             else:
-                registration = self.registrar.register(prepared, self._reference,
-                                                       initial=prior)
+                registration = self.registrar.register(prepared, self._reference, initial=prior)
             valid = bool(registration.valid)
             reason = '' if valid else (str(registration.reason) or 'invalid')
             if valid and rigidity_error(registration.T_target_source) > RIGID_TOL:
@@ -295,9 +302,14 @@ class FrameTracker:
             self._motion = (T_prev_current.copy(), dt_s)
             self.num_invalid_in_row = 0
             self._reference, self._reference_stamp_ns = prepared, stamp_ns
-            return TrackResult(T_odom_current=self._T_odom.copy(),
-                               T_prev_current=T_prev_current.copy(), registration=registration,
-                               stamp_ns=stamp_ns, status=TrackStatus.OK, dt_s=dt_s)
+            return TrackResult(
+                T_odom_current=self._T_odom.copy(),
+                T_prev_current=T_prev_current.copy(),
+                registration=registration,
+                stamp_ns=stamp_ns,
+                status=TrackStatus.OK,
+                dt_s=dt_s,
+            )
 
         # Invalid: the pose stays; the last good frame stays the reference unless too many fail.
         self.num_invalid += 1
@@ -306,10 +318,16 @@ class FrameTracker:
         if reinitialised:
             self.num_reinitialisations += 1
             self._take_reference(prepared, stamp_ns)
-        return TrackResult(T_odom_current=self._T_odom.copy(), T_prev_current=np.eye(4),
-                           registration=registration, stamp_ns=stamp_ns,
-                           status=TrackStatus.INVALID, dt_s=dt_s, reinitialised=reinitialised,
-                           reason=reason)
+        return TrackResult(
+            T_odom_current=self._T_odom.copy(),
+            T_prev_current=np.eye(4),
+            registration=registration,
+            stamp_ns=stamp_ns,
+            status=TrackStatus.INVALID,
+            dt_s=dt_s,
+            reinitialised=reinitialised,
+            reason=reason,
+        )
 
     def _prior(self, dt_s: float) -> np.ndarray | None:
         """The constant-velocity guess of the current frame's motion from the reference, or

@@ -86,100 +86,224 @@ class ParameterSpec:
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec('checkpoint', '', 'ROPNet checkpoint file; empty: the packaged default',
-                  read_only=True),
-    ParameterSpec('device', 'cpu', "torch device of the network: 'cpu', 'cuda' or 'cuda:N'",
-                  read_only=True),
+    ParameterSpec(
+        'checkpoint', '', 'ROPNet checkpoint file; empty: the packaged default', read_only=True
+    ),
+    ParameterSpec(
+        'device', 'cpu', "torch device of the network: 'cpu', 'cuda' or 'cuda:N'", read_only=True
+    ),
     ParameterSpec('odom_frame', 'odom', 'frame_id of the odometry and the TF parent'),
-    ParameterSpec('base_frame', '',
-                  "child_frame_id of the odometry and TF; empty: the cloud's frame_id"),
+    ParameterSpec(
+        'base_frame', '', "child_frame_id of the odometry and TF; empty: the cloud's frame_id"
+    ),
     ParameterSpec('publish_tf', True, 'broadcast TF odom_frame -> child (needs tf2_ros)'),
-    ParameterSpec('publish_overlap_cloud', True,
-                  'publish ~/overlap_cloud (the frame coloured by its overlap score)'),
-    ParameterSpec('qos.reliability', 'best_effort',
-                  'reliability of the points subscription (sensor-data profile by default)',
-                  read_only=True, choices=('best_effort', 'reliable')),
-    ParameterSpec('qos.depth', 5, 'history depth of the points subscription', read_only=True,
-                  min_value=1, max_value=1000),
-    ParameterSpec('registration.voxel_size_m', 0.0,
-                  'voxel edge of the downsampled cloud (m); 0: automatic, from the extent',
-                  read_only=True, min_value=0.0, max_value=100.0),
-    ParameterSpec('registration.max_dense_points', 6000,
-                  'the voxel grows until the downsampled cloud has at most this many points',
-                  read_only=True, min_value=8, max_value=10_000_000),
-    ParameterSpec('registration.min_range_m', 0.0,
-                  'points closer to the sensor are dropped (m)', read_only=True,
-                  min_value=0.0, max_value=1000.0),
-    ParameterSpec('registration.max_range_m', 0.0,
-                  'points farther from the sensor are dropped (m); 0: no limit', read_only=True,
-                  min_value=0.0, max_value=10000.0),
-    ParameterSpec('registration.num_points', 717, 'points per cloud fed to the network',
-                  read_only=True, min_value=8, max_value=65536),
-    ParameterSpec('registration.refine', True,
-                  'refine the network transform with point-to-plane ICP', read_only=True),
-    ParameterSpec('registration.refine_objective', 'symmetric',
-                  "ICP objective: 'symmetric' (residuals along the mean of both normals, less "
-                  "bias on curved surfaces) or 'plane' (target normals only)", read_only=True,
-                  choices=('symmetric', 'plane')),
-    ParameterSpec('registration.refine_starts', 8,
-                  'extra ICP starts, each turned 25 deg from the network estimate; the one '
-                  'that fits clearly more of the frame wins (widens the basin for large '
-                  'motions); 0: ICP from the network estimate only', read_only=True,
-                  min_value=0, max_value=64),
-    ParameterSpec('registration.refine_turn_candidates', 2,
-                  'far ICP starts refined when the frame fits poorly: the estimate turned '
-                  '30 or 60 deg about a principal axis of the target (near-symmetric shapes); '
-                  'one wins only when it fits much more of the pair; 0: none', read_only=True,
-                  min_value=0, max_value=12),
-    ParameterSpec('registration.network_turns', 6,
-                  'when the frame still fits poorly after the extra starts and the feature '
-                  'candidate, the network runs again on this many copies of the source turned '
-                  '30 deg about its centre (one batch); the refined estimate of a copy wins '
-                  'when it fits more of the pair; 0: none', read_only=True, min_value=0,
-                  max_value=64),
-    ParameterSpec('registration.refine_fitness_tolerance', 0.01,
-                  'ICP\'s result replaces its start when it explains no less of the frame, or '
-                  'nearly as much (less this share) at a lower inlier RMSE; 0: no less only',
-                  read_only=True, min_value=0.0, max_value=1.0),
-    ParameterSpec('registration.refine_features', True,
-                  'when the frame still fits poorly, candidates from matched FPFH surface '
-                  'descriptors (Fast Global Registration), independent of the network; one '
-                  'wins when it fits clearly more of the pair within 75 deg of the network '
-                  'estimate', read_only=True),
-    ParameterSpec('registration.compile', False,
-                  'compile the network with torch.compile (faster registrations; the node '
-                  'compiles it at start, seconds to a minute, and needs a C++ compiler on a '
-                  'CPU)', read_only=True),
-    ParameterSpec('registration.min_fitness', 0.3,
-                  'registrations with a lower inlier fraction are invalid', read_only=True,
-                  min_value=0.0, max_value=1.0),
-    ParameterSpec('registration.min_condition_ratio', 0.02,
-                  'registrations whose point-to-plane information matrix is worse conditioned '
-                  '(smallest / largest eigenvalue) are invalid: planes, corridors; 0: off',
-                  read_only=True, min_value=0.0, max_value=1.0),
-    ParameterSpec('tracking.max_invalid_in_row', 5,
-                  'invalid registrations in a row before the current frame becomes the '
-                  'reference', min_value=1, max_value=100000),
-    ParameterSpec('tracking.reset_restarts_pose', False,
-                  'a reset (service or backwards stamp) restarts the pose at identity instead '
-                  'of continuing'),
-    ParameterSpec('tracking.motion_prior', 'none',
-                  "'constant_velocity': the last motion, scaled to the elapsed time, is a "
-                  "second start for the refinement (kept when it fits better than the "
-                  "network's estimate); 'none': the network's estimate only",
-                  choices=('constant_velocity', 'none')),
-    ParameterSpec('covariance.position_m2', 1e-4, 'pose variance of x, y, z (m^2)',
-                  min_value=1e-12, max_value=1e6),
-    ParameterSpec('covariance.rotation_rad2', 1e-4, 'pose variance of roll, pitch, yaw (rad^2)',
-                  min_value=1e-12, max_value=1e6),
-    ParameterSpec('covariance.linear_velocity_m2_s2', 1e-2, 'twist variance of vx, vy, vz',
-                  min_value=1e-12, max_value=1e6),
-    ParameterSpec('covariance.angular_velocity_rad2_s2', 1e-2, 'twist variance of wx, wy, wz',
-                  min_value=1e-12, max_value=1e6),
-    ParameterSpec('covariance.scale_by_quality', True,
-                  'divide the covariances by the registration fitness'),
-    ParameterSpec('diagnostics.period_s', 1.0, 'period of /diagnostics (s)', read_only=True,
-                  min_value=0.05, max_value=3600.0),
+    ParameterSpec(
+        'publish_overlap_cloud',
+        True,
+        'publish ~/overlap_cloud (the frame coloured by its overlap score)',
+    ),
+    ParameterSpec(
+        'qos.reliability',
+        'best_effort',
+        'reliability of the points subscription (sensor-data profile by default)',
+        read_only=True,
+        choices=('best_effort', 'reliable'),
+    ),
+    ParameterSpec(
+        'qos.depth',
+        5,
+        'history depth of the points subscription',
+        read_only=True,
+        min_value=1,
+        max_value=1000,
+    ),
+    ParameterSpec(
+        'registration.voxel_size_m',
+        0.0,
+        'voxel edge of the downsampled cloud (m); 0: automatic, from the extent',
+        read_only=True,
+        min_value=0.0,
+        max_value=100.0,
+    ),
+    ParameterSpec(
+        'registration.max_dense_points',
+        6000,
+        'the voxel grows until the downsampled cloud has at most this many points',
+        read_only=True,
+        min_value=8,
+        max_value=10_000_000,
+    ),
+    ParameterSpec(
+        'registration.min_range_m',
+        0.0,
+        'points closer to the sensor are dropped (m)',
+        read_only=True,
+        min_value=0.0,
+        max_value=1000.0,
+    ),
+    ParameterSpec(
+        'registration.max_range_m',
+        0.0,
+        'points farther from the sensor are dropped (m); 0: no limit',
+        read_only=True,
+        min_value=0.0,
+        max_value=10000.0,
+    ),
+    ParameterSpec(
+        'registration.num_points',
+        717,
+        'points per cloud fed to the network',
+        read_only=True,
+        min_value=8,
+        max_value=65536,
+    ),
+    ParameterSpec(
+        'registration.refine',
+        True,
+        'refine the network transform with point-to-plane ICP',
+        read_only=True,
+    ),
+    ParameterSpec(
+        'registration.refine_objective',
+        'symmetric',
+        "ICP objective: 'symmetric' (residuals along the mean of both normals, less "
+        "bias on curved surfaces) or 'plane' (target normals only)",
+        read_only=True,
+        choices=('symmetric', 'plane'),
+    ),
+    ParameterSpec(
+        'registration.refine_starts',
+        8,
+        'extra ICP starts, each turned 25 deg from the network estimate; the one '
+        'that fits clearly more of the frame wins (widens the basin for large '
+        'motions); 0: ICP from the network estimate only',
+        read_only=True,
+        min_value=0,
+        max_value=64,
+    ),
+    ParameterSpec(
+        'registration.refine_turn_candidates',
+        2,
+        'far ICP starts refined when the frame fits poorly: the estimate turned '
+        '30 or 60 deg about a principal axis of the target (near-symmetric shapes); '
+        'one wins only when it fits much more of the pair; 0: none',
+        read_only=True,
+        min_value=0,
+        max_value=12,
+    ),
+    ParameterSpec(
+        'registration.network_turns',
+        6,
+        'when the frame still fits poorly after the extra starts and the feature '
+        'candidate, the network runs again on this many copies of the source turned '
+        '30 deg about its centre (one batch); the refined estimate of a copy wins '
+        'when it fits more of the pair; 0: none',
+        read_only=True,
+        min_value=0,
+        max_value=64,
+    ),
+    ParameterSpec(
+        'registration.refine_fitness_tolerance',
+        0.01,
+        "ICP's result replaces its start when it explains no less of the frame, or "
+        'nearly as much (less this share) at a lower inlier RMSE; 0: no less only',
+        read_only=True,
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
+        'registration.refine_features',
+        True,
+        'when the frame still fits poorly, candidates from matched FPFH surface '
+        'descriptors (Fast Global Registration), independent of the network; one '
+        'wins when it fits clearly more of the pair within 75 deg of the network '
+        'estimate',
+        read_only=True,
+    ),
+    ParameterSpec(
+        'registration.compile',
+        False,
+        'compile the network with torch.compile (faster registrations; the node '
+        'compiles it at start, seconds to a minute, and needs a C++ compiler on a '
+        'CPU)',
+        read_only=True,
+    ),
+    ParameterSpec(
+        'registration.min_fitness',
+        0.3,
+        'registrations with a lower inlier fraction are invalid',
+        read_only=True,
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
+        'registration.min_condition_ratio',
+        0.02,
+        'registrations whose point-to-plane information matrix is worse conditioned '
+        '(smallest / largest eigenvalue) are invalid: planes, corridors; 0: off',
+        read_only=True,
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
+        'tracking.max_invalid_in_row',
+        5,
+        'invalid registrations in a row before the current frame becomes the reference',
+        min_value=1,
+        max_value=100000,
+    ),
+    ParameterSpec(
+        'tracking.reset_restarts_pose',
+        False,
+        'a reset (service or backwards stamp) restarts the pose at identity instead of continuing',
+    ),
+    ParameterSpec(
+        'tracking.motion_prior',
+        'none',
+        "'constant_velocity': the last motion, scaled to the elapsed time, is a "
+        'second start for the refinement (kept when it fits better than the '
+        "network's estimate); 'none': the network's estimate only",
+        choices=('constant_velocity', 'none'),
+    ),
+    ParameterSpec(
+        'covariance.position_m2',
+        1e-4,
+        'pose variance of x, y, z (m^2)',
+        min_value=1e-12,
+        max_value=1e6,
+    ),
+    ParameterSpec(
+        'covariance.rotation_rad2',
+        1e-4,
+        'pose variance of roll, pitch, yaw (rad^2)',
+        min_value=1e-12,
+        max_value=1e6,
+    ),
+    ParameterSpec(
+        'covariance.linear_velocity_m2_s2',
+        1e-2,
+        'twist variance of vx, vy, vz',
+        min_value=1e-12,
+        max_value=1e6,
+    ),
+    ParameterSpec(
+        'covariance.angular_velocity_rad2_s2',
+        1e-2,
+        'twist variance of wx, wy, wz',
+        min_value=1e-12,
+        max_value=1e6,
+    ),
+    ParameterSpec(
+        'covariance.scale_by_quality', True, 'divide the covariances by the registration fitness'
+    ),
+    ParameterSpec(
+        'diagnostics.period_s',
+        1.0,
+        'period of /diagnostics (s)',
+        read_only=True,
+        min_value=0.05,
+        max_value=3600.0,
+    ),
 )
 
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
@@ -270,24 +394,30 @@ class NodeSettings:
         if not v['odom_frame']:
             raise ParameterError('odom_frame must not be empty')
         if v['base_frame'] == v['odom_frame']:
-            raise ParameterError(f"base_frame must differ from odom_frame {v['odom_frame']!r}")
+            raise ParameterError(f'base_frame must differ from odom_frame {v["odom_frame"]!r}')
         if 0.0 < v['registration.max_range_m'] <= v['registration.min_range_m']:
             raise ParameterError(
-                f"registration.max_range_m ({v['registration.max_range_m']}) must exceed "
-                f"registration.min_range_m ({v['registration.min_range_m']})")
+                f'registration.max_range_m ({v["registration.max_range_m"]}) must exceed '
+                f'registration.min_range_m ({v["registration.min_range_m"]})'
+            )
         position, rotation = v['covariance.position_m2'], v['covariance.rotation_rad2']
         linear = v['covariance.linear_velocity_m2_s2']
         angular = v['covariance.angular_velocity_rad2_s2']
         return cls(
-            checkpoint=v['checkpoint'], device=v['device'], odom_frame=v['odom_frame'],
-            base_frame=v['base_frame'], publish_tf=v['publish_tf'],
+            checkpoint=v['checkpoint'],
+            device=v['device'],
+            odom_frame=v['odom_frame'],
+            base_frame=v['base_frame'],
+            publish_tf=v['publish_tf'],
             publish_overlap_cloud=v['publish_overlap_cloud'],
-            qos_reliability=v['qos.reliability'], qos_depth=v['qos.depth'],
+            qos_reliability=v['qos.reliability'],
+            qos_depth=v['qos.depth'],
             voxel_size_m=v['registration.voxel_size_m'],
             max_dense_points=v['registration.max_dense_points'],
             min_range_m=v['registration.min_range_m'],
             max_range_m=v['registration.max_range_m'],
-            num_points=v['registration.num_points'], refine=v['registration.refine'],
+            num_points=v['registration.num_points'],
+            refine=v['registration.refine'],
             refine_objective=v['registration.refine_objective'],
             refine_starts=v['registration.refine_starts'],
             refine_turn_candidates=v['registration.refine_turn_candidates'],
@@ -302,11 +432,14 @@ class NodeSettings:
             pose_variances=(position,) * 3 + (rotation,) * 3,
             twist_variances=(linear,) * 3 + (angular,) * 3,
             scale_covariance_by_quality=v['covariance.scale_by_quality'],
-            diagnostics_period_s=v['diagnostics.period_s'], values=dict(v))
+            diagnostics_period_s=v['diagnostics.period_s'],
+            values=dict(v),
+        )
 
 
-def registrar_config_kwargs(settings: NodeSettings,
-                            config_fields: Iterable[str]) -> dict[str, Any]:
+def registrar_config_kwargs(
+    settings: NodeSettings, config_fields: Iterable[str]
+) -> dict[str, Any]:
     """Keyword arguments of ``RegistrarConfig`` from the node's settings.
 
     Args:
@@ -351,9 +484,11 @@ def tracker_config(settings: NodeSettings) -> TrackerConfig:
     """The frame tracker's config from the node's ``tracking.*`` parameters (node and replay)."""
     from ropnet_ros.odometry import TrackerConfig
 
-    return TrackerConfig(max_invalid_in_row=settings.max_invalid_in_row,
-                         restart_pose_on_reset=settings.reset_restarts_pose,
-                         motion_prior=settings.motion_prior)
+    return TrackerConfig(
+        max_invalid_in_row=settings.max_invalid_in_row,
+        restart_pose_on_reset=settings.reset_restarts_pose,
+        motion_prior=settings.motion_prior,
+    )
 
 
 def nested_defaults() -> dict[str, Any]:

@@ -152,8 +152,9 @@ def _as_int(value: Any, what: str) -> int:
     if number < 0:
         raise PointCloud2Error(f'{what} must be >= 0, got {number}')
     if number > _MAX_UINT32:
-        raise PointCloud2Error(f'{what} is {number}; PointCloud2 holds it as uint32 '
-                               f'(at most {_MAX_UINT32})')
+        raise PointCloud2Error(
+            f'{what} is {number}; PointCloud2 holds it as uint32 (at most {_MAX_UINT32})'
+        )
     return number
 
 
@@ -170,7 +171,8 @@ def _read_fields(msg: Any) -> list[FieldSpec]:
         fields = list(fields)
     except TypeError as err:
         raise PointCloud2Error(
-            f'fields must be a sequence of PointField, got {type(fields).__name__}') from err
+            f'fields must be a sequence of PointField, got {type(fields).__name__}'
+        ) from err
     specs: list[FieldSpec] = []
     seen: set[str] = set()
     for i, pf in enumerate(fields):
@@ -182,11 +184,13 @@ def _read_fields(msg: Any) -> list[FieldSpec]:
         if name in seen:
             raise PointCloud2Error(f'duplicate field name {name!r}')
         seen.add(name)
-        datatype = _as_int(_attribute(pf, 'datatype', f'field {name!r}'),
-                           f'field {name!r} datatype')
+        datatype = _as_int(
+            _attribute(pf, 'datatype', f'field {name!r}'), f'field {name!r} datatype'
+        )
         if datatype not in DATATYPE_TO_DTYPE:
             raise PointCloud2Error(
-                f'field {name!r} has unknown datatype {datatype} (valid: 1..8, INT8..FLOAT64)')
+                f'field {name!r} has unknown datatype {datatype} (valid: 1..8, INT8..FLOAT64)'
+            )
         count = _as_int(_attribute(pf, 'count', f'field {name!r}'), f'field {name!r} count')
         if count < 1:
             raise PointCloud2Error(f'field {name!r} has count {count}; must be >= 1')
@@ -212,8 +216,10 @@ def _data_buffer(data: Any) -> np.ndarray:
     if isinstance(data, (bytes, bytearray, memoryview)):
         return np.frombuffer(data, dtype=np.uint8)
     if isinstance(data, (list, tuple)):
-        if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v <= 255
-               for v in data):
+        if all(
+            isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v <= 255
+            for v in data
+        ):
             return np.array(data, dtype=np.uint8).reshape(-1)
         raise PointCloud2Error('data must be a sequence of byte values 0..255')
     raise PointCloud2Error(f'cannot read data of type {type(data).__name__}')
@@ -230,36 +236,44 @@ def _strided_view(msg: Any) -> np.ndarray:
         raise PointCloud2Error(f'point_step {point_step} exceeds {_MAX_POINT_STEP} bytes')
     specs = _read_fields(msg)
     big_endian = _attribute(msg, 'is_bigendian', 'message')
-    if not isinstance(big_endian, (bool, int, np.bool_, np.integer)) or \
-            int(big_endian) not in (0, 1):
+    if not isinstance(big_endian, (bool, int, np.bool_, np.integer)) or int(big_endian) not in (
+        0,
+        1,
+    ):
         raise PointCloud2Error(f'is_bigendian must be a bool, got {big_endian!r}')
     order = '>' if bool(big_endian) else '<'
     for spec in specs:
         end = spec.offset + DATATYPE_TO_DTYPE[spec.datatype].itemsize * spec.count
         if end > point_step:
             raise PointCloud2Error(
-                f'field {spec.name!r} ends at byte {end}, past point_step {point_step}')
+                f'field {spec.name!r} ends at byte {end}, past point_step {point_step}'
+            )
     buf = _data_buffer(_attribute(msg, 'data', 'message'))
     if buf.size != row_step * height:
         raise PointCloud2Error(
             f'data has {buf.size} bytes; row_step * height = {row_step} * {height} = '
-            f'{row_step * height}')
+            f'{row_step * height}'
+        )
     if height * width > 0:
         if point_step == 0:
             raise PointCloud2Error('point_step is 0 in a non-empty cloud')
         if row_step < width * point_step:
             raise PointCloud2Error(
-                f'row_step {row_step} < width * point_step = {width} * {point_step}')
-    dtype = np.dtype({
-        'names': [s.name for s in specs],
-        'formats': [_field_dtype(s, order) for s in specs],
-        'offsets': [s.offset for s in specs],
-        'itemsize': max(point_step, 1),
-    })
+                f'row_step {row_step} < width * point_step = {width} * {point_step}'
+            )
+    dtype = np.dtype(
+        {
+            'names': [s.name for s in specs],
+            'formats': [_field_dtype(s, order) for s in specs],
+            'offsets': [s.offset for s in specs],
+            'itemsize': max(point_step, 1),
+        }
+    )
     if height * width == 0:
         return np.zeros((height, width), dtype=dtype)
-    return np.ndarray(shape=(height, width), dtype=dtype, buffer=buf,
-                      strides=(row_step, point_step))
+    return np.ndarray(
+        shape=(height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step)
+    )
 
 
 def _field_dtype(spec: FieldSpec, order: str) -> np.dtype:
@@ -281,10 +295,9 @@ def cloud_to_structured(msg: Any) -> np.ndarray:
         PointCloud2Error: the message is malformed.
     """
     view = _strided_view(msg)
-    native = np.dtype([
-        (name, view.dtype.fields[name][0].newbyteorder('='))
-        for name in view.dtype.names or ()
-    ])
+    native = np.dtype(
+        [(name, view.dtype.fields[name][0].newbyteorder('=')) for name in view.dtype.names or ()]
+    )
     return view.reshape(-1).astype(native)
 
 
@@ -330,8 +343,9 @@ def cloud_to_xyz(
     with np.errstate(over='ignore', invalid='ignore'):
         points = np.stack([view[name].astype(out_dtype) for name in fields], axis=1)
         normal_array = None
-        if normals and all(n in names and not view.dtype.fields[n][0].shape
-                           for n in _NORMAL_FIELDS):
+        if normals and all(
+            n in names and not view.dtype.fields[n][0].shape for n in _NORMAL_FIELDS
+        ):
             normal_array = np.stack([view[n].astype(out_dtype) for n in _NORMAL_FIELDS], axis=1)
     if isinstance(extra, str):
         if extra != '*':
@@ -354,8 +368,9 @@ def cloud_to_xyz(
     for name in extra:
         column = view[name][valid_index]
         extra_arrays[name] = column.astype(column.dtype.newbyteorder('='))
-    return CloudArrays(points=points, extra=extra_arrays, valid_index=valid_index,
-                       normals=normal_array)
+    return CloudArrays(
+        points=points, extra=extra_arrays, valid_index=valid_index, normals=normal_array
+    )
 
 
 def make_fields(dtype_spec: Sequence[tuple[str, Any]]) -> tuple[list[FieldSpec], int]:
@@ -412,15 +427,23 @@ def structured_to_cloud_bytes(array_in: np.ndarray) -> CloudBytes:
         raise PointCloud2Error(f'expected shape (N,) or (H, W), got {arr.shape}')
     height, width = (1, arr.shape[0]) if arr.ndim == 1 else arr.shape
     specs, point_step = make_fields(
-        [(name, arr.dtype.fields[name][0]) for name in arr.dtype.names])
+        [(name, arr.dtype.fields[name][0]) for name in arr.dtype.names]
+    )
     packed = np.dtype([(s.name, _field_dtype(s, '<')) for s in specs])
     data = arr.reshape(-1).astype(packed)
     coordinates = [n for n in ('x', 'y', 'z') if n in arr.dtype.names]
     checked = coordinates or [n for n in arr.dtype.names if arr.dtype.fields[n][0].kind == 'f']
     is_dense = all(bool(np.isfinite(data[n]).all()) for n in checked)
-    return CloudBytes(fields=specs, point_step=point_step, row_step=point_step * width,
-                      data=data.tobytes(), height=int(height), width=int(width),
-                      is_bigendian=False, is_dense=is_dense)
+    return CloudBytes(
+        fields=specs,
+        point_step=point_step,
+        row_step=point_step * width,
+        data=data.tobytes(),
+        height=int(height),
+        width=int(width),
+        is_bigendian=False,
+        is_dense=is_dense,
+    )
 
 
 def to_ros_msg(array_in: np.ndarray, header: Any, msg_cls: type, field_cls: type) -> Any:
@@ -440,15 +463,25 @@ def to_ros_msg(array_in: np.ndarray, header: Any, msg_cls: type, field_cls: type
         A ``msg_cls`` instance.
     """
     payload = structured_to_cloud_bytes(array_in)
-    fields = [field_cls(name=s.name, offset=s.offset, datatype=s.datatype, count=s.count)
-              for s in payload.fields]
+    fields = [
+        field_cls(name=s.name, offset=s.offset, datatype=s.datatype, count=s.count)
+        for s in payload.fields
+    ]
     if dataclasses.is_dataclass(msg_cls):
         data: Any = np.frombuffer(payload.data, dtype=np.uint8).copy()
     else:
         data = array.array('B', payload.data)
-    return msg_cls(header=header, height=payload.height, width=payload.width, fields=fields,
-                   is_bigendian=payload.is_bigendian, point_step=payload.point_step,
-                   row_step=payload.row_step, data=data, is_dense=payload.is_dense)
+    return msg_cls(
+        header=header,
+        height=payload.height,
+        width=payload.width,
+        fields=fields,
+        is_bigendian=payload.is_bigendian,
+        point_step=payload.point_step,
+        row_step=payload.row_step,
+        data=data,
+        is_dense=payload.is_dense,
+    )
 
 
 def pack_rgb(rgb: np.ndarray) -> np.ndarray:
@@ -471,18 +504,22 @@ def pack_rgb(rgb: np.ndarray) -> np.ndarray:
 def unpack_rgb(packed: np.ndarray) -> np.ndarray:
     """Inverse of :func:`pack_rgb`: ``(N,)`` float32 -> ``(N, 3)`` uint8."""
     bits = np.asarray(packed, dtype=np.float32).view(np.uint32)
-    return np.stack([(bits >> 16) & 0xFF, (bits >> 8) & 0xFF, bits & 0xFF],
-                    axis=-1).astype(np.uint8)
+    return np.stack([(bits >> 16) & 0xFF, (bits >> 8) & 0xFF, bits & 0xFF], axis=-1).astype(
+        np.uint8
+    )
 
 
 _RAMP_STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
-_RAMP_COLOURS = np.array([
-    [0, 0, 255],     # blue: no overlap
-    [0, 255, 255],   # cyan
-    [0, 255, 0],     # green
-    [255, 255, 0],   # yellow
-    [255, 0, 0],     # red: certain overlap
-], dtype=np.float64)
+_RAMP_COLOURS = np.array(
+    [
+        [0, 0, 255],  # blue: no overlap
+        [0, 255, 255],  # cyan
+        [0, 255, 0],  # green
+        [255, 255, 0],  # yellow
+        [255, 0, 0],  # red: certain overlap
+    ],
+    dtype=np.float64,
+)
 
 
 def overlap_colormap(score: np.ndarray) -> np.ndarray:

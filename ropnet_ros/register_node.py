@@ -127,18 +127,28 @@ class NodeStats:
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
-    kinds = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
-    descriptor = ParameterDescriptor(name=spec.name, type=kinds[type(spec.default)],
-                                     description=spec.description, read_only=spec.read_only)
+    kinds = {
+        bool: ParameterType.PARAMETER_BOOL,
+        int: ParameterType.PARAMETER_INTEGER,
+        float: ParameterType.PARAMETER_DOUBLE,
+        str: ParameterType.PARAMETER_STRING,
+    }
+    descriptor = ParameterDescriptor(
+        name=spec.name,
+        type=kinds[type(spec.default)],
+        description=spec.description,
+        read_only=spec.read_only,
+    )
     low, high = spec.min_value, spec.max_value
     if low is not None and high is not None:
         if isinstance(spec.default, float):
             descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
+            ]
         elif isinstance(spec.default, int):
             descriptor.integer_range = [
-                IntegerRange(from_value=int(low), to_value=int(high), step=0)]
+                IntegerRange(from_value=int(low), to_value=int(high), step=0)
+            ]
     if spec.choices:
         descriptor.additional_constraints = f'one of {list(spec.choices)}'
     return descriptor
@@ -163,9 +173,15 @@ class RegisterNode(Node):
         RopnetError: the default registrar cannot be built (e.g. ``CheckpointError``).
     """
 
-    def __init__(self, registrar: RegistrarLike | None = None, *,
-                 tf_broadcaster: TransformBroadcasterLike | None = None, threaded: bool = True,
-                 node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
+    def __init__(
+        self,
+        registrar: RegistrarLike | None = None,
+        *,
+        tf_broadcaster: TransformBroadcasterLike | None = None,
+        threaded: bool = True,
+        node_name: str = NODE_NAME,
+        **node_kwargs: Any,
+    ) -> None:
         super().__init__(node_name, **node_kwargs)
         self.types = rclpy_message_types()
         self.stats = NodeStats()
@@ -173,13 +189,16 @@ class RegisterNode(Node):
             self._settings = self._declare_parameters()
             compiling = registrar is None and self._settings.values['registration.compile']
             if compiling:
-                self.get_logger().info('registration.compile: compiling the network '
-                                       '(seconds to a minute)')
-            self._registrar = (registrar if registrar is not None
-                               else build_registrar(self._settings))
+                self.get_logger().info(
+                    'registration.compile: compiling the network (seconds to a minute)'
+                )
+            self._registrar = (
+                registrar if registrar is not None else build_registrar(self._settings)
+            )
             if compiling and not getattr(self._registrar, 'compiled', False):
-                self.get_logger().warning('registration.compile: no C++ compiler found, the '
-                                          'network runs uncompiled')
+                self.get_logger().warning(
+                    'registration.compile: no C++ compiler found, the network runs uncompiled'
+                )
         except BaseException:
             # Nothing else is created yet; release the node handle before reporting.
             super().destroy_node()
@@ -201,29 +220,37 @@ class RegisterNode(Node):
         self._stop = threading.Event()
 
         qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self._settings.qos_depth,
-            reliability=(ReliabilityPolicy.RELIABLE if self._settings.qos_reliability
-                         == 'reliable' else ReliabilityPolicy.BEST_EFFORT),
-            durability=DurabilityPolicy.VOLATILE)
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self._settings.qos_depth,
+            reliability=(
+                ReliabilityPolicy.RELIABLE
+                if self._settings.qos_reliability == 'reliable'
+                else ReliabilityPolicy.BEST_EFFORT
+            ),
+            durability=DurabilityPolicy.VOLATILE,
+        )
         self.relative_pub = self.create_publisher(TransformStamped, '~/relative_transform', 10)
         self.odometry_pub = self.create_publisher(Odometry, '~/odometry', 10)
         self.overlap_pub = self.create_publisher(PointCloud2, '~/overlap_cloud', 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
-        self.diagnostics_timer = self.create_timer(self._settings.diagnostics_period_s,
-                                                   self.publish_diagnostics)
+        self.diagnostics_timer = self.create_timer(
+            self._settings.diagnostics_period_s, self.publish_diagnostics
+        )
         self._threaded = threaded
         self._worker: threading.Thread | None = None
         if threaded:
-            self._worker = threading.Thread(target=self._work, name=f'{node_name}_worker',
-                                            daemon=True)
+            self._worker = threading.Thread(
+                target=self._work, name=f'{node_name}_worker', daemon=True
+            )
             self._worker.start()
         self.subscription = self.create_subscription(PointCloud2, 'points', self._on_cloud, qos)
         if self._settings.publish_tf:
             self._ensure_tf_broadcaster()
         self.get_logger().info(
             f'listening on {self.subscription.topic_name} '
-            f'({self._settings.qos_reliability}, depth {self._settings.qos_depth})')
+            f'({self._settings.qos_reliability}, depth {self._settings.qos_depth})'
+        )
 
     # Parameters -------------------------------------------------------------------------------
 
@@ -236,8 +263,9 @@ class RegisterNode(Node):
         values = {}
         for spec in PARAMETERS:
             try:
-                values[spec.name] = self.declare_parameter(spec.name, spec.default,
-                                                           _descriptor(spec)).value
+                values[spec.name] = self.declare_parameter(
+                    spec.name, spec.default, _descriptor(spec)
+                ).value
             except (InvalidParameterTypeException, InvalidParameterValueException) as err:
                 raise ParameterError(f'parameter {spec.name}: {err}') from err
         return NodeSettings.from_values(values)
@@ -266,8 +294,10 @@ class RegisterNode(Node):
             from tf2_ros import TransformBroadcaster
         except ImportError:
             self._tf_unavailable_warned = True
-            self.get_logger().warning('publish_tf is true but tf2_ros is not importable; '
-                                      'TF is not broadcast (odometry still is)')
+            self.get_logger().warning(
+                'publish_tf is true but tf2_ros is not importable; '
+                'TF is not broadcast (odometry still is)'
+            )
             return
         self._tf_broadcaster = TransformBroadcaster(self)
 
@@ -300,17 +330,18 @@ class RegisterNode(Node):
             try:
                 self.process_cloud(pending[0], received_at=pending[1])
             except Exception as err:  # noqa: BLE001 (the worker must survive any frame)
-                self.get_logger().error(f'frame processing failed: {err!r}',
-                                        throttle_duration_sec=THROTTLE_S)
+                self.get_logger().error(
+                    f'frame processing failed: {err!r}', throttle_duration_sec=THROTTLE_S
+                )
 
-    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
-                  ) -> Trigger.Response:
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         restart = self._settings.reset_restarts_pose
         with self._state_lock:
             self._pending_reset = restart
         response.success = True
-        response.message = ('the next frame becomes the reference; the pose '
-                            + ('restarts at identity' if restart else 'continues'))
+        response.message = 'the next frame becomes the reference; the pose ' + (
+            'restarts at identity' if restart else 'continues'
+        )
         self.get_logger().info(f'reset requested: {response.message}')
         return response
 
@@ -337,29 +368,35 @@ class RegisterNode(Node):
             except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
                 with self._state_lock:
                     self.stats.malformed += 1
-                self.get_logger().warning(f'malformed PointCloud2 ignored: {err}',
-                                          throttle_duration_sec=THROTTLE_S)
+                self.get_logger().warning(
+                    f'malformed PointCloud2 ignored: {err}', throttle_duration_sec=THROTTLE_S
+                )
                 return None
             with self._state_lock:
                 reset, self._pending_reset = self._pending_reset, None
             if reset is not None:
                 self.tracker.reset(restart_pose=reset)
             # Normals in the message (normal_x/y/z) go to the registrar with the points.
-            points = (cloud.points if cloud.normals is None
-                      else np.concatenate([cloud.points, cloud.normals], axis=1))
+            points = (
+                cloud.points
+                if cloud.normals is None
+                else np.concatenate([cloud.points, cloud.normals], axis=1)
+            )
             try:
                 result = self.tracker.process(points, stamp_ns)
             except (InputError, RegistrationError) as err:
                 with self._state_lock:
                     self.stats.rejected += 1
-                self.get_logger().warning(f'cloud refused by the registrar: {err}',
-                                          throttle_duration_sec=THROTTLE_S)
+                self.get_logger().warning(
+                    f'cloud refused by the registrar: {err}', throttle_duration_sec=THROTTLE_S
+                )
                 return None
             except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
                 with self._state_lock:
                     self.stats.rejected += 1
-                self.get_logger().error(f'registrar failed, frame skipped: {err!r}',
-                                        throttle_duration_sec=THROTTLE_S)
+                self.get_logger().error(
+                    f'registrar failed, frame skipped: {err!r}', throttle_duration_sec=THROTTLE_S
+                )
                 return None
             self._publish(msg, cloud.points, result)
             self._record(msg, cloud.points.shape[0], result, start, received_at)
@@ -367,8 +404,15 @@ class RegisterNode(Node):
 
     def _publish(self, msg: Any, points: np.ndarray, result: TrackResult) -> None:
         # Which messages go out is build_frame_outputs' policy, shared with bag replay.
-        outputs = build_frame_outputs(result, points, msg.header.stamp, str(msg.header.frame_id),
-                                      self._previous_frame_id, self._settings, self.types)
+        outputs = build_frame_outputs(
+            result,
+            points,
+            msg.header.stamp,
+            str(msg.header.frame_id),
+            self._previous_frame_id,
+            self._settings,
+            self.types,
+        )
         self._previous_frame_id = outputs.reference_frame
         if outputs.relative is not None:
             self.relative_pub.publish(outputs.relative)
@@ -379,11 +423,14 @@ class RegisterNode(Node):
         if outputs.overlap is not None:
             self.overlap_pub.publish(outputs.overlap)
         elif outputs.overlap_error:
-            self.get_logger().warning(f'overlap cloud not published: {outputs.overlap_error}',
-                                      throttle_duration_sec=THROTTLE_S)
+            self.get_logger().warning(
+                f'overlap cloud not published: {outputs.overlap_error}',
+                throttle_duration_sec=THROTTLE_S,
+            )
 
-    def _record(self, msg: Any, points_used: int, result: TrackResult, start: float,
-                received_at: float) -> None:
+    def _record(
+        self, msg: Any, points_used: int, result: TrackResult, start: float, received_at: float
+    ) -> None:
         end = time.monotonic()
         with self._state_lock:
             stats = self.stats
@@ -406,7 +453,8 @@ class RegisterNode(Node):
             self.get_logger().warning(
                 f'invalid registration ({result.reason}); pose kept'
                 + ('; current frame is the new reference' if result.reinitialised else ''),
-                throttle_duration_sec=THROTTLE_S)
+                throttle_duration_sec=THROTTLE_S,
+            )
         elif result.status is TrackStatus.RESET:
             self.get_logger().info(f'tracker reset: {result.reason}')
 
@@ -451,9 +499,13 @@ class RegisterNode(Node):
             level, message = DiagnosticStatus.WARN, f'invalid registration: {stats.last_reason}'
         else:
             level, message = DiagnosticStatus.OK, 'tracking'
-        return DiagnosticStatus(level=level, name=f'{self.get_name()}: registration',
-                                message=message, hardware_id=self.get_fully_qualified_name(),
-                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        return DiagnosticStatus(
+            level=level,
+            name=f'{self.get_name()}: registration',
+            message=message,
+            hardware_id=self.get_fully_qualified_name(),
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
 
     def publish_diagnostics(self) -> None:
         """Publish one ``/diagnostics`` message."""
@@ -473,17 +525,21 @@ class RegisterNode(Node):
 
 
 def _parser() -> argparse.ArgumentParser:
-    lines = [f'  {spec.name} (default {spec.default!r}{", read-only" if spec.read_only else ""}):'
-             f' {spec.description}' for spec in PARAMETERS]
+    lines = [
+        f'  {spec.name} (default {spec.default!r}{", read-only" if spec.read_only else ""}):'
+        f' {spec.description}'
+        for spec in PARAMETERS
+    ]
     return argparse.ArgumentParser(
         prog=NODE_NAME,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description='Frame-to-frame ROPNet registration of a sensor_msgs/PointCloud2 stream: '
-                    'subscribes to points, publishes ~/relative_transform, ~/odometry, '
-                    '~/overlap_cloud, /diagnostics and TF; service ~/reset.',
+        'subscribes to points, publishes ~/relative_transform, ~/odometry, '
+        '~/overlap_cloud, /diagnostics and TF; service ~/reset.',
         epilog='ROS arguments follow --ros-args, e.g.\n'
-               '  ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points '
-               '-p registration.voxel_size_m:=0.3\n\nparameters:\n' + '\n'.join(lines))
+        '  ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points '
+        '-p registration.voxel_size_m:=0.3\n\nparameters:\n' + '\n'.join(lines),
+    )
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -98,8 +98,15 @@ PARAMETERS_NAME = 'parameters.yaml'
 TRAJECTORY_PLOT_NAME = 'trajectory.png'
 ERRORS_PLOT_NAME = 'errors.png'
 ERRORS_CSV_NAME = 'errors.csv'
-OUTPUT_NAMES = (BAG_NAME, TUM_NAME, SUMMARY_NAME, PARAMETERS_NAME, TRAJECTORY_PLOT_NAME,
-                ERRORS_PLOT_NAME, ERRORS_CSV_NAME)
+OUTPUT_NAMES = (
+    BAG_NAME,
+    TUM_NAME,
+    SUMMARY_NAME,
+    PARAMETERS_NAME,
+    TRAJECTORY_PLOT_NAME,
+    ERRORS_PLOT_NAME,
+    ERRORS_CSV_NAME,
+)
 """Everything :func:`replay` may create inside the output folder."""
 STORAGES = ('sqlite3', 'mcap')
 _READ_ERRORS = (sqlite3.Error, struct.error, OSError, EOFError, ValueError, KeyError)
@@ -109,6 +116,7 @@ _READ_ERRORS = (sqlite3.Error, struct.error, OSError, EOFError, ValueError, KeyE
 # ---------------------------------------------------------------------------------------------
 # Parameters and the registrar
 # ---------------------------------------------------------------------------------------------
+
 
 def _flatten(values: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
     flat: dict[str, Any] = {}
@@ -150,16 +158,20 @@ def load_parameters(source: str | Path | Mapping[str, Any] | None) -> NodeSettin
         document = {}
     if not isinstance(document, Mapping):
         raise InputError(f'{origin}: expected a mapping of parameters')
-    sections = {key: value for key, value in document.items()
-                if isinstance(value, Mapping) and 'ros__parameters' in value}
+    sections = {
+        key: value
+        for key, value in document.items()
+        if isinstance(value, Mapping) and 'ros__parameters' in value
+    }
     if sections:
         for key in (NODE_NAME, f'/{NODE_NAME}', '/**'):
             if key in sections:
                 values = sections[key]['ros__parameters']
                 break
         else:
-            raise InputError(f'{origin}: no ros__parameters for {NODE_NAME}; found sections '
-                             f'{sorted(sections)}')
+            raise InputError(
+                f'{origin}: no ros__parameters for {NODE_NAME}; found sections {sorted(sections)}'
+            )
     else:
         values = document
     if not isinstance(values, Mapping):
@@ -181,6 +193,7 @@ def _parameters_yaml(settings: NodeSettings) -> str:
 # ---------------------------------------------------------------------------------------------
 # Input bag
 # ---------------------------------------------------------------------------------------------
+
 
 def _open_reader(path: Path) -> Any:
     from rosbags.rosbag2 import Reader, ReaderError
@@ -211,15 +224,18 @@ def _choose_topic(reader: Any, topic: str | None) -> str:
     if topic is not None:
         if topic not in clouds:
             known = sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections})
-            raise InputError(f'topic {topic!r} is not a {POINTCLOUD2} topic of the bag; '
-                             f'PointCloud2 topics: {clouds}; all topics: {known}')
+            raise InputError(
+                f'topic {topic!r} is not a {POINTCLOUD2} topic of the bag; '
+                f'PointCloud2 topics: {clouds}; all topics: {known}'
+            )
         return topic
     if not clouds:
         known = sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections})
         raise InputError(f'the bag has no {POINTCLOUD2} topic; topics: {known}')
     if len(clouds) > 1:
-        raise InputError(f'the bag has several {POINTCLOUD2} topics, choose one with --topic: '
-                         f'{clouds}')
+        raise InputError(
+            f'the bag has several {POINTCLOUD2} topics, choose one with --topic: {clouds}'
+        )
     return clouds[0]
 
 
@@ -243,8 +259,9 @@ def _is_ground_truth_name(topic: str) -> bool:
     return 'ground_truth' in name or 'groundtruth' in name or name.endswith('/gt')
 
 
-def _ground_truth_from_bag(reader: Any, typestore: Any, topic: str | None, child_frame: str
-                           ) -> tuple[Trajectory | None, str]:
+def _ground_truth_from_bag(
+    reader: Any, typestore: Any, topic: str | None, child_frame: str
+) -> tuple[Trajectory | None, str]:
     """Ground truth held in the input bag, and where it came from ('' when there is none)."""
     from rosbags.serde import SerdeError
 
@@ -260,8 +277,9 @@ def _ground_truth_from_bag(reader: Any, typestore: Any, topic: str | None, child
         raise InputError(f'ground-truth topic {topic!r} is not in the bag')
     msgtype = connections[0].msgtype
     if msgtype not in (ODOMETRY, TF_MESSAGE):
-        raise InputError(f'ground-truth topic {topic!r} is a {msgtype}; expected {ODOMETRY} '
-                         f'or {TF_MESSAGE}')
+        raise InputError(
+            f'ground-truth topic {topic!r} is a {msgtype}; expected {ODOMETRY} or {TF_MESSAGE}'
+        )
     poses: dict[int, np.ndarray] = {}
     for connection, _, data in _messages(reader, connections):
         try:
@@ -275,13 +293,17 @@ def _ground_truth_from_bag(reader: Any, typestore: Any, topic: str | None, child
             for transform in msg.transforms:
                 if transform.child_frame_id.lstrip('/') == child_frame.lstrip('/'):
                     poses[stamp_to_ns(transform.header.stamp)] = _pose_matrix(
-                        transform.transform.translation, transform.transform.rotation)
+                        transform.transform.translation, transform.transform.rotation
+                    )
     if not poses:
-        raise InputError(f'ground-truth topic {topic!r} holds no pose'
-                         + (f' of frame {child_frame!r}' if msgtype == TF_MESSAGE else ''))
+        raise InputError(
+            f'ground-truth topic {topic!r} holds no pose'
+            + (f' of frame {child_frame!r}' if msgtype == TF_MESSAGE else '')
+        )
     stamps = sorted(poses)
-    return Trajectory(np.asarray(stamps, dtype=np.int64),
-                      np.stack([poses[s] for s in stamps])), f'topic {topic}'
+    return Trajectory(
+        np.asarray(stamps, dtype=np.int64), np.stack([poses[s] for s in stamps])
+    ), f'topic {topic}'
 
 
 def _pose_matrix(position: Any, orientation: Any) -> np.ndarray:
@@ -298,6 +320,7 @@ def _pose_matrix(position: Any, orientation: Any) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Summary
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass
 class ReplaySummary:
@@ -356,20 +379,30 @@ def _latency_stats(latencies: list[float]) -> dict[str, float | None]:
     if not latencies:
         return {'median': None, 'p95': None, 'mean': None, 'max': None}
     values = np.asarray(latencies)
-    return {'median': float(np.median(values)), 'p95': float(np.percentile(values, 95)),
-            'mean': float(values.mean()), 'max': float(values.max())}
+    return {
+        'median': float(np.median(values)),
+        'p95': float(np.percentile(values, 95)),
+        'mean': float(values.mean()),
+        'max': float(values.max()),
+    }
 
 
 def _stats_dict(stats: Any) -> dict[str, float | int | None]:
-    return {key: (_finite_or_none(value) if isinstance(value, float) else value)
-            for key, value in dataclasses.asdict(stats).items()}
+    return {
+        key: (_finite_or_none(value) if isinstance(value, float) else value)
+        for key, value in dataclasses.asdict(stats).items()
+    }
 
 
-def _evaluate(estimate: Trajectory, truth: Trajectory, source: str, output: Path,
-              files: dict[str, str]) -> dict[str, Any]:
+def _evaluate(
+    estimate: Trajectory, truth: Trajectory, source: str, output: Path, files: dict[str, str]
+) -> dict[str, Any]:
     index_estimate, index_truth = associate(estimate, truth)
-    report: dict[str, Any] = {'source': source, 'poses': len(truth),
-                              'matched_frames': len(index_estimate)}
+    report: dict[str, Any] = {
+        'source': source,
+        'poses': len(truth),
+        'matched_frames': len(index_estimate),
+    }
     if len(index_estimate) < 2:
         report['note'] = 'fewer than two frames matched the ground truth stamps (10 ms)'
         plot_trajectories(output / TRAJECTORY_PLOT_NAME, estimate, None, 'estimate')
@@ -379,12 +412,14 @@ def _evaluate(estimate: Trajectory, truth: Trajectory, source: str, output: Path
     matched_truth = truth.subset(index_truth)
     ate = absolute_trajectory_error(matched_estimate, matched_truth)
     rpe = relative_pose_error(matched_estimate, matched_truth)
-    report.update({
-        'ate_m': _stats_dict(ate.stats),
-        'rpe_translation_m': _stats_dict(rpe.translation),
-        'rpe_rotation_deg': _stats_dict(rpe.rotation),
-        'alignment': 'SE(3) Umeyama on positions',
-    })
+    report.update(
+        {
+            'ate_m': _stats_dict(ate.stats),
+            'rpe_translation_m': _stats_dict(rpe.translation),
+            'rpe_rotation_deg': _stats_dict(rpe.rotation),
+            'alignment': 'SE(3) Umeyama on positions',
+        }
+    )
     title = f'ATE rmse {ate.stats.rmse:.4g} m'
     plot_trajectories(output / TRAJECTORY_PLOT_NAME, ate.aligned, matched_truth, title)
     plot_errors(output / ERRORS_PLOT_NAME, ate, rpe, title)
@@ -394,15 +429,18 @@ def _evaluate(estimate: Trajectory, truth: Trajectory, source: str, output: Path
         rpe_r = rpe.rotation_errors_deg[index - 1] if index else float('nan')
         rows.append(f'{stamp},{ate.errors_m[index]:.9g},{rpe_t:.9g},{rpe_r:.9g}')
     (output / ERRORS_CSV_NAME).write_text('\n'.join(rows) + '\n', encoding='utf-8')
-    files.update(trajectory_plot=str(output / TRAJECTORY_PLOT_NAME),
-                 errors_plot=str(output / ERRORS_PLOT_NAME),
-                 errors_csv=str(output / ERRORS_CSV_NAME))
+    files.update(
+        trajectory_plot=str(output / TRAJECTORY_PLOT_NAME),
+        errors_plot=str(output / ERRORS_PLOT_NAME),
+        errors_csv=str(output / ERRORS_CSV_NAME),
+    )
     return report
 
 
 # ---------------------------------------------------------------------------------------------
 # Replay
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ReplayedFrame:
@@ -436,9 +474,15 @@ class _FrameLoop:
         on_frame: called with every message's :class:`ReplayedFrame`, or None.
     """
 
-    def __init__(self, tracker: FrameTracker, settings: NodeSettings, typestore: Any,
-                 types: MessageTypes, summary: ReplaySummary,
-                 on_frame: Callable[[ReplayedFrame], None] | None = None) -> None:
+    def __init__(
+        self,
+        tracker: FrameTracker,
+        settings: NodeSettings,
+        typestore: Any,
+        types: MessageTypes,
+        summary: ReplaySummary,
+        on_frame: Callable[[ReplayedFrame], None] | None = None,
+    ) -> None:
         self.tracker = tracker
         self.settings = settings
         self.typestore = typestore
@@ -457,13 +501,16 @@ class _FrameLoop:
     def open_output(self, writer: Any) -> None:
         """Add the output topics to the open ``writer``."""
         self._writer = writer
-        topics = {'relative': (RELATIVE_TOPIC, self.types.TransformStamped.__msgtype__),
-                  'odometry': (ODOMETRY_TOPIC, self.types.Odometry.__msgtype__),
-                  'tf': (TF_TOPIC, TF_MESSAGE),
-                  'overlap': (OVERLAP_TOPIC, self.types.PointCloud2.__msgtype__)}
+        topics = {
+            'relative': (RELATIVE_TOPIC, self.types.TransformStamped.__msgtype__),
+            'odometry': (ODOMETRY_TOPIC, self.types.Odometry.__msgtype__),
+            'tf': (TF_TOPIC, TF_MESSAGE),
+            'overlap': (OVERLAP_TOPIC, self.types.PointCloud2.__msgtype__),
+        }
         self._connections = {
             name: (writer.add_connection(topic, msgtype, typestore=self.typestore), msgtype)
-            for name, (topic, msgtype) in topics.items()}
+            for name, (topic, msgtype) in topics.items()
+        }
 
     def handle(self, msgtype: str, timestamp_ns: int, data: bytes) -> str:
         """Process one serialised PointCloud2; returns the frame's status (or why it was not)."""
@@ -485,9 +532,15 @@ class _FrameLoop:
             return self._report(stamp_ns, 'refused', None, time.perf_counter() - start)
 
         # The node's policy: a frame whose overlap cloud cannot be built still gets its pose out.
-        outputs = build_frame_outputs(result, cloud.points, msg.header.stamp,
-                                      str(msg.header.frame_id), self._previous_frame,
-                                      self.settings, self.types)
+        outputs = build_frame_outputs(
+            result,
+            cloud.points,
+            msg.header.stamp,
+            str(msg.header.frame_id),
+            self._previous_frame,
+            self.settings,
+            self.types,
+        )
         self._previous_frame = outputs.reference_frame
         self._write(outputs, timestamp_ns)
         latency_s = time.perf_counter() - start
@@ -500,11 +553,19 @@ class _FrameLoop:
         self.summary.registered += result.status is TrackStatus.OK
         return self._report(stamp_ns, result.status.value, result, latency_s)
 
-    def _report(self, stamp_ns: int, status: str, result: TrackResult | None,
-                latency_s: float) -> str:
+    def _report(
+        self, stamp_ns: int, status: str, result: TrackResult | None, latency_s: float
+    ) -> str:
         if self.on_frame is not None:
-            self.on_frame(ReplayedFrame(index=self.summary.messages - 1, stamp_ns=stamp_ns,
-                                        status=status, result=result, latency_s=latency_s))
+            self.on_frame(
+                ReplayedFrame(
+                    index=self.summary.messages - 1,
+                    stamp_ns=stamp_ns,
+                    status=status,
+                    result=result,
+                    latency_s=latency_s,
+                )
+            )
         return status
 
     def _write(self, outputs: FrameOutputs, timestamp_ns: int) -> None:
@@ -512,17 +573,26 @@ class _FrameLoop:
             if name == 'tf':
                 message = self.typestore.types[TF_MESSAGE](transforms=[message])
             connection, msgtype = self._connections[name]
-            self._writer.write(connection, timestamp_ns,
-                               self.typestore.serialize_cdr(message, msgtype))
+            self._writer.write(
+                connection, timestamp_ns, self.typestore.serialize_cdr(message, msgtype)
+            )
 
 
-def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarLike | None = None,
-           *, topic: str | None = None,
-           parameters: str | Path | Mapping[str, Any] | None = None,
-           storage: str | None = None, ground_truth: str | Path | None = None,
-           ground_truth_topic: str | None = None, ground_truth_frame: str | None = None,
-           overwrite: bool = False, progress: bool = False,
-           on_frame: Callable[[ReplayedFrame], None] | None = None) -> ReplaySummary:
+def replay(
+    input_path: str | Path,
+    output_dir: str | Path,
+    registrar: RegistrarLike | None = None,
+    *,
+    topic: str | None = None,
+    parameters: str | Path | Mapping[str, Any] | None = None,
+    storage: str | None = None,
+    ground_truth: str | Path | None = None,
+    ground_truth_topic: str | None = None,
+    ground_truth_frame: str | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    on_frame: Callable[[ReplayedFrame], None] | None = None,
+) -> ReplaySummary:
     """Replay a bag through the node's tracker and write its outputs (see the module docstring).
 
     Args:
@@ -572,28 +642,47 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
         num_messages = sum(c.msgcount for c in cloud_connections)
         if truth is None:
             child = ground_truth_frame or _first_frame_id(reader, cloud_connections, typestore)
-            truth, truth_source = _ground_truth_from_bag(reader, typestore, ground_truth_topic,
-                                                         child)
+            truth, truth_source = _ground_truth_from_bag(
+                reader, typestore, ground_truth_topic, child
+            )
         storage = storage or _input_storage(input_path)
-        if output.resolve() == input_path.resolve() or output.resolve() in \
-                input_path.resolve().parents:
+        if (
+            output.resolve() == input_path.resolve()
+            or output.resolve() in input_path.resolve().parents
+        ):
             raise InputError(f'output {output} would hold or replace the input {input_path}')
         # default_registrar is params.build_registrar: the registrar the node builds.
         registrar = registrar if registrar is not None else default_registrar(settings)
         prepare_output_dir(output, OUTPUT_NAMES, overwrite)
 
-        summary = ReplaySummary(input=str(input_path), output=str(output), topic=cloud_topic,
-                                storage=storage, parameters=dict(settings.values))
-        frames = _FrameLoop(FrameTracker(registrar, tracker_config(settings)), settings,
-                            typestore, types, summary, on_frame)
+        summary = ReplaySummary(
+            input=str(input_path),
+            output=str(output),
+            topic=cloud_topic,
+            storage=storage,
+            parameters=dict(settings.values),
+        )
+        frames = _FrameLoop(
+            FrameTracker(registrar, tracker_config(settings)),
+            settings,
+            typestore,
+            types,
+            summary,
+            on_frame,
+        )
         failure: DatasetError | None = None
         start = time.perf_counter()
         bag_path = output / BAG_NAME
         try:
             with Writer(bag_path, version=9, storage_plugin=storage_plugin(storage)) as writer:
                 frames.open_output(writer)
-                bar = tqdm(total=num_messages, unit='frame', desc='replay', disable=not progress,
-                           dynamic_ncols=True)
+                bar = tqdm(
+                    total=num_messages,
+                    unit='frame',
+                    desc='replay',
+                    disable=not progress,
+                    dynamic_ncols=True,
+                )
                 try:
                     for connection, timestamp, data in _messages(reader, cloud_connections):
                         bar.update()
@@ -620,48 +709,61 @@ def replay(input_path: str | Path, output_dir: str | Path, registrar: RegistrarL
     summary.resets = frames.tracker.num_resets
     summary.reinitialisations = frames.tracker.num_reinitialisations
     summary.latency_s = _latency_stats(frames.latencies_s)
-    summary.frames_per_s = (summary.frames / summary.wall_time_s if summary.wall_time_s > 0
-                            else None)
+    summary.frames_per_s = (
+        summary.frames / summary.wall_time_s if summary.wall_time_s > 0 else None
+    )
     summary.error = str(failure) if failure is not None else ''
-    estimate = Trajectory(np.asarray(frames.stamps_ns, dtype=np.int64),
-                          np.asarray(frames.poses).reshape(-1, 4, 4))
+    estimate = Trajectory(
+        np.asarray(frames.stamps_ns, dtype=np.int64), np.asarray(frames.poses).reshape(-1, 4, 4)
+    )
     try:
         write_tum(output / TUM_NAME, estimate)
         (output / PARAMETERS_NAME).write_text(_parameters_yaml(settings), encoding='utf-8')
-        summary.files = {'bag': str(bag_path), 'trajectory': str(output / TUM_NAME),
-                         'summary': str(output / SUMMARY_NAME),
-                         'parameters': str(output / PARAMETERS_NAME)}
+        summary.files = {
+            'bag': str(bag_path),
+            'trajectory': str(output / TUM_NAME),
+            'summary': str(output / SUMMARY_NAME),
+            'parameters': str(output / PARAMETERS_NAME),
+        }
         if truth is not None:
-            summary.ground_truth = _evaluate(estimate, truth, truth_source, output,
-                                             summary.files)
+            summary.ground_truth = _evaluate(estimate, truth, truth_source, output, summary.files)
         elif len(estimate):
             plot_trajectories(output / TRAJECTORY_PLOT_NAME, estimate, None, 'estimate')
             summary.files['trajectory_plot'] = str(output / TRAJECTORY_PLOT_NAME)
         (output / SUMMARY_NAME).write_text(
-            json.dumps(dataclasses.asdict(summary), indent=2) + '\n', encoding='utf-8')
+            json.dumps(dataclasses.asdict(summary), indent=2) + '\n', encoding='utf-8'
+        )
     except OSError as err:
-        raise DatasetError(f'cannot write the outputs in {output}: {err}; the bag {bag_path} '
-                           f'holds the {summary.frames} frames replayed'
-                           + (f' ({failure})' if failure is not None else '')) from err
+        raise DatasetError(
+            f'cannot write the outputs in {output}: {err}; the bag {bag_path} '
+            f'holds the {summary.frames} frames replayed'
+            + (f' ({failure})' if failure is not None else '')
+        ) from err
     if failure is not None:
-        raise DatasetError(f'{failure}; the {summary.frames} frames read before were written to '
-                           f'{output}') from failure
+        raise DatasetError(
+            f'{failure}; the {summary.frames} frames read before were written to {output}'
+        ) from failure
     return summary
 
 
-def _incomplete_read(summary: ReplaySummary, num_messages: int, input_path: Path
-                     ) -> DatasetError | None:
+def _incomplete_read(
+    summary: ReplaySummary, num_messages: int, input_path: Path
+) -> DatasetError | None:
     """Why a replay that read to the end still failed: messages lost to damage the reader
     passes over silently, or a topic none of whose messages is a PointCloud2."""
     if summary.interrupted:
         return None
     if summary.messages < num_messages:
-        return DatasetError(f'the bag {input_path} is damaged: it declares {num_messages} '
-                            f'messages on {summary.topic} but only {summary.messages} could be '
-                            'read')
+        return DatasetError(
+            f'the bag {input_path} is damaged: it declares {num_messages} '
+            f'messages on {summary.topic} but only {summary.messages} could be '
+            'read'
+        )
     if summary.messages and summary.malformed == summary.messages:
-        return DatasetError(f'none of the {summary.messages} messages on {summary.topic} of '
-                            f'{input_path} is a readable PointCloud2 (mislabelled topic?)')
+        return DatasetError(
+            f'none of the {summary.messages} messages on {summary.topic} of '
+            f'{input_path} is a readable PointCloud2 (mislabelled topic?)'
+        )
     return None
 
 
@@ -681,28 +783,38 @@ def _first_frame_id(reader: Any, connections: list[Any], typestore: Any) -> str:
 # CLI
 # ---------------------------------------------------------------------------------------------
 
+
 def _parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Replay a rosbag2 (sqlite3 or mcap) through register_node's frame-to-frame "
-                    'tracking offline, without ROS: every PointCloud2 frame is registered and '
-                    "the node's outputs, a TUM trajectory, a JSON summary and (with ground "
-                    'truth) ATE/RPE and plots are written under --output.')
+        'tracking offline, without ROS: every PointCloud2 frame is registered and '
+        "the node's outputs, a TUM trajectory, a JSON summary and (with ground "
+        'truth) ATE/RPE and plots are written under --output.',
+    )
     parser.add_argument('input', type=Path, help='rosbag2 folder, or a .db3 / .mcap file')
     parser.add_argument('--output', type=Path, required=True, help='output folder')
     parser.add_argument('--topic', help='PointCloud2 topic (default: the only one)')
-    parser.add_argument('--params', type=Path,
-                        help='node parameter YAML (register_node: ros__parameters: ...)')
-    parser.add_argument('--storage', choices=STORAGES,
-                        help="storage of the output bag (default: the input's)")
+    parser.add_argument(
+        '--params', type=Path, help='node parameter YAML (register_node: ros__parameters: ...)'
+    )
+    parser.add_argument(
+        '--storage', choices=STORAGES, help="storage of the output bag (default: the input's)"
+    )
     parser.add_argument('--ground-truth', type=Path, help='TUM file of the true sensor poses')
-    parser.add_argument('--ground-truth-topic',
-                        help='Odometry or TFMessage topic of the input bag with the true poses '
-                             '(default: an Odometry topic named like ground_truth)')
-    parser.add_argument('--ground-truth-frame',
-                        help='child frame of a TF ground truth (default: the cloud frame)')
-    parser.add_argument('--overwrite', action='store_true',
-                        help='replace the outputs of an earlier replay in --output')
+    parser.add_argument(
+        '--ground-truth-topic',
+        help='Odometry or TFMessage topic of the input bag with the true poses '
+        '(default: an Odometry topic named like ground_truth)',
+    )
+    parser.add_argument(
+        '--ground-truth-frame', help='child frame of a TF ground truth (default: the cloud frame)'
+    )
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='replace the outputs of an earlier replay in --output',
+    )
     parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
     return parser
 
@@ -716,11 +828,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     prog = Path(sys.argv[0]).name if argv is None and sys.argv and sys.argv[0] else 'ropnet-replay'
     args = _parser(prog).parse_args(argv)
     try:
-        summary = replay(args.input, args.output, topic=args.topic, parameters=args.params,
-                         storage=args.storage, ground_truth=args.ground_truth,
-                         ground_truth_topic=args.ground_truth_topic,
-                         ground_truth_frame=args.ground_truth_frame, overwrite=args.overwrite,
-                         progress=not args.no_progress)
+        summary = replay(
+            args.input,
+            args.output,
+            topic=args.topic,
+            parameters=args.params,
+            storage=args.storage,
+            ground_truth=args.ground_truth,
+            ground_truth_topic=args.ground_truth_topic,
+            ground_truth_frame=args.ground_truth_frame,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
     except RopnetError as err:
         print(f'{prog}: error: {err}', file=sys.stderr)
         return 1
@@ -728,15 +847,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Interrupted before the frames were read (e.g. while loading the network).
         return 130
     latency = summary.latency_s.get('median')
-    line = (f'{summary.frames} frames ({summary.registered} registered, {summary.invalid} '
-            f'invalid, {summary.resets} resets) -> {summary.output}')
+    line = (
+        f'{summary.frames} frames ({summary.registered} registered, {summary.invalid} '
+        f'invalid, {summary.resets} resets) -> {summary.output}'
+    )
     if latency is not None:
         line += f'; latency median {latency * 1e3:.1f} ms'
     truth = summary.ground_truth or {}
     if 'ate_m' in truth:
-        line += (f'; ATE rmse {truth["ate_m"]["rmse"]:.4g} m, RPE '
-                 f'{truth["rpe_translation_m"]["rmse"]:.4g} m / '
-                 f'{truth["rpe_rotation_deg"]["rmse"]:.4g} deg')
+        line += (
+            f'; ATE rmse {truth["ate_m"]["rmse"]:.4g} m, RPE '
+            f'{truth["rpe_translation_m"]["rmse"]:.4g} m / '
+            f'{truth["rpe_rotation_deg"]["rmse"]:.4g} deg'
+        )
     print(line)
     return 130 if summary.interrupted else 0
 

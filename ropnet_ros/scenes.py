@@ -50,6 +50,7 @@ _RAY_CHUNK = 8192
 # Primitives
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Box:
     """An oriented box.
@@ -136,8 +137,9 @@ class Scene:
                 raise InputError(f'Scene: every {name} must be finite and > 0')
         # Bounding spheres let cast_rays skip primitives beyond the sensor's maximum range.
         self.box_bounds = np.linalg.norm(self.box_half_extents, axis=1)
-        self.cylinder_centers = (self.cylinder_bases
-                                 + 0.5 * self.cylinder_heights[:, None] * self.cylinder_axes)
+        self.cylinder_centers = (
+            self.cylinder_bases + 0.5 * self.cylinder_heights[:, None] * self.cylinder_axes
+        )
         self.cylinder_bounds = np.hypot(self.cylinder_radii, 0.5 * self.cylinder_heights)
 
     def __len__(self) -> int:
@@ -161,16 +163,21 @@ def _unit_rows(vectors: np.ndarray, name: str) -> np.ndarray:
 # Ray casting: each function returns (P, R) hit distances, inf where a ray misses
 # ---------------------------------------------------------------------------------------------
 
+
 def _safe_reciprocal(values: np.ndarray) -> np.ndarray:
     """1 / values with exact zeros nudged (keeping the sign convention +0 -> +tiny)."""
     nudged = np.where(values >= 0, np.maximum(values, 1e-300), np.minimum(values, -1e-300))
     return 1.0 / nudged
 
 
-def _hit_boxes(origin: np.ndarray, directions: np.ndarray, scene: Scene,
-               keep: np.ndarray) -> np.ndarray:
-    rotations, centers, half = (scene.box_rotations[keep], scene.box_centers[keep],
-                                scene.box_half_extents[keep])
+def _hit_boxes(
+    origin: np.ndarray, directions: np.ndarray, scene: Scene, keep: np.ndarray
+) -> np.ndarray:
+    rotations, centers, half = (
+        scene.box_rotations[keep],
+        scene.box_centers[keep],
+        scene.box_half_extents[keep],
+    )
     # Slab test in each box's own frame: o' = R^T (o - c), d' = R^T d.
     local_origin = np.einsum('pji,pj->pi', rotations, origin[None, :] - centers)
     local_dirs = np.einsum('rj,pji->pri', directions, rotations)
@@ -183,8 +190,9 @@ def _hit_boxes(origin: np.ndarray, directions: np.ndarray, scene: Scene,
     return np.where((t_exit >= t_enter) & (t_hit > _EPS), t_hit, np.inf)
 
 
-def _smallest_positive_root(a: np.ndarray, b_half: np.ndarray,
-                            c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _smallest_positive_root(
+    a: np.ndarray, b_half: np.ndarray, c: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Both roots of ``a t^2 + 2 b_half t + c = 0`` (inf where there is none), nearer first."""
     disc = b_half * b_half - a * c
     ok = (disc >= 0) & (a > 1e-18)
@@ -195,8 +203,9 @@ def _smallest_positive_root(a: np.ndarray, b_half: np.ndarray,
     return near, far
 
 
-def _hit_spheres(origin: np.ndarray, directions: np.ndarray, scene: Scene,
-                 keep: np.ndarray) -> np.ndarray:
+def _hit_spheres(
+    origin: np.ndarray, directions: np.ndarray, scene: Scene, keep: np.ndarray
+) -> np.ndarray:
     offset = origin[None, :] - scene.sphere_centers[keep]
     b_half = directions @ offset.T
     c = np.sum(offset * offset, axis=1) - scene.sphere_radii[keep] ** 2
@@ -205,10 +214,14 @@ def _hit_spheres(origin: np.ndarray, directions: np.ndarray, scene: Scene,
     return t_hit.T
 
 
-def _hit_cylinders(origin: np.ndarray, directions: np.ndarray, scene: Scene,
-                   keep: np.ndarray) -> np.ndarray:
-    axes, radii, heights = (scene.cylinder_axes[keep], scene.cylinder_radii[keep],
-                            scene.cylinder_heights[keep])
+def _hit_cylinders(
+    origin: np.ndarray, directions: np.ndarray, scene: Scene, keep: np.ndarray
+) -> np.ndarray:
+    axes, radii, heights = (
+        scene.cylinder_axes[keep],
+        scene.cylinder_radii[keep],
+        scene.cylinder_heights[keep],
+    )
     offset = origin[None, :] - scene.cylinder_bases[keep]
     offset_axial = np.sum(offset * axes, axis=1)
     offset_perp = offset - offset_axial[:, None] * axes
@@ -217,7 +230,7 @@ def _hit_cylinders(origin: np.ndarray, directions: np.ndarray, scene: Scene,
     dir_perp = directions[:, None, :] - dir_axial[:, :, None] * axes[None, :, :]
     a = np.sum(dir_perp * dir_perp, axis=-1)
     b_half = np.sum(dir_perp * offset_perp[None, :, :], axis=-1)
-    c = np.sum(offset_perp * offset_perp, axis=1) - radii ** 2
+    c = np.sum(offset_perp * offset_perp, axis=1) - radii**2
     near, far = _smallest_positive_root(a, b_half, np.broadcast_to(c, a.shape))
     best = np.full(a.shape, np.inf)
     for t_side in (near, far):
@@ -228,7 +241,7 @@ def _hit_cylinders(origin: np.ndarray, directions: np.ndarray, scene: Scene,
     for cap_height in (np.zeros_like(heights), heights):
         t_cap = (cap_height[None, :] - offset_axial[None, :]) * inv_axial
         radial = offset_perp[None, :, :] + t_cap[:, :, None] * dir_perp
-        inside = np.sum(radial * radial, axis=-1) <= (radii ** 2)[None, :]
+        inside = np.sum(radial * radial, axis=-1) <= (radii**2)[None, :]
         ok = np.isfinite(t_cap) & (t_cap > _EPS) & inside
         best = np.where(ok, np.minimum(best, t_cap), best)
     return best.T
@@ -241,8 +254,9 @@ def _hit_planes(origin: np.ndarray, directions: np.ndarray, scene: Scene) -> np.
     return np.where(np.isfinite(t_hit) & (t_hit > _EPS), t_hit, np.inf)
 
 
-def cast_rays(scene: Scene, origin: np.ndarray, directions: np.ndarray,
-              max_range_m: float = math.inf) -> np.ndarray:
+def cast_rays(
+    scene: Scene, origin: np.ndarray, directions: np.ndarray, max_range_m: float = math.inf
+) -> np.ndarray:
     """Distance from ``origin`` to the nearest surface along each ray.
 
     Args:
@@ -264,7 +278,8 @@ def cast_rays(scene: Scene, origin: np.ndarray, directions: np.ndarray,
         raise InputError(f'cast_rays: origin must be a finite (3,) array, got {origin.shape}')
     if directions.ndim != 2 or directions.shape[1] != 3 or not np.all(np.isfinite(directions)):
         raise InputError(
-            f'cast_rays: directions must be a finite (R, 3) array, got {directions.shape}')
+            f'cast_rays: directions must be a finite (R, 3) array, got {directions.shape}'
+        )
 
     def near(centers: np.ndarray, bounds: np.ndarray) -> np.ndarray:
         return np.linalg.norm(centers - origin[None, :], axis=1) - bounds <= max_range_m
@@ -277,14 +292,25 @@ def cast_rays(scene: Scene, origin: np.ndarray, directions: np.ndarray,
     # Near-parallel rays give huge (finite or inf) parameters by design; they never win the min.
     with np.errstate(over='ignore', invalid='ignore'):
         for start in range(0, len(directions), _RAY_CHUNK):
-            ranges[start:start + _RAY_CHUNK] = _nearest_hits(
-                scene, origin, directions[start:start + _RAY_CHUNK],
-                keep_boxes, keep_spheres, keep_cylinders)
+            ranges[start : start + _RAY_CHUNK] = _nearest_hits(
+                scene,
+                origin,
+                directions[start : start + _RAY_CHUNK],
+                keep_boxes,
+                keep_spheres,
+                keep_cylinders,
+            )
     return ranges
 
 
-def _nearest_hits(scene: Scene, origin: np.ndarray, chunk: np.ndarray, keep_boxes: np.ndarray,
-                  keep_spheres: np.ndarray, keep_cylinders: np.ndarray) -> np.ndarray:
+def _nearest_hits(
+    scene: Scene,
+    origin: np.ndarray,
+    chunk: np.ndarray,
+    keep_boxes: np.ndarray,
+    keep_spheres: np.ndarray,
+    keep_cylinders: np.ndarray,
+) -> np.ndarray:
     """(R,) nearest hit distance (m) of the rays ``chunk`` (R,3) over the kept primitives."""
     best = np.full(len(chunk), np.inf)
     candidates = []
@@ -304,6 +330,7 @@ def _nearest_hits(scene: Scene, origin: np.ndarray, chunk: np.ndarray, keep_boxe
 # ---------------------------------------------------------------------------------------------
 # Sensors
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class DepthCamera:
@@ -345,7 +372,7 @@ class DepthCamera:
 
     def range_noise_sigma(self, ranges_m: np.ndarray) -> np.ndarray:
         """(R,) standard deviation of the range noise (m) at ``ranges_m`` (R,)."""
-        return self.noise_base_m + self.noise_quadratic_per_m * ranges_m ** 2
+        return self.noise_base_m + self.noise_quadratic_per_m * ranges_m**2
 
 
 @dataclass(frozen=True)
@@ -376,12 +403,14 @@ class SpinningLidar:
         """(num_beams * num_azimuths, 3) unit ray directions in the sensor frame, beam-major."""
         if self.num_beams < 1 or self.num_azimuths < 1:
             raise InputError(f'SpinningLidar: bad resolution: {self}')
-        elevations = np.radians(np.linspace(self.min_elevation_deg, self.max_elevation_deg,
-                                            self.num_beams))
+        elevations = np.radians(
+            np.linspace(self.min_elevation_deg, self.max_elevation_deg, self.num_beams)
+        )
         azimuths = np.linspace(0.0, 2 * math.pi, self.num_azimuths, endpoint=False)
         elev, azim = np.meshgrid(elevations, azimuths, indexing='ij')
-        return np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
-                         np.sin(elev)], axis=-1).reshape(-1, 3)
+        return np.stack(
+            [np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], axis=-1
+        ).reshape(-1, 3)
 
     def range_noise_sigma(self, ranges_m: np.ndarray) -> np.ndarray:
         """(R,) standard deviation of the range noise (m): constant ``noise_sigma_m``."""
@@ -391,8 +420,13 @@ class SpinningLidar:
 Sensor = DepthCamera | SpinningLidar
 
 
-def scan(scene: Scene, sensor: Sensor, T_world_sensor: np.ndarray,
-         rng: np.random.Generator, noise: bool = True) -> np.ndarray:
+def scan(
+    scene: Scene,
+    sensor: Sensor,
+    T_world_sensor: np.ndarray,
+    rng: np.random.Generator,
+    noise: bool = True,
+) -> np.ndarray:
     """Simulate one scan.
 
     Rays are cast from the sensor origin, the nearest hit kept (occlusion), ranges outside
@@ -419,8 +453,11 @@ def scan(scene: Scene, sensor: Sensor, T_world_sensor: np.ndarray,
     rays_sensor, ranges = rays_sensor[valid], ranges[valid]
     if noise:
         ranges = ranges + rng.standard_normal(len(ranges)) * sensor.range_noise_sigma(ranges)
-        kept = ((rng.random(len(ranges)) >= sensor.dropout)
-                & (ranges >= sensor.min_range_m) & (ranges <= sensor.max_range_m))
+        kept = (
+            (rng.random(len(ranges)) >= sensor.dropout)
+            & (ranges >= sensor.min_range_m)
+            & (ranges <= sensor.max_range_m)
+        )
         rays_sensor, ranges = rays_sensor[kept], ranges[kept]
     return (rays_sensor * ranges[:, None]).astype(np.float32)
 
@@ -429,8 +466,10 @@ def scan(scene: Scene, sensor: Sensor, T_world_sensor: np.ndarray,
 # Poses and scenarios
 # ---------------------------------------------------------------------------------------------
 
-def look_at(eye: np.ndarray, target: np.ndarray,
-            up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+
+def look_at(
+    eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Pose of an optical-frame camera (x right, y down, z forward) at ``eye`` facing ``target``.
 
     Args:
@@ -480,8 +519,9 @@ class Scenario:
     description: str = ''
 
 
-def turntable_scenario(seed: int = 0, sensor: DepthCamera | None = None,
-                       speed_deg_s: float = 30.0) -> Scenario:
+def turntable_scenario(
+    seed: int = 0, sensor: DepthCamera | None = None, speed_deg_s: float = 30.0
+) -> Scenario:
     """Objects on a turntable seen by a depth camera, as the camera orbiting the table.
 
     A disc of 0.3 m radius carries three to five random boxes, spheres and cylinders (8-35 cm);
@@ -495,7 +535,8 @@ def turntable_scenario(seed: int = 0, sensor: DepthCamera | None = None,
     """
     rng = np.random.default_rng([seed, 1])
     primitives: list[Primitive] = [
-        Cylinder(base=(0.0, 0.0, -0.03), axis=(0.0, 0.0, 1.0), radius=0.3, height=0.03)]
+        Cylinder(base=(0.0, 0.0, -0.03), axis=(0.0, 0.0, 1.0), radius=0.3, height=0.03)
+    ]
     num_objects = int(rng.integers(3, 6))
     angles = rng.permutation(np.linspace(0, 2 * math.pi, num_objects, endpoint=False))
     for index, angle in enumerate(angles + rng.uniform(0, 2 * math.pi)):
@@ -505,16 +546,26 @@ def turntable_scenario(seed: int = 0, sensor: DepthCamera | None = None,
         if kind == 'box':
             half = rng.uniform(0.04, 0.12, size=3)
             yaw = rng.uniform(0, math.pi)
-            primitives.append(Box(center=(x, y, half[2]), half_extents=_as_tuple(half),
-                                  rotation=_as_tuple(_rotation_z(yaw))))
+            primitives.append(
+                Box(
+                    center=(x, y, half[2]),
+                    half_extents=_as_tuple(half),
+                    rotation=_as_tuple(_rotation_z(yaw)),
+                )
+            )
         elif kind == 'sphere':
             r = rng.uniform(0.05, 0.09)
             primitives.append(Sphere(center=(x, y, r + rng.uniform(0.0, 0.1)), radius=r))
         else:
             tilt = rng.normal(0.0, 0.15, size=2)
-            primitives.append(Cylinder(base=(x, y, 0.0), axis=(tilt[0], tilt[1], 1.0),
-                                       radius=rng.uniform(0.025, 0.06),
-                                       height=rng.uniform(0.15, 0.35)))
+            primitives.append(
+                Cylinder(
+                    base=(x, y, 0.0),
+                    axis=(tilt[0], tilt[1], 1.0),
+                    radius=rng.uniform(0.025, 0.06),
+                    height=rng.uniform(0.15, 0.35),
+                )
+            )
     scene = Scene(primitives)
     start_angle = rng.uniform(0, 2 * math.pi)
     speed = math.radians(speed_deg_s)
@@ -526,13 +577,21 @@ def turntable_scenario(seed: int = 0, sensor: DepthCamera | None = None,
         eye = np.array([0.9 * math.cos(angle), 0.9 * math.sin(angle), height])
         return look_at(eye, target)
 
-    return Scenario(name='turntable', scene=scene, sensor=sensor or DepthCamera(),
-                    pose_at=pose_at,
-                    description=f'turntable: {num_objects} objects, {speed_deg_s:g} deg/s')
+    return Scenario(
+        name='turntable',
+        scene=scene,
+        sensor=sensor or DepthCamera(),
+        pose_at=pose_at,
+        description=f'turntable: {num_objects} objects, {speed_deg_s:g} deg/s',
+    )
 
 
-def street_scenario(seed: int = 0, duration_s: float = 10.0, sensor: SpinningLidar | None = None,
-                    speed_m_s: float = 3.0) -> Scenario:
+def street_scenario(
+    seed: int = 0,
+    duration_s: float = 10.0,
+    sensor: SpinningLidar | None = None,
+    speed_m_s: float = 3.0,
+) -> Scenario:
     """A street swept by a LiDAR on a car that weaves along it.
 
     The road runs along the world x axis on a ground plane (z = 0); buildings (boxes, 8-20 m off
@@ -556,31 +615,50 @@ def street_scenario(seed: int = 0, duration_s: float = 10.0, sensor: SpinningLid
             length, depth, height = rng.uniform(6, 16), rng.uniform(6, 12), rng.uniform(4, 15)
             offset = rng.uniform(8.0, 12.0) + 0.5 * depth
             yaw = rng.normal(0.0, 0.05)
-            primitives.append(Box(center=(x + 0.5 * length, side * offset, 0.5 * height),
-                                  half_extents=(0.5 * length, 0.5 * depth, 0.5 * height),
-                                  rotation=_as_tuple(_rotation_z(yaw))))
+            primitives.append(
+                Box(
+                    center=(x + 0.5 * length, side * offset, 0.5 * height),
+                    half_extents=(0.5 * length, 0.5 * depth, 0.5 * height),
+                    rotation=_as_tuple(_rotation_z(yaw)),
+                )
+            )
             x += length + rng.uniform(1.5, 8.0)
         x = x_start + rng.uniform(0, 10)
         while x < x_end:
             offset = side * rng.uniform(5.5, 6.5)
             if rng.random() < 0.5:
-                primitives.append(Cylinder(base=(x, offset, 0.0), axis=(0.0, 0.0, 1.0),
-                                           radius=rng.uniform(0.08, 0.15),
-                                           height=rng.uniform(4.0, 7.0)))
+                primitives.append(
+                    Cylinder(
+                        base=(x, offset, 0.0),
+                        axis=(0.0, 0.0, 1.0),
+                        radius=rng.uniform(0.08, 0.15),
+                        height=rng.uniform(4.0, 7.0),
+                    )
+                )
             else:
                 trunk = rng.uniform(2.0, 3.5)
                 crown = rng.uniform(1.0, 1.8)
-                primitives.append(Cylinder(base=(x, offset, 0.0), axis=(0.0, 0.0, 1.0),
-                                           radius=rng.uniform(0.15, 0.3), height=trunk))
+                primitives.append(
+                    Cylinder(
+                        base=(x, offset, 0.0),
+                        axis=(0.0, 0.0, 1.0),
+                        radius=rng.uniform(0.15, 0.3),
+                        height=trunk,
+                    )
+                )
                 primitives.append(Sphere(center=(x, offset, trunk + 0.8 * crown), radius=crown))
             x += rng.uniform(7.0, 14.0)
         x = x_start + rng.uniform(0, 8)
         while x < x_end:
             if rng.random() < 0.6:
                 length = rng.uniform(3.8, 4.8)
-                primitives.append(Box(center=(x, side * rng.uniform(4.5, 4.8), 0.75),
-                                      half_extents=(0.5 * length, 0.9, 0.75),
-                                      rotation=_as_tuple(_rotation_z(rng.normal(0.0, 0.04)))))
+                primitives.append(
+                    Box(
+                        center=(x, side * rng.uniform(4.5, 4.8), 0.75),
+                        half_extents=(0.5 * length, 0.9, 0.75),
+                        rotation=_as_tuple(_rotation_z(rng.normal(0.0, 0.04))),
+                    )
+                )
             x += rng.uniform(6.0, 15.0)
     scene = Scene(primitives)
     amplitude, period = 2.5, 40.0
@@ -601,8 +679,13 @@ def street_scenario(seed: int = 0, duration_s: float = 10.0, sensor: SpinningLid
         pose[:3, 3] = (x, y, 1.8)
         return pose
 
-    return Scenario(name='street', scene=scene, sensor=sensor or SpinningLidar(), pose_at=pose_at,
-                    description=f'street: {len(primitives)} primitives, {speed_m_s:g} m/s')
+    return Scenario(
+        name='street',
+        scene=scene,
+        sensor=sensor or SpinningLidar(),
+        pose_at=pose_at,
+        description=f'street: {len(primitives)} primitives, {speed_m_s:g} m/s',
+    )
 
 
 SCENARIOS: tuple[str, ...] = ('turntable', 'street')

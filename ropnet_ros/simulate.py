@@ -103,17 +103,21 @@ class SimulationResult:
     interrupted: bool = False
 
 
-def frame_stamps_ns(num_frames: int, rate_hz: float, start_ns: int = START_STAMP_NS
-                    ) -> np.ndarray:
+def frame_stamps_ns(num_frames: int, rate_hz: float, start_ns: int = START_STAMP_NS) -> np.ndarray:
     """(num_frames,) int64 stamps (ns) at ``rate_hz``, rounded to the nanosecond."""
     if rate_hz <= 0 or not np.isfinite(rate_hz):
         raise InputError(f'rate_hz must be a positive number, got {rate_hz}')
     return start_ns + np.rint(np.arange(num_frames) * (1e9 / rate_hz)).astype(np.int64)
 
 
-def simulate_frames(scenario: Scenario, num_frames: int, rate_hz: float = 10.0, seed: int = 0,
-                    noise: bool = True, start_ns: int = START_STAMP_NS
-                    ) -> Iterator[SimulatedFrame]:
+def simulate_frames(
+    scenario: Scenario,
+    num_frames: int,
+    rate_hz: float = 10.0,
+    seed: int = 0,
+    noise: bool = True,
+    start_ns: int = START_STAMP_NS,
+) -> Iterator[SimulatedFrame]:
     """Scan ``scenario`` at ``rate_hz``.
 
     Frame ``k`` draws its noise from its own generator (seeded by ``seed`` and ``k``), so any
@@ -137,8 +141,9 @@ def simulate_frames(scenario: Scenario, num_frames: int, rate_hz: float = 10.0, 
         pose = scenario.pose_at((int(stamp_ns) - start_ns) * 1e-9)
         rng = np.random.default_rng([seed, 3, index])
         points = scan(scenario.scene, scenario.sensor, pose, rng, noise=noise)
-        yield SimulatedFrame(index=index, stamp_ns=int(stamp_ns), points=points,
-                             T_world_sensor=pose)
+        yield SimulatedFrame(
+            index=index, stamp_ns=int(stamp_ns), points=points, T_world_sensor=pose
+        )
 
 
 def prepare_output_dir(output: Path, names: Sequence[str], overwrite: bool) -> None:
@@ -173,10 +178,17 @@ def storage_plugin(storage: str) -> Any:
     return StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
 
 
-def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: int = 100,
-                     seed: int = 0, rate_hz: float = 10.0, storage: str = 'sqlite3',
-                     overwrite: bool = False, progress: bool = False,
-                     scenario: Scenario | None = None) -> SimulationResult:
+def write_simulation(
+    output: str | Path,
+    scene: str = 'turntable',
+    num_frames: int = 100,
+    seed: int = 0,
+    rate_hz: float = 10.0,
+    storage: str = 'sqlite3',
+    overwrite: bool = False,
+    progress: bool = False,
+    scenario: Scenario | None = None,
+) -> SimulationResult:
     """Simulate a sequence and write the bag, the TUM ground truth and a JSON description.
 
     Args:
@@ -234,32 +246,59 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
     frames = simulate_frames(scenario, num_frames, rate_hz, seed)
     try:
         with Writer(bag_path, version=9, storage_plugin=plugin) as writer:
-            points_conn = writer.add_connection(POINTS_TOPIC, types.PointCloud2.__msgtype__,
-                                                typestore=typestore)
-            truth_conn = writer.add_connection(GROUND_TRUTH_TOPIC, types.Odometry.__msgtype__,
-                                               typestore=typestore)
-            bar = tqdm(total=num_frames, unit='frame', desc=f'simulate {scenario.name}',
-                       disable=not progress, dynamic_ncols=True)
+            points_conn = writer.add_connection(
+                POINTS_TOPIC, types.PointCloud2.__msgtype__, typestore=typestore
+            )
+            truth_conn = writer.add_connection(
+                GROUND_TRUTH_TOPIC, types.Odometry.__msgtype__, typestore=typestore
+            )
+            bar = tqdm(
+                total=num_frames,
+                unit='frame',
+                desc=f'simulate {scenario.name}',
+                disable=not progress,
+                dynamic_ncols=True,
+            )
             try:
                 for frame in frames:
                     sec, nanosec = ns_to_stamp_parts(frame.stamp_ns)
                     stamp = types.Time(sec=sec, nanosec=nanosec)
-                    cloud = np.zeros(len(frame.points), dtype=[('x', np.float32),
-                                                               ('y', np.float32),
-                                                               ('z', np.float32)])
+                    cloud = np.zeros(
+                        len(frame.points),
+                        dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32)],
+                    )
                     cloud['x'], cloud['y'], cloud['z'] = frame.points.T
-                    cloud_msg = to_ros_msg(cloud, make_header(types, stamp, SENSOR_FRAME),
-                                           types.PointCloud2, types.PointField)
-                    twist = (twist_from_relative(np.linalg.inv(poses[-1]) @ frame.T_world_sensor,
-                                                 (frame.stamp_ns - stamps[-1]) * 1e-9)
-                             if poses else None)
-                    truth_msg = make_odometry(frame.T_world_sensor,
-                                              make_header(types, stamp, WORLD_FRAME),
-                                              SENSOR_FRAME, types, twist=twist)
-                    writer.write(points_conn, frame.stamp_ns,
-                                 typestore.serialize_cdr(cloud_msg, types.PointCloud2.__msgtype__))
-                    writer.write(truth_conn, frame.stamp_ns,
-                                 typestore.serialize_cdr(truth_msg, types.Odometry.__msgtype__))
+                    cloud_msg = to_ros_msg(
+                        cloud,
+                        make_header(types, stamp, SENSOR_FRAME),
+                        types.PointCloud2,
+                        types.PointField,
+                    )
+                    twist = (
+                        twist_from_relative(
+                            np.linalg.inv(poses[-1]) @ frame.T_world_sensor,
+                            (frame.stamp_ns - stamps[-1]) * 1e-9,
+                        )
+                        if poses
+                        else None
+                    )
+                    truth_msg = make_odometry(
+                        frame.T_world_sensor,
+                        make_header(types, stamp, WORLD_FRAME),
+                        SENSOR_FRAME,
+                        types,
+                        twist=twist,
+                    )
+                    writer.write(
+                        points_conn,
+                        frame.stamp_ns,
+                        typestore.serialize_cdr(cloud_msg, types.PointCloud2.__msgtype__),
+                    )
+                    writer.write(
+                        truth_conn,
+                        frame.stamp_ns,
+                        typestore.serialize_cdr(truth_msg, types.Odometry.__msgtype__),
+                    )
                     stamps.append(frame.stamp_ns)
                     poses.append(frame.T_world_sensor)
                     num_points += len(frame.points)
@@ -277,8 +316,10 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
     if failure is not None:
         _write_partial_truth(tum_path, stamps, poses, bag_path, failure)
 
-    write_tum(tum_path, Trajectory(np.asarray(stamps, dtype=np.int64),
-                                   np.asarray(poses).reshape(-1, 4, 4)))
+    write_tum(
+        tum_path,
+        Trajectory(np.asarray(stamps, dtype=np.int64), np.asarray(poses).reshape(-1, 4, 4)),
+    )
     info = {
         'scene': scenario.name,
         'description': scenario.description,
@@ -291,31 +332,41 @@ def write_simulation(output: str | Path, scene: str = 'turntable', num_frames: i
         'storage': storage,
         'topics': {'points': POINTS_TOPIC, 'ground_truth': GROUND_TRUTH_TOPIC},
         'frame_ids': {'sensor': SENSOR_FRAME, 'world': WORLD_FRAME},
-        'sensor': {'type': type(scenario.sensor).__name__,
-                   **dataclasses.asdict(scenario.sensor)},
+        'sensor': {'type': type(scenario.sensor).__name__, **dataclasses.asdict(scenario.sensor)},
         'primitives': len(scenario.scene),
     }
     info_path.write_text(json.dumps(info, indent=2) + '\n', encoding='utf-8')
-    return SimulationResult(bag_path=bag_path, tum_path=tum_path, info_path=info_path,
-                            num_frames=len(stamps), num_points=num_points,
-                            interrupted=interrupted)
+    return SimulationResult(
+        bag_path=bag_path,
+        tum_path=tum_path,
+        info_path=info_path,
+        num_frames=len(stamps),
+        num_points=num_points,
+        interrupted=interrupted,
+    )
 
 
-def _write_partial_truth(tum_path: Path, stamps: list[int], poses: list[np.ndarray],
-                         bag_path: Path, failure: Exception) -> None:
+def _write_partial_truth(
+    tum_path: Path, stamps: list[int], poses: list[np.ndarray], bag_path: Path, failure: Exception
+) -> None:
     """After a failed bag write: the ground truth of the complete frames, then the error.
 
     Raises:
         DatasetError: always, naming the bag, the error and the frames kept.
     """
-    message = (f'cannot write the bag {bag_path}: {failure}; it holds the {len(stamps)} '
-               f'complete frames written before')
+    message = (
+        f'cannot write the bag {bag_path}: {failure}; it holds the {len(stamps)} '
+        f'complete frames written before'
+    )
     try:
-        write_tum(tum_path, Trajectory(np.asarray(stamps, dtype=np.int64),
-                                       np.asarray(poses).reshape(-1, 4, 4)))
+        write_tum(
+            tum_path,
+            Trajectory(np.asarray(stamps, dtype=np.int64), np.asarray(poses).reshape(-1, 4, 4)),
+        )
     except OSError as err:
-        raise DatasetError(f'{message}; the ground truth {tum_path} cannot be written either: '
-                           f'{err}') from failure
+        raise DatasetError(
+            f'{message}; the ground truth {tum_path} cannot be written either: {err}'
+        ) from failure
     raise DatasetError(f'{message} (ground truth in {tum_path})') from failure
 
 
@@ -323,18 +374,27 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='ropnet-simulate',
         description='Simulate a depth camera (turntable, object scale) or a LiDAR (street, '
-                    'metres) and write a rosbag2 of sensor_msgs/PointCloud2 frames with the '
-                    'ground truth (nav_msgs/Odometry topic and a TUM file).')
+        'metres) and write a rosbag2 of sensor_msgs/PointCloud2 frames with the '
+        'ground truth (nav_msgs/Odometry topic and a TUM file).',
+    )
     parser.add_argument('--scene', choices=SCENARIOS, required=True, help='scenario')
     parser.add_argument('--frames', type=int, required=True, help='number of frames')
-    parser.add_argument('--output', type=Path, required=True,
-                        help='output folder (bag/, ground_truth.tum, simulation.json)')
+    parser.add_argument(
+        '--output',
+        type=Path,
+        required=True,
+        help='output folder (bag/, ground_truth.tum, simulation.json)',
+    )
     parser.add_argument('--seed', type=int, default=0, help='layout and noise seed')
     parser.add_argument('--rate-hz', type=float, default=10.0, help='frame rate (Hz)')
-    parser.add_argument('--storage', choices=STORAGES, default='sqlite3',
-                        help='rosbag2 storage plugin')
-    parser.add_argument('--overwrite', action='store_true',
-                        help='replace the outputs of an earlier run in --output')
+    parser.add_argument(
+        '--storage', choices=STORAGES, default='sqlite3', help='rosbag2 storage plugin'
+    )
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='replace the outputs of an earlier run in --output',
+    )
     parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
     return parser
 
@@ -343,16 +403,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``ropnet-simulate``; returns the exit code (0 ok, 1 error, 130 Ctrl-C)."""
     args = _parser().parse_args(argv)
     try:
-        result = write_simulation(args.output, scene=args.scene, num_frames=args.frames,
-                                  seed=args.seed, rate_hz=args.rate_hz, storage=args.storage,
-                                  overwrite=args.overwrite, progress=not args.no_progress)
+        result = write_simulation(
+            args.output,
+            scene=args.scene,
+            num_frames=args.frames,
+            seed=args.seed,
+            rate_hz=args.rate_hz,
+            storage=args.storage,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
     except RopnetError as err:
         print(f'ropnet-simulate: error: {err}', file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
-    print(f'{result.num_frames} frames, {result.num_points} points -> {result.bag_path} '
-          f'(ground truth {result.tum_path})')
+    print(
+        f'{result.num_frames} frames, {result.num_points} points -> {result.bag_path} '
+        f'(ground truth {result.tum_path})'
+    )
     return 130 if result.interrupted else 0
 
 

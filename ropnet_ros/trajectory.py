@@ -61,8 +61,7 @@ class Trajectory:
         stamps = np.asarray(self.stamps_ns, dtype=np.int64).reshape(-1)
         poses = np.asarray(self.poses, dtype=np.float64)
         if poses.shape != (len(stamps), 4, 4):
-            raise InputError(
-                f'Trajectory: poses must be ({len(stamps)}, 4, 4), got {poses.shape}')
+            raise InputError(f'Trajectory: poses must be ({len(stamps)}, 4, 4), got {poses.shape}')
         if not np.all(np.isfinite(poses)):
             raise InputError('Trajectory: poses must be finite')
         if np.any(np.diff(stamps) <= 0):
@@ -87,6 +86,7 @@ class Trajectory:
 # TUM files
 # ---------------------------------------------------------------------------------------------
 
+
 def _format_stamp(stamp_ns: int) -> str:
     seconds, nanoseconds = divmod(int(stamp_ns), 1_000_000_000)
     return f'{seconds}.{nanoseconds:09d}'
@@ -98,8 +98,11 @@ def write_tum(path: str | Path, trajectory: Trajectory) -> None:
     Timestamps are written with nine decimals, so a round trip keeps the nanoseconds.
     """
     path = Path(path)
-    quats = Rotation.from_matrix(trajectory.poses[:, :3, :3]).as_quat(canonical=True) \
-        if len(trajectory) else np.zeros((0, 4))
+    quats = (
+        Rotation.from_matrix(trajectory.poses[:, :3, :3]).as_quat(canonical=True)
+        if len(trajectory)
+        else np.zeros((0, 4))
+    )
     lines = [TUM_HEADER]
     for stamp, pose, quat in zip(trajectory.stamps_ns, trajectory.poses, quats):
         values = ' '.join(f'{v:.9f}' for v in (*pose[:3, 3], *quat))
@@ -153,8 +156,10 @@ def read_tum(path: str | Path) -> Trajectory:
 # Association and alignment
 # ---------------------------------------------------------------------------------------------
 
-def associate(estimate: Trajectory, reference: Trajectory,
-              max_difference_ns: int = 10_000_000) -> tuple[np.ndarray, np.ndarray]:
+
+def associate(
+    estimate: Trajectory, reference: Trajectory, max_difference_ns: int = 10_000_000
+) -> tuple[np.ndarray, np.ndarray]:
     """Pair each estimated pose with the reference pose nearest in time.
 
     Each reference pose is used at most once (the nearest estimate keeps it); pairs further apart
@@ -173,8 +178,9 @@ def associate(estimate: Trajectory, reference: Trajectory,
     ref_stamps = reference.stamps_ns
     right = np.clip(np.searchsorted(ref_stamps, estimate.stamps_ns), 0, len(ref_stamps) - 1)
     left = np.clip(right - 1, 0, len(ref_stamps) - 1)
-    pick_left = (np.abs(ref_stamps[left] - estimate.stamps_ns)
-                 <= np.abs(ref_stamps[right] - estimate.stamps_ns))
+    pick_left = np.abs(ref_stamps[left] - estimate.stamps_ns) <= np.abs(
+        ref_stamps[right] - estimate.stamps_ns
+    )
     nearest = np.where(pick_left, left, right)
     gap = np.abs(ref_stamps[nearest] - estimate.stamps_ns)
     best_for_reference: dict[int, int] = {}
@@ -187,8 +193,9 @@ def associate(estimate: Trajectory, reference: Trajectory,
     return index_estimate, nearest[index_estimate].astype(np.int64)
 
 
-def umeyama_alignment(source: np.ndarray, target: np.ndarray,
-                      with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def umeyama_alignment(
+    source: np.ndarray, target: np.ndarray, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares ``s, R, t`` minimising ``sum ||target_i - (s R source_i + t)||^2``.
 
     Args:
@@ -207,7 +214,8 @@ def umeyama_alignment(source: np.ndarray, target: np.ndarray,
     if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3 or not len(source):
         raise InputError(
             f'umeyama_alignment: need two (N, 3) arrays, N >= 1; got {source.shape}, '
-            f'{target.shape}')
+            f'{target.shape}'
+        )
     mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
     centred_source, centred_target = source - mean_source, target - mean_target
     covariance = centred_target.T @ centred_source / len(source)
@@ -218,7 +226,7 @@ def umeyama_alignment(source: np.ndarray, target: np.ndarray,
     rotation = (u * signs) @ vt
     scale = 1.0
     if with_scale:
-        variance = np.mean(np.sum(centred_source ** 2, axis=1))
+        variance = np.mean(np.sum(centred_source**2, axis=1))
         if variance <= 0:
             raise InputError('umeyama_alignment: the source points coincide; no scale')
         scale = float(np.sum(singular * signs) / variance)
@@ -232,13 +240,15 @@ def rotation_angle_deg(rotations: np.ndarray) -> np.ndarray:
     cos = 0.5 * (np.trace(rotations, axis1=-2, axis2=-1) - 1.0)
     skew = rotations - np.swapaxes(rotations, -1, -2)
     sin = 0.5 * np.linalg.norm(
-        np.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], axis=-1), axis=-1)
+        np.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], axis=-1), axis=-1
+    )
     return np.degrees(np.arctan2(sin, cos))
 
 
 # ---------------------------------------------------------------------------------------------
 # Metrics
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ErrorStats:
@@ -258,9 +268,14 @@ class ErrorStats:
         if not len(errors):
             nan = float('nan')
             return cls(nan, nan, nan, nan, nan, 0)
-        return cls(rmse=float(np.sqrt(np.mean(errors ** 2))), mean=float(np.mean(errors)),
-                   median=float(np.median(errors)), std=float(np.std(errors)),
-                   max=float(np.max(errors)), count=len(errors))
+        return cls(
+            rmse=float(np.sqrt(np.mean(errors**2))),
+            mean=float(np.mean(errors)),
+            median=float(np.median(errors)),
+            std=float(np.std(errors)),
+            max=float(np.max(errors)),
+            count=len(errors),
+        )
 
 
 @dataclass(frozen=True)
@@ -310,11 +325,13 @@ def _check_synchronised(estimate: Trajectory, reference: Trajectory, name: str) 
     if len(estimate) != len(reference):
         raise InputError(
             f'{name}: the trajectories must be associated first (same length); got '
-            f'{len(estimate)} and {len(reference)} poses')
+            f'{len(estimate)} and {len(reference)} poses'
+        )
 
 
-def absolute_trajectory_error(estimate: Trajectory, reference: Trajectory, align: bool = True,
-                              with_scale: bool = False) -> AbsoluteTrajectoryError:
+def absolute_trajectory_error(
+    estimate: Trajectory, reference: Trajectory, align: bool = True, with_scale: bool = False
+) -> AbsoluteTrajectoryError:
     """ATE (translation) of an associated estimate (pose ``i`` of each is the same instant).
 
     Args:
@@ -332,7 +349,8 @@ def absolute_trajectory_error(estimate: Trajectory, reference: Trajectory, align
     scale = 1.0
     if align:
         rotation, translation, scale = umeyama_alignment(
-            estimate.positions, reference.positions, with_scale)
+            estimate.positions, reference.positions, with_scale
+        )
         T_align[:3, :3], T_align[:3, 3] = scale * rotation, translation
     aligned_poses = T_align @ estimate.poses
     if scale != 1.0:
@@ -340,13 +358,18 @@ def absolute_trajectory_error(estimate: Trajectory, reference: Trajectory, align
         aligned_poses[:, :3, :3] /= scale
     errors = np.linalg.norm(aligned_poses[:, :3, 3] - reference.positions, axis=1)
     return AbsoluteTrajectoryError(
-        stamps_ns=estimate.stamps_ns, errors_m=errors, stats=ErrorStats.of(errors),
-        T_reference_estimate=T_align, scale=scale,
-        aligned=Trajectory(estimate.stamps_ns, aligned_poses))
+        stamps_ns=estimate.stamps_ns,
+        errors_m=errors,
+        stats=ErrorStats.of(errors),
+        T_reference_estimate=T_align,
+        scale=scale,
+        aligned=Trajectory(estimate.stamps_ns, aligned_poses),
+    )
 
 
-def relative_pose_error(estimate: Trajectory, reference: Trajectory,
-                        delta: int = 1) -> RelativePoseError:
+def relative_pose_error(
+    estimate: Trajectory, reference: Trajectory, delta: int = 1
+) -> RelativePoseError:
     """RPE of an associated estimate over pairs ``(i, i + delta)``; no alignment needed.
 
     Raises:
@@ -365,17 +388,23 @@ def relative_pose_error(estimate: Trajectory, reference: Trajectory,
     translation_errors = np.linalg.norm(error[:, :3, 3], axis=1)
     rotation_errors = rotation_angle_deg(error[:, :3, :3])
     return RelativePoseError(
-        stamps_ns=estimate.stamps_ns[second], translation_errors_m=translation_errors,
-        rotation_errors_deg=rotation_errors, translation=ErrorStats.of(translation_errors),
-        rotation=ErrorStats.of(rotation_errors), delta=delta)
+        stamps_ns=estimate.stamps_ns[second],
+        translation_errors_m=translation_errors,
+        rotation_errors_deg=rotation_errors,
+        translation=ErrorStats.of(translation_errors),
+        rotation=ErrorStats.of(rotation_errors),
+        delta=delta,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Plots (matplotlib's Agg canvas directly: no pyplot state, no display needed)
 # ---------------------------------------------------------------------------------------------
 
-def plot_trajectories(path: str | Path, estimate: Trajectory, reference: Trajectory | None,
-                      title: str = '') -> None:
+
+def plot_trajectories(
+    path: str | Path, estimate: Trajectory, reference: Trajectory | None, title: str = ''
+) -> None:
     """PNG of the trajectories seen from above (x-y) and from the side (x-z).
 
     Args:
@@ -391,10 +420,21 @@ def plot_trajectories(path: str | Path, estimate: Trajectory, reference: Traject
     FigureCanvasAgg(figure)
     for axes, (u, v), label in zip(figure.subplots(1, 2), ((0, 1), (0, 2)), ('top', 'side')):
         if reference is not None:
-            axes.plot(reference.positions[:, u], reference.positions[:, v], 'k-', lw=1.5,
-                      label='ground truth')
-        axes.plot(estimate.positions[:, u], estimate.positions[:, v], 'C0.-', lw=1, ms=3,
-                  label='estimate')
+            axes.plot(
+                reference.positions[:, u],
+                reference.positions[:, v],
+                'k-',
+                lw=1.5,
+                label='ground truth',
+            )
+        axes.plot(
+            estimate.positions[:, u],
+            estimate.positions[:, v],
+            'C0.-',
+            lw=1,
+            ms=3,
+            label='estimate',
+        )
         axes.set_xlabel(f'{"xyz"[u]} (m)')
         axes.set_ylabel(f'{"xyz"[v]} (m)')
         axes.set_aspect('equal', adjustable='datalim')
@@ -406,8 +446,9 @@ def plot_trajectories(path: str | Path, estimate: Trajectory, reference: Traject
     figure.savefig(Path(path), dpi=100)
 
 
-def plot_errors(path: str | Path, ate: AbsoluteTrajectoryError, rpe: RelativePoseError,
-                title: str = '') -> None:
+def plot_errors(
+    path: str | Path, ate: AbsoluteTrajectoryError, rpe: RelativePoseError, title: str = ''
+) -> None:
     """PNG of the per-frame ATE and the per-pair RPE (translation, rotation) against time."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -417,16 +458,26 @@ def plot_errors(path: str | Path, ate: AbsoluteTrajectoryError, rpe: RelativePos
     origin_ns = min([*ate.stamps_ns[:1], *rpe.stamps_ns[:1]], default=0)
     rows = (
         (ate.stamps_ns, ate.errors_m, 'ATE (m)', ate.stats),
-        (rpe.stamps_ns, rpe.translation_errors_m, f'RPE translation (m), delta {rpe.delta}',
-         rpe.translation),
-        (rpe.stamps_ns, rpe.rotation_errors_deg, f'RPE rotation (deg), delta {rpe.delta}',
-         rpe.rotation),
+        (
+            rpe.stamps_ns,
+            rpe.translation_errors_m,
+            f'RPE translation (m), delta {rpe.delta}',
+            rpe.translation,
+        ),
+        (
+            rpe.stamps_ns,
+            rpe.rotation_errors_deg,
+            f'RPE rotation (deg), delta {rpe.delta}',
+            rpe.rotation,
+        ),
     )
     for axes, (stamps, errors, label, stats) in zip(figure.subplots(3, 1, sharex=True), rows):
         axes.plot((stamps - origin_ns) * 1e-9, errors, 'C3.-', lw=1, ms=3)
         axes.set_ylabel(label)
-        axes.set_title(f'rmse {stats.rmse:.4g}, median {stats.median:.4g}, max {stats.max:.4g}',
-                       fontsize='small')
+        axes.set_title(
+            f'rmse {stats.rmse:.4g}, median {stats.median:.4g}, max {stats.max:.4g}',
+            fontsize='small',
+        )
         axes.grid(alpha=0.3)
     axes.set_xlabel('time since the first frame (s)')
     if title:

@@ -68,8 +68,9 @@ class IcpRegistrar:
         self.prepared_count += 1
         return PreparedCloud(points=points, tree=cKDTree(points))
 
-    def register(self, source: PreparedCloud, target: PreparedCloud,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: PreparedCloud, target: PreparedCloud, initial: np.ndarray | None = None
+    ) -> Registration:
         """ICP from identity; ``initial`` (a motion prior) is recorded, not used."""
         self.initials.append(initial)
         start = time.perf_counter()
@@ -116,8 +117,9 @@ class ScriptedRegistrar:
     def prepare(self, cloud: np.ndarray) -> np.ndarray:
         return np.asarray(cloud)
 
-    def register(self, source: object, target: object,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: object, target: object, initial: np.ndarray | None = None
+    ) -> Registration:
         self.calls.append((source, target))
         self.initials.append(initial)
         return self.registrations.pop(0)

@@ -12,10 +12,20 @@ import numpy as np
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
 
 SMALL_MODEL = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 32), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=TFMRConfig(num_neighbors=16, local_channels=(16, 32), attention_channels=32,
-                    num_attention_blocks=2, group_norm_groups=4, top_n1=96))
+    cg=CGConfig(
+        encoder_channels=(16, 32),
+        transform_decoder_channels=(32, 7),
+        overlap_decoder_channels=(32, 2),
+    ),
+    tfmr=TFMRConfig(
+        num_neighbors=16,
+        local_channels=(16, 32),
+        attention_channels=32,
+        num_attention_blocks=2,
+        group_norm_groups=4,
+        top_n1=96,
+    ),
+)
 """A ROPNet small enough for fast tests (random weights; speed and plumbing, not accuracy)."""
 
 
@@ -44,11 +54,14 @@ def corridor(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     is unobservable."""
     k = n // 4
     x = rng.uniform(-10, 10, (4, k))
-    points = np.vstack([
-        np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
-        np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
-        np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)]])
+    points = np.vstack(
+        [
+            np.c_[x[0], np.full(k, -1.0), rng.uniform(0, 2.5, k)],
+            np.c_[x[1], np.full(k, 1.0), rng.uniform(0, 2.5, k)],
+            np.c_[x[2], rng.uniform(-1, 1, k), np.zeros(k)],
+            np.c_[x[3], rng.uniform(-1, 1, k), np.full(k, 2.5)],
+        ]
+    )
     return points + rng.normal(0, 0.005, points.shape)
 
 
@@ -58,7 +71,6 @@ def sphere(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     directions = rng.normal(size=(n, 3))
     points = 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     return points + rng.normal(0, 0.005, points.shape)
-
 
 
 def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

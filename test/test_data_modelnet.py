@@ -12,11 +12,46 @@ from ropnet_core.data.modelnet import MODELNET40_SYMMETRIC, ShapeSet, load_split
 from ropnet_core.errors import DatasetError, InputError
 
 MODELNET40_NAMES = [
-    'airplane', 'bathtub', 'bed', 'bench', 'bookshelf', 'bottle', 'bowl', 'car', 'chair', 'cone',
-    'cup', 'curtain', 'desk', 'door', 'dresser', 'flower_pot', 'glass_box', 'guitar', 'keyboard',
-    'lamp', 'laptop', 'mantel', 'monitor', 'night_stand', 'person', 'piano', 'plant', 'radio',
-    'range_hood', 'sink', 'sofa', 'stairs', 'stool', 'table', 'tent', 'toilet', 'tv_stand', 'vase',
-    'wardrobe', 'xbox',
+    'airplane',
+    'bathtub',
+    'bed',
+    'bench',
+    'bookshelf',
+    'bottle',
+    'bowl',
+    'car',
+    'chair',
+    'cone',
+    'cup',
+    'curtain',
+    'desk',
+    'door',
+    'dresser',
+    'flower_pot',
+    'glass_box',
+    'guitar',
+    'keyboard',
+    'lamp',
+    'laptop',
+    'mantel',
+    'monitor',
+    'night_stand',
+    'person',
+    'piano',
+    'plant',
+    'radio',
+    'range_hood',
+    'sink',
+    'sofa',
+    'stairs',
+    'stool',
+    'table',
+    'tent',
+    'toilet',
+    'tv_stand',
+    'vase',
+    'wardrobe',
+    'xbox',
 ]
 POINTS = 32  # per shape; the loader does not insist on ModelNet40's 2048
 
@@ -53,7 +88,8 @@ def modelnet(tmp_path: Path) -> Path:
     write_official_shard(root / 'ply_data_test0.h5', np.repeat(all_labels, 2), 2)
     prefix = 'data/modelnet40_ply_hdf5_2048/'
     (root / 'train_files.txt').write_text(
-        f'{prefix}ply_data_train0.h5\n{prefix}ply_data_train1.h5\n')
+        f'{prefix}ply_data_train0.h5\n{prefix}ply_data_train1.h5\n'
+    )
     (root / 'test_files.txt').write_text(f'{prefix}ply_data_test0.h5\n')
     return root
 
@@ -88,7 +124,8 @@ def test_asymmetric_objects_drop_the_eight_symmetric_categories(modelnet: Path) 
     assert not ao.symmetric_mask.any()
     unseen_ao = load_split(modelnet, 'test', 'unseen_test', 'AO')
     assert {unseen_ao.names[label] for label in unseen_ao.labels} == (
-        set(MODELNET40_NAMES[20:]) - {'tent', 'vase'})
+        set(MODELNET40_NAMES[20:]) - {'tent', 'vase'}
+    )
     np.testing.assert_array_equal(unseen_ao.points[:, 0, 0], unseen_ao.labels)
 
 
@@ -98,7 +135,10 @@ def test_write_split_round_trip_with_shards_and_name_files(tmp_path: Path) -> No
     points, normals = shapes_for(labels)
     paths = write_split(tmp_path, 'train', points, normals, labels, names, shard_size=4)
     assert [p.name for p in paths] == [
-        'ply_data_train0.h5', 'ply_data_train1.h5', 'ply_data_train2.h5']
+        'ply_data_train0.h5',
+        'ply_data_train1.h5',
+        'ply_data_train2.h5',
+    ]
     assert (tmp_path / 'train_files.txt').read_text().split() == [p.name for p in paths]
     with h5py.File(paths[0], 'r') as h5:
         assert h5['data'].shape == (4, POINTS, 3) and h5['data'].dtype == np.float32
@@ -149,18 +189,25 @@ def test_without_list_file_shards_are_found_in_numeric_order(tmp_path: Path) -> 
     np.testing.assert_array_equal(shapes.labels, labels)  # train10 comes after train2
 
 
-@pytest.mark.parametrize('bad', [
-    {'points': np.zeros((3, 4, 2))}, {'normals': np.zeros((3, 4, 3))},
-    {'labels': np.array([0, 1, 5])}, {'labels': np.array([0.0, 1.0, 1.0])},
-    {'names': ['a', 'a']}, {'points': np.full((3, POINTS, 3), np.nan)},
-])
+@pytest.mark.parametrize(
+    'bad',
+    [
+        {'points': np.zeros((3, 4, 2))},
+        {'normals': np.zeros((3, 4, 3))},
+        {'labels': np.array([0, 1, 5])},
+        {'labels': np.array([0.0, 1.0, 1.0])},
+        {'names': ['a', 'a']},
+        {'points': np.full((3, POINTS, 3), np.nan)},
+    ],
+)
 def test_write_split_rejects_bad_arrays(tmp_path: Path, bad: dict) -> None:
     labels = np.array([0, 1, 1])
     points, normals = shapes_for(labels)
     args = {'points': points, 'normals': normals, 'labels': labels, 'names': ['a', 'b']} | bad
     with pytest.raises(InputError):
-        write_split(tmp_path, 'train', args['points'], args['normals'], args['labels'],
-                    args['names'])
+        write_split(
+            tmp_path, 'train', args['points'], args['normals'], args['labels'], args['names']
+        )
 
 
 def test_bad_arguments_raise_input_error(modelnet: Path) -> None:
@@ -197,8 +244,13 @@ def rewrite_shard(path: Path, **datasets: np.ndarray) -> None:
             h5.create_dataset(key, data=value)
 
 
-def shard(points: tuple = (2, 8, 3), normals: tuple | None = (2, 8, 3), labels: tuple = (2, 1),
-          label: int = 0, fill: float = 0.0) -> dict[str, np.ndarray]:
+def shard(
+    points: tuple = (2, 8, 3),
+    normals: tuple | None = (2, 8, 3),
+    labels: tuple = (2, 1),
+    label: int = 0,
+    fill: float = 0.0,
+) -> dict[str, np.ndarray]:
     datasets = {
         'data': np.full(points, fill, np.float32),
         'label': np.full(labels, label, np.uint8),
@@ -208,14 +260,17 @@ def shard(points: tuple = (2, 8, 3), normals: tuple | None = (2, 8, 3), labels: 
     return datasets
 
 
-@pytest.mark.parametrize(('datasets', 'message'), [
-    (shard(points=(2, 8, 4), normals=(2, 8, 4)), r'data must be \(N, P, 3\), got \(2, 8, 4\)'),
-    (shard(normals=(2, 7, 3)), 'normal .* does not match data'),
-    (shard(normals=None), r"missing datasets \['normal'\]"),
-    (shard(labels=(3, 1)), r'label must be \(2, 1\) or \(2,\)'),
-    (shard(label=40), r'labels in \[40, 40\] outside the 40 categories'),
-    (shard(fill=np.inf), 'data or normal holds NaN or infinite values'),
-])
+@pytest.mark.parametrize(
+    ('datasets', 'message'),
+    [
+        (shard(points=(2, 8, 4), normals=(2, 8, 4)), r'data must be \(N, P, 3\), got \(2, 8, 4\)'),
+        (shard(normals=(2, 7, 3)), 'normal .* does not match data'),
+        (shard(normals=None), r"missing datasets \['normal'\]"),
+        (shard(labels=(3, 1)), r'label must be \(2, 1\) or \(2,\)'),
+        (shard(label=40), r'labels in \[40, 40\] outside the 40 categories'),
+        (shard(fill=np.inf), 'data or normal holds NaN or infinite values'),
+    ],
+)
 def test_malformed_shard_names_the_file(modelnet: Path, datasets: dict, message: str) -> None:
     rewrite_shard(modelnet / 'ply_data_test0.h5', **datasets)
     with pytest.raises(DatasetError, match=rf'ply_data_test0\.h5: {message}'):

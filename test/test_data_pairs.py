@@ -38,8 +38,11 @@ def shapes() -> ShapeSet:
     made = [generate_shape(name, seed) for name in FAMILIES for seed in range(2)]
     labels = np.repeat(np.arange(len(FAMILIES)), 2)
     return ShapeSet(
-        points=np.stack([m[0] for m in made]), normals=np.stack([m[1] for m in made]),
-        labels=labels, names=FAMILIES, symmetric_mask=np.zeros(len(labels), dtype=bool),
+        points=np.stack([m[0] for m in made]),
+        normals=np.stack([m[1] for m in made]),
+        labels=labels,
+        names=FAMILIES,
+        symmetric_mask=np.zeros(len(labels), dtype=bool),
     )
 
 
@@ -50,8 +53,9 @@ def aligned(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_pair_sizes_and_types(shapes: ShapeSet) -> None:
-    pair = make_pair(shapes.points[0], shapes.normals[0], PairConfig(), np.random.default_rng(0),
-                     train=True)
+    pair = make_pair(
+        shapes.points[0], shapes.normals[0], PairConfig(), np.random.default_rng(0), train=True
+    )
     assert crop_count(PairConfig()) == 717
     assert pair.src.shape == (717, 6) and pair.tgt.shape == (717, 6)
     assert pair.src.dtype == np.float32 and pair.T_gt.dtype == np.float32
@@ -81,8 +85,13 @@ def test_ground_truth_maps_source_onto_the_shape_with_its_normals(shapes: ShapeS
 def test_rotation_angles_and_translations_within_range(shapes: ShapeSet) -> None:
     angles, translations = [], []
     for seed in range(60):
-        pair = make_pair(shapes.points[seed % len(shapes)], shapes.normals[seed % len(shapes)],
-                         PairConfig(), np.random.default_rng(seed), train=True)
+        pair = make_pair(
+            shapes.points[seed % len(shapes)],
+            shapes.normals[seed % len(shapes)],
+            PairConfig(),
+            np.random.default_rng(seed),
+            train=True,
+        )
         rotation = pair.T_gt[:3, :3].astype(np.float64)
         np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-5)
         np.testing.assert_array_equal(pair.T_gt[3], [0, 0, 0, 1])
@@ -103,20 +112,31 @@ def test_crop_keeps_the_points_in_front_of_one_plane(shapes: ShapeSet) -> None:
         assert kept.sum() == 717  # num_points == P: the subset is the whole shape
         # A plane separates kept from dropped points: max margin m > 0 with |d_i| <= 1.
         inside, outside = points[kept].astype(np.float64), points[~kept].astype(np.float64)
-        a_ub = np.block([
-            [-inside, np.ones((len(inside), 1)), np.ones((len(inside), 1))],
-            [outside, -np.ones((len(outside), 1)), np.ones((len(outside), 1))],
-        ])
-        result = linprog(c=[0, 0, 0, 0, -1], A_ub=a_ub, b_ub=np.zeros(len(a_ub)),
-                         bounds=[(-1, 1)] * 3 + [(None, None), (None, 1)])
+        a_ub = np.block(
+            [
+                [-inside, np.ones((len(inside), 1)), np.ones((len(inside), 1))],
+                [outside, -np.ones((len(outside), 1)), np.ones((len(outside), 1))],
+            ]
+        )
+        result = linprog(
+            c=[0, 0, 0, 0, -1],
+            A_ub=a_ub,
+            b_ub=np.zeros(len(a_ub)),
+            bounds=[(-1, 1)] * 3 + [(None, None), (None, 1)],
+        )
         assert result.status == 0 and -result.fun > 1e-6
 
 
 def test_overlap_labels_are_nearest_neighbours_within_threshold(shapes: ShapeSet) -> None:
     fractions = []
     for index in range(len(shapes)):
-        pair = make_pair(shapes.points[index], shapes.normals[index], CLEAN,
-                         np.random.default_rng(index), train=False)
+        pair = make_pair(
+            shapes.points[index],
+            shapes.normals[index],
+            CLEAN,
+            np.random.default_rng(index),
+            train=False,
+        )
         distance = cdist(aligned(pair)[0], pair.tgt[:, :3])
         np.testing.assert_array_equal(pair.overlap_src, distance.min(axis=1) < 0.05)
         np.testing.assert_array_equal(pair.overlap_tgt, distance.min(axis=0) < 0.05)
@@ -160,8 +180,9 @@ def test_training_flip_mirrors_a_horizontal_axis_of_both_clouds(shapes: ShapeSet
             if distance.max() < 1e-6:
                 seen.add(axis)
                 assert tree.query(src_xyz)[0].max() < 1e-5  # the pair stays rigid
-                np.testing.assert_allclose(src_normals, (normals * mirror)[tree.query(src_xyz)[1]],
-                                           atol=1e-5)
+                np.testing.assert_allclose(
+                    src_normals, (normals * mirror)[tree.query(src_xyz)[1]], atol=1e-5
+                )
                 np.testing.assert_allclose(pair.tgt[:, 3:], (normals * mirror)[match])
                 break
         else:
@@ -252,18 +273,23 @@ def test_pairs_file_round_trip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(minimal.tgt, arrays['tgt'])
 
 
-@pytest.mark.parametrize(('change', 'message'), [
-    ({'tgt': None}, 'src and tgt are required'),
-    ({'tgt': np.zeros((2, 30, 3), np.float32)}, r'tgt must be \(3, M, 3\)'),
-    ({'src': np.zeros((3, 20), np.float32)}, r'src must be \(P, N, 3\)'),
-    ({'src_normals': np.zeros((3, 21, 3), np.float32)}, r'src_normals must be \(3, 20, 3\)'),
-    ({'T_gt': np.zeros((3, 4, 4), np.float32)}, r'T_gt rows 4 must be \[0, 0, 0, 1\]'),
-    ({'T_gt': np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (3, 1, 1))},
-     r'T_gt rotations must be orthonormal with det \+1'),
-    ({'T_gt': np.tile(np.eye(4), (2, 1, 1))}, r'T_gt must be \(3, 4, 4\)'),
-    ({'tgt': np.full((3, 30, 3), np.nan)}, 'tgt holds NaN or infinite values'),
-    ({'src': np.zeros((3, 20, 3), np.int64)}, 'src must be a float array'),
-])
+@pytest.mark.parametrize(
+    ('change', 'message'),
+    [
+        ({'tgt': None}, 'src and tgt are required'),
+        ({'tgt': np.zeros((2, 30, 3), np.float32)}, r'tgt must be \(3, M, 3\)'),
+        ({'src': np.zeros((3, 20), np.float32)}, r'src must be \(P, N, 3\)'),
+        ({'src_normals': np.zeros((3, 21, 3), np.float32)}, r'src_normals must be \(3, 20, 3\)'),
+        ({'T_gt': np.zeros((3, 4, 4), np.float32)}, r'T_gt rows 4 must be \[0, 0, 0, 1\]'),
+        (
+            {'T_gt': np.tile(np.diag([1.0, 1.0, -1.0, 1.0]), (3, 1, 1))},
+            r'T_gt rotations must be orthonormal with det \+1',
+        ),
+        ({'T_gt': np.tile(np.eye(4), (2, 1, 1))}, r'T_gt must be \(3, 4, 4\)'),
+        ({'tgt': np.full((3, 30, 3), np.nan)}, 'tgt holds NaN or infinite values'),
+        ({'src': np.zeros((3, 20, 3), np.int64)}, 'src must be a float array'),
+    ],
+)
 def test_malformed_pairs_file_names_the_file(tmp_path: Path, change: dict, message: str) -> None:
     arrays = {k: v for k, v in (random_pairs() | change).items() if v is not None}
     path = tmp_path / 'bad.npz'
@@ -271,8 +297,14 @@ def test_malformed_pairs_file_names_the_file(tmp_path: Path, change: dict, messa
     with pytest.raises(DatasetError, match=rf'bad\.npz: {message}'):
         load_pairs(path)
     with pytest.raises(InputError, match=rf'out\.npz: {message}'):
-        save_pairs(tmp_path / 'out.npz', arrays.get('src'), arrays.get('tgt'),
-                   arrays.get('T_gt'), arrays.get('src_normals'), arrays.get('tgt_normals'))
+        save_pairs(
+            tmp_path / 'out.npz',
+            arrays.get('src'),
+            arrays.get('tgt'),
+            arrays.get('T_gt'),
+            arrays.get('src_normals'),
+            arrays.get('tgt_normals'),
+        )
     assert not (tmp_path / 'out.npz').exists()
 
 
@@ -298,11 +330,23 @@ def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_make_pairs_cli_writes_the_unseen_category_test_pairs(
-    dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    dataset_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     output = tmp_path / 'pairs.npz'
-    args = ['--dataset', str(dataset_dir), '--partition', 'test', '--categories', 'unseen_test',
-            '--symmetric', 'TO', '--output', str(output)]
+    args = [
+        '--dataset',
+        str(dataset_dir),
+        '--partition',
+        'test',
+        '--categories',
+        'unseen_test',
+        '--symmetric',
+        'TO',
+        '--output',
+        str(output),
+    ]
     assert main(args) == 0
     assert 'wrote 7 pairs' in capsys.readouterr().out
     pairs = load_pairs(output)
@@ -319,7 +363,9 @@ def test_make_pairs_cli_writes_the_unseen_category_test_pairs(
 
 
 def test_make_pairs_cli_errors_exit_2(
-    dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    dataset_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     assert main(['--dataset', str(tmp_path / 'none'), '--output', str(tmp_path / 'p.npz')]) == 2
     assert 'dataset folder does not exist' in capsys.readouterr().err

@@ -164,7 +164,8 @@ def test_dataset_is_in_the_modelnet_layout_with_held_out_categories_only_in_test
     ao = load_split(small_dataset, 'test', 'all', 'AO')
     assert not any(FAMILIES[label].symmetric for label in ao.labels)
     np.testing.assert_array_equal(
-        test.symmetric_mask, [FAMILIES[label].symmetric for label in test.labels])
+        test.symmetric_mask, [FAMILIES[label].symmetric for label in test.labels]
+    )
     metadata = json.loads((small_dataset / 'procedural.json').read_text())
     assert metadata['seed'] == 3 and metadata['held_out'] == list(HELD_OUT_FAMILIES)
 
@@ -177,11 +178,19 @@ def test_dataset_shapes_are_the_seeded_shapes(small_dataset: Path, tmp_path: Pat
 
 
 def test_cli_writes_dataset_and_refuses_a_non_empty_folder(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     output = tmp_path / 'out'
-    args = ['--output', str(output), '--train-per-family', '1', '--test-per-family', '1',
-            '--no-progress']
+    args = [
+        '--output',
+        str(output),
+        '--train-per-family',
+        '1',
+        '--test-per-family',
+        '1',
+        '--no-progress',
+    ]
     assert main(args) == 0
     assert 'shapes/s' in capsys.readouterr().out
     assert len(load_split(output, 'train')) == len(FAMILIES) - len(HELD_OUT_FAMILIES)
@@ -194,7 +203,8 @@ def test_cli_writes_dataset_and_refuses_a_non_empty_folder(
 
 
 def test_default_dataset_dir_honours_ropnet_data(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
 ) -> None:
     monkeypatch.delenv('ROPNET_DATA', raising=False)
     monkeypatch.setenv('HOME', str(tmp_path))

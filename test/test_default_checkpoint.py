@@ -35,10 +35,13 @@ def held_out_pairs(count: int = 8) -> dict[str, torch.Tensor]:
     for i in range(count):
         family = HELD_OUT_FAMILIES[i % len(HELD_OUT_FAMILIES)]
         points, normals = generate_shape(family, 1000 + i)
-        pairs.append(make_pair(points, normals, PairConfig(), np.random.default_rng(i),
-                               train=False))
-    return {key: torch.from_numpy(np.stack([getattr(p, key) for p in pairs]))
-            for key in ('src', 'tgt', 'T_gt')}
+        pairs.append(
+            make_pair(points, normals, PairConfig(), np.random.default_rng(i), train=False)
+        )
+    return {
+        key: torch.from_numpy(np.stack([getattr(p, key) for p in pairs]))
+        for key in ('src', 'tgt', 'T_gt')
+    }
 
 
 def test_packaged_checkpoint_is_installed_small_and_fp16() -> None:
@@ -63,9 +66,14 @@ def test_packaged_checkpoint_registers_held_out_pairs() -> None:
 def test_default_registrar_refines_held_out_pairs_below_a_degree() -> None:
     registrar = Registrar()  # the packaged checkpoint and the default refinement
     batch = held_out_pairs()
-    T_pred = np.stack([
-        registrar.register(src.numpy().astype(np.float64), tgt.numpy().astype(np.float64))
-        .T_target_source for src, tgt in zip(batch['src'], batch['tgt'])])
+    T_pred = np.stack(
+        [
+            registrar.register(
+                src.numpy().astype(np.float64), tgt.numpy().astype(np.float64)
+            ).T_target_source
+            for src, tgt in zip(batch['src'], batch['tgt'])
+        ]
+    )
     errors = registration_errors(torch.from_numpy(T_pred), batch['T_gt'].double())
     assert float(errors.error_r_deg.median()) < REFINED_MEDIAN_ERROR_R_MAX_DEG, errors.error_r_deg
     assert int((errors.error_r_deg < 2.0).sum()) >= 6, errors.error_r_deg

@@ -31,8 +31,9 @@ NUM_FRAMES = 3
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A compact ROPNet (config/train_compact.yaml's sizes) with random weights."""
     torch.manual_seed(0)
-    config = ModelConfig(tfmr=TFMRConfig(num_neighbors=16, local_channels=(32, 64, 96),
-                                         attention_channels=96))
+    config = ModelConfig(
+        tfmr=TFMRConfig(num_neighbors=16, local_channels=(32, 64, 96), attention_channels=96)
+    )
     return save_checkpoint(tmp_path_factory.mktemp('weights') / 'compact.pt', ROPNet(config))
 
 
@@ -49,13 +50,27 @@ def _table_rows(out: str) -> list[list[str]]:
 
 
 def test_sequence_demo_prints_the_table_and_writes_a_fresh_folder(
-        checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     requested = tmp_path / 'demo'
     requested.mkdir()
     (requested / 'keep.txt').write_text('an earlier run')
 
-    assert main(['--checkpoint', str(checkpoint), '--frames', str(NUM_FRAMES), '--output',
-                 str(requested), '--seed', '1']) == 0
+    assert (
+        main(
+            [
+                '--checkpoint',
+                str(checkpoint),
+                '--frames',
+                str(NUM_FRAMES),
+                '--output',
+                str(requested),
+                '--seed',
+                '1',
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     output = tmp_path / 'demo_2'
     assert f'{requested} exists; writing to {output} instead' in out
@@ -75,9 +90,16 @@ def test_sequence_demo_prints_the_table_and_writes_a_fresh_folder(
         assert float(row[5]) == pytest.approx(float(line['rpe_rotation_deg']), abs=6e-4)
 
     assert f'{NUM_FRAMES} frames:' in out and 'ATE rmse' in out and 'frames/s' in out
-    for name in ('simulation/bag/metadata.yaml', 'simulation/ground_truth.tum',
-                 'replay/bag/metadata.yaml', 'replay/trajectory.tum', 'replay/trajectory.png',
-                 'replay/errors.png', 'replay/summary.json', 'replay/parameters.yaml'):
+    for name in (
+        'simulation/bag/metadata.yaml',
+        'simulation/ground_truth.tum',
+        'replay/bag/metadata.yaml',
+        'replay/trajectory.tum',
+        'replay/trajectory.png',
+        'replay/errors.png',
+        'replay/summary.json',
+        'replay/parameters.yaml',
+    ):
         assert (output / name).is_file(), name
         assert str(output / name.removesuffix('/metadata.yaml')) in out, name
     assert len(read_tum(output / 'replay' / 'trajectory.tum')) == NUM_FRAMES
@@ -88,8 +110,8 @@ def test_sequence_demo_prints_the_table_and_writes_a_fresh_folder(
 
 
 def test_missing_packaged_checkpoint_fails_clearly_before_writing(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     packaged = tmp_path / 'weights' / 'ropnet_default.pt'
     monkeypatch.setattr(demo_module, 'default_checkpoint_path', lambda: packaged)
     for extra in ([], ['--pair']):
@@ -101,7 +123,8 @@ def test_missing_packaged_checkpoint_fails_clearly_before_writing(
 
 
 def test_bad_checkpoints_exit_1_and_write_nothing(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     missing = tmp_path / 'missing.pt'
     assert main(['--checkpoint', str(missing), '--output', str(tmp_path / 'demo')]) == 1
     assert f'checkpoint {missing} does not exist' in capsys.readouterr().err
@@ -113,9 +136,11 @@ def test_bad_checkpoints_exit_1_and_write_nothing(
 
 
 def test_pair_mode_prints_the_transform_the_ground_truth_and_the_errors(
-        checkpoint: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(['--pair', '--checkpoint', str(checkpoint), '--family', 'chair',
-                 '--seed', '4']) == 0
+    checkpoint: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert (
+        main(['--pair', '--checkpoint', str(checkpoint), '--family', 'chair', '--seed', '4']) == 0
+    )
     out = capsys.readouterr().out
     assert 'recovered T_target_source (network only):' in out
     assert 'Error(R)' in out and 'Error(t)' in out

@@ -35,24 +35,30 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def pairs_file(tmp_path_factory: pytest.TempPathFactory, dataset: Path) -> Path:
     shapes = load_split(dataset, 'test')
     pairs = [PairDataset(shapes, TINY.pairs, train=False, seed=3).pair(i) for i in range(3)]
-    return save_pairs(tmp_path_factory.mktemp('pairs') / 'pairs.npz',
-                      src=np.stack([p.src[:, :3] for p in pairs]),
-                      tgt=np.stack([p.tgt[:, :3] for p in pairs]),
-                      T_gt=np.stack([p.T_gt for p in pairs]),
-                      src_normals=np.stack([p.src[:, 3:] for p in pairs]),
-                      tgt_normals=np.stack([p.tgt[:, 3:] for p in pairs]))
+    return save_pairs(
+        tmp_path_factory.mktemp('pairs') / 'pairs.npz',
+        src=np.stack([p.src[:, :3] for p in pairs]),
+        tgt=np.stack([p.tgt[:, :3] for p in pairs]),
+        T_gt=np.stack([p.T_gt for p in pairs]),
+        src_normals=np.stack([p.src[:, 3:] for p in pairs]),
+        tgt_normals=np.stack([p.tgt[:, 3:] for p in pairs]),
+    )
 
 
 def hand_errors(T_pred: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
     """Error(R), Error(t), MAE(R), MAE(t) of the paper, written out for one pair."""
     R_p, t_p, R_g, t_g = T_pred[:3, :3], T_pred[:3, 3], T_gt[:3, :3], T_gt[:3, 3]
     cos = np.clip((np.trace(R_g.T @ R_p) - 1) / 2, -1, 1)
-    euler = (Rotation.from_matrix(R_p).as_euler('xyz', degrees=True)
-             - Rotation.from_matrix(R_g).as_euler('xyz', degrees=True))
+    euler = Rotation.from_matrix(R_p).as_euler('xyz', degrees=True) - Rotation.from_matrix(
+        R_g
+    ).as_euler('xyz', degrees=True)
     euler = (euler + 180) % 360 - 180
-    return {'error_r': float(np.degrees(np.arccos(cos))),
-            'error_t': float(np.linalg.norm(R_g.T @ (t_p - t_g))),
-            'mae_r': float(np.abs(euler).mean()), 'mae_t': float(np.abs(t_p - t_g).mean())}
+    return {
+        'error_r': float(np.degrees(np.arccos(cos))),
+        'error_t': float(np.linalg.norm(R_g.T @ (t_p - t_g))),
+        'mae_r': float(np.abs(euler).mean()),
+        'mae_t': float(np.abs(t_p - t_g).mean()),
+    }
 
 
 def test_summary_matches_a_hand_computed_example() -> None:
@@ -63,8 +69,11 @@ def test_summary_matches_a_hand_computed_example() -> None:
     T_gt = np.eye(4)
     T_gt[:3, :3] = Rotation.from_euler('xyz', [20, 5, 30], degrees=True).as_matrix()
     T_gt[:3, 3] = [0.2, -0.1, 0.3]
-    predictions = Predictions(T_pred=np.stack([T_off, T_gt]), time_s=np.array([0.01, 0.03]),
-                              T_gt=np.stack([np.eye(4), T_gt]))
+    predictions = Predictions(
+        T_pred=np.stack([T_off, T_gt]),
+        time_s=np.array([0.01, 0.03]),
+        T_gt=np.stack([np.eye(4), T_gt]),
+    )
     summary = summarise_predictions(predictions)
     assert summary['count'] == 2
     assert summary['error_r_mean'] == pytest.approx(5.0, abs=1e-5)
@@ -80,11 +89,23 @@ def test_summary_matches_a_hand_computed_example() -> None:
 
 
 def test_eval_on_pairs_file_writes_predictions_and_metrics(
-        tmp_path: Path, checkpoint: Path, pairs_file: Path,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, checkpoint: Path, pairs_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     output, summary_path = tmp_path / 'out' / 'pred.npz', tmp_path / 'summary.json'
-    status = main(['--checkpoint', str(checkpoint), '--pairs', str(pairs_file), '--device',
-                   'cpu', '--output', str(output), '--json', str(summary_path)])
+    status = main(
+        [
+            '--checkpoint',
+            str(checkpoint),
+            '--pairs',
+            str(pairs_file),
+            '--device',
+            'cpu',
+            '--output',
+            str(output),
+            '--json',
+            str(summary_path),
+        ]
+    )
     assert status == 0
     printed = capsys.readouterr().out
     assert 'Error(R)' in printed and 'recall' in printed and 'latency per pair' in printed
@@ -111,37 +132,79 @@ def test_eval_on_pairs_file_writes_predictions_and_metrics(
     by_hand = [hand_errors(T_pred[i], T_gt[i]) for i in range(3)]
     assert summary['count'] == 3
     for key in ('error_r', 'error_t', 'mae_r', 'mae_t'):
-        assert summary[f'{key}_mean'] == pytest.approx(np.mean([e[key] for e in by_hand]),
-                                                       rel=1e-4, abs=1e-6), key
+        assert summary[f'{key}_mean'] == pytest.approx(
+            np.mean([e[key] for e in by_hand]), rel=1e-4, abs=1e-6
+        ), key
     assert summary['error_r_median'] == pytest.approx(
-        np.median([e['error_r'] for e in by_hand]), rel=1e-4)
-    assert summary['recall_5deg'] == pytest.approx(
-        np.mean([e['error_r'] < 5 for e in by_hand]))
+        np.median([e['error_r'] for e in by_hand]), rel=1e-4
+    )
+    assert summary['recall_5deg'] == pytest.approx(np.mean([e['error_r'] < 5 for e in by_hand]))
     assert summary['time_s_mean'] == pytest.approx(time_s.mean())
 
 
 def test_eval_without_ground_truth_or_normals_predicts_only(
-        tmp_path: Path, checkpoint: Path, pairs_file: Path,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, checkpoint: Path, pairs_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     with np.load(pairs_file) as pairs:
         bare = save_pairs(tmp_path / 'bare.npz', src=pairs['src'], tgt=pairs['tgt'])
     output = tmp_path / 'pred.npz'
-    assert main(['--checkpoint', str(checkpoint), '--pairs', str(bare), '--output',
-                 str(output), '--batch-size', '2', '--device', 'cpu', '--json', '-']) == 0
+    assert (
+        main(
+            [
+                '--checkpoint',
+                str(checkpoint),
+                '--pairs',
+                str(bare),
+                '--output',
+                str(output),
+                '--batch-size',
+                '2',
+                '--device',
+                'cpu',
+                '--json',
+                '-',
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert 'no ground truth' in printed and 'estimated normals' in printed
-    assert json.loads(printed[printed.index('{'):])['count'] == 3
+    assert json.loads(printed[printed.index('{') :])['count'] == 3
     with np.load(output) as predicted:
         assert predicted['T_pred'].shape == (3, 4, 4)
 
 
-def test_eval_on_a_dataset_split(tmp_path: Path, checkpoint: Path, dataset: Path,
-                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_on_a_dataset_split(
+    tmp_path: Path, checkpoint: Path, dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     summary_path = tmp_path / 'summary.json'
-    assert main(['--checkpoint', str(checkpoint), '--data', str(dataset), '--unseen',
-                 '--noise', '--symmetric', 'AO', '--count', '3', '--num-points', '64',
-                 '--iters', '1', '--batch-size', '2', '--device', 'cpu', '--json',
-                 str(summary_path)]) == 0
+    assert (
+        main(
+            [
+                '--checkpoint',
+                str(checkpoint),
+                '--data',
+                str(dataset),
+                '--unseen',
+                '--noise',
+                '--symmetric',
+                'AO',
+                '--count',
+                '3',
+                '--num-points',
+                '64',
+                '--iters',
+                '1',
+                '--batch-size',
+                '2',
+                '--device',
+                'cpu',
+                '--json',
+                str(summary_path),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert 'unseen categories' in printed and 'overlap precision' in printed
     summary = json.loads(summary_path.read_text())
@@ -157,10 +220,14 @@ def test_summary_by_category_scores_each_category_alone() -> None:
 
     shifted = np.eye(4)
     shifted[:3, 3] = [0.0, 0.3, 0.4]
-    predictions = Predictions(T_pred=np.stack([turned('z'), np.eye(4), turned('y'), shifted]),
-                              time_s=np.zeros(4), T_gt=np.stack([np.eye(4)] * 4))
-    by_category = summarise_by_category(predictions, ['cup', 'sofa', 'cup', 'sofa'],
-                                        symmetric={'cup'})
+    predictions = Predictions(
+        T_pred=np.stack([turned('z'), np.eye(4), turned('y'), shifted]),
+        time_s=np.zeros(4),
+        T_gt=np.stack([np.eye(4)] * 4),
+    )
+    by_category = summarise_by_category(
+        predictions, ['cup', 'sofa', 'cup', 'sofa'], symmetric={'cup'}
+    )
     assert list(by_category) == ['cup', 'sofa']
     assert by_category['cup']['count'] == 2
     assert by_category['cup']['error_r_mean'] == pytest.approx(10.0, abs=1e-6)
@@ -173,17 +240,43 @@ def test_summary_by_category_scores_each_category_alone() -> None:
     with pytest.raises(InputError, match='3 categories for 4 predictions'):
         summarise_by_category(predictions, ['cup', 'sofa', 'cup'])
     with pytest.raises(InputError, match='ground-truth'):
-        summarise_by_category(Predictions(T_pred=predictions.T_pred, time_s=np.zeros(4)),
-                              ['cup'] * 4)
+        summarise_by_category(
+            Predictions(T_pred=predictions.T_pred, time_s=np.zeros(4)), ['cup'] * 4
+        )
 
 
 def test_eval_by_category_on_a_split_adds_up_to_the_whole(
-        tmp_path: Path, checkpoint: Path, dataset: Path, pairs_file: Path,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path,
+    checkpoint: Path,
+    dataset: Path,
+    pairs_file: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     summary_path = tmp_path / 'summary.json'
-    assert main(['--checkpoint', str(checkpoint), '--data', str(dataset), '--count', '4',
-                 '--num-points', '64', '--iters', '1', '--batch-size', '3', '--device', 'cpu',
-                 '--by-category', '--json', str(summary_path)]) == 0
+    assert (
+        main(
+            [
+                '--checkpoint',
+                str(checkpoint),
+                '--data',
+                str(dataset),
+                '--count',
+                '4',
+                '--num-points',
+                '64',
+                '--iters',
+                '1',
+                '--batch-size',
+                '3',
+                '--device',
+                'cpu',
+                '--by-category',
+                '--json',
+                str(summary_path),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     summary = json.loads(summary_path.read_text())
     by_category = summary['by_category']
@@ -200,9 +293,9 @@ def test_eval_by_category_on_a_split_adds_up_to_the_whole(
     assert '--by-category needs a dataset split' in capsys.readouterr().err
 
 
-def test_missing_and_malformed_inputs_fail_clearly(tmp_path: Path, checkpoint: Path,
-                                                   pairs_file: Path,
-                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_missing_and_malformed_inputs_fail_clearly(
+    tmp_path: Path, checkpoint: Path, pairs_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(['--checkpoint', str(checkpoint), '--pairs', str(tmp_path / 'none.npz')]) == 2
     assert 'pairs file does not exist' in capsys.readouterr().err
 

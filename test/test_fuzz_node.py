@@ -165,10 +165,15 @@ class NodeUnderTest:
     def feed_bad(self, msg: Any) -> TrackResult | None:
         """Process a fuzzed message; it must not raise."""
         result = self.node.process_cloud(msg)
-        event('bad: refused' if result is None else f'bad: {result.status.value}'
-              + (' (reinitialised)' if result.reinitialised else ''))
-        if result is not None and (result.status is not TrackStatus.INVALID
-                                   or result.reinitialised):
+        event(
+            'bad: refused'
+            if result is None
+            else f'bad: {result.status.value}'
+            + (' (reinitialised)' if result.reinitialised else '')
+        )
+        if result is not None and (
+            result.status is not TrackStatus.INVALID or result.reinitialised
+        ):
             self.reference_pose = None
         return result
 
@@ -181,9 +186,14 @@ class NodeUnderTest:
 def make_node(context: Context, registrar: Any) -> NodeUnderTest:
     published: list[Any] = []
     overrides = [Parameter('tracking.max_invalid_in_row', value=MAX_INVALID_IN_ROW)]
-    node = RegisterNode(registrar, tf_broadcaster=RecordingBroadcaster(published),
-                        threaded=False, context=context, namespace=f'/fuzz{next(_namespaces)}',
-                        parameter_overrides=overrides)
+    node = RegisterNode(
+        registrar,
+        tf_broadcaster=RecordingBroadcaster(published),
+        threaded=False,
+        context=context,
+        namespace=f'/fuzz{next(_namespaces)}',
+        parameter_overrides=overrides,
+    )
     for name in ('relative_pub', 'odometry_pub', 'overlap_pub'):
         setattr(node, name, RecordingPublisher(getattr(node, name), published))
     scene = synthetic_scene(600)
@@ -231,6 +241,7 @@ def assert_finite_message(msg: Any, where: str = '') -> None:
 
 # Strategies ------------------------------------------------------------------------------------
 
+
 @dataclass
 class Stamp:
     """A duck-typed builtin_interfaces/Time (any value)."""
@@ -251,15 +262,20 @@ class DuckHeader:
 def stamps(draw: st.DrawFn, last_ns: int) -> tuple[int, int]:
     """(sec, nanosec) around the last valid stamp: same, slightly later, backwards, far."""
     choice = draw(st.sampled_from(['next', 'same', 'backwards', 'future', 'zero', 'int32_max']))
-    stamp_ns = {'next': last_ns + draw(st.integers(1, FRAME_PERIOD_NS - 1)),
-                'same': last_ns, 'backwards': last_ns - draw(st.integers(1, 10**12)),
-                'future': last_ns + draw(st.integers(10**9, 10**15)), 'zero': 0,
-                'int32_max': (2**31 - 1) * 10**9}[choice]
+    stamp_ns = {
+        'next': last_ns + draw(st.integers(1, FRAME_PERIOD_NS - 1)),
+        'same': last_ns,
+        'backwards': last_ns - draw(st.integers(1, 10**12)),
+        'future': last_ns + draw(st.integers(10**9, 10**15)),
+        'zero': 0,
+        'int32_max': (2**31 - 1) * 10**9,
+    }[choice]
     return divmod(max(stamp_ns, 0), 10**9)
 
 
-FRAME_IDS = st.one_of(st.sampled_from(['lidar', '', 'a' * 300, '/odom', 'odom', 'x y']),
-                      st.text(max_size=8))
+FRAME_IDS = st.one_of(
+    st.sampled_from(['lidar', '', 'a' * 300, '/odom', 'odom', 'x y']), st.text(max_size=8)
+)
 
 
 @st.composite
@@ -267,15 +283,26 @@ def rclpy_messages(draw: st.DrawFn, cloud: Cloud, last_ns: int) -> PointCloud2 |
     """``cloud`` as an rclpy message a subscription could deliver (None when it cannot)."""
     sec, nanosec = draw(stamps(last_ns))
     try:
-        fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count,
-                             check_fields=True) for f in cloud.fields]
+        fields = [
+            PointField(
+                name=f.name, offset=f.offset, datatype=f.datatype, count=f.count, check_fields=True
+            )
+            for f in cloud.fields
+        ]
         header = Header(frame_id=draw(FRAME_IDS), check_fields=True)
         header.stamp.sec, header.stamp.nanosec = sec, nanosec
-        return PointCloud2(header=header, height=cloud.height, width=cloud.width,
-                           fields=fields, is_bigendian=cloud.is_bigendian,
-                           point_step=cloud.point_step, row_step=cloud.row_step,
-                           data=array.array('B', cloud.data), is_dense=cloud.is_dense,
-                           check_fields=True)
+        return PointCloud2(
+            header=header,
+            height=cloud.height,
+            width=cloud.width,
+            fields=fields,
+            is_bigendian=cloud.is_bigendian,
+            point_step=cloud.point_step,
+            row_step=cloud.row_step,
+            data=array.array('B', cloud.data),
+            is_dense=cloud.is_dense,
+            check_fields=True,
+        )
     except (AssertionError, AttributeError, TypeError, ValueError, OverflowError):
         return None
 
@@ -284,12 +311,27 @@ def rclpy_messages(draw: st.DrawFn, cloud: Cloud, last_ns: int) -> PointCloud2 |
 def duck_messages(draw: st.DrawFn, cloud: Cloud, last_ns: int) -> Any:
     """``cloud`` with a duck-typed header whose stamp or frame may be of any type."""
     sec, nanosec = draw(stamps(last_ns))
-    stamp = draw(st.sampled_from([
-        Stamp(sec, nanosec), Stamp(sec, nanosec), Stamp(float(sec), 0.5), Stamp(math.nan, 0),
-        Stamp(math.inf, 0), Stamp(-5, 2 * 10**9), Stamp('1', '2'), Stamp(None, 0),
-        Stamp(2**70, 0), None]))
-    header = draw(st.sampled_from([DuckHeader(stamp, draw(FRAME_IDS)),
-                                   DuckHeader(stamp, draw(FRAME_IDS)), None]))
+    stamp = draw(
+        st.sampled_from(
+            [
+                Stamp(sec, nanosec),
+                Stamp(sec, nanosec),
+                Stamp(float(sec), 0.5),
+                Stamp(math.nan, 0),
+                Stamp(math.inf, 0),
+                Stamp(-5, 2 * 10**9),
+                Stamp('1', '2'),
+                Stamp(None, 0),
+                Stamp(2**70, 0),
+                None,
+            ]
+        )
+    )
+    header = draw(
+        st.sampled_from(
+            [DuckHeader(stamp, draw(FRAME_IDS)), DuckHeader(stamp, draw(FRAME_IDS)), None]
+        )
+    )
     msg = replace(cloud)
     if header is not None:
         msg.header = header  # type: ignore[attr-defined]
@@ -339,10 +381,12 @@ def bad_messages(draw: st.DrawFn, under_test: NodeUnderTest) -> Any:
 
 # Properties ------------------------------------------------------------------------------------
 
+
 @fuzz_settings(450)
 @given(data=st.data())
 def test_bad_messages_never_crash_and_valid_frames_still_register(
-        tracked: NodeUnderTest, data: st.DataObject) -> None:
+    tracked: NodeUnderTest, data: st.DataObject
+) -> None:
     under_test = tracked
     under_test.published.clear()  # what a failed (shrunk) example left behind
     under_test.feed_valid()
@@ -366,8 +410,15 @@ def test_a_refused_message_leaves_the_tracker_untouched(context: Context) -> Non
     try:
         under_test.feed_valid()
         pose = under_test.node.tracker.T_odom_current
-        duck = Cloud(height=1, width=2, fields=[], is_bigendian=False, point_step=4,
-                     row_step=8, data=bytes(8))
+        duck = Cloud(
+            height=1,
+            width=2,
+            fields=[],
+            is_bigendian=False,
+            point_step=4,
+            row_step=8,
+            data=bytes(8),
+        )
         duck.header = DuckHeader(Stamp(math.nan, 0), 'lidar')  # type: ignore[attr-defined]
         empty = cloud_msg(np.zeros((0, 3)), START_NS + 5)
         nan = cloud_msg(np.full((50, 3), np.nan), START_NS + 6)
@@ -383,6 +434,7 @@ def test_a_refused_message_leaves_the_tracker_untouched(context: Context) -> Non
 
 # A registrar that misbehaves -------------------------------------------------------------------
 
+
 class ChaosRegistrar(GuardedIcpRegistrar):
     """The guarded ICP double whose next ``register`` does what ``plan`` says."""
 
@@ -390,8 +442,9 @@ class ChaosRegistrar(GuardedIcpRegistrar):
         super().__init__()
         self.plan: tuple[str, Any] = ('honest', None)
 
-    def register(self, source: PreparedCloud, target: PreparedCloud,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: PreparedCloud, target: PreparedCloud, initial: np.ndarray | None = None
+    ) -> Registration:
         kind, value = self.plan
         if kind == 'raise':
             raise value
@@ -421,25 +474,52 @@ def _matrix(kind: str) -> np.ndarray:
 
 
 CHAOS = st.one_of(
-    st.tuples(st.just('raise'), st.sampled_from([
-        InputError('too few points'), RegistrationError('no estimate'),
-        RuntimeError('CUDA error: device-side assert'), np.linalg.LinAlgError('SVD failed'),
-        FloatingPointError('overflow'), ValueError('bad value'), IndexError('index 9'),
-        KeyError('missing'), ZeroDivisionError('division by zero')])),
-    st.tuples(st.just('lie'), st.fixed_dictionaries({}, optional={
-        'T_target_source': st.sampled_from(['nan', 'inf', 'scaled', 'shear', 'last_row',
-                                            'shape', 'huge']).map(_matrix),
-        'valid': st.booleans(),
-        'fitness': st.sampled_from([math.nan, math.inf, -math.inf, -1.0, 0.0, 2.0, 1e-300]),
-        'inlier_rmse': st.sampled_from([math.nan, math.inf, -1.0]),
-        'overlap_score': st.sampled_from([np.full(3, 0.5, np.float32),
-                                          np.full(600, np.nan, np.float32),
-                                          np.full(600, np.inf, np.float32),
-                                          np.full(600, -7.0), np.zeros(0)]),
-        'representative_idx': st.sampled_from([np.array([-1]), np.array([10**9]),
-                                               np.array([np.nan]), np.zeros(0, np.int64)]),
-    })),
-    st.just(('honest', None)))
+    st.tuples(
+        st.just('raise'),
+        st.sampled_from(
+            [
+                InputError('too few points'),
+                RegistrationError('no estimate'),
+                RuntimeError('CUDA error: device-side assert'),
+                np.linalg.LinAlgError('SVD failed'),
+                FloatingPointError('overflow'),
+                ValueError('bad value'),
+                IndexError('index 9'),
+                KeyError('missing'),
+                ZeroDivisionError('division by zero'),
+            ]
+        ),
+    ),
+    st.tuples(
+        st.just('lie'),
+        st.fixed_dictionaries(
+            {},
+            optional={
+                'T_target_source': st.sampled_from(
+                    ['nan', 'inf', 'scaled', 'shear', 'last_row', 'shape', 'huge']
+                ).map(_matrix),
+                'valid': st.booleans(),
+                'fitness': st.sampled_from(
+                    [math.nan, math.inf, -math.inf, -1.0, 0.0, 2.0, 1e-300]
+                ),
+                'inlier_rmse': st.sampled_from([math.nan, math.inf, -1.0]),
+                'overlap_score': st.sampled_from(
+                    [
+                        np.full(3, 0.5, np.float32),
+                        np.full(600, np.nan, np.float32),
+                        np.full(600, np.inf, np.float32),
+                        np.full(600, -7.0),
+                        np.zeros(0),
+                    ]
+                ),
+                'representative_idx': st.sampled_from(
+                    [np.array([-1]), np.array([10**9]), np.array([np.nan]), np.zeros(0, np.int64)]
+                ),
+            },
+        ),
+    ),
+    st.just(('honest', None)),
+)
 
 
 @pytest.fixture(scope='module')
@@ -452,7 +532,8 @@ def chaotic(context: Context) -> Iterator[NodeUnderTest]:
 @fuzz_settings(300)
 @given(plans=st.lists(CHAOS, min_size=1, max_size=4))
 def test_a_misbehaving_registrar_never_crashes_the_node_or_moves_the_pose(
-        chaotic: NodeUnderTest, plans: list[tuple[str, Any]]) -> None:
+    chaotic: NodeUnderTest, plans: list[tuple[str, Any]]
+) -> None:
     under_test = chaotic
     registrar: ChaosRegistrar = under_test.node._registrar  # type: ignore[assignment]
     registrar.plan = ('honest', None)
@@ -465,8 +546,7 @@ def test_a_misbehaving_registrar_never_crashes_the_node_or_moves_the_pose(
         index = under_test.next_index
         under_test.next_index += 1
         msg = under_test.frames[index % 2]
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(under_test.stamp_ns(index),
-                                                                10**9)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(under_test.stamp_ns(index), 10**9)
         result = under_test.node.process_cloud(msg)
         moved = not np.array_equal(under_test.node.tracker.T_odom_current, pose)
         event(f'{plan[0]}: ' + ('refused' if result is None else result.status.value))
@@ -477,8 +557,9 @@ def test_a_misbehaving_registrar_never_crashes_the_node_or_moves_the_pose(
             assert np.isfinite(T).all()
             rotation = Rotation.from_matrix(T[:3, :3]).as_matrix()
             np.testing.assert_allclose(T[:3, :3], rotation, atol=1e-6)
-        if result is not None and (result.status is not TrackStatus.INVALID
-                                   or result.reinitialised):
+        if result is not None and (
+            result.status is not TrackStatus.INVALID or result.reinitialised
+        ):
             under_test.reference_pose = under_test.pose(index) if plan[0] == 'honest' else None
         under_test.node.publish_diagnostics()
     under_test.check_published()

@@ -35,15 +35,23 @@ from ropnet_ros.pointcloud2 import cloud_to_structured, cloud_to_xyz
 
 FUZZ_SCALE = float(os.environ.get('ROPNET_FUZZ_SCALE', '1'))
 settings.register_profile(
-    'ropnet-fuzz', deadline=None, database=None, derandomize=FUZZ_SCALE == 1,
-    suppress_health_check=(HealthCheck.too_slow, HealthCheck.data_too_large,
-                           HealthCheck.filter_too_much))
+    'ropnet-fuzz',
+    deadline=None,
+    database=None,
+    derandomize=FUZZ_SCALE == 1,
+    suppress_health_check=(
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+    ),
+)
 
 
 def fuzz_settings(ci_examples: int) -> settings:
     """The shared fuzz profile with ``ci_examples`` scaled by ``ROPNET_FUZZ_SCALE``."""
-    return settings(settings.get_profile('ropnet-fuzz'),
-                    max_examples=max(1, round(ci_examples * FUZZ_SCALE)))
+    return settings(
+        settings.get_profile('ropnet-fuzz'), max_examples=max(1, round(ci_examples * FUZZ_SCALE))
+    )
 
 
 UINT32_MAX = 2**32 - 1
@@ -81,9 +89,13 @@ class Cloud:
 
 # Oracle ----------------------------------------------------------------------------------------
 
+
 def _uint32(value: Any) -> bool:
-    return (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-            and 0 <= int(value) <= UINT32_MAX)
+    return (
+        isinstance(value, (int, np.integer))
+        and not isinstance(value, bool)
+        and 0 <= int(value) <= UINT32_MAX
+    )
 
 
 def _data_bytes(data: Any) -> bytes | None:
@@ -116,8 +128,12 @@ def reference_problem(msg: Cloud) -> str | None:
         if not isinstance(f.name, str) or not f.name or f.name in names:
             return 'bad or duplicate name'
         names.add(f.name)
-        if not (_uint32(f.offset) and _uint32(f.count)) or f.datatype not in STRUCT_CODE \
-                or isinstance(f.datatype, bool) or f.count < 1:
+        if (
+            not (_uint32(f.offset) and _uint32(f.count))
+            or f.datatype not in STRUCT_CODE
+            or isinstance(f.datatype, bool)
+            or f.count < 1
+        ):
             return 'bad offset, count or datatype'
         if f.offset + SIZE[f.datatype] * f.count > msg.point_step:
             return 'field past point_step'
@@ -126,8 +142,9 @@ def reference_problem(msg: Cloud) -> str | None:
         return 'data is not bytes'
     if len(data) != msg.row_step * msg.height:
         return 'data length != row_step * height'
-    if msg.height * msg.width and (msg.point_step == 0
-                                   or msg.row_step < msg.width * msg.point_step):
+    if msg.height * msg.width and (
+        msg.point_step == 0 or msg.row_step < msg.width * msg.point_step
+    ):
         return 'points overlap'
     return None
 
@@ -145,9 +162,11 @@ def reference_decode(msg: Cloud) -> dict[str, np.ndarray]:
     out = {}
     for f in msg.fields:
         fmt = f'{order}{f.count}{STRUCT_CODE[f.datatype]}'
-        values = [struct.unpack_from(fmt, data, row * msg.row_step + col * msg.point_step
-                                     + f.offset)
-                  for row in rows for col in range(msg.width)]
+        values = [
+            struct.unpack_from(fmt, data, row * msg.row_step + col * msg.point_step + f.offset)
+            for row in rows
+            for col in range(msg.width)
+        ]
         column = np.array(values, dtype=np.float64).reshape(msg.height * msg.width, f.count)
         out[f.name] = column[:, 0] if f.count == 1 else column
     return out
@@ -164,8 +183,26 @@ def xyz_problem(msg: Cloud) -> str | None:
 
 # Strategies ------------------------------------------------------------------------------------
 
-NASTY_VALUES = np.array([0.0, -0.0, 1.0, -1.0, np.nan, np.inf, -np.inf, 1e-45, 3.4e38, 3.5e38,
-                         1e300, -1e300, 2.0**31, -2.0**31 - 1, 2.0**64, 0.25])
+NASTY_VALUES = np.array(
+    [
+        0.0,
+        -0.0,
+        1.0,
+        -1.0,
+        np.nan,
+        np.inf,
+        -np.inf,
+        1e-45,
+        3.4e38,
+        3.5e38,
+        1e300,
+        -1e300,
+        2.0**31,
+        -(2.0**31) - 1,
+        2.0**64,
+        0.25,
+    ]
+)
 """Values around the edges of every datatype (float32 overflow, denormals, int wrap)."""
 FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
@@ -177,8 +214,11 @@ def layouts(draw: st.DrawFn) -> tuple[list[Field], int]:
     names = ['x', 'y', 'z']
     if draw(st.booleans()):
         names += list(NORMALS)
-    names += draw(st.lists(st.sampled_from(['intensity', 'ring', 'time', 'rgb', 'label']),
-                           max_size=3, unique=True))
+    names += draw(
+        st.lists(
+            st.sampled_from(['intensity', 'ring', 'time', 'rgb', 'label']), max_size=3, unique=True
+        )
+    )
     if draw(st.booleans()):
         names = draw(st.permutations(names))
     fields, offset = [], 0
@@ -199,13 +239,18 @@ def _encode(value: float, datatype: int) -> Any:
     bits = SIZE[datatype] * 8
     number = int(value) if np.isfinite(value) and abs(value) < 2**62 else 0
     number %= 2**bits
-    if datatype in (1, 3, 5) and number >= 2**(bits - 1):
+    if datatype in (1, 3, 5) and number >= 2 ** (bits - 1):
         number -= 2**bits
     return number
 
 
-def _pack(fields: list[Field], point_step: int, rows: list[list[dict[str, list[float]]]],
-          row_step: int, big_endian: bool) -> bytes:
+def _pack(
+    fields: list[Field],
+    point_step: int,
+    rows: list[list[dict[str, list[float]]]],
+    row_step: int,
+    big_endian: bool,
+) -> bytes:
     order = '>' if big_endian else '<'
     data = bytearray(row_step * len(rows))
     for r, row in enumerate(rows):
@@ -218,13 +263,14 @@ def _pack(fields: list[Field], point_step: int, rows: list[list[dict[str, list[f
                         values = np.asarray(values, dtype=np.float32).tolist()
                 packed = struct.pack(f'{order}{f.count}{STRUCT_CODE[f.datatype]}', *values)
                 start = r * row_step + c * point_step + f.offset
-                data[start:start + len(packed)] = packed
+                data[start : start + len(packed)] = packed
     return bytes(data)
 
 
 @st.composite
-def point_values(draw: st.DrawFn, fields: list[Field], num_points: int
-                 ) -> list[dict[str, list[float]]]:
+def point_values(
+    draw: st.DrawFn, fields: list[Field], num_points: int
+) -> list[dict[str, list[float]]]:
     """Per-point values by content mode: nasty values, NaN/Inf everywhere, all points
     identical, collinear, or small quarter-step numbers."""
     mode = draw(st.sampled_from(['nasty', 'nan_everywhere', 'identical', 'collinear', 'small']))
@@ -236,8 +282,11 @@ def point_values(draw: st.DrawFn, fields: list[Field], num_points: int
         point = {}
         for f in fields:
             if mode == 'nasty':
-                values = np.where(rng.random(f.count) < 0.5, rng.choice(NASTY_VALUES, f.count),
-                                  rng.normal(0, 10.0 ** rng.integers(-3, 40), f.count))
+                values = np.where(
+                    rng.random(f.count) < 0.5,
+                    rng.choice(NASTY_VALUES, f.count),
+                    rng.normal(0, 10.0 ** rng.integers(-3, 40), f.count),
+                )
             elif mode == 'nan_everywhere':
                 values = rng.choice([np.nan, np.inf, -np.inf, np.nan, 0.5], f.count)
             elif mode == 'identical':
@@ -252,12 +301,33 @@ def point_values(draw: st.DrawFn, fields: list[Field], num_points: int
     return points
 
 
-MUTATIONS = ('offset_past_step', 'row_step_short', 'row_step_long', 'data_truncated',
-             'data_extended', 'data_empty', 'zero_width', 'zero_height', 'unknown_datatype',
-             'duplicate_name', 'empty_name', 'count_zero', 'huge_declared', 'huge_count',
-             'point_step_zero', 'point_step_small', 'negative_size', 'float_size', 'huge_int',
-             'bigendian_flip', 'drop_field', 'foreign_data', 'fields_not_list', 'name_not_str',
-             'random_field')
+MUTATIONS = (
+    'offset_past_step',
+    'row_step_short',
+    'row_step_long',
+    'data_truncated',
+    'data_extended',
+    'data_empty',
+    'zero_width',
+    'zero_height',
+    'unknown_datatype',
+    'duplicate_name',
+    'empty_name',
+    'count_zero',
+    'huge_declared',
+    'huge_count',
+    'point_step_zero',
+    'point_step_small',
+    'negative_size',
+    'float_size',
+    'huge_int',
+    'bigendian_flip',
+    'drop_field',
+    'foreign_data',
+    'fields_not_list',
+    'name_not_str',
+    'random_field',
+)
 
 
 def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
@@ -267,14 +337,15 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
     pick = draw(st.integers(0, len(fields) - 1)) if has_fields else 0
     data = _data_bytes(msg.data)
     if mutation == 'offset_past_step' and has_fields:
-        fields[pick].offset = msg.point_step + draw(st.integers(-3, 64)) \
-            if _uint32(msg.point_step) else 5
+        fields[pick].offset = (
+            msg.point_step + draw(st.integers(-3, 64)) if _uint32(msg.point_step) else 5
+        )
     elif mutation == 'row_step_short' and _uint32(msg.row_step):
         msg.row_step = max(0, msg.row_step - draw(st.integers(1, 32)))
     elif mutation == 'row_step_long' and _uint32(msg.row_step):
         msg.row_step += draw(st.integers(1, 32))
     elif mutation == 'data_truncated' and data is not None:
-        msg.data = data[:draw(st.integers(0, max(0, len(data) - 1)))]
+        msg.data = data[: draw(st.integers(0, max(0, len(data) - 1)))]
     elif mutation == 'data_extended' and data is not None:
         msg.data = data + bytes(draw(st.integers(1, 40)))
     elif mutation == 'data_empty':
@@ -292,8 +363,11 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
     elif mutation == 'count_zero' and has_fields:
         fields[pick].count = 0
     elif mutation == 'huge_declared':
-        setattr(msg, draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
-                draw(st.sampled_from([2**16, 2**31 - 1, 2**31, UINT32_MAX, 2**32, 2**64])))
+        setattr(
+            msg,
+            draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
+            draw(st.sampled_from([2**16, 2**31 - 1, 2**31, UINT32_MAX, 2**32, 2**64])),
+        )
     elif mutation == 'huge_count' and has_fields:
         fields[pick].count = draw(st.sampled_from([2**20, 2**31, UINT32_MAX, 2**40]))
     elif mutation == 'point_step_zero':
@@ -301,11 +375,17 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
     elif mutation == 'point_step_small' and _uint32(msg.point_step):
         msg.point_step = max(0, msg.point_step - draw(st.integers(1, 8)))
     elif mutation == 'negative_size':
-        setattr(msg, draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
-                draw(st.integers(-2**33, -1)))
+        setattr(
+            msg,
+            draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
+            draw(st.integers(-(2**33), -1)),
+        )
     elif mutation == 'float_size':
-        setattr(msg, draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
-                draw(st.sampled_from([1.0, np.nan, np.inf, 2.5, '3', None])))
+        setattr(
+            msg,
+            draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
+            draw(st.sampled_from([1.0, np.nan, np.inf, 2.5, '3', None])),
+        )
     elif mutation == 'huge_int' and has_fields:
         setattr(fields[pick], draw(st.sampled_from(['offset', 'count', 'datatype'])), 2**70)
     elif mutation == 'bigendian_flip':
@@ -313,16 +393,32 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
     elif mutation == 'drop_field' and has_fields:
         del fields[pick]
     elif mutation == 'foreign_data':
-        msg.data = draw(st.sampled_from([
-            None, 'abc', [1, 2, 300], np.zeros(4, dtype=object), 3.5,
-            np.zeros(len(data or b'') // 4, dtype=np.float32), [0] * len(data or b'')]))
+        msg.data = draw(
+            st.sampled_from(
+                [
+                    None,
+                    'abc',
+                    [1, 2, 300],
+                    np.zeros(4, dtype=object),
+                    3.5,
+                    np.zeros(len(data or b'') // 4, dtype=np.float32),
+                    [0] * len(data or b''),
+                ]
+            )
+        )
     elif mutation == 'fields_not_list':
         msg.fields = draw(st.sampled_from([None, 7, 'xyz']))
     elif mutation == 'name_not_str' and has_fields:
         fields[pick].name = draw(st.sampled_from([None, 3, b'x']))
     elif mutation == 'random_field' and isinstance(fields, list):
-        fields.append(Field(draw(st.text(max_size=4)), draw(st.integers(0, 80)),
-                            draw(st.integers(-1, 10)), draw(st.integers(-1, 4))))
+        fields.append(
+            Field(
+                draw(st.text(max_size=4)),
+                draw(st.integers(0, 80)),
+                draw(st.integers(-1, 10)),
+                draw(st.integers(-1, 4)),
+            )
+        )
     return msg
 
 
@@ -338,16 +434,24 @@ def clouds(draw: st.DrawFn, max_mutations: int = 3) -> Cloud:
         data = draw(st.binary(min_size=row_step * height, max_size=row_step * height))
     else:
         values = draw(point_values(fields, height * width))
-        rows = [values[r * width:(r + 1) * width] for r in range(height)]
+        rows = [values[r * width : (r + 1) * width] for r in range(height)]
         data = _pack(fields, point_step, rows, row_step, big_endian)
-    msg = Cloud(height=height, width=width, fields=fields, is_bigendian=big_endian,
-                point_step=point_step, row_step=row_step, data=data)
+    msg = Cloud(
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=big_endian,
+        point_step=point_step,
+        row_step=row_step,
+        data=data,
+    )
     for mutation in draw(st.lists(st.sampled_from(MUTATIONS), max_size=max_mutations)):
         msg = _mutate(draw, msg, mutation)
     return msg
 
 
 # Properties ------------------------------------------------------------------------------------
+
 
 def check_structured(msg: Any, reference: Cloud) -> None:
     """``cloud_to_structured`` raises PointCloud2Error iff malformed, else the exact values."""
@@ -377,10 +481,12 @@ def check_xyz(msg: Any, reference: Cloud, dtype: type) -> None:
     values = reference_decode(reference)
     with np.errstate(over='ignore'):
         points = np.stack([values[n] for n in 'xyz'], axis=1).astype(dtype)
-        has_normals = all(any(f.name == n and f.count == 1 for f in reference.fields)
-                          for n in NORMALS)
-        normals = (np.stack([values[n] for n in NORMALS], axis=1).astype(dtype)
-                   if has_normals else None)
+        has_normals = all(
+            any(f.name == n and f.count == 1 for f in reference.fields) for n in NORMALS
+        )
+        normals = (
+            np.stack([values[n] for n in NORMALS], axis=1).astype(dtype) if has_normals else None
+        )
     keep = np.isfinite(points).all(axis=1)
     if normals is not None:
         keep &= np.isfinite(normals).all(axis=1)
@@ -416,12 +522,23 @@ def _rclpy_message(msg: Cloud) -> PointCloud2 | None:
     Built with ``check_fields=True``: what a subscription delivers always fits the types.
     """
     try:
-        fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count,
-                             check_fields=True) for f in msg.fields]
-        return PointCloud2(height=msg.height, width=msg.width, fields=fields,
-                           is_bigendian=msg.is_bigendian, point_step=msg.point_step,
-                           row_step=msg.row_step, data=array.array('B', msg.data),
-                           is_dense=msg.is_dense, check_fields=True)
+        fields = [
+            PointField(
+                name=f.name, offset=f.offset, datatype=f.datatype, count=f.count, check_fields=True
+            )
+            for f in msg.fields
+        ]
+        return PointCloud2(
+            height=msg.height,
+            width=msg.width,
+            fields=fields,
+            is_bigendian=msg.is_bigendian,
+            point_step=msg.point_step,
+            row_step=msg.row_step,
+            data=array.array('B', msg.data),
+            is_dense=msg.is_dense,
+            check_fields=True,
+        )
     except (AssertionError, AttributeError, TypeError, ValueError, OverflowError):
         return None
 
@@ -430,14 +547,25 @@ def _rosbags_message(msg: Cloud) -> Any:
     """``msg`` serialised to CDR and read back as a rosbags message."""
     types = TYPESTORE.types
     header = types['std_msgs/msg/Header'](
-        stamp=types['builtin_interfaces/msg/Time'](sec=1, nanosec=2), frame_id='f')
-    fields = [types['sensor_msgs/msg/PointField'](name=f.name, offset=f.offset,
-                                                  datatype=f.datatype, count=f.count)
-              for f in msg.fields]
+        stamp=types['builtin_interfaces/msg/Time'](sec=1, nanosec=2), frame_id='f'
+    )
+    fields = [
+        types['sensor_msgs/msg/PointField'](
+            name=f.name, offset=f.offset, datatype=f.datatype, count=f.count
+        )
+        for f in msg.fields
+    ]
     message = types['sensor_msgs/msg/PointCloud2'](
-        header=header, height=msg.height, width=msg.width, fields=fields,
-        is_bigendian=msg.is_bigendian, point_step=msg.point_step, row_step=msg.row_step,
-        data=np.frombuffer(_data_bytes(msg.data), dtype=np.uint8), is_dense=True)
+        header=header,
+        height=msg.height,
+        width=msg.width,
+        fields=fields,
+        is_bigendian=msg.is_bigendian,
+        point_step=msg.point_step,
+        row_step=msg.row_step,
+        data=np.frombuffer(_data_bytes(msg.data), dtype=np.uint8),
+        is_dense=True,
+    )
     raw = TYPESTORE.serialize_cdr(message, 'sensor_msgs/msg/PointCloud2')
     return TYPESTORE.deserialize_cdr(raw, 'sensor_msgs/msg/PointCloud2')
 
@@ -473,13 +601,19 @@ def test_every_mutation_is_refused_or_decoded_exactly(mutation: str) -> None:
 
 def test_object_free_errors_for_hand_made_cases() -> None:
     # Regressions found by the fuzzer: these raised TypeError/ValueError before.
-    good = Cloud(height=1, width=1, fields=[Field(n, 4 * i, 7) for i, n in enumerate('xyz')],
-                 is_bigendian=False, point_step=12, row_step=12, data=bytes(12))
+    good = Cloud(
+        height=1,
+        width=1,
+        fields=[Field(n, 4 * i, 7) for i, n in enumerate('xyz')],
+        is_bigendian=False,
+        point_step=12,
+        row_step=12,
+        data=bytes(12),
+    )
     cases = {
         'data must hold bytes': replace(good, data=np.zeros(12, dtype=object)),
         'fields must be a sequence': replace(good, fields=None),
-        'point_step .* exceeds': replace(good, width=0, row_step=0, data=b'',
-                                         point_step=2**31),
+        'point_step .* exceeds': replace(good, width=0, row_step=0, data=b'', point_step=2**31),
         'height is .* uint32': replace(good, height=2**40, width=0, row_step=0, data=b''),
         "field 0 has no attribute 'name'": replace(good, fields=[object()]),
         'is_bigendian must be a bool': replace(good, is_bigendian='no'),

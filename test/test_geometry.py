@@ -45,11 +45,14 @@ def test_quat_to_rotmat_matches_scipy_and_normalises() -> None:
 
 def test_rotmat_to_quat_matches_scipy_with_nonnegative_w() -> None:
     # Include half turns (w = 0) and tiny rotations, where naive formulas break down.
-    rot = Rotation.concatenate([
-        random_rotations(100, 1),
-        Rotation.from_rotvec([[math.pi, 0, 0], [0, math.pi, 0], [0, 0, math.pi],
-                              [1e-9, 0, 0], [0, 0, 0]]),
-    ])
+    rot = Rotation.concatenate(
+        [
+            random_rotations(100, 1),
+            Rotation.from_rotvec(
+                [[math.pi, 0, 0], [0, math.pi, 0], [0, 0, math.pi], [1e-9, 0, 0], [0, 0, 0]]
+            ),
+        ]
+    )
     q = geo.rotmat_to_quat(torch.tensor(rot.as_matrix())).numpy()
     expected = rot.as_quat()
     expected[expected[:, 3] < 0] *= -1
@@ -92,8 +95,7 @@ def test_euler_gimbal_lock_matches_scipy(seq: str) -> None:
         expected = rot.as_euler(seq, degrees=True)
     ours = geo.rotmat_to_euler(torch.tensor(rot.as_matrix()), seq)
     np.testing.assert_allclose(angle_diff_deg(ours.numpy(), expected), 0.0, atol=1e-6)
-    np.testing.assert_allclose(geo.euler_to_rotmat(ours, seq).numpy(), rot.as_matrix(),
-                               atol=1e-9)
+    np.testing.assert_allclose(geo.euler_to_rotmat(ours, seq).numpy(), rot.as_matrix(), atol=1e-9)
 
 
 def test_euler_float32_round_trip() -> None:
@@ -314,8 +316,9 @@ def test_knn_matches_kdtree(offset: float) -> None:
     rng = np.random.default_rng(15)
     points = rng.random((2, 400, 3)) + offset
     query = rng.random((2, 50, 3)) + offset
-    dist, idx = geo.knn(torch.tensor(query, dtype=torch.float32),
-                        torch.tensor(points, dtype=torch.float32), 8)
+    dist, idx = geo.knn(
+        torch.tensor(query, dtype=torch.float32), torch.tensor(points, dtype=torch.float32), 8
+    )
     assert dist.shape == (2, 50, 8) and idx.dtype == torch.long
     assert (dist[..., 1:] >= dist[..., :-1]).all()
     for b in range(2):
@@ -398,9 +401,9 @@ def test_ball_query_fills_outside_slots_with_nearest() -> None:
 def test_gather_points() -> None:
     points = torch.arange(2 * 5 * 2, dtype=torch.float32).reshape(2, 5, 2)
     idx = torch.tensor([[4, 0], [1, 1]])
-    torch.testing.assert_close(geo.gather_points(points, idx), torch.stack([
-        points[0, [4, 0]], points[1, [1, 1]]
-    ]))
+    torch.testing.assert_close(
+        geo.gather_points(points, idx), torch.stack([points[0, [4, 0]], points[1, [1, 1]]])
+    )
     nested = geo.gather_points(points, idx[:, :, None].expand(2, 2, 3))
     assert nested.shape == (2, 2, 3, 2)
     torch.testing.assert_close(nested[1, 0, 2], points[1, 1])
@@ -490,12 +493,14 @@ def test_point_pair_features_invariant_under_rigid_motion() -> None:
 
 def test_chamfer_distance() -> None:
     grid = torch.tensor(list(itertools.product(range(4), repeat=3)), dtype=torch.float64)[None]
-    torch.testing.assert_close(geo.chamfer_distance(grid, grid),
-                               torch.zeros(1, dtype=torch.float64))
+    torch.testing.assert_close(
+        geo.chamfer_distance(grid, grid), torch.zeros(1, dtype=torch.float64)
+    )
     shifted = grid + torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64)
     # Each point's nearest neighbour is its own shifted copy: 0.1^2 each way.
-    torch.testing.assert_close(geo.chamfer_distance(grid, shifted),
-                               torch.tensor([0.02], dtype=torch.float64))
+    torch.testing.assert_close(
+        geo.chamfer_distance(grid, shifted), torch.tensor([0.02], dtype=torch.float64)
+    )
 
     rng = np.random.default_rng(19)
     a, b = rng.random((50, 3)), rng.random((70, 3))

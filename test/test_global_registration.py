@@ -27,8 +27,7 @@ def shape() -> tuple[np.ndarray, np.ndarray]:
     return generate_shape('chair', 3, 1024)
 
 
-def moved(points: np.ndarray, normals: np.ndarray, T: np.ndarray
-          ) -> tuple[np.ndarray, np.ndarray]:
+def moved(points: np.ndarray, normals: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T
 
 
@@ -53,12 +52,15 @@ def test_a_point_without_neighbours_has_no_feature(shape):
     assert not features[-1].any()
 
 
-@pytest.mark.parametrize('args, message', [
-    ((np.zeros((5, 2)), np.zeros((5, 2)), 0.1, 10), r'\(N, 3\)'),
-    ((np.zeros((5, 3)), np.zeros((4, 3)), 0.1, 10), r'\(N, 3\)'),
-    ((np.zeros((5, 3)), np.zeros((5, 3)), 0.0, 10), 'radius'),
-    ((np.zeros((5, 3)), np.zeros((5, 3)), 0.1, 0), 'max_neighbors'),
-])
+@pytest.mark.parametrize(
+    'args, message',
+    [
+        ((np.zeros((5, 2)), np.zeros((5, 2)), 0.1, 10), r'\(N, 3\)'),
+        ((np.zeros((5, 3)), np.zeros((4, 3)), 0.1, 10), r'\(N, 3\)'),
+        ((np.zeros((5, 3)), np.zeros((5, 3)), 0.0, 10), 'radius'),
+        ((np.zeros((5, 3)), np.zeros((5, 3)), 0.1, 0), 'max_neighbors'),
+    ],
+)
 def test_fpfh_rejects_bad_input(args, message):
     with pytest.raises(InputError, match=message):
         fpfh_features(*args)
@@ -80,9 +82,15 @@ def test_matches_of_another_scan_are_often_right_and_fgr_uses_them(shape, other_
     target, target_normals, T = other_scan
     source_features, source_valid = fpfh_features(points, normals, RADIUS, 100)
     target_features, target_valid = fpfh_features(target, target_normals, RADIUS, 100)
-    matches = feature_matches(source_features, target_features, points, target,
-                              source_valid=source_valid, target_valid=target_valid,
-                              mutual=mutual)
+    matches = feature_matches(
+        source_features,
+        target_features,
+        points,
+        target,
+        source_valid=source_valid,
+        target_valid=target_valid,
+        mutual=mutual,
+    )
     truth = points[matches[:, 0]] @ T[:3, :3].T + T[:3, 3]
     right = np.linalg.norm(truth - target[matches[:, 1]], axis=1) < 0.1
     assert len(matches) > 100 and right.mean() > 0.25  # about 0.38 either way
@@ -94,8 +102,9 @@ def test_descriptor_matches_are_the_nearest_both_ways_and_flag_the_mutual_ones()
     rng = np.random.default_rng(2)
     source, target = rng.random((1500, 33)), rng.random((1200, 33))
     source_valid, target_valid = rng.random(1500) > 0.1, rng.random(1200) > 0.1
-    matches, mutual = descriptor_matches(source, target, source_valid=source_valid,
-                                         target_valid=target_valid)
+    matches, mutual = descriptor_matches(
+        source, target, source_valid=source_valid, target_valid=target_valid
+    )
     s_ids, t_ids = np.flatnonzero(source_valid), np.flatnonzero(target_valid)
     d2 = ((source[s_ids, None, :] - target[None, t_ids, :]) ** 2).sum(axis=2)
     forward = {(s, t_ids[j]) for s, j in zip(s_ids, d2.argmin(axis=1))}
@@ -126,8 +135,12 @@ def test_fgr_recovers_a_large_motion_despite_outliers():
     T = transform((150.0, -60.0, 45.0), (4.0, -1.0, 2.0))
     target = source @ T[:3, :3].T + T[:3, 3] + rng.normal(0.0, 0.002, source.shape)
     inliers = np.arange(160)
-    matches = np.concatenate([np.c_[inliers, inliers],  # 40 % right, 60 % random
-                              np.c_[rng.integers(0, 400, 240), rng.integers(0, 400, 240)]])
+    matches = np.concatenate(
+        [
+            np.c_[inliers, inliers],  # 40 % right, 60 % random
+            np.c_[rng.integers(0, 400, 240), rng.integers(0, 400, 240)],
+        ]
+    )
     estimate = fast_global_registration(source, target, matches, max_corr_dist=0.02)
     rotation, translation = errors(estimate, T)
     assert rotation < 0.5 and translation < 0.01
@@ -138,7 +151,8 @@ def test_fgr_without_enough_matches_is_the_identity_and_bad_input_is_refused():
     points = np.zeros((4, 3))
     np.testing.assert_array_equal(
         fast_global_registration(points, points, np.zeros((2, 2), int), max_corr_dist=0.1),
-        np.eye(4))
+        np.eye(4),
+    )
     assert feature_matches(np.zeros((0, 33)), np.zeros((5, 33)), points, points).shape == (0, 2)
     with pytest.raises(InputError, match=r'\(C, 2\)'):
         fast_global_registration(points, points, np.zeros(3, int), max_corr_dist=0.1)
@@ -153,9 +167,9 @@ def test_degenerate_input_gives_finite_rigid_results():
     features, valid = fpfh_features(line, np.tile([1.0, 0.0, 0.0], (200, 1)), RADIUS, 50)
     assert np.isfinite(features).all() and not valid.any()
     matches = np.c_[np.arange(200), np.arange(200)]
-    estimate = fast_global_registration(line, line + [0.0, 0.5, 0.0], matches,
-                                        max_corr_dist=0.01)
+    estimate = fast_global_registration(line, line + [0.0, 0.5, 0.0], matches, max_corr_dist=0.01)
     assert np.isfinite(estimate).all()
     np.testing.assert_allclose(estimate[:3, :3].T @ estimate[:3, :3], np.eye(3), atol=1e-9)
-    np.testing.assert_allclose(estimate[:3, :3] @ line.T + estimate[:3, 3:4],
-                               (line + [0.0, 0.5, 0.0]).T, atol=1e-6)
+    np.testing.assert_allclose(
+        estimate[:3, :3] @ line.T + estimate[:3, 3:4], (line + [0.0, 0.5, 0.0]).T, atol=1e-6
+    )

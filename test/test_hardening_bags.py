@@ -41,10 +41,16 @@ class StillRegistrar:
         return np.asarray(cloud)
 
     def register(self, source: np.ndarray, target: np.ndarray, initial: Any = None) -> Any:
-        return SimpleNamespace(T_target_source=np.eye(4), valid=True, reason='', fitness=1.0,
-                               inlier_rmse=0.0, overlap_score=np.full(len(source), 0.5),
-                               representative_idx=np.arange(min(3, len(source))),
-                               timings_s={})
+        return SimpleNamespace(
+            T_target_source=np.eye(4),
+            valid=True,
+            reason='',
+            fitness=1.0,
+            inlier_rmse=0.0,
+            overlap_score=np.full(len(source), 0.5),
+            representative_idx=np.arange(min(3, len(source))),
+            timings_s={},
+        )
 
 
 @pytest.fixture(scope='module')
@@ -52,14 +58,18 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """storage -> a simulated run folder (bag/, ground_truth.tum)."""
     root = tmp_path_factory.mktemp('sim')
     scenario = turntable_scenario(1, DepthCamera(width=32, height=24))
-    return {storage: write_simulation(root / storage, num_frames=NUM_FRAMES, seed=1,
-                                      storage=storage, scenario=scenario).bag_path.parent
-            for storage in ('sqlite3', 'mcap')}
+    return {
+        storage: write_simulation(
+            root / storage, num_frames=NUM_FRAMES, seed=1, storage=storage, scenario=scenario
+        ).bag_path.parent
+        for storage in ('sqlite3', 'mcap')
+    }
 
 
 @pytest.fixture
-def cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-        ) -> Callable[..., tuple[int, str]]:
+def cli(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> Callable[..., tuple[int, str]]:
     """Run ``ropnet-replay`` with the still registrar: (exit code, stderr)."""
     monkeypatch.setattr(replay_module, 'default_registrar', lambda settings: StillRegistrar())
 
@@ -105,13 +115,14 @@ def assert_consistent(found: dict[str, int]) -> None:
 
 # Truncated files -------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize('fraction', [0.05, 0.3, 0.6, 0.9, 0.999])
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
 def test_truncated_data_file(runs, tmp_path, cli, storage: str, fraction: float) -> None:
     bag = copy_bag(runs[storage], tmp_path)
     path = data_file(bag)
     data = path.read_bytes()
-    path.write_bytes(data[:int(len(data) * fraction)])
+    path.write_bytes(data[: int(len(data) * fraction)])
     code, err = cli(bag, tmp_path / 'out')
     found = readable_outputs(tmp_path / 'out')
     assert_consistent(found)
@@ -142,6 +153,7 @@ def test_damaged_metadata(runs, tmp_path, cli, damage: str) -> None:
 
 # Corrupt sqlite3 -------------------------------------------------------------------------------
 
+
 def test_corrupt_sqlite_header(runs, tmp_path, cli) -> None:
     bag = copy_bag(runs['sqlite3'], tmp_path)
     path = data_file(bag)
@@ -162,7 +174,7 @@ def test_corrupt_sqlite_pages_half_way(runs, tmp_path, cli) -> None:
     data = bytearray(path.read_bytes())
     # Wipe the b-tree pages of the second half of the file: reading stops there.
     for page in range(pages // 2, pages):
-        data[page * page_size:page * page_size + 8] = b'\xff' * 8
+        data[page * page_size : page * page_size + 8] = b'\xff' * 8
     path.write_bytes(bytes(data))
     code, err = cli(bag, tmp_path / 'out')
     assert code == 1 and 'ropnet-replay: error:' in err
@@ -173,19 +185,27 @@ def test_corrupt_sqlite_pages_half_way(runs, tmp_path, cli) -> None:
 def test_corrupt_message_rows_are_skipped_and_counted(runs, tmp_path, cli) -> None:
     bag = copy_bag(runs['sqlite3'], tmp_path)
     with sqlite3.connect(data_file(bag)) as connection:
-        ids = [row[0] for row in connection.execute(
-            'SELECT messages.id FROM messages JOIN topics ON messages.topic_id = topics.id '
-            "WHERE topics.name = '/points' ORDER BY messages.id")]
+        ids = [
+            row[0]
+            for row in connection.execute(
+                'SELECT messages.id FROM messages JOIN topics ON messages.topic_id = topics.id '
+                "WHERE topics.name = '/points' ORDER BY messages.id"
+            )
+        ]
         connection.execute('UPDATE messages SET data = ? WHERE id = ?', (b'\x00\x01', ids[2]))
         connection.execute('UPDATE messages SET data = ? WHERE id = ?', (b'', ids[3]))
     code, _ = cli(bag, tmp_path / 'out')
     assert code == 0
     summary = json.loads((tmp_path / 'out' / 'summary.json').read_text())
     assert (summary['messages'], summary['malformed'], summary['frames']) == (
-        NUM_FRAMES, 2, NUM_FRAMES - 2)
+        NUM_FRAMES,
+        2,
+        NUM_FRAMES - 2,
+    )
 
 
 # Corrupt mcap ----------------------------------------------------------------------------------
+
 
 def _records(data: bytes) -> list[tuple[int, int, int]]:
     """(opcode, offset, length) of the top-level records of an mcap file."""
@@ -265,6 +285,7 @@ def test_corrupt_mcap_records_without_crc_are_an_error(runs, tmp_path, cli, wher
 
 # Wrong types -----------------------------------------------------------------------------------
 
+
 def _bag_with(path: Path, topics: dict[str, tuple[str, list[bytes]]]) -> Path:
     with Writer(path, version=9) as writer:
         for topic, (msgtype, payloads) in topics.items():
@@ -291,8 +312,9 @@ def test_topic_of_the_wrong_type(runs, tmp_path, cli) -> None:
 
 def test_mislabelled_topic_whose_messages_are_not_clouds(tmp_path, cli) -> None:
     # Declared PointCloud2, holding String messages: every message is unreadable.
-    bag = _bag_with(tmp_path / 'mislabelled',
-                    {'/points': ('sensor_msgs/msg/PointCloud2', _strings(4))})
+    bag = _bag_with(
+        tmp_path / 'mislabelled', {'/points': ('sensor_msgs/msg/PointCloud2', _strings(4))}
+    )
     code, err = cli(bag, tmp_path / 'out')
     assert code == 1 and 'none of the 4 messages' in err and '/points' in err
     summary = json.loads((tmp_path / 'out' / 'summary.json').read_text())
@@ -300,6 +322,7 @@ def test_mislabelled_topic_whose_messages_are_not_clouds(tmp_path, cli) -> None:
 
 
 # A full output disk ----------------------------------------------------------------------------
+
 
 def _failing_after(count: int) -> Callable[..., None]:
     """A ``Writer.write`` that raises ENOSPC from the ``count``-th call on."""
@@ -316,8 +339,9 @@ def _failing_after(count: int) -> Callable[..., None]:
 
 
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
-def test_output_disk_fills_up_while_writing_the_bag(runs, tmp_path, cli, monkeypatch,
-                                                    storage: str) -> None:
+def test_output_disk_fills_up_while_writing_the_bag(
+    runs, tmp_path, cli, monkeypatch, storage: str
+) -> None:
     # The first frame writes 2 messages (odometry, TF), each registered one 4 (relative,
     # odometry, TF, overlap): the disk fills half-way through the third frame.
     monkeypatch.setattr(Writer, 'write', _failing_after(2 + 4 + 2))
@@ -352,10 +376,16 @@ def test_simulator_disk_fills_up(tmp_path, monkeypatch, storage: str) -> None:
     from ropnet_core.errors import DatasetError
 
     monkeypatch.setattr(Writer, 'write', _failing_after(5))
-    with pytest.raises(DatasetError, match='cannot write the bag .*No space left.*the 2 complete '
-                                           'frames'):
-        write_simulation(tmp_path / 'sim', num_frames=4, seed=1, storage=storage,
-                         scenario=turntable_scenario(1, DepthCamera(width=32, height=24)))
+    with pytest.raises(
+        DatasetError, match='cannot write the bag .*No space left.*the 2 complete frames'
+    ):
+        write_simulation(
+            tmp_path / 'sim',
+            num_frames=4,
+            seed=1,
+            storage=storage,
+            scenario=turntable_scenario(1, DepthCamera(width=32, height=24)),
+        )
     monkeypatch.undo()
     with Reader(tmp_path / 'sim' / 'bag') as reader:
         assert sum(1 for _ in reader.messages()) == 5
@@ -366,10 +396,22 @@ def test_simulator_disk_fills_up(tmp_path, monkeypatch, storage: str) -> None:
 def test_simulator_cli_exits_1_when_the_disk_fills_up(tmp_path, monkeypatch, capsys) -> None:
     import ropnet_ros.simulate as simulate_module
 
-    monkeypatch.setattr(simulate_module, 'make_scenario', lambda *args, **kwargs:
-                        turntable_scenario(1, DepthCamera(width=32, height=24)))
+    monkeypatch.setattr(
+        simulate_module,
+        'make_scenario',
+        lambda *args, **kwargs: turntable_scenario(1, DepthCamera(width=32, height=24)),
+    )
     monkeypatch.setattr(Writer, 'write', _failing_after(3))
-    code = simulate_module.main(['--scene', 'turntable', '--frames', '3', '--no-progress',
-                                 '--output', str(tmp_path / 'sim')])
+    code = simulate_module.main(
+        [
+            '--scene',
+            'turntable',
+            '--frames',
+            '3',
+            '--no-progress',
+            '--output',
+            str(tmp_path / 'sim'),
+        ]
+    )
     assert code == 1
     assert 'ropnet-simulate: error: cannot write the bag' in capsys.readouterr().err

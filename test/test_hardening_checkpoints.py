@@ -33,9 +33,13 @@ from ropnet_core.registrar import Registrar, RegistrarConfig
 from ropnet_ros import register_node
 
 OTHER = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 48), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=SMALL.tfmr)
+    cg=CGConfig(
+        encoder_channels=(16, 48),
+        transform_decoder_channels=(32, 7),
+        overlap_decoder_channels=(32, 2),
+    ),
+    tfmr=SMALL.tfmr,
+)
 
 
 @pytest.fixture(scope='module')
@@ -57,6 +61,7 @@ def _rewrite(good: Path, target: Path, **changes: object) -> Path:
 
 # Paths ---------------------------------------------------------------------------------------
 
+
 def test_paths_are_validated_before_anything_is_read(tmp_path: Path, good: Path) -> None:
     with pytest.raises(CheckpointError, match=r'checkpoint .*missing\.pt does not exist'):
         load_model(tmp_path / 'missing.pt')
@@ -64,8 +69,11 @@ def test_paths_are_validated_before_anything_is_read(tmp_path: Path, good: Path)
         load_model(tmp_path)
     renamed = tmp_path / 'weights.yaml'
     renamed.write_bytes(good.read_bytes())
-    with pytest.raises(CheckpointError, match=r"weights\.yaml has the suffix '\.yaml'.*\.pt or "
-                                              r'\.pth'):
+    with pytest.raises(
+        CheckpointError,
+        match=r"weights\.yaml has the suffix '\.yaml'.*\.pt or "
+        r'\.pth',
+    ):
         load_checkpoint(renamed)
     empty = tmp_path / 'empty.pt'
     empty.touch()
@@ -83,13 +91,15 @@ def test_paths_are_validated_before_anything_is_read(tmp_path: Path, good: Path)
 
 # Damaged files ---------------------------------------------------------------------------------
 
+
 @fuzz_settings(40)
 @given(fraction=st.floats(0.0, 0.999))
-def test_every_truncation_is_a_clear_error(tmp_path_factory: pytest.TempPathFactory,
-                                           good: Path, fraction: float) -> None:
+def test_every_truncation_is_a_clear_error(
+    tmp_path_factory: pytest.TempPathFactory, good: Path, fraction: float
+) -> None:
     data = good.read_bytes()
     truncated = tmp_path_factory.mktemp('cut') / 'cut.pt'
-    truncated.write_bytes(data[:int(len(data) * fraction)])
+    truncated.write_bytes(data[: int(len(data) * fraction)])
     with pytest.raises(CheckpointError, match=r'cut\.pt (is empty|cannot be read)'):
         load_model(truncated)
 
@@ -97,8 +107,8 @@ def test_every_truncation_is_a_clear_error(tmp_path_factory: pytest.TempPathFact
 @fuzz_settings(40)
 @given(position=st.floats(0.0, 0.999), value=st.integers(0, 255))
 def test_corrupted_bytes_never_escape_as_another_error(
-        tmp_path_factory: pytest.TempPathFactory, good: Path, position: float,
-        value: int) -> None:
+    tmp_path_factory: pytest.TempPathFactory, good: Path, position: float, value: int
+) -> None:
     data = bytearray(good.read_bytes())
     data[int(len(data) * position)] = value
     corrupted = tmp_path_factory.mktemp('flip') / 'flip.pt'
@@ -109,8 +119,9 @@ def test_corrupted_bytes_never_escape_as_another_error(
         assert 'flip.pt' in str(err)
     else:
         # A flip inside tensor data can go unnoticed, but never yields a NaN/Inf weight.
-        assert all(torch.isfinite(t).all() for t in model.state_dict().values()
-                   if t.is_floating_point())
+        assert all(
+            torch.isfinite(t).all() for t in model.state_dict().values() if t.is_floating_point()
+        )
 
 
 def test_non_finite_weights_are_refused(tmp_path: Path, good: Path) -> None:
@@ -124,18 +135,22 @@ def test_non_finite_weights_are_refused(tmp_path: Path, good: Path) -> None:
 
 # Foreign files ---------------------------------------------------------------------------------
 
+
 def test_foreign_and_malformed_payloads_name_what_is_wrong(tmp_path: Path, good: Path) -> None:
     cases = {
         'not a ROPNet checkpoint': {'format': 'something-else'},
         'has checkpoint version 7, this package reads version 1': {'version': 7},
         'model_config must be a mapping, got list': {'model_config': [1, 2]},
-        r"model config does not match this package: .*unknown keys \['wings'\]":
-            {'model_config': {'wings': 2}},
-        'model config does not match this package': {'model_config': {'cg': {
-            'encoder_channels': 5}}},
+        r"model config does not match this package: .*unknown keys \['wings'\]": {
+            'model_config': {'wings': 2}
+        },
+        'model config does not match this package': {
+            'model_config': {'cg': {'encoder_channels': 5}}
+        },
         'holds no state_dict': {'state_dict': [torch.zeros(1)]},
         r"state_dict entries that are not named tensors: \['cg.encoder.0.weight'\]": {
-            'state_dict': {**_payload(good)['state_dict'], 'cg.encoder.0.weight': 3.0}},
+            'state_dict': {**_payload(good)['state_dict'], 'cg.encoder.0.weight': 3.0}
+        },
         'extra must be a mapping, got str': {'extra': 'notes'},
     }
     for index, (match, changes) in enumerate(cases.items()):
@@ -154,9 +169,11 @@ def test_another_architecture_names_the_mismatching_weights(tmp_path: Path, good
     # Weights of OTHER under SMALL's config: the shapes of one encoder layer differ.
     other = save_checkpoint(tmp_path / 'other.pt', ROPNet(OTHER))
     mixed = _rewrite(good, tmp_path / 'mixed.pt', state_dict=_payload(other)['state_dict'])
-    with pytest.raises(CheckpointError,
-                       match=r'mixed\.pt does not match the ROPNet architecture: .*shape '
-                             r'mismatches \[.*cg\.encoder.*\(48, 16.*\) vs \(32, 16'):
+    with pytest.raises(
+        CheckpointError,
+        match=r'mixed\.pt does not match the ROPNet architecture: .*shape '
+        r'mismatches \[.*cg\.encoder.*\(48, 16.*\) vs \(32, 16',
+    ):
         load_model(mixed)
     partial = _payload(good)
     removed = max(partial['state_dict'])
@@ -167,20 +184,26 @@ def test_another_architecture_names_the_mismatching_weights(tmp_path: Path, good
 
 
 def test_another_config_names_the_differing_fields(tmp_path: Path, good: Path) -> None:
-    with pytest.raises(CheckpointError,
-                       match=r'small\.pt was trained with a different model config: '
-                             r'cg\.encoder_channels: \[16, 32\] in the file, \[16, 48\] '
-                             r'expected$'):
+    with pytest.raises(
+        CheckpointError,
+        match=r'small\.pt was trained with a different model config: '
+        r'cg\.encoder_channels: \[16, 32\] in the file, \[16, 48\] '
+        r'expected$',
+    ):
         load_model(good, config=OTHER)
     unbuildable = config_to_dict(SMALL)
     unbuildable['tfmr']['group_norm_groups'] = 5  # does not divide the channels
     path = _rewrite(good, tmp_path / 'groups.pt', model_config=unbuildable)
-    with pytest.raises(CheckpointError, match=r'groups\.pt: its model config cannot build a '
-                                              r'ROPNet'):
+    with pytest.raises(
+        CheckpointError,
+        match=r'groups\.pt: its model config cannot build a '
+        r'ROPNet',
+    ):
         load_model(path)
 
 
 # Pickled code ----------------------------------------------------------------------------------
+
 
 class Payload:
     """Unpickling it normally creates ``marker``: the stand-in for arbitrary code."""
@@ -195,8 +218,11 @@ class Payload:
 def test_pickled_code_is_never_executed(tmp_path: Path, good: Path) -> None:
     marker = tmp_path / 'executed'
     path = _rewrite(good, tmp_path / 'evil.pt', extra={'hook': Payload(marker)})
-    with pytest.raises(CheckpointError, match=r'evil\.pt cannot be read: it holds pickled '
-                                              r'objects .*weights_only=True'):
+    with pytest.raises(
+        CheckpointError,
+        match=r'evil\.pt cannot be read: it holds pickled '
+        r'objects .*weights_only=True',
+    ):
         load_model(path)
     with pytest.raises(CheckpointError, match='weights_only=True'):
         load_checkpoint(path)
@@ -208,15 +234,18 @@ def test_pickled_code_is_never_executed(tmp_path: Path, good: Path) -> None:
 
 # Through the parameters -------------------------------------------------------------------------
 
-def test_registrar_and_node_report_a_bad_checkpoint_parameter(tmp_path: Path, good: Path,
-                                                              caplog) -> None:
+
+def test_registrar_and_node_report_a_bad_checkpoint_parameter(
+    tmp_path: Path, good: Path, caplog
+) -> None:
     with pytest.raises(CheckpointError, match=r'nope\.pt does not exist'):
         Registrar(RegistrarConfig(checkpoint=str(tmp_path / 'nope.pt')))
     with pytest.raises(CheckpointError, match='is a directory'):
         Registrar(RegistrarConfig(checkpoint=str(tmp_path)))
     assert Registrar(RegistrarConfig(checkpoint=str(good))).model.config == SMALL
-    code = register_node.main(['register_node', '--ros-args', '-p',
-                               f'checkpoint:={tmp_path / "nope.pt"}'])
+    code = register_node.main(
+        ['register_node', '--ros-args', '-p', f'checkpoint:={tmp_path / "nope.pt"}']
+    )
     assert code == 1
 
 
@@ -227,9 +256,11 @@ UNSAFE_LOADS = {
     'np.load(': 'allow_pickle=False',
     'numpy.load(': 'allow_pickle=False',
 }
-FORBIDDEN = re.compile(r'\bpickle\.loads?\(|\byaml\.(load|unsafe_load|full_load)\(|'
-                       r'\bmarshal\.loads?\(|\bshelve\.open\(|\bdill\.|\bjoblib\.load\(|'
-                       r'(?<![\w.])(eval|exec)\(')
+FORBIDDEN = re.compile(
+    r'\bpickle\.loads?\(|\byaml\.(load|unsafe_load|full_load)\(|'
+    r'\bmarshal\.loads?\(|\bshelve\.open\(|\bdill\.|\bjoblib\.load\(|'
+    r'(?<![\w.])(eval|exec)\('
+)
 
 
 def unsafe_reads(source: str) -> list[str]:
@@ -237,29 +268,43 @@ def unsafe_reads(source: str) -> list[str]:
     problems = []
     for number, line in enumerate(source.splitlines(), 1):
         code = line.split('#', 1)[0]
-        problems += [f'{number}: {call} without {required}'
-                     for call, required in UNSAFE_LOADS.items()
-                     if call in code and required not in code]
+        problems += [
+            f'{number}: {call} without {required}'
+            for call, required in UNSAFE_LOADS.items()
+            if call in code and required not in code
+        ]
         if FORBIDDEN.search(code):
             problems.append(f'{number}: {code.strip()}')
     return problems
 
 
 def test_the_unsafe_read_scan_finds_what_it_looks_for() -> None:
-    assert unsafe_reads('x = torch.load(path)\ny = np.load(f)\nz = pickle.loads(b)\n'
-                        'yaml.load(t)\neval(s)\nmodel.eval()\nyaml.safe_load(t)\n') == [
-        '1: torch.load( without weights_only=True', '2: np.load( without allow_pickle=False',
-        '3: z = pickle.loads(b)', '4: yaml.load(t)', '5: eval(s)']
+    assert unsafe_reads(
+        'x = torch.load(path)\ny = np.load(f)\nz = pickle.loads(b)\n'
+        'yaml.load(t)\neval(s)\nmodel.eval()\nyaml.safe_load(t)\n'
+    ) == [
+        '1: torch.load( without weights_only=True',
+        '2: np.load( without allow_pickle=False',
+        '3: z = pickle.loads(b)',
+        '4: yaml.load(t)',
+        '5: eval(s)',
+    ]
 
 
 def test_no_file_is_read_with_an_unsafe_loader(repo_root: Path) -> None:
     # Every reader of the package and its tools: torch only with weights_only=True, numpy only
     # with allow_pickle=False, YAML only through safe_load; no pickle, marshal, eval.
-    sources = [p for folder in ('ropnet_core', 'ropnet_ros', 'benchmarks')
-               for p in sorted((repo_root / folder).rglob('*.py'))]
+    sources = [
+        p
+        for folder in ('ropnet_core', 'ropnet_ros', 'benchmarks')
+        for p in sorted((repo_root / folder).rglob('*.py'))
+    ]
     assert len(sources) > 20
-    problems = [f'{path.relative_to(repo_root)}:{problem}' for path in sources
-                for problem in unsafe_reads(path.read_text(encoding='utf-8'))]
+    problems = [
+        f'{path.relative_to(repo_root)}:{problem}'
+        for path in sources
+        for problem in unsafe_reads(path.read_text(encoding='utf-8'))
+    ]
     assert problems == []
 
 
@@ -271,7 +316,10 @@ def test_pairs_files_refuse_pickled_arrays(tmp_path: Path) -> None:
     payload = np.empty(1, dtype=object)
     payload[0] = Payload(marker)
     np.savez(tmp_path / 'pairs.npz', src=payload)
-    with pytest.raises(DatasetError, match=r'pairs\.npz: not a readable NPZ file: Object arrays '
-                                           r'cannot be loaded'):
+    with pytest.raises(
+        DatasetError,
+        match=r'pairs\.npz: not a readable NPZ file: Object arrays '
+        r'cannot be loaded',
+    ):
         load_pairs(tmp_path / 'pairs.npz')
     assert not marker.exists()

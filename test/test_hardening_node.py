@@ -61,16 +61,21 @@ _namespaces = itertools.count()
 
 # Scenes (m), each call a fresh noisy scan of the same surfaces --------------------------------
 
+
 def room(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     """The well-posed control: floor, three walls and two boxes."""
     return synthetic_scene(n, seed=int(rng.integers(1000))) + rng.normal(0, 0.005, (n, 3))
 
 
 ILL_POSED: dict[str, Callable[[np.random.Generator], np.ndarray]] = {
-    'plane': plane, 'corridor': corridor, 'sphere': sphere}
+    'plane': plane,
+    'corridor': corridor,
+    'sphere': sphere,
+}
 
 
 # The proposed Registrar check -----------------------------------------------------------------
+
 
 def target_normals(target: Any, idx: np.ndarray, k: int = 10) -> np.ndarray:
     """(M, 3) unit normals of the target points ``idx``: the prepared cloud's own, or PCA over
@@ -84,8 +89,9 @@ def target_normals(target: Any, idx: np.ndarray, k: int = 10) -> np.ndarray:
     return vectors[:, :, 0]
 
 
-def conditioning(source: np.ndarray, target: Any, T_target_source: np.ndarray,
-                 max_distance_m: float) -> float:
+def conditioning(
+    source: np.ndarray, target: Any, T_target_source: np.ndarray, max_distance_m: float
+) -> float:
     """How well the matched geometry pins all six degrees of freedom, in [0, 1].
 
     The ratio of the smallest to the largest eigenvalue of ``J^T J / N``, ``J_i = [(p_i - c) x
@@ -123,8 +129,12 @@ class DegeneracyGate:
             (``refine_max_corr_voxels`` voxels).
     """
 
-    def __init__(self, registrar: Any, min_conditioning: float = MIN_CONDITIONING,
-                 max_distance_m: float | None = None) -> None:
+    def __init__(
+        self,
+        registrar: Any,
+        min_conditioning: float = MIN_CONDITIONING,
+        max_distance_m: float | None = None,
+    ) -> None:
         self.registrar = registrar
         self.min_conditioning = min_conditioning
         self.max_distance_m = max_distance_m
@@ -138,14 +148,18 @@ class DegeneracyGate:
         distance = self.max_distance_m
         if distance is None:
             distance = self.registrar.config.refine_max_corr_voxels * max(
-                source.voxel_size_m, target.voxel_size_m)
-        self.last_conditioning = conditioning(source.points, target,
-                                              registration.T_target_source, distance)
+                source.voxel_size_m, target.voxel_size_m
+            )
+        self.last_conditioning = conditioning(
+            source.points, target, registration.T_target_source, distance
+        )
         if registration.valid and self.last_conditioning < self.min_conditioning:
             return dataclasses.replace(
-                registration, valid=False,
+                registration,
+                valid=False,
                 reason=f'degenerate geometry: conditioning {self.last_conditioning:.2g} < '
-                       f'{self.min_conditioning}')
+                f'{self.min_conditioning}',
+            )
         return registration
 
 
@@ -154,6 +168,7 @@ def gated_icp() -> DegeneracyGate:
 
 
 # Fixtures --------------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope='module')
 def context() -> Iterator[Context]:
@@ -184,9 +199,13 @@ class Run:
 
     def __init__(self, context: Context, registrar: Any) -> None:
         self.published: list[Any] = []
-        self.node = RegisterNode(registrar, tf_broadcaster=RecordingBroadcaster([]),
-                                 threaded=False, context=context,
-                                 namespace=f'/ill{next(_namespaces)}')
+        self.node = RegisterNode(
+            registrar,
+            tf_broadcaster=RecordingBroadcaster([]),
+            threaded=False,
+            context=context,
+            namespace=f'/ill{next(_namespaces)}',
+        )
         self.node.odometry_pub = RecordingPublisher(self.node.odometry_pub, self.published)
         self.node.relative_pub = RecordingPublisher(self.node.relative_pub, self.published)
         self.statuses: list[str] = []
@@ -211,8 +230,9 @@ class Run:
                 poses.append(T)
         steps = [np.linalg.inv(a) @ b for a, b in itertools.pairwise(poses)]
         translation = max((np.linalg.norm(T[:3, 3]) for T in steps), default=0.0)
-        rotation = max((np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude()) for T in steps),
-                       default=0.0)
+        rotation = max(
+            (np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude()) for T in steps), default=0.0
+        )
         return float(translation), float(rotation)
 
     def close(self) -> None:
@@ -223,8 +243,11 @@ class Run:
 def run_scene(context: Context) -> Iterator[Callable[..., Run]]:
     runs: list[Run] = []
 
-    def run(registrar: Any, scene: Callable[[np.random.Generator], np.ndarray],
-            frames: int = NUM_FRAMES) -> Run:
+    def run(
+        registrar: Any,
+        scene: Callable[[np.random.Generator], np.ndarray],
+        frames: int = NUM_FRAMES,
+    ) -> Run:
         runs.append(Run(context, registrar))
         rng = np.random.default_rng(7)
         for index in range(frames):
@@ -238,6 +261,7 @@ def run_scene(context: Context) -> Iterator[Callable[..., Run]]:
 
 # Tests -----------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize('scene', ILL_POSED)
 def test_gated_icp_double_reports_invalid_and_keeps_the_pose(run_scene, scene: str) -> None:
     run = run_scene(gated_icp(), ILL_POSED[scene])
@@ -246,8 +270,9 @@ def test_gated_icp_double_reports_invalid_and_keeps_the_pose(run_scene, scene: s
 
 
 @pytest.mark.parametrize('scene', ILL_POSED)
-def test_gated_registrar_reports_invalid_and_keeps_the_pose(run_scene, ropnet_registrar,
-                                                             scene: str) -> None:
+def test_gated_registrar_reports_invalid_and_keeps_the_pose(
+    run_scene, ropnet_registrar, scene: str
+) -> None:
     run = run_scene(DegeneracyGate(ropnet_registrar), ILL_POSED[scene])
     assert run.statuses[0] == 'first'
     assert set(run.statuses[1:]) == {'invalid'}, run.statuses
@@ -268,17 +293,30 @@ def test_gate_accepts_the_well_posed_room(run_scene, ropnet_registrar) -> None:
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG
 
 
-@pytest.mark.parametrize('kind', [
-    pytest.param('icp', marks=pytest.mark.xfail(
-        strict=True, reason='the ICP double judges by fitness alone: ill-posed scenes fit well '
-                            'and the pose jumps (docs/hardening.md)')),
-    'ropnet'])
+@pytest.mark.parametrize(
+    'kind',
+    [
+        pytest.param(
+            'icp',
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason='the ICP double judges by fitness alone: ill-posed scenes fit well '
+                'and the pose jumps (docs/hardening.md)',
+            ),
+        ),
+        'ropnet',
+    ],
+)
 @pytest.mark.parametrize('scene', ILL_POSED)
-def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(run_scene, random_checkpoint,
-                                                              scene: str, kind: str) -> None:
+def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(
+    run_scene, random_checkpoint, scene: str, kind: str
+) -> None:
     """Without :class:`DegeneracyGate`: the Registrar's own condition-ratio check suffices."""
-    registrar = IcpRegistrar() if kind == 'icp' else Registrar(
-        RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
+    registrar = (
+        IcpRegistrar()
+        if kind == 'icp'
+        else Registrar(RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
+    )
     run = run_scene(registrar, ILL_POSED[scene])
     translation, rotation = run.largest_step()
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG, (translation, rotation)
@@ -288,13 +326,23 @@ def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(run_scene, random_
 
 
 @pytest.mark.parametrize('kind', ['icp', 'ropnet'])
-def test_empty_and_unusable_frames_are_refused_and_the_pose_kept(run_scene, random_checkpoint,
-                                                                 kind: str) -> None:
-    registrar = (gated_icp() if kind == 'icp' else Registrar(
-        RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG)))
+def test_empty_and_unusable_frames_are_refused_and_the_pose_kept(
+    run_scene, random_checkpoint, kind: str
+) -> None:
+    registrar = (
+        gated_icp()
+        if kind == 'icp'
+        else Registrar(RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
+    )
     still = synthetic_scene(3000)
-    frames = [still, np.zeros((0, 3)), np.full((500, 3), np.nan), np.ones((500, 3)),
-              np.c_[np.linspace(0, 1, 500), np.zeros(500), np.zeros(500)], still]
+    frames = [
+        still,
+        np.zeros((0, 3)),
+        np.full((500, 3), np.nan),
+        np.ones((500, 3)),
+        np.c_[np.linspace(0, 1, 500), np.zeros(500), np.zeros(500)],
+        still,
+    ]
     run = run_scene(registrar, lambda _: frames.pop(0), frames=len(frames))
     assert run.statuses[0] == 'first' and run.statuses[-1] == 'ok', run.statuses
     # Empty and all-NaN frames never reach the registrar's result; ROPNet's prepare also

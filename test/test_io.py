@@ -37,23 +37,32 @@ def binary_ply(path: Path, order: str, elements: list[tuple[str, str, bytes]]) -
 
 
 def vertex_records(order: str, xyz: np.ndarray, intensity: np.ndarray) -> tuple[str, str, bytes]:
-    dtype = np.dtype([('x', order + 'f8'), ('y', order + 'f8'), ('z', order + 'f8'),
-                      ('intensity', order + 'u2')])
+    dtype = np.dtype(
+        [
+            ('x', order + 'f8'),
+            ('y', order + 'f8'),
+            ('z', order + 'f8'),
+            ('intensity', order + 'u2'),
+        ]
+    )
     records = np.zeros(len(xyz), dtype)
     records['x'], records['y'], records['z'] = xyz.T
     records['intensity'] = intensity
-    declaration = (f'element vertex {len(xyz)}\nproperty double x\nproperty double y\n'
-                   'property double z\nproperty ushort intensity\n')
+    declaration = (
+        f'element vertex {len(xyz)}\nproperty double x\nproperty double y\n'
+        'property double z\nproperty ushort intensity\n'
+    )
     return declaration, 'vertex', records.tobytes()
 
 
-def faces(order: str, lists: list[list[int]], count_type: str = 'uchar') -> tuple[str, str,
-                                                                                    bytes]:
+def faces(order: str, lists: list[list[int]], count_type: str = 'uchar') -> tuple[str, str, bytes]:
     count_code = {'uchar': 'u1', 'int': 'i4'}[count_type]
-    data = b''.join(np.array([len(items)], order + count_code).tobytes()
-                    + np.array(items, order + 'i4').tobytes() for items in lists)
-    declaration = (f'element face {len(lists)}\n'
-                   f'property list {count_type} int vertex_indices\n')
+    data = b''.join(
+        np.array([len(items)], order + count_code).tobytes()
+        + np.array(items, order + 'i4').tobytes()
+        for items in lists
+    )
+    declaration = f'element face {len(lists)}\nproperty list {count_type} int vertex_indices\n'
     return declaration, 'face', data
 
 
@@ -61,8 +70,9 @@ def faces(order: str, lists: list[list[int]], count_type: str = 'uchar') -> tupl
 def cloud() -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(3)
     normals = rng.normal(size=(50, 3))
-    return rng.uniform(-2.0, 2.0, (50, 3)), normals / np.linalg.norm(normals, axis=1,
-                                                                       keepdims=True)
+    return rng.uniform(-2.0, 2.0, (50, 3)), normals / np.linalg.norm(
+        normals, axis=1, keepdims=True
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -100,9 +110,15 @@ def test_binary_both_endians_with_faces_before_and_after(tmp_path, order):
     # Faces before the vertices have lists of varying length: they must be parsed to skip them.
     before = faces(order, [[0, 1, 2], [], [3, 2, 1, 0], [1]])
     after = faces(order, [[0, 1, 2]] * 3)
-    path = binary_ply(tmp_path / 'b.ply', order, [
-        (before[0].replace('face', 'edge_list'), 'edge_list', before[2]),
-        vertex_records(order, xyz, intensity), after])
+    path = binary_ply(
+        tmp_path / 'b.ply',
+        order,
+        [
+            (before[0].replace('face', 'edge_list'), 'edge_list', before[2]),
+            vertex_records(order, xyz, intensity),
+            after,
+        ],
+    )
     read = read_ply(path)
     np.testing.assert_array_equal(read.points, xyz)
     assert read.normals is None
@@ -113,17 +129,22 @@ def test_binary_both_endians_with_faces_before_and_after(tmp_path, order):
 
 def test_binary_uniform_lists_before_vertices(tmp_path):
     xyz = np.random.default_rng(0).normal(size=(5, 3))
-    path = binary_ply(tmp_path / 'u.ply', '<', [
-        faces('<', [[0, 1, 2]] * 6, count_type='int'), vertex_records('<', xyz, np.zeros(5))])
+    path = binary_ply(
+        tmp_path / 'u.ply',
+        '<',
+        [faces('<', [[0, 1, 2]] * 6, count_type='int'), vertex_records('<', xyz, np.zeros(5))],
+    )
     np.testing.assert_array_equal(read_ply(path).points, xyz)
 
 
 def test_binary_big_endian_written_by_hand_reads_values(tmp_path):
     data = np.array([1.5, -2.0, 3.25], '>f4').tobytes()
     path = tmp_path / 'be.ply'
-    path.write_bytes(b'ply\r\nformat binary_big_endian 1.0\r\nelement vertex 1\r\n'
-                     b'property float x\r\nproperty float y\r\nproperty float z\r\n'
-                     b'end_header\r\n' + data)
+    path.write_bytes(
+        b'ply\r\nformat binary_big_endian 1.0\r\nelement vertex 1\r\n'
+        b'property float x\r\nproperty float y\r\nproperty float z\r\n'
+        b'end_header\r\n' + data
+    )
     np.testing.assert_array_equal(read_ply(path).points, [[1.5, -2.0, 3.25]])
 
 
@@ -132,29 +153,38 @@ def test_binary_big_endian_written_by_hand_reads_values(tmp_path):
 
 
 def test_ascii_header_like_the_stanford_bunny(tmp_path):
-    body = ('-0.06325 0.0359793 0.0420873 \n-0.06275 0.0360343 0.0425949 \n'
-            '-0.0645 0.0365101 0.0404362 \n')
+    body = (
+        '-0.06325 0.0359793 0.0420873 \n-0.06275 0.0360343 0.0425949 \n'
+        '-0.0645 0.0365101 0.0404362 \n'
+    )
     grid = '1 0\n0\n0\n1 1\n0\n0\n1 2\n0\n'
     path = tmp_path / 'bun.ply'
     path.write_text(BUNNY_LIKE_HEADER + body + grid)
     read = read_ply(path)
-    np.testing.assert_allclose(read.points, [[-0.06325, 0.0359793, 0.0420873],
-                                             [-0.06275, 0.0360343, 0.0425949],
-                                             [-0.0645, 0.0365101, 0.0404362]])
+    np.testing.assert_allclose(
+        read.points,
+        [
+            [-0.06325, 0.0359793, 0.0420873],
+            [-0.06275, 0.0360343, 0.0425949],
+            [-0.0645, 0.0365101, 0.0404362],
+        ],
+    )
     assert read.normals is None and read.extra == {}
 
 
 def test_ascii_normals_colours_and_elements_before_vertices(tmp_path):
     path = tmp_path / 'a.ply'
-    path.write_text('ply\nformat ascii 1.0\ncomment made by hand, not by end_header\n'
-                    'element camera 1\nproperty float px\n'
-                    'element vertex 2\nproperty float x\nproperty float y\nproperty float z\n'
-                    'property float nx\nproperty float ny\nproperty float nz\n'
-                    'property uchar red\n'
-                    'element face 1\nproperty list uchar int vertex_indices\nend_header\n'
-                    '7.0\n'
-                    '1 2 3 0 0 1 255\n4 5 6 1 0 0 7\n'
-                    '3 0 1 1\n')
+    path.write_text(
+        'ply\nformat ascii 1.0\ncomment made by hand, not by end_header\n'
+        'element camera 1\nproperty float px\n'
+        'element vertex 2\nproperty float x\nproperty float y\nproperty float z\n'
+        'property float nx\nproperty float ny\nproperty float nz\n'
+        'property uchar red\n'
+        'element face 1\nproperty list uchar int vertex_indices\nend_header\n'
+        '7.0\n'
+        '1 2 3 0 0 1 255\n4 5 6 1 0 0 7\n'
+        '3 0 1 1\n'
+    )
     read = read_ply(path)
     np.testing.assert_array_equal(read.points, [[1, 2, 3], [4, 5, 6]])
     np.testing.assert_array_equal(read.normals, [[0, 0, 1], [1, 0, 0]])
@@ -164,9 +194,11 @@ def test_ascii_normals_colours_and_elements_before_vertices(tmp_path):
 
 def test_ascii_vertex_list_property_is_skipped(tmp_path):
     path = tmp_path / 'l.ply'
-    path.write_text('ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n'
-                    'property list uchar float tags\nproperty float y\nproperty float z\n'
-                    'end_header\n1 2 9 9 2 3\n4 0 5 6\n')
+    path.write_text(
+        'ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n'
+        'property list uchar float tags\nproperty float y\nproperty float z\n'
+        'end_header\n1 2 9 9 2 3\n4 0 5 6\n'
+    )
     read = read_ply(path)
     np.testing.assert_array_equal(read.points, [[1, 2, 3], [4, 5, 6]])
     assert read.extra == {}
@@ -195,26 +227,36 @@ def write_text(tmp_path: Path, text: str) -> Path:
 XYZ = 'element vertex 2\nproperty float x\nproperty float y\nproperty float z\n'
 
 
-@pytest.mark.parametrize(('text', 'message'), [
-    ('plx\nformat ascii 1.0\n' + XYZ + 'end_header\n', 'not a PLY file'),
-    ('ply\nformat ascii 1.0\n' + XYZ + '1 2 3\n4 5 6\n', 'no end_header'),
-    ('ply\nformat text 1.0\n' + XYZ + 'end_header\n', 'unknown format'),
-    ('ply\nformat ascii 2.0\n' + XYZ + 'end_header\n', 'unsupported PLY version'),
-    ('ply\n' + XYZ + 'end_header\n1 2 3\n4 5 6\n', 'no format line'),
-    ('ply\nformat ascii 1.0\nelement vertex -2\nend_header\n', 'COUNT >= 0'),
-    ('ply\nformat ascii 1.0\nproperty float x\n' + XYZ + 'end_header\n', 'before any element'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'property quad w\nend_header\n', 'property TYPE NAME'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'property float x\nend_header\n', 'declared twice'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'property list float int l\nend_header\n',
-     'integer type'),
-    ('ply\nformat ascii 1.0\nwhatever 3\n' + XYZ + 'end_header\n', 'unknown header keyword'),
-    ('ply\nformat ascii 1.0\nelement face 0\nend_header\n', 'no vertex element'),
-    (('ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n'
-      'end_header\n1 2\n'), 'no scalar property z'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3\n', 'truncated: 2 vertices'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3\n4 5 oops\n', 'malformed ASCII'),
-    ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3 4\n4 5 6 7\n', 'have 4 values'),
-])
+@pytest.mark.parametrize(
+    ('text', 'message'),
+    [
+        ('plx\nformat ascii 1.0\n' + XYZ + 'end_header\n', 'not a PLY file'),
+        ('ply\nformat ascii 1.0\n' + XYZ + '1 2 3\n4 5 6\n', 'no end_header'),
+        ('ply\nformat text 1.0\n' + XYZ + 'end_header\n', 'unknown format'),
+        ('ply\nformat ascii 2.0\n' + XYZ + 'end_header\n', 'unsupported PLY version'),
+        ('ply\n' + XYZ + 'end_header\n1 2 3\n4 5 6\n', 'no format line'),
+        ('ply\nformat ascii 1.0\nelement vertex -2\nend_header\n', 'COUNT >= 0'),
+        ('ply\nformat ascii 1.0\nproperty float x\n' + XYZ + 'end_header\n', 'before any element'),
+        ('ply\nformat ascii 1.0\n' + XYZ + 'property quad w\nend_header\n', 'property TYPE NAME'),
+        ('ply\nformat ascii 1.0\n' + XYZ + 'property float x\nend_header\n', 'declared twice'),
+        (
+            'ply\nformat ascii 1.0\n' + XYZ + 'property list float int l\nend_header\n',
+            'integer type',
+        ),
+        ('ply\nformat ascii 1.0\nwhatever 3\n' + XYZ + 'end_header\n', 'unknown header keyword'),
+        ('ply\nformat ascii 1.0\nelement face 0\nend_header\n', 'no vertex element'),
+        (
+            (
+                'ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n'
+                'end_header\n1 2\n'
+            ),
+            'no scalar property z',
+        ),
+        ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3\n', 'truncated: 2 vertices'),
+        ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3\n4 5 oops\n', 'malformed ASCII'),
+        ('ply\nformat ascii 1.0\n' + XYZ + 'end_header\n1 2 3 4\n4 5 6 7\n', 'have 4 values'),
+    ],
+)
 def test_malformed_text_files(tmp_path, text, message):
     with pytest.raises(DatasetError, match=message):
         read_ply(write_text(tmp_path, text))
@@ -229,9 +271,11 @@ def test_truncated_binary_vertices(tmp_path, cloud):
 
 def test_truncated_binary_list_element_before_vertices(tmp_path):
     declaration, name, data = faces('<', [[0, 1, 2], [4]])
-    path = binary_ply(tmp_path / 't.ply', '<', [(declaration, name, data[:-2]),
-                                                 vertex_records('<', np.zeros((0, 3)),
-                                                                np.zeros(0))])
+    path = binary_ply(
+        tmp_path / 't.ply',
+        '<',
+        [(declaration, name, data[:-2]), vertex_records('<', np.zeros((0, 3)), np.zeros(0))],
+    )
     with pytest.raises(DatasetError, match="truncated in element 'face'"):
         read_ply(path)
 
@@ -243,9 +287,15 @@ def test_binary_vertex_without_properties_and_empty_elements(tmp_path):
         read_ply(path)
     # An element without properties (count 4) holds no bytes; faces first force the slow path.
     xyz = np.ones((2, 3))
-    path = binary_ply(tmp_path / 'e.ply', '<', [
-        faces('<', [[1], [2, 3]]), ('element marker 4\n', 'marker', b''),
-        vertex_records('<', xyz, np.zeros(2))])
+    path = binary_ply(
+        tmp_path / 'e.ply',
+        '<',
+        [
+            faces('<', [[1], [2, 3]]),
+            ('element marker 4\n', 'marker', b''),
+            vertex_records('<', xyz, np.zeros(2)),
+        ],
+    )
     np.testing.assert_array_equal(read_ply(path).points, xyz)
 
 

@@ -41,8 +41,9 @@ def types(request: pytest.FixtureRequest, typestore: object) -> MessageTypes:
 def roundtrip(msg: object, types: MessageTypes, typestore: object) -> object:
     """Serialise and deserialise as a subscriber or a bag reader would."""
     if hasattr(msg, '__msgtype__'):
-        return typestore.deserialize_cdr(typestore.serialize_cdr(msg, msg.__msgtype__),
-                                         msg.__msgtype__)
+        return typestore.deserialize_cdr(
+            typestore.serialize_cdr(msg, msg.__msgtype__), msg.__msgtype__
+        )
     from rclpy.serialization import deserialize_message, serialize_message
 
     return deserialize_message(serialize_message(msg), type(msg))
@@ -67,8 +68,9 @@ def test_stamp_conversions() -> None:
 
 def test_transform_stamped(types: MessageTypes, typestore: object) -> None:
     T = make_transform((10, -20, 30), (1.0, -2.0, 0.5))
-    msg = roundtrip(make_transform_stamped(T, header(types, 'prev'), 'cur', types), types,
-                    typestore)
+    msg = roundtrip(
+        make_transform_stamped(T, header(types, 'prev'), 'cur', types), types, typestore
+    )
     assert msg.header.frame_id == 'prev' and msg.child_frame_id == 'cur'
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (3, 250)
     tr, q = msg.transform.translation, msg.transform.rotation
@@ -89,10 +91,19 @@ def test_odometry(types: MessageTypes, typestore: object) -> None:
     T = make_transform((0, 0, 45), (3.0, 4.0, 0.0))
     twist = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.2])
     pose_cov = covariance_matrix(np.full(6, 1e-4))
-    msg = roundtrip(make_odometry(T, header(types, 'odom'), 'base', types, twist=twist,
-                                  pose_covariance=pose_cov,
-                                  twist_covariance=covariance_matrix(np.full(6, 1e-2), 0.5)),
-                    types, typestore)
+    msg = roundtrip(
+        make_odometry(
+            T,
+            header(types, 'odom'),
+            'base',
+            types,
+            twist=twist,
+            pose_covariance=pose_cov,
+            twist_covariance=covariance_matrix(np.full(6, 1e-2), 0.5),
+        ),
+        types,
+        typestore,
+    )
     assert msg.header.frame_id == 'odom' and msg.child_frame_id == 'base'
     p = msg.pose.pose.position
     np.testing.assert_allclose([p.x, p.y, p.z], [3, 4, 0])
@@ -108,9 +119,11 @@ def test_odometry(types: MessageTypes, typestore: object) -> None:
 
 
 def test_se3_log_inverts_exp() -> None:
-    for twist in (np.array([0.3, -0.1, 0.05, 0.1, -0.2, 0.4]),
-                  np.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.0]),
-                  np.array([0.0, 0.5, 0.0, 0.0, 0.0, 2.5])):
+    for twist in (
+        np.array([0.3, -0.1, 0.05, 0.1, -0.2, 0.4]),
+        np.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.0]),
+        np.array([0.0, 0.5, 0.0, 0.0, 0.0, 2.5]),
+    ):
         np.testing.assert_allclose(se3_log(expm(hat(twist))), twist, atol=1e-9)
 
 
@@ -136,8 +149,11 @@ def test_overlap_cloud(types: MessageTypes, typestore: object) -> None:
     points = rng.normal(size=(40, 3))
     score = np.linspace(-0.5, 1.5, 40)
     score[3] = np.nan
-    msg = roundtrip(make_overlap_cloud(points, score, np.array([0, 5, 7]), header(types), types),
-                    types, typestore)
+    msg = roundtrip(
+        make_overlap_cloud(points, score, np.array([0, 5, 7]), header(types), types),
+        types,
+        typestore,
+    )
     assert msg.header.frame_id == 'lidar' and msg.header.stamp.nanosec == 250
     cloud = cloud_to_structured(msg)
     assert cloud.dtype.names == ('x', 'y', 'z', 'overlap', 'rgb', 'representative')

@@ -64,11 +64,13 @@ def test_errors_agree_with_scipy_and_inverse_composition() -> None:
     rng = np.random.default_rng(1)
     rot_gt, rot_pred = Rotation.random(32, random_state=2), Rotation.random(32, random_state=3)
     T_gt = se3_from_rt(torch.tensor(rot_gt.as_matrix()), torch.tensor(rng.normal(size=(32, 3))))
-    T_pred = se3_from_rt(torch.tensor(rot_pred.as_matrix()),
-                         torch.tensor(rng.normal(size=(32, 3))))
+    T_pred = se3_from_rt(
+        torch.tensor(rot_pred.as_matrix()), torch.tensor(rng.normal(size=(32, 3)))
+    )
     errors = registration_errors(T_pred, T_gt)
     np.testing.assert_allclose(
-        errors.error_r_deg.numpy(), np.degrees((rot_gt.inv() * rot_pred).magnitude()),
+        errors.error_r_deg.numpy(),
+        np.degrees((rot_gt.inv() * rot_pred).magnitude()),
         atol=1e-6,
     )
     residual = se3_compose(se3_inverse(T_gt), T_pred)
@@ -84,8 +86,9 @@ def test_half_turn_and_euler_wrap_around() -> None:
     errors = registration_errors(T_pred, T_gt)
     np.testing.assert_allclose(errors.error_r_deg.numpy(), [2.0], atol=1e-6)
     np.testing.assert_allclose(errors.mae_r_deg.numpy(), [2.0 / 3], atol=1e-6)
-    half_turn = registration_errors(transform([180.0, 0.0, 0.0], [0, 0, 0]),
-                                    transform([0.0, 0.0, 0.0], [0, 0, 0]))
+    half_turn = registration_errors(
+        transform([180.0, 0.0, 0.0], [0, 0, 0]), transform([0.0, 0.0, 0.0], [0, 0, 0])
+    )
     assert torch.isfinite(half_turn.error_r_deg).all()
     np.testing.assert_allclose(half_turn.error_r_deg.numpy(), [180.0], atol=1e-5)
 
@@ -111,15 +114,18 @@ def test_rotation_error_about_axis_ignores_turns_about_the_axis_only() -> None:
     about_y = Rotation.from_rotvec([[0.0, np.deg2rad(a), 0.0] for a in (0.0, 30.0, 90.0, 179.0)])
     # A turn about the target frame's +y after the ground truth is invisible on a shape of
     # revolution about +y.
-    axial = rotation_error_about_axis(batch_of((about_y * R_gt).as_matrix()),
-                                      batch_of(R_gt.as_matrix()))
+    axial = rotation_error_about_axis(
+        batch_of((about_y * R_gt).as_matrix()), batch_of(R_gt.as_matrix())
+    )
     assert axial.numpy() == pytest.approx(np.zeros(4), abs=1e-5)
     # A turn about a perpendicular axis is not, and is all that is left of a combined one.
     tilt = Rotation.from_rotvec([np.deg2rad(12.0), 0.0, 0.0])
-    mixed = rotation_error_about_axis(batch_of((tilt * about_y * R_gt).as_matrix()),
-                                      batch_of(R_gt.as_matrix()))
-    plain = registration_errors(batch_of((tilt * about_y * R_gt).as_matrix()),
-                                batch_of(R_gt.as_matrix())).error_r_deg
+    mixed = rotation_error_about_axis(
+        batch_of((tilt * about_y * R_gt).as_matrix()), batch_of(R_gt.as_matrix())
+    )
+    plain = registration_errors(
+        batch_of((tilt * about_y * R_gt).as_matrix()), batch_of(R_gt.as_matrix())
+    ).error_r_deg
     assert mixed.numpy() == pytest.approx(np.full(4, 12.0), abs=1e-4)
     assert (plain[1:] > mixed[1:] + 10.0).all()
 
@@ -128,10 +134,12 @@ def test_rotation_error_about_axis_is_the_minimum_over_turns() -> None:
     R_pred = Rotation.random(20, random_state=1).as_matrix()
     R_gt = Rotation.random(20, random_state=2).as_matrix()
     axis = np.array([0.3, 1.0, -0.2])
-    closed_form = rotation_error_about_axis(batch_of(R_pred), batch_of(R_gt),
-                                            torch.from_numpy(axis)).numpy()
-    turns = Rotation.from_rotvec(np.outer(np.deg2rad(np.arange(0.0, 360.0, 0.02)),
-                                          axis / np.linalg.norm(axis))).as_matrix()
+    closed_form = rotation_error_about_axis(
+        batch_of(R_pred), batch_of(R_gt), torch.from_numpy(axis)
+    ).numpy()
+    turns = Rotation.from_rotvec(
+        np.outer(np.deg2rad(np.arange(0.0, 360.0, 0.02)), axis / np.linalg.norm(axis))
+    ).as_matrix()
     for i in range(20):
         residual = np.einsum('kji,jl->kil', turns @ R_gt[i], R_pred[i])
         cos = np.clip((np.trace(residual, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
@@ -143,8 +151,15 @@ def test_rotation_error_about_axis_is_the_minimum_over_turns() -> None:
 def test_summarise_values_and_batches() -> None:
     summary = summarise(errors_of([0.5, 2.0, 10.0, 0.9]))
     assert set(summary) == {
-        'error_r_mean', 'error_r_median', 'error_t_mean', 'error_t_median', 'mae_r_mean',
-        'mae_t_mean', 'recall_1deg', 'recall_5deg', 'count',
+        'error_r_mean',
+        'error_r_median',
+        'error_t_mean',
+        'error_t_median',
+        'mae_r_mean',
+        'mae_t_mean',
+        'recall_1deg',
+        'recall_5deg',
+        'count',
     }
     assert summary['count'] == 4
     assert summary['error_r_mean'] == pytest.approx(13.4 / 4)

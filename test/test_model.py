@@ -16,10 +16,20 @@ from ropnet_core.losses import ROPNetLoss
 from ropnet_core.model import PPFEmbedding, ROPNet, ROPNetOutput, bf16_inference_copy
 
 SMALL = ModelConfig(
-    cg=CGConfig(encoder_channels=(16, 16, 32), transform_decoder_channels=(32, 7),
-                overlap_decoder_channels=(32, 2)),
-    tfmr=TFMRConfig(num_neighbors=8, local_channels=(16, 32), attention_channels=32,
-                    num_attention_blocks=2, group_norm_groups=4, top_n1=48))
+    cg=CGConfig(
+        encoder_channels=(16, 16, 32),
+        transform_decoder_channels=(32, 7),
+        overlap_decoder_channels=(32, 2),
+    ),
+    tfmr=TFMRConfig(
+        num_neighbors=8,
+        local_channels=(16, 32),
+        attention_channels=32,
+        num_attention_blocks=2,
+        group_norm_groups=4,
+        top_n1=48,
+    ),
+)
 
 
 def ellipsoid_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
@@ -31,31 +41,43 @@ def ellipsoid_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
     return torch.cat([xyz, normals], dim=-1)
 
 
-def make_batch(batch: int, n: int, seed: int = 0, max_angle_deg: float = 30.0
-               ) -> dict[str, torch.Tensor]:
+def make_batch(
+    batch: int, n: int, seed: int = 0, max_angle_deg: float = 30.0
+) -> dict[str, torch.Tensor]:
     """Partial pairs: the target is the source's 3/4 with the largest x, moved by a known T."""
     gen = torch.Generator().manual_seed(seed)
     src = torch.stack([ellipsoid_cloud(n, gen) for _ in range(batch)])
     m = 3 * n // 4
-    order = src[..., 0].argsort(dim=1)[:, n - m:]
+    order = src[..., 0].argsort(dim=1)[:, n - m :]
     tgt_base = geometry.gather_points(src, order)
     angles = (torch.rand(batch, 3, generator=gen) * 2 - 1) * max_angle_deg
     rot = geometry.euler_to_rotmat(angles)
     trans = (torch.rand(batch, 3, generator=gen) - 0.5) * 0.5
     T_gt = geometry.se3_from_rt(rot, trans)
-    tgt = torch.cat([geometry.transform_points(T_gt, tgt_base[..., :3]),
-                     geometry.transform_normals(rot, tgt_base[..., 3:])], dim=-1)
+    tgt = torch.cat(
+        [
+            geometry.transform_points(T_gt, tgt_base[..., :3]),
+            geometry.transform_normals(rot, tgt_base[..., 3:]),
+        ],
+        dim=-1,
+    )
     overlap_src = torch.zeros(batch, n, dtype=torch.bool).scatter_(1, order, True)
-    return {'src': src, 'tgt': tgt, 'T_gt': T_gt, 'overlap_src': overlap_src,
-            'overlap_tgt': torch.ones(batch, m, dtype=torch.bool)}
+    return {
+        'src': src,
+        'tgt': tgt,
+        'T_gt': T_gt,
+        'overlap_src': overlap_src,
+        'overlap_tgt': torch.ones(batch, m, dtype=torch.bool),
+    }
 
 
 def assert_proper_rotation(T: torch.Tensor) -> None:
     rot = T[:, :3, :3].double()
     eye = torch.eye(3, dtype=rot.dtype).expand_as(rot)
     torch.testing.assert_close(rot.transpose(1, 2) @ rot, eye, atol=1e-4, rtol=0)
-    torch.testing.assert_close(torch.linalg.det(rot), torch.ones(rot.shape[0], dtype=rot.dtype),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        torch.linalg.det(rot), torch.ones(rot.shape[0], dtype=rot.dtype), atol=1e-4, rtol=0
+    )
     torch.testing.assert_close(T[:, 3], torch.tensor([0.0, 0, 0, 1]).expand(T.shape[0], 4))
 
 
@@ -121,16 +143,16 @@ def test_cg_module_alone_trains_only_the_cg_parameters() -> None:
     assert values['fin'] == 0.0 and values['sim'] == 0.0 and values['init'] > 0
     terms.total.backward()
     assert all(p.grad is None for p in model.transformer.parameters())
-    assert all(p.grad is not None and torch.isfinite(p.grad).all()
-               for p in model.cg.parameters())
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.cg.parameters())
     with pytest.raises(InputError, match='num_iters must be at least 0'):
         model(batch['src'], batch['tgt'], num_iters=-1)
 
 
 def test_factorised_overlap_decoder_equals_plain_form() -> None:
     torch.manual_seed(1)
-    plain_cfg = dataclasses.replace(SMALL, cg=dataclasses.replace(
-        SMALL.cg, factorized_overlap_decoder=False))
+    plain_cfg = dataclasses.replace(
+        SMALL, cg=dataclasses.replace(SMALL.cg, factorized_overlap_decoder=False)
+    )
     fast, plain = ROPNet(SMALL), ROPNet(plain_cfg)
     plain.load_state_dict(fast.state_dict())
     batch = make_batch(2, 64)
@@ -149,14 +171,14 @@ def test_ppf_embedding_factorisation_equals_concatenated_input(training_layout: 
     xyz, normals = cloud[..., :3], cloud[..., 3:]
     idx = model.neighbours(xyz)
     nbr_xyz = geometry.gather_points(xyz, idx)
-    ppf = geometry.point_pair_features(xyz, normals, nbr_xyz,
-                                       geometry.gather_points(normals, idx))
+    ppf = geometry.point_pair_features(xyz, normals, nbr_xyz, geometry.gather_points(normals, idx))
     # The plain form of the paper: one shared MLP over [m_i, m_i - x, PPF_i], then max over k.
     h = emb.first(torch.cat([nbr_xyz, nbr_xyz - xyz[:, :, None], ppf], dim=-1))
     for layer in [emb.first_norm, torch.nn.ReLU(), *emb.rest]:
         if isinstance(layer, torch.nn.GroupNorm):  # the plain, channels-last evaluation
-            h = F.group_norm(h.permute(0, 3, 1, 2), layer.num_groups, layer.weight, layer.bias,
-                             layer.eps).permute(0, 2, 3, 1)
+            h = F.group_norm(
+                h.permute(0, 3, 1, 2), layer.num_groups, layer.weight, layer.bias, layer.eps
+            ).permute(0, 2, 3, 1)
         elif isinstance(layer, torch.nn.Linear):
             h = F.linear(h, layer.weight, layer.bias)
         else:
@@ -174,10 +196,14 @@ def test_ppf_features_are_reused_exactly_after_a_rigid_motion() -> None:
     xyz, normals = batch['src'][..., :3], batch['src'][..., 3:]
     rot = batch['T_gt'][:, :3, :3]
     idx = model.neighbours(xyz)
-    moved = PPFEmbedding.point_pair_features(geometry.transform_points(batch['T_gt'], xyz),
-                                             geometry.transform_normals(rot, normals), idx)
-    torch.testing.assert_close(moved, PPFEmbedding.point_pair_features(xyz, normals, idx),
-                               atol=1e-4, rtol=1e-4)
+    moved = PPFEmbedding.point_pair_features(
+        geometry.transform_points(batch['T_gt'], xyz),
+        geometry.transform_normals(rot, normals),
+        idx,
+    )
+    torch.testing.assert_close(
+        moved, PPFEmbedding.point_pair_features(xyz, normals, idx), atol=1e-4, rtol=1e-4
+    )
 
 
 def test_offset_attention_equals_plain_column_normalised_form() -> None:
@@ -219,8 +245,9 @@ def test_inference_similarity_scaled_by_norms_equals_unit_features() -> None:
         scaled = model(batch['src'], batch['tgt'])
     with torch.enable_grad():
         unit = model(batch['src'], batch['tgt'])
-    torch.testing.assert_close(scaled.T_target_source, unit.T_target_source.detach(),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        scaled.T_target_source, unit.T_target_source.detach(), atol=1e-5, rtol=0
+    )
     assert torch.equal(scaled.representative_idx, unit.representative_idx)
     xyz, normals = batch['src'][..., :3], batch['src'][..., 3:]
     with torch.no_grad():
@@ -240,9 +267,11 @@ def test_a_shared_target_gives_what_its_copies_give() -> None:
     with torch.inference_mode():
         shared = model(batch['src'], one_target)
         copied = model(batch['src'], one_target.expand(3, -1, -1).contiguous())
-    for a, b in ((shared.T_target_source, copied.T_target_source),
-                 (shared.overlap_src, copied.overlap_src),
-                 (shared.overlap_tgt, copied.overlap_tgt)):
+    for a, b in (
+        (shared.T_target_source, copied.T_target_source),
+        (shared.overlap_src, copied.overlap_src),
+        (shared.overlap_tgt, copied.overlap_tgt),
+    ):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
     assert shared.overlap_tgt.shape == (3, one_target.shape[1])
     assert torch.equal(shared.representative_idx, copied.representative_idx)
@@ -262,13 +291,16 @@ def test_dilated_neighbours_take_every_dth_nearest_within_the_radius() -> None:
     # distances.
     xyz = torch.zeros(1, 20, 3)
     xyz[0, :, 0] = torch.arange(20.0)
-    config = dataclasses.replace(SMALL, tfmr=dataclasses.replace(
-        SMALL.tfmr, num_neighbors=4, radius=6.5, neighbour_dilation=3))
+    config = dataclasses.replace(
+        SMALL,
+        tfmr=dataclasses.replace(SMALL.tfmr, num_neighbors=4, radius=6.5, neighbour_dilation=3),
+    )
     nbrs = ROPNet(config).neighbours(xyz)
     # Ranks 0, 3, 6, 9 of the 12 nearest; 9 lies beyond the radius, so it is the nearest (0).
     assert nbrs[0, 0].tolist() == [0, 3, 6, 0]
-    plain = ROPNet(dataclasses.replace(config, tfmr=dataclasses.replace(
-        config.tfmr, neighbour_dilation=1))).neighbours(xyz)
+    plain = ROPNet(
+        dataclasses.replace(config, tfmr=dataclasses.replace(config.tfmr, neighbour_dilation=1))
+    ).neighbours(xyz)
     assert torch.equal(plain, geometry.ball_query(xyz, xyz, radius=6.5, k=4))
     assert plain[0, 0].tolist() == [0, 1, 2, 3]
 
@@ -276,13 +308,18 @@ def test_dilated_neighbours_take_every_dth_nearest_within_the_radius() -> None:
 def test_dilated_neighbours_spread_over_a_cloud_smaller_than_the_span() -> None:
     xyz = torch.zeros(1, 6, 3)
     xyz[0, :, 0] = torch.arange(6.0)
-    config = dataclasses.replace(SMALL, tfmr=dataclasses.replace(
-        SMALL.tfmr, num_neighbors=3, radius=100.0, neighbour_dilation=4))
+    config = dataclasses.replace(
+        SMALL,
+        tfmr=dataclasses.replace(SMALL.tfmr, num_neighbors=3, radius=100.0, neighbour_dilation=4),
+    )
     # Span min(3 * 4, 6) = 6: ranks 0, 2, 4.
     assert ROPNet(config).neighbours(xyz)[0, 0].tolist() == [0, 2, 4]
     with pytest.raises(InputError, match='neighbour_dilation must be at least 1'):
-        ROPNet(dataclasses.replace(config, tfmr=dataclasses.replace(
-            config.tfmr, neighbour_dilation=0)))
+        ROPNet(
+            dataclasses.replace(
+                config, tfmr=dataclasses.replace(config.tfmr, neighbour_dilation=0)
+            )
+        )
 
 
 def test_overfitting_one_batch_lowers_the_loss() -> None:
@@ -322,8 +359,7 @@ def test_similarity_loss_is_finite_and_trains_features() -> None:
     torch.manual_seed(9)
     model = ROPNet(SMALL).train()
     batch = make_batch(2, 64)
-    terms = ROPNetLoss(LossConfig(weight_similarity=1.0))(model(batch['src'], batch['tgt']),
-                                                          batch)
+    terms = ROPNetLoss(LossConfig(weight_similarity=1.0))(model(batch['src'], batch['tgt']), batch)
     assert float(terms.sim) > 0
     terms.total.backward()
     grad = model.transformer.blocks[0].q.weight.grad
@@ -360,12 +396,15 @@ def test_bf16_inference_copy_gives_bit_identical_outputs_and_leaves_the_model_al
     assert all(p.dtype == torch.float32 for p in model.parameters())
 
 
-@pytest.mark.parametrize('src, match', [
-    (torch.zeros(64, 6), r'shape \(B, N, 6\)'),
-    (torch.zeros(1, 64, 3), r'shape \(B, N, 6\)'),
-    (torch.zeros(1, 4, 6), 'at least 8'),
-    (torch.full((1, 64, 6), float('nan')), 'NaN'),
-])
+@pytest.mark.parametrize(
+    'src, match',
+    [
+        (torch.zeros(64, 6), r'shape \(B, N, 6\)'),
+        (torch.zeros(1, 64, 3), r'shape \(B, N, 6\)'),
+        (torch.zeros(1, 4, 6), 'at least 8'),
+        (torch.full((1, 64, 6), float('nan')), 'NaN'),
+    ],
+)
 def test_bad_input_raises_clear_errors(src: torch.Tensor, match: str) -> None:
     model = ROPNet(SMALL).eval()
     with pytest.raises(InputError, match=match):

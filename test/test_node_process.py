@@ -34,8 +34,11 @@ STEP_M = 0.03
 
 def room_scan(offset_x: float, rng: np.random.Generator) -> np.ndarray:
     """(N,) structured xyz float32: the faces of three boxes, seen from a sensor at offset_x."""
-    boxes = [((0.0, 0.0, 0.0), (2.0, 1.5, 1.0)), ((0.5, -0.4, 0.1), (0.3, 0.5, 0.4)),
-             ((-0.6, 0.5, -0.2), (0.4, 0.2, 0.6))]
+    boxes = [
+        ((0.0, 0.0, 0.0), (2.0, 1.5, 1.0)),
+        ((0.5, -0.4, 0.1), (0.3, 0.5, 0.4)),
+        ((-0.6, 0.5, -0.2), (0.4, 0.2, 0.6)),
+    ]
     points = []
     for centre, half in boxes:
         for axis in range(3):
@@ -54,9 +57,13 @@ def room_scan(offset_x: float, rng: np.random.Generator) -> np.ndarray:
 def test_installed_executable_registers_clouds_over_dds() -> None:
     domain = 150 + os.getpid() % 80
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), OMP_NUM_THREADS='1')
-    process = subprocess.Popen([str(EXECUTABLE), '--ros-args', '-p', 'publish_tf:=false'],
-                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
+    process = subprocess.Popen(
+        [str(EXECUTABLE), '--ros-args', '-p', 'publish_tf:=false'],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     context = Context()
     rclpy.init(context=context, domain_id=domain)
     try:
@@ -74,16 +81,18 @@ def test_installed_executable_registers_clouds_over_dds() -> None:
                 executor.spin_once(timeout_sec=0.05)
             return predicate()
 
-        assert spin_until(lambda: publisher.get_subscription_count() > 0, 120.0), \
+        assert spin_until(lambda: publisher.get_subscription_count() > 0, 120.0), (
             'register_node never subscribed to /points'
+        )
         rng = np.random.default_rng(0)
         stamps = []
         for i in range(4):
             stamp_ns = (1_000 + i) * 100_000_000
             header = Header(frame_id='sensor')
             header.stamp.sec, header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-            publisher.publish(to_ros_msg(room_scan(i * STEP_M, rng), header, PointCloud2,
-                                         PointField))
+            publisher.publish(
+                to_ros_msg(room_scan(i * STEP_M, rng), header, PointCloud2, PointField)
+            )
             stamps.append(stamp_ns)
             # One frame at a time: the node keeps only the newest while it works.
             spin_until(lambda n=i: len(received) > n, 30.0)

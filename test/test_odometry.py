@@ -25,15 +25,25 @@ def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
 
 
 def good(T: np.ndarray | None = None) -> Registration:
-    return Registration(T_target_source=np.eye(4) if T is None else T,
-                        overlap_score=np.ones(4, np.float32), representative_idx=np.arange(2),
-                        fitness=0.9, inlier_rmse=0.01)
+    return Registration(
+        T_target_source=np.eye(4) if T is None else T,
+        overlap_score=np.ones(4, np.float32),
+        representative_idx=np.arange(2),
+        fitness=0.9,
+        inlier_rmse=0.01,
+    )
 
 
 def bad(reason: str = 'fitness too low') -> Registration:
-    return Registration(T_target_source=make_transform((0, 0, 30), (5, 0, 0)),
-                        overlap_score=np.zeros(4, np.float32), representative_idx=np.arange(2),
-                        fitness=0.05, inlier_rmse=1.0, valid=False, reason=reason)
+    return Registration(
+        T_target_source=make_transform((0, 0, 30), (5, 0, 0)),
+        overlap_score=np.zeros(4, np.float32),
+        representative_idx=np.arange(2),
+        fitness=0.05,
+        inlier_rmse=1.0,
+        valid=False,
+        reason=reason,
+    )
 
 
 def frame(i: int) -> np.ndarray:
@@ -53,17 +63,21 @@ def test_first_frame_is_reference_with_identity_pose() -> None:
 
 def test_icp_sequence_relative_and_accumulated_pose() -> None:
     scene = synthetic_scene(3000)
-    steps = [make_transform((0.5, -0.3, 2.0), (0.15, 0.05, 0.0)),
-             make_transform((0.0, 0.4, -1.5), (0.12, -0.04, 0.02)),
-             make_transform((0.2, 0.0, 1.0), (0.10, 0.08, -0.01)),
-             make_transform((-0.3, 0.2, 2.5), (0.14, 0.0, 0.03))]
+    steps = [
+        make_transform((0.5, -0.3, 2.0), (0.15, 0.05, 0.0)),
+        make_transform((0.0, 0.4, -1.5), (0.12, -0.04, 0.02)),
+        make_transform((0.2, 0.0, 1.0), (0.10, 0.08, -0.01)),
+        make_transform((-0.3, 0.2, 2.5), (0.14, 0.0, 0.03)),
+    ]
     poses = [np.eye(4)]
     for step in steps:
         poses.append(poses[-1] @ step)
     registrar = IcpRegistrar()
     tracker = FrameTracker(registrar)
-    results = [tracker.process(scene_in_sensor(scene, pose), i * SECOND_NS // 10)
-               for i, pose in enumerate(poses)]
+    results = [
+        tracker.process(scene_in_sensor(scene, pose), i * SECOND_NS // 10)
+        for i, pose in enumerate(poses)
+    ]
     assert [r.status for r in results] == [TrackStatus.FIRST] + [TrackStatus.OK] * 4
     for result, step in zip(results[1:], steps):
         np.testing.assert_allclose(result.T_prev_current[:3, 3], step[:3, 3], atol=5e-3)
@@ -130,8 +144,9 @@ def test_valid_flag_with_non_rigid_transform_is_invalid() -> None:
 
 def test_registration_error_counts_as_invalid() -> None:
     class Failing(ScriptedRegistrar):
-        def register(self, source: object, target: object,
-                     initial: np.ndarray | None = None) -> Registration:
+        def register(
+            self, source: object, target: object, initial: np.ndarray | None = None
+        ) -> Registration:
             raise RegistrationError('no correspondences')
 
     tracker = FrameTracker(Failing([]))
@@ -144,21 +159,29 @@ def test_registration_error_counts_as_invalid() -> None:
 class Raising(ScriptedRegistrar):
     """Registers as scripted, but raises the exceptions in the script."""
 
-    def register(self, source: object, target: object,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: object, target: object, initial: np.ndarray | None = None
+    ) -> Registration:
         outcome = super().register(source, target, initial)
         if isinstance(outcome, BaseException):
             raise outcome
         return outcome
 
 
-@pytest.mark.parametrize('error', [RuntimeError('CUDA error: device-side assert'),
-                                   np.linalg.LinAlgError('SVD did not converge'),
-                                   ZeroDivisionError('division by zero'), KeyError('missing')])
+@pytest.mark.parametrize(
+    'error',
+    [
+        RuntimeError('CUDA error: device-side assert'),
+        np.linalg.LinAlgError('SVD did not converge'),
+        ZeroDivisionError('division by zero'),
+        KeyError('missing'),
+    ],
+)
 def test_unexpected_registrar_error_is_an_invalid_frame(error: Exception) -> None:
     step = make_transform((0, 0, 5), (0.5, 0, 0))
-    tracker = FrameTracker(Raising([good(step), error, error, good(step)]),
-                           TrackerConfig(max_invalid_in_row=2))
+    tracker = FrameTracker(
+        Raising([good(step), error, error, good(step)]), TrackerConfig(max_invalid_in_row=2)
+    )
     tracker.process(frame(0), 0)
     tracker.process(frame(1), 1)
     first = tracker.process(frame(2), 2)

@@ -25,33 +25,68 @@ from ropnet_ros.pointcloud2 import (
 )
 
 # PointField constants from sensor_msgs/msg/PointField.msg.
-ALL_DTYPES = [(np.int8, 1), (np.uint8, 2), (np.int16, 3), (np.uint16, 4), (np.int32, 5),
-              (np.uint32, 6), (np.float32, 7), (np.float64, 8)]
+ALL_DTYPES = [
+    (np.int8, 1),
+    (np.uint8, 2),
+    (np.int16, 3),
+    (np.uint16, 4),
+    (np.int32, 5),
+    (np.uint32, 6),
+    (np.float32, 7),
+    (np.float64, 8),
+]
 
 
-def fake_msg(fields: list[tuple[str, int, int, int]], data: bytes, *, height: int = 1,
-             width: int, point_step: int, row_step: int | None = None,
-             is_bigendian: bool = False, is_dense: bool = True) -> SimpleNamespace:
+def fake_msg(
+    fields: list[tuple[str, int, int, int]],
+    data: bytes,
+    *,
+    height: int = 1,
+    width: int,
+    point_step: int,
+    row_step: int | None = None,
+    is_bigendian: bool = False,
+    is_dense: bool = True,
+) -> SimpleNamespace:
     """A duck-typed PointCloud2 built by hand."""
     return SimpleNamespace(
-        height=height, width=width, is_bigendian=is_bigendian, point_step=point_step,
-        row_step=point_step * width if row_step is None else row_step, data=data,
+        height=height,
+        width=width,
+        is_bigendian=is_bigendian,
+        point_step=point_step,
+        row_step=point_step * width if row_step is None else row_step,
+        data=data,
         is_dense=is_dense,
-        fields=[SimpleNamespace(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields])
+        fields=[SimpleNamespace(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields],
+    )
 
 
 def msg_from_bytes(array_in: np.ndarray) -> SimpleNamespace:
     payload = structured_to_cloud_bytes(array_in)
-    return fake_msg([tuple(f) for f in payload.fields], payload.data, height=payload.height,
-                    width=payload.width, point_step=payload.point_step,
-                    row_step=payload.row_step, is_dense=payload.is_dense)
+    return fake_msg(
+        [tuple(f) for f in payload.fields],
+        payload.data,
+        height=payload.height,
+        width=payload.width,
+        point_step=payload.point_step,
+        row_step=payload.row_step,
+        is_dense=payload.is_dense,
+    )
 
 
 def random_xyz_cloud(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    arr = np.zeros(n, dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32),
-                             ('intensity', np.float32), ('ring', np.uint16),
-                             ('time', np.float64)])
+    arr = np.zeros(
+        n,
+        dtype=[
+            ('x', np.float32),
+            ('y', np.float32),
+            ('z', np.float32),
+            ('intensity', np.float32),
+            ('ring', np.uint16),
+            ('time', np.float64),
+        ],
+    )
     for name in ('x', 'y', 'z', 'intensity'):
         arr[name] = rng.normal(size=n)
     arr['ring'] = rng.integers(0, 64, size=n)
@@ -62,11 +97,14 @@ def random_xyz_cloud(n: int, seed: int = 0) -> np.ndarray:
 @pytest.mark.parametrize(('dtype', 'expected_code'), ALL_DTYPES)
 def test_round_trip_every_datatype(dtype: type, expected_code: int) -> None:
     info = np.iinfo(dtype) if np.dtype(dtype).kind in 'iu' else np.finfo(dtype)
-    arr = np.zeros(5, dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32),
-                             ('value', dtype)])
+    arr = np.zeros(
+        5, dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32), ('value', dtype)]
+    )
     arr['x'] = np.arange(5)
-    arr['value'] = np.array([info.min, info.max, 0, 1, info.max // 2 if np.dtype(dtype).kind
-                             in 'iu' else 0.5], dtype=dtype)
+    arr['value'] = np.array(
+        [info.min, info.max, 0, 1, info.max // 2 if np.dtype(dtype).kind in 'iu' else 0.5],
+        dtype=dtype,
+    )
     payload = structured_to_cloud_bytes(arr)
     assert payload.fields[3] == FieldSpec('value', 12, expected_code, 1)
     assert payload.point_step == 12 + np.dtype(dtype).itemsize
@@ -81,7 +119,7 @@ def test_padding_in_point_and_row() -> None:
     # x at 0, y at 4, z at 8, 4 padding bytes, intensity at 16, 4 more; rows padded by 8 bytes.
     point_step, width, height = 24, 3, 2
     row_step = point_step * width + 8
-    buf = bytearray(b'\xAA' * row_step * height)
+    buf = bytearray(b'\xaa' * row_step * height)
     expected = []
     for r in range(height):
         for c in range(width):
@@ -91,8 +129,9 @@ def test_padding_in_point_and_row() -> None:
             struct.pack_into('<f', buf, base + 16, p[3])
             expected.append(p)
     fields = [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1), ('intensity', 16, 7, 1)]
-    msg = fake_msg(fields, bytes(buf), height=height, width=width, point_step=point_step,
-                   row_step=row_step)
+    msg = fake_msg(
+        fields, bytes(buf), height=height, width=width, point_step=point_step, row_step=row_step
+    )
     arr = cloud_to_structured(msg)
     assert arr.shape == (height * width,)
     got = np.stack([arr[n] for n in ('x', 'y', 'z', 'intensity')], axis=1)
@@ -128,16 +167,22 @@ def test_organised_cloud_round_trip() -> None:
 
 
 def test_big_endian_by_hand() -> None:
-    points = [(1.0, -2.0, 3.5, 70000, -5, 2.0 ** 40), (4.0, 5.0, -6.25, 1, 300, -1e-3)]
+    points = [(1.0, -2.0, 3.5, 70000, -5, 2.0**40), (4.0, 5.0, -6.25, 1, 300, -1e-3)]
     data = b''.join(struct.pack('>fffIhd', *p) for p in points)
-    fields = [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1), ('id', 12, 6, 1),
-              ('ring', 16, 3, 1), ('time', 18, 8, 1)]
+    fields = [
+        ('x', 0, 7, 1),
+        ('y', 4, 7, 1),
+        ('z', 8, 7, 1),
+        ('id', 12, 6, 1),
+        ('ring', 16, 3, 1),
+        ('time', 18, 8, 1),
+    ]
     msg = fake_msg(fields, data, width=2, point_step=26, is_bigendian=True)
     arr = cloud_to_structured(msg)
     assert all(arr.dtype[n].isnative for n in arr.dtype.names)
     np.testing.assert_array_equal(arr['id'], [70000, 1])
     np.testing.assert_array_equal(arr['ring'], [-5, 300])
-    np.testing.assert_array_equal(arr['time'], [2.0 ** 40, -1e-3])
+    np.testing.assert_array_equal(arr['time'], [2.0**40, -1e-3])
     xyz = cloud_to_xyz(msg, extra=('id', 'time'))
     np.testing.assert_array_equal(xyz.points, [[1, -2, 3.5], [4, 5, -6.25]])
     assert xyz.extra['id'].dtype.isnative
@@ -145,8 +190,9 @@ def test_big_endian_by_hand() -> None:
 
 
 def test_count_greater_than_one() -> None:
-    data = b''.join(struct.pack('<fff4H', *p) for p in [(1, 2, 3, 10, 11, 12, 13),
-                                                       (4, 5, 6, 20, 21, 22, 23)])
+    data = b''.join(
+        struct.pack('<fff4H', *p) for p in [(1, 2, 3, 10, 11, 12, 13), (4, 5, 6, 20, 21, 22, 23)]
+    )
     fields = [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1), ('hist', 12, 4, 4)]
     msg = fake_msg(fields, data, width=2, point_step=20)
     arr = cloud_to_structured(msg)
@@ -177,9 +223,20 @@ def test_nan_and_inf_removed_whatever_is_dense() -> None:
 
 
 def test_extra_all_dtype_and_normals() -> None:
-    arr = np.zeros(3, dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4'), ('normal_x', 'f4'),
-                             ('normal_y', 'f4'), ('normal_z', 'f4'), ('intensity', 'f4'),
-                             ('ring', 'u2'), ('time', 'f8')])
+    arr = np.zeros(
+        3,
+        dtype=[
+            ('x', 'f4'),
+            ('y', 'f4'),
+            ('z', 'f4'),
+            ('normal_x', 'f4'),
+            ('normal_y', 'f4'),
+            ('normal_z', 'f4'),
+            ('intensity', 'f4'),
+            ('ring', 'u2'),
+            ('time', 'f8'),
+        ],
+    )
     arr['normal_z'] = 1.0
     arr['normal_x'][2] = np.nan
     arr['ring'] = [1, 2, 3]
@@ -210,9 +267,16 @@ def test_empty_cloud() -> None:
 
 
 def test_make_fields() -> None:
-    fields, step = make_fields([('x', np.float32), ('y', np.float32), ('z', np.float32),
-                                ('rgb', np.float32), ('flag', np.bool_),
-                                ('hist', np.dtype((np.int16, 3)))])
+    fields, step = make_fields(
+        [
+            ('x', np.float32),
+            ('y', np.float32),
+            ('z', np.float32),
+            ('rgb', np.float32),
+            ('flag', np.bool_),
+            ('hist', np.dtype((np.int16, 3))),
+        ]
+    )
     assert step == 16 + 1 + 6
     assert fields[3] == FieldSpec('rgb', 12, 7, 1)
     assert fields[4] == FieldSpec('flag', 16, 2, 1)
@@ -237,28 +301,55 @@ def test_structured_to_cloud_bytes_converts_big_endian_input() -> None:
 GOOD_FIELDS = [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1)]
 
 
-@pytest.mark.parametrize(('msg', 'match'), [
-    (fake_msg([('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 10, 7, 1)], bytes(24), width=2,
-              point_step=12), "field 'z' ends at byte 14, past point_step 12"),
-    (fake_msg(GOOD_FIELDS, bytes(20), width=2, point_step=12),
-     r'data has 20 bytes; row_step \* height = 24 \* 1 = 24'),
-    (fake_msg(GOOD_FIELDS, bytes(24), width=2, point_step=12, row_step=10, height=1),
-     'data has 24 bytes'),
-    (fake_msg(GOOD_FIELDS, bytes(20), width=2, point_step=12, row_step=20),
-     r'row_step 20 < width \* point_step'),
-    (fake_msg([('x', 0, 7, 1), ('y', 4, 9, 1), ('z', 8, 7, 1)], bytes(12), width=1,
-              point_step=12), "field 'y' has unknown datatype 9"),
-    (fake_msg([('x', 0, 7, 1), ('x', 4, 7, 1), ('z', 8, 7, 1)], bytes(12), width=1,
-              point_step=12), "duplicate field name 'x'"),
-    (fake_msg([('x', 0, 7, 0)], bytes(12), width=1, point_step=12), "'x' has count 0"),
-    (fake_msg([('', 0, 7, 1)], bytes(12), width=1, point_step=12), 'empty name'),
-    (fake_msg(GOOD_FIELDS, bytes(0), width=2, point_step=0, row_step=0),
-     'past point_step 0'),
-    (fake_msg(GOOD_FIELDS, bytes(12), width=-1, point_step=12, row_step=12),
-     'width must be >= 0'),
-    (fake_msg(GOOD_FIELDS, bytes(12), width=1.5, point_step=12, row_step=12),
-     'width must be an integer'),
-])
+@pytest.mark.parametrize(
+    ('msg', 'match'),
+    [
+        (
+            fake_msg(
+                [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 10, 7, 1)],
+                bytes(24),
+                width=2,
+                point_step=12,
+            ),
+            "field 'z' ends at byte 14, past point_step 12",
+        ),
+        (
+            fake_msg(GOOD_FIELDS, bytes(20), width=2, point_step=12),
+            r'data has 20 bytes; row_step \* height = 24 \* 1 = 24',
+        ),
+        (
+            fake_msg(GOOD_FIELDS, bytes(24), width=2, point_step=12, row_step=10, height=1),
+            'data has 24 bytes',
+        ),
+        (
+            fake_msg(GOOD_FIELDS, bytes(20), width=2, point_step=12, row_step=20),
+            r'row_step 20 < width \* point_step',
+        ),
+        (
+            fake_msg(
+                [('x', 0, 7, 1), ('y', 4, 9, 1), ('z', 8, 7, 1)], bytes(12), width=1, point_step=12
+            ),
+            "field 'y' has unknown datatype 9",
+        ),
+        (
+            fake_msg(
+                [('x', 0, 7, 1), ('x', 4, 7, 1), ('z', 8, 7, 1)], bytes(12), width=1, point_step=12
+            ),
+            "duplicate field name 'x'",
+        ),
+        (fake_msg([('x', 0, 7, 0)], bytes(12), width=1, point_step=12), "'x' has count 0"),
+        (fake_msg([('', 0, 7, 1)], bytes(12), width=1, point_step=12), 'empty name'),
+        (fake_msg(GOOD_FIELDS, bytes(0), width=2, point_step=0, row_step=0), 'past point_step 0'),
+        (
+            fake_msg(GOOD_FIELDS, bytes(12), width=-1, point_step=12, row_step=12),
+            'width must be >= 0',
+        ),
+        (
+            fake_msg(GOOD_FIELDS, bytes(12), width=1.5, point_step=12, row_step=12),
+            'width must be an integer',
+        ),
+    ],
+)
 def test_malformed_messages_raise(msg: Any, match: str) -> None:
     with pytest.raises(PointCloud2Error, match=match):
         cloud_to_structured(msg)
@@ -302,8 +393,9 @@ def test_rclpy_message_round_trip() -> None:
     from rclpy.serialization import deserialize_message, serialize_message
 
     received = deserialize_message(serialize_message(msg), PointCloud2)
-    np.testing.assert_array_equal(cloud_to_xyz(received).points,
-                                  np.stack([arr['x'], arr['y'], arr['z']], 1))
+    np.testing.assert_array_equal(
+        cloud_to_xyz(received).points, np.stack([arr['x'], arr['y'], arr['z']], 1)
+    )
 
 
 def test_rosbags_message_round_trip() -> None:
@@ -313,7 +405,8 @@ def test_rosbags_message_round_trip() -> None:
     cloud_cls = ts.types['sensor_msgs/msg/PointCloud2']
     field_cls = ts.types['sensor_msgs/msg/PointField']
     header = ts.types['std_msgs/msg/Header'](
-        stamp=ts.types['builtin_interfaces/msg/Time'](sec=5, nanosec=6), frame_id='velo')
+        stamp=ts.types['builtin_interfaces/msg/Time'](sec=5, nanosec=6), frame_id='velo'
+    )
     arr = random_xyz_cloud(20, seed=4).reshape(4, 5)
     msg = to_ros_msg(arr, header, cloud_cls, field_cls)
     assert isinstance(msg.data, np.ndarray) and msg.data.dtype == np.uint8
@@ -329,8 +422,9 @@ def test_rosbags_message_round_trip() -> None:
 
 
 def test_pack_rgb_round_trip_and_layout() -> None:
-    rgb = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255], [1, 2, 3]],
-                   dtype=np.uint8)
+    rgb = np.array(
+        [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255], [1, 2, 3]], dtype=np.uint8
+    )
     packed = pack_rgb(rgb)
     assert packed.dtype == np.float32 and packed.shape == (5,)
     assert not np.isnan(packed).any()

@@ -32,8 +32,9 @@ def test_as_cloud_rejects_other_shapes(shape):
         as_cloud(np.zeros(shape))
 
 
-@pytest.mark.parametrize('values', [np.array([['a', 'b', 'c']]), np.zeros((3, 3), complex),
-                                    np.zeros((3, 3), bool)])
+@pytest.mark.parametrize(
+    'values', [np.array([['a', 'b', 'c']]), np.zeros((3, 3), complex), np.zeros((3, 3), bool)]
+)
 def test_as_cloud_rejects_non_real_dtypes(values):
     with pytest.raises(InputError, match='real numbers'):
         as_cloud(values)
@@ -97,8 +98,9 @@ def test_voxel_grid_moves_with_the_cloud():
     for scale, offset in ((0.01, [5.0, -3.0, 2.0]), (250.0, [1e4, 2e4, -3e4])):
         moved = voxel_downsample(xyz * scale + offset, scale)
         np.testing.assert_array_equal(moved.point_voxel, base.point_voxel)
-        np.testing.assert_allclose(moved.points, base.points * scale + offset, rtol=1e-12,
-                                   atol=1e-9 * scale)
+        np.testing.assert_allclose(
+            moved.points, base.points * scale + offset, rtol=1e-12, atol=1e-9 * scale
+        )
 
 
 def test_voxel_table_and_sort_paths_agree():
@@ -220,8 +222,7 @@ def test_prepare_cloud_keeps_given_normals():
     plane = np.c_[rng.uniform(-1, 1, (3000, 2)), np.zeros(3000)]
     tilted = np.tile([0.0, 0.6, 0.8], (3000, 1))
     pc = prepare_cloud(np.hstack([plane, tilted]), voxel_size_m=0.1)
-    np.testing.assert_allclose(pc.normals, np.tile([0.0, 0.6, 0.8], (pc.num_dense, 1)),
-                               atol=1e-9)
+    np.testing.assert_allclose(pc.normals, np.tile([0.0, 0.6, 0.8], (pc.num_dense, 1)), atol=1e-9)
 
 
 def test_prepare_cloud_bounds_the_dense_cloud():
@@ -251,14 +252,17 @@ def test_prepare_cloud_small_cloud_uses_every_point():
     np.testing.assert_array_equal(pc.sample_idx[pc.dense_to_sample], np.arange(100))
 
 
-@pytest.mark.parametrize('cloud, message', [
-    (np.zeros((0, 3)), 'too few usable points: 0 of 0'),
-    (np.ones((1, 3)), 'too few usable points: 1 of 1'),
-    (np.full((500, 3), np.nan), 'too few usable points: 0 of 500'),
-    (np.ones((500, 3)), 'coincide'),
-    (np.linspace(0, 1, 500)[:, None] * [1.0, 2.0, 3.0], 'collinear'),
-    (np.zeros((500, 4)), r'shape \(N, 3\)'),
-])
+@pytest.mark.parametrize(
+    'cloud, message',
+    [
+        (np.zeros((0, 3)), 'too few usable points: 0 of 0'),
+        (np.ones((1, 3)), 'too few usable points: 1 of 1'),
+        (np.full((500, 3), np.nan), 'too few usable points: 0 of 500'),
+        (np.ones((500, 3)), 'coincide'),
+        (np.linspace(0, 1, 500)[:, None] * [1.0, 2.0, 3.0], 'collinear'),
+        (np.zeros((500, 4)), r'shape \(N, 3\)'),
+    ],
+)
 def test_prepare_cloud_rejects_unusable_clouds(cloud, message):
     with pytest.raises(InputError, match=message):
         prepare_cloud(cloud)

@@ -51,9 +51,11 @@ from ropnet_ros.pointcloud2 import cloud_to_structured, to_ros_msg
 from ropnet_ros.register_node import RegisterNode, main
 
 TIMEOUT_S = 10.0
-STEPS = [make_transform((0.5, -0.3, 2.0), (0.15, 0.05, 0.0)),
-         make_transform((0.0, 0.4, -1.5), (0.12, -0.04, 0.02)),
-         make_transform((0.2, 0.0, 1.0), (0.10, 0.08, -0.01))]
+STEPS = [
+    make_transform((0.5, -0.3, 2.0), (0.15, 0.05, 0.0)),
+    make_transform((0.0, 0.4, -1.5), (0.12, -0.04, 0.02)),
+    make_transform((0.2, 0.0, 1.0), (0.10, 0.08, -0.01)),
+]
 _namespaces = itertools.count()
 
 
@@ -97,13 +99,23 @@ class Harness:
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(node)
         self.executor.add_node(self.probe)
-        self.relative: list[TransformStamped] = self.listen(node.relative_pub.topic_name,
-                                                            TransformStamped)
+        self.relative: list[TransformStamped] = self.listen(
+            node.relative_pub.topic_name, TransformStamped
+        )
         self.odometry: list[Odometry] = self.listen(node.odometry_pub.topic_name, Odometry)
         self.overlap: list[PointCloud2] = self.listen(node.overlap_pub.topic_name, PointCloud2)
         self.diagnostics: list[DiagnosticArray] = self.listen('/diagnostics', DiagnosticArray)
-        self.wait_until(lambda: all(p.get_subscription_count() > 0 for p in (
-            node.relative_pub, node.odometry_pub, node.overlap_pub, node.diagnostics_pub)))
+        self.wait_until(
+            lambda: all(
+                p.get_subscription_count() > 0
+                for p in (
+                    node.relative_pub,
+                    node.odometry_pub,
+                    node.overlap_pub,
+                    node.diagnostics_pub,
+                )
+            )
+        )
 
     def listen(self, topic: str, msg_type: type) -> list[Any]:
         received: list[Any] = []
@@ -131,13 +143,18 @@ class Harness:
 def make_harness(context: Context) -> Iterator[Callable[..., Harness]]:
     harnesses: list[Harness] = []
 
-    def make(registrar: Any = None, parameters: dict[str, Any] | None = None,
-             **kwargs: Any) -> Harness:
+    def make(
+        registrar: Any = None, parameters: dict[str, Any] | None = None, **kwargs: Any
+    ) -> Harness:
         overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
         kwargs.setdefault('tf_broadcaster', RecordingBroadcaster())
-        node = RegisterNode(IcpRegistrar() if registrar is None else registrar, context=context,
-                            namespace=f'/t{next(_namespaces)}', parameter_overrides=overrides,
-                            **kwargs)
+        node = RegisterNode(
+            IcpRegistrar() if registrar is None else registrar,
+            context=context,
+            namespace=f'/t{next(_namespaces)}',
+            parameter_overrides=overrides,
+            **kwargs,
+        )
         harnesses.append(Harness(context, node))
         return harnesses[-1]
 
@@ -147,8 +164,9 @@ def make_harness(context: Context) -> Iterator[Callable[..., Harness]]:
 
 
 def cloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str = 'lidar') -> PointCloud2:
-    arr = np.zeros(points.shape[0], dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4'),
-                                           ('intensity', 'f4')])
+    arr = np.zeros(
+        points.shape[0], dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4'), ('intensity', 'f4')]
+    )
     arr['x'], arr['y'], arr['z'] = points.T
     header = Header(frame_id=frame_id)
     header.stamp.sec, header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
@@ -189,22 +207,32 @@ def stamp_ns(msg: Any) -> int:
 
 
 def invalid() -> Registration:
-    return Registration(T_target_source=make_transform((0, 0, 40), (3, 0, 0)),
-                        overlap_score=np.zeros(4, np.float32), representative_idx=np.arange(2),
-                        fitness=0.01, inlier_rmse=1.0, valid=False, reason='fitness 0.01 < 0.3')
+    return Registration(
+        T_target_source=make_transform((0, 0, 40), (3, 0, 0)),
+        overlap_score=np.zeros(4, np.float32),
+        representative_idx=np.arange(2),
+        fitness=0.01,
+        inlier_rmse=1.0,
+        valid=False,
+        reason='fitness 0.01 < 0.3',
+    )
 
 
 def valid(T: np.ndarray) -> Registration:
-    return Registration(T_target_source=T, overlap_score=np.full(4, 0.5, np.float32),
-                        representative_idx=np.arange(2), fitness=0.8, inlier_rmse=0.01)
+    return Registration(
+        T_target_source=T,
+        overlap_score=np.full(4, 0.5, np.float32),
+        representative_idx=np.arange(2),
+        fitness=0.8,
+        inlier_rmse=0.01,
+    )
 
 
 def test_relative_transform_odometry_and_tf(make_harness: Callable[..., Harness]) -> None:
     harness = make_harness(parameters={'covariance.position_m2': 4e-4})
     frames, poses = scene_frames(4)
     stamps = [10 * 10**9 + i * 10**8 for i in range(4)]
-    statuses = [harness.node.process_cloud(cloud_msg(f, s)).status
-                for f, s in zip(frames, stamps)]
+    statuses = [harness.node.process_cloud(cloud_msg(f, s)).status for f, s in zip(frames, stamps)]
     assert statuses == [TrackStatus.FIRST] + [TrackStatus.OK] * 3
     harness.wait_until(lambda: len(harness.odometry) == 4 and len(harness.relative) == 3)
 
@@ -222,9 +250,17 @@ def test_relative_transform_odometry_and_tf(make_harness: Callable[..., Harness]
     assert last.header.frame_id == 'odom' and last.child_frame_id == 'lidar'
     twist = last.twist.twist
     np.testing.assert_allclose(
-        [twist.linear.x, twist.linear.y, twist.linear.z,
-         twist.angular.x, twist.angular.y, twist.angular.z],
-        se3_log(STEPS[2]) / 0.1, atol=0.06)
+        [
+            twist.linear.x,
+            twist.linear.y,
+            twist.linear.z,
+            twist.angular.x,
+            twist.angular.y,
+            twist.angular.z,
+        ],
+        se3_log(STEPS[2]) / 0.1,
+        atol=0.06,
+    )
     pose_cov = np.asarray(last.pose.covariance).reshape(6, 6)
     fitness = harness.node.stats.fitness
     assert pose_cov[0, 0] == pytest.approx(4e-4 / fitness)
@@ -255,14 +291,16 @@ def test_overlap_cloud_fields_and_ranges(make_harness: Callable[..., Harness]) -
     assert set(np.unique(cloud['representative'])) == {0, 1}
 
 
-def test_subscription_keeps_newest_and_counts_drops(make_harness: Callable[..., Harness]
-                                                   ) -> None:
-    harness = make_harness(SlowRegistrar(delay_s=0.3),
-                           parameters={'qos.reliability': 'reliable', 'qos.depth': 10})
+def test_subscription_keeps_newest_and_counts_drops(make_harness: Callable[..., Harness]) -> None:
+    harness = make_harness(
+        SlowRegistrar(delay_s=0.3), parameters={'qos.reliability': 'reliable', 'qos.depth': 10}
+    )
     node = harness.node
     publisher = harness.probe.create_publisher(
-        PointCloud2, node.subscription.topic_name,
-        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        PointCloud2,
+        node.subscription.topic_name,
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    )
     harness.wait_until(lambda: publisher.get_subscription_count() > 0)
     frames, _ = scene_frames(2)
     stamps = [20 * 10**9 + i * 10**7 for i in range(6)]
@@ -291,7 +329,8 @@ def test_reset_service(make_harness: Callable[..., Harness]) -> None:
     for i in range(2):
         harness.node.process_cloud(cloud_msg(points, 10**9 * (i + 1)))
     client = harness.probe.create_client(
-        Trigger, f'{harness.node.get_fully_qualified_name()}/reset')
+        Trigger, f'{harness.node.get_fully_qualified_name()}/reset'
+    )
     harness.wait_until(client.service_is_ready)
     future = client.call_async(Trigger.Request())
     harness.wait_until(future.done)
@@ -309,8 +348,7 @@ def test_reset_service(make_harness: Callable[..., Harness]) -> None:
     assert len(harness.relative) == 2  # none for the reset frame
 
 
-def test_backwards_stamp_resets_and_pose_continues(make_harness: Callable[..., Harness]
-                                                  ) -> None:
+def test_backwards_stamp_resets_and_pose_continues(make_harness: Callable[..., Harness]) -> None:
     step = make_transform((0, 0, 5), (0.5, 0, 0))
     harness = make_harness(ScriptedRegistrar([valid(step), valid(step)]))
     points = np.random.default_rng(1).normal(size=(4, 3))
@@ -328,8 +366,12 @@ def test_invalid_registration_keeps_pose(make_harness: Callable[..., Harness]) -
     harness = make_harness(ScriptedRegistrar([valid(step), invalid(), valid(step)]))
     points = np.random.default_rng(2).normal(size=(4, 3))
     results = [harness.node.process_cloud(cloud_msg(points, s * 10**9)) for s in (1, 2, 3, 4)]
-    assert [r.status for r in results] == [TrackStatus.FIRST, TrackStatus.OK,
-                                           TrackStatus.INVALID, TrackStatus.OK]
+    assert [r.status for r in results] == [
+        TrackStatus.FIRST,
+        TrackStatus.OK,
+        TrackStatus.INVALID,
+        TrackStatus.OK,
+    ]
     harness.wait_until(lambda: len(harness.odometry) == 3 and len(harness.overlap) == 3)
     assert [stamp_ns(m) for m in harness.odometry] == [10**9, 2 * 10**9, 4 * 10**9]
     np.testing.assert_allclose(pose_of(harness.odometry[-1]), step @ step, atol=1e-9)
@@ -343,8 +385,7 @@ def test_invalid_registration_keeps_pose(make_harness: Callable[..., Harness]) -
     assert values['invalid registrations'] == '1'
 
 
-def test_malformed_message_counted_nothing_published(make_harness: Callable[..., Harness]
-                                                    ) -> None:
+def test_malformed_message_counted_nothing_published(make_harness: Callable[..., Harness]) -> None:
     harness = make_harness()
     points = np.random.default_rng(3).normal(size=(30, 3))
     truncated = cloud_msg(points, 10**9)
@@ -370,16 +411,23 @@ def test_malformed_message_counted_nothing_published(make_harness: Callable[...,
     assert values['malformed messages'] == '2' and values['refused clouds'] == '1'
     assert values['points in'] == '30' and values['frames dropped'] == '0'
     assert values['refined from motion prior'] == '0'
-    for key in ('input rate (Hz)', 'latency (s)', 'points used', 'fitness', 'resets',
-                'invalid registrations'):
+    for key in (
+        'input rate (Hz)',
+        'latency (s)',
+        'points used',
+        'fitness',
+        'resets',
+        'invalid registrations',
+    ):
         assert key in values
     assert status.level == DiagnosticStatus.OK
 
 
 def test_malformed_message_through_subscription(make_harness: Callable[..., Harness]) -> None:
     harness = make_harness(parameters={'qos.reliability': 'reliable'})
-    publisher = harness.probe.create_publisher(PointCloud2, harness.node.subscription.topic_name,
-                                               10)
+    publisher = harness.probe.create_publisher(
+        PointCloud2, harness.node.subscription.topic_name, 10
+    )
     harness.wait_until(lambda: publisher.get_subscription_count() > 0)
     bad = cloud_msg(np.zeros((5, 3)), 10**9)
     bad.fields[0].datatype = 42
@@ -388,8 +436,9 @@ def test_malformed_message_through_subscription(make_harness: Callable[..., Harn
     assert harness.node.stats.processed == 0 and not harness.odometry
 
 
-def test_invalid_parameters_rejected(make_harness: Callable[..., Harness],
-                                     context: Context) -> None:
+def test_invalid_parameters_rejected(
+    make_harness: Callable[..., Harness], context: Context
+) -> None:
     harness = make_harness()
     node = harness.node
     cases = {
@@ -408,22 +457,35 @@ def test_invalid_parameters_rejected(make_harness: Callable[..., Harness],
     (result,) = node.set_parameters([Parameter('tracking.max_invalid_in_row', value=2)])
     assert result.successful
     assert node.tracker.config.max_invalid_in_row == 2
-    node.set_parameters([Parameter('odom_frame', value='map'),
-                         Parameter('base_frame', value='base_link')])
+    node.set_parameters(
+        [Parameter('odom_frame', value='map'), Parameter('base_frame', value='base_link')]
+    )
     node.process_cloud(cloud_msg(np.random.default_rng(4).normal(size=(30, 3)), 10**9))
     harness.wait_until(lambda: len(harness.odometry) == 1)
     assert harness.odometry[0].header.frame_id == 'map'
     assert harness.odometry[0].child_frame_id == 'base_link'
 
     with pytest.raises(ParameterError, match=r"qos.reliability must be one of \['best_effort'"):
-        RegisterNode(IcpRegistrar(), context=context, namespace='/bad1',
-                     parameter_overrides=[Parameter('qos.reliability', value='sometimes')])
+        RegisterNode(
+            IcpRegistrar(),
+            context=context,
+            namespace='/bad1',
+            parameter_overrides=[Parameter('qos.reliability', value='sometimes')],
+        )
     with pytest.raises(ParameterError, match='registration.min_fitness'):
-        RegisterNode(IcpRegistrar(), context=context, namespace='/bad2',
-                     parameter_overrides=[Parameter('registration.min_fitness', value=2.0)])
+        RegisterNode(
+            IcpRegistrar(),
+            context=context,
+            namespace='/bad2',
+            parameter_overrides=[Parameter('registration.min_fitness', value=2.0)],
+        )
     with pytest.raises(ParameterError, match="device must be 'cpu', 'cuda' or 'cuda:N'"):
-        RegisterNode(IcpRegistrar(), context=context, namespace='/bad3',
-                     parameter_overrides=[Parameter('device', value='tpu')])
+        RegisterNode(
+            IcpRegistrar(),
+            context=context,
+            namespace='/bad3',
+            parameter_overrides=[Parameter('device', value='tpu')],
+        )
 
 
 def test_parameter_descriptors(make_harness: Callable[..., Harness]) -> None:
@@ -462,8 +524,9 @@ def test_worker_survives_unexpected_error(make_harness: Callable[..., Harness]) 
             raise RuntimeError('boom')
 
     harness = make_harness(Broken(), parameters={'qos.reliability': 'reliable'})
-    publisher = harness.probe.create_publisher(PointCloud2, harness.node.subscription.topic_name,
-                                               10)
+    publisher = harness.probe.create_publisher(
+        PointCloud2, harness.node.subscription.topic_name, 10
+    )
     harness.wait_until(lambda: publisher.get_subscription_count() > 0)
     points = np.random.default_rng(6).normal(size=(30, 3))
     publisher.publish(cloud_msg(points, 10**9))
@@ -475,8 +538,12 @@ def test_worker_survives_unexpected_error(make_harness: Callable[..., Harness]) 
 
 
 def test_destroy_stops_worker(context: Context) -> None:
-    node = RegisterNode(IcpRegistrar(), context=context, namespace='/destroy',
-                        tf_broadcaster=RecordingBroadcaster())
+    node = RegisterNode(
+        IcpRegistrar(),
+        context=context,
+        namespace='/destroy',
+        tf_broadcaster=RecordingBroadcaster(),
+    )
     worker = node._worker
     assert worker is not None and worker.is_alive()
     node.destroy_node()
@@ -506,9 +573,19 @@ def test_yaml_matches_schema(repo_root: Any) -> None:
     loaded = parameter_dict_from_yaml_file(str(path), target_nodes=['register_node'])
     values = {name: parameter_value_to_python(p.value) for name, p in loaded.items()}
     assert values == {spec.name: spec.default for spec in PARAMETERS}
-    assert set(nested_defaults()) == {'checkpoint', 'device', 'odom_frame', 'base_frame',
-                                      'publish_tf', 'publish_overlap_cloud', 'qos',
-                                      'registration', 'tracking', 'covariance', 'diagnostics'}
+    assert set(nested_defaults()) == {
+        'checkpoint',
+        'device',
+        'odom_frame',
+        'base_frame',
+        'publish_tf',
+        'publish_overlap_cloud',
+        'qos',
+        'registration',
+        'tracking',
+        'covariance',
+        'diagnostics',
+    }
     NodeSettings.from_values(values)
 
 
@@ -518,12 +595,12 @@ def test_registrar_config_mapping() -> None:
     assert kwargs == {'voxel_size_m': 0.25, 'device': 'cuda:1', 'checkpoint': None}
 
 
-def test_normals_in_the_message_reach_the_registrar(make_harness: Callable[..., Harness]
-                                                    ) -> None:
+def test_normals_in_the_message_reach_the_registrar(make_harness: Callable[..., Harness]) -> None:
     registrar = ScriptedRegistrar([valid(np.eye(4))])
     harness = make_harness(registrar)
-    arr = np.zeros(4, dtype=[(n, 'f4') for n in ('x', 'y', 'z', 'normal_x', 'normal_y',
-                                                 'normal_z')])
+    arr = np.zeros(
+        4, dtype=[(n, 'f4') for n in ('x', 'y', 'z', 'normal_x', 'normal_y', 'normal_z')]
+    )
     arr['x'] = np.arange(4)
     arr['normal_z'] = 1.0
     for i in range(2):
@@ -539,8 +616,9 @@ def test_parameter_defaults_match_registrar_config() -> None:
     from ropnet_core.registrar import RegistrarConfig
 
     config = RegistrarConfig()
-    kwargs = registrar_config_kwargs(NodeSettings.from_values({}),
-                                     [f.name for f in dataclasses.fields(RegistrarConfig)])
+    kwargs = registrar_config_kwargs(
+        NodeSettings.from_values({}), [f.name for f in dataclasses.fields(RegistrarConfig)]
+    )
     assert set(kwargs) == set(REGISTRAR_PARAMETERS.values())
     for name, value in kwargs.items():
         expected = getattr(config, name)
@@ -552,7 +630,8 @@ def test_parameter_defaults_match_registrar_config() -> None:
 
 @pytest.mark.parametrize('compiler', [True, False])
 def test_registration_compile_compiles_before_the_first_frame(
-        context: Context, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, compiler: bool) -> None:
+    context: Context, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, compiler: bool
+) -> None:
     import torch
 
     from ropnet_core import registrar as registrar_module
@@ -565,12 +644,20 @@ def test_registration_compile_compiles_before_the_first_frame(
     warmed: list[int] = []
     # Compilation itself is tested in test_registrar; here: the node asks for it and warms up.
     monkeypatch.setattr(registrar_module, 'compile_network', lambda model, device: compiler)
-    monkeypatch.setattr(registrar_module.Registrar, 'warm_up',
-                        lambda self: warmed.append(self.config.num_points) or 0.0)
-    node = RegisterNode(context=context, namespace=f'/compile{int(compiler)}',
-                        tf_broadcaster=RecordingBroadcaster(),
-                        parameter_overrides=[Parameter('checkpoint', value=str(checkpoint)),
-                                             Parameter('registration.compile', value=True)])
+    monkeypatch.setattr(
+        registrar_module.Registrar,
+        'warm_up',
+        lambda self: warmed.append(self.config.num_points) or 0.0,
+    )
+    node = RegisterNode(
+        context=context,
+        namespace=f'/compile{int(compiler)}',
+        tf_broadcaster=RecordingBroadcaster(),
+        parameter_overrides=[
+            Parameter('checkpoint', value=str(checkpoint)),
+            Parameter('registration.compile', value=True),
+        ],
+    )
     try:
         assert node.tracker.registrar.config.compile is True
         assert node.tracker.registrar.compiled is compiler
@@ -588,19 +675,29 @@ def test_default_registrar_built_from_parameters(context: Context, tmp_path: Any
 
     torch.manual_seed(0)
     checkpoint = save_checkpoint(tmp_path / 'random.pt', ROPNet(ModelConfig()))
-    overrides = {'checkpoint': str(checkpoint), 'registration.num_points': 128,
-                 'registration.max_dense_points': 1500, 'registration.min_fitness': 0.0,
-                 'registration.voxel_size_m': 0.2}
-    node = RegisterNode(context=context, namespace='/real', tf_broadcaster=RecordingBroadcaster(),
-                        parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    overrides = {
+        'checkpoint': str(checkpoint),
+        'registration.num_points': 128,
+        'registration.max_dense_points': 1500,
+        'registration.min_fitness': 0.0,
+        'registration.voxel_size_m': 0.2,
+    }
+    node = RegisterNode(
+        context=context,
+        namespace='/real',
+        tf_broadcaster=RecordingBroadcaster(),
+        parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+    )
     harness = Harness(context, node)
     try:
         config = node.tracker.registrar.config
         assert (config.checkpoint, config.num_points, config.voxel_size_m) == (
-            str(checkpoint), 128, 0.2)
+            str(checkpoint),
+            128,
+            0.2,
+        )
         frames, _ = scene_frames(2)
-        results = [node.process_cloud(cloud_msg(f, (i + 1) * 10**8))
-                   for i, f in enumerate(frames)]
+        results = [node.process_cloud(cloud_msg(f, (i + 1) * 10**8)) for i, f in enumerate(frames)]
         assert results[0].status is TrackStatus.FIRST
         assert results[1].status is TrackStatus.OK
         harness.wait_until(lambda: len(harness.overlap) == 1)

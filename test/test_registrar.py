@@ -49,8 +49,9 @@ def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np
     wall_a = np.c_[i.ravel(), np.full(i.size, 23), k.ravel()]
     j, k = np.meshgrid(np.arange(24), np.arange(1, 10), indexing='ij')
     wall_b = np.c_[np.zeros(j.size), j.ravel(), k.ravel()]
-    box = np.stack(np.meshgrid(np.arange(8, 12), np.arange(5, 9), np.arange(1, 5),
-                               indexing='ij'), -1).reshape(-1, 3)
+    box = np.stack(
+        np.meshgrid(np.arange(8, 12), np.arange(5, 9), np.arange(1, 5), indexing='ij'), -1
+    ).reshape(-1, 3)
     cells = np.unique(np.vstack([floor, wall_a, wall_b, box]), axis=0) + shift_cells
     return cells + rng.uniform(-0.2, 0.2, cells.shape)
 
@@ -58,9 +59,14 @@ def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np
 def network_output(T: np.ndarray, n: int, m: int, overlap: float = 0.75) -> ROPNetOutput:
     T_t = torch.as_tensor(T, dtype=torch.float32)[None]
     return ROPNetOutput(
-        T_target_source=T_t, transforms=[T_t], overlap_src=torch.full((1, n), overlap),
-        overlap_tgt=torch.full((1, m), overlap), overlap_logits_src=torch.zeros(1, n, 2),
-        overlap_logits_tgt=torch.zeros(1, m, 2), representative_idx=torch.arange(10)[None])
+        T_target_source=T_t,
+        transforms=[T_t],
+        overlap_src=torch.full((1, n), overlap),
+        overlap_tgt=torch.full((1, m), overlap),
+        overlap_logits_src=torch.zeros(1, n, 2),
+        overlap_logits_tgt=torch.zeros(1, m, 2),
+        representative_idx=torch.arange(10)[None],
+    )
 
 
 class FixedNetwork(nn.Module):
@@ -86,12 +92,22 @@ class IcpNetwork(nn.Module):
         estimates = []
         targets = tgt.expand(len(src), -1, -1)
         for s, t in zip(src.double().numpy(), targets.double().numpy()):
-            estimates.append(point_to_plane_icp(
-                s[:, :3], t[:, :3], t[:, 3:], np.eye(4), max_corr_dist=0.3, fitness_dist=0.05,
-                max_iters=40, rotation_tol_rad=1e-6).T_target_source)
+            estimates.append(
+                point_to_plane_icp(
+                    s[:, :3],
+                    t[:, :3],
+                    t[:, 3:],
+                    np.eye(4),
+                    max_corr_dist=0.3,
+                    fitness_dist=0.05,
+                    max_iters=40,
+                    rotation_tol_rad=1e-6,
+                ).T_target_source
+            )
         out = network_output(estimates[0], src.shape[1], tgt.shape[1])
-        return dataclasses.replace(out, T_target_source=torch.as_tensor(
-            np.stack(estimates), dtype=torch.float32))
+        return dataclasses.replace(
+            out, T_target_source=torch.as_tensor(np.stack(estimates), dtype=torch.float32)
+        )
 
 
 @pytest.fixture(scope='module')
@@ -131,9 +147,17 @@ def from_units(T: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
 
 
 def test_config_from_yaml_dict():
-    config = config_from_dict(RegistrarConfig, {
-        'voxel_size_m': 0.1, 'sampling': 'fps', 'num_iters': 1, 'max_range_m': 30,
-        'refine': False, 'checkpoint': 'weights.pt'})
+    config = config_from_dict(
+        RegistrarConfig,
+        {
+            'voxel_size_m': 0.1,
+            'sampling': 'fps',
+            'num_iters': 1,
+            'max_range_m': 30,
+            'refine': False,
+            'checkpoint': 'weights.pt',
+        },
+    )
     assert config.voxel_size_m == 0.1 and config.sampling == 'fps' and config.num_iters == 1
     assert config.max_range_m == 30.0 and config.refine is False
     assert config.checkpoint == 'weights.pt'
@@ -151,46 +175,49 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     assert native_bf16(torch.device('meta')) is False
 
 
-@pytest.mark.parametrize('data, message', [
-    ({'sampling': 'grid'}, 'sampling'),
-    ({'orient_normals': 'inward'}, 'orient_normals'),
-    ({'min_fitness': 1.5}, 'min_fitness'),
-    ({'min_condition_ratio': -0.1}, 'min_condition_ratio'),
-    ({'min_condition_ratio': 2.0}, 'min_condition_ratio'),
-    ({'min_condition_ratio': float('nan')}, 'min_condition_ratio'),
-    ({'num_points': 4}, 'num_points'),
-    ({'voxel_size_m': -1.0}, 'voxel_size_m'),
-    ({'voxel_size_m': 'big'}, 'voxel_size_m'),
-    ({'num_iters': 0}, 'num_iters'),
-    ({'device': 'toaster'}, 'device'),
-    ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
-    ({'refine': 'yes'}, 'refine'),
-    ({'compile': 1}, 'compile'),
-    ({'bf16': 'on'}, 'bf16'),
-    ({'refine_objective': 'point'}, 'refine_objective'),
-    ({'refine_step_damping': -0.01}, 'refine_step_damping'),
-    ({'refine_step_damping': float('inf')}, 'refine_step_damping'),
-    ({'refine_start_candidates': 0}, 'refine_start_candidates'),
-    ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
-    ({'refine_tight_corr_voxels': -1.0}, 'refine_tight_corr_voxels'),
-    ({'refine_drift_penalty': float('nan')}, 'refine_drift_penalty'),
-    ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
-    ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
-    ({'refine_features': 'on'}, 'refine_features'),
-    ({'refine_features_radii_voxels': [6.0, 0.0]}, 'refine_features_radii_voxels'),
-    ({'refine_features_matches': ['nearest']}, 'refine_features_matches'),
-    ({'refine_features_candidates': 0}, 'refine_features_candidates'),
-    ({'refine_features_max_points': 4}, 'refine_features_max_points'),
-    ({'refine_features_reach_deg': -1.0}, 'refine_features_reach_deg'),
-    ({'network_turns': -1}, 'network_turns'),
-    ({'network_turn_candidates': 0}, 'network_turn_candidates'),
-    ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
-    ({'network_turn_margin': -0.1}, 'network_turn_margin'),
-    ({'rescue_turn_deg': -1.0}, 'rescue_turn_deg'),
-    ({'refine_fitness_tolerance': -0.01}, 'refine_fitness_tolerance'),
-    ({'refine_fitness_tolerance': 1.5}, 'refine_fitness_tolerance'),
-    ({'voxel': 0.1}, 'unknown keys'),
-])
+@pytest.mark.parametrize(
+    'data, message',
+    [
+        ({'sampling': 'grid'}, 'sampling'),
+        ({'orient_normals': 'inward'}, 'orient_normals'),
+        ({'min_fitness': 1.5}, 'min_fitness'),
+        ({'min_condition_ratio': -0.1}, 'min_condition_ratio'),
+        ({'min_condition_ratio': 2.0}, 'min_condition_ratio'),
+        ({'min_condition_ratio': float('nan')}, 'min_condition_ratio'),
+        ({'num_points': 4}, 'num_points'),
+        ({'voxel_size_m': -1.0}, 'voxel_size_m'),
+        ({'voxel_size_m': 'big'}, 'voxel_size_m'),
+        ({'num_iters': 0}, 'num_iters'),
+        ({'device': 'toaster'}, 'device'),
+        ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
+        ({'refine': 'yes'}, 'refine'),
+        ({'compile': 1}, 'compile'),
+        ({'bf16': 'on'}, 'bf16'),
+        ({'refine_objective': 'point'}, 'refine_objective'),
+        ({'refine_step_damping': -0.01}, 'refine_step_damping'),
+        ({'refine_step_damping': float('inf')}, 'refine_step_damping'),
+        ({'refine_start_candidates': 0}, 'refine_start_candidates'),
+        ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
+        ({'refine_tight_corr_voxels': -1.0}, 'refine_tight_corr_voxels'),
+        ({'refine_drift_penalty': float('nan')}, 'refine_drift_penalty'),
+        ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
+        ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
+        ({'refine_features': 'on'}, 'refine_features'),
+        ({'refine_features_radii_voxels': [6.0, 0.0]}, 'refine_features_radii_voxels'),
+        ({'refine_features_matches': ['nearest']}, 'refine_features_matches'),
+        ({'refine_features_candidates': 0}, 'refine_features_candidates'),
+        ({'refine_features_max_points': 4}, 'refine_features_max_points'),
+        ({'refine_features_reach_deg': -1.0}, 'refine_features_reach_deg'),
+        ({'network_turns': -1}, 'network_turns'),
+        ({'network_turn_candidates': 0}, 'network_turn_candidates'),
+        ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
+        ({'network_turn_margin': -0.1}, 'network_turn_margin'),
+        ({'rescue_turn_deg': -1.0}, 'rescue_turn_deg'),
+        ({'refine_fitness_tolerance': -0.01}, 'refine_fitness_tolerance'),
+        ({'refine_fitness_tolerance': 1.5}, 'refine_fitness_tolerance'),
+        ({'voxel': 0.1}, 'unknown keys'),
+    ],
+)
 def test_config_rejects_bad_values(data, message):
     with pytest.raises(InputError, match=message):
         config_from_dict(RegistrarConfig, data)
@@ -217,8 +244,9 @@ def test_rigidity_helpers():
 # Normalisation: exact round trip and invariance
 
 
-@pytest.mark.parametrize('scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.01, (3.0, -1.0, 2.0)),
-                                           (1000.0, (2e5, 1e5, -3e4))])
+@pytest.mark.parametrize(
+    'scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.01, (3.0, -1.0, 2.0)), (1000.0, (2e5, 1e5, -3e4))]
+)
 def test_network_transform_comes_back_exactly_in_metres(scan_pair, scale, offset):
     source, target, T_gt = scaled(*scan_pair, scale, np.array(offset))
     probe = Registrar(RegistrarConfig(refine=False), model=FixedNetwork(np.eye(4)))
@@ -244,18 +272,26 @@ def test_scale_does_not_change_the_network_transform(small_ropnet, sampling):
     source, target = lattice_room(0), lattice_room(1, shift_cells=(2, -1, 0))[100:]
     results = {}
     for scale in (1.0, 2.0**-3, 2.0**6):
-        config = RegistrarConfig(voxel_size_m=scale, num_points=256, sampling=sampling,
-                                 orient_normals='outward', refine=False, min_fitness=0.0)
+        config = RegistrarConfig(
+            voxel_size_m=scale,
+            num_points=256,
+            sampling=sampling,
+            orient_normals='outward',
+            refine=False,
+            min_fitness=0.0,
+        )
         registrar = Registrar(config, model=small_ropnet)
         results[scale] = registrar.register(source * scale, target * scale)
     base = results[1.0]
-    assert not np.allclose(base.T_coarse, np.eye(4), atol=1e-3)    # a real network output
+    assert not np.allclose(base.T_coarse, np.eye(4), atol=1e-3)  # a real network output
     for scale, registration in results.items():
         # Power-of-two scales are exact in floating point: the network input is identical.
-        np.testing.assert_array_equal(registration.T_target_source[:3, :3],
-                                      base.T_target_source[:3, :3])
-        np.testing.assert_array_equal(registration.T_target_source[:3, 3],
-                                      base.T_target_source[:3, 3] * scale)
+        np.testing.assert_array_equal(
+            registration.T_target_source[:3, :3], base.T_target_source[:3, :3]
+        )
+        np.testing.assert_array_equal(
+            registration.T_target_source[:3, 3], base.T_target_source[:3, 3] * scale
+        )
         np.testing.assert_array_equal(registration.overlap_score, base.overlap_score)
         np.testing.assert_array_equal(registration.representative_idx, base.representative_idx)
 
@@ -263,10 +299,18 @@ def test_scale_does_not_change_the_network_transform(small_ropnet, sampling):
 def test_scale_and_offset_do_not_change_the_network_transform(small_ropnet):
     source, target = lattice_room(2), lattice_room(3, shift_cells=(1, 2, 0))[:-150]
     results = []
-    for scale, offset in ((1.0, (0.0, 0.0, 0.0)), (0.037, (5.0, -2.0, 1.0)),
-                          (370.0, (1e5, -4e4, 2e3))):
-        config = RegistrarConfig(voxel_size_m=scale, num_points=256, orient_normals='outward',
-                                 refine=False, min_fitness=0.0)
+    for scale, offset in (
+        (1.0, (0.0, 0.0, 0.0)),
+        (0.037, (5.0, -2.0, 1.0)),
+        (370.0, (1e5, -4e4, 2e3)),
+    ):
+        config = RegistrarConfig(
+            voxel_size_m=scale,
+            num_points=256,
+            orient_normals='outward',
+            refine=False,
+            min_fitness=0.0,
+        )
         registrar = Registrar(config, model=small_ropnet)
         shift = np.array(offset)
         registration = registrar.register(source * scale + shift, target * scale + shift)
@@ -285,24 +329,27 @@ def test_scale_and_offset_do_not_change_the_network_transform(small_ropnet):
 # Recovery of known transforms
 
 
-@pytest.mark.parametrize('scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.02, (1.0, 2.0, -3.0)),
-                                           (500.0, (1e5, -2e5, 3e3))])
+@pytest.mark.parametrize(
+    'scale, offset', [(1.0, (0.0, 0.0, 0.0)), (0.02, (1.0, 2.0, -3.0)), (500.0, (1e5, -2e5, 3e3))]
+)
 def test_known_transforms_are_recovered_at_any_scale_and_offset(scan_pair, scale, offset):
     shift = np.array(offset)
     source, target, _ = scaled(*scan_pair, scale, shift)
     T_gt = scan_pair[2]
-    coarse = Registrar(RegistrarConfig(refine=False), model=IcpNetwork()).register(
-        source, target)
+    coarse = Registrar(RegistrarConfig(refine=False), model=IcpNetwork()).register(source, target)
     refined = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     # Errors in metres, around the clouds (a shifted origin would turn rotation errors into
     # translation errors).
     rot_c, trans_c = errors(from_units(coarse.T_target_source, scale, shift), T_gt)
     rot_r, trans_r = errors(from_units(refined.T_target_source, scale, shift), T_gt)
-    assert rot_c < 1.0 and trans_c < 0.05      # estimated on ~700 points per cloud
-    assert rot_r < 0.1 and trans_r < 0.01      # refined on the dense clouds
+    assert rot_c < 1.0 and trans_c < 0.05  # estimated on ~700 points per cloud
+    assert rot_r < 0.1 and trans_r < 0.01  # refined on the dense clouds
     assert rot_r < rot_c and trans_r < trans_c
-    np.testing.assert_allclose(from_units(refined.T_coarse, scale, shift),
-                               from_units(coarse.T_target_source, scale, shift), atol=1e-6)
+    np.testing.assert_allclose(
+        from_units(refined.T_coarse, scale, shift),
+        from_units(coarse.T_target_source, scale, shift),
+        atol=1e-6,
+    )
     for registration in (coarse, refined):
         assert registration.valid and registration.reason == ''
         assert registration.fitness > 0.8
@@ -319,8 +366,9 @@ def test_registration_fields_with_a_ropnet(small_ropnet, scan_pair, bf16):
     source, target, _ = scan_pair
     source = source.copy()
     source[::50] = np.nan
-    registrar = Registrar(RegistrarConfig(num_points=200, min_fitness=0.0, bf16=bf16),
-                          model=small_ropnet)
+    registrar = Registrar(
+        RegistrarConfig(num_points=200, min_fitness=0.0, bf16=bf16), model=small_ropnet
+    )
     registration = registrar.register(source, target)
     assert isinstance(registration, Registration)
     T = registration.T_target_source
@@ -345,8 +393,9 @@ def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
     eager_model = ROPNet(SMALL_MODEL).eval()
     config = RegistrarConfig(num_points=200, min_fitness=0.0, bf16=False, refine=False)
     eager = Registrar(config, model=eager_model)
-    compiled = Registrar(dataclasses.replace(config, compile=True),
-                         model=copy.deepcopy(eager_model))
+    compiled = Registrar(
+        dataclasses.replace(config, compile=True), model=copy.deepcopy(eager_model)
+    )
     if not compiled.compiled:
         pytest.skip('no C++ compiler for torch.compile on this machine')
     assert not eager.compiled
@@ -400,13 +449,16 @@ def test_prepared_clouds_are_reused_unchanged(small_ropnet, scan_pair, monkeypat
 # Invalid inputs and results
 
 
-@pytest.mark.parametrize('cloud, message', [
-    (np.zeros((0, 3)), 'too few usable points'),
-    (np.ones((1, 3)), 'too few usable points'),
-    (np.full((1000, 3), np.nan), 'too few usable points: 0 of 1000'),
-    (np.linspace(-1, 1, 1000)[:, None] * [3.0, 1.0, 0.5], 'collinear'),
-    (np.zeros((1000, 4)), r'shape \(N, 3\)'),
-])
+@pytest.mark.parametrize(
+    'cloud, message',
+    [
+        (np.zeros((0, 3)), 'too few usable points'),
+        (np.ones((1, 3)), 'too few usable points'),
+        (np.full((1000, 3), np.nan), 'too few usable points: 0 of 1000'),
+        (np.linspace(-1, 1, 1000)[:, None] * [3.0, 1.0, 0.5], 'collinear'),
+        (np.zeros((1000, 4)), r'shape \(N, 3\)'),
+    ],
+)
 def test_unusable_clouds_raise_input_errors(scan_pair, cloud, message):
     registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     with pytest.raises(InputError, match=message):
@@ -419,8 +471,9 @@ def test_unusable_clouds_raise_input_errors(scan_pair, cloud, message):
 def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
     source, target, _ = scan_pair
     # Without the feature candidate (which finds this shift, see below) nothing reaches 50 m.
-    registrar = Registrar(RegistrarConfig(refine=refine, refine_features=False),
-                          model=FixedNetwork(np.eye(4)))
+    registrar = Registrar(
+        RegistrarConfig(refine=refine, refine_features=False), model=FixedNetwork(np.eye(4))
+    )
     registration = registrar.register(source + [50.0, 0.0, 0.0], target)
     assert not registration.valid
     assert registration.reason.startswith('fitness 0.000 < min_fitness 0.3')
@@ -428,20 +481,22 @@ def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
     assert np.isfinite(registration.T_target_source).all()
 
 
-@pytest.mark.parametrize('T, overlap, message', [
-    (np.full((4, 4), np.nan), 0.5, 'non-finite or non-rigid transform'),
-    (np.diag([1.1, 1.1, 1.1, 1.0]), 0.5, 'non-finite or non-rigid transform'),
-    (np.diag([1.0, 1.0, -1.0, 1.0]), 0.5, 'non-finite or non-rigid transform'),
-    (np.eye(4), float('nan'), 'non-finite overlap scores'),
-])
+@pytest.mark.parametrize(
+    'T, overlap, message',
+    [
+        (np.full((4, 4), np.nan), 0.5, 'non-finite or non-rigid transform'),
+        (np.diag([1.1, 1.1, 1.1, 1.0]), 0.5, 'non-finite or non-rigid transform'),
+        (np.diag([1.0, 1.0, -1.0, 1.0]), 0.5, 'non-finite or non-rigid transform'),
+        (np.eye(4), float('nan'), 'non-finite overlap scores'),
+    ],
+)
 def test_broken_network_outputs_are_invalid_never_nan(scan_pair, T, overlap, message):
     source, target, _ = scan_pair
     registrar = Registrar(RegistrarConfig(), model=FixedNetwork(T, overlap))
     registration = registrar.register(source, target)
     assert not registration.valid
     assert message in registration.reason
-    for array in (registration.T_target_source, registration.T_coarse,
-                  registration.overlap_score):
+    for array in (registration.T_target_source, registration.T_coarse, registration.overlap_score):
         assert np.isfinite(array).all()
     assert not np.isnan(registration.fitness) and not np.isnan(registration.inlier_rmse)
     assert rigidity_error(registration.T_target_source) < 1e-12
@@ -465,18 +520,22 @@ DEGENERACY_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
 def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
     rng = np.random.default_rng(7)
     target, source = DEGENERATE[scene](rng), DEGENERATE[scene](rng)
-    registrar = Registrar(RegistrarConfig(refine=refine, **DEGENERACY_CONFIG),
-                          model=FixedNetwork(np.eye(4)))
+    registrar = Registrar(
+        RegistrarConfig(refine=refine, **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4))
+    )
     registration = registrar.register(source, target)
     assert registration.fitness >= 0.3
     assert not registration.valid
     assert 0.0 <= registration.condition_ratio < 0.015
     assert registration.reason.startswith('degenerate geometry: ')
     assert registration.reason.endswith(
-        f'condition ratio {registration.condition_ratio:.2g} < min_condition_ratio 0.02')
+        f'condition ratio {registration.condition_ratio:.2g} < min_condition_ratio 0.02'
+    )
     # 0 switches the check off: the same registration is then valid.
-    off = Registrar(RegistrarConfig(refine=refine, min_condition_ratio=0.0,
-                                    **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4)))
+    off = Registrar(
+        RegistrarConfig(refine=refine, min_condition_ratio=0.0, **DEGENERACY_CONFIG),
+        model=FixedNetwork(np.eye(4)),
+    )
     unchecked = off.register(source, target)
     assert unchecked.valid and unchecked.reason == ''
     assert unchecked.condition_ratio == pytest.approx(registration.condition_ratio)
@@ -490,8 +549,9 @@ def test_well_posed_room_passes_the_degeneracy_check(scan_pair, refine):
     assert registration.valid, registration.reason
     assert registration.condition_ratio > 0.06
     rng = np.random.default_rng(3)
-    box = Registrar(RegistrarConfig(refine=refine, **DEGENERACY_CONFIG),
-                    model=FixedNetwork(np.eye(4))).register(box_scene(rng), box_scene(rng))
+    box = Registrar(
+        RegistrarConfig(refine=refine, **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4))
+    ).register(box_scene(rng), box_scene(rng))
     assert box.valid, box.reason
     assert box.condition_ratio > 0.06
 
@@ -561,8 +621,9 @@ def test_initial_guess_rescues_a_broken_network_output(scan_pair):
     assert errors(registration.T_target_source, T_gt)[0] < 0.3
 
 
-@pytest.mark.parametrize('initial', [np.full((4, 4), np.nan), np.diag([2.0, 2.0, 2.0, 1.0]),
-                                     np.eye(3)])
+@pytest.mark.parametrize(
+    'initial', [np.full((4, 4), np.nan), np.diag([2.0, 2.0, 2.0, 1.0]), np.eye(3)]
+)
 def test_bad_initial_guesses_are_refused(scan_pair, initial):
     source, target, _ = scan_pair
     registrar = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
@@ -574,13 +635,17 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 # Extra ICP starts around the network's estimate
 
 
-NO_STARTS = RegistrarConfig(refine_starts=0, refine_turn_candidates=0, refine_features=False,
-                            refine_tight_corr_voxels=0.0, network_turns=0)
+NO_STARTS = RegistrarConfig(
+    refine_starts=0,
+    refine_turn_candidates=0,
+    refine_features=False,
+    refine_tight_corr_voxels=0.0,
+    network_turns=0,
+)
 """ICP from the first estimate only: neither near nor far extra starts, nor the tight-gate ICP,
 nor the network on turned copies, nor features."""
 
-STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0,
-                              network_turns=0)
+STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0, network_turns=0)
 """The near and far extra starts, without the tight-gate ICP, the network on turned copies and
 the feature candidate."""
 
@@ -604,8 +669,9 @@ def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, 
     return source, target, T_gt
 
 
-def network_at(registrar: Registrar, source: PreparedCloud, target: PreparedCloud,
-               T: np.ndarray) -> FixedNetwork:
+def network_at(
+    registrar: Registrar, source: PreparedCloud, target: PreparedCloud, T: np.ndarray
+) -> FixedNetwork:
     """A network whose estimate, brought back to metres by ``registrar``, is ``T``."""
     _, _, centre, scale = registrar.network_input(source, target)
     return FixedNetwork(to_units(T, scale, -scale * centre))
@@ -630,8 +696,7 @@ def test_extra_starts_recover_an_estimate_outside_icps_basin():
 
 def test_extra_starts_leave_a_solved_pair_exactly_as_it_was(scan_pair):
     source, target, T_gt = scan_pair
-    single = Registrar(NO_STARTS, model=IcpNetwork()).register(
-        source, target)
+    single = Registrar(NO_STARTS, model=IcpNetwork()).register(source, target)
     multi = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     assert not multi.restarted and multi.valid
     np.testing.assert_array_equal(multi.T_target_source, single.T_target_source)
@@ -645,11 +710,13 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     # The start that finds the right basin ends about 28 deg from the network's estimate: out
     # of a 15 deg reach, so no candidate is that far and the pair stays unsolved.
-    registrar = Registrar(RegistrarConfig(refine_start_reach_deg=15.0,
-                                          refine_turn_candidates=0), model=network)
+    registrar = Registrar(
+        RegistrarConfig(refine_start_reach_deg=15.0, refine_turn_candidates=0), model=network
+    )
     near = registrar.register(src, tgt)
-    candidates, _, _ = registrar._start_candidates(src, tgt, registrar._icp_subset(src),
-                                                near.T_coarse, turns=False)
+    candidates, _, _ = registrar._start_candidates(
+        src, tgt, registrar._icp_subset(src), near.T_coarse, turns=False
+    )
     assert len(candidates) and all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
 
 
@@ -662,8 +729,9 @@ def test_a_tight_gate_keeps_an_estimate_that_the_wide_gate_drags_away():
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
     wide = Registrar(NO_STARTS, model=network).register(src, tgt)
-    tight = Registrar(dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0),
-                      model=network).register(src, tgt)
+    tight = Registrar(
+        dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0), model=network
+    ).register(src, tgt)
     assert errors(wide.T_coarse, T_gt)[0] < 4.5
     assert errors(wide.T_target_source, T_gt)[0] > 10.0 and wide.candidate == 'first'
     assert errors(tight.T_target_source, T_gt)[0] < 2.0
@@ -686,12 +754,15 @@ def test_a_tight_gate_equal_to_the_wide_one_is_not_run_again(monkeypatch):
         return original(self, src, tgt, subset, T, gate)
 
     monkeypatch.setattr(Registrar, '_refine', counting)
-    same = dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=NO_STARTS.refine_max_corr_voxels)
+    same = dataclasses.replace(
+        NO_STARTS, refine_tight_corr_voxels=NO_STARTS.refine_max_corr_voxels
+    )
     repeated = Registrar(same, model=network).register(src, tgt)
     assert gates == [None] and repeated.candidate == 'first'
     gates.clear()
-    Registrar(dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0),
-              model=network).register(src, tgt)
+    Registrar(
+        dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0), model=network
+    ).register(src, tgt)
     assert gates == [None, 3.0]
 
 
@@ -705,10 +776,12 @@ def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     plain = dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0)
-    helped = Registrar(dataclasses.replace(plain, refine_drift_penalty=0.001),
-                       model=network).register(src, tgt)
-    held = Registrar(dataclasses.replace(plain, refine_drift_penalty=0.05),
-                     model=network).register(src, tgt)
+    helped = Registrar(
+        dataclasses.replace(plain, refine_drift_penalty=0.001), model=network
+    ).register(src, tgt)
+    held = Registrar(
+        dataclasses.replace(plain, refine_drift_penalty=0.05), model=network
+    ).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert helped.restarted and helped.candidate == 'near'
     assert errors(helped.T_target_source, T_gt)[0] < 1.0
@@ -727,15 +800,17 @@ def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
     ranked = np.stack([wrong, close])
     none = np.zeros((0, 4, 4))
-    monkeypatch.setattr(Registrar, '_start_candidates',
-                        lambda self, *args: (ranked, none, np.zeros(0)))
+    monkeypatch.setattr(
+        Registrar, '_start_candidates', lambda self, *args: (ranked, none, np.zeros(0))
+    )
     network = network_at(probe, src, tgt, off)
     chosen = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert chosen.restarted and chosen.valid
     assert errors(chosen.T_target_source, T_gt)[0] < 1.0
     # A candidate that explains no more of the pair than the first estimate changes nothing.
-    monkeypatch.setattr(Registrar, '_start_candidates',
-                        lambda self, *args: (ranked[:1], none, np.zeros(0)))
+    monkeypatch.setattr(
+        Registrar, '_start_candidates', lambda self, *args: (ranked[:1], none, np.zeros(0))
+    )
     kept = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert not kept.restarted
@@ -750,8 +825,9 @@ def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((0.0, 0.0, 45.0), (0.0, 0.0, 0.0)))
-    near_only = Registrar(dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0),
-                          model=network).register(src, tgt)
+    near_only = Registrar(
+        dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0), model=network
+    ).register(src, tgt)
     turned = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert errors(near_only.T_target_source, T_gt)[0] > 20.0 and not near_only.valid
     assert errors(turned.T_target_source, T_gt)[0] < 1.0
@@ -765,19 +841,26 @@ def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin(monkeypatch):
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
-    monkeypatch.setattr(Registrar, '_start_candidates',
-                        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.ones(1)))
+    monkeypatch.setattr(
+        Registrar,
+        '_start_candidates',
+        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.ones(1)),
+    )
     taken = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert taken.restarted and errors(taken.T_target_source, T_gt)[0] < 1.0
     # No gain in fitness can exceed 1: the far candidate never wins, nothing changes.
-    refused = Registrar(dataclasses.replace(STARTS_ONLY, refine_turn_margin=1.0),
-                        model=network).register(src, tgt)
+    refused = Registrar(
+        dataclasses.replace(STARTS_ONLY, refine_turn_margin=1.0), model=network
+    ).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
     # One that fitted far worse after the multi-start stage is not even refined.
-    monkeypatch.setattr(Registrar, '_start_candidates',
-                        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.zeros(1)))
+    monkeypatch.setattr(
+        Registrar,
+        '_start_candidates',
+        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.zeros(1)),
+    )
     refined: list[np.ndarray] = []
     refine = Registrar._refine
 
@@ -807,8 +890,10 @@ def test_no_far_turns_on_degenerate_geometry(scene, monkeypatch):
         return near, far, far_fitness
 
     monkeypatch.setattr(Registrar, '_start_candidates', spy)
-    Registrar(RegistrarConfig(refine_start_below_fitness=1.0, **DEGENERACY_CONFIG),
-              model=FixedNetwork(np.eye(4))).register(source, target)
+    Registrar(
+        RegistrarConfig(refine_start_below_fitness=1.0, **DEGENERACY_CONFIG),
+        model=FixedNetwork(np.eye(4)),
+    ).register(source, target)
     assert seen == [False]
 
 
@@ -825,8 +910,9 @@ def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, 
     monkeypatch.setattr(Registrar, '_start_candidates', spy)
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     assert fits.fitness >= RegistrarConfig().refine_start_below_fitness and calls == []
-    always = Registrar(RegistrarConfig(refine_start_below_fitness=1.0),
-                       model=IcpNetwork()).register(source, target)
+    always = Registrar(
+        RegistrarConfig(refine_start_below_fitness=1.0), model=IcpNetwork()
+    ).register(source, target)
     assert len(calls) == 1 and not always.restarted
 
 
@@ -863,8 +949,7 @@ def test_turned_copies_undo_their_turn_exactly(scan_pair):
     source, target, _ = scan_pair
     T_network = transform((4.0, -3.0, 2.0), (0.05, 0.02, -0.01))
     network = UndoingNetwork(T_network)
-    registrar = Registrar(RegistrarConfig(network_turns=4, network_turn_deg=30.0),
-                          model=network)
+    registrar = Registrar(RegistrarConfig(network_turns=4, network_turn_deg=30.0), model=network)
     src, tgt = registrar.prepare(source), registrar.prepare(target)
     first = registrar.register(src, tgt)
     estimates = registrar.network_turn_estimates(src, tgt)
@@ -873,14 +958,15 @@ def test_turned_copies_undo_their_turn_exactly(scan_pair):
     assert copies.shape == (4, *src0.shape[1:])
     torch.testing.assert_close(targets, tgt0, rtol=0, atol=0)
     centroid = src0[0, :, :3].double().mean(dim=0)
-    for copy in copies.double():
+    for turned_copy in copies.double():
         # Each copy is the sample turned by 30 deg about its centroid, normals with it.
-        rot, trans = weighted_kabsch(src0[:, :, :3].double(), copy[None, :, :3])
+        rot, trans = weighted_kabsch(src0[:, :, :3].double(), turned_copy[None, :, :3])
         angle = np.degrees(np.arccos(np.clip((torch.trace(rot[0]).item() - 1) / 2, -1, 1)))
         assert angle == pytest.approx(30.0, abs=1e-3)
         torch.testing.assert_close(rot[0] @ centroid + trans[0], centroid, rtol=0, atol=1e-5)
-        torch.testing.assert_close(copy[:, 3:], src0[0, :, 3:].double() @ rot[0].T,
-                                   rtol=0, atol=1e-5)
+        torch.testing.assert_close(
+            turned_copy[:, 3:], src0[0, :, 3:].double() @ rot[0].T, rtol=0, atol=1e-5
+        )
     # The network's estimate for each copy, the turn undone, is the first estimate (m).
     assert estimates.shape == (4, 4, 4)
     for estimate in estimates:
@@ -904,8 +990,9 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     assert 'rescue' not in found.timings_s  # valid after the 30 deg copies: no farther ones
     np.testing.assert_allclose(found.T_coarse, alone.T_coarse, atol=1e-12)
     # With a margin no gain can reach, the turned copies change nothing.
-    refused = Registrar(dataclasses.replace(NETWORK_TURNS_ONLY, network_turn_margin=1.0),
-                        model=IcpNetwork()).register(source, target)
+    refused = Registrar(
+        dataclasses.replace(NETWORK_TURNS_ONLY, network_turn_margin=1.0), model=IcpNetwork()
+    ).register(source, target)
     assert refused.candidate == 'first' and not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
 
@@ -928,8 +1015,9 @@ def test_farther_copies_rescue_a_pair_that_would_be_rejected():
     assert errors(rescued.T_target_source, T_gt)[0] < 1.0
     assert rescued.fitness > config.min_fitness and rescued.timings_s['rescue'] > 0.0
     # The copies are turned by rescue_turn_deg: at 30 deg they are the first copies again.
-    same = Registrar(dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=30.0),
-                     model=IcpNetwork()).register(source, target)
+    same = Registrar(
+        dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=30.0), model=IcpNetwork()
+    ).register(source, target)
     assert not same.valid and same.candidate == without.candidate
     np.testing.assert_array_equal(same.T_target_source, without.T_target_source)
     # A rescue that would leave the pair rejected changes nothing: here no pose reaches 0.9.
@@ -958,8 +1046,9 @@ def far_off_sofa():
 
 def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
     src, tgt, T_gt, network = far_off_sofa
-    starts = Registrar(dataclasses.replace(NO_TURNS, refine_features=False),
-                       model=network).register(src, tgt)
+    starts = Registrar(
+        dataclasses.replace(NO_TURNS, refine_features=False), model=network
+    ).register(src, tgt)
     found = Registrar(NO_TURNS, model=network).register(src, tgt)
     assert errors(starts.T_coarse, T_gt)[0] == pytest.approx(60.0, abs=1e-3)
     assert errors(starts.T_target_source, T_gt)[0] > 20.0 and not starts.valid
@@ -972,13 +1061,16 @@ def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
 
 def test_the_feature_candidate_must_win_by_its_margin_within_its_reach(far_off_sofa):
     src, tgt, _, network = far_off_sofa
-    for refused in (dataclasses.replace(NO_TURNS, refine_start_margin=1.0, refine_turn_margin=1.0),
-                    dataclasses.replace(NO_TURNS, refine_features_reach_deg=45.0)):
+    for refused in (
+        dataclasses.replace(NO_TURNS, refine_start_margin=1.0, refine_turn_margin=1.0),
+        dataclasses.replace(NO_TURNS, refine_features_reach_deg=45.0),
+    ):
         kept = Registrar(refused, model=network).register(src, tgt)
         assert kept.candidate != 'features'
         # A refused candidate leaves the estimate as if it had never been computed.
-        alone = Registrar(dataclasses.replace(refused, refine_features=False),
-                          model=network).register(src, tgt)
+        alone = Registrar(
+            dataclasses.replace(refused, refine_features=False), model=network
+        ).register(src, tgt)
         np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
 
 
@@ -1001,21 +1093,24 @@ def test_features_are_computed_once_per_prepared_cloud(far_off_sofa, monkeypatch
     np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
 
 
-@pytest.mark.parametrize('method, stage', [('feature_candidates', 'features'),
-                                           ('network_turn_estimates', 'network_turns')])
-def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, monkeypatch, method,
-                                                           stage):
+@pytest.mark.parametrize(
+    'method, stage',
+    [('feature_candidates', 'features'), ('network_turn_estimates', 'network_turns')],
+)
+def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, monkeypatch, method, stage):
     source, target, _ = scan_pair
-    monkeypatch.setattr(Registrar, method,
-                        lambda self, *args: pytest.fail(f'{method} ran for a fitting pair'))
+    monkeypatch.setattr(
+        Registrar, method, lambda self, *args: pytest.fail(f'{method} ran for a fitting pair')
+    )
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     assert fits.valid and fits.candidate == 'first' and stage not in fits.timings_s
 
 
 def test_features_of_a_large_frame_use_a_bounded_subset(scan_pair):
     source, _, _ = scan_pair
-    registrar = Registrar(RegistrarConfig(refine_features_max_points=500),
-                          model=FixedNetwork(np.eye(4)))
+    registrar = Registrar(
+        RegistrarConfig(refine_features_max_points=500), model=FixedNetwork(np.eye(4))
+    )
     prepared = registrar.prepare(source)
     assert prepared.num_dense > 500
     points, features, valid = registrar.features(prepared, 6 * prepared.voxel_size_m)

@@ -35,8 +35,7 @@ TYPES = rosbags_message_types(TYPESTORE)
 class OracleRegistrar:
     """Knows every frame's true pose: returns the exact relative motion (tests the plumbing)."""
 
-    def __init__(self, frames: list[SimulatedFrame], invalid_frames: tuple[int, ...] = ()
-                 ) -> None:
+    def __init__(self, frames: list[SimulatedFrame], invalid_frames: tuple[int, ...] = ()) -> None:
         self.poses = {f.points.tobytes(): f.T_world_sensor for f in frames}
         self.invalid = {f.points.tobytes() for f in frames if f.index in invalid_frames}
         self.prepared = 0
@@ -46,16 +45,21 @@ class OracleRegistrar:
         self.prepared += 1
         return np.asarray(cloud), self.poses[key], key in self.invalid
 
-    def register(self, source: tuple, target: tuple,
-                 initial: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: tuple, target: tuple, initial: np.ndarray | None = None
+    ) -> Registration:
         points, T_world_source, invalid = source
         T_world_target = target[1]
         count = len(points)
         return Registration(
             T_target_source=np.linalg.inv(T_world_target) @ T_world_source,
             overlap_score=np.linspace(0, 1, count, dtype=np.float32),
-            representative_idx=np.arange(min(count, 5)), fitness=0.1 if invalid else 0.9,
-            inlier_rmse=0.001, valid=not invalid, reason='scripted failure' if invalid else '')
+            representative_idx=np.arange(min(count, 5)),
+            fitness=0.1 if invalid else 0.9,
+            inlier_rmse=0.001,
+            valid=not invalid,
+            reason='scripted failure' if invalid else '',
+        )
 
 
 @pytest.fixture(scope='module')
@@ -76,39 +80,55 @@ def _read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
     return messages
 
 
-def _write_bag(path: Path, frames: list[SimulatedFrame], topics: tuple[str, ...] = ('/points',),
-               tf_truth: bool = False, storage: str = 'sqlite3') -> Path:
+def _write_bag(
+    path: Path,
+    frames: list[SimulatedFrame],
+    topics: tuple[str, ...] = ('/points',),
+    tf_truth: bool = False,
+    storage: str = 'sqlite3',
+) -> Path:
     from rosbags.rosbag2 import StoragePlugin
 
     from ropnet_ros.pointcloud2 import to_ros_msg
 
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as writer:
-        clouds = [writer.add_connection(t, 'sensor_msgs/msg/PointCloud2', typestore=TYPESTORE)
-                  for t in topics]
+        clouds = [
+            writer.add_connection(t, 'sensor_msgs/msg/PointCloud2', typestore=TYPESTORE)
+            for t in topics
+        ]
         tf = writer.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=TYPESTORE)
         for frame in frames:
             stamp = TYPES.Time(sec=frame.stamp_ns // 10**9, nanosec=frame.stamp_ns % 10**9)
             cloud = np.zeros(len(frame.points), dtype=[(n, np.float32) for n in 'xyz'])
             cloud['x'], cloud['y'], cloud['z'] = frame.points.T
-            msg = to_ros_msg(cloud, make_header(TYPES, stamp, 'lidar'), TYPES.PointCloud2,
-                             TYPES.PointField)
+            msg = to_ros_msg(
+                cloud, make_header(TYPES, stamp, 'lidar'), TYPES.PointCloud2, TYPES.PointField
+            )
             for connection in clouds:
-                writer.write(connection, frame.stamp_ns,
-                             TYPESTORE.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2'))
+                writer.write(
+                    connection,
+                    frame.stamp_ns,
+                    TYPESTORE.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2'),
+                )
             if tf_truth:
-                transforms = [make_transform_stamped(frame.T_world_sensor,
-                                                     make_header(TYPES, stamp, 'map'), 'lidar',
-                                                     TYPES),
-                              make_transform_stamped(np.eye(4), make_header(TYPES, stamp, 'map'),
-                                                     'other', TYPES)]
+                transforms = [
+                    make_transform_stamped(
+                        frame.T_world_sensor, make_header(TYPES, stamp, 'map'), 'lidar', TYPES
+                    ),
+                    make_transform_stamped(
+                        np.eye(4), make_header(TYPES, stamp, 'map'), 'other', TYPES
+                    ),
+                ]
                 message = TYPESTORE.types['tf2_msgs/msg/TFMessage'](transforms=transforms)
-                writer.write(tf, frame.stamp_ns,
-                             TYPESTORE.serialize_cdr(message, 'tf2_msgs/msg/TFMessage'))
+                writer.write(
+                    tf, frame.stamp_ns, TYPESTORE.serialize_cdr(message, 'tf2_msgs/msg/TFMessage')
+                )
     return path
 
 
 # Library ----------------------------------------------------------------------------------------
+
 
 def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_path):
     run, frames = simulated
@@ -117,7 +137,11 @@ def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_pat
     out = tmp_path / 'out'
     assert summary.topic == '/points' and summary.storage == 'sqlite3'
     assert (summary.messages, summary.frames, summary.registered, summary.invalid) == (
-        NUM_FRAMES, NUM_FRAMES, NUM_FRAMES - 1, 0)
+        NUM_FRAMES,
+        NUM_FRAMES,
+        NUM_FRAMES - 1,
+        0,
+    )
     # Offline never drops frames; each frame is prepared once.
     assert registrar.prepared == NUM_FRAMES
     truth = summary.ground_truth
@@ -127,8 +151,12 @@ def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_pat
 
     stamps = [f.stamp_ns for f in frames]
     bag = _read_bag(out / 'bag')
-    assert set(bag) == {'/register_node/relative_transform', '/register_node/odometry', '/tf',
-                        '/register_node/overlap_cloud'}
+    assert set(bag) == {
+        '/register_node/relative_transform',
+        '/register_node/odometry',
+        '/tf',
+        '/register_node/overlap_cloud',
+    }
     assert [t for t, _ in bag['/register_node/odometry']] == stamps
     assert [stamp_to_ns(m.header.stamp) for _, m in bag['/register_node/odometry']] == stamps
     assert [t for t, _ in bag['/register_node/relative_transform']] == stamps[1:]
@@ -141,14 +169,14 @@ def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_pat
     relative = bag['/register_node/relative_transform'][0][1]
     step = np.linalg.inv(frames[0].T_world_sensor) @ frames[1].T_world_sensor
     translation = relative.transform.translation
-    np.testing.assert_allclose([translation.x, translation.y, translation.z], step[:3, 3],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        [translation.x, translation.y, translation.z], step[:3, 3], atol=1e-9
+    )
     tf = bag['/tf'][0][1].transforms[0]
     assert (tf.header.frame_id, tf.child_frame_id) == ('odom', 'sensor')
     overlap = bag['/register_node/overlap_cloud'][0][1]
     assert [f.name for f in overlap.fields][:4] == ['x', 'y', 'z', 'overlap']
-    np.testing.assert_array_equal(cloud_to_xyz(overlap, dtype=np.float32).points,
-                                  frames[1].points)
+    np.testing.assert_array_equal(cloud_to_xyz(overlap, dtype=np.float32).points, frames[1].points)
 
     trajectory = read_tum(out / 'trajectory.tum')
     np.testing.assert_array_equal(trajectory.stamps_ns, stamps)
@@ -166,8 +194,9 @@ def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_pat
 
 def test_invalid_registrations_keep_the_pose_and_publish_no_odometry(simulated, tmp_path):
     run, frames = simulated
-    summary = replay(run / 'bag', tmp_path / 'out',
-                     registrar=OracleRegistrar(frames, invalid_frames=(2, 3)))
+    summary = replay(
+        run / 'bag', tmp_path / 'out', registrar=OracleRegistrar(frames, invalid_frames=(2, 3))
+    )
     assert (summary.frames, summary.registered, summary.invalid) == (NUM_FRAMES, 3, 2)
     bag = _read_bag(tmp_path / 'out' / 'bag')
     assert len(bag['/register_node/odometry']) == NUM_FRAMES - 2
@@ -182,8 +211,11 @@ def test_invalid_registrations_keep_the_pose_and_publish_no_odometry(simulated, 
 def test_icp_replay_of_a_street_tracks_the_motion(tmp_path):
     scenario = street_scenario(1, 0.5, SpinningLidar(num_beams=16, num_azimuths=360))
     write_simulation(tmp_path / 'run', num_frames=5, seed=1, scenario=scenario, storage='mcap')
-    summary = replay(tmp_path / 'run' / 'bag', tmp_path / 'out',
-                     registrar=IcpRegistrar(max_distance_m=1.0, iterations=40))
+    summary = replay(
+        tmp_path / 'run' / 'bag',
+        tmp_path / 'out',
+        registrar=IcpRegistrar(max_distance_m=1.0, iterations=40),
+    )
     assert summary.storage == 'mcap' and summary.registered == 4
     assert next((tmp_path / 'out' / 'bag').glob('*.mcap')).stat().st_size > 0
     truth = summary.ground_truth
@@ -196,11 +228,18 @@ def test_icp_replay_of_a_street_tracks_the_motion(tmp_path):
 def test_parameters_file_changes_frames_and_topics(simulated, tmp_path):
     run, frames = simulated
     params = tmp_path / 'params.yaml'
-    params.write_text('/**:\n  ros__parameters:\n    odom_frame: map\n    base_frame: base\n'
-                      '    publish_tf: false\n    publish_overlap_cloud: false\n'
-                      '    tracking:\n      max_invalid_in_row: 2\n')
-    summary = replay(run / 'bag', tmp_path / 'out', registrar=OracleRegistrar(frames),
-                     parameters=params, storage='mcap')
+    params.write_text(
+        '/**:\n  ros__parameters:\n    odom_frame: map\n    base_frame: base\n'
+        '    publish_tf: false\n    publish_overlap_cloud: false\n'
+        '    tracking:\n      max_invalid_in_row: 2\n'
+    )
+    summary = replay(
+        run / 'bag',
+        tmp_path / 'out',
+        registrar=OracleRegistrar(frames),
+        parameters=params,
+        storage='mcap',
+    )
     assert summary.parameters['odom_frame'] == 'map'
     assert summary.parameters['tracking.max_invalid_in_row'] == 2
     bag = _read_bag(tmp_path / 'out' / 'bag')
@@ -228,23 +267,38 @@ def test_load_parameters_accepts_node_files_and_mappings(tmp_path):
 
 def test_ground_truth_from_a_tum_file_or_a_tf_topic(simulated, tmp_path):
     run, frames = simulated
-    summary = replay(run / 'bag', tmp_path / 'a', registrar=OracleRegistrar(frames),
-                     ground_truth=run / 'ground_truth.tum')
+    summary = replay(
+        run / 'bag',
+        tmp_path / 'a',
+        registrar=OracleRegistrar(frames),
+        ground_truth=run / 'ground_truth.tum',
+    )
     assert summary.ground_truth['source'].startswith('file ')
     assert summary.ground_truth['ate_m']['rmse'] < 1e-6
 
     bag = _write_bag(tmp_path / 'tf_bag', frames, tf_truth=True)
-    summary = replay(bag, tmp_path / 'b', registrar=OracleRegistrar(frames),
-                     ground_truth_topic='/tf')
+    summary = replay(
+        bag, tmp_path / 'b', registrar=OracleRegistrar(frames), ground_truth_topic='/tf'
+    )
     assert summary.ground_truth['source'] == 'topic /tf'
     assert summary.ground_truth['matched_frames'] == NUM_FRAMES
     assert summary.ground_truth['rpe_rotation_deg']['max'] < 1e-4
     with pytest.raises(InputError, match='holds no pose of frame'):
-        replay(bag, tmp_path / 'c', registrar=OracleRegistrar(frames),
-               ground_truth_topic='/tf', ground_truth_frame='missing')
+        replay(
+            bag,
+            tmp_path / 'c',
+            registrar=OracleRegistrar(frames),
+            ground_truth_topic='/tf',
+            ground_truth_frame='missing',
+        )
     with pytest.raises(InputError, match='not both'):
-        replay(bag, tmp_path / 'c', registrar=OracleRegistrar(frames),
-               ground_truth=run / 'ground_truth.tum', ground_truth_topic='/tf')
+        replay(
+            bag,
+            tmp_path / 'c',
+            registrar=OracleRegistrar(frames),
+            ground_truth=run / 'ground_truth.tum',
+            ground_truth_topic='/tf',
+        )
     # Without ground truth there is no accuracy, but still a trajectory plot.
     summary = replay(bag, tmp_path / 'd', registrar=OracleRegistrar(frames))
     assert summary.ground_truth is None
@@ -263,8 +317,11 @@ def test_topic_choice_and_clear_errors(simulated, tmp_path):
     summary = replay(bag, tmp_path / 'out', registrar=OracleRegistrar(frames), topic='/rear')
     assert summary.frames == 3
     empty = _write_bag(tmp_path / 'empty', frames[:2], topics=())
-    with pytest.raises(InputError, match=r'no sensor_msgs/msg/PointCloud2 topic; topics: '
-                                         r"\['/tf \(tf2_msgs/msg/TFMessage\)'\]"):
+    with pytest.raises(
+        InputError,
+        match=r'no sensor_msgs/msg/PointCloud2 topic; topics: '
+        r"\['/tf \(tf2_msgs/msg/TFMessage\)'\]",
+    ):
         replay(empty, tmp_path / 'out2', registrar=OracleRegistrar(frames))
     with pytest.raises(DatasetError, match='does not exist'):
         replay(tmp_path / 'missing', tmp_path / 'out3', registrar=OracleRegistrar(frames))
@@ -273,7 +330,8 @@ def test_topic_choice_and_clear_errors(simulated, tmp_path):
 
 
 def test_existing_output_is_refused_unless_overwrite_and_the_input_is_never_replaced(
-        simulated, tmp_path):
+    simulated, tmp_path
+):
     run, frames = simulated
     out = tmp_path / 'out'
     replay(run / 'bag', out, registrar=OracleRegistrar(frames))
@@ -294,8 +352,7 @@ def test_malformed_messages_are_skipped_and_counted(simulated, tmp_path):
     with sqlite3.connect(database) as connection:
         connection.execute('UPDATE messages SET data = ? WHERE id = 3', (b'\x00\x01\x00\x00bad',))
     summary = replay(bag, tmp_path / 'out', registrar=OracleRegistrar(frames))
-    assert (summary.messages, summary.malformed, summary.frames) == (NUM_FRAMES, 1,
-                                                                     NUM_FRAMES - 1)
+    assert (summary.messages, summary.malformed, summary.frames) == (NUM_FRAMES, 1, NUM_FRAMES - 1)
 
 
 def test_truncated_bag_gives_a_clear_error_and_writes_nothing(simulated, tmp_path, capsys):
@@ -322,8 +379,12 @@ def test_damage_half_way_keeps_what_was_written_valid(simulated, tmp_path, monke
 
     monkeypatch.setattr(Reader, 'messages', failing)
     with pytest.raises(DatasetError, match='damaged.*the 3 frames read before were written'):
-        replay(run / 'bag', tmp_path / 'out', registrar=OracleRegistrar(frames),
-               ground_truth=run / 'ground_truth.tum')
+        replay(
+            run / 'bag',
+            tmp_path / 'out',
+            registrar=OracleRegistrar(frames),
+            ground_truth=run / 'ground_truth.tum',
+        )
     monkeypatch.undo()
     bag = _read_bag(tmp_path / 'out' / 'bag')
     assert len(bag['/register_node/odometry']) == 3
@@ -342,8 +403,9 @@ def test_ctrl_c_stops_early_with_complete_outputs(simulated, tmp_path, monkeypat
                 raise KeyboardInterrupt
             return super().prepare(cloud)
 
-    monkeypatch.setattr(replay_module, 'default_registrar',
-                        lambda settings: InterruptedRegistrar(frames))
+    monkeypatch.setattr(
+        replay_module, 'default_registrar', lambda settings: InterruptedRegistrar(frames)
+    )
     assert main([str(run / 'bag'), '--output', str(tmp_path / 'out'), '--no-progress']) == 130
     assert '4 frames' in capsys.readouterr().out
     summary = json.loads((tmp_path / 'out' / 'summary.json').read_text())
@@ -354,13 +416,25 @@ def test_ctrl_c_stops_early_with_complete_outputs(simulated, tmp_path, monkeypat
 
 # CLI ------------------------------------------------------------------------------------------
 
+
 def test_cli_replays_with_progress_and_reports(simulated, tmp_path, monkeypatch, capsys):
     run, frames = simulated
-    monkeypatch.setattr(replay_module, 'default_registrar',
-                        lambda settings: OracleRegistrar(frames))
+    monkeypatch.setattr(
+        replay_module, 'default_registrar', lambda settings: OracleRegistrar(frames)
+    )
     out = tmp_path / 'out'
-    assert main([str(run / 'bag'), '--output', str(out),
-                 '--ground-truth', str(run / 'ground_truth.tum')]) == 0
+    assert (
+        main(
+            [
+                str(run / 'bag'),
+                '--output',
+                str(out),
+                '--ground-truth',
+                str(run / 'ground_truth.tum'),
+            ]
+        )
+        == 0
+    )
     captured = capsys.readouterr()
     assert f'{NUM_FRAMES} frames ({NUM_FRAMES - 1} registered' in captured.out
     assert 'ATE rmse' in captured.out
@@ -369,6 +443,17 @@ def test_cli_replays_with_progress_and_reports(simulated, tmp_path, monkeypatch,
     assert 'exists; pass --overwrite' in capsys.readouterr().err
     bad_params = tmp_path / 'params.yaml'
     bad_params.write_text('register_node:\n  ros__parameters:\n    publish_tf: 3\n')
-    assert main([str(run / 'bag'), '--output', str(tmp_path / 'o2'), '--params',
-                 str(bad_params), '--no-progress']) == 1
+    assert (
+        main(
+            [
+                str(run / 'bag'),
+                '--output',
+                str(tmp_path / 'o2'),
+                '--params',
+                str(bad_params),
+                '--no-progress',
+            ]
+        )
+        == 1
+    )
     assert 'publish_tf must be a bool' in capsys.readouterr().err

@@ -60,12 +60,17 @@ def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 # Ray casting ----------------------------------------------------------------------------------
 
+
 def test_each_primitive_gives_the_analytic_distance():
-    scene = Scene([Box(center=(5, 0, 0), half_extents=(1, 1, 1)),
-                   Sphere(center=(0, 5, 0), radius=1.5),
-                   Cylinder(base=(0, 0, 4), axis=(0, 0, 1), radius=1, height=2),
-                   Cylinder(base=(-6, -1, 0), axis=(0, 1, 0), radius=0.5, height=2),
-                   Plane(point=(0, 0, -3), normal=(0, 0, 1))])
+    scene = Scene(
+        [
+            Box(center=(5, 0, 0), half_extents=(1, 1, 1)),
+            Sphere(center=(0, 5, 0), radius=1.5),
+            Cylinder(base=(0, 0, 4), axis=(0, 0, 1), radius=1, height=2),
+            Cylinder(base=(-6, -1, 0), axis=(0, 1, 0), radius=0.5, height=2),
+            Plane(point=(0, 0, -3), normal=(0, 0, 1)),
+        ]
+    )
     directions = _unit([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, -1], [-1, 0, 0], [0, -1, 0]])
     ranges = cast_rays(scene, np.zeros(3), directions)
     # box face, sphere front, cylinder bottom cap, plane, lying cylinder side, nothing
@@ -80,24 +85,28 @@ def test_cylinder_side_and_oblique_box_hits():
     assert ranges[0] == pytest.approx(2.0)
     assert ranges[1] == pytest.approx(math.hypot(2.0, 1.0))
     assert ranges[2] == pytest.approx(math.hypot(2.0, 0.4))
-    rotated = Scene([Box(center=(5, 0, 0), half_extents=(1, 1, 1),
-                         rotation=_rotation_z(math.pi / 4))])
+    rotated = Scene(
+        [Box(center=(5, 0, 0), half_extents=(1, 1, 1), rotation=_rotation_z(math.pi / 4))]
+    )
     # A box turned 45 deg shows its edge: nearest point at 5 - sqrt(2).
     assert cast_rays(rotated, np.zeros(3), _unit([[1, 0, 0]]))[0] == pytest.approx(
-        5 - math.sqrt(2))
+        5 - math.sqrt(2)
+    )
 
 
 def test_nearest_hit_wins_so_objects_occlude():
-    scene = Scene([Box(center=(10, 0, 0), half_extents=(1, 5, 5)),
-                   Sphere(center=(5, 0, 0), radius=1)])
+    scene = Scene(
+        [Box(center=(10, 0, 0), half_extents=(1, 5, 5)), Sphere(center=(5, 0, 0), radius=1)]
+    )
     ranges = cast_rays(scene, np.zeros(3), _unit([[1, 0, 0], [1, 0.5, 0]]))
     assert ranges[0] == pytest.approx(4.0)
     assert ranges[1] == pytest.approx(9 * math.hypot(1, 0.5))
 
 
 def test_rays_starting_inside_see_the_exit_and_culling_keeps_near_hits():
-    scene = Scene([Sphere(center=(0, 0, 0), radius=2), Box(center=(100, 0, 0),
-                                                          half_extents=(1, 1, 1))])
+    scene = Scene(
+        [Sphere(center=(0, 0, 0), radius=2), Box(center=(100, 0, 0), half_extents=(1, 1, 1))]
+    )
     assert cast_rays(scene, np.zeros(3), _unit([[0, 1, 0]]))[0] == pytest.approx(2.0)
     far = cast_rays(scene, np.array([3.0, 0, 0]), _unit([[1, 0, 0]]), max_range_m=50.0)
     assert far[0] == np.inf
@@ -120,6 +129,7 @@ def test_bad_input_is_refused():
 
 # Sensors and scans ----------------------------------------------------------------------------
 
+
 def test_sensor_ray_patterns():
     camera = DepthCamera(width=8, height=6, fov_x_deg=90.0)
     rays = camera.ray_directions()
@@ -128,9 +138,11 @@ def test_sensor_ray_patterns():
     assert np.all(rays[:, 2] > 0)
     # Pixel centres: the outermost columns sit half a pixel inside the 45 deg half-angle.
     assert np.degrees(np.arctan2(rays[:, 0], rays[:, 2])).max() == pytest.approx(
-        np.degrees(np.arctan(7 / 8)))
-    lidar = SpinningLidar(num_beams=4, num_azimuths=10, min_elevation_deg=-10,
-                          max_elevation_deg=20)
+        np.degrees(np.arctan(7 / 8))
+    )
+    lidar = SpinningLidar(
+        num_beams=4, num_azimuths=10, min_elevation_deg=-10, max_elevation_deg=20
+    )
     rays = lidar.ray_directions()
     assert rays.shape == (40, 3)
     elevations = np.degrees(np.arcsin(rays[:, 2]))
@@ -164,8 +176,9 @@ def test_noise_free_scan_points_lie_on_the_surface_in_range():
 @pytest.mark.parametrize('name', ['turntable', 'street'])
 def test_scans_are_finite_in_range_and_noisy_around_the_surface(name):
     sensor = SMALL_CAMERA if name == 'turntable' else SMALL_LIDAR
-    scenario = (turntable_scenario(0, sensor) if name == 'turntable'
-                else street_scenario(0, 1.0, sensor))
+    scenario = (
+        turntable_scenario(0, sensor) if name == 'turntable' else street_scenario(0, 1.0, sensor)
+    )
     pose = scenario.pose_at(0.0)
     clean = scan(scenario.scene, sensor, pose, np.random.default_rng(1), noise=False)
     noisy = scan(scenario.scene, sensor, pose, np.random.default_rng(1))
@@ -179,6 +192,7 @@ def test_scans_are_finite_in_range_and_noisy_around_the_surface(name):
 
 
 # Sequences ------------------------------------------------------------------------------------
+
 
 def test_frames_are_deterministic_by_seed_and_stamped_at_the_rate():
     scenario = turntable_scenario(0, SMALL_CAMERA)
@@ -201,8 +215,11 @@ def test_frames_are_deterministic_by_seed_and_stamped_at_the_rate():
 @pytest.mark.parametrize(('name', 'perturbation_m'), [('turntable', 0.01), ('street', 0.1)])
 def test_points_seen_in_two_frames_map_through_the_ground_truth(name, perturbation_m):
     """A point of frame k, moved to the world by the GT pose, is seen again from frame 0."""
-    scenario = (turntable_scenario(0, SMALL_CAMERA) if name == 'turntable'
-                else street_scenario(0, 1.0, SMALL_LIDAR))
+    scenario = (
+        turntable_scenario(0, SMALL_CAMERA)
+        if name == 'turntable'
+        else street_scenario(0, 1.0, SMALL_LIDAR)
+    )
     frames = list(simulate_frames(scenario, 4, noise=False))
     origin = frames[0].T_world_sensor[:3, 3]
 
@@ -238,19 +255,23 @@ def test_consecutive_frames_overlap_partially_with_small_chamfer_distance():
 
 # Bags and the CLI -----------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
 def test_bag_holds_the_frames_and_the_ground_truth(tmp_path, storage):
     scenario = street_scenario(2, 0.3, SMALL_LIDAR)
-    result = write_simulation(tmp_path / 'run', num_frames=4, seed=2, storage=storage,
-                              scenario=scenario)
+    result = write_simulation(
+        tmp_path / 'run', num_frames=4, seed=2, storage=storage, scenario=scenario
+    )
     frames = list(simulate_frames(scenario, 4, seed=2))
     assert result.num_frames == 4 and not result.interrupted
     assert result.num_points == sum(len(f.points) for f in frames)
     typestore = get_typestore(Stores.ROS2_JAZZY)
     with Reader(result.bag_path) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        assert topics == {POINTS_TOPIC: 'sensor_msgs/msg/PointCloud2',
-                          GROUND_TRUTH_TOPIC: 'nav_msgs/msg/Odometry'}
+        assert topics == {
+            POINTS_TOPIC: 'sensor_msgs/msg/PointCloud2',
+            GROUND_TRUTH_TOPIC: 'nav_msgs/msg/Odometry',
+        }
         assert reader.message_count == 8
         clouds, truths = [], []
         for connection, timestamp, data in reader.messages():
@@ -262,22 +283,31 @@ def test_bag_holds_the_frames_and_the_ground_truth(tmp_path, storage):
         assert stamp_to_ns(cloud.header.stamp) == frame.stamp_ns
         np.testing.assert_array_equal(cloud_to_xyz(cloud, dtype=np.float32).points, frame.points)
         position = truth.pose.pose.position
-        np.testing.assert_allclose([position.x, position.y, position.z],
-                                   frame.T_world_sensor[:3, 3])
+        np.testing.assert_allclose(
+            [position.x, position.y, position.z], frame.T_world_sensor[:3, 3]
+        )
     # The street moves at 3 m/s forward: the body twist says so.
     assert truths[2].twist.twist.linear.x == pytest.approx(3.0, rel=0.05)
     tum = read_tum(result.tum_path)
     np.testing.assert_array_equal(tum.stamps_ns, [f.stamp_ns for f in frames])
-    np.testing.assert_allclose(tum.poses, np.stack([f.T_world_sensor for f in frames]),
-                               atol=1e-8)
+    np.testing.assert_allclose(tum.poses, np.stack([f.T_world_sensor for f in frames]), atol=1e-8)
     info = json.loads(result.info_path.read_text())
     assert info['scene'] == 'street' and info['frames'] == 4 and info['storage'] == storage
 
 
 def test_cli_writes_and_refuses_an_existing_output_unless_overwrite(tmp_path, capsys):
     output = tmp_path / 'sim'
-    args = ['--scene', 'turntable', '--frames', '3', '--output', str(output), '--seed', '1',
-            '--no-progress']
+    args = [
+        '--scene',
+        'turntable',
+        '--frames',
+        '3',
+        '--output',
+        str(output),
+        '--seed',
+        '1',
+        '--no-progress',
+    ]
     assert main(args) == 0
     first = (output / 'ground_truth.tum').read_text()
     assert len(read_tum(output / 'ground_truth.tum')) == 3

@@ -54,13 +54,23 @@ from ropnet_core.train import (
 )
 
 TINY_MODEL = ModelConfig(
-    cg=CGConfig(encoder_channels=(8, 16), transform_decoder_channels=(16, 7),
-                overlap_decoder_channels=(16, 2)),
-    tfmr=TFMRConfig(num_neighbors=8, local_channels=(8, 16), attention_channels=16,
-                    num_attention_blocks=1, group_norm_groups=4, top_n1=32),
+    cg=CGConfig(
+        encoder_channels=(8, 16),
+        transform_decoder_channels=(16, 7),
+        overlap_decoder_channels=(16, 2),
+    ),
+    tfmr=TFMRConfig(
+        num_neighbors=8,
+        local_channels=(8, 16),
+        attention_channels=16,
+        num_attention_blocks=1,
+        group_norm_groups=4,
+        top_n1=32,
+    ),
 )
-TINY = ExperimentConfig(model=TINY_MODEL, pairs=PairConfig(num_points=64),
-                        train=TrainConfig(batch_size=2, epochs=3))
+TINY = ExperimentConfig(
+    model=TINY_MODEL, pairs=PairConfig(num_points=64), train=TrainConfig(batch_size=2, epochs=3)
+)
 """Two categories for training, two held out; 6 training shapes make 3 steps per epoch."""
 
 
@@ -69,10 +79,15 @@ def write_tiny_dataset(root: Path) -> Path:
     names = family_names()[:4]
 
     def shapes(labels: list[int], seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        made = [generate_shape(names[label], np.random.default_rng([seed, i]))
-                for i, label in enumerate(labels)]
-        return (np.stack([p[:128] for p, _ in made]), np.stack([n[:128] for _, n in made]),
-                np.array(labels))
+        made = [
+            generate_shape(names[label], np.random.default_rng([seed, i]))
+            for i, label in enumerate(labels)
+        ]
+        return (
+            np.stack([p[:128] for p, _ in made]),
+            np.stack([n[:128] for _, n in made]),
+            np.array(labels),
+        )
 
     write_split(root, 'train', *shapes([0, 1, 0, 1, 0, 1], 0), names)
     write_split(root, 'test', *shapes([2, 3, 2, 3], 1), names)
@@ -91,8 +106,13 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def options(run_dir: Path, data: Path, **kwargs: object) -> RunOptions:
-    defaults = {'data_dir': data, 'val_pairs': 2, 'checkpoint_every': 0, 'progress': False,
-                'tensorboard': False}
+    defaults = {
+        'data_dir': data,
+        'val_pairs': 2,
+        'checkpoint_every': 0,
+        'progress': False,
+        'tensorboard': False,
+    }
     defaults.update(kwargs)
     return RunOptions(run_dir=run_dir, **defaults)  # type: ignore[arg-type]
 
@@ -120,9 +140,11 @@ def test_two_steps_then_resume_equals_uninterrupted_run(tmp_path: Path, dataset:
     assert resumed.rank_weight_digests == whole.rank_weight_digests
     adam_whole = extra_whole['optimizer']['state']
     adam_split = extra_split['optimizer']['state']
-    assert all(torch.equal(adam_whole[i]['exp_avg_sq'], adam_split[i]['exp_avg_sq'])
-               for i in adam_whole)
+    assert all(
+        torch.equal(adam_whole[i]['exp_avg_sq'], adam_split[i]['exp_avg_sq']) for i in adam_whole
+    )
     assert extra_whole['scheduler'] == extra_split['scheduler']
+
     def metrics(values: dict[str, float]) -> dict[str, float]:
         return {k: v for k, v in values.items() if not k.startswith('time_s')}
 
@@ -134,13 +156,15 @@ def test_two_steps_then_resume_equals_uninterrupted_run(tmp_path: Path, dataset:
     assert [r['global_step'] for r in log_split] == ['1', '2', '3', '4']
     assert [r['total'] for r in log_split] == [r['total'] for r in log_whole]
     # Cosine annealing steps once per epoch: epoch 1 runs at lr (1 + cos(pi / 40)) / 2.
-    assert float(log_whole[3]['lr']) == pytest.approx(1e-4 * (1 + math.cos(math.pi / 40)) / 2,
-                                                      rel=1e-5)
+    assert float(log_whole[3]['lr']) == pytest.approx(
+        1e-4 * (1 + math.cos(math.pi / 40)) / 2, rel=1e-5
+    )
     assert float(log_whole[2]['lr']) == pytest.approx(1e-4)
 
 
 def test_prefetched_batches_train_exactly_like_batches_made_in_the_loop(
-        tmp_path: Path, dataset: Path) -> None:
+    tmp_path: Path, dataset: Path
+) -> None:
     # 4 steps cross an epoch end, so a prefetch thread ends and another starts.
     inline = train(TINY, options(tmp_path / 'inline', dataset, max_steps=4))
     ahead = train(TINY, options(tmp_path / 'ahead', dataset, max_steps=4, prefetch=True))
@@ -148,7 +172,8 @@ def test_prefetched_batches_train_exactly_like_batches_made_in_the_loop(
     assert not any(t.name == 'ropnet-prefetch' for t in threading.enumerate())
     log = read_csv(tmp_path / 'ahead' / 'train_log.csv')
     assert [r['total'] for r in log] == [
-        r['total'] for r in read_csv(tmp_path / 'inline' / 'train_log.csv')]
+        r['total'] for r in read_csv(tmp_path / 'inline' / 'train_log.csv')
+    ]
 
 
 def test_prefetch_keeps_the_order_and_raises_where_the_items_failed() -> None:
@@ -206,7 +231,8 @@ def test_time_budget_stops_cleanly_with_a_checkpoint(tmp_path: Path, dataset: Pa
 
 
 def test_a_stop_request_ends_the_step_in_progress_and_resumes_exactly(
-        tmp_path: Path, dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, dataset: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     whole = train(TINY, options(tmp_path / 'whole', dataset, max_steps=4))
     stop = threading.Event()
     real_step = train_module.train_step
@@ -253,26 +279,56 @@ def test_signal_stop_leaves_an_ignored_sigint_ignored() -> None:
 
 HEAR_SIGINT_THEN_TRAIN = (
     'import runpy, signal; signal.signal(signal.SIGINT, signal.SIG_DFL); '
-    "runpy.run_module('ropnet_core.train', run_name='__main__')")
+    "runpy.run_module('ropnet_core.train', run_name='__main__')"
+)
 """``ropnet-train`` with SIGINT's default disposition, whatever the test runner was started with
 (a job a non-interactive shell put in the background starts with SIGINT ignored)."""
 
 
-@pytest.mark.parametrize(('signum', 'workers'), [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
-                         ids=['sigterm', 'ctrl-c-to-the-group-with-a-worker'])
+@pytest.mark.parametrize(
+    ('signum', 'workers'),
+    [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
+    ids=['sigterm', 'ctrl-c-to-the-group-with-a-worker'],
+)
 def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
-        tmp_path: Path, dataset: Path, signum: signal.Signals, workers: int) -> None:
-    config = tiny_yaml(tmp_path / 'tiny.yaml',
-                       dataclasses.replace(TINY, train=TrainConfig(batch_size=2, epochs=100000)))
+    tmp_path: Path, dataset: Path, signum: signal.Signals, workers: int
+) -> None:
+    config = tiny_yaml(
+        tmp_path / 'tiny.yaml',
+        dataclasses.replace(TINY, train=TrainConfig(batch_size=2, epochs=100000)),
+    )
     run = tmp_path / 'run'
-    command = [sys.executable, '-c', HEAR_SIGINT_THEN_TRAIN, '--data', str(dataset), '--run-dir',
-               str(run), '--config', str(config), '--val-pairs', '0', '--checkpoint-every',
-               '0', '--workers', str(workers), '--device', 'cpu', '--no-progress',
-               '--no-tensorboard', '--no-compile']
+    command = [
+        sys.executable,
+        '-c',
+        HEAR_SIGINT_THEN_TRAIN,
+        '--data',
+        str(dataset),
+        '--run-dir',
+        str(run),
+        '--config',
+        str(config),
+        '--val-pairs',
+        '0',
+        '--checkpoint-every',
+        '0',
+        '--workers',
+        str(workers),
+        '--device',
+        'cpu',
+        '--no-progress',
+        '--no-tensorboard',
+        '--no-compile',
+    ]
     # A session of its own, so that the signal can go to the whole group, as Ctrl-C does.
-    process = subprocess.Popen(command, env=dict(os.environ, OMP_NUM_THREADS='1'),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True)
+    process = subprocess.Popen(
+        command,
+        env=dict(os.environ, OMP_NUM_THREADS='1'),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         log = run / 'train_log.csv'
         deadline = time.monotonic() + 120
@@ -297,11 +353,9 @@ def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
     assert extra['global_step'] == summary['global_step'] == int(rows[-1]['global_step'])
 
 
-def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path,
-                                                          dataset: Path) -> None:
+def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path, dataset: Path) -> None:
     run = tmp_path / 'run'
-    summary = train(TINY, options(run, dataset, max_steps=6, tensorboard=True,
-                                  checkpoint_every=1))
+    summary = train(TINY, options(run, dataset, max_steps=6, tensorboard=True, checkpoint_every=1))
     assert summary.stop_reason == 'max_steps' and summary.epoch == 2
     rows = read_csv(run / 'val_log.csv')
     assert [r['epoch'] for r in rows] == ['0', '1']
@@ -321,19 +375,29 @@ def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path,
     assert json.loads((run / 'summary.json').read_text())['global_step'] == 6
 
 
-def test_validation_runs_on_fixed_noisy_unseen_category_pairs(tmp_path: Path,
-                                                             dataset: Path) -> None:
+def test_validation_runs_on_fixed_noisy_unseen_category_pairs(
+    tmp_path: Path, dataset: Path
+) -> None:
     one_epoch = merge_config(TINY, {'train': {'epochs': 1}})
     summary = train(one_epoch, options(tmp_path / 'run', dataset))
     # Recompute by hand: the held-out test categories (TO), noisy test pairs of a fixed seed.
     shapes = load_split(dataset, 'test', categories='unseen_test', symmetric='TO')
-    pairs = PairDataset(shapes, dataclasses.replace(TINY.pairs, noise=True), train=False,
-                        seed=VALIDATION_SEED)
+    pairs = PairDataset(
+        shapes, dataclasses.replace(TINY.pairs, noise=True), train=False, seed=VALIDATION_SEED
+    )
     batch = default_collate([pairs[0], pairs[1]])
     expected = summarise_predictions(
-        predict(load_model(tmp_path / 'run' / 'last.pt'), [batch], torch.device('cpu')))
-    for key in ('count', 'error_r_mean', 'error_t_mean', 'mae_r_mean', 'recall_5deg',
-                'overlap_precision_cg', 'overlap_precision_tfmr'):
+        predict(load_model(tmp_path / 'run' / 'last.pt'), [batch], torch.device('cpu'))
+    )
+    for key in (
+        'count',
+        'error_r_mean',
+        'error_t_mean',
+        'mae_r_mean',
+        'recall_5deg',
+        'overlap_precision_cg',
+        'overlap_precision_tfmr',
+    ):
         assert summary.last_val[key] == pytest.approx(expected[key], rel=1e-5), key
 
 
@@ -346,14 +410,14 @@ def test_warmup_scales_the_first_steps(tmp_path: Path, dataset: Path) -> None:
 
 
 def test_final_decay_brings_the_learning_rate_down_to_zero_over_the_last_steps(
-        tmp_path: Path, dataset: Path) -> None:
+    tmp_path: Path, dataset: Path
+) -> None:
     config = merge_config(TINY, {'train': {'final_decay_fraction': 0.5}})
     train(config, options(tmp_path / 'run', dataset, max_steps=4, val_pairs=0))
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     # Progress before each step is 0, 1/4, 2/4, 3/4 of max_steps: flat, then linear to zero
     # (the cosine's epoch steps move the base rate by under 0.2 % here).
-    assert [float(r['lr']) for r in rows] == pytest.approx([1e-4, 1e-4, 1e-4, 0.5e-4],
-                                                           rel=2e-3)
+    assert [float(r['lr']) for r in rows] == pytest.approx([1e-4, 1e-4, 1e-4, 0.5e-4], rel=2e-3)
 
 
 def test_final_decay_factor_is_flat_then_linear() -> None:
@@ -363,8 +427,9 @@ def test_final_decay_factor_is_flat_then_linear() -> None:
     assert final_decay_factor(1.0, 0.25) == 0.0
 
 
-def test_final_decay_fraction_outside_zero_to_one_is_refused(tmp_path: Path,
-                                                             dataset: Path) -> None:
+def test_final_decay_fraction_outside_zero_to_one_is_refused(
+    tmp_path: Path, dataset: Path
+) -> None:
     config = merge_config(TINY, {'train': {'final_decay_fraction': 1.0}})
     with pytest.raises(InputError, match='final_decay_fraction'):
         train(config, options(tmp_path / 'run', dataset, max_steps=1, val_pairs=0))
@@ -390,8 +455,9 @@ def test_weight_average_follows_the_warmed_up_decay() -> None:
     assert average.updates == 2
 
 
-def test_moving_average_is_validated_written_and_resumed_exactly(tmp_path: Path,
-                                                                 dataset: Path) -> None:
+def test_moving_average_is_validated_written_and_resumed_exactly(
+    tmp_path: Path, dataset: Path
+) -> None:
     config = merge_config(TINY, {'train': {'ema_decay': 0.9}})
     train(config, options(tmp_path / 'whole', dataset, max_steps=4))
     train(config, options(tmp_path / 'split', dataset, max_steps=2))
@@ -404,8 +470,9 @@ def test_moving_average_is_validated_written_and_resumed_exactly(tmp_path: Path,
     weights = load_model(tmp_path / 'whole' / 'last.pt')
     assert weights_digest(average) != weights_digest(weights)
     # The average is part of the training state: a resumed run ends with the same one.
-    assert weights_digest(load_model(tmp_path / 'split' / 'last_ema.pt')) == \
-        weights_digest(average)
+    assert weights_digest(load_model(tmp_path / 'split' / 'last_ema.pt')) == weights_digest(
+        average
+    )
     _, _, extra = load_checkpoint(tmp_path / 'whole' / 'last_ema.pt')
     assert (extra['global_step'], extra['ema_updates']) == (4, 4)
 
@@ -432,14 +499,18 @@ def test_rotation_curriculum_reposes_the_source_with_a_smaller_rotation(dataset:
     new_angle = geometry.rotmat_to_quat(scaled['T_gt'][:, :3, :3].double())[:, 3].acos()
     torch.testing.assert_close(new_angle, 0.25 * angle, atol=1e-5, rtol=0)
     # Every source point lands where it did: same target, translation and overlap labels.
-    torch.testing.assert_close(geometry.transform_points(scaled['T_gt'], scaled['src'][..., :3]),
-                               geometry.transform_points(batch['T_gt'], batch['src'][..., :3]),
-                               atol=1e-5, rtol=0)
-    torch.testing.assert_close(geometry.transform_normals(scaled['T_gt'][:, :3, :3],
-                                                          scaled['src'][..., 3:]),
-                               geometry.transform_normals(batch['T_gt'][:, :3, :3],
-                                                          batch['src'][..., 3:]),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        geometry.transform_points(scaled['T_gt'], scaled['src'][..., :3]),
+        geometry.transform_points(batch['T_gt'], batch['src'][..., :3]),
+        atol=1e-5,
+        rtol=0,
+    )
+    torch.testing.assert_close(
+        geometry.transform_normals(scaled['T_gt'][:, :3, :3], scaled['src'][..., 3:]),
+        geometry.transform_normals(batch['T_gt'][:, :3, :3], batch['src'][..., 3:]),
+        atol=1e-5,
+        rtol=0,
+    )
     for key in ('tgt', 'overlap_src', 'overlap_tgt'):
         assert torch.equal(scaled[key], batch[key])
     torch.testing.assert_close(scaled['T_gt'][:, :3, 3], batch['T_gt'][:, :3, 3])
@@ -448,31 +519,41 @@ def test_rotation_curriculum_reposes_the_source_with_a_smaller_rotation(dataset:
         scale_pair_rotations(batch, 1.5)
 
 
-def test_rotation_curriculum_grows_linearly_to_the_full_rotation(tmp_path: Path,
-                                                                 dataset: Path) -> None:
-    config = merge_config(TINY, {'train': {'rotation_curriculum_steps': 4,
-                                           'rotation_curriculum_start': 0.2}})
+def test_rotation_curriculum_grows_linearly_to_the_full_rotation(
+    tmp_path: Path, dataset: Path
+) -> None:
+    config = merge_config(
+        TINY, {'train': {'rotation_curriculum_steps': 4, 'rotation_curriculum_start': 0.2}}
+    )
     train(config, options(tmp_path / 'run', dataset, max_steps=6, val_pairs=0))
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     assert [float(r['rot_scale']) for r in rows] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1, 1])
     with pytest.raises(InputError, match='rotation_curriculum_start'):
-        train(merge_config(TINY, {'train': {'rotation_curriculum_start': 2.0}}),
-              options(tmp_path / 'bad', dataset, max_steps=1))
+        train(
+            merge_config(TINY, {'train': {'rotation_curriculum_start': 2.0}}),
+            options(tmp_path / 'bad', dataset, max_steps=1),
+        )
 
 
-def test_fewer_points_early_then_the_full_count_mid_epoch(tmp_path: Path,
-                                                        dataset: Path) -> None:
+def test_fewer_points_early_then_the_full_count_mid_epoch(tmp_path: Path, dataset: Path) -> None:
     config = merge_config(TINY, {'train': {'early_num_points': 32, 'early_steps': 2}})
     train(config, options(tmp_path / 'run', dataset, max_steps=5, val_pairs=0))
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
     early = crop_count(dataclasses.replace(TINY.pairs, num_points=32))
     full = crop_count(TINY.pairs)
     # The switch falls inside epoch 0 (3 steps per epoch): the epoch goes on at full size.
-    assert [(int(r['points']), int(r['epoch'])) for r in rows] == \
-        [(early, 0), (early, 0), (full, 0), (full, 1), (full, 1)]
+    assert [(int(r['points']), int(r['epoch'])) for r in rows] == [
+        (early, 0),
+        (early, 0),
+        (full, 0),
+        (full, 1),
+        (full, 1),
+    ]
     with pytest.raises(InputError, match='early_steps and train.early_num_points'):
-        train(merge_config(TINY, {'train': {'early_steps': 2}}),
-              options(tmp_path / 'bad', dataset, max_steps=1))
+        train(
+            merge_config(TINY, {'train': {'early_steps': 2}}),
+            options(tmp_path / 'bad', dataset, max_steps=1),
+        )
 
 
 def test_cg_first_steps_leave_the_transformer_untouched(tmp_path: Path, dataset: Path) -> None:
@@ -480,8 +561,10 @@ def test_cg_first_steps_leave_the_transformer_untouched(tmp_path: Path, dataset:
     source = load_model(tmp_path / 'first' / 'last.pt').state_dict()
     config = merge_config(TINY, {'train': {'cg_first_steps': 2}})
     run = tmp_path / 'cg_first'
-    train(config, options(run, dataset, max_steps=2, val_pairs=0,
-                          init_from=tmp_path / 'first' / 'last.pt'))
+    train(
+        config,
+        options(run, dataset, max_steps=2, val_pairs=0, init_from=tmp_path / 'first' / 'last.pt'),
+    )
     rows = read_csv(run / 'train_log.csv')
     assert [float(r['fin']) for r in rows] == [0.0, 0.0]
     assert all(float(r['init']) > 0 for r in rows)
@@ -493,12 +576,14 @@ def test_cg_first_steps_leave_the_transformer_untouched(tmp_path: Path, dataset:
     rows = read_csv(run / 'train_log.csv')
     assert len(rows) == 3 and float(rows[-1]['fin']) > 0
     final = load_model(run / 'last.pt').state_dict()
-    assert any(not torch.equal(final[k], v) for k, v in source.items()
-               if k.startswith('transformer.') and v.is_floating_point())
+    assert any(
+        not torch.equal(final[k], v)
+        for k, v in source.items()
+        if k.startswith('transformer.') and v.is_floating_point()
+    )
 
 
-def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path,
-                                                        dataset: Path) -> None:
+def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path, dataset: Path) -> None:
     # The choices of config/train_compact.yaml: bf16 autocast and the dense similarity term.
     config = merge_config(TINY, {'train': {'bf16': True}, 'loss': {'weight_similarity': 1.0}})
     summary = train(config, options(tmp_path / 'run', dataset, max_steps=3, num_points=32))
@@ -507,8 +592,11 @@ def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path,
     assert all(float(r['sim']) > 0 for r in rows)
     # The step's parts are logged and add up to no more than the whole step.
     parts = ('forward_s', 'backward_s', 'update_s')
-    assert all(all(float(r[p]) > 0 for p in parts) and
-               sum(float(r[p]) for p in parts) <= float(r['step_time_s']) for r in rows)
+    assert all(
+        all(float(r[p]) > 0 for p in parts)
+        and sum(float(r[p]) for p in parts) <= float(r['step_time_s'])
+        for r in rows
+    )
     assert math.isfinite(summary.last_val['error_r_mean'])
     record = yaml.safe_load((tmp_path / 'run' / 'config.yaml').read_text())
     assert record['run']['train_num_points'] == 32 and record['pairs']['num_points'] == 64
@@ -563,8 +651,9 @@ def test_average_weights_is_the_mean_of_the_checkpoints(tmp_path: Path) -> None:
     first, second = ROPNet(TINY_MODEL), ROPNet(TINY_MODEL)
     save_checkpoint(tmp_path / 'a.pt', first)
     save_checkpoint(tmp_path / 'b.pt', second)
-    averaged = load_model(average_weights([tmp_path / 'a.pt', tmp_path / 'b.pt'],
-                                          tmp_path / 'soup.pt', half=False))
+    averaged = load_model(
+        average_weights([tmp_path / 'a.pt', tmp_path / 'b.pt'], tmp_path / 'soup.pt', half=False)
+    )
     floats = [k for k, v in first.state_dict().items() if v.is_floating_point()]
     assert any(not torch.equal(first.state_dict()[k], second.state_dict()[k]) for k in floats)
     for key in floats:
@@ -578,43 +667,67 @@ def test_average_weights_refuses_one_checkpoint_or_two_architectures(tmp_path: P
     save_checkpoint(tmp_path / 'a.pt', ROPNet(TINY_MODEL))
     with pytest.raises(InputError, match='two or more'):
         average_weights([tmp_path / 'a.pt'], tmp_path / 'soup.pt')
-    wider = dataclasses.replace(TINY_MODEL, tfmr=dataclasses.replace(TINY_MODEL.tfmr,
-                                                                     attention_channels=32))
+    wider = dataclasses.replace(
+        TINY_MODEL, tfmr=dataclasses.replace(TINY_MODEL.tfmr, attention_channels=32)
+    )
     save_checkpoint(tmp_path / 'b.pt', ROPNet(wider))
     with pytest.raises(CheckpointError, match='another model config'):
         average_weights([tmp_path / 'a.pt', tmp_path / 'b.pt'], tmp_path / 'soup.pt')
     assert not (tmp_path / 'soup.pt').exists()
 
 
-def test_init_from_starts_a_fresh_run_from_trained_weights(tmp_path: Path,
-                                                          dataset: Path) -> None:
+def test_init_from_starts_a_fresh_run_from_trained_weights(tmp_path: Path, dataset: Path) -> None:
     train(TINY, options(tmp_path / 'first', dataset, max_steps=3))
     source = load_model(tmp_path / 'first' / 'last.pt')
     fine = merge_config(TINY, {'train': {'lr': 5e-5}})
-    train(fine, options(tmp_path / 'fine', dataset, max_steps=1,
-                        init_from=tmp_path / 'first' / 'last.pt'))
+    train(
+        fine,
+        options(tmp_path / 'fine', dataset, max_steps=1, init_from=tmp_path / 'first' / 'last.pt'),
+    )
     rows = read_csv(tmp_path / 'fine' / 'train_log.csv')
     assert [int(r['global_step']) for r in rows] == [1]
     assert float(rows[0]['lr']) == pytest.approx(5e-5)
     tuned = load_model(tmp_path / 'fine' / 'last.pt')
-    moved = [not torch.equal(tuned.state_dict()[k], v)
-             for k, v in source.state_dict().items() if v.is_floating_point()]
+    moved = [
+        not torch.equal(tuned.state_dict()[k], v)
+        for k, v in source.state_dict().items()
+        if v.is_floating_point()
+    ]
     # One small step away from the source weights, not from a random initialisation.
     assert any(moved)
-    gap = max((tuned.state_dict()[k] - v).abs().max().item()
-              for k, v in source.state_dict().items() if v.is_floating_point())
+    gap = max(
+        (tuned.state_dict()[k] - v).abs().max().item()
+        for k, v in source.state_dict().items()
+        if v.is_floating_point()
+    )
     assert gap < 1e-2
 
 
-def test_cli_trains_and_resumes_with_the_stored_config(tmp_path: Path, dataset: Path,
-                                                       capsys: pytest.CaptureFixture[str]
-                                                       ) -> None:
+def test_cli_trains_and_resumes_with_the_stored_config(
+    tmp_path: Path, dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     config = tiny_yaml(tmp_path / 'tiny.yaml')
     run = tmp_path / 'run'
-    common = ['--data', str(dataset), '--run-dir', str(run), '--val-pairs', '1',
-              '--no-progress', '--no-tensorboard', '--no-compile', '--device', 'cpu']
-    assert main(common + ['--config', str(config), '--max-steps', '1', '--lr', '3e-4',
-                          '--workers', '1']) == 0
+    common = [
+        '--data',
+        str(dataset),
+        '--run-dir',
+        str(run),
+        '--val-pairs',
+        '1',
+        '--no-progress',
+        '--no-tensorboard',
+        '--no-compile',
+        '--device',
+        'cpu',
+    ]
+    assert (
+        main(
+            common
+            + ['--config', str(config), '--max-steps', '1', '--lr', '3e-4', '--workers', '1']
+        )
+        == 0
+    )
     # Resuming needs no --config: the checkpoint's config (and the lr flag) carry over.
     assert main(common + ['--resume', '--max-steps', '2', '--workers', '0']) == 0
     rows = read_csv(run / 'train_log.csv')
@@ -624,23 +737,59 @@ def test_cli_trains_and_resumes_with_the_stored_config(tmp_path: Path, dataset: 
 
     assert main(common + ['--config', str(tmp_path / 'nope.yaml')]) == 2
     assert 'nope.yaml does not exist' in capsys.readouterr().err
-    assert main(['--data', str(tmp_path / 'no_data'), '--run-dir', str(tmp_path / 'r2'),
-                 '--config', str(config), '--device', 'cpu', '--no-progress']) == 2
+    assert (
+        main(
+            [
+                '--data',
+                str(tmp_path / 'no_data'),
+                '--run-dir',
+                str(tmp_path / 'r2'),
+                '--config',
+                str(config),
+                '--device',
+                'cpu',
+                '--no-progress',
+            ]
+        )
+        == 2
+    )
     assert 'dataset folder does not exist' in capsys.readouterr().err
 
 
-def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path,
-                                                           dataset: Path) -> None:
+def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path, dataset: Path) -> None:
     config = tiny_yaml(tmp_path / 'tiny.yaml')
     run = tmp_path / 'ddp'
     env = dict(os.environ, OMP_NUM_THREADS='1')
-    command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
-               '--nproc-per-node', '2', '-m', 'ropnet_core.train', '--data', str(dataset),
-               '--run-dir', str(run), '--config', str(config), '--max-steps', '3',
-               '--val-pairs', '2', '--workers', '0', '--device', 'cpu', '--no-progress',
-               '--no-tensorboard', '--no-compile']
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180,
-                            check=False)
+    command = [
+        sys.executable,
+        '-m',
+        'torch.distributed.run',
+        '--standalone',
+        '--nproc-per-node',
+        '2',
+        '-m',
+        'ropnet_core.train',
+        '--data',
+        str(dataset),
+        '--run-dir',
+        str(run),
+        '--config',
+        str(config),
+        '--max-steps',
+        '3',
+        '--val-pairs',
+        '2',
+        '--workers',
+        '0',
+        '--device',
+        'cpu',
+        '--no-progress',
+        '--no-tensorboard',
+        '--no-compile',
+    ]
+    result = subprocess.run(
+        command, env=env, capture_output=True, text=True, timeout=180, check=False
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((run / 'summary.json').read_text())
     assert summary['world_size'] == 2
@@ -655,20 +804,37 @@ def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path,
     assert extra['world_size'] == 2 and len(extra['rng']) == 2
 
 
-def test_init_partial_copies_the_matching_tensors_of_another_width(tmp_path: Path,
-                                                                   dataset: Path) -> None:
+def test_init_partial_copies_the_matching_tensors_of_another_width(
+    tmp_path: Path, dataset: Path
+) -> None:
     train(TINY, options(tmp_path / 'narrow', dataset, max_steps=1))
     narrow = load_model(tmp_path / 'narrow' / 'last.pt').state_dict()
-    wider = merge_config(TINY, {'model': {'tfmr': {
-        'attention_channels': 2 * TINY.model.tfmr.attention_channels}}})
+    wider = merge_config(
+        TINY, {'model': {'tfmr': {'attention_channels': 2 * TINY.model.tfmr.attention_channels}}}
+    )
     with pytest.raises(CheckpointError, match='different model config'):
-        train(wider, options(tmp_path / 'strict', dataset, max_steps=1,
-                             init_from=tmp_path / 'narrow' / 'last.pt'))
+        train(
+            wider,
+            options(
+                tmp_path / 'strict',
+                dataset,
+                max_steps=1,
+                init_from=tmp_path / 'narrow' / 'last.pt',
+            ),
+        )
     with pytest.raises(InputError, match='--init-partial needs --init-from'):
         train(wider, options(tmp_path / 'none', dataset, max_steps=1, init_partial=True))
     fine = merge_config(wider, {'train': {'lr': 1e-9}})
-    train(fine, options(tmp_path / 'wide', dataset, max_steps=1,
-                        init_from=tmp_path / 'narrow' / 'last.pt', init_partial=True))
+    train(
+        fine,
+        options(
+            tmp_path / 'wide',
+            dataset,
+            max_steps=1,
+            init_from=tmp_path / 'narrow' / 'last.pt',
+            init_partial=True,
+        ),
+    )
     wide = load_model(tmp_path / 'wide' / 'last.pt').state_dict()
     same = [k for k, v in wide.items() if k in narrow and narrow[k].shape == v.shape]
     other = [k for k in wide if k not in same]

@@ -23,8 +23,9 @@ from ropnet_ros.trajectory import (
 )
 
 
-def _pose(rotvec: np.ndarray | tuple = (0, 0, 0), translation: tuple | np.ndarray = (0, 0, 0)
-          ) -> np.ndarray:
+def _pose(
+    rotvec: np.ndarray | tuple = (0, 0, 0), translation: tuple | np.ndarray = (0, 0, 0)
+) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
     pose[:3, 3] = translation
@@ -69,12 +70,15 @@ def test_tum_quaternion_convention_is_xyzw(tmp_path):
     np.testing.assert_allclose(loaded.poses[0], _pose((0, 0, math.pi / 2), (1, 2, 3)), atol=1e-12)
 
 
-@pytest.mark.parametrize(('text', 'match'), [
-    ('0.1 1 2 3 0 0 0\n', 'expected 8 columns'),
-    ('0.1 1 2 3 0 0 0 x\n', 'not a TUM pose line'),
-    ('0.1 1 2 3 0 0 0 0\n', 'zero quaternion'),
-    ('0.2 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 1\n', 'strictly increasing'),
-])
+@pytest.mark.parametrize(
+    ('text', 'match'),
+    [
+        ('0.1 1 2 3 0 0 0\n', 'expected 8 columns'),
+        ('0.1 1 2 3 0 0 0 x\n', 'not a TUM pose line'),
+        ('0.1 1 2 3 0 0 0 0\n', 'zero quaternion'),
+        ('0.2 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 1\n', 'strictly increasing'),
+    ],
+)
 def test_read_tum_rejects_bad_lines(tmp_path, text, match):
     path = tmp_path / 'bad.tum'
     path.write_text(text)
@@ -135,8 +139,9 @@ def test_ate_is_zero_for_a_rigidly_moved_estimate_and_the_offset_without_alignme
 
     shifted = reference.poses.copy()
     shifted[:, :3, 3] += np.array([0.3, 0.0, 0.4])
-    unaligned = absolute_trajectory_error(Trajectory(reference.stamps_ns, shifted), reference,
-                                          align=False)
+    unaligned = absolute_trajectory_error(
+        Trajectory(reference.stamps_ns, shifted), reference, align=False
+    )
     np.testing.assert_allclose(unaligned.errors_m, 0.5)
     assert unaligned.stats.rmse == pytest.approx(0.5)
 
@@ -159,18 +164,21 @@ def test_ate_of_a_scaled_square_is_the_closed_form():
 
 def test_rpe_closed_form_translation_and_rotation_drift():
     count = 6
-    reference = Trajectory(_stamps(count), _chain([_pose((0, 0, math.radians(10)), (1, 0, 0))]
-                                                  * (count - 1)))
-    longer = Trajectory(_stamps(count), _chain([_pose((0, 0, math.radians(10)), (1.1, 0, 0))]
-                                               * (count - 1)))
+    reference = Trajectory(
+        _stamps(count), _chain([_pose((0, 0, math.radians(10)), (1, 0, 0))] * (count - 1))
+    )
+    longer = Trajectory(
+        _stamps(count), _chain([_pose((0, 0, math.radians(10)), (1.1, 0, 0))] * (count - 1))
+    )
     rpe = relative_pose_error(longer, reference)
     assert rpe.translation_errors_m.shape == (count - 1,)
     np.testing.assert_allclose(rpe.translation_errors_m, 0.1, atol=1e-12)
     np.testing.assert_allclose(rpe.rotation_errors_deg, 0.0, atol=1e-9)
     np.testing.assert_array_equal(rpe.stamps_ns, reference.stamps_ns[1:])
 
-    turning = Trajectory(_stamps(count), _chain([_pose((0, 0, math.radians(12)), (1, 0, 0))]
-                                                * (count - 1)))
+    turning = Trajectory(
+        _stamps(count), _chain([_pose((0, 0, math.radians(12)), (1, 0, 0))] * (count - 1))
+    )
     rpe = relative_pose_error(turning, reference)
     np.testing.assert_allclose(rpe.rotation_errors_deg, 2.0, atol=1e-9)
     np.testing.assert_allclose(rpe.translation_errors_m, 0.0, atol=1e-12)
