@@ -165,19 +165,33 @@ def test_console_scripts_declared(repo_root: Path) -> None:
 def test_console_scripts_point_at_callables(repo_root: Path) -> None:
     scripts = console_scripts(repo_root / 'setup.py')
     missing = sorted(
-        name for name, target in scripts.items() if not module_exists(target.split(':')[0])
+        f'{name} ({target.split(":")[0]})'
+        for name, target in scripts.items()
+        if not module_exists(target.split(':')[0])
     )
+    assert not missing, 'console scripts whose module is missing: ' + ', '.join(missing)
     for name, target in scripts.items():
-        if name in missing:
-            continue
         module_name, function_name = target.split(':')
         function = getattr(importlib.import_module(module_name), function_name, None)
         assert callable(function), f'console script {name}: {target} is not a callable'
-    if missing:
-        pytest.skip(
-            'modules not written yet for console scripts: '
-            + ', '.join(f'{name} ({scripts[name].split(":")[0]})' for name in missing)
-        )
+
+
+def test_every_module_of_the_packages_imports(repo_root: Path) -> None:
+    """Each module of the two packages is found and imports (none missing, none broken)."""
+    names = sorted(
+        '.'.join(path.relative_to(repo_root).with_suffix('').parts).removesuffix('.__init__')
+        for package in ('ropnet_core', PACKAGE)
+        for path in (repo_root / package).rglob('*.py')
+    )
+    assert {'ropnet_core', PACKAGE, f'{PACKAGE}.register_node', f'{PACKAGE}.params'} <= set(names)
+    # register_node imports rclpy; the ros extra installs it, so it must import here too.
+    broken = []
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            broken.append(f'{name}: {err}')
+    assert not broken, 'modules that do not import:\n' + '\n'.join(broken)
 
 
 def test_colcon_build_installs_the_node(repo_root: Path, tmp_path: Path) -> None:
@@ -213,8 +227,9 @@ def test_colcon_build_installs_the_node(repo_root: Path, tmp_path: Path) -> None
     for config in (repo_root / 'config').glob('*.yaml'):
         assert (prefix / 'share' / PACKAGE / 'config' / config.name).is_file()
 
-    if not (repo_root / PACKAGE / 'register_node.py').exists():
-        pytest.skip(f'{PACKAGE}/register_node.py is not written yet; not running the node')
+    assert (repo_root / PACKAGE / 'register_node.py').is_file(), (
+        f'{PACKAGE}/register_node.py missing'
+    )
     run = subprocess.run(
         ['bash', '-c', f'source install/setup.bash && "{node}" --help'],
         cwd=tmp_path,
