@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from ropnet_core.errors import InputError
 
 __all__ = [
+    'MODEL_FRAMES',
     'CGConfig',
     'LossConfig',
     'ModelConfig',
@@ -24,6 +25,10 @@ __all__ = [
     'config_from_dict',
     'config_to_dict',
 ]
+
+
+MODEL_FRAMES = ('input', 'canonical')
+"""Values of ``ModelConfig.frame``."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,15 @@ class ModelConfig:
 
     cg: CGConfig = field(default_factory=CGConfig)
     tfmr: TFMRConfig = field(default_factory=TFMRConfig)
+    frame: str = 'input'
+    """Frame the network runs in (not in the paper): ``'input'`` (the pair as given, as in the
+    paper, whose targets are always upright) or ``'canonical'`` (the target's centroid and
+    principal axes, :func:`ropnet_core.frames.canonical_frame`; the estimate is mapped back),
+    which makes the estimate independent of the world frame the pair comes in."""
+
+    def __post_init__(self) -> None:
+        if self.frame not in MODEL_FRAMES:
+            raise InputError(f'model.frame must be one of {MODEL_FRAMES}, got {self.frame!r}')
 
 
 @dataclass(frozen=True)
@@ -112,6 +126,12 @@ class PairConfig:
     noise: bool = True
     flip: bool = True
     """Horizontal flip augmentation (training only)."""
+    random_frame: bool = False
+    """Put every pair in its own random world frame (not in the paper): a Haar-uniform rotation
+    and an offset of U[-random_frame_offset, random_frame_offset] per axis applied to both
+    clouds, ``T_gt`` conjugated (:func:`ropnet_core.frames.pair_in_frame`). The random-frame
+    protocol for test pairs, SO(3) augmentation for training pairs."""
+    random_frame_offset: float = 1.0
     overlap_threshold: float = 0.05
 
 

@@ -31,6 +31,7 @@ from torch import nn
 from ropnet_core import geometry
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
 from ropnet_core.errors import InputError
+from ropnet_core.frames import canonical_frame
 
 __all__ = [
     'ContextGuidedModule',
@@ -480,8 +481,41 @@ class ROPNet(nn.Module):
 
         Returns:
             :class:`ROPNetOutput`; ``T_target_source`` maps X into Y's frame.
+
+        With ``config.frame == 'canonical'`` both clouds are first moved into the target's
+        canonical frame ``C`` (:func:`ropnet_core.frames.canonical_frame`) and every estimate
+        is mapped back, ``T = C^-1 T_c C``: the result no longer depends on the world frame the
+        pair is given in. Neighbour lists, overlap scores and indices are frame-free.
         """
         validate_clouds(src, tgt)
+        if self.config.frame == 'input':
+            return self._register(src, tgt, num_iters, neighbours, target_overlap)
+        with _full_precision(tgt):
+            C = canonical_frame(tgt[..., :3].float())  # (B or 1, 4, 4)
+            rotation = C[:, :3, :3].transpose(1, 2).to(src.dtype)
+            offset = C[:, None, :3, 3].to(src.dtype)
+
+            def into_canonical(cloud: torch.Tensor) -> torch.Tensor:
+                xyz = cloud[..., :3] @ rotation + offset
+                return torch.cat([xyz, cloud[..., 3:] @ rotation], dim=-1)
+
+            src_c, tgt_c = into_canonical(src), into_canonical(tgt)
+        output = self._register(src_c, tgt_c, num_iters, neighbours, target_overlap)
+        with _full_precision(C):
+            C_inv = geometry.se3_inverse(C)
+            output.transforms = [C_inv @ T.float() @ C for T in output.transforms]
+        output.T_target_source = output.transforms[-1]
+        return output
+
+    def _register(
+        self,
+        src: torch.Tensor,
+        tgt: torch.Tensor,
+        num_iters: int | None,
+        neighbours: tuple[torch.Tensor, torch.Tensor] | None,
+        target_overlap: bool,
+    ) -> ROPNetOutput:
+        """:meth:`forward` in the frame the clouds are given in."""
         cfg = self.config.tfmr
         training = self.training
         if num_iters is None:

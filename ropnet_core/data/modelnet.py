@@ -36,7 +36,14 @@ __all__ = [
 ]
 
 MODELNET40_SYMMETRIC = (
-    'bottle', 'bowl', 'cone', 'cup', 'flower_pot', 'lamp', 'tent', 'vase',
+    'bottle',
+    'bowl',
+    'cone',
+    'cup',
+    'flower_pot',
+    'lamp',
+    'tent',
+    'vase',
 )
 """Symmetric ModelNet40 categories (RPMNet, OMNet), removed from the AO evaluation."""
 
@@ -72,8 +79,11 @@ class ShapeSet:
     def subset(self, mask: np.ndarray) -> ShapeSet:
         """The shapes where ``mask`` (S,) bool (or an index array) selects them."""
         return ShapeSet(
-            points=self.points[mask], normals=self.normals[mask], labels=self.labels[mask],
-            names=list(self.names), symmetric_mask=self.symmetric_mask[mask],
+            points=self.points[mask],
+            normals=self.normals[mask],
+            labels=self.labels[mask],
+            names=list(self.names),
+            symmetric_mask=self.symmetric_mask[mask],
         )
 
 
@@ -200,7 +210,7 @@ def load_split(
         symmetric_names = [name for name in MODELNET40_SYMMETRIC if name in names]
     held_out = _optional_names(root, HELD_OUT_NAMES_FILE, names)
     if held_out is None:
-        held_out = names[len(names) // 2:]
+        held_out = names[len(names) // 2 :]
     symmetric_labels = np.array([names.index(n) for n in symmetric_names], dtype=np.int64)
     held_out_labels = np.array([names.index(n) for n in held_out], dtype=np.int64)
 
@@ -221,7 +231,10 @@ def load_split(
     if symmetric == 'AO':
         keep &= ~symmetric_mask
     return ShapeSet(
-        points=points, normals=normals, labels=labels, names=names,
+        points=points,
+        normals=normals,
+        labels=labels,
+        names=names,
         symmetric_mask=symmetric_mask,
     ).subset(keep)
 
@@ -267,13 +280,16 @@ def write_split(
         raise InputError(f'normals {normals.shape} must match points {points.shape}')
     if labels.shape != (points.shape[0],) or not np.issubdtype(labels.dtype, np.integer):
         raise InputError(f'labels must be ({points.shape[0]},) integers, got {labels.shape}')
-    if not names or len(set(names)) != len(names) or any(
-        not name or name != name.strip() or '\n' in name for name in names
+    if (
+        not names
+        or len(set(names)) != len(names)
+        or any(not name or name != name.strip() or '\n' in name for name in names)
     ):
         raise InputError(f'shape_names must be distinct, non-empty one-line names: {names}')
     if labels.min() < 0 or labels.max() >= len(names):
-        raise InputError(f'labels must lie in [0, {len(names)}), got [{labels.min()}, '
-                         f'{labels.max()}]')
+        raise InputError(
+            f'labels must lie in [0, {len(names)}), got [{labels.min()}, {labels.max()}]'
+        )
     if not (np.isfinite(points).all() and np.isfinite(normals).all()):
         raise InputError('points and normals must be finite')
     if shard_size < 1:
@@ -297,7 +313,7 @@ def write_split(
             h5.create_dataset('label', data=labels[start:stop, None].astype(label_dtype))
         paths.append(path)
     for stale in root.glob(f'ply_data_{partition}*.h5'):
-        suffix = stale.stem[len(f'ply_data_{partition}'):]
+        suffix = stale.stem[len(f'ply_data_{partition}') :]
         if suffix.isdigit() and int(suffix) >= len(paths):
             stale.unlink()
     (root / f'{partition}_files.txt').write_text(''.join(f'{p.name}\n' for p in paths))

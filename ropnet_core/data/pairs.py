@@ -15,6 +15,9 @@ One pair from one shape (P points with normals), in this order:
    so ``T_gt`` maps the source into the target frame: ``tgt ~ R @ src + t``.
 6. with ``config.noise`` (training and test alike): Gaussian noise N(0, noise_sigma^2) clipped to
    +-noise_clip on every coordinate of both clouds (normals are left as they are).
+7. with ``config.random_frame`` (not in the paper): the pair in a random world frame ``G``
+   (Haar rotation, offset), both clouds moved by ``G``, ``T_gt`` conjugated to ``G T_gt G^-1``
+   (:mod:`ropnet_core.frames`); steps 1-6 draw the same numbers, so it is the same pair.
 
 Test pairs are a function of (seed, index); training pairs of (seed, epoch, index).
 
@@ -27,9 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
-import tempfile
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ from ropnet_core.data.modelnet import (
 )
 from ropnet_core.data.procedural import default_dataset_dir
 from ropnet_core.errors import DatasetError, InputError, RopnetError
+from ropnet_core.frames import pair_in_frame, random_frame
 
 __all__ = [
     'Pair',
@@ -97,7 +99,13 @@ def _check_config(config: PairConfig) -> None:
         raise InputError(f'PairConfig.num_points must be >= 1, got {config.num_points}')
     if not 0.0 < config.keep_ratio <= 1.0:
         raise InputError(f'PairConfig.keep_ratio must lie in (0, 1], got {config.keep_ratio}')
-    for name in ('rot_max_deg', 'trans_max', 'noise_sigma', 'overlap_threshold'):
+    for name in (
+        'rot_max_deg',
+        'trans_max',
+        'noise_sigma',
+        'overlap_threshold',
+        'random_frame_offset',
+    ):
         if not getattr(config, name) >= 0.0:
             raise InputError(f'PairConfig.{name} must be >= 0, got {getattr(config, name)}')
     if config.noise and not config.noise_clip > 0.0:
@@ -132,8 +140,9 @@ def _overlap(points: np.ndarray, other: np.ndarray, threshold: float) -> np.ndar
 
 
 def _noise(shape: tuple[int, ...], config: PairConfig, rng: np.random.Generator) -> np.ndarray:
-    return np.clip(rng.normal(0.0, config.noise_sigma, shape), -config.noise_clip,
-                   config.noise_clip)
+    return np.clip(
+        rng.normal(0.0, config.noise_sigma, shape), -config.noise_clip, config.noise_clip
+    )
 
 
 def make_pair(
@@ -166,8 +175,9 @@ def make_pair(
     if normals.shape != points.shape:
         raise InputError(f'normals {normals.shape} must match points {points.shape}')
     if points.shape[0] < config.num_points:
-        raise InputError(f'shape has {points.shape[0]} points, fewer than num_points = '
-                         f'{config.num_points}')
+        raise InputError(
+            f'shape has {points.shape[0]} points, fewer than num_points = {config.num_points}'
+        )
     if not (np.isfinite(points).all() and np.isfinite(normals).all()):
         raise InputError('points and normals must be finite')
 
@@ -195,9 +205,16 @@ def make_pair(
     if config.noise:
         src_xyz = src_xyz + _noise(src_xyz.shape, config, rng)
         tgt_xyz = tgt_xyz + _noise(tgt_xyz.shape, config, rng)
+    src = np.concatenate([src_xyz, src_normals], 1)
+    tgt = np.concatenate([tgt_xyz, tgt_normals], 1)
+    if config.random_frame:
+        # Drawn last, so the pair is the paper protocol's pair put in a world frame.
+        src, tgt, T_gt = pair_in_frame(
+            src, tgt, T_gt, random_frame(rng, config.random_frame_offset)
+        )
     return Pair(
-        src=np.concatenate([src_xyz, src_normals], 1).astype(np.float32),
-        tgt=np.concatenate([tgt_xyz, tgt_normals], 1).astype(np.float32),
+        src=src.astype(np.float32),
+        tgt=tgt.astype(np.float32),
         T_gt=T_gt.astype(np.float32),
         overlap_src=overlap_src,
         overlap_tgt=overlap_tgt,
@@ -265,8 +282,13 @@ class PairDataset(Dataset):
         if not 0 <= index < self.num_pairs:
             raise IndexError(f'pair index {index} out of range [0, {self.num_pairs})')
         shape = index % len(self.shapes)
-        return make_pair(self.shapes.points[shape], self.shapes.normals[shape], self.config,
-                         self.rng(index), self.train)
+        return make_pair(
+            self.shapes.points[shape],
+            self.shapes.normals[shape],
+            self.config,
+            self.rng(index),
+            self.train,
+        )
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         pair = self.pair(int(index))
@@ -284,6 +306,7 @@ class PairDataset(Dataset):
 # --------------------------------------------------------------------------------------------
 # Pairs files
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass
 class PairsFile:
@@ -310,8 +333,9 @@ class PairsFile:
 _PAIRS_KEYS = ('src', 'tgt', 'T_gt', 'src_normals', 'tgt_normals')
 
 
-def _validated(arrays: dict[str, np.ndarray | None], where: str, error: type[RopnetError]
-               ) -> PairsFile:
+def _validated(
+    arrays: dict[str, np.ndarray | None], where: str, error: type[RopnetError]
+) -> PairsFile:
     """Check shapes, dtypes and finiteness; ``where`` names the file in the messages."""
     checked: dict[str, np.ndarray | None] = {}
     for key in _PAIRS_KEYS:
@@ -345,8 +369,10 @@ def _validated(arrays: dict[str, np.ndarray | None], where: str, error: type[Rop
             raise error(f'{where}: T_gt rows 4 must be [0, 0, 0, 1]')
         rotations = T_gt[:, :3, :3].astype(np.float64)
         gram = rotations @ rotations.transpose(0, 2, 1)
-        if not (np.allclose(gram, np.eye(3), atol=1e-4)
-                and np.allclose(np.linalg.det(rotations), 1.0, atol=1e-4)):
+        if not (
+            np.allclose(gram, np.eye(3), atol=1e-4)
+            and np.allclose(np.linalg.det(rotations), 1.0, atol=1e-4)
+        ):
             raise error(f'{where}: T_gt rotations must be orthonormal with det +1')
     return PairsFile(**checked)
 
@@ -378,8 +404,17 @@ def save_pairs(
         DatasetError: the file cannot be written.
     """
     path = Path(path)
-    pairs = _validated({'src': src, 'tgt': tgt, 'T_gt': T_gt, 'src_normals': src_normals,
-                        'tgt_normals': tgt_normals}, str(path), InputError)
+    pairs = _validated(
+        {
+            'src': src,
+            'tgt': tgt,
+            'T_gt': T_gt,
+            'src_normals': src_normals,
+            'tgt_normals': tgt_normals,
+        },
+        str(path),
+        InputError,
+    )
     arrays = {key: value for key, value in dataclasses.asdict(pairs).items() if value is not None}
     try:
         with atomic_open(path) as file:
@@ -408,8 +443,9 @@ def load_pairs(path: str | Path) -> PairsFile:
     with archive:
         unknown = sorted(set(archive.files) - set(_PAIRS_KEYS))
         if unknown:
-            raise DatasetError(f'{path}: unknown keys {unknown}; expected a subset of '
-                               f'{list(_PAIRS_KEYS)}')
+            raise DatasetError(
+                f'{path}: unknown keys {unknown}; expected a subset of {list(_PAIRS_KEYS)}'
+            )
         try:
             arrays = {key: archive[key] for key in archive.files}
         except (OSError, ValueError, zipfile.BadZipFile) as err:
@@ -423,15 +459,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog='ropnet-make-pairs',
         description='Make fixed registration pairs (RPMNet protocol) from a dataset split.',
     )
-    parser.add_argument('--dataset', type=Path, default=None,
-                        help=f'dataset folder in the ModelNet40 HDF5 layout '
-                             f'(default: {default_dataset_dir()})')
+    parser.add_argument(
+        '--dataset',
+        type=Path,
+        default=None,
+        help=f'dataset folder in the ModelNet40 HDF5 layout (default: {default_dataset_dir()})',
+    )
     parser.add_argument('--partition', choices=PARTITIONS, default='test')
     parser.add_argument('--categories', choices=CATEGORY_SPLITS, default='all')
     parser.add_argument('--symmetric', choices=SYMMETRY_SPLITS, default='TO')
     parser.add_argument('--noise', action='store_true', help='add clipped Gaussian noise')
-    parser.add_argument('--count', type=int, default=None,
-                        help='number of pairs (default: one per shape; more cycle the shapes)')
+    parser.add_argument(
+        '--count',
+        type=int,
+        default=None,
+        help='number of pairs (default: one per shape; more cycle the shapes)',
+    )
     parser.add_argument('--seed', type=int, default=0, help='pair seed (>= 0)')
     parser.add_argument('--output', type=Path, required=True, help='output .npz file')
     args = parser.parse_args(argv)
@@ -441,8 +484,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         dataset = args.dataset if args.dataset is not None else default_dataset_dir()
         shapes = load_split(dataset, args.partition, args.categories, args.symmetric)
         if len(shapes) == 0:
-            raise DatasetError(f'{dataset}: split {args.partition}/{args.categories}/'
-                               f'{args.symmetric} holds no shapes')
+            raise DatasetError(
+                f'{dataset}: split {args.partition}/{args.categories}/'
+                f'{args.symmetric} holds no shapes'
+            )
         config = PairConfig(noise=args.noise)
         pairs = PairDataset(shapes, config, train=False, seed=args.seed, num_pairs=args.count)
         made = [pairs.pair(i) for i in range(len(pairs))]
@@ -457,8 +502,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RopnetError, OSError) as err:
         print(f'ropnet-make-pairs: error: {err}', file=sys.stderr)
         return 2
-    print(f'wrote {len(made)} pairs ({args.partition}/{args.categories}/{args.symmetric}'
-          f'{", noise" if args.noise else ""}) to {args.output}')
+    print(
+        f'wrote {len(made)} pairs ({args.partition}/{args.categories}/{args.symmetric}'
+        f'{", noise" if args.noise else ""}) to {args.output}'
+    )
     return 0
 
 

@@ -72,6 +72,7 @@ _PARTITION_CODES = {'train': 0, 'test': 1}
 # Meshes and primitives
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Mesh:
     """A triangle mesh whose faces wind counter-clockwise seen from outside.
@@ -147,8 +148,9 @@ def _tube(
         fan = np.full(ring_size, apex)
         faces.append(np.stack([fan, index[-1], next_col[-1]], -1))
         vertices.append(np.asarray(end, dtype=np.float64)[None])
-    return Mesh(np.concatenate(vertices).astype(np.float64),
-                np.concatenate(faces).astype(np.int64))
+    return Mesh(
+        np.concatenate(vertices).astype(np.float64), np.concatenate(faces).astype(np.int64)
+    )
 
 
 def _revolve(profile: Sequence[Sequence[float]], segments: int = 32, closed: bool = False) -> Mesh:
@@ -177,11 +179,14 @@ def _sweep_arc(loop: Sequence[Sequence[float]], angle: float, steps: int) -> Mes
     """A closed, convex (r, y) cross-section swept about +y over ``[0, angle]`` rad, capped."""
     loop = np.asarray(loop, dtype=np.float64)[::-1]  # sweeping turns the (r, y) plane's sense
     theta = np.linspace(0.0, angle, steps + 1)[:, None]
-    rings = np.stack([
-        loop[None, :, 0] * np.cos(theta),
-        np.broadcast_to(loop[None, :, 1], (steps + 1, len(loop))),
-        -loop[None, :, 0] * np.sin(theta),
-    ], -1)
+    rings = np.stack(
+        [
+            loop[None, :, 0] * np.cos(theta),
+            np.broadcast_to(loop[None, :, 1], (steps + 1, len(loop))),
+            -loop[None, :, 0] * np.sin(theta),
+        ],
+        -1,
+    )
     r0, y0 = loop.mean(axis=0)
     return _tube(
         rings,
@@ -220,13 +225,16 @@ def _extrude(
     if (spoke[:, 0] * next_spoke[:, 1] - spoke[:, 1] * next_spoke[:, 0] < -1e-12).any():
         raise InputError(f'polygon is not star-shaped about {centre}: its caps would fold')
     count = len(polygon)
-    rings = np.stack([
-        np.concatenate([polygon, np.full((count, 1), c0)], 1),
-        np.concatenate([polygon, np.full((count, 1), c1)], 1),
-    ])
+    rings = np.stack(
+        [
+            np.concatenate([polygon, np.full((count, 1), c0)], 1),
+            np.concatenate([polygon, np.full((count, 1), c1)], 1),
+        ]
+    )
     order = _AXIS_ORDER[axis]
     return _tube(
-        rings[..., order], start=np.array([*centre, c0])[list(order)],
+        rings[..., order],
+        start=np.array([*centre, c0])[list(order)],
         end=np.array([*centre, c1])[list(order)],
     )
 
@@ -289,11 +297,13 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     """(3, 3) rotation drawn uniformly (a normalised Gaussian quaternion)."""
     quaternion = rng.normal(size=4)
     x, y, z, w = quaternion / np.linalg.norm(quaternion)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _rotation_y_to(direction: np.ndarray) -> np.ndarray:
@@ -332,26 +342,24 @@ def _hollow_profile(
     inner_heights = np.linspace(heights[-1], bottom, len(heights))
     outer_at_inner = np.interp(inner_heights, heights, radii)
     inner_radii = np.maximum(outer_at_inner - wall, 0.3 * outer_at_inner)
-    return np.concatenate([
-        [(0.0, 0.0)],
-        np.stack([radii, heights], 1),
-        np.stack([inner_radii, inner_heights], 1),
-        [(0.0, bottom)],
-    ])
+    return np.concatenate(
+        [
+            [(0.0, 0.0)],
+            np.stack([radii, heights], 1),
+            np.stack([inner_radii, inner_heights], 1),
+            [(0.0, bottom)],
+        ]
+    )
 
 
-def _star_polygon(
-    rng: np.random.Generator, count: int, r_min: float, r_max: float
-) -> np.ndarray:
+def _star_polygon(rng: np.random.Generator, count: int, r_min: float, r_max: float) -> np.ndarray:
     """(count, 2) polygon star-shaped about the origin: jittered angles, random radii."""
     theta = 2.0 * np.pi * (np.arange(count) + rng.uniform(-0.35, 0.35, count)) / count
     radius = rng.uniform(r_min, r_max, count)
     return np.stack([radius * np.cos(theta), radius * np.sin(theta)], 1)
 
 
-def _legs(
-    half_x: float, half_z: float, top: float, width: float, round_legs: bool
-) -> list[Mesh]:
+def _legs(half_x: float, half_z: float, top: float, width: float, round_legs: bool) -> list[Mesh]:
     """Four legs from the floor to ``top`` at the corners (+-half_x, +-half_z)."""
     legs = []
     for sx in (-1.0, 1.0):
@@ -367,6 +375,7 @@ def _legs(
 # --------------------------------------------------------------------------------------------
 # Families
 # --------------------------------------------------------------------------------------------
+
 
 def _random_primitive(rng: np.random.Generator, size: float) -> Mesh:
     """One primitive of random kind and proportions, roughly centred on the origin."""
@@ -403,8 +412,9 @@ def _box_stack(rng: np.random.Generator) -> Mesh:
         size = np.array([rng.uniform(0.3, 1.2), rng.uniform(0.1, 0.5), rng.uniform(0.3, 1.2)])
         centre = centre + rng.uniform(-0.2, 0.2, 2)
         box = _box((0, size[1] / 2, 0), size)
-        parts.append(box.transformed(_rotation('y', rng.uniform(-0.4, 0.4)),
-                                     (centre[0], y, centre[1])))
+        parts.append(
+            box.transformed(_rotation('y', rng.uniform(-0.4, 0.4)), (centre[0], y, centre[1]))
+        )
         y += size[1]
     return Mesh.concat(parts)
 
@@ -429,8 +439,11 @@ def _table(rng: np.random.Generator) -> Mesh:
             width = rng.uniform(0.03, 0.07)
             for angle in angles:
                 leg = _cylinder(width / 2, 0.0, height - thick, 12)
-                parts.append(leg.transformed(
-                    translation=(inset * np.cos(angle), 0.0, inset * np.sin(angle))))
+                parts.append(
+                    leg.transformed(
+                        translation=(inset * np.cos(angle), 0.0, inset * np.sin(angle))
+                    )
+                )
         return Mesh.concat(parts)
     half_x, half_z = rng.uniform(0.4, 1.0), rng.uniform(0.25, 0.6)
     parts.append(_box((0, height - thick / 2, 0), (2 * half_x, thick, 2 * half_z)))
@@ -456,18 +469,19 @@ def _chair(rng: np.random.Generator) -> Mesh:
     seat_y, seat_t = rng.uniform(0.4, 0.5), rng.uniform(0.04, 0.08)
     leg = rng.uniform(0.03, 0.05)
     parts = [_box((0, seat_y - seat_t / 2, 0), (width, seat_t, depth))]
-    parts += _legs(width / 2 - leg, depth / 2 - leg, seat_y - seat_t, leg,
-                   rng.random() < 0.4)
+    parts += _legs(width / 2 - leg, depth / 2 - leg, seat_y - seat_t, leg, rng.random() < 0.4)
     back_h = rng.uniform(0.3, 0.6)
     back_z = -depth / 2 + 0.02
     if rng.random() < 0.5:
         back = _box((0, back_h / 2, 0), (width, back_h, 0.03))
-        parts.append(back.transformed(_rotation('x', -rng.uniform(0.0, 0.25)),
-                                      (0, seat_y, back_z)))
+        parts.append(
+            back.transformed(_rotation('x', -rng.uniform(0.0, 0.25)), (0, seat_y, back_z))
+        )
     else:
         for sx in (-1.0, 1.0):
-            parts.append(_box((sx * (width / 2 - leg / 2), seat_y + back_h / 2, back_z),
-                              (leg, back_h, leg)))
+            parts.append(
+                _box((sx * (width / 2 - leg / 2), seat_y + back_h / 2, back_z), (leg, back_h, leg))
+            )
         slats = rng.integers(1, 4)
         for k in range(slats):
             y = seat_y + back_h * (1.0 - (k + 0.5) * 0.6 / slats) - 0.04
@@ -477,8 +491,9 @@ def _chair(rng: np.random.Generator) -> Mesh:
         for sx in (-1.0, 1.0):
             x = sx * (width / 2 - 0.02)
             parts.append(_box((x, arm_y, 0), (0.04, 0.03, depth)))
-            parts.append(_box((x, (arm_y + seat_y) / 2, depth / 2 - 0.04),
-                              (0.03, arm_y - seat_y, 0.03)))
+            parts.append(
+                _box((x, (arm_y + seat_y) / 2, depth / 2 - 0.04), (0.03, arm_y - seat_y, 0.03))
+            )
     return Mesh.concat(parts)
 
 
@@ -521,8 +536,9 @@ def _bed(rng: np.random.Generator) -> Mesh:
     for k in range(pillows):
         x = 0.0 if pillows == 1 else (k - 0.5) * width / 2
         pillow = _sphere(0.5).transformed(scale=(min(0.6, width / pillows - 0.1), 0.12, 0.35))
-        parts.append(pillow.transformed(translation=(x, top + mattress + 0.05,
-                                                     -length / 2 + 0.25)))
+        parts.append(
+            pillow.transformed(translation=(x, top + mattress + 0.05, -length / 2 + 0.25))
+        )
     return Mesh.concat(parts)
 
 
@@ -532,21 +548,34 @@ def _sofa(rng: np.random.Generator) -> Mesh:
     back_t, back_h = rng.uniform(0.15, 0.25), rng.uniform(0.3, 0.5)
     arm_w, arm_h = rng.uniform(0.1, 0.25), rng.uniform(0.1, 0.3)
     cushion = 0.1
-    parts = [_box((0, (base_lo + seat_y - cushion) / 2, 0),
-                  (width, seat_y - cushion - base_lo, depth))]
+    parts = [
+        _box((0, (base_lo + seat_y - cushion) / 2, 0), (width, seat_y - cushion - base_lo, depth))
+    ]
     if base_lo > 0.02:
         parts += _legs(width / 2 - 0.08, depth / 2 - 0.08, base_lo, 0.05, rng.random() < 0.5)
-    parts.append(_box((0, (base_lo + seat_y + back_h) / 2, -depth / 2 + back_t / 2),
-                      (width, seat_y + back_h - base_lo, back_t)))
+    parts.append(
+        _box(
+            (0, (base_lo + seat_y + back_h) / 2, -depth / 2 + back_t / 2),
+            (width, seat_y + back_h - base_lo, back_t),
+        )
+    )
     for sx in (-1.0, 1.0):
-        parts.append(_box((sx * (width / 2 - arm_w / 2), (base_lo + seat_y + arm_h) / 2, 0),
-                          (arm_w, seat_y + arm_h - base_lo, depth)))
+        parts.append(
+            _box(
+                (sx * (width / 2 - arm_w / 2), (base_lo + seat_y + arm_h) / 2, 0),
+                (arm_w, seat_y + arm_h - base_lo, depth),
+            )
+        )
     cushions = rng.integers(1, 4)
     inner = width - 2 * arm_w
     for k in range(cushions):
         x = -inner / 2 + inner * (k + 0.5) / cushions
-        parts.append(_box((x, seat_y - cushion / 2, back_t / 2),
-                          (inner / cushions - 0.02, cushion, depth - back_t)))
+        parts.append(
+            _box(
+                (x, seat_y - cushion / 2, back_t / 2),
+                (inner / cushions - 0.02, cushion, depth - back_t),
+            )
+        )
     return Mesh.concat(parts)
 
 
@@ -562,16 +591,21 @@ def _desk(rng: np.random.Generator) -> Mesh:
         drawers = rng.integers(2, 5)
         for k in range(drawers):
             y = (height - t) * (k + 0.5) / drawers
-            parts.append(_box((x, y, depth / 2 - 0.01),
-                              (pedestal_w - 0.04, (height - t) / drawers - 0.02, 0.02)))
+            parts.append(
+                _box(
+                    (x, y, depth / 2 - 0.01),
+                    (pedestal_w - 0.04, (height - t) / drawers - 0.02, 0.02),
+                )
+            )
     if len(sides) == 1:
         x = -sides[0] * (width / 2 - 0.03)
         if rng.random() < 0.5:
             parts.append(_box((x, (height - t) / 2, 0), (0.04, height - t, depth - 0.04)))
         else:
             for z in (-1.0, 1.0):
-                parts.append(_box((x, (height - t) / 2, z * (depth / 2 - 0.03)),
-                                  (0.04, height - t, 0.04)))
+                parts.append(
+                    _box((x, (height - t) / 2, z * (depth / 2 - 0.03)), (0.04, height - t, 0.04))
+                )
     if rng.random() < 0.5:
         parts.append(_box((0, height * 0.6, -depth / 2 + 0.03), (width - 0.1, height * 0.4, 0.02)))
     return Mesh.concat(parts)
@@ -591,8 +625,13 @@ def _lamp(rng: np.random.Generator) -> Mesh:
     parts.append(_cylinder(pole_r, 0.0, pole_h, 12))
     y0 = pole_h - shade_h * rng.uniform(0.3, 0.7)
     y1 = y0 + shade_h
-    parts.append(_revolve([(shade_r0 - wall, y0), (shade_r0, y0), (shade_r1, y1),
-                           (shade_r1 - wall, y1)], 40, closed=True))
+    parts.append(
+        _revolve(
+            [(shade_r0 - wall, y0), (shade_r0, y0), (shade_r1, y1), (shade_r1 - wall, y1)],
+            40,
+            closed=True,
+        )
+    )
     parts.append(_sphere(rng.uniform(0.03, 0.05)).transformed(translation=(0, pole_h, 0)))
     return Mesh.concat(parts)
 
@@ -613,14 +652,18 @@ def _bottle(rng: np.random.Generator) -> Mesh:
     neck_r, neck_h = body_r * rng.uniform(0.2, 0.4), rng.uniform(0.1, 0.3)
     lip = rng.uniform(0.005, 0.02)
     s = np.linspace(0.0, 1.0, 8)[1:]
-    shoulder = np.stack([neck_r + (body_r - neck_r) * (1 + np.cos(np.pi * s)) / 2,
-                         body_h + shoulder_h * s], 1)
+    shoulder = np.stack(
+        [neck_r + (body_r - neck_r) * (1 + np.cos(np.pi * s)) / 2, body_h + shoulder_h * s], 1
+    )
     top = body_h + shoulder_h + neck_h
-    profile = np.concatenate([
-        [(0.0, 0.0), (body_r * 0.93, 0.0), (body_r, 0.03)],
-        [(body_r, body_h)], shoulder,
-        [(neck_r, top - 0.03), (neck_r + lip, top - 0.03), (neck_r + lip, top), (0.0, top)],
-    ])
+    profile = np.concatenate(
+        [
+            [(0.0, 0.0), (body_r * 0.93, 0.0), (body_r, 0.03)],
+            [(body_r, body_h)],
+            shoulder,
+            [(neck_r, top - 0.03), (neck_r + lip, top - 0.03), (neck_r + lip, top), (0.0, top)],
+        ]
+    )
     return _revolve(profile, 40)
 
 
@@ -631,8 +674,9 @@ def _bowl(rng: np.random.Generator) -> Mesh:
     t = np.linspace(0.0, 1.0, 16)
     radii = foot_r + (rim_r - foot_r) * np.sin(np.pi / 2 * t) ** rng.uniform(0.5, 1.0)
     heights = foot_h + (height - foot_h) * t
-    profile = _hollow_profile(np.concatenate([[0.0], heights]),
-                              np.concatenate([[foot_r], radii]), wall, foot_h + wall)
+    profile = _hollow_profile(
+        np.concatenate([[0.0], heights]), np.concatenate([[foot_r], radii]), wall, foot_h + wall
+    )
     return _revolve(profile, 48)
 
 
@@ -641,8 +685,9 @@ def _cup(rng: np.random.Generator) -> Mesh:
     r1 = r0 * rng.uniform(1.0, 1.4)
     heights = np.array([0.0, 0.02, height])
     radii = np.array([r0 * 0.95, r0, r1])
-    return _revolve(_hollow_profile(heights, radii, rng.uniform(0.02, 0.05),
-                                    rng.uniform(0.04, 0.08)), 40)
+    return _revolve(
+        _hollow_profile(heights, radii, rng.uniform(0.02, 0.05), rng.uniform(0.04, 0.08)), 40
+    )
 
 
 def _goblet(rng: np.random.Generator) -> Mesh:
@@ -685,8 +730,9 @@ def _gear(rng: np.random.Generator) -> Mesh:
         _cylinder_between((0, 0, -hub_l / 2), (0, 0, hub_l / 2), hub_r, 24),
         # The crank arm and knob break the gear's discrete rotational symmetry.
         _box((arm_l / 2, 0, thick / 2 + 0.05), (arm_l, 0.15, 0.1)),
-        _cylinder_between((arm_l - 0.05, 0, thick / 2), (arm_l - 0.05, 0, thick / 2 + 0.35),
-                          0.06, 16),
+        _cylinder_between(
+            (arm_l - 0.05, 0, thick / 2), (arm_l - 0.05, 0, thick / 2 + 0.35), 0.06, 16
+        ),
     ]
     return Mesh.concat(parts)
 
@@ -698,8 +744,9 @@ def _l_bracket(rng: np.random.Generator) -> Mesh:
     parts = [_extrude(outline, 0.0, width, 'z', (t / 2, t / 2))]
     if rng.random() < 0.5:
         g, gt = rng.uniform(0.3, 0.8) * min(a, b), min(0.05, width / 3)
-        parts.append(_extrude([(t, t), (t + g, t), (t, t + g)], width / 2 - gt / 2,
-                              width / 2 + gt / 2, 'z'))
+        parts.append(
+            _extrude([(t, t), (t + g, t), (t, t + g)], width / 2 - gt / 2, width / 2 + gt / 2, 'z')
+        )
     return Mesh.concat(parts)
 
 
@@ -740,31 +787,38 @@ def _superquadric(rng: np.random.Generator) -> Mesh:
     eta = np.linspace(-np.pi / 2, np.pi / 2, 22)[1:-1, None]
     omega = 2.0 * np.pi * np.arange(40)[None] / 40
     ring_r = _signed_power(np.cos(eta), e1)
-    rings = np.stack([
-        a * ring_r * _signed_power(np.cos(omega), e2),
-        np.broadcast_to(b * _signed_power(np.sin(eta), e1), (20, 40)),
-        -c * ring_r * _signed_power(np.sin(omega), e2),
-    ], -1)
+    rings = np.stack(
+        [
+            a * ring_r * _signed_power(np.cos(omega), e2),
+            np.broadcast_to(b * _signed_power(np.sin(eta), e1), (20, 40)),
+            -c * ring_r * _signed_power(np.sin(omega), e2),
+        ],
+        -1,
+    )
     return _tube(rings, start=(0.0, -b, 0.0), end=(0.0, b, 0.0))
 
 
 def _blob(rng: np.random.Generator) -> Mesh:
     eta = np.linspace(-np.pi / 2, np.pi / 2, 24)[1:-1, None]
     omega = 2.0 * np.pi * np.arange(44)[None] / 44
-    directions = np.stack([
-        np.cos(eta) * np.cos(omega),
-        np.broadcast_to(np.sin(eta), (22, 44)),
-        -np.cos(eta) * np.sin(omega),
-    ], -1)
+    directions = np.stack(
+        [
+            np.cos(eta) * np.cos(omega),
+            np.broadcast_to(np.sin(eta), (22, 44)),
+            -np.cos(eta) * np.sin(omega),
+        ],
+        -1,
+    )
     poles = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
     # exp of a random cubic polynomial on the sphere: harmonics up to degree 3.
-    exponents = [(i, j, k) for i in range(4) for j in range(4) for k in range(4)
-                 if 1 <= i + j + k <= 3]
+    exponents = [
+        (i, j, k) for i in range(4) for j in range(4) for k in range(4) if 1 <= i + j + k <= 3
+    ]
     coeffs = [rng.normal(0.0, 0.45 / (i + j + k)) for i, j, k in exponents]
 
     def radius(d: np.ndarray) -> np.ndarray:
         x, y, z = d[..., 0], d[..., 1], d[..., 2]
-        log_r = sum(w * x ** i * y ** j * z ** k for w, (i, j, k) in zip(coeffs, exponents))
+        log_r = sum(w * x**i * y**j * z**k for w, (i, j, k) in zip(coeffs, exponents))
         return np.exp(log_r)[..., None]
 
     rings = directions * radius(directions)
@@ -820,8 +874,9 @@ def _pipe(rng: np.random.Generator) -> Mesh:
             parts.append(_cylinder_between(tip, tip + flange_t * inward, flange_r, 20))
     if rng.random() < 0.3:
         branch = tip0 + (start - tip0) * rng.uniform(0.3, 0.7)
-        parts.append(_cylinder_between(branch, branch + (0, rng.uniform(0.2, 0.5), 0),
-                                       tube * 0.7, 12))
+        parts.append(
+            _cylinder_between(branch, branch + (0, rng.uniform(0.2, 0.5), 0), tube * 0.7, 12)
+        )
     return Mesh.concat(parts)
 
 
@@ -829,34 +884,62 @@ def _airplane(rng: np.random.Generator) -> Mesh:
     length, radius = rng.uniform(1.5, 2.5), rng.uniform(0.08, 0.15)
     nose, tail = rng.uniform(0.1, 0.2) * length, rng.uniform(0.2, 0.3) * length
     s = np.linspace(0.0, 1.0, 7)[1:]
-    profile = np.concatenate([
-        [(0.0, 0.0)],
-        np.stack([radius * np.sqrt(s), nose * s], 1),
-        [(radius, length - tail)],
-        np.stack([radius * (1 - 0.7 * s), length - tail + tail * s], 1),
-        [(0.0, length)],
-    ])
+    profile = np.concatenate(
+        [
+            [(0.0, 0.0)],
+            np.stack([radius * np.sqrt(s), nose * s], 1),
+            [(radius, length - tail)],
+            np.stack([radius * (1 - 0.7 * s), length - tail + tail * s], 1),
+            [(0.0, length)],
+        ]
+    )
     parts = [_revolve(profile, 24).transformed(_rotation('z', -np.pi / 2))]
     span, root, tip = rng.uniform(1.2, 2.4), rng.uniform(0.25, 0.45), rng.uniform(0.08, 0.2)
     sweep, wing_x = rng.uniform(0.0, 0.4), rng.uniform(0.3, 0.45) * length
     wing_y, wing_t = rng.uniform(-0.6, 0.6) * radius, rng.uniform(0.02, 0.04)
 
-    def planform(x0: float, half_span: float, chord0: float, chord1: float,
-                 back: float) -> list[tuple[float, float]]:
-        xz = [(x0, 0.0), (x0 + back, half_span), (x0 + back + chord1, half_span),
-              (x0 + chord0, 0.0), (x0 + back + chord1, -half_span), (x0 + back, -half_span)]
+    def planform(
+        x0: float, half_span: float, chord0: float, chord1: float, back: float
+    ) -> list[tuple[float, float]]:
+        xz = [
+            (x0, 0.0),
+            (x0 + back, half_span),
+            (x0 + back + chord1, half_span),
+            (x0 + chord0, 0.0),
+            (x0 + back + chord1, -half_span),
+            (x0 + back, -half_span),
+        ]
         return [(z, x) for x, z in xz]
 
-    parts.append(_extrude(planform(wing_x, span / 2, root, tip, sweep),
-                          wing_y - wing_t / 2, wing_y + wing_t / 2, 'y', (0.0, wing_x + root / 2)))
+    parts.append(
+        _extrude(
+            planform(wing_x, span / 2, root, tip, sweep),
+            wing_y - wing_t / 2,
+            wing_y + wing_t / 2,
+            'y',
+            (0.0, wing_x + root / 2),
+        )
+    )
     stab_x = length - rng.uniform(0.12, 0.2) * length
     stab_root = root * rng.uniform(0.4, 0.6)
-    parts.append(_extrude(planform(stab_x, span * rng.uniform(0.2, 0.35), stab_root,
-                                   stab_root * 0.5, stab_root * 0.4),
-                          -0.01, 0.01, 'y', (0.0, stab_x + stab_root / 2)))
+    parts.append(
+        _extrude(
+            planform(
+                stab_x, span * rng.uniform(0.2, 0.35), stab_root, stab_root * 0.5, stab_root * 0.4
+            ),
+            -0.01,
+            0.01,
+            'y',
+            (0.0, stab_x + stab_root / 2),
+        )
+    )
     fin_h = rng.uniform(0.2, 0.45)
-    fin = [(stab_x, 0.0), (stab_x + stab_root * 1.2, 0.0), (stab_x + stab_root * 1.3, fin_h),
-           (stab_x + stab_root * 0.8, fin_h)]
+    fin = [
+        (stab_x, 0.0),
+        (stab_x + stab_root * 1.2, 0.0),
+        (stab_x + stab_root * 1.3, fin_h),
+        (stab_x + stab_root * 0.8, fin_h),
+    ]
     parts.append(_extrude(fin, -0.012, 0.012, 'z'))
     engines = int(rng.choice([0, 1, 2]))
     for k in range(engines):
@@ -864,8 +947,9 @@ def _airplane(rng: np.random.Generator) -> Mesh:
         for sz in (-1.0, 1.0):
             x0 = wing_x + sweep * (0.35 + 0.3 * k) - 0.05
             y0 = wing_y - 0.07
-            parts.append(_cylinder_between((x0 - 0.1, y0, sz * z), (x0 + 0.25, y0, sz * z),
-                                           0.05, 16))
+            parts.append(
+                _cylinder_between((x0 - 0.1, y0, sz * z), (x0 + 0.25, y0, sz * z), 0.05, 16)
+            )
     return Mesh.concat(parts)
 
 
@@ -876,17 +960,24 @@ def _car(rng: np.random.Generator) -> Mesh:
     rear, front = -rng.uniform(0.2, 0.35) * length, rng.uniform(0.1, 0.25) * length
     top = clearance + body_h
     side = [
-        (-length / 2, clearance), (length / 2, clearance), (length / 2, top - 0.1),
-        (length / 2 - 0.3, top), (front, top), (front - rng.uniform(0.3, 0.6), top + cabin_h),
-        (rear + rng.uniform(0.1, 0.4), top + cabin_h), (rear, top), (-length / 2, top),
+        (-length / 2, clearance),
+        (length / 2, clearance),
+        (length / 2, top - 0.1),
+        (length / 2 - 0.3, top),
+        (front, top),
+        (front - rng.uniform(0.3, 0.6), top + cabin_h),
+        (rear + rng.uniform(0.1, 0.4), top + cabin_h),
+        (rear, top),
+        (-length / 2, top),
     ]
     parts = [_extrude(side, -width / 2, width / 2, 'z', (0.0, clearance + body_h / 2))]
     wheel_r, axle = rng.uniform(0.3, 0.4), length / 2 - rng.uniform(0.6, 0.8)
     for x in (-axle, axle):
         for sz in (-1.0, 1.0):
             z0 = sz * (width / 2 - 0.2)
-            parts.append(_cylinder_between((x, wheel_r, z0), (x, wheel_r, z0 + sz * 0.25),
-                                           wheel_r, 24))
+            parts.append(
+                _cylinder_between((x, wheel_r, z0), (x, wheel_r, z0 + sz * 0.25), wheel_r, 24)
+            )
     if rng.random() < 0.3:
         parts.append(_box((-length / 2 + 0.15, top + 0.15, 0), (0.25, 0.04, width * 0.9)))
     return Mesh.concat(parts)
@@ -902,11 +993,18 @@ def _monitor(rng: np.random.Generator) -> Mesh:
     neck = rng.uniform(0.03, 0.08)
     parts.append(_box((0, centre_y / 2 + 0.01, -depth / 2 - 0.06), (neck, centre_y, 0.03)))
     if rng.random() < 0.5:
-        parts.append(_box((0, 0.01, -depth / 2 - 0.06), (width * rng.uniform(0.3, 0.5), 0.02,
-                                                         rng.uniform(0.15, 0.25))))
+        parts.append(
+            _box(
+                (0, 0.01, -depth / 2 - 0.06),
+                (width * rng.uniform(0.3, 0.5), 0.02, rng.uniform(0.15, 0.25)),
+            )
+        )
     else:
-        parts.append(_cylinder(rng.uniform(0.1, 0.15), 0.0, 0.02, 32).transformed(
-            translation=(0, 0, -depth / 2 - 0.06)))
+        parts.append(
+            _cylinder(rng.uniform(0.1, 0.15), 0.0, 0.02, 32).transformed(
+                translation=(0, 0, -depth / 2 - 0.06)
+            )
+        )
     return Mesh.concat(parts)
 
 
@@ -916,22 +1014,31 @@ def _house(rng: np.random.Generator) -> Mesh:
     parts = [_box((0, walls / 2, 0), (width, walls, depth))]
     if rng.random() < 0.7:
         # Gable roof: a triangle in (y, z) extruded along x.
-        triangle = [(walls, -depth / 2 - overhang), (walls, depth / 2 + overhang),
-                    (walls + ridge, 0.0)]
+        triangle = [
+            (walls, -depth / 2 - overhang),
+            (walls, depth / 2 + overhang),
+            (walls + ridge, 0.0),
+        ]
         parts.append(_extrude(triangle, -width / 2 - overhang, width / 2 + overhang, 'x'))
     else:
         # Hip roof: a four-sided pyramid.
         pyramid = _cone(np.sqrt(0.5), ridge, 4).transformed(_rotation('y', np.pi / 4))
-        parts.append(pyramid.transformed(scale=(width + 2 * overhang, 1.0,
-                                                depth + 2 * overhang)).transformed(
-            translation=(0, walls, 0)))
+        parts.append(
+            pyramid.transformed(
+                scale=(width + 2 * overhang, 1.0, depth + 2 * overhang)
+            ).transformed(translation=(0, walls, 0))
+        )
     if rng.random() < 0.6:
         x = rng.uniform(-0.3, 0.3) * width
-        parts.append(_box((x, walls + ridge * 0.7, rng.uniform(-0.2, 0.2) * depth),
-                          (0.12, ridge * 1.0, 0.12)))
+        parts.append(
+            _box(
+                (x, walls + ridge * 0.7, rng.uniform(-0.2, 0.2) * depth), (0.12, ridge * 1.0, 0.12)
+            )
+        )
     if rng.random() < 0.5:
-        parts.append(_box((rng.uniform(-0.3, 0.3) * width, 0.2, depth / 2 + 0.01),
-                          (0.2, 0.4, 0.02)))
+        parts.append(
+            _box((rng.uniform(-0.3, 0.3) * width, 0.2, depth / 2 + 0.01), (0.2, 0.4, 0.02))
+        )
     return Mesh.concat(parts)
 
 
@@ -1012,6 +1119,7 @@ def build_mesh(family: str, seed: int | np.random.Generator) -> Mesh:
 # Sampling
 # --------------------------------------------------------------------------------------------
 
+
 def sample_surface(
     mesh: Mesh, num_points: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -1070,6 +1178,7 @@ def generate_shape(
 # Dataset
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class DatasetSummary:
     """What :func:`generate_dataset` wrote.
@@ -1099,8 +1208,7 @@ def _generate_partition(
     partition: str, count: int, seed: int, bar: tqdm
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     names = family_names()
-    families = [f for f in FAMILIES
-                if partition == 'test' or f.name not in HELD_OUT_FAMILIES]
+    families = [f for f in FAMILIES if partition == 'test' or f.name not in HELD_OUT_FAMILIES]
     total = count * len(families)
     points = np.empty((total, NUM_POINTS, 3), dtype=np.float32)
     normals = np.empty((total, NUM_POINTS, 3), dtype=np.float32)
@@ -1142,8 +1250,9 @@ def generate_dataset(
         InputError: a count or the seed is out of range.
     """
     if train_per_family < 1 or test_per_family < 1:
-        raise InputError(f'shapes per family must be >= 1, got train={train_per_family}, '
-                         f'test={test_per_family}')
+        raise InputError(
+            f'shapes per family must be >= 1, got train={train_per_family}, test={test_per_family}'
+        )
     if seed < 0:
         raise InputError(f'seed must be >= 0, got {seed}')
     root = Path(root)
@@ -1161,10 +1270,17 @@ def generate_dataset(
     (root / HELD_OUT_NAMES_FILE).write_text(''.join(f'{n}\n' for n in HELD_OUT_FAMILIES))
     seconds = time.perf_counter() - start
     metadata = {
-        'generator': __name__, 'version': GENERATOR_VERSION, 'seed': seed,
-        'train_per_family': train_per_family, 'test_per_family': test_per_family,
-        'num_points': NUM_POINTS, 'families': names, 'held_out': list(HELD_OUT_FAMILIES),
-        'symmetric': symmetric, 'train_shapes': len(train[2]), 'test_shapes': len(test[2]),
+        'generator': __name__,
+        'version': GENERATOR_VERSION,
+        'seed': seed,
+        'train_per_family': train_per_family,
+        'test_per_family': test_per_family,
+        'num_points': NUM_POINTS,
+        'families': names,
+        'held_out': list(HELD_OUT_FAMILIES),
+        'symmetric': symmetric,
+        'train_shapes': len(train[2]),
+        'test_shapes': len(test[2]),
         'seconds': round(seconds, 2),
     }
     (root / METADATA_FILE).write_text(json.dumps(metadata, indent=2) + '\n')
@@ -1204,8 +1320,10 @@ def ensure_dataset(
     if _is_complete(root):
         return root
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
-        raise DatasetError(f'{root}: exists but is not a complete procedural dataset; remove it '
-                           'or regenerate it with ropnet-make-dataset --overwrite')
+        raise DatasetError(
+            f'{root}: exists but is not a complete procedural dataset; remove it '
+            'or regenerate it with ropnet-make-dataset --overwrite'
+        )
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = root.parent / f'.{root.name}.tmp-{os.getpid()}'
     try:
@@ -1222,8 +1340,14 @@ def ensure_dataset(
 
 
 _LAYOUT_PATTERNS = (
-    'ply_data_train*.h5', 'ply_data_test*.h5', 'train_files.txt', 'test_files.txt',
-    SHAPE_NAMES_FILE, SYMMETRIC_NAMES_FILE, HELD_OUT_NAMES_FILE, METADATA_FILE,
+    'ply_data_train*.h5',
+    'ply_data_test*.h5',
+    'train_files.txt',
+    'test_files.txt',
+    SHAPE_NAMES_FILE,
+    SYMMETRIC_NAMES_FILE,
+    HELD_OUT_NAMES_FILE,
+    METADATA_FILE,
 )
 
 
@@ -1240,16 +1364,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog='ropnet-make-dataset',
         description='Generate procedural shapes in the ModelNet40 HDF5 layout.',
     )
-    parser.add_argument('--output', type=Path, default=None,
-                        help=f'dataset folder (default: {default_dataset_dir()})')
-    parser.add_argument('--train-per-family', type=_positive_int,
-                        default=DEFAULT_TRAIN_PER_FAMILY,
-                        help='training shapes per family (held-out families get none)')
-    parser.add_argument('--test-per-family', type=_positive_int, default=DEFAULT_TEST_PER_FAMILY,
-                        help='test shapes per family')
+    parser.add_argument(
+        '--output',
+        type=Path,
+        default=None,
+        help=f'dataset folder (default: {default_dataset_dir()})',
+    )
+    parser.add_argument(
+        '--train-per-family',
+        type=_positive_int,
+        default=DEFAULT_TRAIN_PER_FAMILY,
+        help='training shapes per family (held-out families get none)',
+    )
+    parser.add_argument(
+        '--test-per-family',
+        type=_positive_int,
+        default=DEFAULT_TEST_PER_FAMILY,
+        help='test shapes per family',
+    )
     parser.add_argument('--seed', type=int, default=0, help='dataset seed (>= 0)')
-    parser.add_argument('--overwrite', action='store_true',
-                        help='replace the dataset files in a non-empty --output')
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='replace the dataset files in a non-empty --output',
+    )
     parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
     args = parser.parse_args(argv)
     output: Path = args.output if args.output is not None else default_dataset_dir()
@@ -1258,20 +1396,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise DatasetError(f'{output}: exists and is not a folder')
         if output.exists() and any(output.iterdir()):
             if not args.overwrite:
-                raise DatasetError(f'{output}: folder is not empty (use --overwrite to replace '
-                                   'the dataset in it)')
+                raise DatasetError(
+                    f'{output}: folder is not empty (use --overwrite to replace the dataset in it)'
+                )
             for pattern in _LAYOUT_PATTERNS:
                 for stale in output.glob(pattern):
                     stale.unlink()
-        summary = generate_dataset(output, args.train_per_family, args.test_per_family,
-                                   args.seed, progress=not args.no_progress)
+        summary = generate_dataset(
+            output,
+            args.train_per_family,
+            args.test_per_family,
+            args.seed,
+            progress=not args.no_progress,
+        )
     except (RopnetError, OSError) as err:
         print(f'ropnet-make-dataset: error: {err}', file=sys.stderr)
         return 2
     total = summary.train_shapes + summary.test_shapes
-    print(f'wrote {summary.train_shapes} train + {summary.test_shapes} test shapes of '
-          f'{summary.families} families to {summary.root} in {summary.seconds:.1f} s '
-          f'({total / summary.seconds:.0f} shapes/s)')
+    print(
+        f'wrote {summary.train_shapes} train + {summary.test_shapes} test shapes of '
+        f'{summary.families} families to {summary.root} in {summary.seconds:.1f} s '
+        f'({total / summary.seconds:.0f} shapes/s)'
+    )
     return 0
 
 
