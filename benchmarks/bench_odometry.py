@@ -35,9 +35,9 @@ Open3D normal radius          0.03       1.0
 Open3D max. corr. distance    0.05       1.0
 ============================  =========  ======
 
-Runs in the benchmark venv (open3d, kiss-icp, evo, torch and this package)::
+Runs in an environment with the ``benchmark`` extra (open3d, kiss-icp, evo)::
 
-    /work/benchvenv/bin/python benchmarks/bench_odometry.py --output OUT [--frames 60] \\
+    python benchmarks/bench_odometry.py --output OUT [--frames 60] \\
         [--scenes turntable,street] [--checkpoint PATH] [--threads 1] [--overwrite] \\
         [--param registration.refine_starts=0 ...]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -205,9 +206,10 @@ def test_ascii_vertex_list_property_is_skipped(tmp_path):
 
 
 def test_real_bunny_scan_when_present():
-    path = Path('/work/shared/data/stanford-bunny/bun000.ply')
-    if not path.is_file():
-        pytest.skip('the Stanford bunny scans are not on this machine')
+    folder = os.environ.get('ROPNET_BUNNY_DIR')
+    path = Path(folder or '.') / 'bun000.ply'
+    if not folder or not path.is_file():
+        pytest.skip('set ROPNET_BUNNY_DIR to the Stanford bunny scans to read a real one')
     read = read_ply(path)
     assert read.points.shape == (40256, 3)
     np.testing.assert_allclose(read.points[0], [-0.06325, 0.0359793, 0.0420873])
