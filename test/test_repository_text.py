@@ -69,6 +69,23 @@ def test_no_diary_lines_in_tracked_text_files(repo_root: Path) -> None:
     )
 
 
+_LINK = re.compile(r'\[[^\]]*\]\(([^)\s]+)\)')
+
+
+def test_relative_links_of_tracked_documents_exist(repo_root: Path) -> None:
+    broken = []
+    for path in tracked_text_files(repo_root):
+        if path.suffix != '.md':
+            continue
+        for number, line in enumerate(path.read_text(encoding='utf-8').splitlines(), start=1):
+            for target in _LINK.findall(line):
+                if '://' in target or target.startswith(('#', 'mailto:')):
+                    continue
+                if not (path.parent / target.split('#', 1)[0]).exists():
+                    broken.append(f'{path.relative_to(repo_root)}:{number}: {target}')
+    assert not broken, 'links to files that do not exist:\n' + '\n'.join(broken)
+
+
 @pytest.mark.parametrize(
     'line',
     [
