@@ -1,0 +1,267 @@
+"""The :class:`Registrar`: ROPNet as a scan aligner, real clouds of any size and scale in.
+
+``Registrar.register(source, target)`` is the list of its stages:
+
+1. prepare each cloud (unless given a :class:`PreparedCloud`) (:mod:`.preparation`);
+2. run the network on the pair under one similarity, its estimate back in metres
+   (:mod:`.network`);
+3. refine with point-to-plane ICP from the network's estimate or, when it explains more of the
+   source, the caller's ``initial`` (:mod:`.refinement`);
+4. where the result still leaves much of the pair unexplained, the candidate stages in turn
+   (``Registrar.stages``): the tight-gate ICP and the near and far starts (:mod:`.starts`), the
+   FPFH / FGR candidate (:mod:`.features`), the network on turned copies of the source and, where
+   the pair would be rejected, on farther turned copies (:mod:`.network_turns`); each refines
+   its candidates and lets one replace the estimate by its own rule (:mod:`.scoring`);
+5. validate: a finite rigid motion with enough inliers on geometry that constrains all six
+   degrees of freedom, else ``valid`` is False with the reason (:mod:`.validation`). No field is
+   ever NaN.
+
+Every stage is recorded in ``Registration.trace`` (:func:`format_trace` prints it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ropnet_core.errors import InputError
+from ropnet_core.model import ROPNet
+from ropnet_core.preprocess import PreparedCloud
+from ropnet_core.refine import condition_ratio
+from ropnet_core.registration.candidates import Best, CandidateStage
+from ropnet_core.registration.config import RegistrarConfig
+from ropnet_core.registration.features import FeaturesStage
+from ropnet_core.registration.network import Network, NetworkEstimate
+from ropnet_core.registration.network_turns import NetworkTurnsStage, RescueStage
+from ropnet_core.registration.preparation import prepare
+from ropnet_core.registration.refinement import Refined, choose_start, information_at, refine
+from ropnet_core.registration.result import Registration, StageTrace
+from ropnet_core.registration.rigid import RIGID_TOL, project_to_rotation, rigidity_error
+from ropnet_core.registration.scoring import ScoredPair
+from ropnet_core.registration.starts import StartsStage
+from ropnet_core.registration.validation import NOT_RIGID, invalid_reason
+
+__all__ = ['Registrar', 'default_stages']
+
+
+def default_stages(network: Network) -> list[CandidateStage]:
+    """The candidate stages in the order they run: starts, features, network turns, rescue."""
+    return [StartsStage(), FeaturesStage(), NetworkTurnsStage(network), RescueStage(network)]
+
+
+@dataclass
+class _Log:
+    """Timings and the trace of one registration as they are filled."""
+
+    started: float
+    timings: dict[str, float] = field(default_factory=dict)
+    trace: list[StageTrace] = field(default_factory=list)
+
+    def stage(self, name: str, since: float, note: str = '', timed: bool = True) -> None:
+        seconds = time.perf_counter() - since
+        if timed:
+            self.timings[name] = seconds
+        self.trace.append(StageTrace(name, seconds, True, note))
+
+
+def _checked_initial(initial: np.ndarray | None) -> np.ndarray | None:
+    if initial is None:
+        return None
+    initial = np.asarray(initial, dtype=np.float64)
+    if rigidity_error(initial) > RIGID_TOL:
+        raise InputError(
+            'initial must be a finite (4, 4) rigid transform, got '
+            f'{np.array2string(initial, precision=3)}'
+        )
+    return project_to_rotation(initial)
+
+
+class Registrar:
+    """Registers real point clouds with ROPNet and point-to-plane ICP.
+
+    Args:
+        config: behaviour; None = defaults.
+        model: the network to use (see :class:`Network`); None loads
+            ``config.network.checkpoint`` (or the packaged default).
+
+    Raises:
+        CheckpointError: ``model`` is None and the checkpoint is missing or does not match.
+    """
+
+    def __init__(self, config: RegistrarConfig | None = None, model: ROPNet | None = None) -> None:
+        self.config = config or RegistrarConfig()
+        self.network = Network(self.config.network, model)
+        """The network as the registrar runs it (device, bf16, compilation)."""
+        self.stages: list[CandidateStage] = default_stages(self.network)
+        """The candidate stages after the first refinement, in order (add one here)."""
+
+    @property
+    def device(self) -> torch.device:
+        """The network's device."""
+        return self.network.device
+
+    @property
+    def bf16(self) -> bool:
+        """Whether the network runs under bf16 autocast (``network.bf16`` resolved)."""
+        return self.network.bf16
+
+    @property
+    def model(self) -> ROPNet:
+        """The network run (under bf16 a copy with bf16 linear weights)."""
+        return self.network.model
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the network was compiled (``network.compile`` and a compiler available)."""
+        return self.network.compiled
+
+    def warm_up(self) -> float:
+        """Run the network once on a random pair of ``preparation.num_points`` points, so that a
+        compiled network compiles now and not on the first real frame (Inductor specialises on
+        the point count: smaller frames compile once more). Returns the seconds it took."""
+        return self.network.warm_up(self.config.preparation.num_points, self.config.seed)
+
+    def prepare(self, cloud: np.ndarray) -> PreparedCloud:
+        """Preprocess one frame (m, sensor frame) for use as source or target (reusable); see
+        :func:`~ropnet_core.registration.preparation.prepare`.
+
+        Raises:
+            InputError: wrong shape or dtype, or too few usable points.
+        """
+        return prepare(cloud, self.config.preparation, self.config.seed)
+
+    def register(
+        self,
+        source: np.ndarray | PreparedCloud,
+        target: np.ndarray | PreparedCloud,
+        initial: np.ndarray | None = None,
+    ) -> Registration:
+        """Estimate ``T_target_source`` (see the module docstring).
+
+        Args:
+            source: the cloud to move, (N, 3) / (N, 6) array or :class:`PreparedCloud`.
+            target: the reference cloud, likewise.
+            initial: optional (4, 4) rigid guess of ``T_target_source`` (m), e.g. the last
+                relative motion of a sequence; the refinement starts from it when it explains
+                more of the source. The network still runs and ``T_coarse`` is its estimate.
+
+        Returns:
+            :class:`Registration`; an unusable estimate comes back with ``valid`` False.
+
+        Raises:
+            InputError: an array cannot be prepared (see :meth:`prepare`), or ``initial`` is
+                not a finite (4, 4) rigid transform.
+        """
+        log = _Log(time.perf_counter())
+        initial = _checked_initial(initial)
+
+        # 1. Prepare (work already done for a PreparedCloud is not repeated).
+        src = source if isinstance(source, PreparedCloud) else self.prepare(source)
+        tgt = target if isinstance(target, PreparedCloud) else self.prepare(target)
+        log.stage('prepare', log.started, f'{src.num_dense} / {tgt.num_dense} dense points')
+
+        # 2. Network on the pair under one similarity, its estimate in metres.
+        tick = time.perf_counter()
+        estimate = self.network.estimate(src, tgt)
+        log.stage('network', tick, 'rigid' if estimate.T is not None else NOT_RIGID)
+        if estimate.T is None and initial is None:
+            log.timings['refine'] = 0.0
+            unusable = Refined(np.eye(4), 0.0, float('inf'))
+            return self._result(log, src, estimate, Best(np.eye(4), unusable), NOT_RIGID, 0.0)
+
+        # 3. ICP from the better start; 4. the candidate stages where it fits poorly.
+        tick = time.perf_counter()
+        pair = ScoredPair.of(src, tgt, self.config)
+        best = self._first_refinement(pair, estimate.T, initial, log)
+        self._candidate_stages(pair, best, log)
+        information = best.refined.information
+        if information is None:
+            # Not refined (or refinement discarded): the same matrix at the kept estimate, so
+            # the degeneracy check does not depend on ``refine.enabled``.
+            information = information_at(pair, best.refined.T)
+        ratio = condition_ratio(information)
+        log.timings['refine'] = time.perf_counter() - tick
+
+        # 5. Validity.
+        tick = time.perf_counter()
+        reason = invalid_reason(
+            self.config.validation,
+            overlap_finite=estimate.overlap_finite,
+            fitness=float(best.refined.fitness),
+            condition_ratio=ratio,
+            fitness_dist_m=pair.fitness_dist_m,
+        )
+        log.stage('validation', tick, reason or f'valid, condition ratio {ratio:.3g}', False)
+        return self._result(log, src, estimate, best, reason, ratio)
+
+    def _first_refinement(
+        self, pair: ScoredPair, T_network: np.ndarray | None, initial: np.ndarray | None, log: _Log
+    ) -> Best:
+        """ICP from the start (:func:`choose_start`), or the start's quality without ICP."""
+        tick = time.perf_counter()
+        T_start, start, why = choose_start(pair, T_network, initial)
+        log.stage('start', tick, f'{start} ({why})', timed=False)
+        tick = time.perf_counter()
+        cfg = self.config.refine
+        if cfg.enabled and cfg.max_iters > 0:
+            refined = refine(pair, T_start)
+            note = f'fitness {refined.fitness:.3f}' + (
+                '' if refined.information is not None else ' (ICP result discarded)'
+            )
+            log.stage('refine', tick, note, timed=False)
+        else:
+            refined = Refined(T_start, *pair.quality(T_start))
+            log.trace.append(StageTrace('refine', ran=False, note='refinement is off'))
+        return Best(T_start, refined, start=start)
+
+    def _candidate_stages(self, pair: ScoredPair, best: Best, log: _Log) -> None:
+        """Every candidate stage in turn, where the first refinement leaves the pair poorly
+        explained (below ``refine.fallback_below_fitness``) and any stage is enabled."""
+        cfg = self.config
+        below = cfg.refine.fallback_below_fitness
+        skip = ''
+        if not (cfg.refine.enabled and cfg.refine.max_iters > 0):
+            skip = 'refinement is off'
+        elif not any(stage.enabled(cfg) for stage in self.stages):
+            skip = 'no candidate stage is enabled'
+        elif best.refined.fitness >= below:
+            skip = f'fitness {best.refined.fitness:.3f} >= refine.fallback_below_fitness {below}'
+        if skip:
+            log.trace.extend(StageTrace(s.name, ran=False, note=skip) for s in self.stages)
+            return
+        best.start_search(pair)
+        for stage in self.stages:
+            log.trace.append(stage.run(pair, best, log.timings))
+
+    def _result(
+        self,
+        log: _Log,
+        source: PreparedCloud,
+        estimate: NetworkEstimate,
+        best: Best,
+        reason: str,
+        ratio: float,
+    ) -> Registration:
+        """The :class:`Registration` of ``best``, with the timings and trace."""
+        log.timings['total'] = time.perf_counter() - log.started
+        # The unusable registration's identity is returned as it is, every estimate as a rotation.
+        T = best.refined.T if reason == NOT_RIGID else project_to_rotation(best.refined.T)
+        return Registration(
+            T_target_source=T,
+            overlap_score=source.input_values(estimate.overlap),
+            representative_idx=source.dense_to_input[source.sample_idx[estimate.representative]],
+            fitness=float(best.refined.fitness),
+            inlier_rmse=float(best.refined.rmse),
+            timings_s=log.timings,
+            valid=not reason,
+            reason=reason,
+            T_coarse=np.eye(4) if estimate.T is None else estimate.T,
+            condition_ratio=ratio,
+            start=best.start,
+            restarted=best.candidate != 'first',
+            candidate=best.candidate,
+            trace=tuple(log.trace),
+        )

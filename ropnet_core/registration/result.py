@@ -1,0 +1,134 @@
+"""What :meth:`Registrar.register` returns: the :class:`Registration` and its stage trace."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ['CandidateTrace', 'Registration', 'StageTrace', 'format_trace']
+
+
+@dataclass(frozen=True)
+class CandidateTrace:
+    """One candidate estimate a stage produced and how it fared.
+
+    Attributes:
+        kind: its name as in ``Registration.candidate`` ('first', 'tight', 'near', ...).
+        fitness: the source's fitness on the target after refinement (before: ``nan``).
+        explained: how much of the pair it explains after refinement (the mean of the source's
+            fitness on the target and the target's on the source); ``nan`` when not refined.
+        score: ``explained`` less its drift (what most stages compare); ``nan`` when not
+            refined.
+        won: whether it replaced the estimate.
+        note: why it won, lost or was not refined.
+    """
+
+    kind: str
+    fitness: float = float('nan')
+    explained: float = float('nan')
+    score: float = float('nan')
+    won: bool = False
+    note: str = ''
+
+
+@dataclass(frozen=True)
+class StageTrace:
+    """One stage of a registration.
+
+    Attributes:
+        name: the stage ('prepare', 'network', 'start', 'refine', 'starts', 'features',
+            'network_turns', 'rescue', 'validation').
+        seconds: time spent in it.
+        ran: False when it was skipped.
+        note: what it found, or why it was skipped.
+        candidates: the candidates it produced, in the order they were compared.
+    """
+
+    name: str
+    seconds: float = 0.0
+    ran: bool = True
+    note: str = ''
+    candidates: tuple[CandidateTrace, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """Result of :meth:`Registrar.register`.
+
+    Attributes:
+        T_target_source: (4, 4) float64 rigid transform mapping source points into the target
+            frame (m); identity when no estimate could be made.
+        overlap_score: (N_input,) float32 in [0, 1], the network's overlap score of every input
+            source point (that of its nearest network point); 0 for dropped points.
+        representative_idx: (K,) int64 indices into the input source cloud of the points the
+            network kept as representative overlapping points.
+        fitness: fraction of the (subset of) dense source points within
+            ``refine.fitness_distance_voxels`` of the target after alignment, in [0, 1].
+        inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
+        timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
+            ``refine``, ``total``; and ``features``, ``network_turns`` and ``rescue``, the parts
+            of ``refine`` that computed the feature candidates and ran the network on turned
+            copies of the source, when they ran.
+        valid: True when the transform is a finite rigid motion with enough inliers and the
+            geometry is not degenerate.
+        reason: why ``valid`` is False ('' otherwise).
+        T_coarse: (4, 4) float64 the network's estimate before refinement (m).
+        condition_ratio: smallest / largest eigenvalue of the point-to-plane information
+            matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
+            [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
+        start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
+            caller's guess, which had the higher fitness).
+        restarted: True when a candidate other than ``start``'s own ICP replaced it.
+        candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
+            ``'tight'`` (``start`` with the tight gate), ``'near'`` or ``'far'`` (an extra
+            start), ``'features'`` (the feature candidate), ``'network_turn'`` or ``'rescue'``
+            (the network's estimate for a turned copy of the source).
+        trace: what every stage did, in order (:func:`format_trace` prints it).
+    """
+
+    T_target_source: np.ndarray
+    overlap_score: np.ndarray
+    representative_idx: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    timings_s: dict[str, float]
+    valid: bool
+    reason: str = ''
+    T_coarse: np.ndarray = field(default_factory=lambda: np.eye(4))
+    condition_ratio: float = 0.0
+    start: str = 'network'
+    restarted: bool = False
+    candidate: str = 'first'
+    trace: tuple[StageTrace, ...] = ()
+
+
+def _value(value: float) -> str:
+    return '-' if np.isnan(value) else f'{value:.3f}'
+
+
+def format_trace(registration: Registration) -> str:
+    """The stage trace of ``registration`` as text, one line per stage and per candidate.
+
+    Example::
+
+        refine        12.1 ms  fitness 0.612 < fallback_below_fitness 0.7
+        starts        20.4 ms  3 candidates
+          near        fitness 0.655 explained 0.640 score 0.630  won: beats first by > 0.05
+    """
+    lines = []
+    for stage in registration.trace:
+        status = '' if stage.ran else 'skipped: '
+        lines.append(f'{stage.name:13s} {stage.seconds * 1e3:7.1f} ms  {status}{stage.note}')
+        for c in stage.candidates:
+            outcome = 'won' if c.won else 'lost'
+            lines.append(
+                f'  {c.kind:12s} fitness {_value(c.fitness)} explained {_value(c.explained)} '
+                f'score {_value(c.score)}  {outcome}: {c.note}'
+            )
+    verdict = 'valid' if registration.valid else f'invalid: {registration.reason}'
+    lines.append(
+        f'result: candidate {registration.candidate!r}, fitness {registration.fitness:.3f}, '
+        f'condition ratio {registration.condition_ratio:.3g}, {verdict}'
+    )
+    return '\n'.join(lines)
