@@ -133,6 +133,24 @@ class PairConfig:
     protocol for test pairs, SO(3) augmentation for training pairs."""
     random_frame_offset: float = 1.0
     overlap_threshold: float = 0.05
+    partiality: str = 'crop'
+    """How each cloud is made partial: ``'crop'``, the paper's random-plane crop; ``'view'``,
+    the points a camera sees (hidden-point removal), source and target from two viewpoints;
+    ``'mixed'``, ``'view'`` for a fraction ``view_fraction`` of the pairs, ``'crop'`` for the
+    rest. Both keep ``ceil(keep_ratio * num_points)`` points per cloud."""
+    view_fraction: float = 0.5
+    """Share of view pairs when ``partiality`` is ``'mixed'``."""
+    view_distance_min: float = 2.0
+    """Closest camera, as a multiple of the shape's radius about its centroid."""
+    view_distance_max: float = 3.0
+    """Farthest camera, in shape radii."""
+    view_angle_min_deg: float = 20.0
+    """Smallest angle between the two cameras seen from the shape's centroid (degrees)."""
+    view_angle_max_deg: float = 60.0
+    """Largest angle between the two cameras (degrees)."""
+    view_hpr_radius: float = 100.0
+    """Radius of the hidden-point removal's spherical flip, as a multiple of the farthest
+    point's distance from the camera (Katz et al. 2007): larger marks more points visible."""
 
 
 @dataclass(frozen=True)

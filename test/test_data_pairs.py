@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,8 @@ from ropnet_core.data.pairs import (
     load_pairs,
     main,
     make_pair,
+    overlap_labels,
+    pairs_in_random_frames,
     save_pairs,
 )
 from ropnet_core.data.procedural import family_names, generate_dataset, generate_shape
@@ -317,9 +320,108 @@ def test_unreadable_pairs_files(tmp_path: Path) -> None:
     np.save(tmp_path / 'single.npy', np.zeros((2, 3)))
     with pytest.raises(DatasetError, match=r'single\.npy: holds a single array'):
         load_pairs(tmp_path / 'single.npy')
-    np.savez(tmp_path / 'extra.npz', **random_pairs(), R=np.eye(3))
-    with pytest.raises(DatasetError, match=r"extra\.npz: unknown keys \['R'\]"):
-        load_pairs(tmp_path / 'extra.npz')
+    bare = random_pairs()
+    del bare['tgt']
+    np.savez(tmp_path / 'no_tgt.npz', **bare, names=np.array(['a', 'b', 'c']))
+    with pytest.raises(
+        DatasetError, match=r"no_tgt\.npz: src and tgt are required; missing \['tgt'\]"
+    ):
+        load_pairs(tmp_path / 'no_tgt.npz')
+
+
+def test_pairs_files_with_extra_keys_load_and_ignore_them(tmp_path: Path) -> None:
+    arrays = random_pairs()
+    extras = {
+        'names': np.array(['chair_0001', 'lamp_0002', 'cup_0003']),
+        'metadata': np.frombuffer(b'{"tool": "elsewhere"}', dtype=np.uint8),
+        'R': np.eye(3),
+        'scale': np.float64(2.0),
+    }
+    np.savez(tmp_path / 'extra.npz', **arrays, **extras)
+    loaded = load_pairs(tmp_path / 'extra.npz')
+    assert len(loaded) == 3
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(getattr(loaded, key), value)
+    assert loaded.overlap_src is None
+    # Known keys are still checked, whatever else the file holds.
+    np.savez(tmp_path / 'bad.npz', **(arrays | {'T_gt': np.zeros((3, 3, 3))}), **extras)
+    with pytest.raises(DatasetError, match=r'bad\.npz: T_gt must be \(3, 4, 4\)'):
+        load_pairs(tmp_path / 'bad.npz')
+    labels = np.zeros((3, 20), np.int64)
+    np.savez(tmp_path / 'labels.npz', **arrays, overlap_src=labels, **extras)
+    with pytest.raises(DatasetError, match=r'labels\.npz: overlap_src must be a bool array'):
+        load_pairs(tmp_path / 'labels.npz')
+    np.savez(tmp_path / 'wide.npz', **arrays, overlap_tgt=np.zeros((3, 31), bool))
+    with pytest.raises(DatasetError, match=r'wide\.npz: overlap_tgt must be \(3, 30\)'):
+        load_pairs(tmp_path / 'wide.npz')
+
+
+def test_overlap_labels_round_trip(tmp_path: Path) -> None:
+    arrays = random_pairs()
+    rng = np.random.default_rng(1)
+    overlap_src, overlap_tgt = rng.random((3, 20)) < 0.5, rng.random((3, 30)) < 0.5
+    path = save_pairs(
+        tmp_path / 'labelled.npz', **arrays, overlap_src=overlap_src, overlap_tgt=overlap_tgt
+    )
+    loaded = load_pairs(path)
+    np.testing.assert_array_equal(loaded.overlap_src, overlap_src)
+    np.testing.assert_array_equal(loaded.overlap_tgt, overlap_tgt)
+
+
+def test_crop_pairs_are_unchanged_by_the_view_mode(shapes: ShapeSet) -> None:
+    # A digest of the crop protocol's pairs (paper, training flip, random frame), as made before
+    # the view-based partiality existed: the default protocol must not move by one bit.
+    digest = hashlib.sha256()
+    for k, name in enumerate(FAMILIES[:3]):
+        points, normals = generate_shape(name, np.random.default_rng([7, k]))
+        for config, train in (
+            (PairConfig(), False),
+            (PairConfig(noise=False), True),
+            (PairConfig(random_frame=True), False),
+        ):
+            pair = make_pair(points, normals, config, np.random.default_rng([11, k]), train)
+            for array in (pair.src, pair.tgt, pair.T_gt, pair.overlap_src, pair.overlap_tgt):
+                digest.update(np.ascontiguousarray(array).tobytes())
+    assert digest.hexdigest() == (
+        '9ac1c2c7a18d0a024adc771aa49a1dac23f199b4d62eb851da223b81246e630e'
+    )
+
+
+def test_overlap_labels_of_a_pair_match_the_protocol(shapes: ShapeSet) -> None:
+    pair = PairDataset(shapes, CLEAN, train=False).pair(3)
+    overlap_src, overlap_tgt = overlap_labels(pair.src, pair.tgt, pair.T_gt, 0.05)
+    # float32 storage of the clouds can move a point across the threshold, rarely.
+    assert (overlap_src == pair.overlap_src).mean() > 0.995
+    assert (overlap_tgt == pair.overlap_tgt).mean() > 0.995
+
+
+def test_pairs_in_random_frames(tmp_path: Path) -> None:
+    arrays = random_pairs(4)
+    pairs = load_pairs(save_pairs(tmp_path / 'p.npz', **arrays))
+    moved = pairs_in_random_frames(pairs, seed=5)
+    for i in range(4):
+        # The ground truth still aligns the clouds exactly as before: same distances.
+        distances = [
+            cdist(p.src[i] @ p.T_gt[i, :3, :3].T + p.T_gt[i, :3, 3], p.tgt[i])
+            for p in (pairs, moved)
+        ]
+        np.testing.assert_allclose(distances[1], distances[0], atol=1e-4)
+        assert not np.allclose(moved.src[i], pairs.src[i])
+        np.testing.assert_allclose(
+            np.linalg.norm(moved.src_normals[i], axis=1),
+            np.linalg.norm(pairs.src_normals[i], axis=1),
+            rtol=1e-5,
+        )
+    # Pair i's frame depends on (seed, i) only: the first two pairs alone get the same frames.
+    first_two = dataclasses.replace(
+        pairs,
+        **{k: getattr(pairs, k)[:2] for k in ('src', 'tgt', 'T_gt', 'src_normals', 'tgt_normals')},
+    )
+    np.testing.assert_array_equal(pairs_in_random_frames(first_two, seed=5).src, moved.src[:2])
+    assert not np.allclose(pairs_in_random_frames(pairs, seed=6).src, moved.src)
+    bare = pairs_in_random_frames(dataclasses.replace(pairs, T_gt=None, src_normals=None), 5)
+    assert bare.T_gt is None and bare.src_normals is None
+    np.testing.assert_array_equal(bare.src, moved.src)
 
 
 @pytest.fixture(scope='module')
@@ -374,3 +476,30 @@ def test_make_pairs_cli_errors_exit_2(
     assert '--count must be >= 1' in capsys.readouterr().err
     assert main(['--dataset', str(dataset_dir), '--output', str(tmp_path / 'no' / 'p.npz')]) == 2
     assert 'cannot write pairs file' in capsys.readouterr().err
+
+
+def test_make_pairs_cli_random_frames_and_views(
+    dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    output = tmp_path / 'pairs.npz'
+    base = ['--dataset', str(dataset_dir), '--categories', 'unseen_test', '--count', '3']
+    assert main([*base, '--output', str(output)]) == 0
+    paper = load_pairs(output)
+    assert paper.overlap_src is not None and paper.overlap_src.dtype == bool
+    assert main([*base, '--random-frame', '--frame-offset', '2', '--output', str(output)]) == 0
+    assert 'random frames' in capsys.readouterr().out
+    framed = load_pairs(output)
+    shapes = load_split(dataset_dir, 'test', 'unseen_test', 'TO')
+    config = PairConfig(noise=False, random_frame=True, random_frame_offset=2.0)
+    expected = PairDataset(shapes, config, train=False, seed=0).pair(1)
+    np.testing.assert_array_equal(framed.src[1], expected.src[:, :3])
+    np.testing.assert_array_equal(framed.T_gt[1], expected.T_gt)
+    # The same pairs in other frames: same labels, same rotation angle, other coordinates.
+    np.testing.assert_array_equal(framed.overlap_src, paper.overlap_src)
+    angle = [Rotation.from_matrix(T[:, :3, :3]).magnitude() for T in (paper.T_gt, framed.T_gt)]
+    np.testing.assert_allclose(angle[0], angle[1], atol=1e-5)
+    assert not np.allclose(framed.src, paper.src)
+    assert main([*base, '--partiality', 'view', '--output', str(output)]) == 0
+    viewed = load_pairs(output)
+    assert viewed.src.shape == paper.src.shape
+    assert not np.array_equal(viewed.src, paper.src)
