@@ -1,23 +1,29 @@
 """Registration and overlap metrics of the paper (Sec. 4): Error(R), Error(t), MAE(R), MAE(t).
 
 ``Error(R)``/``Error(t)`` are RPMNet's isotropic errors, ``MAE(R)``/``MAE(t)`` DCP's anisotropic
-ones; the overlap precision/recall is that of the paper's Table 4.
+ones; the overlap precision/recall is that of the paper's Table 4. The ROC AUC of the continuous
+overlap scores (:func:`overlap_roc_auc`) says how well the scores rank overlapping points above
+the others, whatever the top-N1 cut.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.stats import rankdata
 from torch import Tensor
 
 from ropnet_core.errors import InputError
 from ropnet_core.geometry import check_shapes, rotmat_to_euler
 
 __all__ = [
+    'OverlapAUC',
     'RegistrationErrors',
     'overlap_precision_recall',
+    'overlap_roc_auc',
     'registration_errors',
     'rotation_error_about_axis',
     'summarise',
@@ -178,3 +184,77 @@ def overlap_precision_recall(pred_mask: Tensor, gt_mask: Tensor) -> tuple[float,
     precision = true_pos / predicted if predicted else 1.0
     recall = true_pos / actual if actual else 1.0
     return precision, recall
+
+
+@dataclass(frozen=True)
+class OverlapAUC:
+    """ROC AUC of overlap scores against the true overlap (0.5: chance, 1: perfect ranking)."""
+
+    pooled: float
+    """AUC of all points of all pairs together (NaN when they hold one class only)."""
+    pair_mean: float
+    """Mean of the per-pair AUCs over the pairs holding both classes (NaN when none does)."""
+    pairs_scored: int
+    """Pairs that hold both overlapping and non-overlapping points (those in ``pair_mean``)."""
+
+
+def _roc_auc(scores: np.ndarray, truth: np.ndarray) -> float:
+    """Mann-Whitney AUC of 1-D scores, ties counted half; NaN with one class only."""
+    positives = int(truth.sum())
+    negatives = truth.size - positives
+    if positives == 0 or negatives == 0:
+        return float('nan')
+    ranks = rankdata(scores, method='average')  # tied scores share their mean rank
+    rank_sum = float(ranks[truth].sum())
+    return (rank_sum - positives * (positives + 1) / 2.0) / (positives * negatives)
+
+
+def overlap_roc_auc(
+    scores: np.ndarray | Tensor | Sequence[np.ndarray],
+    truth: np.ndarray | Tensor | Sequence[np.ndarray],
+) -> OverlapAUC:
+    """ROC AUC of continuous per-point overlap scores against boolean overlap labels.
+
+    The AUC is the probability that a random overlapping point scores above a random
+    non-overlapping one, ties counting one half (the Mann-Whitney statistic). Points whose
+    score is not finite are left out: that is how padded points of pairs with fewer points
+    (:meth:`ropnet_core.engine.Predictions.concatenate`) are marked.
+
+    Args:
+        scores: (P, N) scores (any real values; higher means more likely in the overlap), or P
+            arrays of per-pair lengths.
+        truth: (P, N) bool labels, or P arrays matching ``scores``.
+
+    Returns:
+        The pooled AUC, the mean of the per-pair AUCs and how many pairs it averages.
+
+    Raises:
+        InputError: shapes that differ, labels that are not bool, or no pairs.
+    """
+    if isinstance(scores, Tensor):
+        scores = scores.detach().cpu().double().numpy()
+    if isinstance(truth, Tensor):
+        truth = truth.detach().cpu().numpy()
+    score_rows = [np.asarray(row, dtype=np.float64).reshape(-1) for row in scores]
+    truth_rows = [np.asarray(row) for row in truth]
+    if not score_rows:
+        raise InputError('overlap_roc_auc needs at least one pair')
+    if len(score_rows) != len(truth_rows):
+        raise InputError(f'{len(score_rows)} score rows for {len(truth_rows)} label rows')
+    kept_scores, kept_truth, per_pair = [], [], []
+    for i, (row, labels) in enumerate(zip(score_rows, truth_rows, strict=True)):
+        if labels.dtype != np.bool_:
+            raise InputError(f'overlap labels must be bool, got {labels.dtype}')
+        labels = labels.reshape(-1)
+        if labels.shape != row.shape:
+            raise InputError(f'pair {i}: {row.shape[0]} scores for {labels.shape[0]} labels')
+        valid = np.isfinite(row)
+        kept_scores.append(row[valid])
+        kept_truth.append(labels[valid])
+        per_pair.append(_roc_auc(row[valid], labels[valid]))
+    scored = np.asarray([auc for auc in per_pair if not np.isnan(auc)])
+    return OverlapAUC(
+        pooled=_roc_auc(np.concatenate(kept_scores), np.concatenate(kept_truth)),
+        pair_mean=float(scored.mean()) if scored.size else float('nan'),
+        pairs_scored=int(scored.size),
+    )

@@ -14,6 +14,7 @@ from ropnet_core.geometry import euler_to_rotmat, se3_compose, se3_from_rt, se3_
 from ropnet_core.metrics import (
     RegistrationErrors,
     overlap_precision_recall,
+    overlap_roc_auc,
     registration_errors,
     rotation_error_about_axis,
     summarise,
@@ -201,3 +202,53 @@ def test_overlap_precision_recall_empty_conventions_and_errors() -> None:
         overlap_precision_recall(everything.float(), everything)
     with pytest.raises(InputError, match=r'gt_mask must have shape \(B, N\) with N=5'):
         overlap_precision_recall(everything, torch.ones(2, 6, dtype=torch.bool))
+
+
+def brute_force_auc(scores: np.ndarray, truth: np.ndarray) -> float:
+    """Every (overlapping, other) pair of points: 1 if ordered right, 1/2 if tied."""
+    positive, negative = scores[truth], scores[~truth]
+    wins = (positive[:, None] > negative[None, :]).sum()
+    ties = (positive[:, None] == negative[None, :]).sum()
+    return float((wins + 0.5 * ties) / (positive.size * negative.size))
+
+
+def test_overlap_roc_auc_matches_brute_force_with_ties() -> None:
+    rng = np.random.default_rng(0)
+    truth = rng.random((4, 50)) < 0.4
+    # Rounded scores that lean towards the truth: many ties, an AUC well above 0.5.
+    scores = np.round(rng.random((4, 50)) * 0.7 + 0.3 * truth, 1)
+    auc = overlap_roc_auc(scores, truth)
+    assert auc.pooled == pytest.approx(brute_force_auc(scores.ravel(), truth.ravel()))
+    per_pair = [brute_force_auc(scores[i], truth[i]) for i in range(4)]
+    assert auc.pair_mean == pytest.approx(np.mean(per_pair))
+    assert auc.pairs_scored == 4
+    assert 0.6 < auc.pooled < 1.0
+    tensors = overlap_roc_auc(torch.from_numpy(scores).float(), torch.from_numpy(truth))
+    assert tensors.pooled == pytest.approx(auc.pooled)
+
+
+def test_overlap_roc_auc_edge_cases() -> None:
+    truth = np.array([[True, True, False, False], [True, True, True, True]])
+    scores = np.array([[0.9, 0.8, 0.1, 0.2], [0.1, 0.2, 0.3, 0.4]])
+    auc = overlap_roc_auc(scores, truth)
+    # The second pair holds one class only: pooled over both, out of the per-pair mean.
+    assert auc.pair_mean == 1.0 and auc.pairs_scored == 1
+    assert auc.pooled == pytest.approx(brute_force_auc(scores.ravel(), truth.ravel()))
+    # Constant scores rank nothing: exactly chance; reversed scores: 0.
+    assert overlap_roc_auc(np.zeros((1, 4)), truth[:1]).pooled == 0.5
+    assert overlap_roc_auc(-scores[:1], truth[:1]).pooled == 0.0
+    # NaN scores are padding: left out, like points that are not there.
+    padded = np.array([[0.9, 0.8, 0.1, 0.2, np.nan, np.nan]])
+    padded_truth = np.array([[True, True, False, False, True, False]])
+    assert overlap_roc_auc(padded, padded_truth).pooled == 1.0
+    single = overlap_roc_auc(np.ones((1, 3)), np.ones((1, 3), bool))
+    assert np.isnan(single.pooled) and np.isnan(single.pair_mean) and single.pairs_scored == 0
+    # Pairs of different sizes as a list.
+    ragged = overlap_roc_auc([scores[0], scores[0][:3]], [truth[0], truth[0][:3]])
+    assert ragged.pair_mean == 1.0 and ragged.pairs_scored == 2
+    with pytest.raises(InputError, match='must be bool'):
+        overlap_roc_auc(scores, truth.astype(int))
+    with pytest.raises(InputError, match='4 scores for 3 labels'):
+        overlap_roc_auc(scores[:1], truth[:1, :3])
+    with pytest.raises(InputError, match='at least one pair'):
+        overlap_roc_auc(np.zeros((0, 4)), np.zeros((0, 4), bool))
