@@ -52,7 +52,7 @@ setup(
             'bag_replay = ropnet_ros.replay:main',
             'ropnet-replay = ropnet_ros.replay:main',
             'ropnet-simulate = ropnet_ros.simulate:main',
-            'ropnet-train = ropnet_core.train:main',
+            'ropnet-train = ropnet_core.training.cli:main',
             'ropnet-eval = ropnet_core.evaluate:main',
             'ropnet-make-pairs = ropnet_core.data.pairs:main',
             'ropnet-make-dataset = ropnet_core.data.procedural:main',

@@ -7,7 +7,7 @@ CG module (encoder + decoders), PPF embedding MLP, attention blocks, feature mat
 The last line gives the step's matmul FLOPs, the matmul peak measured in the same run and the
 roofline throughput.
 
-    python benchmarks/profile_step.py [--config config/train_compact.yaml] [--points 1024]
+    python benchmarks/profile_step.py [--config config/train.yaml] [--points 1024]
         [--knn-search matmul] [--compile] [--fp32]
 """
 
@@ -31,7 +31,7 @@ from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import FAMILIES, generate_shape
 from ropnet_core.losses import ROPNetLoss
 from ropnet_core.model import PPFEmbedding, ROPNet
-from ropnet_core.train import compile_model
+from ropnet_core.training import compile_model
 
 
 def timed(fn: Callable[[], torch.Tensor | None], repeats: int, bf16: bool) -> float:
@@ -50,7 +50,7 @@ def timed(fn: Callable[[], torch.Tensor | None], repeats: int, bf16: bool) -> fl
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--config', default='config/train_compact.yaml')
+    parser.add_argument('--config', default='config/train.yaml')
     parser.add_argument('--points', type=int, default=1024, help='points before the crop')
     parser.add_argument('--batch', type=int, default=8)
     parser.add_argument('--repeats', type=int, default=5)

@@ -7,7 +7,7 @@ A checkpoint is a dict::
      'state_dict': {name: tensor},          # fp16 or fp32 storage
      'extra': {...}}                        # training state, metrics, provenance
 
-Training-state checkpoints (optimiser, scheduler, RNG) are written by ``ropnet_core.train``
+Training-state checkpoints (optimiser, scheduler, RNG) are written by ``ropnet_core.training``
 through :func:`save_checkpoint` ``extra``. Nothing here ever unpickles arbitrary objects.
 """
 

@@ -42,14 +42,8 @@ from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset, load_pairs
 from ropnet_core.data.procedural import ensure_dataset
-from ropnet_core.engine import (
-    Predictions,
-    batch_to_device,
-    iterate_in_batches,
-    predict,
-    resolve_device,
-    summarise_predictions,
-)
+from ropnet_core.device import batch_to_device, resolve_device
+from ropnet_core.engine import Predictions, iterate_in_batches, predict, summarise_predictions
 from ropnet_core.errors import InputError, RopnetError
 from ropnet_core.metrics import registration_errors, rotation_error_about_axis, summarise
 from ropnet_core.model import ROPNet

@@ -536,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         0 on success, 1 on an error (message on stderr, e.g. no checkpoint), 130 on Ctrl-C.
     """
-    from ropnet_core.engine import resolve_device
+    from ropnet_core.device import resolve_device
 
     args = _parser().parse_args(argv)
     try:

@@ -22,7 +22,6 @@ import yaml
 from torch.utils.data import default_collate
 
 from ropnet_core import geometry
-from ropnet_core import train as train_module
 from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.config import (
     CGConfig,
@@ -35,23 +34,28 @@ from ropnet_core.config import (
 from ropnet_core.data.modelnet import load_split, write_split
 from ropnet_core.data.pairs import PairDataset, crop_count
 from ropnet_core.data.procedural import family_names, generate_shape
-from ropnet_core.engine import predict, prefetch, scale_pair_rotations, summarise_predictions
+from ropnet_core.engine import predict, summarise_predictions
 from ropnet_core.errors import CheckpointError, DatasetError, InputError
 from ropnet_core.model import ROPNet
-from ropnet_core.train import (
+from ropnet_core.training import (
     VALIDATION_SEED,
     ExperimentConfig,
     RunOptions,
     SignalStop,
+    StepResult,
+    WeightAverage,
     average_weights,
     export_weights,
     final_decay_factor,
     load_yaml_overrides,
     main,
     merge_config,
+    prefetch,
+    scale_pair_rotations,
     train,
     weights_digest,
 )
+from ropnet_core.training.schedule import check_schedule
 
 TINY_MODEL = ModelConfig(
     cg=CGConfig(
@@ -225,33 +229,33 @@ def test_time_budget_stops_cleanly_with_a_checkpoint(tmp_path: Path, dataset: Pa
     assert (summary.stop_reason, summary.global_step) == ('time_budget', 1)
     _, _, extra = load_checkpoint(run / 'last.pt')
     assert (extra['global_step'], extra['step_in_epoch']) == (1, 1)
-    # The next session picks the run up where it stopped.
+    # The next invocation picks the run up where it stopped.
     again = train(TINY, options(run, dataset, time_budget_min=0.0, resume=True))
     assert again.global_step == 2
 
 
 def test_a_stop_request_ends_the_step_in_progress_and_resumes_exactly(
-    tmp_path: Path, dataset: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, dataset: Path
 ) -> None:
     whole = train(TINY, options(tmp_path / 'whole', dataset, max_steps=4))
     stop = threading.Event()
-    real_step = train_module.train_step
-    calls = itertools.count(1)
+    steps_seen: list[int] = []
 
-    def step_then_request_a_stop(*args: object, **kwargs: object) -> object:
-        result = real_step(*args, **kwargs)
-        if next(calls) == 2:
-            stop.set()  # what SignalStop does on Ctrl-C, here in the middle of step 2
-        return result
+    def request_a_stop_at_step_2(global_step: int, result: StepResult) -> None:
+        steps_seen.append(global_step)
+        assert math.isfinite(result.losses['total'])
+        if global_step == 2:
+            stop.set()  # what SignalStop does on Ctrl-C, here as step 2 ends
 
-    monkeypatch.setattr(train_module, 'train_step', step_then_request_a_stop)
     run = tmp_path / 'run'
-    stopped = train(TINY, options(run, dataset, max_steps=4), stop)
+    stopped = train(
+        TINY, options(run, dataset, max_steps=4), stop, on_step=request_a_stop_at_step_2
+    )
     assert (stopped.stop_reason, stopped.global_step) == ('interrupted', 2)
+    assert steps_seen == [1, 2]
     _, _, extra = load_checkpoint(run / 'last.pt')
     assert (extra['global_step'], extra['step_in_epoch']) == (2, 2)
     assert json.loads((run / 'summary.json').read_text())['stop_reason'] == 'interrupted'
-    monkeypatch.setattr(train_module, 'train_step', real_step)
     resumed = train(TINY, options(run, dataset, max_steps=4, resume=True))
     assert resumed.rank_weight_digests == whole.rank_weight_digests
 
@@ -279,7 +283,7 @@ def test_signal_stop_leaves_an_ignored_sigint_ignored() -> None:
 
 HEAR_SIGINT_THEN_TRAIN = (
     'import runpy, signal; signal.signal(signal.SIGINT, signal.SIG_DFL); '
-    "runpy.run_module('ropnet_core.train', run_name='__main__')"
+    "runpy.run_module('ropnet_core.training', run_name='__main__')"
 )
 """``ropnet-train`` with SIGINT's default disposition, whatever the test runner was started with
 (a job a non-interactive shell put in the background starts with SIGINT ignored)."""
@@ -438,7 +442,7 @@ def test_final_decay_fraction_outside_zero_to_one_is_refused(
 def test_weight_average_follows_the_warmed_up_decay() -> None:
     model = ROPNet(TINY_MODEL)
     first = [p.detach().clone() for p in model.parameters()]
-    average = train_module._WeightAverage(model, decay=0.5)
+    average = WeightAverage(model, decay=0.5)
     with torch.no_grad():
         for p in model.parameters():
             p.add_(1.0)
@@ -584,7 +588,7 @@ def test_cg_first_steps_leave_the_transformer_untouched(tmp_path: Path, dataset:
 
 
 def test_bf16_similarity_loss_and_fewer_training_points(tmp_path: Path, dataset: Path) -> None:
-    # The choices of config/train_compact.yaml: bf16 autocast and the dense similarity term.
+    # The choices of config/train.yaml: bf16 autocast and the dense similarity term.
     config = merge_config(TINY, {'train': {'bf16': True}, 'loss': {'weight_similarity': 1.0}})
     summary = train(config, options(tmp_path / 'run', dataset, max_steps=3, num_points=32))
     rows = read_csv(tmp_path / 'run' / 'train_log.csv')
@@ -619,6 +623,13 @@ def test_resume_from_weights_only_checkpoint_is_refused(tmp_path: Path, dataset:
     save_checkpoint(tmp_path / 'last.pt', ROPNet(TINY_MODEL))
     with pytest.raises(CheckpointError, match='no training state'):
         train(TINY, options(tmp_path, dataset, max_steps=1, resume=True))
+
+
+def test_the_training_recipe_in_config_is_a_valid_experiment() -> None:
+    recipe = Path(__file__).resolve().parents[1] / 'config' / 'train.yaml'
+    config = merge_config(ExperimentConfig(), load_yaml_overrides(recipe))
+    check_schedule(config.train)
+    assert config != ExperimentConfig()
 
 
 def test_yaml_overrides_are_checked(tmp_path: Path) -> None:
@@ -756,6 +767,7 @@ def test_cli_trains_and_resumes_with_the_stored_config(
     assert 'dataset folder does not exist' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path, dataset: Path) -> None:
     config = tiny_yaml(tmp_path / 'tiny.yaml')
     run = tmp_path / 'ddp'
@@ -768,7 +780,7 @@ def test_torchrun_two_cpu_ranks_end_with_identical_weights(tmp_path: Path, datas
         '--nproc-per-node',
         '2',
         '-m',
-        'ropnet_core.train',
+        'ropnet_core.training',
         '--data',
         str(dataset),
         '--run-dir',
