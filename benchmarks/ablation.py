@@ -5,9 +5,10 @@ The budget is a number of optimiser steps (``--steps``; equal pairs seen) or min
 (``--budget-min``); on a machine shared with other jobs, steps compare rows more fairly, and the
 wall time of each row is reported beside it.
 
-Rows are YAML overrides on top of ``config/train_compact.yaml``'s model; the first row is the
-paper's losses and optimiser. Results go to ``RUN_ROOT/ablation.md`` and ``ablation.json``, which
-list every row evaluated under ``RUN_ROOT`` so far.
+Rows are YAML overrides on top of a compact model (``COMPACT_MODEL``: 16 PPF neighbours, local
+MLP 32-64-96, 96 attention channels); the first row is the paper's losses and optimiser.
+Results go to ``RUN_ROOT/ablation.md`` and ``ablation.json``, which list every row evaluated
+under ``RUN_ROOT`` so far.
 
     python benchmarks/ablation.py --data data/procedural --run-root runs/ablation \\
         --steps 300 --threads 1 [--rows paper,dense,...]
@@ -86,7 +87,7 @@ ROWS: dict[str, tuple[str, dict, Phases]] = {
     ),
 }
 """Row key -> (label, YAML overrides, phases). Rows after ``lr`` add one choice each to the
-``dense`` row (config/train_compact.yaml's losses and optimiser)."""
+``dense`` row (the dense similarity term, lr 1e-3 with a 200-step warm-up)."""
 
 
 def run(cmd: list[str], env: dict[str, str], log: Path) -> None:

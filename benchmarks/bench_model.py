@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.config:
         with open(args.config, encoding='utf-8') as handle:
             data = yaml.safe_load(handle) or {}
-        # A training YAML (config/train_compact.yaml) holds the model under 'model'.
+        # A training YAML (config/train.yaml) holds the model under 'model'.
         config = config_from_dict(ModelConfig, data.get('model', data))
     torch.manual_seed(0)
     model = ROPNet(config)

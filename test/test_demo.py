@@ -29,7 +29,7 @@ NUM_FRAMES = 3
 
 @pytest.fixture(scope='module')
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A compact ROPNet (config/train_compact.yaml's sizes) with random weights."""
+    """A compact ROPNet (96 attention channels) with random weights."""
     torch.manual_seed(0)
     config = ModelConfig(
         tfmr=TFMRConfig(num_neighbors=16, local_channels=(32, 64, 96), attention_channels=96)
