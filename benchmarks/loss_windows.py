@@ -6,7 +6,7 @@ those very batches, without a validation. Reads each run folder's ``train_log.cs
 one row per window and run: the mean total loss, its terms (L_init, L_fin, L_ol, L_sim) and the
 mean learning rate.
 
-    python benchmarks/loss_windows.py runs/s16/scratch_wsd runs/s17/pilot_lr2e3 --last 600
+    python benchmarks/loss_windows.py runs/long runs/probe --last 600
 """
 
 from __future__ import annotations

@@ -3,10 +3,10 @@
 Reads each run folder's ``train_log.csv`` (per-step times) and ``val_log.csv`` (per-epoch
 validation) and draws validation Error(R) mean and median and the CG head's overlap precision
 against the minutes spent in training steps (validation and checkpoint writing excluded), with
-issue 9's 60-minute targets as dashed lines. A run trained with ``train.ema_decay`` gets a
+the 60-minute from-scratch targets as dashed lines. A run trained with ``train.ema_decay`` gets a
 second curve, ``(moving average)``, from the ``ema_*`` columns. Also prints the points as a table.
 
-    python benchmarks/plot_curve.py runs/scratch3 --output runs/figures/s5/curve.png
+    python benchmarks/plot_curve.py runs/scratch3 --output runs/figures/curve.png
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 TARGETS = {'error_r_mean': 5.0, 'error_r_median': 3.0, 'overlap_precision_cg': 0.8}
-"""Issue 9's from-scratch targets at 60 minutes: mean and median Error(R) (deg), CG precision."""
+"""From-scratch targets at 60 minutes: mean and median Error(R) (deg), CG precision."""
 
 
 @dataclass(frozen=True)
