@@ -18,7 +18,12 @@ import torch
 
 from ropnet_core.device import autocast, batch_to_device, synchronize
 from ropnet_core.errors import InputError
-from ropnet_core.metrics import overlap_precision_recall, registration_errors, summarise
+from ropnet_core.metrics import (
+    overlap_precision_recall,
+    overlap_roc_auc,
+    registration_errors,
+    summarise,
+)
 from ropnet_core.model import ROPNet
 
 __all__ = ['Predictions', 'iterate_in_batches', 'predict', 'summarise_predictions']
@@ -36,6 +41,8 @@ class Predictions:
         overlap_gt: (P, N) bool ground-truth source overlap labels, or ``None``.
         overlap_cg: (P, N) bool the CG head's top-N1 source points by overlap score, or ``None``.
         overlap_tfmr: (P, N) bool the representative points kept by TFMR, or ``None``.
+        overlap_score: (P, N) float32 the CG head's continuous source overlap scores O_X in
+            [0, 1] (the last iteration's), or ``None``; NaN marks padding.
     """
 
     T_pred: np.ndarray
@@ -44,13 +51,15 @@ class Predictions:
     overlap_gt: np.ndarray | None = None
     overlap_cg: np.ndarray | None = None
     overlap_tfmr: np.ndarray | None = None
+    overlap_score: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.T_pred.shape[0])
 
     @staticmethod
     def concatenate(parts: Iterable[Predictions]) -> Predictions:
-        """Join predictions of consecutive (or per-rank) subsets, padding masks with False."""
+        """Join predictions of consecutive (or per-rank) subsets, padding masks with False and
+        scores with NaN where the subsets' clouds differ in size."""
         parts = [p for p in parts if len(p)]
         if not parts:
             return Predictions(np.zeros((0, 4, 4)), np.zeros(0))
@@ -59,9 +68,13 @@ class Predictions:
             arrays = [getattr(p, name) for p in parts]
             if any(a is None for a in arrays):
                 return None
-            if arrays[0].ndim == 2 and arrays[0].dtype == bool:
+            if arrays[0].ndim == 2 and name.startswith('overlap_'):
                 width = max(a.shape[1] for a in arrays)
-                arrays = [np.pad(a, ((0, 0), (0, width - a.shape[1]))) for a in arrays]
+                fill = False if arrays[0].dtype == bool else np.nan
+                arrays = [
+                    np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)
+                    for a in arrays
+                ]
             return np.concatenate(arrays)
 
         return Predictions(
@@ -71,6 +84,7 @@ class Predictions:
             overlap_gt=join('overlap_gt'),
             overlap_cg=join('overlap_cg'),
             overlap_tfmr=join('overlap_tfmr'),
+            overlap_score=join('overlap_score'),
         )
 
 
@@ -117,7 +131,9 @@ def predict(
             elapsed = time.perf_counter() - start
             size, num_points = batch['src'].shape[:2]
             part = Predictions(
-                T_pred=T_pred.double().cpu().numpy(), time_s=np.full(size, elapsed / size)
+                T_pred=T_pred.double().cpu().numpy(),
+                time_s=np.full(size, elapsed / size),
+                overlap_score=output.overlap_src.float().cpu().numpy(),
             )
             if 'T_gt' in batch:
                 part.T_gt = batch['T_gt'].double().cpu().numpy()
@@ -142,7 +158,9 @@ def summarise_predictions(predictions: Predictions) -> dict[str, float]:
         ``error_t_mean``, ``mae_r_mean``, ``mae_t_mean``, medians, ``recall_1deg``,
         ``recall_5deg``) and ``mae_r_median``, ``mae_t_median``; with overlap labels also
         ``overlap_precision_cg``, ``overlap_recall_cg``, ``overlap_precision_tfmr``,
-        ``overlap_recall_tfmr`` (micro averages).
+        ``overlap_recall_tfmr`` (micro averages) and, with the scores, ``overlap_auc`` (ROC AUC
+        of the scores, all points pooled) and ``overlap_auc_pair_mean`` (mean per-pair AUC), see
+        :func:`ropnet_core.metrics.overlap_roc_auc`.
 
     Raises:
         InputError: no predictions.
@@ -168,6 +186,10 @@ def summarise_predictions(predictions: Predictions) -> dict[str, float]:
             precision, recall = overlap_precision_recall(pred, gt)
             summary[f'overlap_precision_{name}'] = precision
             summary[f'overlap_recall_{name}'] = recall
+    if predictions.overlap_gt is not None and predictions.overlap_score is not None:
+        auc = overlap_roc_auc(predictions.overlap_score, predictions.overlap_gt)
+        summary['overlap_auc'] = auc.pooled
+        summary['overlap_auc_pair_mean'] = auc.pair_mean
     return summary
 
 

@@ -17,6 +17,18 @@ symmetric ones, the Error(R) left after the best turn about their axis (+y), a t
 cloud shows. ``--output PRED.npz`` writes ``T_pred`` (P, 4, 4), mapping each source into its
 target, and ``time_s`` (P,), in input order; ``--json PATH`` writes the summary. Missing or
 malformed files give a message and exit status 2.
+
+Where labels exist it also prints the ROC AUC of the CG head's continuous overlap scores
+(``overlap_auc``, all points pooled, and ``overlap_auc_pair_mean``). A pairs file without
+labels but with ``T_gt`` gets them from its clouds (a neighbour within 0.05 under ``T_gt``).
+
+Protocols: ``--random-frame`` scores the same pairs each in its own random world frame (a split's
+pairs with ``PairConfig.random_frame``; a file's pair i in the frame drawn from (``--seed``, i),
+``T_gt`` conjugated); ``--both-protocols`` runs the paper's protocol and that one and prints
+them side by side with the ratio (``--output`` then also writes ``PRED_random_frame.npz`` and
+the JSON summary nests the random-frame one under ``random_frame``). ``--partiality view``
+makes a split's pairs from two camera views instead of random-plane crops. ``--figure DIR``
+draws the first ``--figure-count`` pairs aligned by the prediction (``pair_000.png``, ...).
 """
 
 from __future__ import annotations
@@ -27,7 +39,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +52,13 @@ from ropnet_core.atomic import atomic_open
 from ropnet_core.checkpoint import default_checkpoint_path, load_model
 from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import load_split
-from ropnet_core.data.pairs import PairDataset, load_pairs
+from ropnet_core.data.pairs import (
+    PARTIALITIES,
+    PairDataset,
+    load_pairs,
+    overlap_labels,
+    pairs_in_random_frames,
+)
 from ropnet_core.data.procedural import ensure_dataset
 from ropnet_core.device import batch_to_device, resolve_device
 from ropnet_core.engine import Predictions, iterate_in_batches, predict, summarise_predictions
@@ -52,22 +70,26 @@ __all__ = [
     'build_parser',
     'evaluate',
     'format_category_table',
+    'format_protocol_table',
     'format_table',
     'main',
     'split_dataset',
     'summarise_by_category',
+    'write_figures',
     'write_predictions',
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class _PairSource:
-    """Batches of pairs plus a one-line description for the table header and, for a dataset
-    split, each pair's category name (input order) and the names of the symmetric ones."""
+    """Batches of pairs plus a one-line description for the table header, the clouds of pair i
+    ((N, 6) source, (M, 6) target, for figures) and, for a dataset split, each pair's category
+    name (input order) and the names of the symmetric ones."""
 
     batches: Iterable[Mapping[str, Any]]
     first_batch: Mapping[str, Any]
     description: str
+    clouds: Callable[[int], tuple[np.ndarray, np.ndarray]]
     categories: list[str] | None = None
     symmetric: frozenset[str] = frozenset()
 
@@ -83,21 +105,47 @@ def _with_normals(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
     return np.concatenate([points, normals], axis=-1).astype(np.float32)
 
 
-def _pairs_file_source(path: Path, batch_size: int) -> _PairSource:
+def _pairs_file_source(
+    path: Path, batch_size: int, frame_seed: int | None = None, frame_offset: float = 1.0
+) -> _PairSource:
+    """The pairs of a file; with ``frame_seed``, each in its random frame (random-frame
+    protocol). Files with ``T_gt`` but no overlap labels get labels computed from their clouds
+    (:func:`ropnet_core.data.pairs.overlap_labels`, noise included where the clouds have it)."""
     pairs = load_pairs(path)
+    if frame_seed is not None:
+        pairs = pairs_in_random_frames(pairs, frame_seed, frame_offset)
     arrays: dict[str, np.ndarray] = {
         'src': _with_normals(pairs.src, pairs.src_normals),
         'tgt': _with_normals(pairs.tgt, pairs.tgt_normals),
     }
+    labels = 'no overlap labels'
     if pairs.T_gt is not None:
         arrays['T_gt'] = pairs.T_gt
+        if pairs.overlap_src is not None:
+            arrays['overlap_src'] = pairs.overlap_src
+            labels = 'overlap labels from the file'
+        else:
+            threshold = PairConfig().overlap_threshold
+            arrays['overlap_src'] = np.stack(
+                [
+                    overlap_labels(pairs.src[i], pairs.tgt[i], pairs.T_gt[i], threshold)[0]
+                    for i in range(len(pairs))
+                ]
+            )
+            labels = f'overlap labels computed (d = {threshold})'
     batches = list(iterate_in_batches(arrays, batch_size))
     normals = (
         'normals from the file'
         if pairs.src_normals is not None and pairs.tgt_normals is not None
         else 'estimated normals where missing'
     )
-    return _PairSource(batches, batches[0], f'{len(pairs)} pairs from {path} ({normals})')
+    frames = '' if frame_seed is None else f', random frames (seed {frame_seed})'
+    return _PairSource(
+        batches,
+        batches[0],
+        f'{len(pairs)} pairs from {path} ({normals}, {labels}{frames})',
+        lambda i: (arrays['src'][i], arrays['tgt'][i]),
+    )
 
 
 def split_dataset(
@@ -108,6 +156,9 @@ def split_dataset(
     noise: bool = False,
     seed: int = 0,
     num_points: int | None = None,
+    random_frame: bool = False,
+    frame_offset: float = PairConfig.random_frame_offset,
+    partiality: str = PairConfig.partiality,
 ) -> PairDataset:
     """The test pairs ``ropnet-eval --data`` scores: RPMNet's protocol on a split, pair i from
     shape i mod S, each depending only on (seed, i).
@@ -120,21 +171,40 @@ def split_dataset(
         noise: Gaussian noise on the clouds.
         seed: seed of the pairs.
         num_points: points per cloud before cropping (default the protocol's 1024).
+        random_frame: the random-frame protocol: the same pairs, each in a random world frame.
+        frame_offset: its offsets are U[-frame_offset, frame_offset] per axis.
+        partiality: ``crop`` (the paper's), ``view`` or ``mixed``
+            (:attr:`ropnet_core.config.PairConfig.partiality`).
     """
     shapes = load_split(
         root, partition, categories='unseen_test' if unseen else 'all', symmetric=symmetric
     )
-    config = dataclasses.replace(PairConfig(), noise=noise)
+    config = dataclasses.replace(
+        PairConfig(),
+        noise=noise,
+        random_frame=random_frame,
+        random_frame_offset=frame_offset,
+        partiality=partiality,
+    )
     if num_points is not None:
         config = dataclasses.replace(config, num_points=num_points)
     return PairDataset(shapes, config, train=False, seed=seed)
 
 
-def _split_source(args: argparse.Namespace) -> _PairSource:
+def _split_source(args: argparse.Namespace, random_frame: bool) -> _PairSource:
     root = ensure_dataset(progress=True) if args.data is None else args.data
     categories = 'unseen_test' if args.unseen else 'all'
     dataset = split_dataset(
-        root, args.partition, args.unseen, args.symmetric, args.noise, args.seed, args.num_points
+        root,
+        args.partition,
+        args.unseen,
+        args.symmetric,
+        args.noise,
+        args.seed,
+        args.num_points,
+        random_frame=random_frame,
+        frame_offset=args.frame_offset,
+        partiality=args.partiality,
     )
     shapes = dataset.shapes
     count = len(dataset) if args.count is None else min(args.count, len(dataset))
@@ -158,9 +228,15 @@ def _split_source(args: argparse.Namespace) -> _PairSource:
     description = (
         f'{count} pairs of {root} ({args.partition}, '
         f'{"unseen categories" if args.unseen else "all categories"}, '
-        f'{args.symmetric}, {"noise" if args.noise else "clean"})'
+        f'{args.symmetric}, {"noise" if args.noise else "clean"}, {args.partiality}'
+        f'{", random frames" if random_frame else ""})'
     )
-    return _PairSource(loader, first, description, pair_categories, symmetric)
+
+    def clouds(index: int) -> tuple[np.ndarray, np.ndarray]:
+        pair = dataset.pair(index)
+        return pair.src, pair.tgt
+
+    return _PairSource(loader, first, description, clouds, pair_categories, symmetric)
 
 
 def evaluate(
@@ -330,11 +406,92 @@ def format_table(summary: Mapping[str, float], description: str = '') -> str:
             f'{summary["overlap_recall_cg"]:.3f}, TFMR {summary["overlap_precision_tfmr"]:.3f}'
             f' / {summary["overlap_recall_tfmr"]:.3f}'
         )
+    if 'overlap_auc' in summary:
+        lines.append(
+            f'overlap score ROC AUC: {summary["overlap_auc"]:.3f} pooled, '
+            f'{summary["overlap_auc_pair_mean"]:.3f} mean over pairs (0.5 = chance)'
+        )
     lines.append(
         f'latency per pair: mean {1e3 * summary["time_s_mean"]:.2f} ms, median '
         f'{1e3 * summary["time_s_median"]:.2f} ms ({int(summary["count"])} pairs)'
     )
     return '\n'.join(lines)
+
+
+_PROTOCOL_ROWS = (
+    ('Error(R) mean', 'error_r_mean', 4),
+    ('Error(R) median', 'error_r_median', 4),
+    ('Error(t) mean', 'error_t_mean', 5),
+    ('Error(t) median', 'error_t_median', 5),
+    ('MAE(R) mean', 'mae_r_mean', 4),
+    ('MAE(t) mean', 'mae_t_mean', 5),
+    ('recall < 1 deg', 'recall_1deg', 3),
+    ('recall < 5 deg', 'recall_5deg', 3),
+    ('overlap AUC', 'overlap_auc', 3),
+    ('overlap AUC/pair', 'overlap_auc_pair_mean', 3),
+    ('precision CG', 'overlap_precision_cg', 3),
+    ('latency (ms)', 'time_s_mean', 2),
+)
+
+
+def format_protocol_table(paper: Mapping[str, Any], random_frame: Mapping[str, Any]) -> str:
+    """The paper protocol's and the random-frame protocol's metrics side by side, with the
+    ratio random-frame / paper (1 = no change; above 1 for an error: worse in random frames).
+
+    Args:
+        paper: :func:`ropnet_core.engine.summarise_predictions` of the paper protocol.
+        random_frame: that of the random-frame protocol (the same pairs in random frames).
+    """
+    lines = [f'{"":18}{"paper":>12}{"random frame":>14}{"ratio":>9}']
+    for label, key, digits in _PROTOCOL_ROWS:
+        if key not in paper or key not in random_frame:
+            continue
+        scale = 1e3 if key == 'time_s_mean' else 1.0
+        a, b = scale * float(paper[key]), scale * float(random_frame[key])
+        ratio = f'{b / a:9.2f}' if a != 0.0 and math.isfinite(a) and math.isfinite(b) else '-'
+        lines.append(f'{label:18}{a:12.{digits}f}{b:14.{digits}f}{ratio:>9}')
+    return '\n'.join(lines)
+
+
+def write_figures(
+    folder: str | os.PathLike[str], source: Any, predictions: Predictions, count: int
+) -> list[Path]:
+    """PNGs of the first ``count`` pairs, aligned by the prediction (``pair_000.png``, ...).
+
+    Args:
+        folder: created if missing.
+        source: gives each pair's clouds by index (``source.clouds(i)``).
+        predictions: the predictions of those pairs (scores, labels when known).
+        count: at most this many pairs.
+
+    Returns:
+        The files written.
+    """
+    from ropnet_core.plots import overlap_figure  # matplotlib only when figures are asked for
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i in range(min(count, len(predictions))):
+        src, tgt = source.clouds(i)
+        scores = None if predictions.overlap_score is None else predictions.overlap_score[i]
+        truth = None if predictions.overlap_gt is None else predictions.overlap_gt[i]
+        if scores is not None:
+            scores = scores[: len(src)]
+        if truth is not None:
+            truth = truth[: len(src)]
+        written.append(
+            overlap_figure(
+                src[:, :3],
+                tgt[:, :3],
+                predictions.T_pred[i],
+                scores,
+                truth,
+                folder / f'pair_{i:03d}.png',
+                title=f'pair {i}',
+            )
+        )
+    return written
 
 
 def _positive_int(text: str) -> int:
@@ -382,7 +539,35 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         '--count', type=_positive_int, default=None, help='evaluate the first N pairs of the split'
     )
-    parser.add_argument('--seed', type=int, default=0, help='seed of the split pairs')
+    parser.add_argument(
+        '--seed',
+        type=int,
+        default=0,
+        help='seed of the split pairs, and of the random frames of a pairs file',
+    )
+    parser.add_argument(
+        '--random-frame',
+        action='store_true',
+        help='random-frame protocol: every pair in its own random world frame (T_gt conjugated)',
+    )
+    parser.add_argument(
+        '--both-protocols',
+        action='store_true',
+        help="the paper's protocol and the random-frame one, then both side by side",
+    )
+    parser.add_argument(
+        '--frame-offset',
+        type=float,
+        default=PairConfig.random_frame_offset,
+        help='random frames: offsets U[-X, X] per axis '
+        f'(default {PairConfig.random_frame_offset})',
+    )
+    parser.add_argument(
+        '--partiality',
+        choices=PARTIALITIES,
+        default=PairConfig.partiality,
+        help="with --data: crop (the paper's random plane), view (what a camera sees) or mixed",
+    )
     parser.add_argument(
         '--num-points',
         type=_positive_int,
@@ -420,7 +605,40 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="write the summary as JSON to this file ('-': standard output)",
     )
+    parser.add_argument(
+        '--figure',
+        type=Path,
+        default=None,
+        metavar='DIR',
+        help='write PNGs of the first pairs (aligned by the prediction, source coloured by '
+        'overlap score) to this folder',
+    )
+    parser.add_argument(
+        '--figure-count',
+        type=_positive_int,
+        default=4,
+        help='pairs drawn with --figure (default 4)',
+    )
     return parser
+
+
+def _protocols(args: argparse.Namespace) -> list[tuple[str, bool]]:
+    """(name, random frame) of each protocol to run, in the order of the output."""
+    if args.both_protocols:
+        return [('paper', False), ('random_frame', True)]
+    return [('random_frame', True)] if args.random_frame else [('paper', False)]
+
+
+def _source(args: argparse.Namespace, random_frame: bool) -> _PairSource:
+    if args.pairs is not None:
+        frame_seed = args.seed if random_frame else None
+        return _pairs_file_source(args.pairs, args.batch_size, frame_seed, args.frame_offset)
+    return _split_source(args, random_frame)
+
+
+def _sibling(path: Path, suffix: str) -> Path:
+    """``pred.npz`` -> ``pred_random_frame.npz``."""
+    return path.with_name(f'{path.stem}_{suffix}{path.suffix}')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -433,43 +651,62 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(
             '--by-category needs a dataset split (--data): a pairs file names no categories'
         )
+    if args.pairs is not None and args.partiality != PairConfig.partiality:
+        parser.error('--partiality makes pairs from a split (--data): a pairs file has its own')
+    if args.random_frame and args.both_protocols:
+        parser.error('--both-protocols already runs the random-frame protocol')
+    if args.seed < 0 or not args.frame_offset >= 0.0:
+        parser.error('--seed and --frame-offset must be >= 0')
     try:
         device = resolve_device(args.device)
         model = load_model(args.checkpoint, device=device)
-        if args.pairs is not None:
-            source = _pairs_file_source(args.pairs, args.batch_size)
-        else:
-            source = _split_source(args)
-        predictions = evaluate(
-            model,
-            source.batches,
-            device,
-            num_iters=args.iters,
-            bf16=args.bf16,
-            warmup=args.warmup,
-            warmup_batch=source.first_batch,
-        )
-        summary: dict[str, Any] = dict(summarise_predictions(predictions))
-        if args.by_category and source.categories is not None:
-            summary['by_category'] = summarise_by_category(
-                predictions, source.categories, source.symmetric
-            )
         checkpoint = args.checkpoint or default_checkpoint_path()
         iters = args.iters or model.config.tfmr.iters_test
-        print(
-            format_table(
-                summary,
-                f'{source.description}\ncheckpoint {checkpoint}, '
-                f'{iters} TFMR iterations, {device}, batch size '
-                f'{args.batch_size}',
+        results: dict[str, tuple[_PairSource, Predictions, dict[str, Any]]] = {}
+        for name, random_frame in _protocols(args):
+            source = _source(args, random_frame)
+            predictions = evaluate(
+                model,
+                source.batches,
+                device,
+                num_iters=args.iters,
+                bf16=args.bf16,
+                warmup=args.warmup,
+                warmup_batch=source.first_batch,
             )
-        )
-        if 'by_category' in summary:
-            print(format_category_table(summary['by_category']))
+            summary: dict[str, Any] = dict(summarise_predictions(predictions))
+            if args.by_category and source.categories is not None:
+                summary['by_category'] = summarise_by_category(
+                    predictions, source.categories, source.symmetric
+                )
+            print(
+                format_table(
+                    summary,
+                    f'{source.description}\ncheckpoint {checkpoint}, '
+                    f'{iters} TFMR iterations, {device}, batch size '
+                    f'{args.batch_size}',
+                )
+            )
+            if 'by_category' in summary:
+                print(format_category_table(summary['by_category']))
+            results[name] = (source, predictions, summary)
+        first, *others = results
+        if args.both_protocols:
+            print(format_protocol_table(results['paper'][2], results['random_frame'][2]))
         if args.output is not None:
-            write_predictions(args.output, predictions)
-            print(f'predictions written to {args.output}')
+            for name in results:
+                path = args.output if name == first else _sibling(args.output, name)
+                write_predictions(path, results[name][1])
+                print(f'predictions ({name.replace("_", "-")} protocol) written to {path}')
+        if args.figure is not None:
+            written = write_figures(
+                args.figure, results[first][0], results[first][1], args.figure_count
+            )
+            print(f'{len(written)} figures written to {args.figure}')
         if args.json is not None:
+            summary = dict(results[first][2])
+            for name in others:
+                summary[name] = results[name][2]
             text = json.dumps(_finite_or_none(summary), indent=2) + '\n'
             if str(args.json) == '-':
                 sys.stdout.write(text)

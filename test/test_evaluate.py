@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,10 +14,11 @@ from test_train import TINY, TINY_MODEL, write_tiny_dataset
 
 from ropnet_core.checkpoint import save_checkpoint
 from ropnet_core.data.modelnet import load_split
-from ropnet_core.data.pairs import PairDataset, save_pairs
+from ropnet_core.data.pairs import PairDataset, load_pairs, pairs_in_random_frames, save_pairs
 from ropnet_core.engine import Predictions, summarise_predictions
 from ropnet_core.errors import InputError
-from ropnet_core.evaluate import format_table, main, summarise_by_category
+from ropnet_core.evaluate import format_table, main, split_dataset, summarise_by_category
+from ropnet_core.metrics import overlap_roc_auc
 from ropnet_core.model import ROPNet
 
 
@@ -320,3 +322,146 @@ def test_missing_and_malformed_inputs_fail_clearly(
     with pytest.raises(SystemExit) as usage:
         main(['--pairs', str(pairs_file), '--data', str(tmp_path)])
     assert usage.value.code == 2
+
+
+def test_summary_reports_the_overlap_auc_of_the_scores() -> None:
+    rng = np.random.default_rng(0)
+    truth = rng.random((3, 40)) < 0.5
+    scores = (rng.random((3, 40)) * 0.8 + 0.2 * truth).astype(np.float32)
+    predictions = Predictions(
+        T_pred=np.tile(np.eye(4), (3, 1, 1)),
+        time_s=np.zeros(3),
+        T_gt=np.tile(np.eye(4), (3, 1, 1)),
+        overlap_gt=truth,
+        overlap_cg=truth,
+        overlap_tfmr=truth,
+        overlap_score=scores,
+    )
+    summary = summarise_predictions(predictions)
+    positive, negative = scores[truth], scores[~truth]
+    brute = ((positive[:, None] > negative) + 0.5 * (positive[:, None] == negative)).mean()
+    assert summary['overlap_auc'] == pytest.approx(brute)
+    assert 0.5 < summary['overlap_auc_pair_mean'] <= 1.0
+    assert 'overlap score ROC AUC' in format_table(summary)
+    # Joining parts of different widths pads the scores with NaN, which the AUC leaves out.
+    joined = Predictions.concatenate(
+        [
+            dataclasses.replace(
+                predictions,
+                **{
+                    k: getattr(predictions, k)[:, :30]
+                    for k in ('overlap_gt', 'overlap_cg', 'overlap_tfmr', 'overlap_score')
+                },
+            ),
+            predictions,
+        ]
+    )
+    assert np.isnan(joined.overlap_score[:3, 30:]).all()
+    assert not joined.overlap_gt[:3, 30:].any()
+    expected = overlap_roc_auc([*scores[:, :30], *scores], [*truth[:, :30], *truth]).pooled
+    assert summarise_predictions(joined)['overlap_auc'] == pytest.approx(expected)
+
+
+def test_an_identity_predictor_scores_the_same_rotation_error_in_both_protocols(
+    dataset: Path, pairs_file: Path
+) -> None:
+    def identity_error_r(T_gt: np.ndarray) -> np.ndarray:
+        identity = Predictions(
+            T_pred=np.tile(np.eye(4), (len(T_gt), 1, 1)), time_s=np.zeros(len(T_gt)), T_gt=T_gt
+        )
+        return summarise_predictions(identity)['error_r_mean']
+
+    paper = split_dataset(dataset, unseen=False, num_points=64)
+    framed = split_dataset(dataset, unseen=False, num_points=64, random_frame=True)
+    T_paper = np.stack([paper.pair(i).T_gt for i in range(4)]).astype(np.float64)
+    T_framed = np.stack([framed.pair(i).T_gt for i in range(4)]).astype(np.float64)
+    assert not np.allclose(T_paper, T_framed)
+    assert identity_error_r(T_framed) == pytest.approx(identity_error_r(T_paper), abs=1e-3)
+
+    pairs = load_pairs(pairs_file)
+    moved = pairs_in_random_frames(pairs, seed=4)
+    assert identity_error_r(moved.T_gt.astype(np.float64)) == pytest.approx(
+        identity_error_r(pairs.T_gt.astype(np.float64)), abs=1e-3
+    )
+
+
+def test_eval_both_protocols_on_a_pairs_file(
+    tmp_path: Path, checkpoint: Path, pairs_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Extra keys of another tool's file are ignored; labels are computed from T_gt.
+    with np.load(pairs_file) as pairs:
+        arrays = dict(pairs)
+    extra = tmp_path / 'extra.npz'
+    np.savez(extra, **arrays, names=np.array(['a', 'b', 'c']))
+    output, summary_path = tmp_path / 'pred.npz', tmp_path / 'summary.json'
+    common = ['--checkpoint', str(checkpoint), '--pairs', str(extra), '--device', 'cpu']
+    status = main(
+        [
+            *common,
+            '--both-protocols',
+            '--seed',
+            '3',
+            '--output',
+            str(output),
+            '--json',
+            str(summary_path),
+            '--figure',
+            str(tmp_path / 'figures'),
+            '--figure-count',
+            '2',
+        ]
+    )
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert 'overlap labels computed' in printed and 'random frames (seed 3)' in printed
+    assert 'random frame' in printed and 'ratio' in printed and 'overlap score ROC AUC' in printed
+    summary = json.loads(summary_path.read_text())
+    framed = summary['random_frame']
+    assert summary['count'] == framed['count'] == 3
+    for key in ('overlap_auc', 'overlap_auc_pair_mean'):
+        assert 0.0 <= summary[key] <= 1.0 and 0.0 <= framed[key] <= 1.0
+    with np.load(output) as paper_pred, np.load(tmp_path / 'pred_random_frame.npz') as frame_pred:
+        assert not np.allclose(paper_pred['T_pred'], frame_pred['T_pred'])
+    figures = sorted((tmp_path / 'figures').iterdir())
+    assert [f.name for f in figures] == ['pair_000.png', 'pair_001.png']
+    assert figures[0].read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+    # --random-frame alone: the random-frame half of --both-protocols, frames from --seed.
+    assert main([*common, '--random-frame', '--seed', '3', '--json', '-']) == 0
+    printed = capsys.readouterr().out
+    alone = json.loads(printed[printed.index('{') :])
+    assert alone['error_r_mean'] == pytest.approx(framed['error_r_mean'])
+    assert 'random_frame' not in alone
+
+    with pytest.raises(SystemExit):
+        main([*common, '--partiality', 'view'])
+    assert '--partiality makes pairs from a split' in capsys.readouterr().err
+
+
+def test_eval_random_frames_and_views_on_a_split(
+    tmp_path: Path, checkpoint: Path, dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    common = [
+        '--checkpoint',
+        str(checkpoint),
+        '--data',
+        str(dataset),
+        '--count',
+        '2',
+        '--num-points',
+        '64',
+        '--iters',
+        '1',
+        '--device',
+        'cpu',
+        '--json',
+        '-',
+    ]
+    assert main([*common, '--random-frame']) == 0
+    printed = capsys.readouterr().out
+    assert 'crop, random frames' in printed
+    assert json.loads(printed[printed.index('{') :])['count'] == 2
+    assert main([*common, '--partiality', 'view']) == 0
+    printed = capsys.readouterr().out
+    assert 'view)' in printed and 'overlap score ROC AUC' in printed
+    assert 0.0 <= json.loads(printed[printed.index('{') :])['overlap_auc'] <= 1.0
