@@ -151,6 +151,9 @@ class PairConfig:
     view_hpr_radius: float = 100.0
     """Radius of the hidden-point removal's spherical flip, as a multiple of the farthest
     point's distance from the camera (Katz et al. 2007): larger marks more points visible."""
+    view_backface_culling: bool = True
+    """Also drop the points whose normal faces away from the camera (hidden-point removal keeps
+    some near the silhouette); needs outward normals."""
 
 
 @dataclass(frozen=True)

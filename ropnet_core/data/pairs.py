@@ -12,7 +12,8 @@ One pair from one shape (P points with normals), in this order:
    ``view_fraction`` of the pairs) steps 2-3 are what two cameras see instead: cameras at
    U[view_distance_min, view_distance_max] shape radii from the centroid, their directions
    U[view_angle_min_deg, view_angle_max_deg] apart; each cloud is a random subset of the same
-   size (717) of the shape's points visible from its camera (:func:`hidden_point_removal`).
+   size (717) of the shape's points visible from its camera (:func:`visible_points`:
+   hidden-point removal and, with ``view_backface_culling``, back-face culling by the normals).
    Viewpoints where a camera sees fewer points are drawn again (up to 8 times, which favours
    views of the larger sides); after that the missing points repeat visible ones.
 4. ground-truth overlap labels on the noise-free clouds, both still in the target frame: a point
@@ -80,6 +81,7 @@ __all__ = [
     'overlap_labels',
     'pairs_in_random_frames',
     'save_pairs',
+    'visible_points',
 ]
 
 _TEST_STREAM, _TRAIN_STREAM, _FRAME_STREAM = 0, 1, 2
@@ -226,6 +228,35 @@ def hidden_point_removal(
     return np.sort(vertices[vertices < points.shape[0]]).astype(np.int64)
 
 
+def visible_points(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    viewpoint: np.ndarray,
+    radius_factor: float = 100.0,
+) -> np.ndarray:
+    """What a camera at ``viewpoint`` sees: :func:`hidden_point_removal`, then, with normals,
+    back-face culling (points whose normal faces away from the camera are dropped).
+
+    Hidden-point removal alone keeps some points of surfaces seen from behind near the
+    silhouette (more for larger radii); a depth sensor does not see them.
+
+    Args:
+        points: (N, 3) points.
+        normals: (N, 3) outward unit normals, or None (no culling).
+        viewpoint: (3,) camera position.
+        radius_factor: the spherical flip's radius, see :func:`hidden_point_removal`.
+
+    Returns:
+        (V,) int64 indices of the visible points, ascending.
+    """
+    visible = hidden_point_removal(points, viewpoint, radius_factor)
+    if normals is None:
+        return visible
+    towards_camera = np.asarray(viewpoint, dtype=np.float64) - points[visible]
+    facing = (towards_camera * np.asarray(normals, dtype=np.float64)[visible]).sum(axis=1) > 0.0
+    return visible[facing]
+
+
 def _view_direction_pair(
     rng: np.random.Generator, config: PairConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -261,9 +292,9 @@ def _sample_views(
         views = []
         for direction in _view_direction_pair(rng, config):
             distance = rng.uniform(config.view_distance_min, config.view_distance_max) * radius
-            views.append(
-                hidden_point_removal(points, centre + distance * direction, config.view_hpr_radius)
-            )
+            viewpoint = centre + distance * direction
+            cull = normals if config.view_backface_culling else None
+            views.append(visible_points(points, cull, viewpoint, config.view_hpr_radius))
         if best is None or min(map(len, views)) > min(map(len, best)):
             best = views
         if min(map(len, best)) >= keep:
