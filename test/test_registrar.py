@@ -1,4 +1,5 @@
-"""Tests of ropnet_core.registrar: config, normalisation round trip, recovery, validity, reuse.
+"""Tests of ropnet_core.registration: config, normalisation round trip, recovery, validity,
+reuse, the candidate stages and the trace.
 
 No trained checkpoint is needed: the network is either a small ROPNet with fixed random weights
 (its transforms are meaningless, but they must not depend on the units or origin of the input)
@@ -18,22 +19,29 @@ from icp_double import synthetic_scene
 from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
 from torch import nn
 
-from ropnet_core import registrar as registrar_module
 from ropnet_core.config import config_from_dict
 from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.geometry import weighted_kabsch
 from ropnet_core.model import ROPNet, ROPNetOutput
 from ropnet_core.refine import point_to_plane_icp
-from ropnet_core.registrar import (
+from ropnet_core.registration import (
     PreparedCloud,
     Registrar,
     RegistrarConfig,
     Registration,
+    StageTrace,
+    StartsConfig,
+    ValidationConfig,
+    format_trace,
     native_bf16,
     project_to_rotation,
     rigidity_error,
 )
+from ropnet_core.registration.config import config_from_dotted, field_paths, replace_dotted
+from ropnet_core.registration.features import cloud_features
+from ropnet_core.registration.scoring import ScoredPair
+from ropnet_core.registration.starts import StartsStage, start_candidates
 
 
 def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
@@ -150,72 +158,96 @@ def test_config_from_yaml_dict():
     config = config_from_dict(
         RegistrarConfig,
         {
-            'voxel_size_m': 0.1,
-            'sampling': 'fps',
-            'num_iters': 1,
-            'max_range_m': 30,
-            'refine': False,
-            'checkpoint': 'weights.pt',
+            'preparation': {'voxel_size_m': 0.1, 'sampling': 'fps', 'max_range_m': 30},
+            'network': {'num_iters': 1, 'checkpoint': 'weights.pt'},
+            'refine': {'enabled': False},
+            'starts': {'turn_angles_deg': [45, -45]},
         },
     )
-    assert config.voxel_size_m == 0.1 and config.sampling == 'fps' and config.num_iters == 1
-    assert config.max_range_m == 30.0 and config.refine is False
-    assert config.checkpoint == 'weights.pt'
-    assert RegistrarConfig().num_points == 717
-    assert RegistrarConfig().min_condition_ratio == 0.02
-    assert RegistrarConfig().refine_objective == 'symmetric'
-    assert RegistrarConfig().bf16 is None  # auto: native bf16 hardware only
+    assert config.preparation.voxel_size_m == 0.1 and config.preparation.sampling == 'fps'
+    assert config.network.num_iters == 1 and config.network.checkpoint == 'weights.pt'
+    assert config.preparation.max_range_m == 30.0 and config.refine.enabled is False
+    assert config.starts.turn_angles_deg == (45, -45)
+    assert config.features == RegistrarConfig().features  # sections not given keep defaults
+    assert RegistrarConfig().preparation.num_points == 717
+    assert RegistrarConfig().validation.min_condition_ratio == 0.02
+    assert RegistrarConfig().refine.objective == 'symmetric'
+    assert RegistrarConfig().network.bf16 is None  # auto: native bf16 hardware only
+
+
+def test_dotted_names_build_and_replace_the_nested_config():
+    config = config_from_dotted({'refine.max_iters': 20, 'starts': {'count': 2}, 'seed': 3})
+    assert config.refine.max_iters == 20 and config.starts.count == 2 and config.seed == 3
+    assert config.starts.margin == StartsConfig().margin
+    changed = replace_dotted(config, {'starts.margin': 0.2, 'validation.min_fitness': 0.5})
+    assert changed.starts == StartsConfig(count=2, margin=0.2)
+    assert changed.validation == ValidationConfig(min_fitness=0.5)
+    assert changed.refine == config.refine and config.starts.margin == StartsConfig().margin
+    assert len(field_paths()) == 53 and 'refine.max_iters' in field_paths()
+    with pytest.raises(InputError, match='unknown keys'):
+        config_from_dotted({'refine.gate': 3.0})
+    with pytest.raises(InputError, match='RefineConfig.max_iters'):
+        replace_dotted(config, {'refine.max_iters': -1})
 
 
 def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
     auto = Registrar(RegistrarConfig(), model=small_ropnet)
     assert auto.bf16 == native_bf16(torch.device('cpu'))
-    assert Registrar(RegistrarConfig(bf16=False), model=small_ropnet).bf16 is False
-    assert Registrar(RegistrarConfig(bf16=True), model=small_ropnet).bf16 is True
+    assert Registrar(config_from_dotted({'network.bf16': False}), model=small_ropnet).bf16 is False
+    assert Registrar(config_from_dotted({'network.bf16': True}), model=small_ropnet).bf16 is True
     assert native_bf16(torch.device('meta')) is False
 
 
 @pytest.mark.parametrize(
     'data, message',
     [
-        ({'sampling': 'grid'}, 'sampling'),
-        ({'orient_normals': 'inward'}, 'orient_normals'),
-        ({'min_fitness': 1.5}, 'min_fitness'),
-        ({'min_condition_ratio': -0.1}, 'min_condition_ratio'),
-        ({'min_condition_ratio': 2.0}, 'min_condition_ratio'),
-        ({'min_condition_ratio': float('nan')}, 'min_condition_ratio'),
-        ({'num_points': 4}, 'num_points'),
-        ({'voxel_size_m': -1.0}, 'voxel_size_m'),
-        ({'voxel_size_m': 'big'}, 'voxel_size_m'),
-        ({'num_iters': 0}, 'num_iters'),
-        ({'device': 'toaster'}, 'device'),
-        ({'min_range_m': 5.0, 'max_range_m': 2.0}, 'max_range_m'),
-        ({'refine': 'yes'}, 'refine'),
-        ({'compile': 1}, 'compile'),
-        ({'bf16': 'on'}, 'bf16'),
-        ({'refine_objective': 'point'}, 'refine_objective'),
-        ({'refine_step_damping': -0.01}, 'refine_step_damping'),
-        ({'refine_step_damping': float('inf')}, 'refine_step_damping'),
-        ({'refine_start_candidates': 0}, 'refine_start_candidates'),
-        ({'refine_turn_candidates': -1}, 'refine_turn_candidates'),
-        ({'refine_tight_corr_voxels': -1.0}, 'refine_tight_corr_voxels'),
-        ({'refine_drift_penalty': float('nan')}, 'refine_drift_penalty'),
-        ({'refine_turn_margin': -0.1}, 'refine_turn_margin'),
-        ({'refine_turn_angles_deg': ['30', 60]}, 'refine_turn_angles_deg'),
-        ({'refine_features': 'on'}, 'refine_features'),
-        ({'refine_features_radii_voxels': [6.0, 0.0]}, 'refine_features_radii_voxels'),
-        ({'refine_features_matches': ['nearest']}, 'refine_features_matches'),
-        ({'refine_features_candidates': 0}, 'refine_features_candidates'),
-        ({'refine_features_max_points': 4}, 'refine_features_max_points'),
-        ({'refine_features_reach_deg': -1.0}, 'refine_features_reach_deg'),
-        ({'network_turns': -1}, 'network_turns'),
-        ({'network_turn_candidates': 0}, 'network_turn_candidates'),
-        ({'network_turn_deg': float('nan')}, 'network_turn_deg'),
-        ({'network_turn_margin': -0.1}, 'network_turn_margin'),
-        ({'rescue_turn_deg': -1.0}, 'rescue_turn_deg'),
-        ({'refine_fitness_tolerance': -0.01}, 'refine_fitness_tolerance'),
-        ({'refine_fitness_tolerance': 1.5}, 'refine_fitness_tolerance'),
+        ({'preparation': {'sampling': 'grid'}}, 'PreparationConfig.sampling'),
+        ({'preparation': {'orient_normals': 'inward'}}, 'PreparationConfig.orient_normals'),
+        ({'validation': {'min_fitness': 1.5}}, 'ValidationConfig.min_fitness'),
+        ({'validation': {'min_condition_ratio': -0.1}}, 'ValidationConfig.min_condition_ratio'),
+        ({'validation': {'min_condition_ratio': 2.0}}, 'ValidationConfig.min_condition_ratio'),
+        (
+            {'validation': {'min_condition_ratio': float('nan')}},
+            'ValidationConfig.min_condition_ratio',
+        ),
+        ({'preparation': {'num_points': 4}}, 'PreparationConfig.num_points'),
+        ({'preparation': {'voxel_size_m': -1.0}}, 'PreparationConfig.voxel_size_m'),
+        ({'preparation': {'voxel_size_m': 'big'}}, 'PreparationConfig.voxel_size_m'),
+        ({'network': {'num_iters': 0}}, 'NetworkConfig.num_iters'),
+        ({'network': {'device': 'toaster'}}, 'NetworkConfig.device'),
+        (
+            {'preparation': {'min_range_m': 5.0, 'max_range_m': 2.0}},
+            'PreparationConfig.max_range_m .2.0. must exceed',
+        ),
+        ({'refine': {'enabled': 'yes'}}, 'RefineConfig.enabled'),
+        ({'network': {'compile': 1}}, 'NetworkConfig.compile'),
+        ({'network': {'bf16': 'on'}}, 'NetworkConfig.bf16'),
+        ({'refine': {'objective': 'point'}}, 'RefineConfig.objective'),
+        ({'refine': {'step_damping': -0.01}}, 'RefineConfig.step_damping'),
+        ({'refine': {'step_damping': float('inf')}}, 'RefineConfig.step_damping'),
+        ({'starts': {'candidates': 0}}, 'StartsConfig.candidates'),
+        ({'starts': {'turn_candidates': -1}}, 'StartsConfig.turn_candidates'),
+        ({'starts': {'tight_corr_voxels': -1.0}}, 'StartsConfig.tight_corr_voxels'),
+        ({'refine': {'drift_penalty': float('nan')}}, 'RefineConfig.drift_penalty'),
+        ({'starts': {'turn_margin': -0.1}}, 'StartsConfig.turn_margin'),
+        ({'starts': {'turn_angles_deg': ['30', 60]}}, 'StartsConfig.turn_angles_deg'),
+        ({'features': {'enabled': 'on'}}, 'FeaturesConfig.enabled'),
+        ({'features': {'radii_voxels': [6.0, 0.0]}}, 'FeaturesConfig.radii_voxels'),
+        ({'features': {'matches': ['nearest']}}, 'FeaturesConfig.matches'),
+        ({'features': {'candidates': 0}}, 'FeaturesConfig.candidates'),
+        ({'features': {'max_points': 4}}, 'FeaturesConfig.max_points'),
+        ({'features': {'reach_deg': -1.0}}, 'FeaturesConfig.reach_deg'),
+        ({'network_turns': {'count': -1}}, 'NetworkTurnsConfig.count'),
+        ({'network_turns': {'candidates': 0}}, 'NetworkTurnsConfig.candidates'),
+        ({'network_turns': {'angle_deg': float('nan')}}, 'NetworkTurnsConfig.angle_deg'),
+        ({'network_turns': {'margin': -0.1}}, 'NetworkTurnsConfig.margin'),
+        ({'network_turns': {'rescue_angle_deg': -1.0}}, 'NetworkTurnsConfig.rescue_angle_deg'),
+        ({'refine': {'fitness_tolerance': -0.01}}, 'RefineConfig.fitness_tolerance'),
+        ({'refine': {'fitness_tolerance': 1.5}}, 'RefineConfig.fitness_tolerance'),
         ({'voxel': 0.1}, 'unknown keys'),
+        ({'refine': {'gate': 3.0}}, r'RefineConfig: unknown keys \[.gate.\]'),
+        ({'refine': False}, 'RegistrarConfig.refine must be a mapping'),
+        ({'seed': -1}, 'RegistrarConfig.seed'),
     ],
 )
 def test_config_rejects_bad_values(data, message):
@@ -225,7 +257,7 @@ def test_config_rejects_bad_values(data, message):
 
 def test_missing_checkpoint_is_a_checkpoint_error(tmp_path):
     with pytest.raises(CheckpointError, match='does not exist'):
-        Registrar(RegistrarConfig(checkpoint=str(tmp_path / 'missing.pt')))
+        Registrar(config_from_dotted({'network.checkpoint': str(tmp_path / 'missing.pt')}))
 
 
 def test_rigidity_helpers():
@@ -249,13 +281,15 @@ def test_rigidity_helpers():
 )
 def test_network_transform_comes_back_exactly_in_metres(scan_pair, scale, offset):
     source, target, T_gt = scaled(*scan_pair, scale, np.array(offset))
-    probe = Registrar(RegistrarConfig(refine=False), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(config_from_dotted({'refine.enabled': False}), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
-    _, _, centre, s = probe.network_input(src, tgt)
+    _, _, centre, s = probe.network.pair_input(src, tgt)
     S = np.diag([s, s, s, 1.0])
     S[:3, 3] = -s * centre
     network = FixedNetwork(S @ T_gt @ np.linalg.inv(S))
-    registration = Registrar(RegistrarConfig(refine=False), model=network).register(src, tgt)
+    registration = Registrar(
+        config_from_dotted({'refine.enabled': False}), model=network
+    ).register(src, tgt)
     # The network saw the pair inside the unit sphere ...
     seen_src, seen_tgt = network.inputs[0]
     radius = torch.cat([seen_src[0, :, :3], seen_tgt[0, :, :3]]).norm(dim=1).max()
@@ -272,13 +306,15 @@ def test_scale_does_not_change_the_network_transform(small_ropnet, sampling):
     source, target = lattice_room(0), lattice_room(1, shift_cells=(2, -1, 0))[100:]
     results = {}
     for scale in (1.0, 2.0**-3, 2.0**6):
-        config = RegistrarConfig(
-            voxel_size_m=scale,
-            num_points=256,
-            sampling=sampling,
-            orient_normals='outward',
-            refine=False,
-            min_fitness=0.0,
+        config = config_from_dotted(
+            {
+                'preparation.voxel_size_m': scale,
+                'preparation.num_points': 256,
+                'preparation.sampling': sampling,
+                'preparation.orient_normals': 'outward',
+                'refine.enabled': False,
+                'validation.min_fitness': 0.0,
+            }
         )
         registrar = Registrar(config, model=small_ropnet)
         results[scale] = registrar.register(source * scale, target * scale)
@@ -304,12 +340,14 @@ def test_scale_and_offset_do_not_change_the_network_transform(small_ropnet):
         (0.037, (5.0, -2.0, 1.0)),
         (370.0, (1e5, -4e4, 2e3)),
     ):
-        config = RegistrarConfig(
-            voxel_size_m=scale,
-            num_points=256,
-            orient_normals='outward',
-            refine=False,
-            min_fitness=0.0,
+        config = config_from_dotted(
+            {
+                'preparation.voxel_size_m': scale,
+                'preparation.num_points': 256,
+                'preparation.orient_normals': 'outward',
+                'refine.enabled': False,
+                'validation.min_fitness': 0.0,
+            }
         )
         registrar = Registrar(config, model=small_ropnet)
         shift = np.array(offset)
@@ -336,7 +374,9 @@ def test_known_transforms_are_recovered_at_any_scale_and_offset(scan_pair, scale
     shift = np.array(offset)
     source, target, _ = scaled(*scan_pair, scale, shift)
     T_gt = scan_pair[2]
-    coarse = Registrar(RegistrarConfig(refine=False), model=IcpNetwork()).register(source, target)
+    coarse = Registrar(config_from_dotted({'refine.enabled': False}), model=IcpNetwork()).register(
+        source, target
+    )
     refined = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
     # Errors in metres, around the clouds (a shifted origin would turn rotation errors into
     # translation errors).
@@ -367,7 +407,10 @@ def test_registration_fields_with_a_ropnet(small_ropnet, scan_pair, bf16):
     source = source.copy()
     source[::50] = np.nan
     registrar = Registrar(
-        RegistrarConfig(num_points=200, min_fitness=0.0, bf16=bf16), model=small_ropnet
+        config_from_dotted(
+            {'preparation.num_points': 200, 'validation.min_fitness': 0.0, 'network.bf16': bf16}
+        ),
+        model=small_ropnet,
     )
     registration = registrar.register(source, target)
     assert isinstance(registration, Registration)
@@ -391,10 +434,17 @@ def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
     source, target, _ = scan_pair
     torch.manual_seed(0)
     eager_model = ROPNet(SMALL_MODEL).eval()
-    config = RegistrarConfig(num_points=200, min_fitness=0.0, bf16=False, refine=False)
+    config = config_from_dotted(
+        {
+            'preparation.num_points': 200,
+            'validation.min_fitness': 0.0,
+            'network.bf16': False,
+            'refine.enabled': False,
+        }
+    )
     eager = Registrar(config, model=eager_model)
     compiled = Registrar(
-        dataclasses.replace(config, compile=True), model=copy.deepcopy(eager_model)
+        replace_dotted(config, {'network.compile': True}), model=copy.deepcopy(eager_model)
     )
     if not compiled.compiled:
         pytest.skip('no C++ compiler for torch.compile on this machine')
@@ -408,7 +458,7 @@ def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
 
 
 def test_warm_up_runs_the_network_once_at_the_configured_size(small_ropnet, monkeypatch):
-    registrar = Registrar(RegistrarConfig(num_points=150), model=small_ropnet)
+    registrar = Registrar(config_from_dotted({'preparation.num_points': 150}), model=small_ropnet)
     shapes = []
     forward = ROPNet.forward
 
@@ -424,7 +474,7 @@ def test_warm_up_runs_the_network_once_at_the_configured_size(small_ropnet, monk
 
 def test_prepared_clouds_are_reused_unchanged(small_ropnet, scan_pair, monkeypatch):
     source, target, _ = scan_pair
-    registrar = Registrar(RegistrarConfig(num_points=200), model=small_ropnet)
+    registrar = Registrar(config_from_dotted({'preparation.num_points': 200}), model=small_ropnet)
     from_arrays = registrar.register(source, target)
     src, tgt = registrar.prepare(source), registrar.prepare(target)
     before = {name: getattr(tgt, name).copy() for name in ('points', 'normals', 'sample_idx')}
@@ -472,7 +522,8 @@ def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
     source, target, _ = scan_pair
     # Without the feature candidate (which finds this shift, see below) nothing reaches 50 m.
     registrar = Registrar(
-        RegistrarConfig(refine=refine, refine_features=False), model=FixedNetwork(np.eye(4))
+        config_from_dotted({'refine.enabled': refine, 'features.enabled': False}),
+        model=FixedNetwork(np.eye(4)),
     )
     registration = registrar.register(source + [50.0, 0.0, 0.0], target)
     assert not registration.valid
@@ -512,7 +563,7 @@ def box_scene(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
 
 
 DEGENERATE = {'plane': plane, 'corridor': corridor, 'sphere': sphere}
-DEGENERACY_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
+DEGENERACY_CONFIG = {'preparation.num_points': 256, 'preparation.max_dense_points': 2000}
 
 
 @pytest.mark.parametrize('refine', [True, False])
@@ -521,7 +572,8 @@ def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
     rng = np.random.default_rng(7)
     target, source = DEGENERATE[scene](rng), DEGENERATE[scene](rng)
     registrar = Registrar(
-        RegistrarConfig(refine=refine, **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4))
+        config_from_dotted({'refine.enabled': refine, **DEGENERACY_CONFIG}),
+        model=FixedNetwork(np.eye(4)),
     )
     registration = registrar.register(source, target)
     assert registration.fitness >= 0.3
@@ -533,7 +585,9 @@ def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
     )
     # 0 switches the check off: the same registration is then valid.
     off = Registrar(
-        RegistrarConfig(refine=refine, min_condition_ratio=0.0, **DEGENERACY_CONFIG),
+        config_from_dotted(
+            {'refine.enabled': refine, 'validation.min_condition_ratio': 0.0, **DEGENERACY_CONFIG}
+        ),
         model=FixedNetwork(np.eye(4)),
     )
     unchecked = off.register(source, target)
@@ -544,13 +598,14 @@ def test_degenerate_geometry_is_invalid_despite_a_good_fitness(scene, refine):
 @pytest.mark.parametrize('refine', [True, False])
 def test_well_posed_room_passes_the_degeneracy_check(scan_pair, refine):
     source, target, _ = scan_pair
-    registrar = Registrar(RegistrarConfig(refine=refine), model=IcpNetwork())
+    registrar = Registrar(config_from_dotted({'refine.enabled': refine}), model=IcpNetwork())
     registration = registrar.register(source, target)
     assert registration.valid, registration.reason
     assert registration.condition_ratio > 0.06
     rng = np.random.default_rng(3)
     box = Registrar(
-        RegistrarConfig(refine=refine, **DEGENERACY_CONFIG), model=FixedNetwork(np.eye(4))
+        config_from_dotted({'refine.enabled': refine, **DEGENERACY_CONFIG}),
+        model=FixedNetwork(np.eye(4)),
     ).register(box_scene(rng), box_scene(rng))
     assert box.valid, box.reason
     assert box.condition_ratio > 0.06
@@ -563,13 +618,15 @@ def test_icp_corrects_a_start_whose_error_the_fitness_gate_cannot_see():
     rng = np.random.default_rng(1)
     source = synthetic_scene(3000, seed=1) + rng.normal(0, 0.005, (3000, 3))
     target = synthetic_scene(3000, seed=2) + rng.normal(0, 0.005, (3000, 3))
-    config = RegistrarConfig(num_points=256, max_dense_points=2000)
+    config = config_from_dotted(
+        {'preparation.num_points': 256, 'preparation.max_dense_points': 2000}
+    )
     preparer = Registrar(config, model=FixedNetwork(np.eye(4)))
     src, tgt = preparer.prepare(source), preparer.prepare(target)
     network = network_at(preparer, src, tgt, transform((0, 0, 0), (0.04, 0.0, 0.0)))
     corrected = Registrar(config, model=network).register(src, tgt)
     assert corrected.valid and np.linalg.norm(corrected.T_target_source[:3, 3]) < 0.01
-    strict = dataclasses.replace(config, refine_fitness_tolerance=0.0)
+    strict = replace_dotted(config, {'refine.fitness_tolerance': 0.0})
     kept = Registrar(strict, model=network).register(src, tgt)
     np.testing.assert_allclose(kept.T_target_source, kept.T_coarse, atol=1e-9)
     assert np.linalg.norm(kept.T_target_source[:3, 3]) == pytest.approx(0.04, abs=1e-6)
@@ -635,17 +692,21 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 # Extra ICP starts around the network's estimate
 
 
-NO_STARTS = RegistrarConfig(
-    refine_starts=0,
-    refine_turn_candidates=0,
-    refine_features=False,
-    refine_tight_corr_voxels=0.0,
-    network_turns=0,
+NO_STARTS = config_from_dotted(
+    {
+        'starts.count': 0,
+        'starts.turn_candidates': 0,
+        'features.enabled': False,
+        'starts.tight_corr_voxels': 0.0,
+        'network_turns.count': 0,
+    }
 )
 """ICP from the first estimate only: neither near nor far extra starts, nor the tight-gate ICP,
 nor the network on turned copies, nor features."""
 
-STARTS_ONLY = RegistrarConfig(refine_features=False, refine_tight_corr_voxels=0.0, network_turns=0)
+STARTS_ONLY = config_from_dotted(
+    {'features.enabled': False, 'starts.tight_corr_voxels': 0.0, 'network_turns.count': 0}
+)
 """The near and far extra starts, without the tight-gate ICP, the network on turned copies and
 the feature candidate."""
 
@@ -673,7 +734,7 @@ def network_at(
     registrar: Registrar, source: PreparedCloud, target: PreparedCloud, T: np.ndarray
 ) -> FixedNetwork:
     """A network whose estimate, brought back to metres by ``registrar``, is ``T``."""
-    _, _, centre, scale = registrar.network_input(source, target)
+    _, _, centre, scale = registrar.network.pair_input(source, target)
     return FixedNetwork(to_units(T, scale, -scale * centre))
 
 
@@ -711,12 +772,11 @@ def test_a_start_that_slides_beyond_reach_is_discarded():
     # The start that finds the right basin ends about 28 deg from the network's estimate: out
     # of a 15 deg reach, so no candidate is that far and the pair stays unsolved.
     registrar = Registrar(
-        RegistrarConfig(refine_start_reach_deg=15.0, refine_turn_candidates=0), model=network
+        config_from_dotted({'starts.reach_deg': 15.0, 'starts.turn_candidates': 0}), model=network
     )
     near = registrar.register(src, tgt)
-    candidates, _, _ = registrar._start_candidates(
-        src, tgt, registrar._icp_subset(src), near.T_coarse, turns=False
-    )
+    pair = ScoredPair.of(src, tgt, registrar.config)
+    candidates, _, _ = start_candidates(pair, near.T_coarse, turns=False)
     assert len(candidates) and all(errors(c, near.T_coarse)[0] <= 15.0 for c in candidates)
 
 
@@ -730,7 +790,7 @@ def test_a_tight_gate_keeps_an_estimate_that_the_wide_gate_drags_away():
     network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
     wide = Registrar(NO_STARTS, model=network).register(src, tgt)
     tight = Registrar(
-        dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0), model=network
+        replace_dotted(NO_STARTS, {'starts.tight_corr_voxels': 3.0}), model=network
     ).register(src, tgt)
     assert errors(wide.T_coarse, T_gt)[0] < 4.5
     assert errors(wide.T_target_source, T_gt)[0] > 10.0 and wide.candidate == 'first'
@@ -739,31 +799,25 @@ def test_a_tight_gate_keeps_an_estimate_that_the_wide_gate_drags_away():
     assert tight.candidate == 'tight' and tight.restarted
 
 
-def test_a_tight_gate_equal_to_the_wide_one_is_not_run_again(monkeypatch):
+def test_a_tight_gate_equal_to_the_wide_one_is_not_run_again():
     # The same gate refines the same start to the same pose: no second ICP, and the result is
     # the one without the tight-gate ICP.
     source, target, T_gt = partial_noisy_pair('bowl', 0)
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
-    gates: list[float | None] = []
-    original = Registrar._refine
-
-    def counting(self, src, tgt, subset, T, gate=None):
-        gates.append(gate)
-        return original(self, src, tgt, subset, T, gate)
-
-    monkeypatch.setattr(Registrar, '_refine', counting)
-    same = dataclasses.replace(
-        NO_STARTS, refine_tight_corr_voxels=NO_STARTS.refine_max_corr_voxels
+    same = replace_dotted(
+        NO_STARTS, {'starts.tight_corr_voxels': NO_STARTS.refine.max_corr_voxels}
     )
     repeated = Registrar(same, model=network).register(src, tgt)
-    assert gates == [None] and repeated.candidate == 'first'
-    gates.clear()
-    Registrar(
-        dataclasses.replace(NO_STARTS, refine_tight_corr_voxels=3.0), model=network
+    alone = Registrar(NO_STARTS, model=network).register(src, tgt)
+    assert candidate_kinds(repeated) == [] and repeated.candidate == 'first'
+    assert not stage(repeated, 'starts').ran
+    np.testing.assert_array_equal(repeated.T_target_source, alone.T_target_source)
+    tight = Registrar(
+        replace_dotted(NO_STARTS, {'starts.tight_corr_voxels': 3.0}), model=network
     ).register(src, tgt)
-    assert gates == [None, 3.0]
+    assert candidate_kinds(tight) == ['tight'] and stage(tight, 'starts').ran
 
 
 def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
@@ -775,12 +829,12 @@ def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
-    plain = dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0)
+    plain = replace_dotted(STARTS_ONLY, {'starts.turn_candidates': 0})
     helped = Registrar(
-        dataclasses.replace(plain, refine_drift_penalty=0.001), model=network
+        replace_dotted(plain, {'refine.drift_penalty': 0.001}), model=network
     ).register(src, tgt)
     held = Registrar(
-        dataclasses.replace(plain, refine_drift_penalty=0.05), model=network
+        replace_dotted(plain, {'refine.drift_penalty': 0.05}), model=network
     ).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
     assert helped.restarted and helped.candidate == 'near'
@@ -789,7 +843,27 @@ def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
     np.testing.assert_array_equal(held.T_target_source, alone.T_target_source)
 
 
-def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
+class GivenStarts(StartsStage):
+    """The starts stage with its multi-start search replaced by given candidates: the
+    comparison rules are the stage's own."""
+
+    def __init__(self, near: np.ndarray, far: np.ndarray, far_fitness: np.ndarray) -> None:
+        self.given = (near, far, far_fitness)
+
+    def candidates(self, pair, T, turns):
+        return self.given
+
+
+def with_starts(registrar: Registrar, near, far=None, far_fitness=None) -> Registrar:
+    """``registrar`` with :class:`GivenStarts` as its starts stage."""
+    far = np.zeros((0, 4, 4)) if far is None else far
+    far_fitness = np.zeros(len(far)) if far_fitness is None else far_fitness
+    assert registrar.stages[0].name == 'starts'
+    registrar.stages[0] = GivenStarts(near, far, far_fitness)
+    return registrar
+
+
+def test_the_candidate_that_fits_best_once_converged_wins():
     # The multi-start stage ranks a wrong pose first and a pose near the truth second: each
     # is refined to convergence, and the converged one that explains most of the pair is kept.
     source, target, T_gt = partial_noisy_pair('sofa', 2)
@@ -799,21 +873,17 @@ def test_the_candidate_that_fits_best_once_converged_wins(monkeypatch):
     wrong = T_gt @ transform((0.0, 0.0, 60.0), (0.0, 0.1, 0.0))
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
     ranked = np.stack([wrong, close])
-    none = np.zeros((0, 4, 4))
-    monkeypatch.setattr(
-        Registrar, '_start_candidates', lambda self, *args: (ranked, none, np.zeros(0))
-    )
     network = network_at(probe, src, tgt, off)
-    chosen = Registrar(STARTS_ONLY, model=network).register(src, tgt)
-    assert chosen.restarted and chosen.valid
+    chosen = with_starts(Registrar(STARTS_ONLY, model=network), ranked).register(src, tgt)
+    assert chosen.restarted and chosen.valid and chosen.candidate == 'near'
     assert errors(chosen.T_target_source, T_gt)[0] < 1.0
+    tried = stage(chosen, 'starts').candidates
+    assert [c.kind for c in tried] == ['near', 'near'] and [c.won for c in tried] == [False, True]
+    assert tried[1].score > tried[0].score
     # A candidate that explains no more of the pair than the first estimate changes nothing.
-    monkeypatch.setattr(
-        Registrar, '_start_candidates', lambda self, *args: (ranked[:1], none, np.zeros(0))
-    )
-    kept = Registrar(STARTS_ONLY, model=network).register(src, tgt)
+    kept = with_starts(Registrar(STARTS_ONLY, model=network), ranked[:1]).register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
-    assert not kept.restarted
+    assert not kept.restarted and candidate_kinds(kept) == ['near']
     np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
 
 
@@ -826,7 +896,7 @@ def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((0.0, 0.0, 45.0), (0.0, 0.0, 0.0)))
     near_only = Registrar(
-        dataclasses.replace(STARTS_ONLY, refine_turn_candidates=0), model=network
+        replace_dotted(STARTS_ONLY, {'starts.turn_candidates': 0}), model=network
     ).register(src, tgt)
     turned = Registrar(STARTS_ONLY, model=network).register(src, tgt)
     assert errors(near_only.T_target_source, T_gt)[0] > 20.0 and not near_only.valid
@@ -835,91 +905,64 @@ def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
     assert turned.fitness > near_only.fitness + 0.2
 
 
-def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin(monkeypatch):
+def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin():
     source, target, T_gt = partial_noisy_pair('sofa', 2)
     probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
-    monkeypatch.setattr(
-        Registrar,
-        '_start_candidates',
-        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.ones(1)),
-    )
-    taken = Registrar(STARTS_ONLY, model=network).register(src, tgt)
-    assert taken.restarted and errors(taken.T_target_source, T_gt)[0] < 1.0
+    none = np.zeros((0, 4, 4))
+    taken = with_starts(Registrar(STARTS_ONLY, model=network), none, close[None], np.ones(1))
+    taken = taken.register(src, tgt)
+    assert taken.restarted and taken.candidate == 'far'
+    assert errors(taken.T_target_source, T_gt)[0] < 1.0
     # No gain in fitness can exceed 1: the far candidate never wins, nothing changes.
-    refused = Registrar(
-        dataclasses.replace(STARTS_ONLY, refine_turn_margin=1.0), model=network
-    ).register(src, tgt)
+    strict = replace_dotted(STARTS_ONLY, {'starts.turn_margin': 1.0})
+    refused = with_starts(Registrar(strict, model=network), none, close[None], np.ones(1))
+    refused = refused.register(src, tgt)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
-    assert not refused.restarted
+    assert not refused.restarted and candidate_kinds(refused) == ['far']
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
     # One that fitted far worse after the multi-start stage is not even refined.
-    monkeypatch.setattr(
-        Registrar,
-        '_start_candidates',
-        lambda self, *args: (np.zeros((0, 4, 4)), close[None], np.zeros(1)),
-    )
-    refined: list[np.ndarray] = []
-    refine = Registrar._refine
-
-    def counted(self, *args):
-        refined.append(args[-1])
-        return refine(self, *args)
-
-    monkeypatch.setattr(Registrar, '_refine', counted)
-    skipped = Registrar(STARTS_ONLY, model=network).register(src, tgt)
-    assert len(refined) == 1 and not skipped.restarted
+    skipped = with_starts(Registrar(STARTS_ONLY, model=network), none, close[None], np.zeros(1))
+    skipped = skipped.register(src, tgt)
+    (far,) = stage(skipped, 'starts').candidates
+    assert far.kind == 'far' and not far.won and np.isnan(far.score) and np.isnan(far.fitness)
+    assert not skipped.restarted
     np.testing.assert_array_equal(skipped.T_target_source, alone.T_target_source)
 
 
 @pytest.mark.parametrize('scene', DEGENERATE)
-def test_no_far_turns_on_degenerate_geometry(scene, monkeypatch):
+def test_no_far_turns_on_degenerate_geometry(scene):
     # Every turn about a sphere's centre or along a corridor fits: far starts would only let
     # the pose jump, so the multi-start stage runs the near ones alone.
     rng = np.random.default_rng(7)
     target, source = DEGENERATE[scene](rng), DEGENERATE[scene](rng)
-    seen: list[bool] = []
-    start_candidates = Registrar._start_candidates
-
-    def spy(self, *args):
-        seen.append(args[-1])
-        near, far, far_fitness = start_candidates(self, *args)
-        assert len(far) == len(far_fitness) == 0
-        return near, far, far_fitness
-
-    monkeypatch.setattr(Registrar, '_start_candidates', spy)
-    Registrar(
-        RegistrarConfig(refine_start_below_fitness=1.0, **DEGENERACY_CONFIG),
+    registration = Registrar(
+        config_from_dotted({'refine.fallback_below_fitness': 1.0, **DEGENERACY_CONFIG}),
         model=FixedNetwork(np.eye(4)),
     ).register(source, target)
-    assert seen == [False]
+    starts = stage(registration, 'starts')
+    assert starts.ran and 'no far turns' in starts.note
+    assert 'far' not in candidate_kinds(registration)
 
 
-def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair, monkeypatch):
+def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair):
     source, target, _ = scan_pair
-    calls: list[int] = []
-    start_candidates = Registrar._start_candidates
-
-    def spy(self, *args):
-        candidates = start_candidates(self, *args)
-        calls.append(len(candidates[0]) + len(candidates[1]))
-        return candidates
-
-    monkeypatch.setattr(Registrar, '_start_candidates', spy)
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
-    assert fits.fitness >= RegistrarConfig().refine_start_below_fitness and calls == []
+    assert fits.fitness >= RegistrarConfig().refine.fallback_below_fitness
+    assert not stage(fits, 'starts').ran and candidate_kinds(fits) == []
     always = Registrar(
-        RegistrarConfig(refine_start_below_fitness=1.0), model=IcpNetwork()
+        config_from_dotted({'refine.fallback_below_fitness': 1.0}), model=IcpNetwork()
     ).register(source, target)
-    assert len(calls) == 1 and not always.restarted
+    assert stage(always, 'starts').ran and 'near' in candidate_kinds(always)
+    assert not always.restarted
 
 
 # ------------------------------------------------------------------------------------------
 # The network on turned copies of the source
 
-NETWORK_TURNS_ONLY = dataclasses.replace(NO_STARTS, network_turns=6)
+NETWORK_TURNS_ONLY = replace_dotted(NO_STARTS, {'network_turns.count': 6})
 """ICP from the first estimate, then the network on turned copies of the source; nothing else."""
 
 
@@ -949,10 +992,13 @@ def test_turned_copies_undo_their_turn_exactly(scan_pair):
     source, target, _ = scan_pair
     T_network = transform((4.0, -3.0, 2.0), (0.05, 0.02, -0.01))
     network = UndoingNetwork(T_network)
-    registrar = Registrar(RegistrarConfig(network_turns=4, network_turn_deg=30.0), model=network)
+    registrar = Registrar(
+        config_from_dotted({'network_turns.count': 4, 'network_turns.angle_deg': 30.0}),
+        model=network,
+    )
     src, tgt = registrar.prepare(source), registrar.prepare(target)
     first = registrar.register(src, tgt)
-    estimates = registrar.network_turn_estimates(src, tgt)
+    estimates = registrar.network.turn_estimates(src, tgt, 4, 30.0)
     (src0, tgt0), (copies, targets) = network.calls[0], network.calls[-1]
     # One batch of copies against the one target, which the network shares between them.
     assert copies.shape == (4, *src0.shape[1:])
@@ -991,7 +1037,7 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     np.testing.assert_allclose(found.T_coarse, alone.T_coarse, atol=1e-12)
     # With a margin no gain can reach, the turned copies change nothing.
     refused = Registrar(
-        dataclasses.replace(NETWORK_TURNS_ONLY, network_turn_margin=1.0), model=IcpNetwork()
+        replace_dotted(NETWORK_TURNS_ONLY, {'network_turns.margin': 1.0}), model=IcpNetwork()
     ).register(source, target)
     assert refused.candidate == 'first' and not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
@@ -1005,23 +1051,24 @@ def test_farther_copies_rescue_a_pair_that_would_be_rejected():
     turn = transform((0.0, 100.0, 0.0), (0.0, 0.0, 0.0))
     source = np.c_[source[:, :3] @ turn[:3, :3].T, source[:, 3:] @ turn[:3, :3].T]
     T_gt = T_gt @ np.linalg.inv(turn)
-    config = dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=0.0)
+    config = replace_dotted(NETWORK_TURNS_ONLY, {'network_turns.rescue_angle_deg': 0.0})
     without = Registrar(config, model=IcpNetwork()).register(source, target)
     assert errors(without.T_target_source, T_gt)[0] > 45.0 and not without.valid
-    assert without.fitness < config.min_fitness and 'rescue' not in without.timings_s
+    assert without.fitness < config.validation.min_fitness and 'rescue' not in without.timings_s
     rescued = Registrar(NETWORK_TURNS_ONLY, model=IcpNetwork()).register(source, target)
-    assert NETWORK_TURNS_ONLY.rescue_turn_deg == 60.0
+    assert NETWORK_TURNS_ONLY.network_turns.rescue_angle_deg == 60.0
     assert rescued.candidate == 'rescue' and rescued.restarted and rescued.valid
     assert errors(rescued.T_target_source, T_gt)[0] < 1.0
-    assert rescued.fitness > config.min_fitness and rescued.timings_s['rescue'] > 0.0
+    assert rescued.fitness > config.validation.min_fitness and rescued.timings_s['rescue'] > 0.0
     # The copies are turned by rescue_turn_deg: at 30 deg they are the first copies again.
     same = Registrar(
-        dataclasses.replace(NETWORK_TURNS_ONLY, rescue_turn_deg=30.0), model=IcpNetwork()
+        replace_dotted(NETWORK_TURNS_ONLY, {'network_turns.rescue_angle_deg': 30.0}),
+        model=IcpNetwork(),
     ).register(source, target)
     assert not same.valid and same.candidate == without.candidate
     np.testing.assert_array_equal(same.T_target_source, without.T_target_source)
     # A rescue that would leave the pair rejected changes nothing: here no pose reaches 0.9.
-    strict = dataclasses.replace(NETWORK_TURNS_ONLY, min_fitness=0.9)
+    strict = replace_dotted(NETWORK_TURNS_ONLY, {'validation.min_fitness': 0.9})
     kept = Registrar(strict, model=IcpNetwork()).register(source, target)
     assert kept.timings_s['rescue'] > 0.0 and kept.candidate == without.candidate
     np.testing.assert_array_equal(kept.T_target_source, without.T_target_source)
@@ -1030,7 +1077,7 @@ def test_farther_copies_rescue_a_pair_that_would_be_rejected():
 # ------------------------------------------------------------------------------------------
 # The feature candidate (FPFH matches + FGR), independent of the network's estimate
 
-NO_TURNS = RegistrarConfig(refine_turn_candidates=0, network_turns=0)
+NO_TURNS = config_from_dotted({'starts.turn_candidates': 0, 'network_turns.count': 0})
 """Near starts and the feature candidate; no far turns, no network on turned copies."""
 
 
@@ -1047,7 +1094,7 @@ def far_off_sofa():
 def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
     src, tgt, T_gt, network = far_off_sofa
     starts = Registrar(
-        dataclasses.replace(NO_TURNS, refine_features=False), model=network
+        replace_dotted(NO_TURNS, {'features.enabled': False}), model=network
     ).register(src, tgt)
     found = Registrar(NO_TURNS, model=network).register(src, tgt)
     assert errors(starts.T_coarse, T_gt)[0] == pytest.approx(60.0, abs=1e-3)
@@ -1062,60 +1109,116 @@ def test_the_feature_candidate_recovers_a_pose_no_start_reaches(far_off_sofa):
 def test_the_feature_candidate_must_win_by_its_margin_within_its_reach(far_off_sofa):
     src, tgt, _, network = far_off_sofa
     for refused in (
-        dataclasses.replace(NO_TURNS, refine_start_margin=1.0, refine_turn_margin=1.0),
-        dataclasses.replace(NO_TURNS, refine_features_reach_deg=45.0),
+        replace_dotted(NO_TURNS, {'starts.margin': 1.0, 'starts.turn_margin': 1.0}),
+        replace_dotted(NO_TURNS, {'features.reach_deg': 45.0}),
     ):
         kept = Registrar(refused, model=network).register(src, tgt)
         assert kept.candidate != 'features'
         # A refused candidate leaves the estimate as if it had never been computed.
         alone = Registrar(
-            dataclasses.replace(refused, refine_features=False), model=network
+            replace_dotted(refused, {'features.enabled': False}), model=network
         ).register(src, tgt)
         np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
 
 
-def test_features_are_computed_once_per_prepared_cloud(far_off_sofa, monkeypatch):
+def test_features_are_computed_once_per_prepared_cloud(far_off_sofa):
     src, tgt, _, network = far_off_sofa
-    computed: list[int] = []
-    fpfh = registrar_module.fpfh_features
-
-    def counted(points, *args):
-        computed.append(points.shape[0])
-        return fpfh(points, *args)
-
-    monkeypatch.setattr(registrar_module, 'fpfh_features', counted)
-    src, tgt = dataclasses.replace(src), dataclasses.replace(tgt)
+    src, tgt = dataclasses.replace(src), dataclasses.replace(tgt)  # fresh caches
     registrar = Registrar(NO_TURNS, model=network)
     first = registrar.register(src, tgt)
+    cached = {name: dict(cloud.cache) for name, cloud in (('src', src), ('tgt', tgt))}
     again = registrar.register(src, tgt)
-    radii = len(RegistrarConfig().refine_features_radii_voxels)
-    assert computed == [src.num_dense, tgt.num_dense] * radii
+    radii = len(RegistrarConfig().features.radii_voxels)
+    assert stage(first, 'features').ran and stage(again, 'features').ran
+    for name, cloud in (('src', src), ('tgt', tgt)):
+        # One descriptor set per radius, the same objects the second time (not recomputed).
+        assert len(cached[name]) == radii and cached[name].keys() == cloud.cache.keys()
+        for key, value in cloud.cache.items():
+            assert all(a is b for a, b in zip(value, cached[name][key]))
+            assert value[0].shape[0] == cloud.num_dense
     np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
 
 
-@pytest.mark.parametrize(
-    'method, stage',
-    [('feature_candidates', 'features'), ('network_turn_estimates', 'network_turns')],
-)
-def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, monkeypatch, method, stage):
+@pytest.mark.parametrize('name', ['features', 'network_turns', 'rescue'])
+def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, name):
     source, target, _ = scan_pair
-    monkeypatch.setattr(
-        Registrar, method, lambda self, *args: pytest.fail(f'{method} ran for a fitting pair')
-    )
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
-    assert fits.valid and fits.candidate == 'first' and stage not in fits.timings_s
+    assert fits.valid and fits.candidate == 'first' and name not in fits.timings_s
+    skipped = stage(fits, name)
+    assert (
+        not skipped.ran and skipped.candidates == () and 'fallback_below_fitness' in skipped.note
+    )
 
 
 def test_features_of_a_large_frame_use_a_bounded_subset(scan_pair):
     source, _, _ = scan_pair
     registrar = Registrar(
-        RegistrarConfig(refine_features_max_points=500), model=FixedNetwork(np.eye(4))
+        config_from_dotted({'features.max_points': 500}), model=FixedNetwork(np.eye(4))
     )
     prepared = registrar.prepare(source)
     assert prepared.num_dense > 500
-    points, features, valid = registrar.features(prepared, 6 * prepared.voxel_size_m)
+    radius = 6 * prepared.voxel_size_m
+    points, features, valid = cloud_features(prepared, radius, registrar.config)
     assert points.shape == (500, 3) and features.shape == (500, 33) and valid.mean() > 0.9
     dense = {tuple(p) for p in prepared.points}
     assert all(tuple(p) in dense for p in points)
-    again = registrar.features(prepared, 6 * prepared.voxel_size_m)
+    again = cloud_features(prepared, radius, registrar.config)
     assert all(a is b for a, b in zip(again, (points, features, valid)))
+
+
+# ------------------------------------------------------------------------------------------
+# The trace
+
+
+def stage(registration: Registration, name: str) -> StageTrace:
+    """The trace of one stage of ``registration``."""
+    (found,) = [s for s in registration.trace if s.name == name]
+    return found
+
+
+def candidate_kinds(registration: Registration) -> list[str]:
+    """The kinds of every candidate the stages produced, in order."""
+    return [c.kind for s in registration.trace for c in s.candidates]
+
+
+STAGES = (
+    'prepare',
+    'network',
+    'start',
+    'refine',
+    'starts',
+    'features',
+    'network_turns',
+    'rescue',
+    'validation',
+)
+
+
+def test_the_trace_records_every_stage_and_the_winner(far_off_sofa):
+    src, tgt, _, network = far_off_sofa
+    registration = Registrar(NO_TURNS, model=network).register(src, tgt)
+    assert tuple(s.name for s in registration.trace) == STAGES
+    assert all(s.seconds >= 0.0 for s in registration.trace)
+    for name in ('prepare', 'network', 'refine'):
+        assert stage(registration, name).seconds <= registration.timings_s[name] + 1e-9
+    assert stage(registration, 'start').note.startswith('network')
+    winners = [(s.name, c.kind) for s in registration.trace for c in s.candidates if c.won]
+    assert registration.candidate == 'features' and winners[-1] == ('features', 'features')
+    (features,) = stage(registration, 'features').candidates
+    assert features.won and features.fitness == pytest.approx(registration.fitness)
+    assert features.score <= features.explained <= 1.0
+    # Stages turned off say so; the network turns are off in NO_TURNS.
+    assert not stage(registration, 'network_turns').ran
+    assert 'count is 0' in stage(registration, 'network_turns').note
+    text = format_trace(registration)
+    assert len(text.splitlines()) == len(STAGES) + len(candidate_kinds(registration)) + 1
+    assert 'skipped: network_turns.count is 0' in text and "candidate 'features'" in text
+
+
+def test_the_trace_of_an_unusable_network_estimate(scan_pair):
+    source, target, _ = scan_pair
+    broken = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
+    registration = broken.register(source, target)
+    assert [s.name for s in registration.trace] == ['prepare', 'network']
+    assert 'non-rigid' in stage(registration, 'network').note
+    assert format_trace(registration).splitlines()[-1].endswith(registration.reason)

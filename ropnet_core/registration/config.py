@@ -8,14 +8,16 @@ Every section checks its own fields and raises :class:`InputError` naming the fi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
+from ropnet_core.config import config_from_dict, config_to_dict
 from ropnet_core.errors import InputError
 from ropnet_core.preprocess import ORIENTATIONS, SAMPLINGS
+from ropnet_core.registration.checks import boolean, choice, integer, number, numbers
 
 __all__ = [
     'FEATURE_MATCHES',
@@ -28,6 +30,10 @@ __all__ = [
     'RegistrarConfig',
     'StartsConfig',
     'ValidationConfig',
+    'config_from_dotted',
+    'field_paths',
+    'nest_dotted',
+    'replace_dotted',
 ]
 
 FEATURE_MATCHES = ('union', 'mutual')
@@ -35,62 +41,6 @@ FEATURE_MATCHES = ('union', 'mutual')
 
 OBJECTIVES = ('symmetric', 'plane')
 """ICP objectives of ``RefineConfig.objective``."""
-
-
-def _where(section: Any, name: str) -> str:
-    return f'{type(section).__name__}.{name}'
-
-
-def _number(section: Any, name: str, low: float, high: float | None = None) -> None:
-    """A finite real >= ``low`` (and <= ``high``); None passes where the default is None."""
-    value = getattr(section, name)
-    if value is None and getattr(type(section), name, 0) is None:
-        return
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not np.isfinite(value)
-        or value < low
-    ):
-        raise InputError(f'{_where(section, name)} must be a number >= {low}, got {value!r}')
-    if high is not None and value > high:
-        raise InputError(f'{_where(section, name)} must be in [{low}, {high}], got {value}')
-
-
-def _integer(section: Any, name: str, low: int) -> None:
-    """An integer >= ``low``; None passes where the default is None."""
-    value = getattr(section, name)
-    if value is None and getattr(type(section), name, 0) is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise InputError(f'{_where(section, name)} must be an integer >= {low}, got {value!r}')
-
-
-def _numbers(section: Any, name: str, positive: bool) -> None:
-    """A tuple of finite (or positive) reals."""
-    value = getattr(section, name)
-    if not isinstance(value, tuple) or not all(
-        isinstance(v, (int, float))
-        and not isinstance(v, bool)
-        and np.isfinite(v)
-        and (v > 0 or not positive)
-        for v in value
-    ):
-        kind = 'positive' if positive else 'finite'
-        raise InputError(
-            f'{_where(section, name)} must be a tuple of {kind} numbers, got {value!r}'
-        )
-
-
-def _boolean(section: Any, name: str) -> None:
-    if not isinstance(getattr(section, name), bool):
-        raise InputError(f'{_where(section, name)} must be a bool')
-
-
-def _choice(section: Any, name: str, choices: tuple[str, ...]) -> None:
-    value = getattr(section, name)
-    if value not in choices:
-        raise InputError(f'{_where(section, name)} must be one of {choices}, got {value!r}')
 
 
 @dataclass(frozen=True)
@@ -127,8 +77,8 @@ class NetworkConfig:
             ) from err
         if self.bf16 is not None and not isinstance(self.bf16, bool):
             raise InputError('NetworkConfig.bf16 must be a bool or None (auto)')
-        _boolean(self, 'compile')
-        _integer(self, 'num_iters', 1)
+        boolean(self, 'compile')
+        integer(self, 'num_iters', 1)
 
 
 @dataclass(frozen=True)
@@ -157,15 +107,15 @@ class PreparationConfig:
     """Fewest points a cloud must keep after cleaning and downsampling."""
 
     def __post_init__(self) -> None:
-        _choice(self, 'sampling', SAMPLINGS)
-        _choice(self, 'orient_normals', ORIENTATIONS)
+        choice(self, 'sampling', SAMPLINGS)
+        choice(self, 'orient_normals', ORIENTATIONS)
         for name, low in (('num_points', 8), ('max_dense_points', 8), ('normal_neighbors', 3)):
-            _integer(self, name, low)
-        _integer(self, 'min_points', 8)
-        _number(self, 'voxel_size_m', 0.0)
-        _number(self, 'voxel_auto_fraction', 1e-6)
-        _number(self, 'min_range_m', 0.0)
-        _number(self, 'max_range_m', 0.0)
+            integer(self, name, low)
+        integer(self, 'min_points', 8)
+        number(self, 'voxel_size_m', 0.0)
+        number(self, 'voxel_auto_fraction', 1e-6)
+        number(self, 'min_range_m', 0.0)
+        number(self, 'max_range_m', 0.0)
         if self.max_range_m and self.max_range_m <= self.min_range_m:
             raise InputError(
                 f'PreparationConfig.max_range_m ({self.max_range_m}) must exceed '
@@ -216,17 +166,17 @@ class RefineConfig:
     below it even when aligned (0.4-0.6 on held-out procedural pairs)."""
 
     def __post_init__(self) -> None:
-        _boolean(self, 'enabled')
-        _choice(self, 'objective', OBJECTIVES)
-        _integer(self, 'max_iters', 0)
-        _integer(self, 'max_points', 8)
-        _number(self, 'max_corr_voxels', 1e-6)
-        _number(self, 'final_corr_voxels', 1e-6)
-        _number(self, 'fitness_tolerance', 0.0, high=1)
-        _number(self, 'step_damping', 0.0)
-        _number(self, 'fitness_distance_voxels', 1e-6)
-        _number(self, 'drift_penalty', 0.0)
-        _number(self, 'fallback_below_fitness', 0.0)
+        boolean(self, 'enabled')
+        choice(self, 'objective', OBJECTIVES)
+        integer(self, 'max_iters', 0)
+        integer(self, 'max_points', 8)
+        number(self, 'max_corr_voxels', 1e-6)
+        number(self, 'final_corr_voxels', 1e-6)
+        number(self, 'fitness_tolerance', 0.0, high=1)
+        number(self, 'step_damping', 0.0)
+        number(self, 'fitness_distance_voxels', 1e-6)
+        number(self, 'drift_penalty', 0.0)
+        number(self, 'fallback_below_fitness', 0.0)
 
 
 @dataclass(frozen=True)
@@ -276,14 +226,14 @@ class StartsConfig:
     refined. Wrong far poses won by 0.05-0.07, right ones gained 0.11-0.27 (MODEL_CARD.md)."""
 
     def __post_init__(self) -> None:
-        _integer(self, 'count', 0)
-        _integer(self, 'points', 8)
-        _integer(self, 'iters', 1)
-        _integer(self, 'candidates', 1)
-        _integer(self, 'turn_candidates', 0)
+        integer(self, 'count', 0)
+        integer(self, 'points', 8)
+        integer(self, 'iters', 1)
+        integer(self, 'candidates', 1)
+        integer(self, 'turn_candidates', 0)
         for name in ('angle_deg', 'reach_deg', 'margin', 'tight_corr_voxels', 'turn_margin'):
-            _number(self, name, 0.0)
-        _numbers(self, 'turn_angles_deg', positive=False)
+            number(self, name, 0.0)
+        numbers(self, 'turn_angles_deg', positive=False)
 
 
 @dataclass(frozen=True)
@@ -317,8 +267,8 @@ class FeaturesConfig:
     a flipped pose of a symmetric shape (about 180 deg away) can fit better than the right one."""
 
     def __post_init__(self) -> None:
-        _boolean(self, 'enabled')
-        _numbers(self, 'radii_voxels', positive=True)
+        boolean(self, 'enabled')
+        numbers(self, 'radii_voxels', positive=True)
         if not isinstance(self.matches, tuple) or not all(
             m in FEATURE_MATCHES for m in self.matches
         ):
@@ -326,11 +276,11 @@ class FeaturesConfig:
                 f'FeaturesConfig.matches must be a tuple of {FEATURE_MATCHES}, '
                 f'got {self.matches!r}'
             )
-        _integer(self, 'candidates', 1)
-        _integer(self, 'max_neighbors', 1)
-        _integer(self, 'max_points', 8)
-        _number(self, 'corr_voxels', 1e-6)
-        _number(self, 'reach_deg', 0.0)
+        integer(self, 'candidates', 1)
+        integer(self, 'max_neighbors', 1)
+        integer(self, 'max_points', 8)
+        number(self, 'corr_voxels', 1e-6)
+        number(self, 'reach_deg', 0.0)
 
 
 @dataclass(frozen=True)
@@ -359,10 +309,10 @@ class NetworkTurnsConfig:
     30 deg copies; only pairs that would otherwise be rejected pay for it (MODEL_CARD.md)."""
 
     def __post_init__(self) -> None:
-        _integer(self, 'count', 0)
-        _integer(self, 'candidates', 1)
+        integer(self, 'count', 0)
+        integer(self, 'candidates', 1)
         for name in ('angle_deg', 'margin', 'rescue_angle_deg'):
-            _number(self, name, 0.0)
+            number(self, name, 0.0)
 
 
 @dataclass(frozen=True)
@@ -378,8 +328,8 @@ class ValidationConfig:
     simulated street's frames 0.027-0.06 (docs/hardening.md)."""
 
     def __post_init__(self) -> None:
-        _number(self, 'min_fitness', 0.0, high=1)
-        _number(self, 'min_condition_ratio', 0.0, high=1)
+        number(self, 'min_fitness', 0.0, high=1)
+        number(self, 'min_condition_ratio', 0.0, high=1)
 
 
 @dataclass(frozen=True)
@@ -411,4 +361,55 @@ class RegistrarConfig:
                     f'RegistrarConfig.{name} must be a {kind.__name__}, '
                     f'got {getattr(self, name)!r}'
                 )
-        _integer(self, 'seed', 0)
+        integer(self, 'seed', 0)
+
+
+def field_paths() -> tuple[str, ...]:
+    """The dotted name of every field of :class:`RegistrarConfig` ('refine.max_iters', 'seed')."""
+    config = RegistrarConfig()
+    return tuple(
+        f'{name}.{leaf.name}' if is_dataclass(section) else name
+        for name, section in ((f.name, getattr(config, f.name)) for f in fields(config))
+        for leaf in (fields(section) if is_dataclass(section) else (None,))
+    )
+
+
+def nest_dotted(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``{'refine.max_iters': 20, 'seed': 1}`` -> ``{'refine': {'max_iters': 20}, 'seed': 1}``;
+    a mapping value is merged into its section."""
+    nested: dict[str, Any] = {}
+    for name, value in values.items():
+        *sections, leaf = name.split('.')
+        node = nested
+        for section in sections:
+            node = node.setdefault(section, {})
+        if isinstance(value, Mapping) and isinstance(node.get(leaf), dict):
+            node[leaf].update(value)
+        else:
+            node[leaf] = dict(value) if isinstance(value, Mapping) else value
+    return nested
+
+
+def config_from_dotted(values: Mapping[str, Any]) -> RegistrarConfig:
+    """A :class:`RegistrarConfig` from dotted field names (:func:`nest_dotted`) and YAML values.
+
+    Raises:
+        InputError: an unknown name or a bad value.
+    """
+    return replace_dotted(RegistrarConfig(), values)
+
+
+def replace_dotted(config: RegistrarConfig, changes: Mapping[str, Any]) -> RegistrarConfig:
+    """``config`` with the dotted fields of ``changes`` replaced, e.g.
+    ``replace_dotted(config, {'refine.max_iters': 20})``.
+
+    Raises:
+        InputError: an unknown name or a bad value.
+    """
+    data = config_to_dict(config)
+    for name, value in nest_dotted(changes).items():
+        if isinstance(value, dict) and isinstance(data.get(name), dict):
+            data[name].update(value)
+        else:
+            data[name] = value
+    return config_from_dict(RegistrarConfig, data)

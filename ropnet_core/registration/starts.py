@@ -145,7 +145,7 @@ class StartsStage:
             best.refined = replace(best.refined, information=information)
         ratio = condition_ratio(best.refined.information)
         turns = ratio >= cfg.validation.min_condition_ratio
-        near, far, far_fit = start_candidates(pair, best.T_start, turns)
+        near, far, far_fit = self.candidates(pair, best.T_start, turns)
         tries = [('tight', best.T_start, 0.0)] if _tight(cfg) else []
         tries += [('near', c, 0.0) for c in near] + [('far', c, f) for c, f in zip(far, far_fit)]
         traces = [self._try(pair, best, kind, T, before) for kind, T, before in tries]
@@ -153,6 +153,13 @@ class StartsStage:
             '' if turns else f' (no far turns: condition ratio {ratio:.2g} is degenerate)'
         )
         return StageTrace(self.name, time.perf_counter() - tick, True, note, tuple(traces))
+
+    def candidates(
+        self, pair: ScoredPair, T: np.ndarray, turns: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The near and far poses worth refining around ``T`` (:func:`start_candidates`); a
+        subclass may propose others and keep the comparison rules."""
+        return start_candidates(pair, T, turns)
 
     @staticmethod
     def _try(
