@@ -15,6 +15,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from ropnet_core.atomic import atomic_open
 from ropnet_core.errors import InputError
@@ -33,6 +34,10 @@ def _cloud(name: str, points: np.ndarray) -> np.ndarray:
     if not np.isfinite(points).all():
         raise InputError(f'{name} holds NaN or infinite values')
     return points
+
+
+def _marker(colour: Any, label: str) -> Line2D:
+    return Line2D([], [], marker='o', linestyle='', color=colour, markersize=5, label=label)
 
 
 def _equal_axes(axes: Any, points: np.ndarray) -> None:
@@ -117,6 +122,7 @@ def overlap_figure(
         )
         figure.colorbar(drawn, ax=axes, shrink=0.6, pad=0.08, label='overlap score')
         axes.set_title('source by predicted overlap score')
+    axes.legend(handles=[_marker(_TARGET_COLOUR, 'target')], loc='upper left', fontsize='small')
     _equal_axes(axes, both)
     axes.view_init(**_VIEW)
 
@@ -133,6 +139,15 @@ def overlap_figure(
             depthshade=False,
         )
         axes.set_title(f'true overlap: {int(truth.sum())} of {len(truth)} source points')
+        axes.legend(
+            handles=[
+                _marker(_TRUTH_COLOURS(1.0), 'source, in the overlap'),
+                _marker(_TRUTH_COLOURS(0.0), 'source, outside'),
+                _marker(_TARGET_COLOUR, 'target'),
+            ],
+            loc='upper left',
+            fontsize='small',
+        )
         _equal_axes(axes, both)
         axes.view_init(**_VIEW)
 
