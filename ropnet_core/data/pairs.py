@@ -675,16 +675,16 @@ def load_pairs(path: str | Path) -> PairsFile:
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise DatasetError(f'{path}: holds a single array, not an NPZ archive of named arrays')
     with archive:
-        missing = [key for key in ('src', 'tgt') if key not in archive.files]
+        try:
+            arrays = {key: archive[key] for key in _PAIRS_KEYS if key in archive.files}
+        except (OSError, ValueError, zipfile.BadZipFile) as err:
+            raise DatasetError(f'{path}: not a readable NPZ file: {err}') from err
+        missing = [key for key in ('src', 'tgt') if key not in arrays]
         if missing:
             raise DatasetError(
                 f'{path}: src and tgt are required; missing {missing} (the file holds '
                 f'{sorted(archive.files)})'
             )
-        try:
-            arrays = {key: archive[key] for key in _PAIRS_KEYS if key in archive.files}
-        except (OSError, ValueError, zipfile.BadZipFile) as err:
-            raise DatasetError(f'{path}: not a readable NPZ file: {err}') from err
     return _validated(arrays, str(path), DatasetError)
 
 
