@@ -79,7 +79,7 @@ TINY = ExperimentConfig(
 
 
 def write_tiny_dataset(root: Path) -> Path:
-    """Six training shapes (categories 0, 1) and four test shapes (held-out 2, 3), 128 points."""
+    """Six training shapes (categories 0, 1); test shapes of held-out 2, 3 and of 0, 1; 128 points."""
     names = family_names()[:4]
 
     def shapes(labels: list[int], seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -94,7 +94,7 @@ def write_tiny_dataset(root: Path) -> Path:
         )
 
     write_split(root, 'train', *shapes([0, 1, 0, 1, 0, 1], 0), names)
-    write_split(root, 'test', *shapes([2, 3, 2, 3], 1), names)
+    write_split(root, 'test', *shapes([2, 3, 2, 3, 0, 1], 1), names)
     return root
 
 
@@ -379,15 +379,19 @@ def test_best_checkpoint_validation_log_and_config_record(tmp_path: Path, datase
     assert json.loads((run / 'summary.json').read_text())['global_step'] == 6
 
 
-def test_validation_runs_on_fixed_noisy_unseen_category_pairs(
+def test_validation_runs_on_fixed_noisy_random_frame_pairs_of_the_training_categories(
     tmp_path: Path, dataset: Path
 ) -> None:
     one_epoch = merge_config(TINY, {'train': {'epochs': 1}})
     summary = train(one_epoch, options(tmp_path / 'run', dataset))
-    # Recompute by hand: the held-out test categories (TO), noisy test pairs of a fixed seed.
-    shapes = load_split(dataset, 'test', categories='unseen_test', symmetric='TO')
+    # Recompute by hand: test shapes of the training categories (TO), noisy pairs in random
+    # world frames of a fixed seed; the held-out categories are never looked at.
+    shapes = load_split(dataset, 'test', categories='unseen_train', symmetric='TO')
     pairs = PairDataset(
-        shapes, dataclasses.replace(TINY.pairs, noise=True), train=False, seed=VALIDATION_SEED
+        shapes,
+        dataclasses.replace(TINY.pairs, noise=True, random_frame=True),
+        train=False,
+        seed=VALIDATION_SEED,
     )
     batch = default_collate([pairs[0], pairs[1]])
     expected = summarise_predictions(

@@ -214,19 +214,27 @@ class ROPNetTrainer(Trainer):
         self.val_set = self._validation_set() if options.val_pairs > 0 else None
 
     def _validation_set(self) -> Dataset[Any]:
-        """This rank's share of the fixed validation pairs."""
-        val_shapes = load_split(self.data_dir, 'test', categories='unseen_test', symmetric='TO')
+        """This rank's share of the fixed validation pairs.
+
+        They are tuning pairs: test-partition shapes of the categories trained on (shapes the
+        run never sees, of families it does), with noise and each pair in its own random world
+        frame, so ``best.pt`` is chosen by the random-frame figure and the held-out categories
+        choose nothing.
+        """
+        val_shapes = load_split(
+            self.data_dir, 'test', categories=self.options.train_categories, symmetric='TO'
+        )
         val_pairs = PairDataset(
             val_shapes,
-            dataclasses.replace(self.config.pairs, noise=True),
+            dataclasses.replace(self.config.pairs, noise=True, random_frame=True),
             train=False,
             seed=VALIDATION_SEED,
         )
         count = min(self.options.val_pairs, len(val_pairs))
         if count == 0:
             raise InputError(
-                f'the test split of {self.data_dir} holds no unseen-category '
-                'shapes to validate on; pass --val-pairs 0 to train without'
+                f'the test split of {self.data_dir} holds no shapes of the training '
+                'categories to validate on; pass --val-pairs 0 to train without'
             )
         return Subset(val_pairs, range(self.dist.rank, count, self.dist.world_size))
 
