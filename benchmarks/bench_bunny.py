@@ -1,15 +1,15 @@
 """ROPNet on real range scans: the Stanford bunny (evaluation only, nothing is tuned on it).
 
-Data: /work/shared/data/stanford-bunny, ten Cyberware scans (ASCII PLY) and ``bun.conf``, whose
-lines ``bmesh FILE tx ty tz qx qy qz qw`` place each scan in the world as
+Data (``--data``, default ``DEFAULT_DATA``): the ten Cyberware scans (ASCII PLY) and
+``bun.conf``, whose lines ``bmesh FILE tx ty tz qx qy qz qw`` place each scan in the world as
 ``p_world = R(q)^T p + t`` (q in x, y, z, w order). The script checks that convention at start:
 under it overlapping scans (bun000, bun045) coincide, under ``R(q) p + t`` they do not, and it
 stops if that ever reverses.
 
 For every ordered pair of scans whose ground-truth relative rotation is at most
 ``--max-angle`` degrees, the source scan is registered to the target with
-``ropnet_core.registrar.Registrar`` twice, network alone (``refine=False``) and network +
-refinement (the default config), and, when open3d imports, with Open3D's RANSAC on FPFH
+``ropnet_core.registration.Registrar`` twice, network alone (``refine.enabled=False``) and
+network + refinement (the default config), and, when open3d imports, with Open3D's RANSAC on FPFH
 features (``benchmarks/bench_baselines.py``) on the same dense clouds the registrar prepared.
 Per pair it prints the GT rotation angle, Error(R) (deg), Error(t) (mm and % of the bunny's
 size, the bounding-box diagonal of all scans merged in the world), the fitness (inlier fraction
@@ -24,8 +24,9 @@ scan's centroid (``outward``, the registrar's rule for objects).
     python benchmarks/bench_bunny.py [--checkpoint PATH] [--json OUT] [--max-angle 60]
         [--set NAME=VALUE ...]
 
-``--set`` changes a ``RegistrarConfig`` field of both runs (a YAML value), e.g. to compare the
-refinement with and without one of its stages on the same scans.
+``--set`` changes a ``RegistrarConfig`` field of both runs, by its dotted name and a YAML value
+(``--set features.enabled=false``), e.g. to compare the refinement with and without one of its
+stages on the same scans.
 """
 
 from __future__ import annotations
@@ -48,13 +49,13 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ropnet_core.checkpoint import default_checkpoint_path, load_model
-from ropnet_core.config import config_from_dict
 from ropnet_core.errors import DatasetError, RopnetError
 from ropnet_core.io import read_ply
 from ropnet_core.metrics import registration_errors
 from ropnet_core.preprocess import PreparedCloud
 from ropnet_core.refine import alignment_quality
-from ropnet_core.registrar import Registrar, RegistrarConfig
+from ropnet_core.registration import Registrar
+from ropnet_core.registration.config import config_from_dotted, replace_dotted
 
 __all__ = ['BunnyPair', 'check_convention', 'load_bunny', 'main', 'read_poses']
 
@@ -266,7 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
         action='append',
         default=[],
         metavar='NAME=VALUE',
-        help='a RegistrarConfig field of both runs (YAML value), repeatable',
+        help='a RegistrarConfig field of both runs, dotted (refine.max_iters=20; YAML value), '
+        'repeatable',
     )
     return parser
 
@@ -279,9 +281,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         '--set',
         args.set,
         {
-            'checkpoint': 'see --checkpoint',
-            'orient_normals': 'see --normals',
-            'refine': 'both runs are made',
+            'network.checkpoint': 'see --checkpoint',
+            'preparation.orient_normals': 'see --normals',
+            'refine.enabled': 'both runs are made',
         },
     )
     os.environ['OMP_NUM_THREADS'] = str(args.threads)  # before open3d loads
@@ -299,9 +301,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     try:
-        base = config_from_dict(
-            RegistrarConfig,
-            {**overrides, 'checkpoint': str(checkpoint), 'orient_normals': 'outward'},
+        base = config_from_dotted(
+            {
+                **overrides,
+                'network.checkpoint': str(checkpoint),
+                'preparation.orient_normals': 'outward',
+            }
         )
         model = load_model(checkpoint)
         clouds, pairs, convention, size = load_bunny(args.data, args.max_angle)
@@ -326,7 +331,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # The registrar's PCA normals; ``towards_scanner`` re-orients them for --normals scanner.
     registrars = {
-        'network': Registrar(dataclasses.replace(base, refine=False), model=model),
+        'network': Registrar(replace_dotted(base, {'refine.enabled': False}), model=model),
         'network + refinement': Registrar(base, model=model),
     }
     prepare = registrars['network']

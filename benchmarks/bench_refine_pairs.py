@@ -5,11 +5,11 @@ The pairs (e.g. held-out procedural families, noise, crop 70 %) go through the s
 are scored with the paper's metrics over all pairs; beside them the fraction of registrations
 the Registrar calls valid, the mean Error(R) over those, the fraction where an extra ICP
 start or the feature candidate won (``restarted``) and where the feature candidate won
-(``RegistrarConfig.refine_features``).
+(``RegistrarConfig.features``).
 
     ropnet-make-pairs --dataset data/procedural --partition test --categories unseen_test \\
-        --symmetric TO --noise --count 256 --output /tmp/pairs_unseen_noise_TO.npz
-    python benchmarks/bench_refine_pairs.py /tmp/pairs_unseen_noise_TO.npz [--checkpoint CKPT]
+        --symmetric TO --noise --count 256 --output pairs_unseen_noise_TO.npz
+    python benchmarks/bench_refine_pairs.py pairs_unseen_noise_TO.npz [--checkpoint CKPT]
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from overrides import parse_overrides
 
-from ropnet_core.config import config_from_dict
 from ropnet_core.data.pairs import load_pairs
 from ropnet_core.metrics import registration_errors, summarise
-from ropnet_core.registrar import Registrar, RegistrarConfig
+from ropnet_core.registration import Registrar
+from ropnet_core.registration.config import config_from_dotted
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
         action='append',
         default=[],
         metavar='NAME=VALUE',
-        help='a RegistrarConfig field for both runs (YAML value), repeatable',
+        help='a RegistrarConfig field for both runs, dotted (refine.max_iters=20; YAML value), '
+        'repeatable',
     )
     parser.add_argument(
         '--refined-only',
@@ -63,13 +64,13 @@ def main(argv: list[str] | None = None) -> int:
         parser,
         '--set',
         args.set,
-        {'refine': 'see --refined-only', 'checkpoint': 'see --checkpoint'},
+        {'refine.enabled': 'see --refined-only', 'network.checkpoint': 'see --checkpoint'},
     )
     results = {}
     for refine in (True,) if args.refined_only else (False, True):
         registrar = Registrar(
-            config_from_dict(
-                RegistrarConfig, {**overrides, 'checkpoint': args.checkpoint, 'refine': refine}
+            config_from_dotted(
+                {**overrides, 'network.checkpoint': args.checkpoint, 'refine.enabled': refine}
             )
         )
         T_pred, times, valid, restarted, fitness, reasons = [], [], [], [], [], []

@@ -1,4 +1,4 @@
-"""Speed and accuracy of the scan registrar (issue: ROPNet as a scan aligner).
+"""Speed and accuracy of the scan registrar (``ropnet_core.registration.Registrar``).
 
 Prints, for this machine and the default ``RegistrarConfig``:
 
@@ -10,9 +10,9 @@ Prints, for this machine and the default ``RegistrarConfig``:
   the feature candidate of a LiDAR pair and the network on turned copies of its source (which
   the refinement computes only where a pair fits poorly);
 * accuracy on three benchmarks, a depth camera on a turntable and a LiDAR in a street (simulated
-  by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real, /work/shared/data), for the
-  network alone, the network + ICP, and ICP from identity; and how far bf16 moves the network's
-  estimate from fp32.
+  by ``ropnet_ros.scenes``) and the Stanford bunny range scans (real,
+  ``bench_bunny.DEFAULT_DATA``), for the network alone, the network + ICP, and ICP from identity;
+  and how far bf16 moves the network's estimate from fp32.
 
 Without a checkpoint the network has random weights: its speed is real, its accuracy is not.
 
@@ -42,7 +42,9 @@ from ropnet_core.io import read_ply
 from ropnet_core.model import ROPNet, compile_network
 from ropnet_core.preprocess import PreparedCloud
 from ropnet_core.refine import point_to_plane_icp
-from ropnet_core.registrar import Registrar, RegistrarConfig, Registration
+from ropnet_core.registration import Registrar, RegistrarConfig, Registration
+from ropnet_core.registration.config import replace_dotted
+from ropnet_core.registration.features import feature_estimates
 from ropnet_ros.scenes import DepthCamera, SpinningLidar, scan, street_scenario, turntable_scenario
 
 BUNNY_PAIRS = (
@@ -87,7 +89,7 @@ def bunny_pairs() -> list[Pair]:
 
 
 def benchmarks() -> dict[str, tuple[list[Pair], dict]]:
-    """name -> (pairs, RegistrarConfig overrides)."""
+    """name -> (pairs, RegistrarConfig overrides by dotted name)."""
     turntable = turntable_scenario(0, sensor=DepthCamera(width=320, height=240))
     street = street_scenario(0)
     out = {
@@ -97,7 +99,7 @@ def benchmarks() -> dict[str, tuple[list[Pair], dict]]:
         'street lidar 1.5m': (scenario_pairs(street, (0.5,), (0.0, 2.5, 5.0, 7.5)), {}),
     }
     if BUNNY.is_dir():
-        out['bunny scans 45deg'] = (bunny_pairs(), {'orient_normals': 'outward'})
+        out['bunny scans 45deg'] = (bunny_pairs(), {'preparation.orient_normals': 'outward'})
     return out
 
 
@@ -142,10 +144,10 @@ def bench_network(
     compile_model: bool = False,
 ) -> None:
     probe = Registrar(base, model=model)
-    src_t, tgt_t, _, _ = probe.network_input(src, tgt)
+    src_t, tgt_t, _, _ = probe.network.pair_input(src, tgt)
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
         # What the Registrar runs: the target's overlap decoder is skipped.
-        model(src_t, tgt_t, num_iters=base.num_iters, target_overlap=False)
+        model(src_t, tgt_t, num_iters=base.network.num_iters, target_overlap=False)
     flops = counter.get_total_flops()
     print(f'  FLOPs per pair ({src_t.shape[1]} + {tgt_t.shape[1]} points): {flops / 1e9:.2f} G')
     # Only now: a first compiled call under the FLOP counter's dispatch mode leaves the modules
@@ -153,7 +155,8 @@ def bench_network(
     if compile_model and not compile_network(model, probe.device):
         print('  no C++ compiler: the timings below are eager')
     for name, bf16 in (('fp32', False), ('bf16', True)):
-        registrar = Registrar(dataclasses.replace(base, bf16=bf16, refine=False), model=model)
+        config = replace_dotted(base, {'network.bf16': bf16, 'refine.enabled': False})
+        registrar = Registrar(config, model=model)
         times = []
         start = time.perf_counter()
         registrar.register(src, tgt)
@@ -186,7 +189,10 @@ def bench_bf16_weights(
                 torch.autocast(registrar.device.type, dtype=torch.bfloat16),
             ):
                 outputs[name] = network(
-                    src_t, tgt_t, num_iters=registrar.config.num_iters, target_overlap=False
+                    src_t,
+                    tgt_t,
+                    num_iters=registrar.config.network.num_iters,
+                    target_overlap=False,
                 ).T_target_source
             times[name].append(time.perf_counter() - start)
     same = torch.equal(outputs['fp32 weights'], outputs['bf16 weights'])
@@ -214,8 +220,10 @@ def bench_features(
     fresh, cached = [], []
     for _ in range(repeats):
         src_c, tgt_c = dataclasses.replace(src), dataclasses.replace(tgt)
-        fresh.append(seconds(registrar.feature_candidates, src_c, tgt_c))
-        cached.append(seconds(registrar.feature_candidates, dataclasses.replace(src), tgt_c))
+        fresh.append(seconds(feature_estimates, src_c, tgt_c, registrar.config))
+        cached.append(
+            seconds(feature_estimates, dataclasses.replace(src), tgt_c, registrar.config)
+        )
     print(
         f'  {src.num_dense} + {tgt.num_dense} dense points: '
         f'{1e3 * statistics.median(fresh):.1f} ms, '
@@ -226,19 +234,20 @@ def bench_features(
 def bench_network_turns(
     registrar: Registrar, src: PreparedCloud, tgt: PreparedCloud, repeats: int
 ) -> None:
-    """The network's estimates for ``network_turns`` turned copies of the source in one batch
-    (:meth:`Registrar.network_turn_estimates`), against one pass on the pair as it is."""
-    turns = registrar.config.network_turns
+    """The network's estimates for ``network_turns.count`` turned copies of the source in one
+    batch (``Network.turn_estimates``), against one pass on the pair as it is."""
+    turns, angle = registrar.config.network_turns.count, registrar.config.network_turns.angle_deg
     if not turns:
-        print('  off (network_turns = 0)')
+        print('  off (network_turns.count = 0)')
         return
-    network_input = registrar.network_input(src, tgt)[:2]
+    network = registrar.network
+    network_input = network.pair_input(src, tgt)[:2]
     single, batch = [], []
     for _ in range(repeats):
-        single.append(seconds(registrar._forward, *network_input))
-        batch.append(seconds(registrar.network_turn_estimates, src, tgt))
+        single.append(seconds(network.forward, *network_input))
+        batch.append(seconds(network.turn_estimates, src, tgt, turns, angle))
     print(
-        f'  {turns} copies turned {registrar.config.network_turn_deg:g} deg: '
+        f'  {turns} copies turned {angle:g} deg: '
         f'{1e3 * statistics.median(batch):.1f} ms per batch, against '
         f'{1e3 * statistics.median(single):.1f} ms for one pass (called in turn)'
     )
@@ -256,9 +265,9 @@ def bench_accuracy(
         f'{"bf16-fp32: rot / trans":>23s} | {"bf16+ICP":>17s}'
     )
     for name, (pairs, overrides) in suites.items():
-        config = dataclasses.replace(base, **overrides)
-        fp32 = Registrar(dataclasses.replace(config, bf16=False), model=model)
-        bf16 = Registrar(dataclasses.replace(config, bf16=True), model=model)
+        config = replace_dotted(base, overrides)
+        fp32 = Registrar(replace_dotted(config, {'network.bf16': False}), model=model)
+        bf16 = Registrar(replace_dotted(config, {'network.bf16': True}), model=model)
         rows: dict[str, list[tuple[float, float]]] = {
             k: [] for k in ('net', 'icp', 'ident', 'dbf', 'bficp')
         }
@@ -278,12 +287,12 @@ def bench_accuracy(
                 tgt.points,
                 tgt.normals,
                 np.eye(4),
-                max_corr_dist=config.refine_max_corr_voxels * voxel,
-                final_corr_dist=config.refine_final_corr_voxels * voxel,
-                fitness_dist=config.fitness_distance_voxels * voxel,
-                max_iters=config.refine_max_iters,
+                max_corr_dist=config.refine.max_corr_voxels * voxel,
+                final_corr_dist=config.refine.final_corr_voxels * voxel,
+                fitness_dist=config.refine.fitness_distance_voxels * voxel,
+                max_iters=config.refine.max_iters,
                 target_tree=tgt.tree,
-                source_normals=src.normals if config.refine_objective == 'symmetric' else None,
+                source_normals=src.normals if config.refine.objective == 'symmetric' else None,
             )
             rows['ident'].append(errors(ident.T_target_source, T_gt))
             low = bf16.register(src, tgt)
@@ -321,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     model, origin = load_network(args.checkpoint)
     if args.compile:
         origin += ', compiled (torch.compile) after the FLOP count'
-    base = RegistrarConfig(checkpoint=args.checkpoint)
+    base = replace_dotted(RegistrarConfig(), {'network.checkpoint': args.checkpoint})
 
     peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
     print(

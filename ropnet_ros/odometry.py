@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ropnet_core.errors import InputError, RegistrationError
-from ropnet_core.registrar import RIGID_TOL, rigidity_error
+from ropnet_core.registration import RIGID_TOL, rigidity_error
 
 __all__ = [
     'MOTION_PRIORS',

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from ropnet_ros.errors import ParameterError
 
 if TYPE_CHECKING:
-    from ropnet_core.registrar import Registrar
+    from ropnet_core.registration import Registrar
     from ropnet_ros.odometry import TrackerConfig
 
 __all__ = [
@@ -309,25 +309,25 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
 
 REGISTRAR_PARAMETERS: dict[str, str] = {
-    'checkpoint': 'checkpoint',
-    'device': 'device',
-    'registration.voxel_size_m': 'voxel_size_m',
-    'registration.max_dense_points': 'max_dense_points',
-    'registration.min_range_m': 'min_range_m',
-    'registration.max_range_m': 'max_range_m',
-    'registration.num_points': 'num_points',
-    'registration.refine': 'refine',
-    'registration.refine_objective': 'refine_objective',
-    'registration.refine_starts': 'refine_starts',
-    'registration.refine_turn_candidates': 'refine_turn_candidates',
-    'registration.network_turns': 'network_turns',
-    'registration.refine_fitness_tolerance': 'refine_fitness_tolerance',
-    'registration.refine_features': 'refine_features',
-    'registration.compile': 'compile',
-    'registration.min_fitness': 'min_fitness',
-    'registration.min_condition_ratio': 'min_condition_ratio',
+    'checkpoint': 'network.checkpoint',
+    'device': 'network.device',
+    'registration.voxel_size_m': 'preparation.voxel_size_m',
+    'registration.max_dense_points': 'preparation.max_dense_points',
+    'registration.min_range_m': 'preparation.min_range_m',
+    'registration.max_range_m': 'preparation.max_range_m',
+    'registration.num_points': 'preparation.num_points',
+    'registration.refine': 'refine.enabled',
+    'registration.refine_objective': 'refine.objective',
+    'registration.refine_starts': 'starts.count',
+    'registration.refine_turn_candidates': 'starts.turn_candidates',
+    'registration.network_turns': 'network_turns.count',
+    'registration.refine_fitness_tolerance': 'refine.fitness_tolerance',
+    'registration.refine_features': 'features.enabled',
+    'registration.compile': 'network.compile',
+    'registration.min_fitness': 'validation.min_fitness',
+    'registration.min_condition_ratio': 'validation.min_condition_ratio',
 }
-"""Node parameter -> ``ropnet_core.registrar.RegistrarConfig`` field."""
+"""Node parameter -> dotted ``ropnet_core.registration.RegistrarConfig`` field (section.name)."""
 
 _DEVICE = re.compile(r'^(cpu|cuda(:\d+)?)$')
 
@@ -440,19 +440,24 @@ class NodeSettings:
 def registrar_config_kwargs(
     settings: NodeSettings, config_fields: Iterable[str]
 ) -> dict[str, Any]:
-    """Keyword arguments of ``RegistrarConfig`` from the node's settings.
+    """Dotted ``RegistrarConfig`` fields and their values from the node's settings.
 
     Args:
         settings: validated parameters.
-        config_fields: the field names ``RegistrarConfig`` has; parameters it lacks are left
+        config_fields: the dotted field names ``RegistrarConfig`` has
+            (``ropnet_core.registration.config.field_paths()``); parameters it lacks are left
             out, so the config keeps its own default.
+
+    Returns:
+        ``{'preparation.voxel_size_m': ..., 'network.checkpoint': None, ...}`` for
+        ``ropnet_core.registration.config.config_from_dotted`` ('' checkpoint -> None).
     """
     available = set(config_fields)
     kwargs: dict[str, Any] = {}
     for parameter, field_name in REGISTRAR_PARAMETERS.items():
         if field_name in available:
             value = settings.values[parameter]
-            kwargs[field_name] = None if field_name == 'checkpoint' and value == '' else value
+            kwargs[field_name] = None if parameter == 'checkpoint' and value == '' else value
     return kwargs
 
 
@@ -470,10 +475,10 @@ def build_registrar(settings: NodeSettings) -> Registrar:
         RopnetError: the checkpoint cannot be loaded (``CheckpointError``) or the config is
             invalid (``InputError``).
     """
-    from ropnet_core.registrar import Registrar, RegistrarConfig
+    from ropnet_core.registration import Registrar
+    from ropnet_core.registration.config import config_from_dotted, field_paths
 
-    names = [f.name for f in dataclasses.fields(RegistrarConfig)]
-    registrar = Registrar(RegistrarConfig(**registrar_config_kwargs(settings, names)))
+    registrar = Registrar(config_from_dotted(registrar_config_kwargs(settings, field_paths())))
     if registrar.compiled:
         # Compile now: the first frame would otherwise wait for it.
         registrar.warm_up()

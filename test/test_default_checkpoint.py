@@ -15,7 +15,7 @@ from ropnet_core.config import PairConfig
 from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import HELD_OUT_FAMILIES, generate_shape
 from ropnet_core.metrics import registration_errors
-from ropnet_core.registrar import Registrar
+from ropnet_core.registration import Registrar
 
 MEAN_ERROR_R_MAX_DEG = 12.0
 """Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the

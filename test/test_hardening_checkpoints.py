@@ -29,7 +29,7 @@ from ropnet_core.checkpoint import (
 from ropnet_core.config import CGConfig, ModelConfig, config_to_dict
 from ropnet_core.errors import CheckpointError
 from ropnet_core.model import ROPNet
-from ropnet_core.registrar import Registrar, RegistrarConfig
+from ropnet_core.registration import NetworkConfig, Registrar, RegistrarConfig
 from ropnet_ros import register_node
 
 OTHER = ModelConfig(
@@ -239,10 +239,13 @@ def test_registrar_and_node_report_a_bad_checkpoint_parameter(
     tmp_path: Path, good: Path, caplog
 ) -> None:
     with pytest.raises(CheckpointError, match=r'nope\.pt does not exist'):
-        Registrar(RegistrarConfig(checkpoint=str(tmp_path / 'nope.pt')))
+        Registrar(RegistrarConfig(network=NetworkConfig(checkpoint=str(tmp_path / 'nope.pt'))))
     with pytest.raises(CheckpointError, match='is a directory'):
-        Registrar(RegistrarConfig(checkpoint=str(tmp_path)))
-    assert Registrar(RegistrarConfig(checkpoint=str(good))).model.config == SMALL
+        Registrar(RegistrarConfig(network=NetworkConfig(checkpoint=str(tmp_path))))
+    assert (
+        Registrar(RegistrarConfig(network=NetworkConfig(checkpoint=str(good)))).model.config
+        == SMALL
+    )
     code = register_node.main(
         ['register_node', '--ros-args', '-p', f'checkpoint:={tmp_path / "nope.pt"}']
     )

@@ -7,10 +7,10 @@ sensor stands still and every frame is a fresh noisy scan, so the true motion is
 must report such frames as invalid (or register them as no motion) and its pose must not jump.
 
 Registrars, alone and behind :class:`DegeneracyGate`, a reference of the check that
-``ropnet_core.registrar.Registrar`` now makes itself (``min_condition_ratio``: the smallest
+``ropnet_core.registration.Registrar`` now makes itself (``min_condition_ratio``: the smallest
 eigenvalue of the point-to-plane information matrix relative to the largest):
     * the ICP double (point-to-point from the identity, validity by fitness only);
-    * ``ropnet_core.registrar.Registrar`` with a randomly initialised ROPNet saved as a
+    * ``ropnet_core.registration.Registrar`` with a randomly initialised ROPNet saved as a
       checkpoint in tmp_path (and the packaged checkpoint where it exists).
 Alone, the ICP double fits these scenes with fitness near 1 and the pose jumps by centimetres
 and degrees per frame: strict xfails that document what fitness alone misses. The Registrar,
@@ -44,10 +44,10 @@ from test_fuzz_node import (
 
 from ropnet_core.checkpoint import default_checkpoint_path, save_checkpoint
 from ropnet_core.model import ROPNet
-from ropnet_core.registrar import Registrar, RegistrarConfig
+from ropnet_core.registration import NetworkConfig, PreparationConfig, Registrar, RegistrarConfig
 from ropnet_ros.register_node import RegisterNode
 
-REGISTRAR_CONFIG = {'num_points': 256, 'max_dense_points': 2000}
+PREPARATION = PreparationConfig(num_points=256, max_dense_points=2000)
 NUM_FRAMES = 6
 MAX_STEP_M = 0.03
 MAX_STEP_DEG = 0.5
@@ -57,6 +57,13 @@ MIN_CONDITIONING = 0.03
 """Gate threshold: the probe scenes give ~0.11 (room), ~9e-3 (corridor), ~2e-3 (sphere) and
 ~4e-5 (plane) with 5 mm noise."""
 _namespaces = itertools.count()
+
+
+def ropnet_config(checkpoint: Path) -> RegistrarConfig:
+    """The probe registrar's config on ``checkpoint``."""
+    return RegistrarConfig(
+        network=NetworkConfig(checkpoint=str(checkpoint)), preparation=PREPARATION
+    )
 
 
 # Scenes (m), each call a fresh noisy scan of the same surfaces --------------------------------
@@ -147,7 +154,7 @@ class DegeneracyGate:
         registration = self.registrar.register(source, target, initial)
         distance = self.max_distance_m
         if distance is None:
-            distance = self.registrar.config.refine_max_corr_voxels * max(
+            distance = self.registrar.config.refine.max_corr_voxels * max(
                 source.voxel_size_m, target.voxel_size_m
             )
         self.last_conditioning = conditioning(
@@ -190,8 +197,8 @@ def ropnet_registrar(request: pytest.FixtureRequest, random_checkpoint: Path) ->
     if request.param == 'packaged':
         if not default_checkpoint_path().is_file():
             pytest.skip('no packaged checkpoint (ropnet_core/weights/ropnet_default.pt) yet')
-        return Registrar(RegistrarConfig(**REGISTRAR_CONFIG))
-    return Registrar(RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
+        return Registrar(RegistrarConfig(preparation=PREPARATION))
+    return Registrar(ropnet_config(random_checkpoint))
 
 
 class Run:
@@ -312,11 +319,7 @@ def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(
     run_scene, random_checkpoint, scene: str, kind: str
 ) -> None:
     """Without :class:`DegeneracyGate`: the Registrar's own condition-ratio check suffices."""
-    registrar = (
-        IcpRegistrar()
-        if kind == 'icp'
-        else Registrar(RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
-    )
+    registrar = IcpRegistrar() if kind == 'icp' else Registrar(ropnet_config(random_checkpoint))
     run = run_scene(registrar, ILL_POSED[scene])
     translation, rotation = run.largest_step()
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG, (translation, rotation)
@@ -329,11 +332,7 @@ def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(
 def test_empty_and_unusable_frames_are_refused_and_the_pose_kept(
     run_scene, random_checkpoint, kind: str
 ) -> None:
-    registrar = (
-        gated_icp()
-        if kind == 'icp'
-        else Registrar(RegistrarConfig(checkpoint=str(random_checkpoint), **REGISTRAR_CONFIG))
-    )
+    registrar = gated_icp() if kind == 'icp' else Registrar(ropnet_config(random_checkpoint))
     still = synthetic_scene(3000)
     frames = [
         still,

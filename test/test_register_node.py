@@ -6,7 +6,6 @@ no network is loaded. Every test runs in its own namespace on a private context 
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
 import time
@@ -591,8 +590,15 @@ def test_yaml_matches_schema(repo_root: Any) -> None:
 
 def test_registrar_config_mapping() -> None:
     settings = NodeSettings.from_values({'registration.voxel_size_m': 0.25, 'device': 'cuda:1'})
-    kwargs = registrar_config_kwargs(settings, ['voxel_size_m', 'device', 'checkpoint', 'other'])
-    assert kwargs == {'voxel_size_m': 0.25, 'device': 'cuda:1', 'checkpoint': None}
+    kwargs = registrar_config_kwargs(
+        settings,
+        ['preparation.voxel_size_m', 'network.device', 'network.checkpoint', 'other.field'],
+    )
+    assert kwargs == {
+        'preparation.voxel_size_m': 0.25,
+        'network.device': 'cuda:1',
+        'network.checkpoint': None,
+    }
 
 
 def test_normals_in_the_message_reach_the_registrar(make_harness: Callable[..., Harness]) -> None:
@@ -613,16 +619,17 @@ def test_normals_in_the_message_reach_the_registrar(make_harness: Callable[..., 
 
 
 def test_parameter_defaults_match_registrar_config() -> None:
-    from ropnet_core.registrar import RegistrarConfig
+    from ropnet_core.registration import RegistrarConfig
+    from ropnet_core.registration.config import field_paths
 
     config = RegistrarConfig()
-    kwargs = registrar_config_kwargs(
-        NodeSettings.from_values({}), [f.name for f in dataclasses.fields(RegistrarConfig)]
-    )
+    kwargs = registrar_config_kwargs(NodeSettings.from_values({}), field_paths())
     assert set(kwargs) == set(REGISTRAR_PARAMETERS.values())
     for name, value in kwargs.items():
-        expected = getattr(config, name)
-        if name == 'voxel_size_m':  # the config's None and the parameter's 0 both mean 'auto'
+        section, leaf = name.split('.')
+        expected = getattr(getattr(config, section), leaf)
+        # The config's None and the parameter's 0 both mean 'auto'.
+        if name == 'preparation.voxel_size_m':
             assert value == 0.0 and expected in (None, 0.0)
         else:
             assert value == expected, name
@@ -634,20 +641,21 @@ def test_registration_compile_compiles_before_the_first_frame(
 ) -> None:
     import torch
 
-    from ropnet_core import registrar as registrar_module
     from ropnet_core.checkpoint import save_checkpoint
     from ropnet_core.config import ModelConfig
     from ropnet_core.model import ROPNet
+    from ropnet_core.registration import Registrar
+    from ropnet_core.registration import network as network_module
 
     torch.manual_seed(0)
     checkpoint = save_checkpoint(tmp_path / 'random.pt', ROPNet(ModelConfig()))
     warmed: list[int] = []
     # Compilation itself is tested in test_registrar; here: the node asks for it and warms up.
-    monkeypatch.setattr(registrar_module, 'compile_network', lambda model, device: compiler)
+    monkeypatch.setattr(network_module, 'compile_network', lambda model, device: compiler)
     monkeypatch.setattr(
-        registrar_module.Registrar,
+        Registrar,
         'warm_up',
-        lambda self: warmed.append(self.config.num_points) or 0.0,
+        lambda self: warmed.append(self.config.preparation.num_points) or 0.0,
     )
     node = RegisterNode(
         context=context,
@@ -659,7 +667,7 @@ def test_registration_compile_compiles_before_the_first_frame(
         ],
     )
     try:
-        assert node.tracker.registrar.config.compile is True
+        assert node.tracker.registrar.config.network.compile is True
         assert node.tracker.registrar.compiled is compiler
         assert warmed == ([717] if compiler else [])
     finally:
@@ -691,11 +699,11 @@ def test_default_registrar_built_from_parameters(context: Context, tmp_path: Any
     harness = Harness(context, node)
     try:
         config = node.tracker.registrar.config
-        assert (config.checkpoint, config.num_points, config.voxel_size_m) == (
-            str(checkpoint),
-            128,
-            0.2,
-        )
+        assert (
+            config.network.checkpoint,
+            config.preparation.num_points,
+            config.preparation.voxel_size_m,
+        ) == (str(checkpoint), 128, 0.2)
         frames, _ = scene_frames(2)
         results = [node.process_cloud(cloud_msg(f, (i + 1) * 10**8)) for i, f in enumerate(frames)]
         assert results[0].status is TrackStatus.FIRST
