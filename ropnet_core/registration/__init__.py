@@ -17,6 +17,9 @@ from ropnet_core.registration.config import (
     RegistrarConfig,
     StartsConfig,
     ValidationConfig,
+    config_from_dotted,
+    field_paths,
+    replace_dotted,
 )
 from ropnet_core.registration.network import native_bf16
 from ropnet_core.registration.registrar import Registrar
@@ -43,8 +46,11 @@ __all__ = [
     'StageTrace',
     'StartsConfig',
     'ValidationConfig',
+    'config_from_dotted',
+    'field_paths',
     'format_trace',
     'native_bf16',
     'project_to_rotation',
+    'replace_dotted',
     'rigidity_error',
 ]

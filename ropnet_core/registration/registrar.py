@@ -67,6 +67,16 @@ class _Log:
         self.trace.append(StageTrace(name, seconds, True, note))
 
 
+def _condition_ratio(pair: ScoredPair, refined: Refined) -> float:
+    """The condition ratio at the kept estimate: from ICP's information matrix, or where ICP
+    did not run or was discarded, the same matrix computed there (so the degeneracy check
+    does not depend on ``refine.enabled``)."""
+    information = refined.information
+    if information is None:
+        information = information_at(pair, refined.T)
+    return condition_ratio(information)
+
+
 def _checked_initial(initial: np.ndarray | None) -> np.ndarray | None:
     if initial is None:
         return None
@@ -168,34 +178,48 @@ class Registrar:
         estimate = self.network.estimate(src, tgt)
         log.stage('network', tick, 'rigid' if estimate.T is not None else NOT_RIGID)
         if estimate.T is None and initial is None:
-            log.timings['refine'] = 0.0
-            unusable = Refined(np.eye(4), 0.0, float('inf'))
-            return self._result(log, src, estimate, Best(np.eye(4), unusable), NOT_RIGID, 0.0)
+            return self._unusable(log, src, estimate)
 
-        # 3. ICP from the better start; 4. the candidate stages where it fits poorly.
+        # 3. ICP from the better start; 4. the candidate stages where it still fits poorly.
         tick = time.perf_counter()
         pair = ScoredPair.of(src, tgt, self.config)
         best = self._first_refinement(pair, estimate.T, initial, log)
         self._candidate_stages(pair, best, log)
-        information = best.refined.information
-        if information is None:
-            # Not refined (or refinement discarded): the same matrix at the kept estimate, so
-            # the degeneracy check does not depend on ``refine.enabled``.
-            information = information_at(pair, best.refined.T)
-        ratio = condition_ratio(information)
+        ratio = _condition_ratio(pair, best.refined)
         log.timings['refine'] = time.perf_counter() - tick
 
-        # 5. Validity.
+        # 5. Validate.
+        reason = self._validate(pair, estimate, best.refined, ratio, log)
+        return self._result(log, src, estimate, best, reason, ratio)
+
+    def _unusable(
+        self, log: _Log, source: PreparedCloud, estimate: NetworkEstimate
+    ) -> Registration:
+        """The invalid registration when neither the network nor the caller gave a rigid
+        estimate: identity, no inliers."""
+        log.timings['refine'] = 0.0
+        unusable = Best(np.eye(4), Refined(np.eye(4), 0.0, float('inf')))
+        return self._result(log, source, estimate, unusable, NOT_RIGID, 0.0)
+
+    def _validate(
+        self,
+        pair: ScoredPair,
+        estimate: NetworkEstimate,
+        refined: Refined,
+        ratio: float,
+        log: _Log,
+    ) -> str:
+        """Why the registration is invalid ('' when valid), recorded in the trace."""
         tick = time.perf_counter()
         reason = invalid_reason(
             self.config.validation,
             overlap_finite=estimate.overlap_finite,
-            fitness=float(best.refined.fitness),
+            fitness=float(refined.fitness),
             condition_ratio=ratio,
             fitness_dist_m=pair.fitness_dist_m,
         )
         log.stage('validation', tick, reason or f'valid, condition ratio {ratio:.3g}', False)
-        return self._result(log, src, estimate, best, reason, ratio)
+        return reason
 
     def _first_refinement(
         self, pair: ScoredPair, T_network: np.ndarray | None, initial: np.ndarray | None, log: _Log
