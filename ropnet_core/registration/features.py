@@ -140,7 +140,10 @@ class FeaturesStage:
         margin = cfg.starts.margin if near else cfg.starts.turn_margin
         within = jump <= cfg.features.reach_deg
         wins = scored.score > best.score + margin and within
-        note = f'{jump:.1f} deg from the start; score vs {best.score:.3f} + margin {margin}'
+        note = (
+            f'{jump:.1f} deg from the start; '
+            f'score vs {best.candidate} {best.score:.3f} + margin {margin}'
+        )
         if not within:
             note = f'{jump:.1f} deg from the start, beyond features.reach_deg'
         if wins:
