@@ -8,6 +8,9 @@ register_node:
     odom_frame: odom
     base_frame: ''            # empty: the cloud's frame_id
     publish_tf: true
+    frames:
+      sensor_to_base: ''      # x y z roll pitch yaw (m, rad) or x y z qx qy qz qw; tf2 wins
+      invert_tf: false        # broadcast base_frame -> odom_frame (odom already has a parent)
     publish_overlap_cloud: true
     qos:
       reliability: best_effort  # best_effort (sensor data) or reliable
@@ -32,6 +35,13 @@ register_node:
       max_invalid_in_row: 5
       reset_restarts_pose: false
       motion_prior: none  # or constant_velocity: the last motion is a second ICP start
+    deskew:
+      enabled: true           # clouds with per-point times are corrected to their stamp
+      time_field: ''          # empty: t (ns), time (s), timestamp (s, absolute), offset_time (ns)
+      time_unit: auto         # auto, s, ms, us or ns
+      time_base: auto         # auto, relative (to the stamp) or absolute (since the epoch)
+    path:
+      max_length: 1000        # poses in ~/path; 0: not published
     covariance:
       position_m2: 1.0e-4
       rotation_rad2: 1.0e-4

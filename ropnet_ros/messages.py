@@ -8,7 +8,9 @@ arrays; only ``PointCloud2.data`` differs, which :func:`ropnet_ros.pointcloud2.t
 handles.
 
 :func:`build_frame_outputs` is the node's publishing policy (which messages go out for which
-tracking status); the node publishes what it returns and bag replay writes it.
+tracking status); the node publishes what it returns and bag replay writes it. Frames follow
+REP-105: the odometry and TF are of ``base_frame`` in ``odom_frame``, derived from the sensor's
+registration with the sensor-to-base extrinsic (:func:`ropnet_ros.odometry.base_pose`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ropnet_ros.errors import RopnetRosError
-from ropnet_ros.odometry import TrackResult, TrackStatus
+from ropnet_ros.odometry import TrackResult, TrackStatus, base_pose
 from ropnet_ros.params import NodeSettings
 from ropnet_ros.pointcloud2 import overlap_colormap, pack_rgb, to_ros_msg
 
@@ -33,6 +35,8 @@ __all__ = [
     'make_header',
     'make_odometry',
     'make_overlap_cloud',
+    'make_path',
+    'make_pose_stamped',
     'make_transform_stamped',
     'ns_to_stamp_parts',
     'rclpy_message_types',
@@ -64,6 +68,8 @@ class MessageTypes:
     Odometry: type
     PointCloud2: type
     PointField: type
+    PoseStamped: type
+    Path: type
 
 
 def rclpy_message_types() -> MessageTypes:
@@ -72,6 +78,7 @@ def rclpy_message_types() -> MessageTypes:
     from geometry_msgs.msg import (
         Point,
         Pose,
+        PoseStamped,
         PoseWithCovariance,
         Quaternion,
         Transform,
@@ -80,7 +87,7 @@ def rclpy_message_types() -> MessageTypes:
         TwistWithCovariance,
         Vector3,
     )
-    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Odometry, Path
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
 
@@ -99,6 +106,8 @@ def rclpy_message_types() -> MessageTypes:
         Odometry=Odometry,
         PointCloud2=PointCloud2,
         PointField=PointField,
+        PoseStamped=PoseStamped,
+        Path=Path,
     )
 
 
@@ -119,6 +128,8 @@ def rosbags_message_types(typestore: Any) -> MessageTypes:
         'Odometry': 'nav_msgs/msg/Odometry',
         'PointCloud2': 'sensor_msgs/msg/PointCloud2',
         'PointField': 'sensor_msgs/msg/PointField',
+        'PoseStamped': 'geometry_msgs/msg/PoseStamped',
+        'Path': 'nav_msgs/msg/Path',
     }
     return MessageTypes(**{key: typestore.types[name] for key, name in names.items()})
 
@@ -245,8 +256,7 @@ def make_odometry(
         pose_covariance: (6, 6); None gives a zero matrix (unknown).
         twist_covariance: (6, 6); None gives a zero matrix (unknown).
     """
-    T = _check_transform(T_odom_child)
-    q = _quaternion_xyzw(T[:3, :3])
+    pose = _pose(T_odom_child, types)
     twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=np.float64)
     if twist.shape != (6,):
         raise RopnetRosError(f'twist must be (6,), got {twist.shape}')
@@ -257,10 +267,6 @@ def make_odometry(
             raise RopnetRosError(f'covariance must be (6, 6), got {cov.shape}')
         return np.ascontiguousarray(cov).reshape(36).copy()
 
-    pose = types.Pose(
-        position=types.Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        orientation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
-    )
     velocity = types.Twist(
         linear=types.Vector3(x=float(twist[0]), y=float(twist[1]), z=float(twist[2])),
         angular=types.Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])),
@@ -271,6 +277,25 @@ def make_odometry(
         pose=types.PoseWithCovariance(pose=pose, covariance=flat(pose_covariance)),
         twist=types.TwistWithCovariance(twist=velocity, covariance=flat(twist_covariance)),
     )
+
+
+def _pose(T: np.ndarray, types: MessageTypes) -> Any:
+    T = _check_transform(T)
+    q = _quaternion_xyzw(T[:3, :3])
+    return types.Pose(
+        position=types.Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+        orientation=types.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+    )
+
+
+def make_pose_stamped(T_frame_child: np.ndarray, header: Any, types: MessageTypes) -> Any:
+    """``geometry_msgs/PoseStamped`` of a (4, 4) pose in ``header.frame_id`` (m)."""
+    return types.PoseStamped(header=header, pose=_pose(T_frame_child, types))
+
+
+def make_path(poses: list[Any], header: Any, types: MessageTypes) -> Any:
+    """``nav_msgs/Path`` of ``PoseStamped`` messages (oldest first) in ``header.frame_id``."""
+    return types.Path(header=header, poses=list(poses))
 
 
 def make_overlap_cloud(
@@ -334,8 +359,10 @@ class FrameOutputs:
     Attributes:
         relative: ``geometry_msgs/TransformStamped`` previous <- current (status OK only).
         odometry: ``nav_msgs/Odometry`` (not for an invalid registration: the pose did not move).
-        tf: ``geometry_msgs/TransformStamped`` odom -> child, when ``publish_tf``; same frames
-            as the odometry.
+        tf: ``geometry_msgs/TransformStamped`` odom -> base, when ``publish_tf``; same frames
+            as the odometry; base -> odom (the inverse) with ``frames.invert_tf``.
+        pose: ``geometry_msgs/PoseStamped`` of the base in the odometry frame, with the
+            odometry (for ``~/path``).
         overlap: ``sensor_msgs/PointCloud2`` coloured by overlap, when ``publish_overlap_cloud``
             and the frame has a registration.
         overlap_error: why the overlap cloud could not be built ('' otherwise); the other
@@ -347,6 +374,7 @@ class FrameOutputs:
     relative: Any = None
     odometry: Any = None
     tf: Any = None
+    pose: Any = None
     overlap: Any = None
     overlap_error: str = ''
     reference_frame: str = ''
@@ -371,6 +399,7 @@ def build_frame_outputs(
     previous_frame: str,
     settings: NodeSettings,
     types: MessageTypes,
+    T_base_sensor: np.ndarray | None = None,
 ) -> FrameOutputs:
     """The messages ``register_node`` publishes for a tracked frame, all stamped ``stamp``.
 
@@ -390,10 +419,14 @@ def build_frame_outputs(
         previous_frame: frame id of the reference cloud ('' for none: the cloud's own).
         settings: the node's parameters (frames, TF, covariances).
         types: message classes.
+        T_base_sensor: (4, 4) mounting of the cloud's frame on ``base_frame``: the odometry,
+            its twist and TF are the base's (:func:`ropnet_ros.odometry.base_pose`); None is
+            the identity (the base is the sensor).
     """
     child_frame = settings.base_frame or cloud_frame
+    invert_tf = bool(settings.values.get('frames.invert_tf', False))
     registration = result.registration
-    relative = odometry = tf = overlap = None
+    relative = odometry = tf = pose = overlap = None
     overlap_error = ''
     if result.status is TrackStatus.OK:
         relative = make_transform_stamped(
@@ -409,17 +442,28 @@ def build_frame_outputs(
             else None
         )
         header = make_header(types, stamp, settings.odom_frame)
+        T_odom_base = base_pose(result.T_odom_current, T_base_sensor)
         odometry = make_odometry(
-            result.T_odom_current,
+            T_odom_base,
             header,
             child_frame,
             types,
-            twist=twist_from_relative(result.T_prev_current, result.dt_s),
+            twist=twist_from_relative(
+                base_pose(result.T_prev_current, T_base_sensor), result.dt_s
+            ),
             pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
             twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness),
         )
-        if settings.publish_tf:
-            tf = make_transform_stamped(result.T_odom_current, header, child_frame, types)
+        pose = make_pose_stamped(T_odom_base, header, types)
+        if settings.publish_tf and invert_tf:
+            tf = make_transform_stamped(
+                np.linalg.inv(T_odom_base),
+                make_header(types, stamp, child_frame),
+                settings.odom_frame,
+                types,
+            )
+        elif settings.publish_tf:
+            tf = make_transform_stamped(T_odom_base, header, child_frame, types)
     if settings.publish_overlap_cloud and registration is not None:
         try:
             overlap = make_overlap_cloud(
@@ -436,6 +480,7 @@ def build_frame_outputs(
         relative=relative,
         odometry=odometry,
         tf=tf,
+        pose=pose,
         overlap=overlap,
         overlap_error=overlap_error,
         reference_frame=previous_frame if keeps_reference else cloud_frame,

@@ -20,6 +20,17 @@ Rules:
       to the time since the reference frame, is handed to the registrar as ``initial``: a
       guess it refines from when that fits better than the network's estimate. A reset or a
       re-initialisation forgets it.
+    * With ``deskew`` on and per-point times given, the points are first moved to the sensor
+      frame at the stamp with that same last motion at constant velocity
+      (:func:`ropnet_core.deskew.deskew_points`); the pose then refers to the stamp. Without a
+      motion yet (the first frame, after a reset) the frame is registered as measured; when
+      the first frame is deskewed, its reference (measured, not yet deskewed) is deskewed with
+      the same motion and prepared again, so that both clouds of a pair are alike.
+
+Frames (REP-105): the tracker works in the sensor (cloud) frame. With the sensor rigidly
+mounted at ``X = T_base_sensor`` and the odometry frame on the base at the first frame, the base
+pose is ``T_odom_base = X @ T_odom_sensor @ X^-1`` (:func:`base_pose`), where ``T_odom_sensor``
+is the tracker's pose (the sensor's motion since the first frame).
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ropnet_core.deskew import deskew_points
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_core.registration import RIGID_TOL, rigidity_error
 
@@ -42,6 +54,8 @@ __all__ = [
     'TrackResult',
     'TrackStatus',
     'TrackerConfig',
+    'base_pose',
+    'parse_extrinsic',
     'scale_motion',
 ]
 
@@ -116,6 +130,64 @@ def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
     return out
 
 
+def parse_extrinsic(text: str) -> np.ndarray:
+    """The sensor's mounting ``T_base_sensor`` from a parameter string.
+
+    Args:
+        text: ``'x y z roll pitch yaw'`` (m, rad; ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, as
+            ``static_transform_publisher``) or ``'x y z qx qy qz qw'``; spaces or commas
+            between the numbers; '' (or only spaces) is the identity.
+
+    Returns:
+        (4, 4) float64 transform mapping sensor points into the base frame.
+
+    Raises:
+        InputError: not 0, 6 or 7 finite numbers, or a zero quaternion.
+    """
+    fields = str(text).replace(',', ' ').split()
+    try:
+        values = np.array([float(field) for field in fields], dtype=np.float64)
+    except ValueError as err:
+        raise InputError(f'sensor_to_base must be numbers, got {text!r}') from err
+    T = np.eye(4)
+    if values.size == 0:
+        return T
+    if values.size not in (6, 7) or not np.isfinite(values).all():
+        raise InputError(
+            f'sensor_to_base must be "x y z roll pitch yaw" or "x y z qx qy qz qw", got {text!r}'
+        )
+    if values.size == 6:
+        T[:3, :3] = Rotation.from_euler('ZYX', values[[5, 4, 3]]).as_matrix()
+    else:
+        if np.linalg.norm(values[3:]) < 1e-9:
+            raise InputError(f'sensor_to_base has a zero quaternion: {text!r}')
+        T[:3, :3] = Rotation.from_quat(values[3:]).as_matrix()
+    T[:3, 3] = values[:3]
+    return T
+
+
+def base_pose(T_odom_sensor: np.ndarray, T_base_sensor: np.ndarray | None) -> np.ndarray:
+    """The base's pose from the sensor's: ``X @ T_odom_sensor @ X^-1`` with ``X = T_base_sensor``.
+
+    Also maps a relative motion of the sensor (``T_prev_current``) to the base's.
+
+    Args:
+        T_odom_sensor: (4, 4) the sensor's motion since the first frame (the tracker's pose).
+        T_base_sensor: (4, 4) mounting of the sensor on the base; None is the identity.
+
+    Returns:
+        (4, 4) float64 ``T_odom_base`` (the odometry frame is the base at the first frame).
+    """
+    T = np.asarray(T_odom_sensor, dtype=np.float64)
+    if T_base_sensor is None:
+        return T.copy()
+    X = np.asarray(T_base_sensor, dtype=np.float64)
+    X_inv = np.eye(4)
+    X_inv[:3, :3] = X[:3, :3].T
+    X_inv[:3, 3] = -X[:3, :3].T @ X[:3, 3]
+    return X @ T @ X_inv
+
+
 class TrackStatus(str, enum.Enum):
     """What happened to a frame."""
 
@@ -140,11 +212,14 @@ class TrackerConfig:
             identity instead of continuing from the last pose.
         motion_prior: ``'constant_velocity'``: offer the registrar the last relative motion,
             scaled to the elapsed time, as its initial guess; ``'none'``: no guess.
+        deskew: correct frames given with per-point times to their stamp with the last
+            relative motion (constant velocity).
     """
 
     max_invalid_in_row: int = 5
     restart_pose_on_reset: bool = False
     motion_prior: str = 'none'
+    deskew: bool = False
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:
@@ -169,6 +244,10 @@ class TrackResult:
         dt_s: stamp difference to the reference frame (s); None for FIRST and RESET frames.
         reinitialised: the frame became the reference after too many invalid registrations.
         reason: why a frame is INVALID or RESET ('' otherwise).
+        deskewed: the points were corrected to the stamp before registration.
+        points: (N, 3) or (N, 6) the points given to the registrar (deskewed when
+            ``deskewed``), in the sensor frame at the stamp; None when not kept.
+        deskew_error: why per-point times were given but not used ('' otherwise).
     """
 
     T_odom_current: np.ndarray
@@ -179,6 +258,9 @@ class TrackResult:
     dt_s: float | None = None
     reinitialised: bool = False
     reason: str = ''
+    deskewed: bool = False
+    points: np.ndarray | None = None
+    deskew_error: str = ''
 
 
 class FrameTracker:
@@ -202,8 +284,11 @@ class FrameTracker:
         self.num_invalid_in_row = 0
         self.num_resets = 0
         self.num_reinitialisations = 0
+        self.num_deskewed = 0
         self._motion: tuple[np.ndarray, float] | None = None
         """The last valid relative motion and the seconds it took (the motion prior)."""
+        self._reference_skew: tuple[np.ndarray, np.ndarray] | None = None
+        """Points and point times of a reference taken as measured although it had times."""
 
     @property
     def T_odom_current(self) -> np.ndarray:
@@ -226,12 +311,16 @@ class FrameTracker:
             self.config.restart_pose_on_reset if restart_pose is None else bool(restart_pose)
         )
 
-    def process(self, points: np.ndarray, stamp_ns: int) -> TrackResult:
+    def process(
+        self, points: np.ndarray, stamp_ns: int, point_times_s: np.ndarray | None = None
+    ) -> TrackResult:
         """Track one frame.
 
         Args:
             points: (N, 3) xyz or (N, 6) xyz + normals of the current frame (m).
             stamp_ns: the frame's stamp (ns).
+            point_times_s: (N,) time of each point after the stamp (s), for deskewing (used
+                when ``config.deskew``); None: the frame has no per-point times.
 
         Returns:
             :class:`TrackResult`.
@@ -242,8 +331,17 @@ class FrameTracker:
                 registrar's ``register`` (a bug, a CUDA error) is an INVALID frame instead.
         """
         stamp_ns = int(stamp_ns)
+        measured = points
+        points, deskewed, deskew_error = self._deskew(points, stamp_ns, point_times_s)
         prepared = self.registrar.prepare(points)
         self.num_frames += 1
+        self.num_deskewed += deskewed
+        extra = {'deskewed': deskewed, 'points': points, 'deskew_error': deskew_error}
+        skew = (
+            (measured, point_times_s)
+            if point_times_s is not None and self.config.deskew and not deskewed
+            else None
+        )
 
         # Resets: requested, or time went backwards (a bag looping).
         reset_reason = ''
@@ -261,6 +359,7 @@ class FrameTracker:
                 if restart_pose:
                     self._T_odom = np.eye(4)
             self._take_reference(prepared, stamp_ns)
+            self._reference_skew = skew
             return TrackResult(
                 T_odom_current=self._T_odom.copy(),
                 T_prev_current=np.eye(4),
@@ -268,12 +367,15 @@ class FrameTracker:
                 stamp_ns=stamp_ns,
                 status=TrackStatus.RESET if reset_reason else TrackStatus.FIRST,
                 reason=reset_reason,
+                **extra,
             )
 
         # Register current (source) onto the reference (target).
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
         last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
         prior = self._prior(dt_s)
+        if deskewed and self._reference_skew is not None:
+            self._deskew_reference()
         try:
             # Without a prior, the two-argument call: registrars written before ``initial``
             # existed keep working while the prior is off (the default).
@@ -288,6 +390,7 @@ class FrameTracker:
         except InputError:
             # The cloud is refused, as by prepare: leave no trace of this frame.
             self.num_frames -= 1
+            self.num_deskewed -= deskewed
             self._last_stamp_ns = last_stamp_ns
             raise
         except RegistrationError as err:
@@ -302,6 +405,7 @@ class FrameTracker:
             self._motion = (T_prev_current.copy(), dt_s)
             self.num_invalid_in_row = 0
             self._reference, self._reference_stamp_ns = prepared, stamp_ns
+            self._reference_skew = skew
             return TrackResult(
                 T_odom_current=self._T_odom.copy(),
                 T_prev_current=T_prev_current.copy(),
@@ -309,6 +413,7 @@ class FrameTracker:
                 stamp_ns=stamp_ns,
                 status=TrackStatus.OK,
                 dt_s=dt_s,
+                **extra,
             )
 
         # Invalid: the pose stays; the last good frame stays the reference unless too many fail.
@@ -318,6 +423,7 @@ class FrameTracker:
         if reinitialised:
             self.num_reinitialisations += 1
             self._take_reference(prepared, stamp_ns)
+            self._reference_skew = skew
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
             T_prev_current=np.eye(4),
@@ -327,6 +433,7 @@ class FrameTracker:
             dt_s=dt_s,
             reinitialised=reinitialised,
             reason=reason,
+            **extra,
         )
 
     def _prior(self, dt_s: float) -> np.ndarray | None:
@@ -339,6 +446,36 @@ class FrameTracker:
             # Equal stamps: no time base to scale by; the last motion is the best guess.
             return T_last.copy()
         return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
+
+    def _deskew(
+        self, points: np.ndarray, stamp_ns: int, times_s: np.ndarray | None
+    ) -> tuple[np.ndarray, bool, str]:
+        """The points moved to the stamp (when deskewing applies), whether they were, and why
+        given times were not used."""
+        if times_s is None or not self.config.deskew:
+            return points, False, ''
+        # A frame that resets the tracker (backwards stamp, requested) has no motion to use.
+        resetting = self._pending_reset is not None or (
+            self._last_stamp_ns is not None and stamp_ns < self._last_stamp_ns
+        )
+        if self._motion is None or resetting:
+            return points, False, ''
+        T_last, dt_last = self._motion
+        if dt_last <= 0.0:
+            return points, False, 'no time base for the motion (equal stamps)'
+        try:
+            return deskew_points(points, times_s, T_last, dt_last), True, ''
+        except InputError as err:
+            return points, False, str(err)
+
+    def _deskew_reference(self) -> None:
+        """Deskew and prepare again the reference taken as measured (see the module docstring)."""
+        (raw, times), self._reference_skew = self._reference_skew, None
+        T_last, dt_last = self._motion
+        try:
+            self._reference = self.registrar.prepare(deskew_points(raw, times, T_last, dt_last))
+        except InputError:
+            pass  # keep the measured reference: its times were refused for the current frame too
 
     def _take_reference(self, prepared: Any, stamp_ns: int) -> None:
         self._motion = None

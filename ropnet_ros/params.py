@@ -98,6 +98,18 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ),
     ParameterSpec('publish_tf', True, 'broadcast TF odom_frame -> child (needs tf2_ros)'),
     ParameterSpec(
+        'frames.sensor_to_base',
+        '',
+        "T_base_sensor when tf2 cannot give base_frame <- the cloud's frame: "
+        "'x y z roll pitch yaw' (m, rad) or 'x y z qx qy qz qw'; empty: identity",
+    ),
+    ParameterSpec(
+        'frames.invert_tf',
+        False,
+        'broadcast base_frame -> odom_frame (the inverse) instead, for an odom frame that '
+        'already has a parent',
+    ),
+    ParameterSpec(
         'publish_overlap_cloud',
         True,
         'publish ~/overlap_cloud (the frame coloured by its overlap score)',
@@ -266,6 +278,38 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         choices=('constant_velocity', 'none'),
     ),
     ParameterSpec(
+        'deskew.enabled',
+        True,
+        'correct clouds with a per-point time field to their stamp with the last motion '
+        '(constant velocity); clouds without one are registered as measured',
+    ),
+    ParameterSpec(
+        'deskew.time_field',
+        '',
+        "per-point time field; empty: the first of 't' (ns), 'time' (s), 'timestamp' "
+        "(s, absolute), 'offset_time' (ns)",
+    ),
+    ParameterSpec(
+        'deskew.time_unit',
+        'auto',
+        "unit of the time field; 'auto': the known field's (else s)",
+        choices=('auto', 's', 'ms', 'us', 'ns'),
+    ),
+    ParameterSpec(
+        'deskew.time_base',
+        'auto',
+        "'relative': time since the cloud's stamp, 'absolute': since the epoch; 'auto': the "
+        "known field's (else relative)",
+        choices=('auto', 'relative', 'absolute'),
+    ),
+    ParameterSpec(
+        'path.max_length',
+        1000,
+        'poses kept in ~/path (the newest); 0: ~/path is not published',
+        min_value=0,
+        max_value=1_000_000,
+    ),
+    ParameterSpec(
         'covariance.position_m2',
         1e-4,
         'pose variance of x, y, z (m^2)',
@@ -395,6 +439,13 @@ class NodeSettings:
             raise ParameterError('odom_frame must not be empty')
         if v['base_frame'] == v['odom_frame']:
             raise ParameterError(f'base_frame must differ from odom_frame {v["odom_frame"]!r}')
+        if v['frames.sensor_to_base'].strip():
+            from ropnet_ros.odometry import parse_extrinsic
+
+            try:
+                parse_extrinsic(v['frames.sensor_to_base'])
+            except ValueError as err:
+                raise ParameterError(f'frames.sensor_to_base: {err}') from err
         if 0.0 < v['registration.max_range_m'] <= v['registration.min_range_m']:
             raise ParameterError(
                 f'registration.max_range_m ({v["registration.max_range_m"]}) must exceed '
@@ -493,6 +544,7 @@ def tracker_config(settings: NodeSettings) -> TrackerConfig:
         max_invalid_in_row=settings.max_invalid_in_row,
         restart_pose_on_reset=settings.reset_restarts_pose,
         motion_prior=settings.motion_prior,
+        deskew=bool(settings.values['deskew.enabled']),
     )
 
 

@@ -17,9 +17,13 @@ API:
         row-major (index ``row * width + column``). A field with ``count > 1`` has shape
         ``(count,)`` inside the record.
     ``cloud_to_xyz(msg, fields=('x', 'y', 'z'), remove_nans=True, extra=(), normals=False,
-    dtype=np.float64) -> CloudArrays``
+    dtype=np.float64, remove_zeros=False) -> CloudArrays``
         Points ``(N, 3)``, the requested extra fields and the indices of the kept points in the
-        flat cloud. Points with a non-finite coordinate are dropped whatever ``is_dense`` says.
+        flat cloud. Points with a non-finite coordinate are dropped whatever ``is_dense`` says;
+        with ``remove_zeros`` also points at exactly (0, 0, 0) (no return, as Ouster drivers
+        write them).
+    ``field_names(msg) -> list[str]``
+        The field names in message order (e.g. to find a per-point time field).
     ``make_fields(dtype_spec) -> (list[FieldSpec], point_step)``
         Packed field layout for ``[(name, dtype), ...]``.
     ``structured_to_cloud_bytes(array) -> CloudBytes``
@@ -60,6 +64,7 @@ __all__ = [
     'FieldSpec',
     'cloud_to_structured',
     'cloud_to_xyz',
+    'field_names',
     'make_fields',
     'overlap_colormap',
     'pack_rgb',
@@ -199,6 +204,15 @@ def _read_fields(msg: Any) -> list[FieldSpec]:
     return specs
 
 
+def field_names(msg: Any) -> list[str]:
+    """The names of a PointCloud2's fields, in message order.
+
+    Raises:
+        PointCloud2Error: the field list is malformed.
+    """
+    return [spec.name for spec in _read_fields(msg)]
+
+
 def _data_buffer(data: Any) -> np.ndarray:
     """``data`` as a flat uint8 array: bytes, ``array('B')``, a uint8 array or a list of bytes.
 
@@ -308,6 +322,7 @@ def cloud_to_xyz(
     extra: Sequence[str] | str = (),
     normals: bool = False,
     dtype: type | np.dtype = np.float64,
+    remove_zeros: bool = False,
 ) -> CloudArrays:
     """Coordinates (and chosen extra fields) of a PointCloud2.
 
@@ -320,6 +335,8 @@ def cloud_to_xyz(
             ``'*'`` for every field that is neither a coordinate nor a normal.
         normals: also return ``normal_x/y/z`` when the message has them.
         dtype: float64 or float32 for ``points`` and ``normals``.
+        remove_zeros: drop points whose coordinates are all exactly 0: drivers of organised
+            clouds (Ouster) write a beam without a return so.
 
     Returns:
         :class:`CloudArrays` with ``N`` points.
@@ -356,10 +373,14 @@ def cloud_to_xyz(
         if name not in names:
             raise PointCloud2Error(f'cloud has no extra field {name!r}; fields: {list(names)}')
     valid_index = np.arange(view.shape[0], dtype=np.int64)
-    if remove_nans:
-        finite = np.isfinite(points).all(axis=1)
-        if normal_array is not None:
-            finite &= np.isfinite(normal_array).all(axis=1)
+    if remove_nans or remove_zeros:
+        finite = np.ones(view.shape[0], dtype=bool)
+        if remove_nans:
+            finite = np.isfinite(points).all(axis=1)
+            if normal_array is not None:
+                finite &= np.isfinite(normal_array).all(axis=1)
+        if remove_zeros:
+            finite &= (points != 0).any(axis=1)
         if not finite.all():
             valid_index = valid_index[finite]
             points = points[finite]

@@ -3,20 +3,29 @@
 Subscribes:
     ``points`` (sensor_msgs/PointCloud2; remap it). QoS from ``qos.reliability`` and
     ``qos.depth`` (default: the sensor-data profile, best effort, depth 5). Points with a
-    non-finite coordinate are dropped; ``normal_x/y/z``, when present, are passed on to the
+    non-finite coordinate or at exactly (0, 0, 0) (a beam without a return, as Ouster drivers
+    write it) are dropped; ``normal_x/y/z``, when present, are passed on to the
     registrar with the points.
 
 Publishes (every output stamped with the input cloud's ``header.stamp``):
     ``~/relative_transform`` (geometry_msgs/TransformStamped): previous frame <- current frame;
         ``header.frame_id`` is the previous cloud's frame, ``child_frame_id`` the current one's.
         Only for registered frames.
-    ``~/odometry`` (nav_msgs/Odometry): the accumulated pose ``T_odom_current``, frame
-        ``odom_frame``, child ``base_frame`` (empty: the cloud's frame), body twist from the
-        relative motion and the stamp difference, covariances from ``covariance.*`` (scaled by
-        1 / fitness when ``covariance.scale_by_quality``). Not published for an invalid
-        registration (the pose did not move).
-    TF ``odom_frame -> child`` when ``publish_tf`` and ``tf2_ros`` is importable (else one
-        warning), for the same frames as the odometry.
+    ``~/odometry`` (nav_msgs/Odometry): the pose of ``base_frame`` (empty: the cloud's frame)
+        in ``odom_frame``, body twist from the relative motion and the stamp difference,
+        covariances from ``covariance.*`` (scaled by 1 / fitness when
+        ``covariance.scale_by_quality``). Not published for an invalid registration (the pose
+        did not move). Frames follow REP-105: registration runs in the sensor (cloud) frame and
+        the base pose is ``X @ T_odom_sensor @ X^-1`` with ``X = T_base_sensor``, so that the
+        odometry frame is the base at the first frame. ``X`` comes from tf2
+        (``base_frame <- header.frame_id``, looked up at the first cloud and again when the
+        frame id changes) where ``tf2_ros`` is importable, else (or while the lookup fails)
+        from ``frames.sensor_to_base``.
+    ``~/path`` (nav_msgs/Path): the last ``path.max_length`` published base poses.
+    TF ``odom_frame -> base_frame`` when ``publish_tf`` and ``tf2_ros`` is importable (else one
+        warning), for the same frames as the odometry; ``frames.invert_tf`` sends the inverse
+        ``base_frame -> odom_frame`` instead, for robots whose odometry frame already has a
+        parent.
     ``~/overlap_cloud`` (sensor_msgs/PointCloud2, the current frame's header): the registered
         points with ``x, y, z``, ``overlap`` (float32 in [0, 1]), ``rgb`` (packed colour of the
         overlap) and ``representative`` (uint8, the points TFMR kept).
@@ -26,9 +35,16 @@ Services:
     ``~/reset`` (std_srvs/Trigger): the next frame becomes the reference; the pose continues or
     restarts at identity (``tracking.reset_restarts_pose``).
 
+Deskewing (``deskew.enabled``): a cloud with a per-point time field (``t``, ``time``,
+``timestamp`` or ``offset_time``, or ``deskew.time_field`` with ``deskew.time_unit`` and
+``deskew.time_base``) is corrected to its ``header.stamp`` with the last registered motion at
+constant velocity (:mod:`ropnet_core.deskew`) before registration; the pose refers to the stamp.
+Clouds without a time field are registered as measured (said once in the log).
+
 The subscription callback only stores the newest message (older unprocessed ones are dropped and
-counted); a worker thread converts, tracks and publishes it, so a slow registration never builds
-a backlog. :meth:`RegisterNode.process_cloud` does the same synchronously.
+counted, ``frames dropped`` in the diagnostics); a worker thread converts, tracks and publishes
+it, so a slow registration never builds a backlog. :meth:`RegisterNode.process_cloud` does the
+same synchronously.
 """
 
 from __future__ import annotations
@@ -47,7 +63,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TransformStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
@@ -68,14 +84,22 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
+from ropnet_core.deskew import TimeField, guess_time_field, point_times_s
 from ropnet_core.errors import InputError, RegistrationError, RopnetError
 from ropnet_ros.errors import ParameterError, PointCloud2Error
-from ropnet_ros.messages import build_frame_outputs, rclpy_message_types, stamp_to_ns
+from ropnet_ros.messages import (
+    build_frame_outputs,
+    make_header,
+    make_path,
+    rclpy_message_types,
+    stamp_to_ns,
+)
 from ropnet_ros.odometry import (
     FrameTracker,
     RegistrarLike,
     TrackResult,
     TrackStatus,
+    parse_extrinsic,
 )
 from ropnet_ros.params import (
     PARAMETERS,
@@ -84,9 +108,16 @@ from ropnet_ros.params import (
     build_registrar,
     tracker_config,
 )
-from ropnet_ros.pointcloud2 import cloud_to_xyz
+from ropnet_ros.pointcloud2 import cloud_to_xyz, field_names
 
-__all__ = ['NodeStats', 'RegisterNode', 'TransformBroadcasterLike', 'main']
+__all__ = [
+    'NodeStats',
+    'RegisterNode',
+    'TransformBroadcasterLike',
+    'TransformLookupLike',
+    'main',
+    'transform_to_matrix',
+]
 
 NODE_NAME = 'register_node'
 THROTTLE_S = 5.0
@@ -100,6 +131,25 @@ class TransformBroadcasterLike(Protocol):
     def sendTransform(self, transform: TransformStamped) -> None:
         """Broadcast one transform."""
         ...
+
+
+class TransformLookupLike(Protocol):
+    """``tf2_ros.Buffer`` or a test double."""
+
+    def lookup_transform(self, target_frame: str, source_frame: str, time: Any) -> Any:
+        """The ``TransformStamped`` mapping ``source_frame`` points into ``target_frame``."""
+        ...
+
+
+def transform_to_matrix(transform: Any) -> np.ndarray:
+    """(4, 4) float64 of a ``geometry_msgs/Transform`` (translation m, unit quaternion)."""
+    from scipy.spatial.transform import Rotation
+
+    q = transform.rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = (transform.translation.x, transform.translation.y, transform.translation.z)
+    return T
 
 
 @dataclass
@@ -116,6 +166,8 @@ class NodeStats:
     reinitialisations: int = 0
     prior_starts: int = 0
     """Registrations refined from the motion prior rather than the network's estimate."""
+    deskewed: int = 0
+    """Frames corrected to their stamp with per-point times."""
     points_in: int = 0
     points_used: int = 0
     fitness: float = float('nan')
@@ -162,6 +214,9 @@ class RegisterNode(Node):
             parameters.
         tf_broadcaster: TF broadcaster to use; None creates a ``tf2_ros.TransformBroadcaster``
             when ``publish_tf`` is true and ``tf2_ros`` is importable.
+        tf_buffer: where ``base_frame <- cloud frame`` is looked up; None creates a
+            ``tf2_ros.Buffer`` and ``TransformListener`` when ``tf2_ros`` is importable (else
+            ``frames.sensor_to_base`` is the extrinsic).
         threaded: process subscribed clouds in a worker thread (newest wins); False processes
             them in the subscription callback.
         node_name: the node's name.
@@ -178,6 +233,7 @@ class RegisterNode(Node):
         registrar: RegistrarLike | None = None,
         *,
         tf_broadcaster: TransformBroadcasterLike | None = None,
+        tf_buffer: TransformLookupLike | None = None,
         threaded: bool = True,
         node_name: str = NODE_NAME,
         **node_kwargs: Any,
@@ -210,6 +266,17 @@ class RegisterNode(Node):
         self._tf_broadcaster = tf_broadcaster
         self._tf_unavailable_warned = False
         self._previous_frame_id = ''
+        self._tf_buffer = tf_buffer
+        self._tf_listener: Any = None
+        if tf_buffer is None:
+            self._tf_buffer, self._tf_listener = self._create_tf_buffer()
+        self._extrinsic_frame: str | None = None
+        self._extrinsic: np.ndarray | None = None
+        self._time_field_key: tuple[tuple[str, ...], str, str, str] | None = None
+        self._time_field: TimeField | None = None
+        self._path_poses: collections.deque[Any] = collections.deque(
+            maxlen=max(1, self._settings.values['path.max_length'])
+        )
 
         self._process_lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -231,6 +298,7 @@ class RegisterNode(Node):
         )
         self.relative_pub = self.create_publisher(TransformStamped, '~/relative_transform', 10)
         self.odometry_pub = self.create_publisher(Odometry, '~/odometry', 10)
+        self.path_pub = self.create_publisher(Path, '~/path', 10)
         self.overlap_pub = self.create_publisher(PointCloud2, '~/overlap_cloud', 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
@@ -282,8 +350,20 @@ class RegisterNode(Node):
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         values = dict(self._settings.values)
         values.update({p.name: p.value for p in parameters})
-        self._settings = NodeSettings.from_values(values)
+        previous, self._settings = self._settings, NodeSettings.from_values(values)
         self.tracker.config = tracker_config(self._settings)
+        frames_changed = any(
+            previous.values[name] != self._settings.values[name]
+            for name in ('base_frame', 'frames.sensor_to_base')
+        )
+        if frames_changed:
+            self._extrinsic_frame = None
+        if previous.values['path.max_length'] != self._settings.values['path.max_length']:
+            with self._state_lock:
+                self._path_poses = collections.deque(
+                    self._path_poses, maxlen=max(1, self._settings.values['path.max_length'])
+                )
+        self._time_field_key = None
         if self._settings.publish_tf:
             self._ensure_tf_broadcaster()
 
@@ -300,6 +380,78 @@ class RegisterNode(Node):
             )
             return
         self._tf_broadcaster = TransformBroadcaster(self)
+
+    def _create_tf_buffer(self) -> tuple[TransformLookupLike | None, Any]:
+        try:
+            from tf2_ros import Buffer, TransformListener
+        except ImportError:
+            return None, None
+        buffer = Buffer()
+        return buffer, TransformListener(buffer, self)
+
+    # Frames -------------------------------------------------------------------------------------
+
+    def sensor_to_base(self, cloud_frame: str) -> np.ndarray | None:
+        """``T_base_sensor`` of a cloud's frame, or None when the base is the cloud's frame.
+
+        tf2 is asked once per frame id (again when it changes); until a lookup succeeds, and
+        without tf2, ``frames.sensor_to_base`` is used.
+        """
+        base = self._settings.base_frame
+        if not base or base.lstrip('/') == cloud_frame.lstrip('/'):
+            return None
+        if self._extrinsic_frame == cloud_frame:
+            return self._extrinsic
+        fallback = parse_extrinsic(self._settings.values['frames.sensor_to_base'])
+        if self._tf_buffer is None:
+            self._extrinsic_frame, self._extrinsic = cloud_frame, fallback
+            return fallback
+        try:
+            from rclpy.time import Time
+
+            stamped = self._tf_buffer.lookup_transform(base, cloud_frame, Time())
+        except Exception as err:  # noqa: BLE001 (tf2's lookup errors have no common base here)
+            self.get_logger().warning(
+                f'no transform {base} <- {cloud_frame} from tf2 yet ({err}); using '
+                f'frames.sensor_to_base {self._settings.values["frames.sensor_to_base"]!r}',
+                throttle_duration_sec=THROTTLE_S,
+            )
+            return fallback
+        self._extrinsic_frame = cloud_frame
+        self._extrinsic = transform_to_matrix(stamped.transform)
+        self.get_logger().info(f'sensor extrinsic {base} <- {cloud_frame} from tf2')
+        return self._extrinsic
+
+    def _time_field_for(self, msg: Any) -> TimeField | None:
+        """The cloud's per-point time field, or None (no such field, or deskewing off); found
+        again, and logged once, whenever the message's fields or the parameters change."""
+        values = self._settings.values
+        if not values['deskew.enabled']:
+            return None
+        names = tuple(field_names(msg))
+        key = (
+            names,
+            values['deskew.time_field'],
+            values['deskew.time_unit'],
+            values['deskew.time_base'],
+        )
+        if key == self._time_field_key:
+            return self._time_field
+        self._time_field_key = key
+        self._time_field = guess_time_field(names, *key[1:])
+        if self._time_field is None:
+            wanted = values['deskew.time_field'] or 't, time, timestamp or offset_time'
+            self.get_logger().info(
+                f'deskewing is off: the clouds have no per-point time field ({wanted}); '
+                f'fields: {list(names)}'
+            )
+        else:
+            field = self._time_field
+            self.get_logger().info(
+                f'deskewing with the per-point field {field.name!r} '
+                f'({field.unit}, {field.base} to the stamp)'
+            )
+        return self._time_field
 
     # Input --------------------------------------------------------------------------------------
 
@@ -362,8 +514,20 @@ class RegisterNode(Node):
         with self._process_lock:
             start = time.monotonic()
             try:
-                cloud = cloud_to_xyz(msg, normals=True, dtype=np.float32)
+                time_field = self._time_field_for(msg)
+                cloud = cloud_to_xyz(
+                    msg,
+                    normals=True,
+                    dtype=np.float32,
+                    extra=(time_field.name,) if time_field is not None else (),
+                    remove_zeros=True,
+                )
                 stamp_ns = stamp_to_ns(msg.header.stamp)
+                times_s = (
+                    point_times_s(cloud.extra[time_field.name], time_field, stamp_ns)
+                    if time_field is not None
+                    else None
+                )
             # ValueError / OverflowError: a stamp that is no integer (NaN, inf, text).
             except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
                 with self._state_lock:
@@ -383,7 +547,7 @@ class RegisterNode(Node):
                 else np.concatenate([cloud.points, cloud.normals], axis=1)
             )
             try:
-                result = self.tracker.process(points, stamp_ns)
+                result = self.tracker.process(points, stamp_ns, times_s)
             except (InputError, RegistrationError) as err:
                 with self._state_lock:
                     self.stats.rejected += 1
@@ -404,20 +568,33 @@ class RegisterNode(Node):
 
     def _publish(self, msg: Any, points: np.ndarray, result: TrackResult) -> None:
         # Which messages go out is build_frame_outputs' policy, shared with bag replay.
+        cloud_frame = str(msg.header.frame_id)
         outputs = build_frame_outputs(
             result,
-            points,
+            result.points[:, :3] if result.points is not None else points,
             msg.header.stamp,
-            str(msg.header.frame_id),
+            cloud_frame,
             self._previous_frame_id,
             self._settings,
             self.types,
+            T_base_sensor=self.sensor_to_base(cloud_frame),
         )
         self._previous_frame_id = outputs.reference_frame
         if outputs.relative is not None:
             self.relative_pub.publish(outputs.relative)
         if outputs.odometry is not None:
             self.odometry_pub.publish(outputs.odometry)
+        if outputs.pose is not None and self._settings.values['path.max_length'] > 0:
+            with self._state_lock:
+                self._path_poses.append(outputs.pose)
+                poses = list(self._path_poses)
+            self.path_pub.publish(
+                make_path(
+                    poses,
+                    make_header(self.types, msg.header.stamp, self._settings.odom_frame),
+                    self.types,
+                )
+            )
         if outputs.tf is not None and self._tf_broadcaster is not None:
             self._tf_broadcaster.sendTransform(outputs.tf)
         if outputs.overlap is not None:
@@ -444,6 +621,7 @@ class RegisterNode(Node):
             stats.latency_s = end - received_at
             stats.last_status = result.status.value
             stats.last_reason = result.reason
+            stats.deskewed = self.tracker.num_deskewed
             if result.registration is not None:
                 stats.fitness = float(result.registration.fitness)
                 stats.inlier_rmse = float(result.registration.inlier_rmse)
@@ -457,6 +635,10 @@ class RegisterNode(Node):
             )
         elif result.status is TrackStatus.RESET:
             self.get_logger().info(f'tracker reset: {result.reason}')
+        if result.deskew_error:
+            self.get_logger().warning(
+                f'frame not deskewed: {result.deskew_error}', throttle_duration_sec=THROTTLE_S
+            )
 
     # Diagnostics --------------------------------------------------------------------------------
 
@@ -491,6 +673,7 @@ class RegisterNode(Node):
             'resets': str(stats.resets),
             're-initialisations': str(stats.reinitialisations),
             'refined from motion prior': str(stats.prior_starts),
+            'frames deskewed': str(stats.deskewed),
             'last status': stats.last_status,
         }
         if stats.processed == 0:
@@ -534,7 +717,7 @@ def _parser() -> argparse.ArgumentParser:
         prog=NODE_NAME,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description='Frame-to-frame ROPNet registration of a sensor_msgs/PointCloud2 stream: '
-        'subscribes to points, publishes ~/relative_transform, ~/odometry, '
+        'subscribes to points, publishes ~/relative_transform, ~/odometry, ~/path, '
         '~/overlap_cloud, /diagnostics and TF; service ~/reset.',
         epilog='ROS arguments follow --ros-args, e.g.\n'
         '  ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points '

@@ -1,15 +1,18 @@
 """``ropnet-replay`` (also ``bag_replay``): run ``register_node``'s tracking offline on a bag.
 
-Reads a rosbag2 (a folder, or a ``.db3``/``.mcap`` file; no ROS needed) with ``rosbags``, feeds
+Reads a rosbag2 (a folder, or a ``.db3``/``.mcap`` file) or a ROS 1 ``.bag`` with ``rosbags``
+(no ROS needed), feeds
 every ``sensor_msgs/PointCloud2`` frame of one topic through the node's
 :class:`ropnet_ros.odometry.FrameTracker` with the node's parameters (offline, no frame is ever
 dropped) and writes under ``--output DIR``::
 
-    bag/              rosbag2 (the input's storage unless --storage) with the node's outputs,
+    bag/              rosbag2 (the input's storage unless --storage; sqlite3 for a ROS 1
+                      input) with the node's outputs,
                       stamped like the input: /register_node/relative_transform,
                       /register_node/odometry, /tf (tf2_msgs/TFMessage) and
                       /register_node/overlap_cloud
-    trajectory.tum    the odometry pose of every frame, ``timestamp tx ty tz qx qy qz qw``
+    trajectory.tum    the odometry pose of every frame (of ``base_frame``, or of the cloud's
+                      frame without one), ``timestamp tx ty tz qx qy qz qw``
     summary.json      frames, invalid, resets, latency (median, p95), accuracy
     parameters.yaml   the parameters used, in the node's format
     trajectory.png    estimated (aligned) vs true trajectory
@@ -18,7 +21,13 @@ dropped) and writes under ``--output DIR``::
 Ground truth comes from ``--ground-truth FILE.tum`` or from the input bag: a
 ``nav_msgs/Odometry`` topic (picked automatically when it is named like ``ground_truth`` or is the
 only one) or, with ``--ground-truth-topic``, a ``tf2_msgs/TFMessage`` topic. The metrics are
-:mod:`ropnet_ros.trajectory`'s ATE (SE(3)-aligned) and RPE (consecutive frames).
+:mod:`ropnet_ros.trajectory`'s ATE (SE(3)-aligned) and RPE (consecutive frames). The ground
+truth is of the sensor (the cloud's frame); with a ``base_frame`` and ``frames.sensor_to_base``
+(or ``--sensor-to-base``) both trajectories are the base's: ``T_world_base = T_world_sensor @
+X^-1``.
+
+Deskewing (``deskew.*``) works as in the node: clouds with a per-point time field are corrected
+to their stamp with the last motion; ``--no-deskew`` turns it off.
 
 Errors (missing input, no or ambiguous PointCloud2 topic, existing output, bad parameters) give a
 clear message and exit code 1 before anything is written; a bag that turns out to be corrupt
@@ -43,6 +52,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ropnet_core.deskew import TimeField, guess_time_field, point_times_s
 from ropnet_core.errors import DatasetError, InputError, RegistrationError, RopnetError
 from ropnet_ros.errors import PointCloud2Error
 from ropnet_ros.messages import (
@@ -57,10 +67,12 @@ from ropnet_ros.odometry import (
     RegistrarLike,
     TrackResult,
     TrackStatus,
+    base_pose,
+    parse_extrinsic,
 )
 from ropnet_ros.params import NodeSettings, nested_defaults, tracker_config
 from ropnet_ros.params import build_registrar as default_registrar
-from ropnet_ros.pointcloud2 import cloud_to_xyz
+from ropnet_ros.pointcloud2 import cloud_to_xyz, field_names
 from ropnet_ros.simulate import prepare_output_dir, storage_plugin
 from ropnet_ros.trajectory import (
     Trajectory,
@@ -81,6 +93,7 @@ __all__ = [
     'load_parameters',
     'main',
     'replay',
+    'time_field_of',
 ]
 
 NODE_NAME = 'register_node'
@@ -109,6 +122,9 @@ OUTPUT_NAMES = (
 )
 """Everything :func:`replay` may create inside the output folder."""
 STORAGES = ('sqlite3', 'mcap')
+ROS1_SUFFIX = '.bag'
+DEFAULT_BASE_FRAME = 'base_link'
+"""``base_frame`` of a replay given ``--sensor-to-base`` without one."""
 _READ_ERRORS = (sqlite3.Error, struct.error, OSError, EOFError, ValueError, KeyError)
 """Low-level failures of a damaged bag while its messages are read (wrapped in DatasetError)."""
 
@@ -195,20 +211,43 @@ def _parameters_yaml(settings: NodeSettings) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def _open_reader(path: Path) -> Any:
-    from rosbags.rosbag2 import Reader, ReaderError
+def _reader_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError
+
+    return (ReaderError, Reader1Error, AnyReaderError)
+
+
+def _open_reader(path: Path, typestore: Any) -> tuple[Any, Callable[[bytes, str], Any]]:
+    """The open reader and its message decoder ``(data, msgtype) -> message``.
+
+    A rosbag2 is read with ``rosbags.rosbag2.Reader`` and decoded with the ROS 2 typestore; a
+    ROS 1 ``.bag`` with ``rosbags.highlevel.AnyReader``, which decodes with the message
+    definitions stored in the bag (ROS 1 headers carry a ``seq`` the ROS 2 types lack).
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
 
     if not path.exists():
         raise DatasetError(f'input bag {path} does not exist')
     try:
+        if path.suffix == ROS1_SUFFIX and path.is_file():
+            reader = AnyReader([path], default_typestore=typestore)
+            reader.open()
+            # AnyReader has no single path; the error messages name the file.
+            reader.path = path
+            return reader, reader.deserialize
         reader = Reader(path)
         reader.open()
-    except (ReaderError, FileNotFoundError, *_READ_ERRORS) as err:
+    except (*_reader_errors(), FileNotFoundError, *_READ_ERRORS) as err:
         raise DatasetError(f'cannot open the bag {path}: {err}') from err
-    return reader
+    return reader, typestore.deserialize_cdr
 
 
 def _input_storage(path: Path) -> str:
+    if path.is_file() and path.suffix == ROS1_SUFFIX:
+        return 'sqlite3'
     if path.is_file():
         return 'mcap' if path.suffix == '.mcap' else 'sqlite3'
     try:
@@ -241,15 +280,14 @@ def _choose_topic(reader: Any, topic: str | None) -> str:
 
 def _messages(reader: Any, connections: list[Any]) -> Iterator[tuple[Any, int, bytes]]:
     """The reader's messages; a damaged bag raises DatasetError instead of a low-level error."""
-    from rosbags.rosbag2 import ReaderError
-
+    errors = _reader_errors()
     iterator = reader.messages(connections=connections)
     while True:
         try:
             item = next(iterator)
         except StopIteration:
             return
-        except (ReaderError, *_READ_ERRORS) as err:
+        except (*errors, *_READ_ERRORS) as err:
             raise DatasetError(f'the bag {reader.path} is damaged: {err!r}') from err
         yield item
 
@@ -260,7 +298,7 @@ def _is_ground_truth_name(topic: str) -> bool:
 
 
 def _ground_truth_from_bag(
-    reader: Any, typestore: Any, topic: str | None, child_frame: str
+    reader: Any, decode: Callable[[bytes, str], Any], topic: str | None, child_frame: str
 ) -> tuple[Trajectory | None, str]:
     """Ground truth held in the input bag, and where it came from ('' when there is none)."""
     from rosbags.serde import SerdeError
@@ -283,8 +321,8 @@ def _ground_truth_from_bag(
     poses: dict[int, np.ndarray] = {}
     for connection, _, data in _messages(reader, connections):
         try:
-            msg = typestore.deserialize_cdr(data, connection.msgtype)
-        except SerdeError:
+            msg = decode(data, connection.msgtype)
+        except (SerdeError, *_READ_ERRORS):
             continue
         if msgtype == ODOMETRY:
             pose = msg.pose.pose
@@ -339,6 +377,10 @@ class ReplaySummary:
         reinitialisations: reference changes after too many invalid registrations.
         malformed: messages that are not a readable PointCloud2 (skipped).
         refused: clouds the registrar refused (e.g. too few points; skipped).
+        deskewed: frames corrected to their stamp with per-point times.
+        time_field: the per-point time field used for deskewing ('' for none).
+        base_frame: the frame of the trajectory ('' : the cloud's).
+        sensor_to_base: (4, 4) ``T_base_sensor`` as nested lists, None without a base frame.
         latency_s: per-frame processing time (s): ``median``, ``p95``, ``mean``, ``max``.
         frames_per_s: frames processed per second of wall time.
         wall_time_s: duration of the replay (s).
@@ -361,6 +403,10 @@ class ReplaySummary:
     reinitialisations: int = 0
     malformed: int = 0
     refused: int = 0
+    deskewed: int = 0
+    time_field: str = ''
+    base_frame: str = ''
+    sensor_to_base: list[list[float]] | None = None
     latency_s: dict[str, float | None] = field(default_factory=dict)
     frames_per_s: float | None = None
     wall_time_s: float = 0.0
@@ -472,6 +518,9 @@ class _FrameLoop:
         types: message classes of ``typestore``.
         summary: counters updated per message.
         on_frame: called with every message's :class:`ReplayedFrame`, or None.
+        decode: ``(data, msgtype) -> message`` of the input bag; None: ``typestore``'s CDR.
+        T_base_sensor: (4, 4) mounting of the cloud's frame on ``base_frame``; None: the
+            trajectory is the cloud frame's.
     """
 
     def __init__(
@@ -482,8 +531,13 @@ class _FrameLoop:
         types: MessageTypes,
         summary: ReplaySummary,
         on_frame: Callable[[ReplayedFrame], None] | None = None,
+        decode: Callable[[bytes, str], Any] | None = None,
+        T_base_sensor: np.ndarray | None = None,
     ) -> None:
         self.tracker = tracker
+        self.decode = decode or typestore.deserialize_cdr
+        self.T_base_sensor = T_base_sensor
+        self._time_fields: dict[tuple[str, ...], TimeField | None] = {}
         self.settings = settings
         self.typestore = typestore
         self.types = types
@@ -519,14 +573,25 @@ class _FrameLoop:
         self.summary.messages += 1
         start = time.perf_counter()
         try:
-            msg = self.typestore.deserialize_cdr(data, msgtype)
-            cloud = cloud_to_xyz(msg, dtype=np.float32)
+            msg = self.decode(data, msgtype)
+            time_field = self._time_field(msg)
+            cloud = cloud_to_xyz(
+                msg,
+                dtype=np.float32,
+                extra=(time_field.name,) if time_field is not None else (),
+                remove_zeros=True,
+            )
             stamp_ns = stamp_to_ns(msg.header.stamp)
-        except (SerdeError, PointCloud2Error, AttributeError, TypeError):
+        except (SerdeError, PointCloud2Error, AttributeError, TypeError, *_READ_ERRORS):
             self.summary.malformed += 1
             return self._report(timestamp_ns, 'malformed', None, time.perf_counter() - start)
+        times_s = (
+            point_times_s(cloud.extra[time_field.name], time_field, stamp_ns)
+            if time_field is not None
+            else None
+        )
         try:
-            result = self.tracker.process(cloud.points, stamp_ns)
+            result = self.tracker.process(cloud.points, stamp_ns, times_s)
         except (InputError, RegistrationError):
             self.summary.refused += 1
             return self._report(stamp_ns, 'refused', None, time.perf_counter() - start)
@@ -534,12 +599,13 @@ class _FrameLoop:
         # The node's policy: a frame whose overlap cloud cannot be built still gets its pose out.
         outputs = build_frame_outputs(
             result,
-            cloud.points,
+            result.points[:, :3] if result.points is not None else cloud.points,
             msg.header.stamp,
             str(msg.header.frame_id),
             self._previous_frame,
             self.settings,
             self.types,
+            T_base_sensor=self.T_base_sensor,
         )
         self._previous_frame = outputs.reference_frame
         self._write(outputs, timestamp_ns)
@@ -548,10 +614,24 @@ class _FrameLoop:
 
         if not self.stamps_ns or stamp_ns > self.stamps_ns[-1]:
             self.stamps_ns.append(stamp_ns)
-            self.poses.append(result.T_odom_current)
+            self.poses.append(base_pose(result.T_odom_current, self.T_base_sensor))
         self.summary.frames += 1
+        self.summary.deskewed += result.deskewed
         self.summary.registered += result.status is TrackStatus.OK
         return self._report(stamp_ns, result.status.value, result, latency_s)
+
+    def _time_field(self, msg: Any) -> TimeField | None:
+        """The per-point time field of the message's layout (found once per layout), or None."""
+        values = self.settings.values
+        if not values['deskew.enabled']:
+            return None
+        names = tuple(field_names(msg))
+        if names not in self._time_fields:
+            field_ = time_field_of(names, values)
+            self._time_fields[names] = field_
+            if field_ is not None and not self.summary.time_field:
+                self.summary.time_field = f'{field_.name} ({field_.unit}, {field_.base})'
+        return self._time_fields[names]
 
     def _report(
         self, stamp_ns: int, status: str, result: TrackResult | None, latency_s: float
@@ -578,6 +658,31 @@ class _FrameLoop:
             )
 
 
+def time_field_of(names: Sequence[str], values: Mapping[str, Any]) -> TimeField | None:
+    """The per-point time field a cloud with field ``names`` is deskewed with under the node's
+    ``deskew.*`` parameters (dotted ``values``), or None."""
+    return guess_time_field(
+        names, values['deskew.time_field'], values['deskew.time_unit'], values['deskew.time_base']
+    )
+
+
+def _with_extrinsic(settings: NodeSettings, sensor_to_base: str | None) -> NodeSettings:
+    """``settings`` with ``--sensor-to-base`` in ``frames.sensor_to_base`` (and a base frame)."""
+    if sensor_to_base is None:
+        return settings
+    values = dict(settings.values)
+    values['frames.sensor_to_base'] = sensor_to_base
+    values['base_frame'] = values['base_frame'] or DEFAULT_BASE_FRAME
+    return NodeSettings.from_values(values)
+
+
+def _to_base(truth: Trajectory, T_base_sensor: np.ndarray | None) -> Trajectory:
+    """Sensor poses ``T_world_sensor`` as base poses ``T_world_sensor @ X^-1``."""
+    if T_base_sensor is None:
+        return truth
+    return Trajectory(truth.stamps_ns, truth.poses @ np.linalg.inv(T_base_sensor))
+
+
 def replay(
     input_path: str | Path,
     output_dir: str | Path,
@@ -592,11 +697,13 @@ def replay(
     overwrite: bool = False,
     progress: bool = False,
     on_frame: Callable[[ReplayedFrame], None] | None = None,
+    sensor_to_base: str | None = None,
+    deskew: bool | None = None,
 ) -> ReplaySummary:
     """Replay a bag through the node's tracker and write its outputs (see the module docstring).
 
     Args:
-        input_path: rosbag2 folder, or a ``.db3`` / ``.mcap`` file.
+        input_path: rosbag2 folder, a ``.db3`` / ``.mcap`` file or a ROS 1 ``.bag``.
         output_dir: folder for the outputs; refused if it exists unless ``overwrite``.
         registrar: registrar to use; None builds the node's ROPNet ``Registrar`` from the
             parameters.
@@ -608,9 +715,13 @@ def replay(
             None looks for an Odometry topic named like ``ground_truth`` (or the only one).
         ground_truth_frame: child frame of the TF ground truth; None: the cloud's frame.
         overwrite: replace the outputs of an earlier replay in ``output_dir``.
-        progress: show a progress bar (frames/s, ETA) on stderr.
+        progress: show a progress bar (frames/s, ETA) on stderr when it is a terminal.
         on_frame: called after each PointCloud2 message with its :class:`ReplayedFrame` (e.g.
             to print a per-frame table).
+        sensor_to_base: ``T_base_sensor`` as ``'x y z roll pitch yaw'`` or
+            ``'x y z qx qy qz qw'`` (replaces ``frames.sensor_to_base``; ``base_frame``
+            defaults to ``base_link``); None: the parameters'.
+        deskew: replaces ``deskew.enabled``; None: the parameters'.
 
     Returns:
         :class:`ReplaySummary`; ``interrupted`` is set when Ctrl-C stopped it early.
@@ -625,7 +736,9 @@ def replay(
     from tqdm import tqdm
 
     input_path, output = Path(input_path), Path(output_dir)
-    settings = load_parameters(parameters)
+    settings = _with_extrinsic(load_parameters(parameters), sensor_to_base)
+    if deskew is not None:
+        settings = NodeSettings.from_values({**settings.values, 'deskew.enabled': bool(deskew)})
     if storage is not None:
         storage_plugin(storage)
     typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -635,16 +748,22 @@ def replay(
     truth = read_tum(ground_truth) if ground_truth is not None else None
     truth_source = f'file {ground_truth}' if ground_truth is not None else ''
 
-    reader = _open_reader(input_path)
+    reader, decode = _open_reader(input_path, typestore)
     try:
         cloud_topic = _choose_topic(reader, topic)
         cloud_connections = [c for c in reader.connections if c.topic == cloud_topic]
         num_messages = sum(c.msgcount for c in cloud_connections)
+        cloud_frame = _first_frame_id(reader, cloud_connections, decode)
         if truth is None:
-            child = ground_truth_frame or _first_frame_id(reader, cloud_connections, typestore)
             truth, truth_source = _ground_truth_from_bag(
-                reader, typestore, ground_truth_topic, child
+                reader, decode, ground_truth_topic, ground_truth_frame or cloud_frame
             )
+        base = settings.base_frame
+        T_base_sensor = (
+            parse_extrinsic(settings.values['frames.sensor_to_base'])
+            if base and base.lstrip('/') != cloud_frame.lstrip('/')
+            else None
+        )
         storage = storage or _input_storage(input_path)
         if (
             output.resolve() == input_path.resolve()
@@ -660,6 +779,8 @@ def replay(
             output=str(output),
             topic=cloud_topic,
             storage=storage,
+            base_frame=base,
+            sensor_to_base=T_base_sensor.tolist() if T_base_sensor is not None else None,
             parameters=dict(settings.values),
         )
         frames = _FrameLoop(
@@ -669,6 +790,8 @@ def replay(
             types,
             summary,
             on_frame,
+            decode=decode,
+            T_base_sensor=T_base_sensor,
         )
         failure: DatasetError | None = None
         start = time.perf_counter()
@@ -680,7 +803,8 @@ def replay(
                     total=num_messages,
                     unit='frame',
                     desc='replay',
-                    disable=not progress,
+                    # A bar only on a terminal: piped or logged output gets no control codes.
+                    disable=not (progress and sys.stderr.isatty()),
                     dynamic_ncols=True,
                 )
                 try:
@@ -726,7 +850,9 @@ def replay(
             'parameters': str(output / PARAMETERS_NAME),
         }
         if truth is not None:
-            summary.ground_truth = _evaluate(estimate, truth, truth_source, output, summary.files)
+            summary.ground_truth = _evaluate(
+                estimate, _to_base(truth, T_base_sensor), truth_source, output, summary.files
+            )
         elif len(estimate):
             plot_trajectories(output / TRAJECTORY_PLOT_NAME, estimate, None, 'estimate')
             summary.files['trajectory_plot'] = str(output / TRAJECTORY_PLOT_NAME)
@@ -767,14 +893,16 @@ def _incomplete_read(
     return None
 
 
-def _first_frame_id(reader: Any, connections: list[Any], typestore: Any) -> str:
+def _first_frame_id(
+    reader: Any, connections: list[Any], decode: Callable[[bytes, str], Any]
+) -> str:
     """``header.frame_id`` of the first readable cloud ('' when none is)."""
     from rosbags.serde import SerdeError
 
     for connection, _, data in _messages(reader, connections):
         try:
-            return str(typestore.deserialize_cdr(data, connection.msgtype).header.frame_id)
-        except SerdeError:
+            return str(decode(data, connection.msgtype).header.frame_id)
+        except (SerdeError, *_READ_ERRORS):
             continue
     return ''
 
@@ -787,12 +915,14 @@ def _first_frame_id(reader: Any, connections: list[Any], typestore: Any) -> str:
 def _parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=prog,
-        description="Replay a rosbag2 (sqlite3 or mcap) through register_node's frame-to-frame "
-        'tracking offline, without ROS: every PointCloud2 frame is registered and '
+        description="Replay a rosbag2 (sqlite3 or mcap) or a ROS 1 bag through register_node's "
+        'frame-to-frame tracking offline, without ROS: every PointCloud2 frame is registered and '
         "the node's outputs, a TUM trajectory, a JSON summary and (with ground "
         'truth) ATE/RPE and plots are written under --output.',
     )
-    parser.add_argument('input', type=Path, help='rosbag2 folder, or a .db3 / .mcap file')
+    parser.add_argument(
+        'input', type=Path, help='rosbag2 folder, a .db3 / .mcap file or a ROS 1 .bag'
+    )
     parser.add_argument('--output', type=Path, required=True, help='output folder')
     parser.add_argument('--topic', help='PointCloud2 topic (default: the only one)')
     parser.add_argument(
@@ -815,7 +945,22 @@ def _parser(prog: str) -> argparse.ArgumentParser:
         action='store_true',
         help='replace the outputs of an earlier replay in --output',
     )
-    parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
+    parser.add_argument(
+        '--sensor-to-base',
+        metavar='"X Y Z ROLL PITCH YAW"',
+        help='T_base_sensor of the cloud frame (m, rad; or "x y z qx qy qz qw"): the trajectory '
+        "is the base's (base_frame, default base_link); replaces frames.sensor_to_base",
+    )
+    parser.add_argument(
+        '--no-deskew',
+        action='store_true',
+        help='register clouds as measured even when they have per-point times',
+    )
+    parser.add_argument(
+        '--no-progress',
+        action='store_true',
+        help='hide the progress bar (it is shown only on a terminal anyway)',
+    )
     return parser
 
 
@@ -839,6 +984,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ground_truth_frame=args.ground_truth_frame,
             overwrite=args.overwrite,
             progress=not args.no_progress,
+            sensor_to_base=args.sensor_to_base,
+            deskew=False if args.no_deskew else None,
         )
     except RopnetError as err:
         print(f'{prog}: error: {err}', file=sys.stderr)

@@ -167,3 +167,74 @@ def test_overlap_cloud(types: MessageTypes, typestore: object) -> None:
         make_overlap_cloud(points, score[:10], np.array([0]), header(types), types)
     with pytest.raises(RopnetRosError, match=r'representative_idx out of range \[0, 40\)'):
         make_overlap_cloud(points, score, np.array([40]), header(types), types)
+
+
+def _pose_matrix(pose: object) -> np.ndarray:
+    q = pose.orientation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
+    return T
+
+
+def _transform_matrix(transform: object) -> np.ndarray:
+    q, p = transform.rotation, transform.translation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = (p.x, p.y, p.z)
+    return T
+
+
+@pytest.mark.parametrize('invert_tf', [False, True])
+def test_frame_outputs_are_the_base_pose(
+    types: MessageTypes, typestore: object, invert_tf: bool
+) -> None:
+    from ropnet_ros.messages import build_frame_outputs, make_path
+    from ropnet_ros.odometry import TrackResult, TrackStatus, parse_extrinsic
+    from ropnet_ros.params import NodeSettings
+
+    X = parse_extrinsic('0.5 0.0 1.0 0.0 0.2 0.3')  # T_base_sensor
+    T_prev_current = make_transform((0.0, 0.0, 5.0), (0.3, 0.0, 0.0))
+    T_odom_sensor = make_transform((0.0, 2.0, 10.0), (1.0, 0.2, 0.0)) @ T_prev_current
+    result = TrackResult(
+        T_odom_current=T_odom_sensor,
+        T_prev_current=T_prev_current,
+        registration=None,
+        stamp_ns=3_000_000_250,
+        status=TrackStatus.OK,
+        dt_s=0.1,
+    )
+    settings = NodeSettings.from_values(
+        {'base_frame': 'base_link', 'frames.invert_tf': invert_tf, 'publish_overlap_cloud': False}
+    )
+    stamp = types.Time(sec=3, nanosec=250)
+    outputs = build_frame_outputs(
+        result, np.zeros((4, 3)), stamp, 'lidar', 'lidar', settings, types, T_base_sensor=X
+    )
+    expected = X @ T_odom_sensor @ np.linalg.inv(X)
+    odometry = roundtrip(outputs.odometry, types, typestore)
+    assert odometry.header.frame_id == 'odom' and odometry.child_frame_id == 'base_link'
+    np.testing.assert_allclose(_pose_matrix(odometry.pose.pose), expected, atol=1e-9)
+    base_twist = se3_log(X @ T_prev_current @ np.linalg.inv(X)) / 0.1
+    linear = odometry.twist.twist.linear
+    np.testing.assert_allclose([linear.x, linear.y, linear.z], base_twist[:3], atol=1e-9)
+    # The relative transform stays between the sensor frames.
+    assert (
+        outputs.relative.header.frame_id == 'lidar' and outputs.relative.child_frame_id == 'lidar'
+    )
+    np.testing.assert_allclose(
+        _transform_matrix(outputs.relative.transform), T_prev_current, atol=1e-9
+    )
+    tf = outputs.tf
+    if invert_tf:
+        assert tf.header.frame_id == 'base_link' and tf.child_frame_id == 'odom'
+        np.testing.assert_allclose(
+            _transform_matrix(tf.transform), np.linalg.inv(expected), atol=1e-9
+        )
+    else:
+        assert tf.header.frame_id == 'odom' and tf.child_frame_id == 'base_link'
+        np.testing.assert_allclose(_transform_matrix(tf.transform), expected, atol=1e-9)
+    np.testing.assert_allclose(_pose_matrix(outputs.pose.pose), expected, atol=1e-9)
+    path = roundtrip(make_path([outputs.pose] * 2, header(types, 'odom'), types), types, typestore)
+    assert path.header.frame_id == 'odom' and len(path.poses) == 2
+    np.testing.assert_allclose(_pose_matrix(path.poses[1].pose), expected, atol=1e-9)

@@ -304,3 +304,129 @@ def test_scale_motion_is_the_constant_twist_extrapolation() -> None:
     np.testing.assert_allclose(half @ half, T, atol=1e-9)
     tiny = make_transform((1e-8, 0.0, 0.0), (0.5, 0.0, 0.0))
     np.testing.assert_allclose(scale_motion(tiny, 2.0), tiny @ tiny, atol=1e-12)
+
+
+# Frames (REP-105) ------------------------------------------------------------------------------
+
+
+def test_parse_extrinsic_rpy_and_quaternion_agree() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from ropnet_ros.odometry import parse_extrinsic
+
+    np.testing.assert_array_equal(parse_extrinsic(''), np.eye(4))
+    rpy = parse_extrinsic('0.2 -0.1 1.5 0.1 -0.2 1.2')
+    expected = Rotation.from_euler('xyz', [0.1, -0.2, 1.2]).as_matrix()  # Rz @ Ry @ Rx
+    np.testing.assert_allclose(rpy[:3, :3], expected, atol=1e-12)
+    np.testing.assert_allclose(rpy[:3, 3], [0.2, -0.1, 1.5])
+    q = Rotation.from_matrix(expected).as_quat()
+    quaternion = parse_extrinsic('0.2, -0.1, 1.5, ' + ', '.join(f'{v:.15f}' for v in q))
+    np.testing.assert_allclose(quaternion, rpy, atol=1e-12)
+    for text in ('1 2 3', 'a b c d e f', '0 0 0 0 0 0 0', '0 0 0 0 0 nan'):
+        with pytest.raises(InputError, match='sensor_to_base'):
+            parse_extrinsic(text)
+
+
+def test_tracker_with_extrinsic_recovers_the_base_trajectory() -> None:
+    from ropnet_ros.odometry import base_pose, parse_extrinsic
+
+    scene = synthetic_scene()
+    X = parse_extrinsic('0.6 0.1 1.2 0.05 0.3 -0.4')  # T_base_sensor: tilted, offset
+    base_poses = [make_transform((0, 0, 0), (0.0, 0.0, 0.0))]
+    for step in [
+        make_transform((0.0, 0.0, 4.0), (0.25, 0.02, 0.0)),
+        make_transform((0.0, 1.0, -3.0), (0.20, -0.05, 0.01)),
+        make_transform((0.5, 0.0, 5.0), (0.30, 0.04, -0.02)),
+    ]:
+        base_poses.append(base_poses[-1] @ step)
+    tracker = FrameTracker(IcpRegistrar(max_distance_m=1.0, iterations=60))
+    for k, T_world_base in enumerate(base_poses):
+        T_world_sensor = T_world_base @ X
+        result = tracker.process(scene_in_sensor(scene, T_world_sensor), k * SECOND_NS // 10)
+        T_odom_base = base_pose(result.T_odom_current, X)
+        expected = np.linalg.inv(base_poses[0]) @ T_world_base
+        np.testing.assert_allclose(T_odom_base[:3, 3], expected[:3, 3], atol=2e-3)
+        assert rotation_error_deg(T_odom_base, expected) < 0.05
+    # The sensor's own pose is not the base's (the lever arm of a turning base).
+    assert np.linalg.norm(result.T_odom_current[:3, 3] - expected[:3, 3]) > 0.05
+    np.testing.assert_array_equal(base_pose(result.T_odom_current, None), result.T_odom_current)
+
+
+# Deskewing -------------------------------------------------------------------------------------
+
+
+def _se3_exp(twist: np.ndarray) -> np.ndarray:
+    """(4, 4) ``exp`` of a (6,) twist ``[v, w]`` (the inverse of ``se3_log``)."""
+    from scipy.spatial.transform import Rotation
+
+    from ropnet_core.deskew import _left_jacobians
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(twist[3:]).as_matrix()
+    T[:3, 3] = _left_jacobians(twist[None, 3:])[0] @ twist[:3]
+    return T
+
+
+def _skewed_frames(twists: list[np.ndarray], dt_s: float, times: np.ndarray):
+    """Clouds of a sensor whose body twist (6,) ``[v, w]`` is constant over each sweep and
+    changes between sweeps; each point is seen from the pose of its own instant."""
+    from ropnet_core.deskew import interpolate_motion
+    from ropnet_ros.messages import se3_log
+
+    scene = synthetic_scene(3000)
+    scene = scene[np.random.default_rng(4).permutation(len(scene))]
+    poses, clouds = [], []
+    pose = np.eye(4)
+    for twist in twists:
+        motion = _se3_exp(twist * dt_s)
+        np.testing.assert_allclose(se3_log(motion), twist * dt_s, atol=1e-9)
+        poses.append(pose)
+        R, t = interpolate_motion(motion, times / dt_s)
+        cloud = np.empty_like(scene)
+        for rows in np.array_split(np.arange(len(scene)), 30):
+            during = np.eye(4)
+            during[:3, :3], during[:3, 3] = R[rows[0]], t[rows[0]]
+            cloud[rows] = scene_in_sensor(scene[rows], pose @ during)
+        clouds.append(cloud)
+        pose = pose @ motion
+    return poses, clouds
+
+
+def test_deskewing_tracker_beats_the_skewed_one() -> None:
+    dt_s = 0.1
+    # Accelerating from 4 to 9 m/s while the yaw rate grows: the skew differs frame to frame.
+    twists = [
+        np.array([4.0 + k, 0.3 * k, 0.0, 0.0, 0.02 * k, np.radians(20.0 + 12.0 * k)])
+        for k in range(6)
+    ]
+    times = np.repeat(np.linspace(0.0, dt_s, 30, endpoint=False), 100)
+    poses, clouds = _skewed_frames(twists, dt_s, times)
+    errors = {}
+    for deskew in (False, True):
+        tracker = FrameTracker(
+            IcpRegistrar(max_distance_m=1.5, iterations=80), TrackerConfig(deskew=deskew)
+        )
+        worst = 0.0
+        for k, cloud in enumerate(clouds):
+            result = tracker.process(cloud, k * SECOND_NS // 10, times)
+            assert result.status is (TrackStatus.OK if k else TrackStatus.FIRST)
+            assert result.deskewed == (deskew and k >= 2)
+            error = np.linalg.norm(result.T_odom_current[:3, 3] - poses[k][:3, 3])
+            worst = max(worst, float(error))
+        errors[deskew] = worst
+        print(f'deskew {deskew}: worst position error {worst:.4f} m')
+        assert tracker.num_deskewed == (len(clouds) - 2 if deskew else 0)
+    assert errors[True] < 0.5 * errors[False], errors
+
+
+def test_deskew_needs_times_a_motion_and_sane_times() -> None:
+    registrar = ScriptedRegistrar([good(make_transform((0, 0, 1), (0.1, 0, 0)))] * 3)
+    tracker = FrameTracker(registrar, TrackerConfig(deskew=True))
+    times = np.zeros(4)
+    assert not tracker.process(frame(0), 0, times).deskewed  # first frame: no motion yet
+    assert not tracker.process(frame(1), SECOND_NS // 10).deskewed  # no times
+    result = tracker.process(frame(2), 2 * SECOND_NS // 10, np.array([0.0, 0.01, 0.02, 50.0]))
+    assert not result.deskewed and 'wrong time unit' in result.deskew_error
+    result = tracker.process(frame(3), 3 * SECOND_NS // 10, np.array([0.0, 0.01, 0.02, 0.03]))
+    assert result.deskewed and result.points is not None
+    assert not np.allclose(result.points, frame(3))

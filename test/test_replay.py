@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -438,6 +439,11 @@ def test_cli_replays_with_progress_and_reports(simulated, tmp_path, monkeypatch,
     captured = capsys.readouterr()
     assert f'{NUM_FRAMES} frames ({NUM_FRAMES - 1} registered' in captured.out
     assert 'ATE rmse' in captured.out
+    # stderr is captured, not a terminal: no progress bar.
+    assert 'frame/s' not in captured.err
+    monkeypatch.setattr(sys.stderr, 'isatty', lambda: True)
+    assert main([str(run / 'bag'), '--output', str(out), '--overwrite']) == 0
+    captured = capsys.readouterr()
     assert 'frame/s' in captured.err and f'{NUM_FRAMES}/{NUM_FRAMES}' in captured.err
     assert main([str(run / 'bag'), '--output', str(out), '--no-progress']) == 1
     assert 'exists; pass --overwrite' in capsys.readouterr().err
