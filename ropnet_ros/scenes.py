@@ -4,7 +4,10 @@ A :class:`Scene` is a union of analytic primitives (oriented boxes, spheres, cap
 infinite planes). :func:`cast_rays` returns, per ray, the distance to the nearest surface, so
 occlusion follows from taking the nearest hit over all primitives. A sensor (:class:`DepthCamera`,
 :class:`SpinningLidar`) supplies unit ray directions in its own frame and a range noise model;
-:func:`scan` turns a sensor pose ``T_world_sensor`` into a noisy cloud in the sensor frame.
+:func:`scan` turns a sensor pose ``T_world_sensor`` into a noisy cloud in the sensor frame (a
+global shutter: every ray at one instant). :func:`scan_sweep` is a rolling shutter: a spinning
+LiDAR's columns are fired over the sweep, each from the pose of its own instant, and every point
+comes with its time after the sweep's start (the ``t`` field of an Ouster driver).
 
 Two scenarios are built here: ``turntable`` (objects of about a metre seen by a depth camera
 that orbits them, the paper's object scale) and ``street`` (buildings, poles, trees and parked
@@ -14,6 +17,8 @@ given the seed.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +41,7 @@ __all__ = [
     'look_at',
     'make_scenario',
     'scan',
+    'scan_sweep',
     'street_scenario',
     'turntable_scenario',
 ]
@@ -443,10 +449,21 @@ def scan(
     Returns:
         (N,3) float32 points in the sensor frame (m), N <= number of rays, all finite.
     """
+    return _scan_rays(scene, sensor, sensor.ray_directions(), T_world_sensor, rng, noise)
+
+
+def _scan_rays(
+    scene: Scene,
+    sensor: Sensor,
+    rays_sensor: np.ndarray,
+    T_world_sensor: np.ndarray,
+    rng: np.random.Generator,
+    noise: bool,
+) -> np.ndarray:
+    """:func:`scan` of the given (R, 3) unit rays in the sensor frame."""
     T_world_sensor = np.asarray(T_world_sensor, dtype=np.float64)
     if T_world_sensor.shape != (4, 4) or not np.all(np.isfinite(T_world_sensor)):
         raise InputError('scan: T_world_sensor must be a finite (4, 4) array')
-    rays_sensor = sensor.ray_directions()
     rotation, origin = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     ranges = cast_rays(scene, origin, rays_sensor @ rotation.T, sensor.max_range_m)
     valid = np.isfinite(ranges) & (ranges >= sensor.min_range_m) & (ranges <= sensor.max_range_m)
@@ -460,6 +477,53 @@ def scan(
         )
         rays_sensor, ranges = rays_sensor[kept], ranges[kept]
     return (rays_sensor * ranges[:, None]).astype(np.float32)
+
+
+def scan_sweep(
+    scene: Scene,
+    sensor: SpinningLidar,
+    pose_at: Callable[[float], np.ndarray],
+    start_s: float,
+    sweep_s: float,
+    rng: np.random.Generator,
+    noise: bool = True,
+    slices: int = 100,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate one rolling-shutter sweep of a spinning LiDAR.
+
+    The azimuth columns are fired in order over ``sweep_s``, in ``slices`` groups of
+    consecutive columns; a group is cast from the pose at its instant and its points are in the
+    sensor frame of that instant and carry that time, exactly.
+
+    Args:
+        scene: the world.
+        sensor: the LiDAR (beams x azimuths).
+        pose_at: time (s) -> (4, 4) ``T_world_sensor``.
+        start_s: time of the sweep's first column (s), the cloud's stamp.
+        sweep_s: duration of the sweep (s), >= 0 (0: a global shutter).
+        rng: source of the noise and dropout.
+        noise: add range noise and dropout.
+        slices: time steps of the sweep (1..num_azimuths).
+
+    Returns:
+        ``points`` (N, 3) float32 (m), each in the sensor frame of its own instant, and
+        ``times_s`` (N,) float64 seconds after ``start_s``, non-decreasing.
+    """
+    if not isinstance(sensor, SpinningLidar):
+        raise InputError('scan_sweep: a rolling shutter needs a SpinningLidar')
+    if not sweep_s >= 0.0 or not 1 <= slices:
+        raise InputError(f'scan_sweep: bad sweep {sweep_s} s or slices {slices}')
+    rays = sensor.ray_directions().reshape(sensor.num_beams, sensor.num_azimuths, 3)
+    bounds = np.linspace(0, sensor.num_azimuths, min(slices, sensor.num_azimuths) + 1)
+    bounds = np.unique(np.rint(bounds).astype(int))
+    points, times = [], []
+    for first, end in itertools.pairwise(bounds):
+        time_s = sweep_s * first / sensor.num_azimuths
+        group = rays[:, first:end].reshape(-1, 3)
+        cloud = _scan_rays(scene, sensor, group, pose_at(start_s + time_s), rng, noise)
+        points.append(cloud)
+        times.append(np.full(len(cloud), time_s))
+    return np.concatenate(points).astype(np.float32), np.concatenate(times)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -510,6 +574,8 @@ class Scenario:
         sensor: the range sensor.
         pose_at: time since the first frame (s) -> (4,4) ``T_world_sensor``.
         description: one line for logs and bag metadata.
+        rolling_shutter: a spinning LiDAR sweeps over the frame period (:func:`scan_sweep`)
+            instead of scanning at one instant.
     """
 
     name: str
@@ -517,6 +583,7 @@ class Scenario:
     sensor: Sensor
     pose_at: Callable[[float], np.ndarray] = field(repr=False)
     description: str = ''
+    rolling_shutter: bool = False
 
 
 def turntable_scenario(
@@ -591,6 +658,8 @@ def street_scenario(
     duration_s: float = 10.0,
     sensor: SpinningLidar | None = None,
     speed_m_s: float = 3.0,
+    sway_deg: float = 0.0,
+    sway_period_s: float = 4.0,
 ) -> Scenario:
     """A street swept by a LiDAR on a car that weaves along it.
 
@@ -598,14 +667,21 @@ def street_scenario(
     the centre line), poles and trees (cylinders, spheres) and parked cars (boxes) line it over
     the whole drive plus 45 m either side. The sensor rides 1.8 m high, forward at
     ``speed_m_s`` while weaving +-2.5 m with a 40 m period, facing along its path (yaw up to
-    about +-21 deg) with a slight pitch and roll from the suspension.
+    about +-21 deg) with a slight pitch and roll from the suspension. ``sway_deg`` adds a yaw
+    sway of the sensor, ``sway_deg * sin(2 pi t / sway_period_s)`` (a turning sensor head): an
+    angular velocity that changes from sweep to sweep, which a rolling shutter skews differently
+    in every frame.
 
     Args:
         seed: seeds the street layout.
         duration_s: length of the drive (s); the street is built long enough for it.
         sensor: LiDAR model (default :class:`SpinningLidar`, 16 x 900).
         speed_m_s: forward speed (m/s).
+        sway_deg: amplitude of the sensor's yaw sway (deg); 0: none.
+        sway_period_s: period of the sway (s), > 0.
     """
+    if not sway_period_s > 0:
+        raise InputError(f'sway_period_s must be > 0, got {sway_period_s}')
     rng = np.random.default_rng([seed, 2])
     x_start, x_end = -45.0, speed_m_s * max(duration_s, 0.0) + 45.0
     primitives: list[Primitive] = [Plane(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0))]
@@ -669,6 +745,7 @@ def street_scenario(
         x = speed_m_s * time_s
         y = amplitude * math.sin(wave * x + phase)
         yaw = math.atan(amplitude * wave * math.cos(wave * x + phase))
+        yaw += math.radians(sway_deg) * math.sin(2 * math.pi * time_s / sway_period_s)
         pitch = 0.01 * math.sin(2 * math.pi * time_s / 3.0)
         roll = 0.01 * math.sin(2 * math.pi * time_s / 2.3)
         cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
@@ -684,7 +761,8 @@ def street_scenario(
         scene=scene,
         sensor=sensor or SpinningLidar(),
         pose_at=pose_at,
-        description=f'street: {len(primitives)} primitives, {speed_m_s:g} m/s',
+        description=f'street: {len(primitives)} primitives, {speed_m_s:g} m/s'
+        + (f', yaw sway {sway_deg:g} deg / {sway_period_s:g} s' if sway_deg else ''),
     )
 
 
@@ -692,19 +770,41 @@ SCENARIOS: tuple[str, ...] = ('turntable', 'street')
 """Names accepted by :func:`make_scenario`."""
 
 
-def make_scenario(name: str, seed: int = 0, duration_s: float = 10.0) -> Scenario:
+def make_scenario(
+    name: str,
+    seed: int = 0,
+    duration_s: float = 10.0,
+    rolling_shutter: bool = False,
+    speed_m_s: float | None = None,
+    sway_deg: float = 0.0,
+) -> Scenario:
     """The named scenario with its default sensor.
 
     Args:
         name: one of :data:`SCENARIOS`.
         seed: layout seed.
         duration_s: length of the sequence (s); sizes the street.
+        rolling_shutter: the street's LiDAR sweeps over the frame period (street only).
+        speed_m_s: the street's forward speed (m/s); None: its default (street only).
+        sway_deg: the street's sensor yaw sway (deg, period 4 s; street only).
 
     Raises:
-        InputError: unknown name.
+        InputError: unknown name, or a street option for the turntable.
     """
     if name == 'turntable':
+        if rolling_shutter or speed_m_s is not None or sway_deg:
+            raise InputError(
+                'rolling_shutter, speed_m_s and sway_deg are options of the street scene'
+            )
         return turntable_scenario(seed)
     if name == 'street':
-        return street_scenario(seed, duration_s=duration_s)
+        speed = {} if speed_m_s is None else {'speed_m_s': float(speed_m_s)}
+        scenario = street_scenario(seed, duration_s=duration_s, sway_deg=sway_deg, **speed)
+        if rolling_shutter:
+            scenario = dataclasses.replace(
+                scenario,
+                rolling_shutter=True,
+                description=scenario.description + ', rolling shutter',
+            )
+        return scenario
     raise InputError(f'unknown scene {name!r}; choose one of {list(SCENARIOS)}')

@@ -3,7 +3,9 @@
 The output folder holds::
 
     bag/                   rosbag2 (sqlite3 or mcap): /points (sensor_msgs/PointCloud2, frame
-                           ``sensor``, x y z float32 in the sensor frame) and /ground_truth
+                           ``sensor``, x y z float32 in the sensor frame; with a rolling
+                           shutter also ``t`` uint32, ns after the stamp, as an Ouster
+                           driver writes it) and /ground_truth
                            (nav_msgs/Odometry: the sensor's pose in ``world``, body twist from
                            consecutive poses)
     ground_truth.tum       the same poses, ``timestamp tx ty tz qx qy qz qw``
@@ -14,6 +16,10 @@ with ``rosbags``, so no ROS installation is needed. Example::
 
     ropnet-simulate --scene street --frames 100 --output runs/street
     ropnet-replay runs/street/bag --output runs/street_replay
+
+With ``--rolling-shutter`` the street's LiDAR sweeps over the frame period (each point measured
+from the pose of its instant, :func:`ropnet_ros.scenes.scan_sweep`); the stamp and the ground
+truth are the sweep's start, the instant deskewing corrects to.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ropnet_core.errors import DatasetError, InputError, RopnetError
-from ropnet_ros.scenes import SCENARIOS, Scenario, make_scenario, scan
+from ropnet_ros.scenes import SCENARIOS, Scenario, make_scenario, scan, scan_sweep
 from ropnet_ros.trajectory import Trajectory, write_tum
 
 __all__ = [
@@ -72,14 +78,18 @@ class SimulatedFrame:
     Attributes:
         index: frame number from 0.
         stamp_ns: acquisition time (ns since the epoch).
-        points: (N,3) float32 points in the sensor frame (m).
-        T_world_sensor: (4,4) float64 ground-truth pose of the sensor.
+        points: (N,3) float32 points in the sensor frame (m) (of each point's instant with a
+            rolling shutter).
+        T_world_sensor: (4,4) float64 ground-truth pose of the sensor at the stamp.
+        times_s: (N,) float64 time of each point after the stamp (s); None for a global
+            shutter.
     """
 
     index: int
     stamp_ns: int
     points: np.ndarray
     T_world_sensor: np.ndarray
+    times_s: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -138,11 +148,28 @@ def simulate_frames(
         raise InputError(f'num_frames must be >= 1, got {num_frames}')
     stamps = frame_stamps_ns(num_frames, rate_hz, start_ns)
     for index, stamp_ns in enumerate(stamps):
-        pose = scenario.pose_at((int(stamp_ns) - start_ns) * 1e-9)
+        time_s = (int(stamp_ns) - start_ns) * 1e-9
+        pose = scenario.pose_at(time_s)
         rng = np.random.default_rng([seed, 3, index])
-        points = scan(scenario.scene, scenario.sensor, pose, rng, noise=noise)
+        times_s = None
+        if scenario.rolling_shutter:
+            points, times_s = scan_sweep(
+                scenario.scene,
+                scenario.sensor,
+                scenario.pose_at,
+                time_s,
+                1.0 / rate_hz,
+                rng,
+                noise=noise,
+            )
+        else:
+            points = scan(scenario.scene, scenario.sensor, pose, rng, noise=noise)
         yield SimulatedFrame(
-            index=index, stamp_ns=int(stamp_ns), points=points, T_world_sensor=pose
+            index=index,
+            stamp_ns=int(stamp_ns),
+            points=points,
+            T_world_sensor=pose,
+            times_s=times_s,
         )
 
 
@@ -188,6 +215,9 @@ def write_simulation(
     overwrite: bool = False,
     progress: bool = False,
     scenario: Scenario | None = None,
+    rolling_shutter: bool = False,
+    speed_m_s: float | None = None,
+    sway_deg: float = 0.0,
 ) -> SimulationResult:
     """Simulate a sequence and write the bag, the TUM ground truth and a JSON description.
 
@@ -201,6 +231,10 @@ def write_simulation(
         overwrite: replace the outputs of an earlier run in ``output``.
         progress: show a tqdm progress bar on stderr.
         scenario: a custom scenario (e.g. a low-resolution sensor in tests).
+        rolling_shutter: the street's LiDAR sweeps over the frame period, points with a ``t``
+            field (ignored when ``scenario`` is given: its own setting holds).
+        speed_m_s: the street's forward speed (m/s); None: its default.
+        sway_deg: the street's sensor yaw sway (deg, period 4 s).
 
     Returns:
         :class:`SimulationResult`. A Ctrl-C stops early with ``interrupted`` set; the bag and the
@@ -231,7 +265,14 @@ def write_simulation(
     plugin = storage_plugin(storage)
     frame_stamps_ns(1, rate_hz)  # validates the rate before anything is written
     duration_s = (num_frames - 1) / rate_hz
-    scenario = scenario or make_scenario(scene, seed, duration_s=duration_s)
+    scenario = scenario or make_scenario(
+        scene,
+        seed,
+        duration_s=duration_s,
+        rolling_shutter=rolling_shutter,
+        speed_m_s=speed_m_s,
+        sway_deg=sway_deg,
+    )
     output = Path(output)
     prepare_output_dir(output, OUTPUT_NAMES, overwrite)
     bag_path, tum_path, info_path = (output / name for name in OUTPUT_NAMES)
@@ -263,11 +304,13 @@ def write_simulation(
                 for frame in frames:
                     sec, nanosec = ns_to_stamp_parts(frame.stamp_ns)
                     stamp = types.Time(sec=sec, nanosec=nanosec)
-                    cloud = np.zeros(
-                        len(frame.points),
-                        dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32)],
-                    )
+                    layout = [('x', np.float32), ('y', np.float32), ('z', np.float32)]
+                    if frame.times_s is not None:
+                        layout.append(('t', np.uint32))
+                    cloud = np.zeros(len(frame.points), dtype=layout)
                     cloud['x'], cloud['y'], cloud['z'] = frame.points.T
+                    if frame.times_s is not None:
+                        cloud['t'] = np.rint(frame.times_s * 1e9).astype(np.uint32)
                     cloud_msg = to_ros_msg(
                         cloud,
                         make_header(types, stamp, SENSOR_FRAME),
@@ -334,6 +377,7 @@ def write_simulation(
         'frame_ids': {'sensor': SENSOR_FRAME, 'world': WORLD_FRAME},
         'sensor': {'type': type(scenario.sensor).__name__, **dataclasses.asdict(scenario.sensor)},
         'primitives': len(scenario.scene),
+        'rolling_shutter': scenario.rolling_shutter,
     }
     info_path.write_text(json.dumps(info, indent=2) + '\n', encoding='utf-8')
     return SimulationResult(
@@ -395,6 +439,18 @@ def _parser() -> argparse.ArgumentParser:
         action='store_true',
         help='replace the outputs of an earlier run in --output',
     )
+    parser.add_argument(
+        '--rolling-shutter',
+        action='store_true',
+        help='street: the LiDAR sweeps over the frame period; points get a t field (ns)',
+    )
+    parser.add_argument('--speed', type=float, help='street: forward speed (m/s; default 3)')
+    parser.add_argument(
+        '--sway-deg',
+        type=float,
+        default=0.0,
+        help='street: yaw sway of the sensor (deg, period 4 s): a changing angular velocity',
+    )
     parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
     return parser
 
@@ -412,6 +468,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             storage=args.storage,
             overwrite=args.overwrite,
             progress=not args.no_progress,
+            rolling_shutter=args.rolling_shutter,
+            speed_m_s=args.speed,
+            sway_deg=args.sway_deg,
         )
     except RopnetError as err:
         print(f'ropnet-simulate: error: {err}', file=sys.stderr)
