@@ -15,6 +15,11 @@ data_files = [
 config_files = sorted(glob('config/*.yaml'))
 if config_files:
     data_files.append((f'share/{PACKAGE_NAME}/config', config_files))
+# ros2 launch ropnet_ros register.launch.py; rviz2 -d share/ropnet_ros/rviz/register.rviz
+for folder, pattern in (('launch', '*.launch.py'), ('rviz', '*.rviz')):
+    files = sorted(glob(f'{folder}/{pattern}'))
+    if files:
+        data_files.append((f'share/{PACKAGE_NAME}/{folder}', files))
 
 setup(
     name=PACKAGE_NAME,
@@ -42,7 +47,13 @@ setup(
         # TensorBoard event files from ropnet-train (skipped with a warning without it).
         'train': ['tensorboard'],
         # colcon builds the package in the packaging test; the training tests check TensorBoard.
-        'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'tensorboard', 'ruff==0.17.8'],
+        'test': [
+            'pytest',
+            'hypothesis',
+            'colcon-common-extensions',
+            'tensorboard',
+            'ruff==0.17.8',
+        ],
         'benchmark': ['open3d', 'small_gicp', 'kiss-icp', 'evo'],
     },
     zip_safe=True,
