@@ -16,6 +16,7 @@ from ropnet_ros.pointcloud2 import (
     FieldSpec,
     cloud_to_structured,
     cloud_to_xyz,
+    field_names,
     make_fields,
     overlap_colormap,
     pack_rgb,
@@ -220,6 +221,28 @@ def test_nan_and_inf_removed_whatever_is_dense() -> None:
     kept = cloud_to_xyz(msg, remove_nans=False)
     assert kept.points.shape == (6, 3)
     assert np.isnan(kept.points[1, 0])
+
+
+def test_zero_points_removed_on_request_with_their_extras() -> None:
+    arr = random_xyz_cloud(5)
+    for name in 'xyz':
+        arr[name][3] = 0.0  # an Ouster beam without a return
+    arr['x'][1] = 0.0  # one zero coordinate is a real point
+    msg = msg_from_bytes(arr)
+    assert field_names(msg) == list(arr.dtype.names)
+    assert cloud_to_xyz(msg).points.shape == (5, 3)
+    xyz = cloud_to_xyz(msg, extra=('ring',), remove_zeros=True)
+    np.testing.assert_array_equal(xyz.valid_index, [0, 1, 2, 4])
+    np.testing.assert_array_equal(xyz.extra['ring'], arr['ring'][[0, 1, 2, 4]])
+    arr['y'][0] = np.nan
+    both = cloud_to_xyz(msg_from_bytes(arr), remove_zeros=True)
+    np.testing.assert_array_equal(both.valid_index, [1, 2, 4])
+    assert cloud_to_xyz(
+        msg_from_bytes(arr), remove_nans=False, remove_zeros=True
+    ).points.shape == (
+        4,
+        3,
+    )
 
 
 def test_extra_all_dtype_and_normals() -> None:
