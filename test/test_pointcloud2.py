@@ -237,12 +237,8 @@ def test_zero_points_removed_on_request_with_their_extras() -> None:
     arr['y'][0] = np.nan
     both = cloud_to_xyz(msg_from_bytes(arr), remove_zeros=True)
     np.testing.assert_array_equal(both.valid_index, [1, 2, 4])
-    assert cloud_to_xyz(
-        msg_from_bytes(arr), remove_nans=False, remove_zeros=True
-    ).points.shape == (
-        4,
-        3,
-    )
+    kept_nan = cloud_to_xyz(msg_from_bytes(arr), remove_nans=False, remove_zeros=True)
+    assert kept_nan.points.shape == (4, 3)
 
 
 def test_extra_all_dtype_and_normals() -> None:
