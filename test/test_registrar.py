@@ -43,6 +43,9 @@ from ropnet_core.registration.features import cloud_features
 from ropnet_core.registration.scoring import ScoredPair
 from ropnet_core.registration.starts import StartsStage, start_candidates
 
+# The fallback stages' own rules, isolated from the other starts of ``refine.all_starts``.
+ONE_START = config_from_dotted({'refine.all_starts': False})
+
 
 def lattice_room(seed: int, shift_cells: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
     """(N, 3) jittered lattice (spacing 1, jitter +-0.2) on a floor, two walls and a box.
@@ -183,7 +186,7 @@ def test_dotted_names_build_and_replace_the_nested_config():
     assert changed.starts == StartsConfig(count=2, margin=0.2)
     assert changed.validation == ValidationConfig(min_fitness=0.5)
     assert changed.refine == config.refine and config.starts.margin == StartsConfig().margin
-    assert len(field_paths()) == 53 and 'refine.max_iters' in field_paths()
+    assert len(field_paths()) == 54 and 'refine.max_iters' in field_paths()
     with pytest.raises(InputError, match='unknown keys'):
         config_from_dotted({'refine.gate': 3.0})
     with pytest.raises(InputError, match='RefineConfig.max_iters'):
@@ -543,7 +546,7 @@ def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
 )
 def test_broken_network_outputs_are_invalid_never_nan(scan_pair, T, overlap, message):
     source, target, _ = scan_pair
-    registrar = Registrar(RegistrarConfig(), model=FixedNetwork(T, overlap))
+    registrar = Registrar(ONE_START, model=FixedNetwork(T, overlap))
     registration = registrar.register(source, target)
     assert not registration.valid
     assert message in registration.reason
@@ -634,7 +637,7 @@ def test_icp_corrects_a_start_whose_error_the_fitness_gate_cannot_see():
 
 def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
     source, target, _ = scan_pair
-    broken = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
+    broken = Registrar(ONE_START, model=FixedNetwork(np.full((4, 4), np.nan)))
     assert broken.register(source, target).condition_ratio == 0.0
     far = Registrar(STARTS_ONLY, model=FixedNetwork(np.eye(4)))
     registration = far.register(source + [50.0, 0.0, 0.0], target)
@@ -649,7 +652,7 @@ def test_failed_registrations_report_a_zero_condition_ratio(scan_pair):
 def test_initial_guess_is_refined_when_it_fits_better_than_the_network(scan_pair):
     source, target, T_gt = scan_pair
     network = FixedNetwork(transform((0, 0, 120), (0.4, 0, 0)))  # far beyond ICP's basin
-    registrar = Registrar(RegistrarConfig(), model=network)
+    registrar = Registrar(ONE_START, model=network)
     alone = registrar.register(source, target)
     guess = T_gt @ transform((0.5, -0.5, 1.0), (0.03, -0.02, 0.0))
     helped = registrar.register(source, target, initial=guess)
@@ -694,6 +697,7 @@ def test_bad_initial_guesses_are_refused(scan_pair, initial):
 
 NO_STARTS = config_from_dotted(
     {
+        'refine.all_starts': False,
         'starts.count': 0,
         'starts.turn_candidates': 0,
         'features.enabled': False,
@@ -705,7 +709,12 @@ NO_STARTS = config_from_dotted(
 nor the network on turned copies, nor features."""
 
 STARTS_ONLY = config_from_dotted(
-    {'features.enabled': False, 'starts.tight_corr_voxels': 0.0, 'network_turns.count': 0}
+    {
+        'refine.all_starts': False,
+        'features.enabled': False,
+        'starts.tight_corr_voxels': 0.0,
+        'network_turns.count': 0,
+    }
 )
 """The near and far extra starts, without the tight-gate ICP, the network on turned copies and
 the feature candidate."""
@@ -740,12 +749,12 @@ def network_at(
 
 def test_extra_starts_recover_an_estimate_outside_icps_basin():
     source, target, T_gt = partial_noisy_pair('sofa', 2)
-    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(ONE_START, model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     off = T_gt @ transform((28 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0))  # 28 deg off
     network = network_at(probe, src, tgt, off)
     alone = Registrar(NO_STARTS, model=network).register(src, tgt)
-    helped = Registrar(RegistrarConfig(), model=network).register(src, tgt)
+    helped = Registrar(ONE_START, model=network).register(src, tgt)
     assert errors(alone.T_coarse, T_gt)[0] == pytest.approx(28.0, abs=1e-3)
     assert errors(alone.T_target_source, T_gt)[0] > 10.0 and not alone.restarted
     assert not alone.valid  # the wrong basin explains too little of the source
@@ -803,7 +812,7 @@ def test_a_tight_gate_equal_to_the_wide_one_is_not_run_again():
     # The same gate refines the same start to the same pose: no second ICP, and the result is
     # the one without the tight-gate ICP.
     source, target, T_gt = partial_noisy_pair('bowl', 0)
-    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(ONE_START, model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((3.0, -2.0, 2.0), (0.01, 0.0, 0.0)))
     same = replace_dotted(
@@ -826,7 +835,7 @@ def test_the_drift_penalty_keeps_a_distant_start_from_winning_on_a_small_gain():
     # result from the first estimate, which is then returned exactly as without extra starts.
     # (Far turns are priced by their own margin instead, so they are off here.)
     source, target, T_gt = partial_noisy_pair('sofa', 2)
-    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(ONE_START, model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     plain = replace_dotted(STARTS_ONLY, {'starts.turn_candidates': 0})
@@ -867,7 +876,7 @@ def test_the_candidate_that_fits_best_once_converged_wins():
     # The multi-start stage ranks a wrong pose first and a pose near the truth second: each
     # is refined to convergence, and the converged one that explains most of the pair is kept.
     source, target, T_gt = partial_noisy_pair('sofa', 2)
-    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(ONE_START, model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     off = T_gt @ transform((28 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0))
     wrong = T_gt @ transform((0.0, 0.0, 60.0), (0.0, 0.1, 0.0))
@@ -907,7 +916,7 @@ def test_a_far_turn_recovers_a_gear_turned_by_about_a_tooth():
 
 def test_a_far_candidate_must_beat_the_estimate_by_the_turn_margin():
     source, target, T_gt = partial_noisy_pair('sofa', 2)
-    probe = Registrar(RegistrarConfig(), model=FixedNetwork(np.eye(4)))
+    probe = Registrar(ONE_START, model=FixedNetwork(np.eye(4)))
     src, tgt = probe.prepare(source), probe.prepare(target)
     network = network_at(probe, src, tgt, T_gt @ transform((28 / np.sqrt(3),) * 3, (0, 0, 0)))
     close = T_gt @ transform((2.0, -2.0, 1.0), (0.01, 0.0, 0.0))
@@ -949,11 +958,12 @@ def test_no_far_turns_on_degenerate_geometry(scene):
 
 def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair):
     source, target, _ = scan_pair
-    fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
-    assert fits.fitness >= RegistrarConfig().refine.fallback_below_fitness
+    fits = Registrar(ONE_START, model=IcpNetwork()).register(source, target)
+    assert fits.fitness >= ONE_START.refine.fallback_below_fitness
     assert not stage(fits, 'starts').ran and candidate_kinds(fits) == []
     always = Registrar(
-        config_from_dotted({'refine.fallback_below_fitness': 1.0}), model=IcpNetwork()
+        config_from_dotted({'refine.all_starts': False, 'refine.fallback_below_fitness': 1.0}),
+        model=IcpNetwork(),
     ).register(source, target)
     assert stage(always, 'starts').ran and 'near' in candidate_kinds(always)
     assert not always.restarted
@@ -1077,7 +1087,9 @@ def test_farther_copies_rescue_a_pair_that_would_be_rejected():
 # ------------------------------------------------------------------------------------------
 # The feature candidate (FPFH matches + FGR), independent of the network's estimate
 
-NO_TURNS = config_from_dotted({'starts.turn_candidates': 0, 'network_turns.count': 0})
+NO_TURNS = config_from_dotted(
+    {'refine.all_starts': False, 'starts.turn_candidates': 0, 'network_turns.count': 0}
+)
 """Near starts and the feature candidate; no far turns, no network on turned copies."""
 
 
@@ -1217,8 +1229,43 @@ def test_the_trace_records_every_stage_and_the_winner(far_off_sofa):
 
 def test_the_trace_of_an_unusable_network_estimate(scan_pair):
     source, target, _ = scan_pair
-    broken = Registrar(RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan)))
+    broken = Registrar(ONE_START, model=FixedNetwork(np.full((4, 4), np.nan)))
     registration = broken.register(source, target)
     assert [s.name for s in registration.trace] == ['prepare', 'network']
     assert 'non-rigid' in stage(registration, 'network').note
     assert format_trace(registration).splitlines()[-1].endswith(registration.reason)
+
+
+# ------------------------------------------------------------------------------------------
+# Every start scored: the identity and the caller's initial beside the network's estimate
+
+
+def test_a_network_estimate_never_leaves_a_result_worse_than_the_identity():
+    source, target, T_gt = partial_noisy_pair('sofa', 2)
+    # The pair already aligned as given, and a network 60 deg off: the identity must win.
+    aligned = np.concatenate(
+        [source[:, :3] @ T_gt[:3, :3].T + T_gt[:3, 3], source[:, 3:] @ T_gt[:3, :3].T], axis=1
+    )
+    probe = Registrar(NO_STARTS, model=FixedNetwork(np.eye(4)))
+    src, tgt = probe.prepare(aligned), probe.prepare(target)
+    wrong = network_at(probe, src, tgt, transform((60 / np.sqrt(3),) * 3, (0.0, 0.0, 0.0)))
+    plain = Registrar(NO_STARTS, model=wrong).register(src, tgt)
+    scored = Registrar(replace_dotted(NO_STARTS, {'refine.all_starts': True}), model=wrong)
+    result = scored.register(src, tgt)
+    assert errors(plain.T_target_source, np.eye(4))[0] > 20.0
+    assert result.start == 'identity' and result.valid
+    rotation, translation = errors(result.T_target_source, np.eye(4))
+    assert rotation < 1.0 and translation < 0.02
+    other = stage(result, 'other_starts')
+    assert [c.kind for c in other.candidates] == ['identity'] and other.candidates[0].won
+    assert errors(result.T_coarse, np.eye(4))[0] == pytest.approx(60.0, abs=1e-3)
+
+
+def test_a_broken_network_still_registers_from_the_identity():
+    source, _, _ = partial_noisy_pair('sofa', 3)
+    registration = Registrar(
+        RegistrarConfig(), model=FixedNetwork(np.full((4, 4), np.nan))
+    ).register(source, source)
+    assert registration.start == 'identity'
+    assert np.isfinite(registration.T_target_source).all()
+    assert errors(registration.T_target_source, np.eye(4))[0] < 0.5

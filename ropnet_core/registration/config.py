@@ -164,9 +164,16 @@ class RefineConfig:
     """The candidate stages after the first ICP run only when its fitness is below this
     (1 = always): consecutive frames that fit do not pay for them. Sparse object scans fit
     below it even when aligned (0.4-0.6 on held-out procedural pairs)."""
+    all_starts: bool = True
+    """ICP also runs from the starts the fit did not choose: the identity and, when both are
+    given, the other of the network's estimate and the caller's ``initial`` (a motion prior).
+    One that then explains more of the pair (the source on the target and the target on the
+    source) replaces the first refinement, so the network's estimate can never leave a result
+    worse than no network at all. False: ICP from the better-fitting start only."""
 
     def __post_init__(self) -> None:
         boolean(self, 'enabled')
+        boolean(self, 'all_starts')
         choice(self, 'objective', OBJECTIVES)
         integer(self, 'max_iters', 0)
         integer(self, 'max_points', 8)

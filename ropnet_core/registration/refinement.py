@@ -15,7 +15,7 @@ from ropnet_core.refine import point_to_plane_icp, point_to_plane_information
 from ropnet_core.registration.rigid import RIGID_TOL, rigidity_error
 from ropnet_core.registration.scoring import ScoredPair
 
-__all__ = ['Refined', 'choose_start', 'information_at', 'refine']
+__all__ = ['Refined', 'choose_start', 'information_at', 'other_starts', 'refine']
 
 
 @dataclass(frozen=True)
@@ -104,3 +104,22 @@ def choose_start(
     if (initial_fit[0], -initial_fit[1]) > (network_fit[0], -network_fit[1]):
         return initial, 'initial', why
     return T_network, 'network', why
+
+
+def other_starts(
+    T_start: np.ndarray, T_network: np.ndarray | None, initial: np.ndarray | None
+) -> list[tuple[str, np.ndarray]]:
+    """The starts :func:`choose_start` passed over, each distinct from ``T_start``: the
+    network's estimate or the caller's ``initial`` (whichever was not chosen) and the identity.
+
+    Returns:
+        ``[(name, T (4, 4)), ...]``, names 'network', 'initial', 'identity'; a start within
+        1e-6 (max abs entry) of ``T_start`` or of one listed before it is left out.
+    """
+    starts: list[tuple[str, np.ndarray]] = []
+    for name, T in (('network', T_network), ('initial', initial), ('identity', np.eye(4))):
+        if T is None:
+            continue
+        if all(np.abs(T - other).max() > 1e-6 for other in [T_start, *(t for _, t in starts)]):
+            starts.append((name, T))
+    return starts

@@ -37,8 +37,14 @@ from ropnet_core.registration.features import FeaturesStage
 from ropnet_core.registration.network import Network, NetworkEstimate
 from ropnet_core.registration.network_turns import NetworkTurnsStage, RescueStage
 from ropnet_core.registration.preparation import prepare
-from ropnet_core.registration.refinement import Refined, choose_start, information_at, refine
-from ropnet_core.registration.result import Registration, StageTrace
+from ropnet_core.registration.refinement import (
+    Refined,
+    choose_start,
+    information_at,
+    other_starts,
+    refine,
+)
+from ropnet_core.registration.result import CandidateTrace, Registration, StageTrace
 from ropnet_core.registration.rigid import RIGID_TOL, project_to_rotation, rigidity_error
 from ropnet_core.registration.scoring import ScoredPair
 from ropnet_core.registration.starts import StartsStage
@@ -177,7 +183,7 @@ class Registrar:
         tick = time.perf_counter()
         estimate = self.network.estimate(src, tgt)
         log.stage('network', tick, 'rigid' if estimate.T is not None else NOT_RIGID)
-        if estimate.T is None and initial is None:
+        if estimate.T is None and initial is None and not self.config.refine.all_starts:
             return self._unusable(log, src, estimate)
 
         # 3. ICP from the better start; 4. the candidate stages where it still fits poorly.
@@ -226,7 +232,10 @@ class Registrar:
     ) -> Best:
         """ICP from the start (:func:`choose_start`), or the start's quality without ICP."""
         tick = time.perf_counter()
-        T_start, start, why = choose_start(pair, T_network, initial)
+        if T_network is None and initial is None:
+            T_start, start, why = np.eye(4), 'identity', 'no rigid network estimate or initial'
+        else:
+            T_start, start, why = choose_start(pair, T_network, initial)
         log.stage('start', tick, f'{start} ({why})', timed=False)
         tick = time.perf_counter()
         cfg = self.config.refine
@@ -239,7 +248,47 @@ class Registrar:
         else:
             refined = Refined(T_start, *pair.quality(T_start))
             log.trace.append(StageTrace('refine', ran=False, note='refinement is off'))
-        return Best(T_start, refined, start=start)
+        best = Best(T_start, refined, start=start)
+        if cfg.enabled and cfg.max_iters > 0 and cfg.all_starts:
+            log.trace.append(self._other_starts(pair, best, T_network, initial))
+        return best
+
+    def _other_starts(
+        self,
+        pair: ScoredPair,
+        best: Best,
+        T_network: np.ndarray | None,
+        initial: np.ndarray | None,
+    ) -> StageTrace:
+        """ICP from each start :func:`choose_start` passed over (``refine.all_starts``); one
+        that explains more of the pair than the first refinement replaces it as the start."""
+        tick = time.perf_counter()
+        explained = pair.pair_fitness(best.refined.T, best.refined.fitness)
+        candidates = []
+        for name, T in other_starts(best.T_start, T_network, initial):
+            refined = refine(pair, T)
+            candidate_explained = pair.pair_fitness(refined.T, refined.fitness)
+            won = candidate_explained > explained
+            candidates.append(
+                CandidateTrace(
+                    name,
+                    refined.fitness,
+                    candidate_explained,
+                    candidate_explained,
+                    won=won,
+                    note='explains more of the pair' if won else 'explains no more',
+                )
+            )
+            if won:
+                best.T_start, best.refined, best.start = T, refined, name
+                explained = candidate_explained
+        return StageTrace(
+            'other_starts',
+            time.perf_counter() - tick,
+            True,
+            f'kept {best.start}',
+            tuple(candidates),
+        )
 
     def _candidate_stages(self, pair: ScoredPair, best: Best, log: _Log) -> None:
         """Every candidate stage in turn, where the first refinement leaves the pair poorly

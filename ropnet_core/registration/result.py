@@ -37,8 +37,8 @@ class StageTrace:
     """One stage of a registration.
 
     Attributes:
-        name: the stage ('prepare', 'network', 'start', 'refine', 'starts', 'features',
-            'network_turns', 'rescue', 'validation').
+        name: the stage ('prepare', 'network', 'start', 'refine', 'other_starts', 'starts',
+            'features', 'network_turns', 'rescue', 'validation').
         seconds: time spent in it.
         ran: False when it was skipped.
         note: what it found, or why it was skipped.
@@ -77,8 +77,9 @@ class Registration:
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
             matrix at the returned transform (rotation scaled by the RMS arm, so no unit), in
             [0, 1]; near 0 when a direction is unconstrained, 0 when nothing could be measured.
-        start: where the refinement started: ``'network'`` (``T_coarse``) or ``'initial'`` (the
-            caller's guess, which had the higher fitness).
+        start: where the kept refinement started: ``'network'`` (``T_coarse``), ``'initial'``
+            (the caller's guess) or ``'identity'``; with ``refine.all_starts`` every one of them
+            is refined and the one that explains most of the pair is kept.
         restarted: True when a candidate other than ``start``'s own ICP replaced it.
         candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
             ``'tight'`` (``start`` with the tight gate), ``'near'`` or ``'far'`` (an extra
