@@ -11,6 +11,14 @@ the sweep, the frame at time ``tau`` after the stamp is, in the frame of the sta
 by ``p_stamp = T_stamp_tau @ p_tau``. Times before the stamp (negative ``tau``) extrapolate the
 motion backwards the same way.
 
+Which motion: a sweep stamped at its start lasts until the next stamp, so its own motion is not
+known yet when it is registered; the last registrations predict it. Deskewing with the last one
+alone feeds each estimate's error into the next frame's correction with a gain of about one
+(half the skew error shows up in the next relative motion, twice over): a marginally stable loop
+that oscillates and grows on real registrars. :func:`mean_motion` of the last two motions (the
+mean body velocity) damps it and still cancels a steady acceleration, the skew that matters in
+frame-to-frame registration (a constant velocity skews consecutive sweeps alike).
+
 Per-point time fields of common drivers (:data:`TIME_FIELDS`): ``t`` (Ouster, uint32 ns since
 the stamp), ``time`` (Velodyne, float32 s relative to the stamp), ``timestamp`` (Hesai, float64 s
 since the epoch), ``offset_time`` (Livox, uint32 ns since the stamp).
@@ -20,7 +28,7 @@ numpy and scipy only.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +45,10 @@ __all__ = [
     'deskew_points',
     'guess_time_field',
     'interpolate_motion',
+    'mean_motion',
     'point_times_s',
+    'se3_exp',
+    'se3_log',
 ]
 
 TIME_UNITS: dict[str, float] = {'s': 1.0, 'ms': 1e-3, 'us': 1e-6, 'ns': 1e-9}
@@ -149,6 +160,39 @@ def _left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
     b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (safe - np.sin(safe)) / safe**3)
     K = _skew(rotvecs)
     return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(6,) twist ``[v, w]`` (m, rad) with ``se3_exp(twist) = T`` (rotation angle below pi)."""
+    T = np.asarray(T, dtype=np.float64)
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    return np.concatenate([np.linalg.solve(_left_jacobians(rotvec[None])[0], T[:3, 3]), rotvec])
+
+
+def se3_exp(twist: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform of a (6,) twist ``[v, w]`` (m, rad)."""
+    twist = np.asarray(twist, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(twist[3:]).as_matrix()
+    T[:3, 3] = _left_jacobians(twist[None, 3:])[0] @ twist[:3]
+    return T
+
+
+def mean_motion(motions: Sequence[tuple[np.ndarray, float]], dt_s: float) -> np.ndarray:
+    """The motion over ``dt_s`` at the mean body velocity of ``motions``.
+
+    Args:
+        motions: ``(T_prev_current (4, 4), duration (s) > 0)`` pairs, e.g. the last
+            registrations.
+        dt_s: duration of the returned motion (s).
+
+    Returns:
+        (4, 4) ``exp(dt_s * mean(log(T_i) / dt_i))``.
+    """
+    if not motions:
+        raise InputError('mean_motion needs at least one motion')
+    velocities = [se3_log(T) / float(dt) for T, dt in motions]
+    return se3_exp(dt_s * np.mean(velocities, axis=0))
 
 
 def interpolate_motion(T: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -21,8 +21,10 @@ Rules:
       guess it refines from when that fits better than the network's estimate. A reset or a
       re-initialisation forgets it.
     * With ``deskew`` on and per-point times given, the points are first moved to the sensor
-      frame at the stamp with that same last motion at constant velocity
-      (:func:`ropnet_core.deskew.deskew_points`); the pose then refers to the stamp. Without a
+      frame at the stamp at the mean velocity of the last two valid motions
+      (:func:`ropnet_core.deskew.mean_motion`, :func:`ropnet_core.deskew.deskew_points`; the
+      mean damps the loop from one estimate to the next correction); the pose then refers to
+      the stamp. Without a
       motion yet (the first frame, after a reset) the frame is registered as measured; when
       the first frame is deskewed, its reference (measured, not yet deskewed) is deskewed with
       the same motion and prepared again, so that both clouds of a pair are alike.
@@ -42,7 +44,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ropnet_core.deskew import deskew_points
+from ropnet_core.deskew import deskew_points, mean_motion
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_core.registration import RIGID_TOL, rigidity_error
 
@@ -92,6 +94,8 @@ class RegistrarLike(Protocol):
 
 
 MOTION_PRIORS = ('constant_velocity', 'none')
+DESKEW_MOTIONS = 2
+"""Valid motions whose mean velocity deskews a frame (see :mod:`ropnet_core.deskew`)."""
 MAX_PRIOR_EXTRAPOLATION = 5.0
 """The prior extrapolates the last motion over at most this many times its duration (after
 dropped frames); farther than that it is a guess no better than the network's."""
@@ -287,6 +291,8 @@ class FrameTracker:
         self.num_deskewed = 0
         self._motion: tuple[np.ndarray, float] | None = None
         """The last valid relative motion and the seconds it took (the motion prior)."""
+        self._deskew_motions: list[tuple[np.ndarray, float]] = []
+        """The last valid motions with a positive duration (deskewing)."""
         self._reference_skew: tuple[np.ndarray, np.ndarray] | None = None
         """Points and point times of a reference taken as measured although it had times."""
 
@@ -403,6 +409,10 @@ class FrameTracker:
             T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
             self._T_odom = self._T_odom @ T_prev_current
             self._motion = (T_prev_current.copy(), dt_s)
+            if dt_s > 0.0:
+                self._deskew_motions = [*self._deskew_motions, (T_prev_current.copy(), dt_s)][
+                    -DESKEW_MOTIONS:
+                ]
             self.num_invalid_in_row = 0
             self._reference, self._reference_stamp_ns = prepared, stamp_ns
             self._reference_skew = skew
@@ -460,25 +470,28 @@ class FrameTracker:
         )
         if self._motion is None or resetting:
             return points, False, ''
-        T_last, dt_last = self._motion
-        if dt_last <= 0.0:
+        if not self._deskew_motions:
             return points, False, 'no time base for the motion (equal stamps)'
+        dt_s = self._deskew_motions[-1][1]
         try:
-            return deskew_points(points, times_s, T_last, dt_last), True, ''
+            motion = mean_motion(self._deskew_motions, dt_s)
+            return deskew_points(points, times_s, motion, dt_s), True, ''
         except InputError as err:
             return points, False, str(err)
 
     def _deskew_reference(self) -> None:
         """Deskew and prepare again the reference taken as measured (see the module docstring)."""
         (raw, times), self._reference_skew = self._reference_skew, None
-        T_last, dt_last = self._motion
+        dt_s = self._deskew_motions[-1][1]
+        motion = mean_motion(self._deskew_motions, dt_s)
         try:
-            self._reference = self.registrar.prepare(deskew_points(raw, times, T_last, dt_last))
+            self._reference = self.registrar.prepare(deskew_points(raw, times, motion, dt_s))
         except InputError:
             pass  # keep the measured reference: its times were refused for the current frame too
 
     def _take_reference(self, prepared: Any, stamp_ns: int) -> None:
         self._motion = None
+        self._deskew_motions = []
         self._reference = prepared
         self._reference_stamp_ns = stamp_ns
         self._last_stamp_ns = stamp_ns

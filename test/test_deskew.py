@@ -111,3 +111,20 @@ def test_deskew_refuses_bad_input() -> None:
         deskew_points(points, np.zeros(4), motion, 0.0)
     with pytest.raises(InputError, match='finite'):
         deskew_points(points, np.array([0.0, np.nan, 0.0, 0.0]), motion, 0.1)
+
+
+def test_se3_exp_log_and_mean_motion() -> None:
+    from ropnet_core.deskew import mean_motion, se3_exp, se3_log
+    from ropnet_ros.messages import se3_log as messages_se3_log
+
+    T = make_transform((3.0, -2.0, 20.0), (0.8, 0.3, -0.1))
+    np.testing.assert_allclose(se3_log(T), messages_se3_log(T), atol=1e-12)
+    np.testing.assert_allclose(se3_exp(se3_log(T)), T, atol=1e-12)
+    # Same velocity over different durations: the mean is that velocity.
+    np.testing.assert_allclose(
+        mean_motion([(T, 0.1), (scale_motion(T, 2.0), 0.2)], 0.1), T, atol=1e-10
+    )
+    slow, fast = scale_motion(T, 0.5), scale_motion(T, 1.5)
+    np.testing.assert_allclose(mean_motion([(slow, 0.1), (fast, 0.1)], 0.1), T, atol=1e-10)
+    with pytest.raises(InputError, match='at least one'):
+        mean_motion([], 0.1)

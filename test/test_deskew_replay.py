@@ -109,26 +109,35 @@ def test_rolling_shutter_bag_has_an_ouster_t_field(tmp_path: Path) -> None:
         make_scenario('turntable', rolling_shutter=True)
 
 
-def test_deskewing_a_swaying_rolling_shutter_lidar_lowers_the_ate(tmp_path: Path) -> None:
-    scenario = make_scenario('street', 1, 1.2, rolling_shutter=True, speed_m_s=5.0, sway_deg=30.0)
+def test_deskewing_a_swaying_rolling_shutter_lidar_lowers_the_errors(tmp_path: Path) -> None:
+    scenario = make_scenario('street', 1, 3.0, rolling_shutter=True, speed_m_s=5.0, sway_deg=30.0)
     scenario = dataclasses.replace(scenario, sensor=LIDAR)
-    write_simulation(tmp_path / 'run', num_frames=13, seed=1, scenario=scenario)
-    ate = {}
+    write_simulation(tmp_path / 'run', num_frames=31, seed=1, scenario=scenario)
+    errors = {}
     for deskew in (False, True):
         summary = replay(
             tmp_path / 'run' / 'bag',
             tmp_path / f'out_{deskew}',
             registrar=PlaneIcpRegistrar(),
-            parameters={'tracking.motion_prior': 'constant_velocity'},
             deskew=deskew,
         )
-        assert summary.registered == 12
-        assert summary.deskewed == (11 if deskew else 0)
+        assert summary.registered == 30
+        assert summary.deskewed == (29 if deskew else 0)
         assert summary.time_field == ('t (ns, relative)' if deskew else '')
-        ate[deskew] = summary.ground_truth['ate_m']['rmse']
-        print(f'deskew {deskew}: ATE rmse {ate[deskew]:.4f} m')
-    # Measured: 0.17 m as recorded, 0.09 m deskewed (a global shutter gives 0.08 m).
-    assert ate[True] < 0.7 * ate[False], ate
+        truth = summary.ground_truth
+        errors[deskew] = (
+            truth['ate_m']['rmse'],
+            truth['rpe_rotation_deg']['rmse'],
+            truth['rpe_translation_m']['max'],
+        )
+        print(
+            f'deskew {deskew}: ATE rmse, RPE rotation rmse, RPE translation max {errors[deskew]}'
+        )
+    # Measured: ATE 0.31 -> 0.22 m, RPE 0.25 -> 0.15 deg. Deskewing with the last motion alone
+    # oscillated here (RPE up to 0.38 m); the mean of the last two stays stable.
+    assert errors[True][0] < 0.85 * errors[False][0], errors
+    assert errors[True][1] < 0.8 * errors[False][1], errors
+    assert errors[True][2] < 0.1, errors
 
 
 def test_sensor_to_base_on_the_command_line(

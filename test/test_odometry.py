@@ -416,7 +416,7 @@ def test_deskewing_tracker_beats_the_skewed_one() -> None:
         errors[deskew] = worst
         print(f'deskew {deskew}: worst position error {worst:.4f} m')
         assert tracker.num_deskewed == (len(clouds) - 2 if deskew else 0)
-    assert errors[True] < 0.5 * errors[False], errors
+    assert errors[True] < 0.6 * errors[False], errors
 
 
 def test_deskew_needs_times_a_motion_and_sane_times() -> None:
