@@ -424,7 +424,7 @@ def build_frame_outputs(
             the identity (the base is the sensor).
     """
     child_frame = settings.base_frame or cloud_frame
-    invert_tf = bool(settings.values.get('frames.invert_tf', False))
+    invert_tf = bool(settings.values['frames.invert_tf'])
     registration = result.registration
     relative = odometry = tf = pose = overlap = None
     overlap_error = ''

@@ -330,3 +330,22 @@ def test_write_simulation_refuses_bad_arguments(tmp_path):
     with pytest.raises(DatasetError, match='not a folder'):
         write_simulation(tmp_path / 'file', num_frames=1, overwrite=True)
     assert not (tmp_path / 'a').exists() and not (tmp_path / 'b').exists()
+
+
+def test_cli_rolling_shutter_street(tmp_path, capsys):
+    output = tmp_path / 'rolling'
+    args = ['--scene', 'street', '--frames', '2', '--output', str(output), '--no-progress']
+    assert main([*args, '--rolling-shutter', '--speed', '6', '--sway-deg', '10']) == 0
+    info = json.loads((output / 'simulation.json').read_text())
+    assert info['rolling_shutter'] is True
+    assert '6 m/s' in info['description'] and 'sway 10 deg' in info['description']
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(output / 'bag') as reader:
+        connection = next(c for c in reader.connections if c.topic == '/points')
+        _, _, data = next(reader.messages(connections=[connection]))
+        cloud = cloud_to_xyz(typestore.deserialize_cdr(data, connection.msgtype), extra=('t',))
+    assert cloud.extra['t'].dtype == np.uint32 and cloud.extra['t'].max() < 100_000_000
+    # The options belong to the street.
+    turntable = ['--scene', 'turntable', '--frames', '1', '--output', str(tmp_path / 't')]
+    assert main([*turntable, '--rolling-shutter', '--no-progress']) == 1
+    assert 'street' in capsys.readouterr().err
