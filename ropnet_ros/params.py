@@ -280,8 +280,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         'deskew.enabled',
         True,
-        'correct clouds with a per-point time field to their stamp with the last motion '
-        '(constant velocity); clouds without one are registered as measured',
+        'correct clouds with a per-point time field to their stamp at the mean velocity of '
+        'the last two motions; clouds without one are registered as measured',
     ),
     ParameterSpec(
         'deskew.time_field',

@@ -37,8 +37,9 @@ Services:
 
 Deskewing (``deskew.enabled``): a cloud with a per-point time field (``t``, ``time``,
 ``timestamp`` or ``offset_time``, or ``deskew.time_field`` with ``deskew.time_unit`` and
-``deskew.time_base``) is corrected to its ``header.stamp`` with the last registered motion at
-constant velocity (:mod:`ropnet_core.deskew`) before registration; the pose refers to the stamp.
+``deskew.time_base``) is corrected to its ``header.stamp`` at the mean velocity of the last two
+registered motions (:mod:`ropnet_core.deskew`) before registration; the pose refers to the
+stamp.
 Clouds without a time field are registered as measured (said once in the log).
 
 The subscription callback only stores the newest message (older unprocessed ones are dropped and

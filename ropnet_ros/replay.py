@@ -27,7 +27,7 @@ truth is of the sensor (the cloud's frame); with a ``base_frame`` and ``frames.s
 X^-1``.
 
 Deskewing (``deskew.*``) works as in the node: clouds with a per-point time field are corrected
-to their stamp with the last motion; ``--no-deskew`` turns it off.
+to their stamp at the mean velocity of the last two motions; ``--no-deskew`` turns it off.
 
 Errors (missing input, no or ambiguous PointCloud2 topic, existing output, bad parameters) give a
 clear message and exit code 1 before anything is written; a bag that turns out to be corrupt
