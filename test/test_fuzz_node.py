@@ -382,6 +382,7 @@ def bad_messages(draw: st.DrawFn, under_test: NodeUnderTest) -> Any:
 # Properties ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # about 17 s on two busy cores: 450 examples of 1-4 fuzzed messages
 @fuzz_settings(450)
 @given(data=st.data())
 def test_bad_messages_never_crash_and_valid_frames_still_register(
