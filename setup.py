@@ -47,7 +47,13 @@ setup(
         # TensorBoard event files from ropnet-train (skipped with a warning without it).
         'train': ['tensorboard'],
         # colcon builds the package in the packaging test; the training tests check TensorBoard.
-        'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'tensorboard', 'ruff==0.17.8'],
+        'test': [
+            'pytest',
+            'hypothesis',
+            'colcon-common-extensions',
+            'tensorboard',
+            'ruff==0.17.8',
+        ],
         'benchmark': ['open3d', 'small_gicp', 'kiss-icp', 'evo'],
     },
     zip_safe=True,

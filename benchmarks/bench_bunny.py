@@ -59,7 +59,11 @@ from ropnet_core.registration.config import config_from_dotted, replace_dotted
 
 __all__ = ['BunnyPair', 'check_convention', 'load_bunny', 'main', 'read_poses']
 
-DEFAULT_DATA = Path('/work/shared/data/stanford-bunny')
+DEFAULT_DATA = Path(
+    os.environ.get('ROPNET_BUNNY_DIR')
+    or Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'stanford-bunny'
+)
+"""``$ROPNET_BUNNY_DIR``, else ``shared/data/stanford-bunny`` beside the repository."""
 
 
 @dataclass(frozen=True)

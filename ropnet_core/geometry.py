@@ -507,7 +507,7 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
         if low < 0 or high >= n:
             raise InputError(f'idx must lie in [0, {n}), got values in [{low}, {high}]')
     # One index_select of rows of the flattened (B * N, C) points: on a CPU many times faster
-    # than advanced indexing or torch.gather with an expanded index (MODEL_CARD.md, session 19).
+    # than advanced indexing or torch.gather with an expanded index (benchmarks/bench_model.py).
     offsets = torch.arange(batch, device=points.device).view(-1, *[1] * (idx.ndim - 1)) * n
     flat = (idx.long() + offsets).reshape(-1)
     return points.reshape(batch * n, channels).index_select(0, flat).view(*idx.shape, channels)

@@ -237,7 +237,7 @@ class PPFEmbedding(nn.Module):
     - at inference, channels-last ``(B, k, N, C)``: the layers are row-major GEMMs, in bf16 about
       twice as fast on a CPU as ``W @ X`` with a broadcast bias; Group Normalisation runs as the
       channels-last kernel on a ``(B, C, k, N)`` view, and the max reduces k contiguous blocks
-      of ``N * C`` (the network's forward pass about 10 % faster; MODEL_CARD.md, session 15).
+      of ``N * C`` (the network's forward pass about 10 % faster, benchmarks/bench_model.py).
     """
 
     def __init__(self, config: TFMRConfig) -> None:
@@ -405,8 +405,7 @@ class PointTransformer(nn.Module):
             outputs.append(x)
         # Point-major: the concatenation writes the transposed blocks, the norm reduces the
         # innermost dimension and the feature matching gathers whole rows (normalising the
-        # channels-first layout over its strided dimension cost twice as much on a CPU;
-        # MODEL_CARD.md, session 13).
+        # channels-first layout over its strided dimension cost twice as much on a CPU).
         features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2)
         return F.normalize(features.float(), dim=-1) if unit else features
 

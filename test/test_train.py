@@ -79,7 +79,7 @@ TINY = ExperimentConfig(
 
 
 def write_tiny_dataset(root: Path) -> Path:
-    """Six training shapes (categories 0, 1); test shapes of held-out 2, 3 and of 0, 1; 128 points."""
+    """Six training shapes (categories 0, 1), test shapes of 2, 3 (held out) and 0, 1."""
     names = family_names()[:4]
 
     def shapes(labels: list[int], seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
