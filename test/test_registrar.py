@@ -433,6 +433,7 @@ def test_registration_fields_with_a_ropnet(small_ropnet, scan_pair, bf16):
     assert registration.valid
 
 
+@pytest.mark.slow
 def test_a_compiled_network_registers_like_the_eager_one(scan_pair):
     source, target, _ = scan_pair
     torch.manual_seed(0)
