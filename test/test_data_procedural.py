@@ -28,6 +28,7 @@ from ropnet_core.data.procedural import (
     main,
     sample_surface,
 )
+from ropnet_core.data.shapes import primitives
 from ropnet_core.errors import DatasetError, InputError
 
 FAMILY_NAMES = family_names()
@@ -117,7 +118,7 @@ def test_same_seed_same_shape_and_other_seed_other_shape() -> None:
 
 
 def test_sampling_is_area_weighted_with_face_normals() -> None:
-    box = procedural._box((0.0, 0.0, 0.0), (2.0, 1.0, 1.0))  # faces of area 2, 2, 2, 2, 1, 1
+    box = primitives.box((0.0, 0.0, 0.0), (2.0, 1.0, 1.0))  # faces of area 2, 2, 2, 2, 1, 1
     points, normals = sample_surface(box, 20000, np.random.default_rng(0))
     axis = np.abs(normals).argmax(axis=1)
     np.testing.assert_allclose(np.bincount(axis, minlength=3) / 20000, [0.2, 0.4, 0.4], atol=0.02)
@@ -237,9 +238,9 @@ def test_extrusion_refuses_a_polygon_its_caps_would_fold() -> None:
     # No point sees all of a U shape; an L shape is star-shaped about its corner square.
     u_shape = [(0, 0), (3, 0), (3, 2), (2, 2), (2, 1), (1, 1), (1, 2), (0, 2)]
     with pytest.raises(InputError, match='not star-shaped'):
-        procedural._extrude(u_shape, 0.0, 1.0, centre=(1.5, 0.5))
+        primitives.extrude(u_shape, 0.0, 1.0, centre=(1.5, 0.5))
     l_shape = [(0, 0), (3, 0), (3, 1), (1, 1), (1, 2), (0, 2)]
     with pytest.raises(InputError, match='not star-shaped'):
-        procedural._extrude(l_shape, 0.0, 1.0, centre=(2.5, 0.5))
-    prism = procedural._extrude(l_shape, 0.0, 1.0, centre=(0.5, 0.5))
+        primitives.extrude(l_shape, 0.0, 1.0, centre=(2.5, 0.5))
+    prism = primitives.extrude(l_shape, 0.0, 1.0, centre=(0.5, 0.5))
     np.testing.assert_allclose(closed_components_volumes(prism), [4.0])
