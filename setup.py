@@ -40,6 +40,7 @@ setup(
         'tqdm',
         'matplotlib',
         'rosbags',
+        'pypcd4',
     ],
     extras_require={
         # rclpy and the message packages as PyPI wheels, for use without an apt ROS install.
@@ -65,6 +66,7 @@ setup(
             'ropnet-simulate = ropnet_ros.simulate:main',
             'ropnet-train = ropnet_core.training.cli:main',
             'ropnet-eval = ropnet_core.evaluate:main',
+            'ropnet-register = ropnet_core.register_files:main',
             'ropnet-make-pairs = ropnet_core.data.pairs:main',
             'ropnet-make-dataset = ropnet_core.data.procedural:main',
             'ropnet-demo = ropnet_ros.demo:main',
