@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ropnet_core.errors import DatasetError, InputError
-from ropnet_core.io import PlyCloud, read_ply, write_ply
+from ropnet_core.io import PlyCloud, read_cloud, read_ply, write_ply
 
 BUNNY_LIKE_HEADER = """ply
 format ascii 1.0
@@ -322,3 +322,104 @@ def test_write_rejects_bad_input(tmp_path):
     with pytest.raises(DatasetError, match='cannot write PLY file'):
         write_ply(tmp_path / 'no' / 'such' / 'x.ply', np.zeros((4, 3)))
     assert not list(tmp_path.iterdir())
+
+
+# --------------------------------------------------------------------------------------------
+# PCD, NPY and XYZ through read_cloud
+
+
+def pcd_header(fields: str, size: str, type_: str, count: str, points: int, data: str) -> str:
+    return (
+        '# .PCD v0.7 - Point Cloud Data file format\n'
+        f'VERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\n'
+        f'WIDTH {points}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n'
+    )
+
+
+@pytest.mark.parametrize('encoding', ['ascii', 'binary', 'binary_compressed'])
+def test_pcd_written_by_pypcd4_in_every_encoding(tmp_path, encoding):
+    from pypcd4 import Encoding, PointCloud
+
+    cloud = np.random.default_rng(2).normal(size=(30, 7)).astype(np.float32)
+    names = ('x', 'y', 'z', 'intensity', 'normal_x', 'normal_y', 'normal_z')
+    path = tmp_path / f'{encoding}.pcd'
+    PointCloud.from_points(cloud, names, [np.float32] * 7).save(path, Encoding(encoding))
+    back = read_cloud(path)
+    np.testing.assert_allclose(back, cloud[:, [0, 1, 2, 4, 5, 6]], atol=1e-6)
+
+
+def test_ascii_pcd_with_extra_fields_tabs_and_trailing_spaces(tmp_path):
+    text = pcd_header('x y z rgb label', '4 4 4 4 4', 'F F F F U', '1 1 1 1 1', 3, 'ascii')
+    text += '1 2 3 4.2e+06 7 \n4\t5  6 0 1\n nan nan nan 0 0\n'
+    path = tmp_path / 'scan.pcd'
+    path.write_text(text)
+    back = read_cloud(path)
+    np.testing.assert_array_equal(back[:2], [[1, 2, 3], [4, 5, 6]])
+    assert back.shape == (3, 3) and np.isnan(back[2]).all()
+
+
+def test_binary_pcd_with_a_multi_count_field_and_doubles(tmp_path):
+    records = np.zeros(4, [('x', '<f8'), ('y', '<f8'), ('z', '<f8'), ('h', '<f4', (3,))])
+    records['x'], records['y'], records['z'] = np.arange(4), 2 * np.arange(4), -np.arange(4)
+    header = pcd_header('x y z h', '8 8 8 4', 'F F F F', '1 1 1 3', 4, 'binary')
+    path = tmp_path / 'doubles.pcd'
+    path.write_bytes(header.encode('ascii') + records.tobytes())
+    back = read_cloud(path)
+    np.testing.assert_array_equal(back, np.stack([records['x'], records['y'], records['z']], 1))
+
+
+@pytest.mark.parametrize(
+    ('body', 'message'),
+    [
+        (pcd_header('x y', '4 4', 'F F', '1 1', 1, 'ascii') + '1 2\n', 'no field z'),
+        (pcd_header('x y z', '4 4', 'F F F', '1 1 1', 1, 'ascii') + '1 2 3\n', 'differ in length'),
+        (pcd_header('x y z', '4 4 3', 'F F F', '1 1 1', 1, 'ascii') + '1 2 3\n', 'TYPE / SIZE'),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 3, 'ascii') + '1 2 3\n', 'declares 3'),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 1, 'ascii') + '1 2\n', 'have 2 values'),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 1, 'ascii') + '1 b 3\n', 'malformed'),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 2, 'binary') + 'x' * 20, 'truncated'),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 2, 'binary_compressed'), 'decode'),
+        (
+            pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 2, 'binary_compressed') + '\0' * 30,
+            'decode',
+        ),
+        (pcd_header('x y z', '4 4 4', 'F F F', '1 1 1', 1, 'fancy'), 'malformed PCD header'),
+        ('VERSION 0.7\nFIELDS x y z\n', 'no DATA line'),
+        ('ply\nformat ascii 1.0\n', 'not a PCD file'),
+    ],
+)
+def test_malformed_pcd_files(tmp_path, body, message):
+    path = tmp_path / 'bad.pcd'
+    path.write_bytes(body.encode('latin-1'))
+    with pytest.raises(DatasetError, match=message) as error:
+        read_cloud(path)
+    assert '\n' not in str(error.value) and str(path) in str(error.value)
+
+
+def test_npy_and_xyz_refuse_what_is_not_a_table_of_numbers(tmp_path):
+    np.save(tmp_path / 'names.npy', np.array([['a', 'b', 'c']]))
+    with pytest.raises(DatasetError, match='real numbers'):
+        read_cloud(tmp_path / 'names.npy')
+    np.save(tmp_path / 'objects.npy', np.array([[1, None, 3]], dtype=object))
+    with pytest.raises(DatasetError, match='not a readable NPY'):
+        read_cloud(tmp_path / 'objects.npy')
+    (tmp_path / 'latin.xyz').write_bytes(b'1 2 3\n\xe9\n')
+    with pytest.raises(DatasetError, match='not ASCII'):
+        read_cloud(tmp_path / 'latin.xyz')
+    (tmp_path / 'comments.xyz').write_text('# x y z\n1 2 3 # first\n\n4 5 6\n')
+    np.testing.assert_array_equal(read_cloud(tmp_path / 'comments.xyz'), [[1, 2, 3], [4, 5, 6]])
+
+
+def _folder(tmp_path: Path) -> Path:
+    folder = tmp_path / 'folder.xyz'
+    folder.mkdir()
+    return folder
+
+
+def test_read_cloud_missing_folder_and_unknown_extension(tmp_path):
+    with pytest.raises(DatasetError, match='does not exist'):
+        read_cloud(tmp_path / 'absent.pcd')
+    with pytest.raises(DatasetError, match='not a regular file'):
+        read_cloud(_folder(tmp_path))
+    with pytest.raises(InputError, match='unknown point cloud extension'):
+        read_cloud(tmp_path / 'cloud.las')
