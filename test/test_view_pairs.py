@@ -12,13 +12,13 @@ from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import ShapeSet
 from ropnet_core.data.pairs import (
     PairDataset,
-    _view_direction_pair,
     crop_count,
     hidden_point_removal,
     make_pair,
     overlap_labels,
     visible_points,
 )
+from ropnet_core.data.partiality import _view_direction_pair
 from ropnet_core.errors import InputError
 
 VIEW = PairConfig(noise=False, flip=False, partiality='view')
