@@ -48,6 +48,9 @@ __all__ = [
 
 MIN_QUALITY = 0.01
 """Lowest fitness used when scaling a covariance (caps the scale at 1 / MIN_QUALITY)."""
+PREDICTED_INFLATION = 1.0 / MIN_QUALITY
+"""Factor on the configured covariances of a pose predicted by the motion prior (that of the
+worst registration quality), per predicted frame in a row."""
 
 
 @dataclass(frozen=True)
@@ -358,7 +361,8 @@ class FrameOutputs:
 
     Attributes:
         relative: ``geometry_msgs/TransformStamped`` previous <- current (status OK only).
-        odometry: ``nav_msgs/Odometry`` (not for an invalid registration: the pose did not move).
+        odometry: ``nav_msgs/Odometry`` (not for an invalid registration without prediction:
+            the pose did not move).
         tf: ``geometry_msgs/TransformStamped`` odom -> base, when ``publish_tf``; same frames
             as the odometry; base -> odom (the inverse) with ``frames.invert_tf``.
         pose: ``geometry_msgs/PoseStamped`` of the base in the odometry frame, with the
@@ -406,10 +410,12 @@ def build_frame_outputs(
     Policy:
         * OK: the relative transform (parent: the reference cloud's frame), odometry, TF.
         * FIRST / RESET: odometry and TF (the pose is where it was, or identity).
+        * PREDICTED: odometry and TF of the predicted pose, the covariances inflated by
+          :data:`PREDICTED_INFLATION` per predicted frame in a row; no relative transform.
         * INVALID: nothing but the overlap cloud; the pose did not move.
-        * the overlap cloud whenever there is a registration (OK, INVALID).
+        * the overlap cloud whenever there is a registration (OK, PREDICTED, INVALID).
         * the current frame becomes the reference frame unless the registration was invalid
-          (and the tracker did not re-initialise on it).
+          (PREDICTED, INVALID) and the tracker did not re-initialise on it.
 
     Args:
         result: the tracker's result for the frame.
@@ -441,6 +447,9 @@ def build_frame_outputs(
             if registration is not None and settings.scale_covariance_by_quality
             else None
         )
+        inflation = 1.0
+        if result.status is TrackStatus.PREDICTED:
+            fitness, inflation = None, PREDICTED_INFLATION * max(result.predicted_in_row, 1)
         header = make_header(types, stamp, settings.odom_frame)
         T_odom_base = base_pose(result.T_odom_current, T_base_sensor)
         odometry = make_odometry(
@@ -451,8 +460,10 @@ def build_frame_outputs(
             twist=twist_from_relative(
                 base_pose(result.T_prev_current, T_base_sensor), result.dt_s
             ),
-            pose_covariance=covariance_matrix(np.array(settings.pose_variances), fitness),
-            twist_covariance=covariance_matrix(np.array(settings.twist_variances), fitness),
+            pose_covariance=inflation
+            * covariance_matrix(np.array(settings.pose_variances), fitness),
+            twist_covariance=inflation
+            * covariance_matrix(np.array(settings.twist_variances), fitness),
         )
         pose = make_pose_stamped(T_odom_base, header, types)
         if settings.publish_tf and invert_tf:
@@ -475,7 +486,9 @@ def build_frame_outputs(
             )
         except RopnetRosError as err:
             overlap_error = str(err)
-    keeps_reference = result.status is TrackStatus.INVALID and not result.reinitialised
+    keeps_reference = (
+        result.status in (TrackStatus.INVALID, TrackStatus.PREDICTED) and not result.reinitialised
+    )
     return FrameOutputs(
         relative=relative,
         odometry=odometry,

@@ -9,17 +9,32 @@ Rules:
     * The first frame (and the first frame after a reset) becomes the reference; its pose is
       the current odometry pose (identity at start).
     * A frame's prepared cloud is computed once and reused when the frame becomes the target.
-    * An invalid registration never changes the pose and keeps the last good frame as the
-      reference; a registrar that raises (other than ``InputError``) gives an invalid
-      registration with the exception as the reason. After ``max_invalid_in_row`` invalid
-      registrations in a row the current frame becomes the reference and the pose continues
-      from where it was.
-    * A stamp earlier than the previous one (a bag looping) resets the tracker; the pose then
-      restarts at identity or continues, by ``restart_pose_on_reset``.
+    * A valid registration of the current frame onto the reference gives its pose from the
+      reference's: ``T_odom_current = T_odom_reference @ T_reference_current``; the current
+      frame becomes the reference.
+    * An invalid registration (a registrar that raises other than ``InputError`` gives one,
+      with the exception as the reason) does not freeze the trajectory: with
+      ``predict_on_invalid`` (the default) the pose is predicted with the motion prior and the
+      frame is PREDICTED. The prediction moves the last frame's pose, valid or predicted, by
+      the last valid relative motion at constant velocity, scaled to the time since the last
+      frame and by ``prediction_decay ** m`` after ``m`` predicted frames in a row (full speed
+      for the first, then decaying towards rest); with no motion known yet (after the first
+      frame or a reset) the prediction is rest. The last good frame stays the reference, and
+      the next registration starts from the predicted pose: the registrar is given
+      ``initial = T_reference_current`` predicted (whatever ``motion_prior``). Without
+      ``predict_on_invalid`` the frame is INVALID and the pose stays where it was.
+    * After ``max_invalid_in_row`` invalid registrations in a row the current frame becomes
+      the reference at its pose (predicted, or held); the motion prior and its decay are kept,
+      so the prediction goes on if the new reference is bad too.
+    * A stamp earlier than the previous one (a bag looping) resets the tracker: the motion
+      prior and the count of predicted frames are forgotten; the pose then restarts at
+      identity or continues, by ``restart_pose_on_reset``. Equal stamps predict no motion.
+    * An ``InputError`` (a cloud the registrar refuses) leaves no trace: the next frame is
+      predicted or registered over the longer time since the last frame tracked.
     * With ``motion_prior='constant_velocity'`` (off by default) the last relative motion, scaled
       to the time since the reference frame, is handed to the registrar as ``initial``: a
-      guess it refines from when that fits better than the network's estimate. A reset or a
-      re-initialisation forgets it.
+      guess it refines from when that fits better than the network's estimate. A reset forgets
+      it.
     * With ``deskew`` on and per-point times given, the points are first moved to the sensor
       frame at the stamp at the mean velocity of the last two valid motions
       (:func:`ropnet_core.deskew.mean_motion`, :func:`ropnet_core.deskew.deskew_points`; the
@@ -192,6 +207,14 @@ def base_pose(T_odom_sensor: np.ndarray, T_base_sensor: np.ndarray | None) -> np
     return X @ T @ X_inv
 
 
+def _inverse(T: np.ndarray) -> np.ndarray:
+    """(4, 4) inverse of a rigid transform."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
 class TrackStatus(str, enum.Enum):
     """What happened to a frame."""
 
@@ -200,7 +223,10 @@ class TrackStatus(str, enum.Enum):
     OK = 'ok'
     """Registered; the pose moved by the relative transform."""
     INVALID = 'invalid'
-    """Registration invalid: pose unchanged."""
+    """Registration invalid, prediction off: pose unchanged."""
+    PREDICTED = 'predicted'
+    """Registration invalid: the pose was predicted with the motion prior (constant velocity,
+    decaying); the last good frame stays the reference."""
     RESET = 'reset'
     """Reset (requested or stamp went backwards): became the reference."""
 
@@ -218,12 +244,18 @@ class TrackerConfig:
             scaled to the elapsed time, as its initial guess; ``'none'``: no guess.
         deskew: correct frames given with per-point times to their stamp with the last
             relative motion (constant velocity).
+        predict_on_invalid: on an invalid registration predict the pose with the motion prior
+            (PREDICTED) instead of holding it (INVALID).
+        prediction_decay: in [0, 1], the factor on the predicted velocity per predicted frame
+            in a row (1: constant velocity for ever, 0: rest after the first).
     """
 
     max_invalid_in_row: int = 5
     restart_pose_on_reset: bool = False
     motion_prior: str = 'none'
     deskew: bool = False
+    predict_on_invalid: bool = True
+    prediction_decay: float = 0.5
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:
@@ -232,6 +264,8 @@ class TrackerConfig:
             raise InputError(
                 f'motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}'
             )
+        if not 0.0 <= float(self.prediction_decay) <= 1.0:
+            raise InputError(f'prediction_decay must be in [0, 1], got {self.prediction_decay}')
 
 
 @dataclass(frozen=True)
@@ -240,18 +274,19 @@ class TrackResult:
 
     Attributes:
         T_odom_current: (4, 4) float64 pose of the current frame in the odometry frame.
-        T_prev_current: (4, 4) float64 current frame -> reference frame (identity unless
-            ``status`` is OK).
+        T_prev_current: (4, 4) float64 current frame -> reference frame: registered (OK) or
+            predicted (PREDICTED); identity otherwise.
         registration: the registrar's result; None for FIRST and RESET frames.
         stamp_ns: the frame's stamp (ns).
         status: see :class:`TrackStatus`.
         dt_s: stamp difference to the reference frame (s); None for FIRST and RESET frames.
         reinitialised: the frame became the reference after too many invalid registrations.
-        reason: why a frame is INVALID or RESET ('' otherwise).
+        reason: why a frame is INVALID, PREDICTED or RESET ('' otherwise).
         deskewed: the points were corrected to the stamp before registration.
         points: (N, 3) or (N, 6) the points given to the registrar (deskewed when
             ``deskewed``), in the sensor frame at the stamp; None when not kept.
         deskew_error: why per-point times were given but not used ('' otherwise).
+        predicted_in_row: PREDICTED frames in a row up to this one (0 unless PREDICTED).
     """
 
     T_odom_current: np.ndarray
@@ -265,6 +300,7 @@ class TrackResult:
     deskewed: bool = False
     points: np.ndarray | None = None
     deskew_error: str = ''
+    predicted_in_row: int = 0
 
 
 class FrameTracker:
@@ -289,6 +325,13 @@ class FrameTracker:
         self.num_resets = 0
         self.num_reinitialisations = 0
         self.num_deskewed = 0
+        self.num_predicted = 0
+        """Frames whose pose was predicted (PREDICTED), since the start."""
+        self.num_predicted_in_row = 0
+        """PREDICTED frames since the last valid registration (or reset)."""
+        self._T_odom_reference = np.eye(4)
+        """Pose of the reference frame (the last good one; it differs from the current pose
+        after predicted frames)."""
         self._motion: tuple[np.ndarray, float] | None = None
         """The last valid relative motion and the seconds it took (the motion prior)."""
         self._deskew_motions: list[tuple[np.ndarray, float]] = []
@@ -379,7 +422,7 @@ class FrameTracker:
         # Register current (source) onto the reference (target).
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
         last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
-        prior = self._prior(dt_s)
+        prior = self._prior(dt_s, stamp_ns - last_stamp_ns)
         if deskewed and self._reference_skew is not None:
             self._deskew_reference()
         try:
@@ -407,7 +450,9 @@ class FrameTracker:
 
         if valid:
             T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
-            self._T_odom = self._T_odom @ T_prev_current
+            self._T_odom = self._T_odom_reference @ T_prev_current
+            self._T_odom_reference = self._T_odom.copy()
+            self.num_predicted_in_row = 0
             self._motion = (T_prev_current.copy(), dt_s)
             if dt_s > 0.0:
                 self._deskew_motions = [*self._deskew_motions, (T_prev_current.copy(), dt_s)][
@@ -426,29 +471,45 @@ class FrameTracker:
                 **extra,
             )
 
-        # Invalid: the pose stays; the last good frame stays the reference unless too many fail.
+        # Invalid: the pose is predicted (or held); the last good frame stays the reference
+        # unless too many fail.
         self.num_invalid += 1
         self.num_invalid_in_row += 1
+        predicted = self.config.predict_on_invalid
+        T_reference_current = np.eye(4)
+        if predicted:
+            self._T_odom = self._T_odom @ self._predicted_step(stamp_ns - last_stamp_ns)
+            T_reference_current = _inverse(self._T_odom_reference) @ self._T_odom
+            self.num_predicted += 1
+            self.num_predicted_in_row += 1
         reinitialised = self.num_invalid_in_row >= self.config.max_invalid_in_row
         if reinitialised:
             self.num_reinitialisations += 1
-            self._take_reference(prepared, stamp_ns)
+            self._take_reference(prepared, stamp_ns, keep_motion=True)
             self._reference_skew = skew
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
-            T_prev_current=np.eye(4),
+            T_prev_current=T_reference_current,
             registration=registration,
             stamp_ns=stamp_ns,
-            status=TrackStatus.INVALID,
+            status=TrackStatus.PREDICTED if predicted else TrackStatus.INVALID,
             dt_s=dt_s,
             reinitialised=reinitialised,
             reason=reason,
+            predicted_in_row=self.num_predicted_in_row if predicted else 0,
             **extra,
         )
 
-    def _prior(self, dt_s: float) -> np.ndarray | None:
-        """The constant-velocity guess of the current frame's motion from the reference, or
-        None (no prior configured, no motion yet, or no usable time base)."""
+    def _prior(self, dt_s: float, dt_frame_ns: int) -> np.ndarray | None:
+        """The guess of ``T_reference_current`` handed to the registrar, or None.
+
+        After predicted frames: the predicted pose of the current frame relative to the kept
+        reference. Otherwise, with ``motion_prior='constant_velocity'``, the last motion scaled
+        to ``dt_s`` (s since the reference); None without a prior or a motion yet.
+        """
+        if self.num_predicted_in_row > 0:
+            T_predicted = self._T_odom @ self._predicted_step(dt_frame_ns)
+            return _inverse(self._T_odom_reference) @ T_predicted
         if self.config.motion_prior == 'none' or self._motion is None:
             return None
         T_last, dt_last = self._motion
@@ -456,6 +517,20 @@ class FrameTracker:
             # Equal stamps: no time base to scale by; the last motion is the best guess.
             return T_last.copy()
         return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
+
+    def _predicted_step(self, dt_frame_ns: int) -> np.ndarray:
+        """(4, 4) predicted motion from the last frame to one ``dt_frame_ns`` later: the last
+        valid motion at constant velocity, decayed by ``prediction_decay`` per predicted frame
+        in a row; rest without a motion or time."""
+        if self._motion is None or dt_frame_ns <= 0:
+            return np.eye(4)
+        T_last, dt_last = self._motion
+        # Without a time base (the last motion had equal stamps) it is taken as one frame's.
+        scale = (
+            1.0 if dt_last <= 0.0 else min(dt_frame_ns / 1e9 / dt_last, MAX_PRIOR_EXTRAPOLATION)
+        )
+        decay = float(self.config.prediction_decay) ** self.num_predicted_in_row
+        return scale_motion(T_last, scale * decay)
 
     def _deskew(
         self, points: np.ndarray, stamp_ns: int, times_s: np.ndarray | None
@@ -489,9 +564,14 @@ class FrameTracker:
         except InputError:
             pass  # keep the measured reference: its times were refused for the current frame too
 
-    def _take_reference(self, prepared: Any, stamp_ns: int) -> None:
-        self._motion = None
+    def _take_reference(self, prepared: Any, stamp_ns: int, keep_motion: bool = False) -> None:
+        """Make ``prepared`` the reference at the current pose; forget the motion prior (and
+        the predicted frames in a row) unless ``keep_motion`` (a re-initialisation)."""
+        if not keep_motion:
+            self._motion = None
+            self.num_predicted_in_row = 0
         self._deskew_motions = []
+        self._T_odom_reference = self._T_odom.copy()
         self._reference = prepared
         self._reference_stamp_ns = stamp_ns
         self._last_stamp_ns = stamp_ns

@@ -14,10 +14,12 @@ Publishes (every output stamped with the input cloud's ``header.stamp``):
     ``~/odometry`` (nav_msgs/Odometry): the pose of ``base_frame`` (empty: the cloud's frame)
         in ``odom_frame``, body twist from the relative motion and the stamp difference,
         covariances from ``covariance.*`` (scaled by 1 / fitness when
-        ``covariance.scale_by_quality``). Not published for an invalid registration (the pose
-        did not move). Frames follow REP-105: registration runs in the sensor (cloud) frame and
-        the base pose is ``X @ T_odom_sensor @ X^-1`` with ``X = T_base_sensor``, so that the
-        odometry frame is the base at the first frame. ``X`` comes from tf2
+        ``covariance.scale_by_quality``). For an invalid registration the pose predicted with
+        the motion prior (status ``predicted``), its covariance inflated; nothing when
+        prediction is off (the pose did not move). Frames follow REP-105: registration runs in
+        the sensor (cloud) frame and the base pose is ``X @ T_odom_sensor @ X^-1`` with
+        ``X = T_base_sensor``, so that the odometry frame is the base at the first frame. ``X``
+        comes from tf2
         (``base_frame <- header.frame_id``, looked up at the first cloud and again when the
         frame id changes) where ``tf2_ros`` is importable, else (or while the lookup fails)
         from ``frames.sensor_to_base``.
@@ -163,6 +165,8 @@ class NodeStats:
     malformed: int = 0
     rejected: int = 0
     invalid: int = 0
+    predicted: int = 0
+    """Frames whose pose was predicted with the motion prior (invalid registrations)."""
     resets: int = 0
     reinitialisations: int = 0
     prior_starts: int = 0
@@ -616,6 +620,7 @@ class RegisterNode(Node):
             stats.points_in = int(msg.height) * int(msg.width)
             stats.points_used = points_used
             stats.invalid = self.tracker.num_invalid
+            stats.predicted = self.tracker.num_predicted
             stats.resets = self.tracker.num_resets
             stats.reinitialisations = self.tracker.num_reinitialisations
             stats.processing_s = end - start
@@ -628,9 +633,10 @@ class RegisterNode(Node):
                 stats.inlier_rmse = float(result.registration.inlier_rmse)
                 # ``start`` is the Registrar's; registrars without it never use a prior.
                 stats.prior_starts += getattr(result.registration, 'start', '') == 'initial'
-        if result.status is TrackStatus.INVALID:
+        if result.status in (TrackStatus.INVALID, TrackStatus.PREDICTED):
+            kept = 'predicted' if result.status is TrackStatus.PREDICTED else 'kept'
             self.get_logger().warning(
-                f'invalid registration ({result.reason}); pose kept'
+                f'invalid registration ({result.reason}); pose {kept}'
                 + ('; current frame is the new reference' if result.reinitialised else ''),
                 throttle_duration_sec=THROTTLE_S,
             )
@@ -671,6 +677,8 @@ class RegisterNode(Node):
             'refused clouds': str(stats.rejected),
             'invalid registrations': str(stats.invalid),
             'invalid in a row': str(self.tracker.num_invalid_in_row),
+            'predicted frames': str(stats.predicted),
+            'predicted in a row': str(self.tracker.num_predicted_in_row),
             'resets': str(stats.resets),
             're-initialisations': str(stats.reinitialisations),
             'refined from motion prior': str(stats.prior_starts),
@@ -679,6 +687,9 @@ class RegisterNode(Node):
         }
         if stats.processed == 0:
             level, message = DiagnosticStatus.WARN, 'waiting for point clouds'
+        elif self.tracker.num_predicted_in_row > 0:
+            level = DiagnosticStatus.WARN
+            message = f'pose predicted (invalid registration: {stats.last_reason})'
         elif self.tracker.num_invalid_in_row > 0:
             level, message = DiagnosticStatus.WARN, f'invalid registration: {stats.last_reason}'
         else:

@@ -372,7 +372,8 @@ class ReplaySummary:
         messages: PointCloud2 messages read.
         frames: frames the tracker processed (messages - malformed - refused).
         registered: frames registered (status ok).
-        invalid: invalid registrations (pose kept).
+        invalid: invalid registrations (pose predicted, or kept with prediction off).
+        predicted: frames whose pose was predicted with the motion prior (status predicted).
         resets: tracker resets (stamp went backwards).
         reinitialisations: reference changes after too many invalid registrations.
         malformed: messages that are not a readable PointCloud2 (skipped).
@@ -399,6 +400,7 @@ class ReplaySummary:
     frames: int = 0
     registered: int = 0
     invalid: int = 0
+    predicted: int = 0
     resets: int = 0
     reinitialisations: int = 0
     malformed: int = 0
@@ -495,8 +497,8 @@ class ReplayedFrame:
     Attributes:
         index: message number from 0, in bag order.
         stamp_ns: the cloud's ``header.stamp`` (ns); the bag timestamp of a malformed message.
-        status: ``first``, ``ok``, ``invalid`` or ``reset`` (:class:`TrackStatus` values), or
-            ``malformed`` / ``refused`` for a message that was skipped.
+        status: ``first``, ``ok``, ``predicted``, ``invalid`` or ``reset`` (:class:`TrackStatus`
+            values), or ``malformed`` / ``refused`` for a message that was skipped.
         result: the tracker's result; None for a skipped message.
         latency_s: processing time of the message (s): conversion, tracking, output messages.
     """
@@ -830,6 +832,7 @@ def replay(
 
     summary.wall_time_s = time.perf_counter() - start
     summary.invalid = frames.tracker.num_invalid
+    summary.predicted = frames.tracker.num_predicted
     summary.resets = frames.tracker.num_resets
     summary.reinitialisations = frames.tracker.num_reinitialisations
     summary.latency_s = _latency_stats(frames.latencies_s)

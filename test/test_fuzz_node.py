@@ -16,12 +16,14 @@ as duck-typed objects and as rclpy messages) are interleaved with valid frames o
 
 A second property drives the node with a registrar that misbehaves at random (raises any
 exception, returns NaN or non-rigid transforms, NaN fitness, wrong-sized scores): the callback
-never raises, never publishes a non-finite number, and a failed registration never moves the pose.
+never raises, never publishes a non-finite number, and, with prediction off, a failed
+registration never moves the pose.
 """
 
 from __future__ import annotations
 
 import array
+import dataclasses
 import itertools
 import math
 import os
@@ -158,7 +160,7 @@ class NodeUnderTest:
         if result.status is TrackStatus.OK and self.reference_pose is not None:
             expected = np.linalg.inv(self.reference_pose) @ self.pose(index)
             np.testing.assert_allclose(result.T_prev_current, expected, atol=1e-6)
-        if result.status is not TrackStatus.INVALID or result.reinitialised:
+        if not keeps_reference(result):
             self.reference_pose = self.pose(index)
         return result
 
@@ -171,9 +173,7 @@ class NodeUnderTest:
             else f'bad: {result.status.value}'
             + (' (reinitialised)' if result.reinitialised else '')
         )
-        if result is not None and (
-            result.status is not TrackStatus.INVALID or result.reinitialised
-        ):
+        if result is not None and not keeps_reference(result):
             self.reference_pose = None
         return result
 
@@ -181,6 +181,12 @@ class NodeUnderTest:
         for msg in self.published:
             assert_finite_message(msg)
         self.published.clear()
+
+
+def keeps_reference(result: TrackResult) -> bool:
+    """The frame did not become the reference (an invalid registration, no re-initialisation)."""
+    invalid = result.status in (TrackStatus.INVALID, TrackStatus.PREDICTED)
+    return invalid and not result.reinitialised
 
 
 def make_node(context: Context, registrar: Any) -> NodeUnderTest:
@@ -526,6 +532,10 @@ CHAOS = st.one_of(
 @pytest.fixture(scope='module')
 def chaotic(context: Context) -> Iterator[NodeUnderTest]:
     under_test = make_node(context, ChaosRegistrar())
+    # Prediction off: a failed registration must then leave the pose exactly where it was (with
+    # prediction on it moves by the motion prior, which an accepted lie may have fed).
+    tracker = under_test.node.tracker
+    tracker.config = dataclasses.replace(tracker.config, predict_on_invalid=False)
     yield under_test
     under_test.node.destroy_node()
 
@@ -558,9 +568,7 @@ def test_a_misbehaving_registrar_never_crashes_the_node_or_moves_the_pose(
             assert np.isfinite(T).all()
             rotation = Rotation.from_matrix(T[:3, :3]).as_matrix()
             np.testing.assert_allclose(T[:3, :3], rotation, atol=1e-6)
-        if result is not None and (
-            result.status is not TrackStatus.INVALID or result.reinitialised
-        ):
+        if result is not None and not keeps_reference(result):
             under_test.reference_pose = under_test.pose(index) if plan[0] == 'honest' else None
         under_test.node.publish_diagnostics()
     under_test.check_published()

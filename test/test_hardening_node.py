@@ -272,7 +272,7 @@ def run_scene(context: Context) -> Iterator[Callable[..., Run]]:
 @pytest.mark.parametrize('scene', ILL_POSED)
 def test_gated_icp_double_reports_invalid_and_keeps_the_pose(run_scene, scene: str) -> None:
     run = run_scene(gated_icp(), ILL_POSED[scene])
-    assert run.statuses == ['first'] + ['invalid'] * (NUM_FRAMES - 1), run.reasons
+    assert run.statuses == ['first'] + ['predicted'] * (NUM_FRAMES - 1), run.reasons
     assert run.largest_step() == (0.0, 0.0)
 
 
@@ -282,7 +282,7 @@ def test_gated_registrar_reports_invalid_and_keeps_the_pose(
 ) -> None:
     run = run_scene(DegeneracyGate(ropnet_registrar), ILL_POSED[scene])
     assert run.statuses[0] == 'first'
-    assert set(run.statuses[1:]) == {'invalid'}, run.statuses
+    assert set(run.statuses[1:]) == {'predicted'}, run.statuses
     assert all(reason.startswith('degenerate geometry') for reason in run.reasons[1:])
     assert run.largest_step() == (0.0, 0.0)
     # max_invalid_in_row (5) invalid frames in a row made the current frame the reference.
@@ -324,7 +324,7 @@ def test_ungated_registrar_keeps_the_pose_on_ill_posed_scenes(
     translation, rotation = run.largest_step()
     assert translation < MAX_STEP_M and rotation < MAX_STEP_DEG, (translation, rotation)
     if kind == 'ropnet':
-        assert run.statuses == ['first'] + ['invalid'] * (NUM_FRAMES - 1), run.statuses
+        assert run.statuses == ['first'] + ['predicted'] * (NUM_FRAMES - 1), run.statuses
         assert all(reason.startswith('degenerate geometry') for reason in run.reasons[1:])
 
 
@@ -348,5 +348,5 @@ def test_empty_and_unusable_frames_are_refused_and_the_pose_kept(
     # refuses coincident and collinear points; the ICP double fits the line into a box face
     # (fitness >= 0.3) and only the gate makes it invalid.
     assert run.statuses[1:3] == ['refused', 'refused']
-    assert run.statuses[3:5] == (['refused'] * 2 if kind == 'ropnet' else ['invalid'] * 2)
+    assert run.statuses[3:5] == (['refused'] * 2 if kind == 'ropnet' else ['predicted'] * 2)
     assert run.largest_step() == pytest.approx((0.0, 0.0), abs=1e-6)

@@ -17,6 +17,8 @@ from ropnet_core.errors import InputError, RegistrationError
 from ropnet_ros.odometry import FrameTracker, TrackerConfig, TrackStatus, scale_motion
 
 SECOND_NS = 1_000_000_000
+HOLD = TrackerConfig(predict_on_invalid=False)
+"""The tracker that holds the pose on an invalid registration (no prediction)."""
 
 
 def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
@@ -106,7 +108,9 @@ def test_registers_current_as_source_to_previous_as_target() -> None:
 def test_invalid_registration_keeps_pose_and_reference_then_reinitialises() -> None:
     step = make_transform((0, 0, 5), (0.5, 0, 0))
     registrar = ScriptedRegistrar([good(step), bad(), bad(), bad(), good(step)])
-    tracker = FrameTracker(registrar, TrackerConfig(max_invalid_in_row=3))
+    tracker = FrameTracker(
+        registrar, TrackerConfig(max_invalid_in_row=3, predict_on_invalid=False)
+    )
     tracker.process(frame(0), 0)
     tracker.process(frame(1), 1)
     first_bad = tracker.process(frame(2), 2)
@@ -128,12 +132,83 @@ def test_invalid_registration_keeps_pose_and_reference_then_reinitialises() -> N
     np.testing.assert_allclose(after.T_odom_current, step @ step)
 
 
+def test_invalid_registration_is_predicted_at_decaying_velocity() -> None:
+    step = make_transform((0, 0, 4), (0.3, 0.1, 0))
+    registrar = ScriptedRegistrar([good(step), bad(), bad(), bad(), good(step)])
+    tracker = FrameTracker(registrar, TrackerConfig(max_invalid_in_row=5))
+    tracker.process(frame(0), 0)
+    tracker.process(frame(1), SECOND_NS)
+    poses = [tracker.process(frame(i), i * SECOND_NS) for i in (2, 3)]
+    # Full speed for the first prediction, then decayed by 0.5 per predicted frame.
+    assert [p.status for p in poses] == [TrackStatus.PREDICTED] * 2
+    assert [p.predicted_in_row for p in poses] == [1, 2]
+    np.testing.assert_allclose(poses[0].T_odom_current, step @ step, atol=1e-9)
+    np.testing.assert_allclose(
+        poses[1].T_odom_current, step @ step @ scale_motion(step, 0.5), atol=1e-9
+    )
+    # T_prev_current is relative to the kept reference (frame 1).
+    np.testing.assert_allclose(poses[1].T_prev_current, step @ scale_motion(step, 0.5), atol=1e-9)
+    np.testing.assert_array_equal(registrar.calls[-1][1], frame(1))
+    # A missed second (an empty frame the registrar refused) counts by its time: 2 s.
+    third = tracker.process(frame(5), 5 * SECOND_NS)
+    np.testing.assert_allclose(
+        third.T_odom_current,
+        poses[1].T_odom_current @ scale_motion(step, 2 * 0.25),
+        atol=1e-9,
+    )
+    # The next registration starts from the predicted pose relative to the reference.
+    after = tracker.process(frame(6), 6 * SECOND_NS)
+    expected_initial = np.linalg.inv(step) @ third.T_odom_current @ scale_motion(step, 0.125)
+    np.testing.assert_allclose(registrar.initials[-1], expected_initial, atol=1e-9)
+    assert after.status is TrackStatus.OK
+    np.testing.assert_allclose(after.T_odom_current, step @ step, atol=1e-12)
+    assert (tracker.num_predicted, tracker.num_predicted_in_row, tracker.num_invalid) == (3, 0, 3)
+
+
+def test_prediction_without_a_motion_is_rest_and_reinitialising_keeps_predicting() -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    registrar = ScriptedRegistrar([bad(), good(step), bad(), bad(), good(step)])
+    tracker = FrameTracker(registrar, TrackerConfig(max_invalid_in_row=2, prediction_decay=1.0))
+    tracker.process(frame(0), 0)
+    at_rest = tracker.process(frame(1), SECOND_NS)
+    assert at_rest.status is TrackStatus.PREDICTED
+    np.testing.assert_array_equal(at_rest.T_odom_current, np.eye(4))
+    tracker.process(frame(2), 2 * SECOND_NS)  # onto frame 0: ``step`` took two seconds
+    first, second = (tracker.process(frame(i), i * SECOND_NS) for i in (3, 4))
+    assert second.reinitialised and tracker.num_reinitialisations == 1
+    half = scale_motion(step, 0.5)
+    np.testing.assert_allclose(second.T_odom_current, step @ half @ half, atol=1e-9)
+    # Frame 4 is the reference now, at its predicted pose; the motion prior is kept.
+    after = tracker.process(frame(5), 5 * SECOND_NS)
+    np.testing.assert_array_equal(registrar.calls[-1][1], frame(4))
+    np.testing.assert_allclose(registrar.initials[-1], half, atol=1e-9)
+    np.testing.assert_allclose(after.T_odom_current, second.T_odom_current @ step, atol=1e-9)
+    assert first.status is TrackStatus.PREDICTED
+
+
+def test_backwards_stamp_forgets_the_prediction() -> None:
+    step = make_transform((0, 0, 5), (0.5, 0, 0))
+    registrar = ScriptedRegistrar([good(step), bad(), bad()])
+    tracker = FrameTracker(registrar)
+    tracker.process(frame(0), 10 * SECOND_NS)
+    tracker.process(frame(1), 11 * SECOND_NS)
+    tracker.process(frame(2), 12 * SECOND_NS)
+    assert tracker.num_predicted_in_row == 1
+    reset = tracker.process(frame(3), 5 * SECOND_NS)
+    assert reset.status is TrackStatus.RESET and tracker.num_predicted_in_row == 0
+    still = tracker.process(frame(4), 6 * SECOND_NS)
+    assert still.status is TrackStatus.PREDICTED
+    np.testing.assert_allclose(still.T_odom_current, reset.T_odom_current, atol=1e-12)
+    with pytest.raises(InputError, match='prediction_decay'):
+        TrackerConfig(prediction_decay=1.5)
+
+
 def test_valid_flag_with_non_rigid_transform_is_invalid() -> None:
     skewed = np.eye(4)
     skewed[0, 1] = 0.5
     not_finite = np.eye(4)
     not_finite[0, 3] = np.nan
-    tracker = FrameTracker(ScriptedRegistrar([good(skewed), good(not_finite)]))
+    tracker = FrameTracker(ScriptedRegistrar([good(skewed), good(not_finite)]), HOLD)
     tracker.process(frame(0), 0)
     for i in (1, 2):
         result = tracker.process(frame(i), i)
@@ -149,7 +224,7 @@ def test_registration_error_counts_as_invalid() -> None:
         ) -> Registration:
             raise RegistrationError('no correspondences')
 
-    tracker = FrameTracker(Failing([]))
+    tracker = FrameTracker(Failing([]), HOLD)
     tracker.process(frame(0), 0)
     result = tracker.process(frame(1), 1)
     assert result.status is TrackStatus.INVALID and result.registration is None
@@ -180,7 +255,8 @@ class Raising(ScriptedRegistrar):
 def test_unexpected_registrar_error_is_an_invalid_frame(error: Exception) -> None:
     step = make_transform((0, 0, 5), (0.5, 0, 0))
     tracker = FrameTracker(
-        Raising([good(step), error, error, good(step)]), TrackerConfig(max_invalid_in_row=2)
+        Raising([good(step), error, error, good(step)]),
+        TrackerConfig(max_invalid_in_row=2, predict_on_invalid=False),
     )
     tracker.process(frame(0), 0)
     tracker.process(frame(1), 1)
@@ -268,7 +344,9 @@ def test_config_validation() -> None:
 def test_constant_velocity_prior_is_the_last_motion_scaled_to_the_elapsed_time() -> None:
     step = make_transform((0.0, 0.0, 4.0), (0.3, 0.1, 0.0))
     registrar = ScriptedRegistrar([good(step), good(step), bad(), good(step), good(step)])
-    tracker = FrameTracker(registrar, TrackerConfig(motion_prior='constant_velocity'))
+    tracker = FrameTracker(
+        registrar, TrackerConfig(motion_prior='constant_velocity', predict_on_invalid=False)
+    )
     tracker.process(frame(0), 0)
     tracker.process(frame(1), SECOND_NS)  # no motion known yet: no prior
     tracker.process(frame(2), 2 * SECOND_NS)  # 1 s after the reference: the last motion

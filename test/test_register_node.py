@@ -360,7 +360,9 @@ def test_backwards_stamp_resets_and_pose_continues(make_harness: Callable[..., H
     assert stamp_ns(harness.odometry[2]) == 50 * 10**9
 
 
-def test_invalid_registration_keeps_pose(make_harness: Callable[..., Harness]) -> None:
+def test_invalid_registration_publishes_the_predicted_pose(
+    make_harness: Callable[..., Harness],
+) -> None:
     step = make_transform((0, 0, 5), (0.5, 0, 0))
     harness = make_harness(ScriptedRegistrar([valid(step), invalid(), valid(step)]))
     points = np.random.default_rng(2).normal(size=(4, 3))
@@ -368,20 +370,28 @@ def test_invalid_registration_keeps_pose(make_harness: Callable[..., Harness]) -
     assert [r.status for r in results] == [
         TrackStatus.FIRST,
         TrackStatus.OK,
-        TrackStatus.INVALID,
+        TrackStatus.PREDICTED,
         TrackStatus.OK,
     ]
-    harness.wait_until(lambda: len(harness.odometry) == 3 and len(harness.overlap) == 3)
-    assert [stamp_ns(m) for m in harness.odometry] == [10**9, 2 * 10**9, 4 * 10**9]
+    harness.wait_until(lambda: len(harness.odometry) == 4 and len(harness.overlap) == 3)
+    assert [stamp_ns(m) for m in harness.odometry] == [s * 10**9 for s in (1, 2, 3, 4)]
+    # The invalid frame's pose is predicted at the last velocity, its covariance inflated; the
+    # next frame registers onto the last good one (step) and lands where it should.
+    np.testing.assert_allclose(pose_of(harness.odometry[2]), step @ step, atol=1e-9)
+    predicted_cov = np.asarray(harness.odometry[2].pose.covariance).reshape(6, 6)
+    registered_cov = np.asarray(harness.odometry[1].pose.covariance).reshape(6, 6)
+    assert np.all(np.diag(predicted_cov) > 10 * np.diag(registered_cov))
     np.testing.assert_allclose(pose_of(harness.odometry[-1]), step @ step, atol=1e-9)
-    assert harness.node.stats.invalid == 1
+    assert len(harness.relative) == 2
+    assert harness.node.stats.invalid == 1 and harness.node.stats.predicted == 1
     # Wait for this call's message: on a slow machine the periodic timer may have published
     # one before the frames above were processed.
     published = len(harness.diagnostics)
     harness.node.publish_diagnostics()
     harness.wait_until(lambda: len(harness.diagnostics) > published)
     values = {kv.key: kv.value for kv in harness.diagnostics[-1].status[0].values}
-    assert values['invalid registrations'] == '1'
+    assert values['invalid registrations'] == '1' and values['predicted frames'] == '1'
+    assert values['predicted in a row'] == '0'
 
 
 def test_malformed_message_counted_nothing_published(make_harness: Callable[..., Harness]) -> None:

@@ -22,6 +22,7 @@ from ropnet_ros.messages import (
     rosbags_message_types,
     stamp_to_ns,
 )
+from ropnet_ros.odometry import scale_motion
 from ropnet_ros.pointcloud2 import cloud_to_xyz
 from ropnet_ros.replay import load_parameters, main, replay
 from ropnet_ros.scenes import DepthCamera, SpinningLidar, street_scenario, turntable_scenario
@@ -193,20 +194,30 @@ def test_oracle_replay_writes_the_node_outputs_and_zero_error(simulated, tmp_pat
     assert load_parameters(out / 'parameters.yaml').values == load_parameters(None).values
 
 
-def test_invalid_registrations_keep_the_pose_and_publish_no_odometry(simulated, tmp_path):
+def test_invalid_registrations_are_predicted_and_the_next_frame_registers(simulated, tmp_path):
     run, frames = simulated
     summary = replay(
         run / 'bag', tmp_path / 'out', registrar=OracleRegistrar(frames, invalid_frames=(2, 3))
     )
     assert (summary.frames, summary.registered, summary.invalid) == (NUM_FRAMES, 3, 2)
+    assert summary.predicted == 2
     bag = _read_bag(tmp_path / 'out' / 'bag')
-    assert len(bag['/register_node/odometry']) == NUM_FRAMES - 2
+    # Predicted frames publish odometry (and TF), not a relative transform.
+    assert len(bag['/register_node/odometry']) == NUM_FRAMES
     assert len(bag['/register_node/relative_transform']) == 3
     # Invalid registrations still carry an overlap score: their clouds are written.
     assert len(bag['/register_node/overlap_cloud']) == NUM_FRAMES - 1
     trajectory = read_tum(tmp_path / 'out' / 'trajectory.tum')
     assert len(trajectory) == NUM_FRAMES
-    np.testing.assert_allclose(trajectory.poses[2], trajectory.poses[1])
+    # Frame 2 moves on at the last velocity, frame 3 at half of it (prediction_decay).
+    last = np.linalg.inv(trajectory.poses[0]) @ trajectory.poses[1]
+    np.testing.assert_allclose(trajectory.poses[2], trajectory.poses[1] @ last, atol=1e-6)
+    np.testing.assert_allclose(
+        trajectory.poses[3], trajectory.poses[2] @ scale_motion(last, 0.5), atol=1e-6
+    )
+    # Frame 4 registers onto frame 1, the last good one: back on the true trajectory.
+    truth = [np.linalg.inv(frames[0].T_world_sensor) @ f.T_world_sensor for f in frames]
+    np.testing.assert_allclose(trajectory.poses[4], truth[4], atol=1e-5)
 
 
 def test_icp_replay_of_a_street_tracks_the_motion(tmp_path):
