@@ -29,6 +29,9 @@ them side by side with the ratio (``--output`` then also writes ``PRED_random_fr
 the JSON summary nests the random-frame one under ``random_frame``). ``--partiality view``
 makes a split's pairs from two camera views instead of random-plane crops. ``--figure DIR``
 draws the first ``--figure-count`` pairs aligned by the prediction (``pair_000.png``, ...).
+
+On a terminal, a progress bar over the batches goes to stderr (none when stderr is piped or
+with ``--no-progress``).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
 
 from ropnet_core import geometry
 from ropnet_core.atomic import atomic_open
@@ -619,6 +623,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=4,
         help='pairs drawn with --figure (default 4)',
     )
+    parser.add_argument(
+        '--no-progress',
+        action='store_true',
+        help='no progress bar (there is none anyway unless stderr is a terminal)',
+    )
     return parser
 
 
@@ -663,11 +672,17 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint = args.checkpoint or default_checkpoint_path()
         iters = args.iters or model.config.tfmr.iters_test
         results: dict[str, tuple[_PairSource, Predictions, dict[str, Any]]] = {}
+        progress = not args.no_progress and sys.stderr.isatty()
         for name, random_frame in _protocols(args):
             source = _source(args, random_frame)
+            batches = source.batches
+            if progress:
+                # tqdm works between the timed forward passes: the latency is unchanged.
+                label = f'{name.replace("_", "-")} protocol'
+                batches = tqdm(batches, desc=label, unit='batch', file=sys.stderr)
             predictions = evaluate(
                 model,
-                source.batches,
+                batches,
                 device,
                 num_iters=args.iters,
                 bf16=args.bf16,

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 from pathlib import Path
 
@@ -465,3 +467,30 @@ def test_eval_random_frames_and_views_on_a_split(
     printed = capsys.readouterr().out
     assert 'view)' in printed and 'overlap score ROC AUC' in printed
     assert 0.0 <= json.loads(printed[printed.index('{') :])['overlap_auc'] <= 1.0
+
+
+class _Terminal(io.StringIO):
+    """A stderr that says it is a terminal."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize('terminal', [False, True])
+@pytest.mark.parametrize('no_progress', [False, True])
+def test_progress_bar_only_on_a_terminal(
+    checkpoint: Path,
+    pairs_file: Path,
+    capsys: pytest.CaptureFixture[str],
+    terminal: bool,
+    no_progress: bool,
+) -> None:
+    stderr = _Terminal() if terminal else io.StringIO()
+    argv = ['--checkpoint', str(checkpoint), '--pairs', str(pairs_file), '--device', 'cpu']
+    with contextlib.redirect_stderr(stderr):
+        assert main(argv + (['--no-progress'] if no_progress else [])) == 0
+    assert 'latency per pair' in capsys.readouterr().out  # the table is unchanged
+    shown = 'paper protocol' in stderr.getvalue() and '3/3' in stderr.getvalue()
+    assert shown == (terminal and not no_progress), stderr.getvalue()
+    if not shown:
+        assert stderr.getvalue() == ''
