@@ -352,6 +352,9 @@ class PairDemo:
         mae_r_deg: MAE(R) (deg).
         mae_t: MAE(t).
         seconds: duration of the forward pass (s).
+        random_frame: whether the pair was put in a random world frame.
+        overlap_auc: ROC AUC of the network's source overlap scores against the true overlap.
+        figure: the PNG of the aligned pair coloured by overlap score, when one was written.
     """
 
     family: str
@@ -365,10 +368,19 @@ class PairDemo:
     mae_r_deg: float
     mae_t: float
     seconds: float
+    random_frame: bool = False
+    overlap_auc: float = float('nan')
+    figure: Path | None = None
 
 
 def pair_demo(
-    checkpoint: str | Path, *, family: str = DEFAULT_FAMILY, seed: int = 0, device: str = 'cpu'
+    checkpoint: str | Path,
+    *,
+    family: str = DEFAULT_FAMILY,
+    seed: int = 0,
+    device: str = 'cpu',
+    random_frame: bool = False,
+    figure: str | Path | None = None,
 ) -> PairDemo:
     """Register one procedural sample pair (paper test-time protocol) with the network alone.
 
@@ -377,6 +389,9 @@ def pair_demo(
         family: procedural shape family (:func:`ropnet_core.data.procedural.family_names`).
         seed: seeds the shape and the pair (crop, transform, noise).
         device: torch device.
+        random_frame: put the pair in a random world frame (the random-frame protocol).
+        figure: write a PNG of the pair aligned by the network, the source coloured by its
+            overlap score beside the true overlap (:func:`ropnet_core.plots.overlap_figure`).
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded.
@@ -388,11 +403,13 @@ def pair_demo(
     from ropnet_core.config import PairConfig
     from ropnet_core.data.pairs import make_pair
     from ropnet_core.data.procedural import generate_shape
-    from ropnet_core.metrics import registration_errors
+    from ropnet_core.metrics import overlap_roc_auc, registration_errors
+    from ropnet_core.plots import overlap_figure
 
     model = load_model(checkpoint, device=device)
     points, normals = generate_shape(family, seed)
-    pair = make_pair(points, normals, PairConfig(), np.random.default_rng([seed, 1]), train=False)
+    config = PairConfig(random_frame=random_frame)
+    pair = make_pair(points, normals, config, np.random.default_rng([seed, 1]), train=False)
     target_device = next(model.parameters()).device
     src = torch.from_numpy(pair.src)[None].to(target_device)
     tgt = torch.from_numpy(pair.tgt)[None].to(target_device)
@@ -403,6 +420,19 @@ def pair_demo(
     T_pred = out.T_target_source[0].double().cpu()
     T_gt = torch.from_numpy(pair.T_gt).double()
     errors = registration_errors(T_pred[None], T_gt[None])
+    scores = out.overlap_src[0].float().cpu().numpy()
+    auc = overlap_roc_auc(scores[None], pair.overlap_src[None]).pooled
+    if figure is not None:
+        figure = overlap_figure(
+            pair.src[:, :3],
+            pair.tgt[:, :3],
+            T_pred.numpy(),
+            scores,
+            truth=pair.overlap_src,
+            path=figure,
+            title=f'{family}, seed {seed}: Error(R) {float(errors.error_r_deg[0]):.2f} deg, '
+            f'overlap AUC {auc:.2f}',
+        )
     return PairDemo(
         family=family,
         seed=seed,
@@ -415,6 +445,9 @@ def pair_demo(
         mae_r_deg=float(errors.mae_r_deg[0]),
         mae_t=float(errors.mae_t[0]),
         seconds=seconds,
+        random_frame=random_frame,
+        overlap_auc=float(auc),
+        figure=None if figure is None else Path(figure),
     )
 
 
@@ -434,7 +467,7 @@ def format_pair(demo: PairDemo) -> str:
     header = (
         f'sample pair: procedural {demo.family!r}, seed {demo.seed}, {demo.num_source} '
         f'source and {demo.num_target} target points (unit sphere, paper test protocol '
-        'with noise)'
+        f'with noise{", in a random world frame" if demo.random_frame else ""})'
     )
     lines = [
         header,
@@ -453,6 +486,9 @@ def format_pair(demo: PairDemo) -> str:
         f'MAE(R) {demo.mae_r_deg:.3f} deg, MAE(t) {demo.mae_t:.5f} '
         f'({demo.seconds * 1e3:.0f} ms)'
     )
+    lines.append(f'overlap score ROC AUC {demo.overlap_auc:.3f} (0.5 = chance)')
+    if demo.figure is not None:
+        lines.append(f'figure: {demo.figure}')
     return '\n'.join(lines)
 
 
@@ -482,7 +518,18 @@ def _parser() -> argparse.ArgumentParser:
         '--pair',
         action='store_true',
         help='register one procedural sample pair with the network alone and '
-        'print the transform and its errors (writes nothing)',
+        'print the transform and its errors (writes nothing unless --figure)',
+    )
+    parser.add_argument(
+        '--random-frame',
+        action='store_true',
+        help='with --pair: put the pair in a random world frame',
+    )
+    parser.add_argument(
+        '--figure',
+        type=Path,
+        default=None,
+        help='with --pair: write a PNG of the aligned pair coloured by overlap score',
     )
     parser.add_argument(
         '--checkpoint',
@@ -546,7 +593,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.pair:
             print(
                 format_pair(
-                    pair_demo(checkpoint, family=args.family, seed=args.seed, device=device)
+                    pair_demo(
+                        checkpoint,
+                        family=args.family,
+                        seed=args.seed,
+                        device=device,
+                        random_frame=args.random_frame,
+                        figure=args.figure,
+                    )
                 )
             )
             return 0

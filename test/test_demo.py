@@ -21,7 +21,13 @@ from ropnet_core.config import ModelConfig, PairConfig, TFMRConfig
 from ropnet_core.data.pairs import make_pair
 from ropnet_core.data.procedural import generate_shape
 from ropnet_core.model import ROPNet
-from ropnet_ros.demo import TABLE_HEADER, fresh_output_dir, main, pair_demo
+from ropnet_ros.demo import (
+    TABLE_HEADER,
+    fresh_output_dir,
+    main,
+    pair_demo,
+    resolve_checkpoint,
+)
 from ropnet_ros.trajectory import read_tum
 
 NUM_FRAMES = 3
@@ -158,6 +164,19 @@ def test_pair_mode_prints_the_transform_the_ground_truth_and_the_errors(
     translation = result.T_gt[:3, :3].T @ (result.T_pred[:3, 3] - result.T_gt[:3, 3])
     assert result.error_t == pytest.approx(np.linalg.norm(translation), abs=1e-6)
     assert f'Error(R) {result.error_r_deg:.3f} deg' in out
+
+
+def test_pair_demo_in_a_random_frame_writes_the_overlap_picture(tmp_path: Path) -> None:
+    checkpoint = resolve_checkpoint(None)
+    figure = tmp_path / 'pair.png'
+    assert main(['--pair', '--random-frame', '--family', 'chair', '--figure', str(figure)]) == 0
+    assert figure.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    result = pair_demo(checkpoint, family='chair', seed=0, random_frame=True)
+    plain = pair_demo(checkpoint, family='chair', seed=0)
+    assert result.random_frame and 0.0 <= result.overlap_auc <= 1.0
+    # Another world frame, the same relative motion: the ground truth's angle is kept.
+    angle = Rotation.from_matrix(result.T_gt[:3, :3]).magnitude()
+    assert angle == pytest.approx(Rotation.from_matrix(plain.T_gt[:3, :3]).magnitude(), abs=1e-5)
 
 
 def test_fresh_output_dir_never_reuses_an_existing_path(tmp_path: Path) -> None:
