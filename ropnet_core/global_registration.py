@@ -61,6 +61,72 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def _neighbour_pairs(
+    points: np.ndarray, radius: float, max_neighbors: int, tree: cKDTree | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j) of distinct points within ``radius``: i (P,), j (P,), |p_i - p_j|."""
+    n = points.shape[0]
+    tree = cKDTree(points) if tree is None else tree
+    k = min(max_neighbors + 1, n)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=query_workers(n))
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+    rows = np.broadcast_to(np.arange(n)[:, None], idx.shape)
+    pair = (idx < n) & (idx != rows) & (dist > 0)
+    return rows[pair], idx[pair], dist[pair]
+
+
+def _pair_features(
+    points: np.ndarray, normals: np.ndarray, i: np.ndarray, j: np.ndarray, d_ij: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(alpha, phi, theta) (P,) each of the pairs' Darboux frames, and which pairs have one."""
+    # The source of each pair is chosen by the smaller normal-to-line angle.
+    # Component arrays (3, P): the cross and dot products are a few vector operations each.
+    # Gathered from (3, N) copies, so every component row is contiguous.
+    points_t, normals_t = np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T)
+    line = (points_t[:, j] - points_t[:, i]) / d_ij
+    n_i, n_j = normals_t[:, i], normals_t[:, j]
+    swap = _dot(n_i, line) < _dot(n_j, line)
+    u = np.where(swap, n_j, n_i)
+    n_t = np.where(swap, n_i, n_j)
+    d = line * np.where(swap, -1.0, 1.0)
+    v = _cross(u, d)
+    v_norm = np.sqrt(_dot(v, v))
+    usable = v_norm > 1e-9  # a normal along the line has no frame
+    v /= np.maximum(v_norm, 1e-9)
+    w = _cross(u, v)
+    alpha = _dot(v, n_t)
+    phi = _dot(u, d)
+    theta = np.arctan2(_dot(w, n_t), _dot(u, n_t))
+    # Opposite normals (two faces of a thin wall) give theta = +-pi with a sign left to
+    # rounding: one bin for both, so the histogram does not depend on it.
+    theta[theta < -np.pi + 1e-6] = np.pi
+    return alpha, phi, theta, usable
+
+
+def _spfh(
+    i: np.ndarray, alpha: np.ndarray, phi: np.ndarray, theta: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """SPFH (n, 33) of each point from its pairs' features (each histogram sums to 1), and the
+    number of pairs of each point (n,)."""
+    bins = 3 * FPFH_BINS
+    columns = np.stack(
+        [
+            _histogram_index(alpha, -1.0, 1.0),
+            FPFH_BINS + _histogram_index(phi, -1.0, 1.0),
+            2 * FPFH_BINS + _histogram_index(theta, -np.pi, np.pi),
+        ],
+        1,
+    )
+    spfh = (
+        np.bincount((i[:, None] * bins + columns).ravel(), minlength=n * bins)
+        .astype(np.float64)
+        .reshape(n, bins)
+    )
+    count = np.bincount(i, minlength=n).astype(np.float64)
+    spfh /= np.maximum(count, 1.0)[:, None]
+    return spfh, count
+
+
 def fpfh_features(
     points: np.ndarray,
     normals: np.ndarray,
@@ -107,53 +173,11 @@ def fpfh_features(
     bins = 3 * FPFH_BINS
     if n == 0:
         return np.zeros((0, bins)), np.zeros(0, dtype=bool)
-    tree = cKDTree(points) if tree is None else tree
-    k = min(max_neighbors + 1, n)
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=query_workers(n))
-    dist, idx = dist.reshape(n, k), idx.reshape(n, k)
-    rows = np.broadcast_to(np.arange(n)[:, None], idx.shape)
-    pair = (idx < n) & (idx != rows) & (dist > 0)
-    i, j, d_ij = rows[pair], idx[pair], dist[pair]  # (P,) each
-
-    # Darboux frame of each pair, the source chosen by the smaller normal-to-line angle.
-    # Component arrays (3, P): the cross and dot products are a few vector operations each.
-    # Gathered from (3, N) copies, so every component row is contiguous.
-    points_t, normals_t = np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T)
-    line = (points_t[:, j] - points_t[:, i]) / d_ij
-    n_i, n_j = normals_t[:, i], normals_t[:, j]
-    swap = _dot(n_i, line) < _dot(n_j, line)
-    u = np.where(swap, n_j, n_i)
-    n_t = np.where(swap, n_i, n_j)
-    d = line * np.where(swap, -1.0, 1.0)
-    v = _cross(u, d)
-    v_norm = np.sqrt(_dot(v, v))
-    usable = v_norm > 1e-9  # a normal along the line has no frame
-    v /= np.maximum(v_norm, 1e-9)
-    w = _cross(u, v)
-    alpha = _dot(v, n_t)
-    phi = _dot(u, d)
-    theta = np.arctan2(_dot(w, n_t), _dot(u, n_t))
-    # Opposite normals (two faces of a thin wall) give theta = +-pi with a sign left to
-    # rounding: one bin for both, so the histogram does not depend on it.
-    theta[theta < -np.pi + 1e-6] = np.pi
+    i, j, d_ij = _neighbour_pairs(points, radius, max_neighbors, tree)
+    alpha, phi, theta, usable = _pair_features(points, normals, i, j, d_ij)
     i, j, d_ij = i[usable], j[usable], d_ij[usable]
-    columns = np.stack(
-        [
-            _histogram_index(alpha[usable], -1.0, 1.0),
-            FPFH_BINS + _histogram_index(phi[usable], -1.0, 1.0),
-            2 * FPFH_BINS + _histogram_index(theta[usable], -np.pi, np.pi),
-        ],
-        1,
-    )
-    spfh = (
-        np.bincount((i[:, None] * bins + columns).ravel(), minlength=n * bins)
-        .astype(np.float64)
-        .reshape(n, bins)
-    )
-    count = np.bincount(i, minlength=n).astype(np.float64)
+    spfh, count = _spfh(i, alpha[usable], phi[usable], theta[usable], n)
     valid = count > 0
-    spfh /= np.maximum(count, 1.0)[:, None]
-
     # FPFH: own SPFH plus the inverse-distance-weighted mean of the neighbours'.
     weight = 1.0 / (np.maximum(d_ij / radius, 1e-6) * np.maximum(count[i], 1.0))
     neighbours = sparse.csr_matrix((weight, (i, j)), shape=(n, n))

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ropnet_core.errors import InputError
+from ropnet_core.voxels import VoxelGrid, auto_voxel_size, voxel_downsample
 
 __all__ = [
     'ORIENTATIONS',
@@ -50,35 +51,11 @@ SAMPLINGS = ('fps', 'random')
 ORIENTATIONS = ('sensor', 'outward')
 """Normal orientation: towards the sensor at the cloud's origin, or away from its centroid."""
 
-_EXTENT_SAMPLE = 8192
-"""Points (evenly strided) used to measure a cloud's robust extent."""
-_EXTENT_QUANTILES = (0.01, 0.99)
 _COLLINEAR_RATIO = 1e-6
 """A cloud whose second covariance eigenvalue is below this fraction of the first is a line."""
 _MAX_VOXEL_ROUNDS = 6
 _PARALLEL_QUERY_POINTS = 5000
 """k-d tree queries of fewer points run on one thread: starting workers costs more."""
-_DENSE_CELLS_PER_POINT = 4
-"""Voxel grids of up to this many cells per point (or 2^20) use an occupancy table, not a sort."""
-
-
-@dataclass(frozen=True, eq=False)
-class VoxelGrid:
-    """Result of :func:`voxel_downsample`.
-
-    Attributes:
-        points: (D, 3) float64 mean of the points of each occupied voxel (m).
-        normals: (D, 3) float64 mean normal of each voxel (not normalised), or None.
-        counts: (D,) float64 total weight (number of points) of each voxel.
-        point_voxel: (N,) int64 voxel of each input point.
-        first_point: (D,) int64 one input point of each voxel.
-    """
-
-    points: np.ndarray
-    normals: np.ndarray | None
-    counts: np.ndarray
-    point_voxel: np.ndarray
-    first_point: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,110 +180,6 @@ def range_mask(xyz: np.ndarray, min_range_m: float, max_range_m: float) -> np.nd
     return keep
 
 
-def auto_voxel_size(xyz: np.ndarray, fraction: float) -> float:
-    """Voxel edge as ``fraction`` of the diagonal of the cloud's 1 %-99 % quantile box (m).
-
-    The quantile box ignores stray far points; it is measured on at most 8192 evenly strided
-    points, so the result scales and shifts exactly with the cloud.
-
-    Raises:
-        InputError: the points all coincide.
-    """
-    step = max(1, xyz.shape[0] // _EXTENT_SAMPLE)
-    subset = xyz[::step]
-    low, high = np.quantile(subset, _EXTENT_QUANTILES, axis=0)
-    diagonal = float(np.linalg.norm(high - low))
-    if diagonal <= 0:
-        diagonal = float(np.linalg.norm(np.ptp(xyz, axis=0)))
-    if not diagonal > 0:
-        raise InputError('all points of the cloud coincide')
-    return diagonal * fraction
-
-
-def voxel_downsample(
-    xyz: np.ndarray,
-    voxel_size: float,
-    normals: np.ndarray | None = None,
-    weights: np.ndarray | None = None,
-) -> VoxelGrid:
-    """Mean of the points of each occupied voxel (no Python loop).
-
-    Voxels are numbered in key order by an occupancy table when the grid's bounding box is
-    small (O(N)), else by sorting the keys (a far outlier makes the box huge).
-
-    The grid is anchored half a voxel below the cloud's minimum corner, so it moves with the
-    cloud: shifting or scaling the input (and the voxel size) gives the same voxels.
-
-    Args:
-        xyz: (N, 3) points (m), N >= 1.
-        voxel_size: voxel edge (m), > 0.
-        normals: (N, 3) normals to average alongside, or None.
-        weights: (N,) point weights (e.g. counts of an earlier, finer grid), or None (all 1).
-
-    Returns:
-        :class:`VoxelGrid`, voxels in increasing key order.
-
-    Raises:
-        InputError: the voxel is too small for the cloud's extent (keys would overflow).
-    """
-    # Column by column: reductions over axis 0 of an (N, 3) array are several times slower.
-    # Every coordinate is >= half a voxel above the origin, so truncation is the floor.
-    cells = [
-        ((xyz[:, i] - (xyz[:, i].min() - 0.5 * voxel_size)) * (1.0 / voxel_size)).astype(np.int64)
-        for i in range(3)
-    ]
-    dims = [int(c.max()) + 1 for c in cells]
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
-        raise InputError(
-            f'voxel size {voxel_size:g} m is too small for the extent {np.ptp(xyz, axis=0)} m'
-        )
-    keys = cells[0] + dims[0] * (cells[1] + dims[1] * cells[2])
-    num_cells = dims[0] * dims[1] * dims[2]
-    if num_cells <= max(_DENSE_CELLS_PER_POINT * xyz.shape[0], 1 << 20):
-        # Small grid: an occupancy table numbers the voxels in key order in O(N + cells).
-        occupied = np.zeros(num_cells, dtype=bool)
-        occupied[keys] = True
-        voxel_of_cell = np.cumsum(occupied) - 1
-        point_voxel = voxel_of_cell[keys]
-        num_voxels = int(voxel_of_cell[-1]) + 1
-        first_point = np.empty(num_voxels, dtype=np.int64)
-        first_point[point_voxel] = np.arange(xyz.shape[0])
-    else:
-        order = np.argsort(keys)
-        sorted_keys = keys[order]
-        is_start = np.empty(sorted_keys.shape[0], dtype=bool)
-        is_start[0] = True
-        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=is_start[1:])
-        starts = np.flatnonzero(is_start)
-        point_voxel = np.empty(xyz.shape[0], dtype=np.int64)
-        point_voxel[order] = np.cumsum(is_start) - 1
-        num_voxels = starts.shape[0]
-        first_point = order[starts]
-
-    # Per-voxel sums by bincount over the voxel index: no gather of the points into key order.
-    def voxel_mean(values: np.ndarray) -> np.ndarray:
-        if weights is not None:
-            values = values * weights[:, None]
-        sums = np.stack(
-            [np.bincount(point_voxel, values[:, i], num_voxels) for i in range(values.shape[1])],
-            axis=1,
-        )
-        return sums / counts[:, None]
-
-    counts = (
-        np.bincount(point_voxel, minlength=num_voxels).astype(np.float64)
-        if weights is None
-        else np.bincount(point_voxel, weights, num_voxels)
-    )
-    return VoxelGrid(
-        points=voxel_mean(xyz),
-        normals=None if normals is None else voxel_mean(normals),
-        counts=counts,
-        point_voxel=point_voxel,
-        first_point=first_point,
-    )
-
-
 def estimate_normals(
     points: np.ndarray,
     tree: cKDTree,
@@ -385,6 +258,108 @@ def farthest_point_sample(points: np.ndarray, m: int) -> np.ndarray:
     return picked
 
 
+def _clean(
+    array: np.ndarray, min_range_m: float, max_range_m: float, min_points: int
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Finite rows in range: xyz (K, 3) float64, their normals (K, 3) or None, indices (K,)."""
+    num_input = array.shape[0]
+    xyz = array[:, :3].astype(np.float64)
+    keep = finite_rows(array)
+    if min_range_m > 0 or max_range_m > 0:
+        # Non-finite rows compare False, and they are dropped by ``keep`` anyway.
+        with np.errstate(invalid='ignore', over='ignore'):
+            keep &= range_mask(xyz, min_range_m, max_range_m)
+    kept_idx = np.flatnonzero(keep)
+    if kept_idx.shape[0] < min_points:
+        raise InputError(
+            f'too few usable points: {kept_idx.shape[0]} of {num_input} are finite '
+            f'and in range, need at least {min_points}'
+        )
+    if kept_idx.shape[0] < num_input:
+        xyz = xyz[kept_idx]
+    input_normals = array[kept_idx, 3:].astype(np.float64) if array.shape[1] == 6 else None
+    return xyz, input_normals, kept_idx
+
+
+def _downsample(
+    xyz: np.ndarray,
+    input_normals: np.ndarray | None,
+    voxel_size_m: float | None,
+    voxel_auto_fraction: float,
+    max_dense_points: int,
+    min_points: int,
+) -> tuple[VoxelGrid, np.ndarray, np.ndarray, float]:
+    """Voxel grid of (K, 3) points; the voxel grows (regrouping voxels) while it holds too many.
+
+    Returns:
+        The final grid, the voxel of each point (K,), one point of each voxel (D,) and the
+        final voxel edge (m).
+
+    Raises:
+        InputError: fewer than ``min_points`` voxels, or collinear voxel centres.
+    """
+    voxel = float(voxel_size_m) if voxel_size_m else auto_voxel_size(xyz, voxel_auto_fraction)
+    grid = voxel_downsample(xyz, voxel, input_normals)
+    point_voxel, first_point = grid.point_voxel, grid.first_point
+    for _ in range(_MAX_VOXEL_ROUNDS):
+        if grid.points.shape[0] <= max_dense_points:
+            break
+        voxel *= max(1.2, 1.05 * np.sqrt(grid.points.shape[0] / max_dense_points))
+        grid = voxel_downsample(grid.points, voxel, grid.normals, grid.counts)
+        point_voxel = grid.point_voxel[point_voxel]
+        first_point = first_point[grid.first_point]
+    num_dense = grid.points.shape[0]
+    if num_dense < min_points:
+        raise InputError(
+            f'too few points after voxel downsampling ({voxel:.4g} m voxels): '
+            f'{num_dense}, need at least {min_points}'
+        )
+    eigenvalues = np.linalg.eigvalsh(np.cov(grid.points.T))
+    if eigenvalues[1] <= _COLLINEAR_RATIO * eigenvalues[2]:
+        raise InputError(f'the points are collinear (covariance eigenvalues {eigenvalues})')
+    return grid, point_voxel, first_point, voxel
+
+
+def _dense_normals(
+    points: np.ndarray,
+    tree: cKDTree,
+    voxel_normals: np.ndarray | None,
+    normal_neighbors: int,
+    orient_normals: str,
+) -> np.ndarray:
+    """(D, 3) unit normals: the input's (voxel-averaged) where they exist, PCA elsewhere."""
+    if voxel_normals is None:
+        return estimate_normals(points, tree, normal_neighbors, orient_normals)
+    # Opposite normals can cancel in a voxel; those voxels get PCA normals.
+    length = np.linalg.norm(voxel_normals, axis=1, keepdims=True)
+    missing = np.flatnonzero(length[:, 0] < 1e-3)
+    normals = voxel_normals / np.maximum(length, 1e-3)
+    if missing.size:
+        normals[missing] = estimate_normals(
+            points, tree, normal_neighbors, orient_normals, subset=missing
+        )
+    return normals
+
+
+def _network_sample(
+    points: np.ndarray, num_points: int, sampling: str, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The network sample (K,) of (D, 3) points and the dense -> sample map (D,) (nearest)."""
+    num_dense = points.shape[0]
+    k = min(num_points, num_dense)
+    if sampling == 'fps':
+        sample_idx = farthest_point_sample(points, k)
+    else:
+        sample_idx = np.sort(np.random.default_rng(seed).choice(num_dense, k, replace=False))
+    if k == num_dense:
+        dense_to_sample = np.argsort(sample_idx)
+    else:
+        _, dense_to_sample = cKDTree(points[sample_idx]).query(
+            points, k=1, workers=query_workers(num_dense)
+        )
+    return sample_idx, dense_to_sample
+
+
 def prepare_cloud(
     cloud: object,
     *,
@@ -430,78 +405,23 @@ def prepare_cloud(
     timings: dict[str, float] = {}
     array = as_cloud(cloud)
     num_input = array.shape[0]
-
-    # Clean: finite rows, range crop.
-    xyz = array[:, :3].astype(np.float64)
-    keep = finite_rows(array)
-    if min_range_m > 0 or max_range_m > 0:
-        # Non-finite rows compare False, and they are dropped by ``keep`` anyway.
-        with np.errstate(invalid='ignore', over='ignore'):
-            keep &= range_mask(xyz, min_range_m, max_range_m)
-    kept_idx = np.flatnonzero(keep)
-    if kept_idx.shape[0] < min_points:
-        raise InputError(
-            f'too few usable points: {kept_idx.shape[0]} of {num_input} are finite '
-            f'and in range, need at least {min_points}'
-        )
-    if kept_idx.shape[0] < num_input:
-        xyz = xyz[kept_idx]
-    input_normals = array[kept_idx, 3:].astype(np.float64) if array.shape[1] == 6 else None
+    xyz, input_normals, kept_idx = _clean(array, min_range_m, max_range_m, min_points)
     timings['clean'] = time.perf_counter() - start
 
-    # Voxel downsampling; the voxel grows (regrouping the voxels) if the cloud stays too large.
     tick = time.perf_counter()
-    voxel = float(voxel_size_m) if voxel_size_m else auto_voxel_size(xyz, voxel_auto_fraction)
-    grid = voxel_downsample(xyz, voxel, input_normals)
-    point_voxel, first_point = grid.point_voxel, grid.first_point
-    for _ in range(_MAX_VOXEL_ROUNDS):
-        if grid.points.shape[0] <= max_dense_points:
-            break
-        voxel *= max(1.2, 1.05 * np.sqrt(grid.points.shape[0] / max_dense_points))
-        grid = voxel_downsample(grid.points, voxel, grid.normals, grid.counts)
-        point_voxel = grid.point_voxel[point_voxel]
-        first_point = first_point[grid.first_point]
+    grid, point_voxel, first_point, voxel = _downsample(
+        xyz, input_normals, voxel_size_m, voxel_auto_fraction, max_dense_points, min_points
+    )
     points = grid.points
-    num_dense = points.shape[0]
-    if num_dense < min_points:
-        raise InputError(
-            f'too few points after voxel downsampling ({voxel:.4g} m voxels): '
-            f'{num_dense}, need at least {min_points}'
-        )
-    eigenvalues = np.linalg.eigvalsh(np.cov(points.T))
-    if eigenvalues[1] <= _COLLINEAR_RATIO * eigenvalues[2]:
-        raise InputError(f'the points are collinear (covariance eigenvalues {eigenvalues})')
     timings['voxel'] = time.perf_counter() - tick
 
-    # Normals: the input's (voxel-averaged) where they exist, PCA elsewhere.
     tick = time.perf_counter()
     tree = cKDTree(points)
-    if grid.normals is None:
-        normals = estimate_normals(points, tree, normal_neighbors, orient_normals)
-    else:
-        # Opposite normals can cancel in a voxel; those voxels get PCA normals.
-        length = np.linalg.norm(grid.normals, axis=1, keepdims=True)
-        missing = np.flatnonzero(length[:, 0] < 1e-3)
-        normals = grid.normals / np.maximum(length, 1e-3)
-        if missing.size:
-            normals[missing] = estimate_normals(
-                points, tree, normal_neighbors, orient_normals, subset=missing
-            )
+    normals = _dense_normals(points, tree, grid.normals, normal_neighbors, orient_normals)
     timings['normals'] = time.perf_counter() - tick
 
-    # Network sample and the dense -> sample map for overlap interpolation.
     tick = time.perf_counter()
-    k = min(num_points, num_dense)
-    if sampling == 'fps':
-        sample_idx = farthest_point_sample(points, k)
-    else:
-        sample_idx = np.sort(np.random.default_rng(seed).choice(num_dense, k, replace=False))
-    if k == num_dense:
-        dense_to_sample = np.argsort(sample_idx)
-    else:
-        _, dense_to_sample = cKDTree(points[sample_idx]).query(
-            points, k=1, workers=query_workers(num_dense)
-        )
+    sample_idx, dense_to_sample = _network_sample(points, num_points, sampling, seed)
     input_to_dense = np.full(num_input, -1, dtype=np.int64)
     input_to_dense[kept_idx] = point_voxel
     timings['sample'] = time.perf_counter() - tick

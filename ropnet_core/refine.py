@@ -17,15 +17,26 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ropnet_core.errors import InputError
+from ropnet_core.icp_starts import (
+    perturbed_starts,
+    principal_axes,
+    rotations_from_vectors,
+    turned_starts,
+)
 from ropnet_core.preprocess import query_workers
 
 __all__ = [
     'ICPResult',
     'alignment_quality',
     'condition_ratio',
+    'multi_start_icp',
+    'perturbed_starts',
     'point_to_plane_icp',
     'point_to_plane_information',
+    'principal_axes',
     'rotation_from_vector',
+    'rotations_from_vectors',
+    'turned_starts',
 ]
 
 _MIN_CORRESPONDENCES = 6
@@ -240,6 +251,29 @@ def _checked_clouds(
     return source, target, target_normals, source_normals
 
 
+def _plane_step(
+    p: np.ndarray, q: np.ndarray, n: np.ndarray, delta: float, step_damping: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One (damped) Gauss-Newton step of the point-to-plane system of (K, 3) correspondences.
+
+    Returns:
+        The step (4, 4), applied on the left; its rotation vector (3,) (rad) and its
+        translation (3,) about the centre of the target points.
+    """
+    A, b, centre, spread = _plane_system(p, q, n, delta)
+    if step_damping > 0:
+        A = A + step_damping * float(np.linalg.eigvalsh(A)[-1]) * np.eye(6)
+    # lstsq: a degenerate direction (a single plane, a corridor) gets no update.
+    x = np.linalg.lstsq(A, -b, rcond=1e-10)[0]
+    omega = x[:3] / spread
+    tau = x[3:]
+    R_step = rotation_from_vector(omega)
+    step = np.eye(4)
+    step[:3, :3] = R_step
+    step[:3, 3] = centre + tau - R_step @ centre
+    return step, omega, tau
+
+
 def point_to_plane_icp(
     source: np.ndarray,
     target: np.ndarray,
@@ -343,17 +377,7 @@ def point_to_plane_icp(
             break
         if source_normals is not None:
             n = _symmetric_normals(n, source_normals[matched] @ T[:3, :3].T)
-        A, b, centre, spread = _plane_system(p, q, n, delta)
-        if step_damping > 0:
-            A = A + step_damping * float(np.linalg.eigvalsh(A)[-1]) * np.eye(6)
-        # lstsq: a degenerate direction (a single plane, a corridor) gets no update.
-        x = np.linalg.lstsq(A, -b, rcond=1e-10)[0]
-        omega = x[:3] / spread
-        tau = x[3:]
-        R_step = rotation_from_vector(omega)
-        step = np.eye(4)
-        step[:3, :3] = R_step
-        step[:3, 3] = centre + tau - R_step @ centre
+        step, omega, tau = _plane_step(p, q, n, delta, step_damping)
         T = step @ T
         steps += 1
         converged = (
@@ -370,102 +394,6 @@ def point_to_plane_icp(
         converged=converged,
         information=information,
     )
-
-
-def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
-    """(H, 3, 3) rotations of the (H, 3) rotation vectors ``omega`` (rad), by Rodrigues."""
-    angle = np.linalg.norm(omega, axis=1)
-    # Below 1e-12 rad the rotation is the identity (the axis is left at zero).
-    k = np.where((angle >= 1e-12)[:, None], omega / np.maximum(angle, 1e-12)[:, None], 0.0)
-    K = np.zeros((omega.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
-    return np.eye(3) + s * K + c * (K @ K)
-
-
-def perturbed_starts(T: np.ndarray, pivot: np.ndarray, count: int, angle_rad: float) -> np.ndarray:
-    """``T`` and ``count`` copies of it turned by ``angle_rad`` about ``pivot``.
-
-    The axes are fixed and spread over the sphere (the first ``count`` of the 8 cube diagonals,
-    then the 6 face normals, then a golden-angle spiral), so a registration is repeatable.
-
-    Args:
-        T: (4, 4) estimate of ``T_target_source``.
-        pivot: (3,) point of the target frame the rotations keep fixed (e.g. the moved source
-            centroid, so the starts turn the cloud in place).
-        count: extra starts.
-        angle_rad: how far each extra start is turned.
-
-    Returns:
-        (1 + count, 4, 4) float64; row 0 is ``T``.
-    """
-    axes = [
-        np.array(v, dtype=np.float64)
-        for v in np.array(np.meshgrid([1, -1], [1, -1], [1, -1], indexing='ij')).reshape(3, -1).T
-    ]
-    axes += [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
-    golden = np.pi * (3.0 - np.sqrt(5.0))
-    for i in range(max(0, count - len(axes))):
-        z = 1.0 - 2.0 * (i + 0.5) / max(1, count - 14)
-        r = np.sqrt(max(0.0, 1.0 - z * z))
-        axes.append(np.array([r * np.cos(golden * i), r * np.sin(golden * i), z]))
-    axes_arr = np.stack(axes[:count]) if count else np.zeros((0, 3))
-    axes_arr /= np.linalg.norm(axes_arr, axis=1, keepdims=True).clip(1e-12)
-    return np.concatenate(
-        [
-            np.asarray(T, dtype=np.float64)[None],
-            _turned(T, pivot, rotations_from_vectors(axes_arr * angle_rad)),
-        ]
-    )
-
-
-def _turned(T: np.ndarray, pivot: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """(H, 4, 4) copies of ``T`` (4, 4) followed by each rotation of ``R`` (H, 3, 3) about
-    ``pivot`` (3,)."""
-    starts = np.repeat(np.asarray(T, dtype=np.float64)[None], R.shape[0], axis=0)
-    starts[:, :3, :3] = R @ T[:3, :3]
-    starts[:, :3, 3] = np.einsum('hij,j->hi', R, T[:3, 3] - pivot) + pivot
-    return starts
-
-
-def principal_axes(points: np.ndarray, max_points: int = 4096) -> np.ndarray:
-    """The principal axes of a cloud, largest spread first.
-
-    Args:
-        points: (N, 3), N >= 1.
-        max_points: an evenly strided subset of at most this many points is used.
-
-    Returns:
-        (3, 3) float64, one unit axis per row.
-    """
-    subset = points[:: max(1, points.shape[0] // max_points)].astype(np.float64)
-    centred = subset - subset.mean(axis=0)
-    _, vectors = np.linalg.eigh(centred.T @ centred)  # ascending eigenvalues
-    return vectors[:, ::-1].T.copy()
-
-
-def turned_starts(
-    T: np.ndarray, pivot: np.ndarray, axes: np.ndarray, angles_rad: np.ndarray
-) -> np.ndarray:
-    """``T`` turned about ``pivot`` by each angle about each axis (axis-major order).
-
-    Far from ``T`` where :func:`perturbed_starts` stays near it: a turn about a principal axis
-    of the target (e.g. a gear's by one tooth, a bent pipe's along its bend) reaches the other
-    poses a nearly symmetric shape fits almost as well.
-
-    Args:
-        T: (4, 4) estimate of ``T_target_source``.
-        pivot: (3,) point of the target frame the rotations keep fixed.
-        axes: (A, 3) unit rotation axes, e.g. :func:`principal_axes` of the target.
-        angles_rad: (K,) turn angles.
-
-    Returns:
-        (A * K, 4, 4) float64.
-    """
-    angles = np.asarray(angles_rad, dtype=np.float64).reshape(-1)
-    vectors = np.asarray(axes, dtype=np.float64)[:, None, :] * angles[None, :, None]
-    return _turned(T, pivot, rotations_from_vectors(vectors.reshape(-1, 3)))
 
 
 def multi_start_icp(
@@ -538,32 +466,53 @@ def multi_start_icp(
             n = _symmetric_normals(
                 n.reshape(-1, 3), (source_normals @ R.transpose(0, 2, 1)).reshape(-1, 3)
             ).reshape(H, N, 3)
-        residual = ((moved - q) * n).sum(axis=2)
-        abs_r = np.abs(residual)
-        weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300)) * matched
-        count = matched.sum(axis=1)
-        mask = matched.astype(np.float64)[:, None, :]  # (H, 1, N)
-        centre = (mask @ q)[:, 0] / np.maximum(count, 1)[:, None]
-        arm = moved - centre[:, None, :]
-        spread = np.sqrt((mask[:, 0] * (arm * arm).sum(axis=2)).sum(axis=1) / np.maximum(count, 1))
-        spread = np.where(spread > 0, spread, 1.0)
-        J = np.concatenate([np.cross(arm, n) / spread[:, None, None], n], axis=2)  # (H, N, 6)
-        Jw = J * weight[..., None]
-        A = Jw.transpose(0, 2, 1) @ J
-        b = (Jw.transpose(0, 2, 1) @ residual[..., None])[..., 0]
-        # A little damping stands in for lstsq's zero step along an unconstrained direction.
-        damping = 1e-9 * np.trace(A, axis1=1, axis2=2) + 1e-300
-        if step_damping > 0:
-            damping = np.maximum(step_damping * np.linalg.eigvalsh(A)[:, -1], damping)
-        x = -np.linalg.solve(A + damping[:, None, None] * np.eye(6), b[..., None])[..., 0]
-        x[count < _MIN_CORRESPONDENCES] = 0.0
-        R_step = rotations_from_vectors(x[:, :3] / spread[:, None])
-        step = np.repeat(np.eye(4)[None], H, axis=0)
-        step[:, :3, :3] = R_step
-        step[:, :3, 3] = centre + x[:, 3:] - (R_step @ centre[..., None])[..., 0]
-        T = step @ T
+        T = _batched_plane_step(moved, q, n, matched, delta, step_damping) @ T
     fitness, rmse = _qualities(dist, fitness_dist)
     return T, fitness, rmse
+
+
+def _batched_plane_step(
+    moved: np.ndarray,
+    q: np.ndarray,
+    n: np.ndarray,
+    matched: np.ndarray,
+    delta: float,
+    step_damping: float,
+) -> np.ndarray:
+    """(H, 4, 4) damped Gauss-Newton steps of H point-to-plane systems at once.
+
+    Args:
+        moved: (H, N, 3) source points moved by each start.
+        q: (H, N, 3) their nearest target points; n: (H, N, 3) the normals of the residuals.
+        matched: (H, N) bool, the correspondences within the gate.
+        delta: Huber threshold on the plane residual (m).
+        step_damping: as for :func:`point_to_plane_icp`.
+    """
+    H = moved.shape[0]
+    residual = ((moved - q) * n).sum(axis=2)
+    abs_r = np.abs(residual)
+    weight = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-300)) * matched
+    count = matched.sum(axis=1)
+    mask = matched.astype(np.float64)[:, None, :]  # (H, 1, N)
+    centre = (mask @ q)[:, 0] / np.maximum(count, 1)[:, None]
+    arm = moved - centre[:, None, :]
+    spread = np.sqrt((mask[:, 0] * (arm * arm).sum(axis=2)).sum(axis=1) / np.maximum(count, 1))
+    spread = np.where(spread > 0, spread, 1.0)
+    J = np.concatenate([np.cross(arm, n) / spread[:, None, None], n], axis=2)  # (H, N, 6)
+    Jw = J * weight[..., None]
+    A = Jw.transpose(0, 2, 1) @ J
+    b = (Jw.transpose(0, 2, 1) @ residual[..., None])[..., 0]
+    # A little damping stands in for lstsq's zero step along an unconstrained direction.
+    damping = 1e-9 * np.trace(A, axis1=1, axis2=2) + 1e-300
+    if step_damping > 0:
+        damping = np.maximum(step_damping * np.linalg.eigvalsh(A)[:, -1], damping)
+    x = -np.linalg.solve(A + damping[:, None, None] * np.eye(6), b[..., None])[..., 0]
+    x[count < _MIN_CORRESPONDENCES] = 0.0
+    R_step = rotations_from_vectors(x[:, :3] / spread[:, None])
+    step = np.repeat(np.eye(4)[None], H, axis=0)
+    step[:, :3, :3] = R_step
+    step[:, :3, 3] = centre + x[:, 3:] - (R_step @ centre[..., None])[..., 0]
+    return step
 
 
 def _qualities(dist: np.ndarray, fitness_dist: float) -> tuple[np.ndarray, np.ndarray]:
