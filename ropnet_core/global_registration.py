@@ -349,6 +349,40 @@ def _nearest_both_ways(
     return forward, backward
 
 
+def _geman_mcclure_step(moved: np.ndarray, q: np.ndarray, mu: float) -> np.ndarray:
+    """Small step x = (omega, tau) (6,) of the line-process weighted least squares.
+
+    Args:
+        moved: (C, 3) matched source points at the current estimate.
+        q: (C, 3) their target points.
+        mu: the Geman-McClure kernel scale (squared unit of the points).
+    """
+    residual = moved - q  # (C, 3)
+    weight = (mu / (mu + np.einsum('ij,ij->i', residual, residual))) ** 2
+    # The residual after a small step x = (omega, tau) is residual + J x with
+    # J = [-[moved]_x, I]; the normal equations J^T W J x = -J^T W residual, summed in
+    # closed form: [[sum w (|m|^2 I - m m^T), sum w [m]_x], [-sum w [m]_x, sum w I]] x =
+    # -[sum w m x r, sum w r].
+    wm = moved * weight[:, None]
+    total, centre = weight.sum(), wm.sum(axis=0)
+    second = wm.T @ moved  # sum w m m^T
+    cx = np.array(
+        [
+            [0.0, -centre[2], centre[1]],
+            [centre[2], 0.0, -centre[0]],
+            [-centre[1], centre[0], 0.0],
+        ]
+    )
+    A = np.empty((6, 6))
+    A[:3, :3] = np.trace(second) * np.eye(3) - second
+    A[:3, 3:] = cx
+    A[3:, :3] = -cx
+    A[3:, 3:] = total * np.eye(3)
+    b = np.concatenate([np.cross(wm, residual).sum(axis=0), weight @ residual])
+    x = -np.linalg.solve(A + (1e-12 * np.trace(A) + 1e-300) * np.eye(6), b)
+    return x
+
+
 def fast_global_registration(
     source_points: np.ndarray,
     target_points: np.ndarray,
@@ -403,29 +437,7 @@ def fast_global_registration(
         if step and step % decrease_every == 0 and mu > max_corr_dist**2:
             mu = max(mu / division_factor, max_corr_dist**2)
         moved = p @ R.T + t
-        residual = moved - q  # (C, 3)
-        weight = (mu / (mu + np.einsum('ij,ij->i', residual, residual))) ** 2
-        # The residual after a small step x = (omega, tau) is residual + J x with
-        # J = [-[moved]_x, I]; the normal equations J^T W J x = -J^T W residual, summed in
-        # closed form: [[sum w (|m|^2 I - m m^T), sum w [m]_x], [-sum w [m]_x, sum w I]] x =
-        # -[sum w m x r, sum w r].
-        wm = moved * weight[:, None]
-        total, centre = weight.sum(), wm.sum(axis=0)
-        second = wm.T @ moved  # sum w m m^T
-        cx = np.array(
-            [
-                [0.0, -centre[2], centre[1]],
-                [centre[2], 0.0, -centre[0]],
-                [-centre[1], centre[0], 0.0],
-            ]
-        )
-        A = np.empty((6, 6))
-        A[:3, :3] = np.trace(second) * np.eye(3) - second
-        A[:3, 3:] = cx
-        A[3:, :3] = -cx
-        A[3:, 3:] = total * np.eye(3)
-        b = np.concatenate([np.cross(wm, residual).sum(axis=0), weight @ residual])
-        x = -np.linalg.solve(A + (1e-12 * np.trace(A) + 1e-300) * np.eye(6), b)
+        x = _geman_mcclure_step(moved, q, mu)
         dR = rotation_from_vector(x[:3])
         R, t = dR @ R, dR @ t + x[3:]
     T = np.eye(4)

@@ -274,6 +274,19 @@ def _plane_step(
     return step, omega, tau
 
 
+def _checked_start(
+    T_init: np.ndarray, max_corr_dist: float, fitness_dist: float, final_corr_dist: float | None
+) -> tuple[np.ndarray, float]:
+    """A (4, 4) float64 copy of ``T_init`` and the final gate (m), both checked (InputError)."""
+    T = np.array(T_init, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise InputError('T_init must be a finite (4, 4) matrix')
+    final_gate = max_corr_dist if final_corr_dist is None else final_corr_dist
+    if not (max_corr_dist > 0 and fitness_dist > 0 and final_gate > 0):
+        raise InputError('max_corr_dist, final_corr_dist and fitness_dist must be positive')
+    return T, final_gate
+
+
 def point_to_plane_icp(
     source: np.ndarray,
     target: np.ndarray,
@@ -338,12 +351,7 @@ def point_to_plane_icp(
     source, target, target_normals, source_normals = _checked_clouds(
         source, target, target_normals, source_normals
     )
-    T = np.array(T_init, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise InputError('T_init must be a finite (4, 4) matrix')
-    final_gate = max_corr_dist if final_corr_dist is None else final_corr_dist
-    if not (max_corr_dist > 0 and fitness_dist > 0 and final_gate > 0):
-        raise InputError('max_corr_dist, final_corr_dist and fitness_dist must be positive')
+    T, final_gate = _checked_start(T_init, max_corr_dist, fitness_dist, final_corr_dist)
     _check_damping(step_damping)
     tree = cKDTree(target) if target_tree is None else target_tree
     trans_tol = 1e-3 * final_gate if translation_tol is None else translation_tol
