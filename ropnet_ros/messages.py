@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ropnet_ros.errors import RopnetRosError
-from ropnet_ros.odometry import TrackResult, TrackStatus, base_pose
+from ropnet_ros.odometry import TrackResult, TrackStatus, adjoint, base_pose
 from ropnet_ros.params import NodeSettings
 from ropnet_ros.pointcloud2 import overlap_colormap, pack_rgb, to_ros_msg
 
@@ -39,6 +39,8 @@ __all__ = [
     'make_pose_stamped',
     'make_transform_stamped',
     'ns_to_stamp_parts',
+    'published_pose_covariance',
+    'published_twist_covariance',
     'rclpy_message_types',
     'rosbags_message_types',
     'se3_log',
@@ -239,6 +241,48 @@ def covariance_matrix(variances: np.ndarray, fitness: float | None = None) -> np
     return np.diag(variances * scale)
 
 
+def _base_covariance(covariance: np.ndarray, T_base_sensor: np.ndarray | None) -> np.ndarray:
+    """A right-twist covariance of the sensor's pose as the base's: ``Ad(X) C Ad(X)^T``."""
+    if T_base_sensor is None:
+        return np.array(covariance, dtype=np.float64)
+    Ad = adjoint(np.asarray(T_base_sensor, dtype=np.float64))
+    return Ad @ covariance @ Ad.T
+
+
+def published_pose_covariance(
+    covariance: np.ndarray, T_odom_base: np.ndarray, T_base_sensor: np.ndarray | None = None
+) -> np.ndarray:
+    """The tracker's pose covariance as ``nav_msgs/Odometry`` wants it.
+
+    Args:
+        covariance: (6, 6) covariance of ``T_odom_sensor`` in the sensor's right twist
+            ``[v, w]`` (:attr:`ropnet_ros.odometry.TrackResult.pose_covariance`).
+        T_odom_base: (4, 4) the published base pose.
+        T_base_sensor: (4, 4) the sensor's mounting; None is the identity.
+
+    Returns:
+        (6, 6) covariance of ``[x, y, z, rot x, rot y, rot z]`` in the odometry frame's axes
+        (position error and small rotation about fixed axes, m^2 / rad^2), the message's
+        parametrisation: ``G Ad(X) C Ad(X)^T G^T`` with ``G = diag(R, R)``, ``R`` the base's
+        rotation.
+    """
+    base = _base_covariance(covariance, T_base_sensor)
+    G = np.zeros((6, 6))
+    G[:3, :3] = G[3:, 3:] = np.asarray(T_odom_base, dtype=np.float64)[:3, :3]
+    out = G @ base @ G.T
+    return 0.5 * (out + out.T)
+
+
+def published_twist_covariance(
+    covariance: np.ndarray, dt_s: float, T_base_sensor: np.ndarray | None = None
+) -> np.ndarray:
+    """(6, 6) covariance of the base's body twist ``[v, w]`` (m/s, rad/s, base axes) from the
+    relative pose's covariance (:attr:`~ropnet_ros.odometry.TrackResult.relative_covariance`,
+    sensor right twist) over ``dt_s`` (> 0)."""
+    out = _base_covariance(covariance, T_base_sensor) / float(dt_s) ** 2
+    return 0.5 * (out + out.T)
+
+
 def make_odometry(
     T_odom_child: np.ndarray,
     header: Any,
@@ -410,8 +454,13 @@ def build_frame_outputs(
     Policy:
         * OK: the relative transform (parent: the reference cloud's frame), odometry, TF.
         * FIRST / RESET: odometry and TF (the pose is where it was, or identity).
-        * PREDICTED: odometry and TF of the predicted pose, the covariances inflated by
-          :data:`PREDICTED_INFLATION` per predicted frame in a row; no relative transform.
+        * PREDICTED: odometry and TF of the predicted pose; no relative transform.
+        * covariances: where the tracker has them (a registrar with an information matrix),
+          the accumulated pose covariance (:func:`published_pose_covariance`) and the relative
+          pose's as the twist's (:func:`published_twist_covariance`), the prediction's
+          inflated by the tracker; otherwise the configured ``covariance.*``, divided by the
+          fitness with ``covariance.scale_by_quality``, and for PREDICTED frames multiplied by
+          :data:`PREDICTED_INFLATION` per predicted frame in a row.
         * INVALID: nothing but the overlap cloud; the pose did not move.
         * the overlap cloud whenever there is a registration (OK, PREDICTED, INVALID).
         * the current frame becomes the reference frame unless the registration was invalid
@@ -452,6 +501,18 @@ def build_frame_outputs(
             fitness, inflation = None, PREDICTED_INFLATION * max(result.predicted_in_row, 1)
         header = make_header(types, stamp, settings.odom_frame)
         T_odom_base = base_pose(result.T_odom_current, T_base_sensor)
+        pose_covariance = inflation * covariance_matrix(np.array(settings.pose_variances), fitness)
+        twist_covariance = inflation * covariance_matrix(
+            np.array(settings.twist_variances), fitness
+        )
+        if result.pose_covariance is not None:
+            pose_covariance = published_pose_covariance(
+                result.pose_covariance, T_odom_base, T_base_sensor
+            )
+        if result.relative_covariance is not None and result.dt_s is not None and result.dt_s > 0:
+            twist_covariance = published_twist_covariance(
+                result.relative_covariance, result.dt_s, T_base_sensor
+            )
         odometry = make_odometry(
             T_odom_base,
             header,
@@ -460,10 +521,8 @@ def build_frame_outputs(
             twist=twist_from_relative(
                 base_pose(result.T_prev_current, T_base_sensor), result.dt_s
             ),
-            pose_covariance=inflation
-            * covariance_matrix(np.array(settings.pose_variances), fitness),
-            twist_covariance=inflation
-            * covariance_matrix(np.array(settings.twist_variances), fitness),
+            pose_covariance=pose_covariance,
+            twist_covariance=twist_covariance,
         )
         pose = make_pose_stamped(T_odom_base, header, types)
         if settings.publish_tf and invert_tf:

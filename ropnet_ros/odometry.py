@@ -44,6 +44,20 @@ Rules:
       the first frame is deskewed, its reference (measured, not yet deskewed) is deskewed with
       the same motion and prepared again, so that both clouds of a pair are alike.
 
+Covariances: a registration that carries an information matrix (``information``, (6, 6), of
+the left twist ``[v, w]`` of ``T_target_source`` at the target origin, as
+:class:`ropnet_core.registration.Registration`) gives the covariance of the relative pose,
+``covariance_scale * inlier_rmse^2 * inv(information)`` moved to the right twist of the current
+frame (``T_true = T_estimated @ exp(xi)``, ``xi = [v (m), w (rad)]`` in the current sensor frame;
+:func:`relative_covariance`). Directions the geometry hardly constrains get large but finite
+variances (eigenvalues floored at ``MIN_INFORMATION_RATIO`` of the largest). A predicted frame's
+step gets the last valid motion's covariance, scaled like the motion and inflated by
+``prediction_inflation`` and by ``1 / prediction_decay`` per predicted frame in a row. The pose
+covariance is accumulated along the chain, ``P_current = Ad(T^-1) P_previous Ad(T^-1)^T + C`` for
+each step ``T`` of covariance ``C`` (from the reference for a registration, from the last frame
+for a prediction), in the same right twist; it restarts at zero with the pose. Without an
+information matrix (a registrar that has none) both are None.
+
 Frames (REP-105): the tracker works in the sensor (cloud) frame. With the sensor rigidly
 mounted at ``X = T_base_sensor`` and the odometry frame on the base at the first frame, the base
 pose is ``T_odom_base = X @ T_odom_sensor @ X^-1`` (:func:`base_pose`), where ``T_odom_sensor``
@@ -71,8 +85,11 @@ __all__ = [
     'TrackResult',
     'TrackStatus',
     'TrackerConfig',
+    'adjoint',
     'base_pose',
     'parse_extrinsic',
+    'propagate_covariance',
+    'relative_covariance',
     'scale_motion',
 ]
 
@@ -111,6 +128,9 @@ class RegistrarLike(Protocol):
 MOTION_PRIORS = ('constant_velocity', 'none')
 DESKEW_MOTIONS = 2
 """Valid motions whose mean velocity deskews a frame (see :mod:`ropnet_core.deskew`)."""
+MIN_INFORMATION_RATIO = 1e-9
+"""Eigenvalues of an information matrix below this fraction of its largest are raised to it
+before inverting: an unconstrained direction gets a large, finite variance."""
 MAX_PRIOR_EXTRAPOLATION = 5.0
 """The prior extrapolates the last motion over at most this many times its duration (after
 dropped frames); farther than that it is a guess no better than the network's."""
@@ -207,6 +227,60 @@ def base_pose(T_odom_sensor: np.ndarray, T_base_sensor: np.ndarray | None) -> np
     return X @ T @ X_inv
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a rigid transform for twists ordered ``[v, w]``: ``T exp(xi) T^-1 =
+    exp(adjoint(T) @ xi)``."""
+    R, t = T[:3, :3], T[:3, 3]
+    skew_t = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    out = np.zeros((6, 6))
+    out[:3, :3], out[:3, 3:], out[3:, 3:] = R, skew_t @ R, R
+    return out
+
+
+def relative_covariance(registration: Any, scale: float = 1.0) -> np.ndarray | None:
+    """(6, 6) covariance of ``registration.T_target_source`` in the right twist of the source
+    frame (``[v (m), w (rad)]``, ``T_true = T @ exp(xi)``), or None without a usable
+    information matrix or residual.
+
+    ``scale * inlier_rmse^2 * inv(Ad(T)^T @ information @ Ad(T))``, ``information`` being that of
+    the left twist at the target origin; eigenvalues below :data:`MIN_INFORMATION_RATIO` of the
+    largest are raised to it (near-singular geometry: large, finite variances).
+    """
+    information = getattr(registration, 'information', None)
+    if information is None:
+        return None
+    information = np.asarray(information, dtype=np.float64)
+    rmse = float(getattr(registration, 'inlier_rmse', float('nan')))
+    T = np.asarray(registration.T_target_source, dtype=np.float64)
+    usable = information.shape == (6, 6) and np.isfinite(information).all()
+    if not (usable and information.any() and np.isfinite(rmse) and rmse > 0.0):
+        return None
+    Ad = adjoint(T)
+    right = Ad.T @ information @ Ad
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (right + right.T))
+    if not eigenvalues[-1] > 0.0:
+        return None
+    eigenvalues = np.maximum(eigenvalues, MIN_INFORMATION_RATIO * eigenvalues[-1])
+    covariance = float(scale) * rmse**2 * (vectors / eigenvalues) @ vectors.T
+    return 0.5 * (covariance + covariance.T)
+
+
+def propagate_covariance(
+    previous: np.ndarray | None, step: np.ndarray, step_covariance: np.ndarray | None
+) -> np.ndarray | None:
+    """Covariance of ``T_previous @ step`` in the right twist: ``Ad(step^-1) P Ad(step^-1)^T +
+    C``; None when either is unknown."""
+    if previous is None or step_covariance is None:
+        return None
+    Ad = adjoint(_inverse(step))
+    out = Ad @ previous @ Ad.T + step_covariance
+    return 0.5 * (out + out.T)
+
+
+def _copy(matrix: np.ndarray | None) -> np.ndarray | None:
+    return None if matrix is None else matrix.copy()
+
+
 def _inverse(T: np.ndarray) -> np.ndarray:
     """(4, 4) inverse of a rigid transform."""
     out = np.eye(4)
@@ -248,6 +322,10 @@ class TrackerConfig:
             (PREDICTED) instead of holding it (INVALID).
         prediction_decay: in [0, 1], the factor on the predicted velocity per predicted frame
             in a row (1: constant velocity for ever, 0: rest after the first).
+        covariance_scale: factor on ``inlier_rmse^2 * inv(information)`` (a calibration of the
+            residual's variance; see the module docstring).
+        prediction_inflation: factor (>= 1) on the last valid motion's covariance for a
+            predicted step.
     """
 
     max_invalid_in_row: int = 5
@@ -256,6 +334,8 @@ class TrackerConfig:
     deskew: bool = False
     predict_on_invalid: bool = True
     prediction_decay: float = 0.5
+    covariance_scale: float = 1.0
+    prediction_inflation: float = 10.0
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:
@@ -266,6 +346,10 @@ class TrackerConfig:
             )
         if not 0.0 <= float(self.prediction_decay) <= 1.0:
             raise InputError(f'prediction_decay must be in [0, 1], got {self.prediction_decay}')
+        if not float(self.covariance_scale) > 0.0 or not np.isfinite(self.covariance_scale):
+            raise InputError(f'covariance_scale must be > 0, got {self.covariance_scale}')
+        if not 1.0 <= float(self.prediction_inflation) < float('inf'):
+            raise InputError(f'prediction_inflation must be >= 1, got {self.prediction_inflation}')
 
 
 @dataclass(frozen=True)
@@ -287,6 +371,11 @@ class TrackResult:
             ``deskewed``), in the sensor frame at the stamp; None when not kept.
         deskew_error: why per-point times were given but not used ('' otherwise).
         predicted_in_row: PREDICTED frames in a row up to this one (0 unless PREDICTED).
+        relative_covariance: (6, 6) covariance of ``T_prev_current`` (OK: the registration's,
+            PREDICTED: the prediction's) in the right twist ``[v (m), w (rad)]`` of the current
+            sensor frame; None when unknown (FIRST, RESET, INVALID, no information matrix).
+        pose_covariance: (6, 6) covariance of ``T_odom_current`` in the same twist, accumulated
+            since the pose last restarted; None when unknown.
     """
 
     T_odom_current: np.ndarray
@@ -301,6 +390,8 @@ class TrackResult:
     points: np.ndarray | None = None
     deskew_error: str = ''
     predicted_in_row: int = 0
+    relative_covariance: np.ndarray | None = None
+    pose_covariance: np.ndarray | None = None
 
 
 class FrameTracker:
@@ -329,6 +420,12 @@ class FrameTracker:
         """Frames whose pose was predicted (PREDICTED), since the start."""
         self.num_predicted_in_row = 0
         """PREDICTED frames since the last valid registration (or reset)."""
+        self._pose_covariance: np.ndarray | None = np.zeros((6, 6))
+        """Covariance of the current pose (right twist); None once a step had none."""
+        self._reference_covariance: np.ndarray | None = np.zeros((6, 6))
+        """Covariance of the reference frame's pose."""
+        self._motion_covariance: np.ndarray | None = None
+        """Covariance of the last valid relative motion (the prior's)."""
         self._T_odom_reference = np.eye(4)
         """Pose of the reference frame (the last good one; it differs from the current pose
         after predicted frames)."""
@@ -407,6 +504,7 @@ class FrameTracker:
                 self.num_resets += 1
                 if restart_pose:
                     self._T_odom = np.eye(4)
+                    self._pose_covariance = np.zeros((6, 6))
             self._take_reference(prepared, stamp_ns)
             self._reference_skew = skew
             return TrackResult(
@@ -416,6 +514,7 @@ class FrameTracker:
                 stamp_ns=stamp_ns,
                 status=TrackStatus.RESET if reset_reason else TrackStatus.FIRST,
                 reason=reset_reason,
+                pose_covariance=_copy(self._pose_covariance),
                 **extra,
             )
 
@@ -453,6 +552,12 @@ class FrameTracker:
             self._T_odom = self._T_odom_reference @ T_prev_current
             self._T_odom_reference = self._T_odom.copy()
             self.num_predicted_in_row = 0
+            covariance = relative_covariance(registration, self.config.covariance_scale)
+            self._motion_covariance = covariance
+            self._pose_covariance = propagate_covariance(
+                self._reference_covariance, T_prev_current, covariance
+            )
+            self._reference_covariance = _copy(self._pose_covariance)
             self._motion = (T_prev_current.copy(), dt_s)
             if dt_s > 0.0:
                 self._deskew_motions = [*self._deskew_motions, (T_prev_current.copy(), dt_s)][
@@ -468,6 +573,8 @@ class FrameTracker:
                 stamp_ns=stamp_ns,
                 status=TrackStatus.OK,
                 dt_s=dt_s,
+                relative_covariance=_copy(covariance),
+                pose_covariance=_copy(self._pose_covariance),
                 **extra,
             )
 
@@ -477,9 +584,19 @@ class FrameTracker:
         self.num_invalid_in_row += 1
         predicted = self.config.predict_on_invalid
         T_reference_current = np.eye(4)
+        covariance = None
         if predicted:
-            self._T_odom = self._T_odom @ self._predicted_step(stamp_ns - last_stamp_ns)
+            step, step_covariance = self._predicted_step(stamp_ns - last_stamp_ns, True)
+            self._T_odom = self._T_odom @ step
             T_reference_current = _inverse(self._T_odom_reference) @ self._T_odom
+            self._pose_covariance = propagate_covariance(
+                self._pose_covariance, step, step_covariance
+            )
+            # The prediction's covariance from the reference: that of the pose, less the
+            # reference's (both in the current frame).
+            if self._pose_covariance is not None and self._reference_covariance is not None:
+                Ad = adjoint(_inverse(T_reference_current))
+                covariance = self._pose_covariance - Ad @ self._reference_covariance @ Ad.T
             self.num_predicted += 1
             self.num_predicted_in_row += 1
         reinitialised = self.num_invalid_in_row >= self.config.max_invalid_in_row
@@ -497,6 +614,8 @@ class FrameTracker:
             reinitialised=reinitialised,
             reason=reason,
             predicted_in_row=self.num_predicted_in_row if predicted else 0,
+            relative_covariance=covariance,
+            pose_covariance=_copy(self._pose_covariance) if predicted else None,
             **extra,
         )
 
@@ -508,7 +627,7 @@ class FrameTracker:
         to ``dt_s`` (s since the reference); None without a prior or a motion yet.
         """
         if self.num_predicted_in_row > 0:
-            T_predicted = self._T_odom @ self._predicted_step(dt_frame_ns)
+            T_predicted = self._T_odom @ self._predicted_step(dt_frame_ns)[0]
             return _inverse(self._T_odom_reference) @ T_predicted
         if self.config.motion_prior == 'none' or self._motion is None:
             return None
@@ -518,19 +637,32 @@ class FrameTracker:
             return T_last.copy()
         return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
 
-    def _predicted_step(self, dt_frame_ns: int) -> np.ndarray:
-        """(4, 4) predicted motion from the last frame to one ``dt_frame_ns`` later: the last
-        valid motion at constant velocity, decayed by ``prediction_decay`` per predicted frame
-        in a row; rest without a motion or time."""
+    def _predicted_step(
+        self, dt_frame_ns: int, with_covariance: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The predicted motion from the last frame to one ``dt_frame_ns`` later and its
+        covariance (when asked and known).
+
+        The last valid motion at constant velocity, decayed by ``prediction_decay`` per predicted
+        frame in a row; rest without a motion or time. The covariance is the last motion's (times
+        the square of the extrapolation beyond one motion), times ``prediction_inflation`` and
+        ``1 / prediction_decay`` per predicted frame in a row before this one (zero at rest).
+        """
         if self._motion is None or dt_frame_ns <= 0:
-            return np.eye(4)
+            return np.eye(4), np.zeros((6, 6)) if with_covariance else None
         T_last, dt_last = self._motion
         # Without a time base (the last motion had equal stamps) it is taken as one frame's.
         scale = (
             1.0 if dt_last <= 0.0 else min(dt_frame_ns / 1e9 / dt_last, MAX_PRIOR_EXTRAPOLATION)
         )
         decay = float(self.config.prediction_decay) ** self.num_predicted_in_row
-        return scale_motion(T_last, scale * decay)
+        step = scale_motion(T_last, scale * decay)
+        covariance = None
+        if with_covariance and self._motion_covariance is not None:
+            doubt = max(float(self.config.prediction_decay), 1e-3) ** -self.num_predicted_in_row
+            inflation = float(self.config.prediction_inflation) * doubt
+            covariance = inflation * max(scale, 1.0) ** 2 * self._motion_covariance
+        return step, covariance
 
     def _deskew(
         self, points: np.ndarray, stamp_ns: int, times_s: np.ndarray | None
@@ -569,7 +701,9 @@ class FrameTracker:
         the predicted frames in a row) unless ``keep_motion`` (a re-initialisation)."""
         if not keep_motion:
             self._motion = None
+            self._motion_covariance = None
             self.num_predicted_in_row = 0
+        self._reference_covariance = _copy(self._pose_covariance)
         self._deskew_motions = []
         self._T_odom_reference = self._T_odom.copy()
         self._reference = prepared

@@ -73,14 +73,56 @@ class _Log:
         self.trace.append(StageTrace(name, seconds, True, note))
 
 
-def _condition_ratio(pair: ScoredPair, refined: Refined) -> float:
-    """The condition ratio at the kept estimate: from ICP's information matrix, or where ICP
-    did not run or was discarded, the same matrix computed there (so the degeneracy check
-    does not depend on ``refine.enabled``)."""
+def _information(pair: ScoredPair, refined: Refined) -> tuple[float, np.ndarray]:
+    """The condition ratio and the metric information matrix at the kept estimate.
+
+    The matrix is ICP's (or, where ICP did not run or was discarded, the same matrix computed
+    there, so that the degeneracy check does not depend on ``refine.enabled``). ICP returns it
+    normalised and about its own centre; the ratio is taken from it as it is, and
+    :func:`_metric_information` rescales it to the twist of :attr:`Registration.information`.
+    """
     information = refined.information
     if information is None:
         information = information_at(pair, refined.T)
-    return condition_ratio(information)
+    return condition_ratio(information), _metric_information(pair, refined.T, information)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _metric_information(pair: ScoredPair, T: np.ndarray, normalised: np.ndarray) -> np.ndarray:
+    """(6, 6) ``J^T W J`` for the left twist ``[v, w]`` at the target origin (m, rad) from
+    ICP's ``J^T W J / sum(W)``, whose rotation is about the centroid ``c`` of the matched target
+    points and scaled by the RMS arm ``s`` (:func:`ropnet_core.refine.point_to_plane_icp`).
+
+    ICP does not return ``c``, ``s`` or ``sum(W)``; one nearest-neighbour query at ``T`` with
+    the final gate recovers them (the matrix itself is not computed again). ICP's step is
+    ``x = [s w, v - c x w]``, so the information of ``[v, w]`` is ``D^T A D`` with
+    ``D = [[0, s I], [I, -[c]x]]`` and ``A = sum(W) * normalised``. Zeros when unknown.
+    """
+    normalised = np.asarray(normalised, dtype=np.float64)
+    if normalised.shape != (6, 6) or not np.isfinite(normalised).all() or not normalised.any():
+        return np.zeros((6, 6))
+    gate = pair.config.refine.final_corr_voxels * pair.voxel_m
+    target = pair.target
+    moved = pair.icp_source @ T[:3, :3].T + T[:3, 3]
+    dist, idx = target.tree.query(moved, k=1, distance_upper_bound=gate)
+    matched = dist <= gate
+    if matched.sum() < 6:
+        return np.zeros((6, 6))
+    p, q, n = moved[matched], target.points[idx[matched]], target.normals[idx[matched]]
+    residual = np.abs(np.einsum('ij,ij->i', p - q, n))
+    delta = gate / 3.0  # ICP's default Huber threshold
+    weight = float(np.where(residual <= delta, 1.0, delta / np.maximum(residual, 1e-300)).sum())
+    centre = q.mean(axis=0)
+    spread = float(np.sqrt(np.mean(np.einsum('ij,ij->i', p - centre, p - centre)))) or 1.0
+    D = np.zeros((6, 6))
+    D[:3, 3:] = spread * np.eye(3)
+    D[3:, :3] = np.eye(3)
+    D[3:, 3:] = -_skew(centre)
+    information = weight * (D.T @ normalised @ D)
+    return 0.5 * (information + information.T)
 
 
 def _checked_initial(initial: np.ndarray | None) -> np.ndarray | None:
@@ -191,12 +233,12 @@ class Registrar:
         pair = ScoredPair.of(src, tgt, self.config)
         best = self._first_refinement(pair, estimate.T, initial, log)
         self._candidate_stages(pair, best, log)
-        ratio = _condition_ratio(pair, best.refined)
+        ratio, information = _information(pair, best.refined)
         log.timings['refine'] = time.perf_counter() - tick
 
         # 5. Validate.
         reason = self._validate(pair, estimate, best.refined, ratio, log)
-        return self._result(log, src, estimate, best, reason, ratio)
+        return self._result(log, src, estimate, best, reason, ratio, information)
 
     def _unusable(
         self, log: _Log, source: PreparedCloud, estimate: NetworkEstimate
@@ -317,6 +359,7 @@ class Registrar:
         best: Best,
         reason: str,
         ratio: float,
+        information: np.ndarray | None = None,
     ) -> Registration:
         """The :class:`Registration` of ``best``, with the timings and trace."""
         log.timings['total'] = time.perf_counter() - log.started
@@ -337,4 +380,5 @@ class Registrar:
             restarted=best.candidate != 'first',
             candidate=best.candidate,
             trace=tuple(log.trace),
+            information=np.zeros((6, 6)) if information is None else information,
         )

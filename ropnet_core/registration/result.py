@@ -86,6 +86,13 @@ class Registration:
             start), ``'features'`` (the feature candidate), ``'network_turn'`` or ``'rescue'``
             (the network's estimate for a turned copy of the source).
         trace: what every stage did, in order (:func:`format_trace` prints it).
+        information: (6, 6) float64 point-to-plane information ``J^T W J`` at the returned
+            transform, for the left twist ``[v (m), w (rad)]`` of ``T_target_source`` about the
+            target frame's origin (``T_true = exp(delta) @ T_target_source``), summed over the
+            Huber-weighted correspondences within the final ICP gate (1 / m^2 per unit
+            residual); with a residual variance ``sigma^2`` (m^2, e.g. ``inlier_rmse ** 2``)
+            ``sigma^2 * inv(information)`` approximates the covariance of that twist. Zeros
+            when unknown (no estimate, fewer than six correspondences).
     """
 
     T_target_source: np.ndarray
@@ -102,6 +109,7 @@ class Registration:
     restarted: bool = False
     candidate: str = 'first'
     trace: tuple[StageTrace, ...] = ()
+    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
 
 
 def _value(value: float) -> str:
