@@ -436,8 +436,7 @@ def fast_global_registration(
     for step in range(iterations):
         if step and step % decrease_every == 0 and mu > max_corr_dist**2:
             mu = max(mu / division_factor, max_corr_dist**2)
-        moved = p @ R.T + t
-        x = _geman_mcclure_step(moved, q, mu)
+        x = _geman_mcclure_step(p @ R.T + t, q, mu)
         dR = rotation_from_vector(x[:3])
         R, t = dR @ R, dR @ t + x[3:]
     T = np.eye(4)
