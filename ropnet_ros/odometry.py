@@ -58,6 +58,16 @@ each step ``T`` of covariance ``C`` (from the reference for a registration, from
 for a prediction), in the same right twist; it restarts at zero with the pose. Without an
 information matrix (a registrar that has none) both are None.
 
+Degenerate geometry (``remap_degenerate``, off by default): a registration rejected only because
+the geometry leaves some motion unconstrained (reason ``degenerate geometry...``, a corridor or a
+plane) is not thrown away. Its information matrix (right twist, rotation scaled by the arm
+``sqrt(tr I_ww / tr I_vv)`` so that the directions compare without units) is split into the
+eigenvectors of eigenvalue at least ``degenerate_min_ratio`` of the largest, taken from the
+registration, and the others, taken from the motion prior's prediction (solution remapping:
+``T = T_prior @ exp(P log(T_prior^-1 T_registration))``, ``P`` the projector on the constrained
+directions). The frame is OK with ``degenerate_directions`` > 0, and its covariance takes the
+registration's along the constrained directions and the prediction's along the others.
+
 Frames (REP-105): the tracker works in the sensor (cloud) frame. With the sensor rigidly
 mounted at ``X = T_base_sensor`` and the odometry frame on the base at the first frame, the base
 pose is ``T_odom_base = X @ T_odom_sensor @ X^-1`` (:func:`base_pose`), where ``T_odom_sensor``
@@ -277,6 +287,20 @@ def propagate_covariance(
     return 0.5 * (out + out.T)
 
 
+def _log(T: np.ndarray) -> np.ndarray:
+    """(6,) twist ``[v, w]`` with ``exp([v, w]) = T`` (rotation angle below pi)."""
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    return np.concatenate([np.linalg.solve(_left_jacobian(rotvec), T[:3, 3]), rotvec])
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform ``exp([v, w])``."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(xi[3:]).as_matrix()
+    out[:3, 3] = _left_jacobian(xi[3:]) @ xi[:3]
+    return out
+
+
 def _copy(matrix: np.ndarray | None) -> np.ndarray | None:
     return None if matrix is None else matrix.copy()
 
@@ -326,6 +350,10 @@ class TrackerConfig:
             residual's variance; see the module docstring).
         prediction_inflation: factor (>= 1) on the last valid motion's covariance for a
             predicted step.
+        remap_degenerate: keep the constrained directions of a registration rejected for
+            degenerate geometry and take the others from the motion prior (module docstring).
+        degenerate_min_ratio: in (0, 1], an eigen-direction of the (scaled) information with
+            at least this fraction of the largest eigenvalue counts as constrained.
     """
 
     max_invalid_in_row: int = 5
@@ -336,6 +364,8 @@ class TrackerConfig:
     prediction_decay: float = 0.5
     covariance_scale: float = 1.0
     prediction_inflation: float = 10.0
+    remap_degenerate: bool = False
+    degenerate_min_ratio: float = 0.02
 
     def __post_init__(self) -> None:
         if int(self.max_invalid_in_row) < 1:
@@ -376,6 +406,8 @@ class TrackResult:
             sensor frame; None when unknown (FIRST, RESET, INVALID, no information matrix).
         pose_covariance: (6, 6) covariance of ``T_odom_current`` in the same twist, accumulated
             since the pose last restarted; None when unknown.
+        degenerate_directions: of an OK frame, how many of the six directions came from the
+            motion prior because the geometry left them unconstrained (``remap_degenerate``).
     """
 
     T_odom_current: np.ndarray
@@ -392,6 +424,7 @@ class TrackResult:
     predicted_in_row: int = 0
     relative_covariance: np.ndarray | None = None
     pose_covariance: np.ndarray | None = None
+    degenerate_directions: int = 0
 
 
 class FrameTracker:
@@ -420,6 +453,8 @@ class FrameTracker:
         """Frames whose pose was predicted (PREDICTED), since the start."""
         self.num_predicted_in_row = 0
         """PREDICTED frames since the last valid registration (or reset)."""
+        self.num_degenerate = 0
+        """OK frames whose unconstrained directions came from the motion prior."""
         self._pose_covariance: np.ndarray | None = np.zeros((6, 6))
         """Covariance of the current pose (right twist); None once a step had none."""
         self._reference_covariance: np.ndarray | None = np.zeros((6, 6))
@@ -547,12 +582,21 @@ class FrameTracker:
             registration, valid = None, False
             reason = f'registrar failed: {type(err).__name__}: {err}'
 
+        remapped = None
+        if not valid and self.config.remap_degenerate and reason.startswith('degenerate geometry'):
+            remapped = self._remap(registration, stamp_ns - last_stamp_ns)
+            valid = remapped is not None
         if valid:
             T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
+            degenerate_directions = 0
+            if remapped is not None:
+                T_prev_current, covariance, degenerate_directions = remapped
+                self.num_degenerate += 1
+            else:
+                covariance = relative_covariance(registration, self.config.covariance_scale)
             self._T_odom = self._T_odom_reference @ T_prev_current
             self._T_odom_reference = self._T_odom.copy()
             self.num_predicted_in_row = 0
-            covariance = relative_covariance(registration, self.config.covariance_scale)
             self._motion_covariance = covariance
             self._pose_covariance = propagate_covariance(
                 self._reference_covariance, T_prev_current, covariance
@@ -575,6 +619,7 @@ class FrameTracker:
                 dt_s=dt_s,
                 relative_covariance=_copy(covariance),
                 pose_covariance=_copy(self._pose_covariance),
+                degenerate_directions=degenerate_directions,
                 **extra,
             )
 
@@ -636,6 +681,53 @@ class FrameTracker:
             # Equal stamps: no time base to scale by; the last motion is the best guess.
             return T_last.copy()
         return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
+
+    def _remap(
+        self, registration: Any, dt_frame_ns: int
+    ) -> tuple[np.ndarray, np.ndarray | None, int] | None:
+        """``(T_reference_current, covariance, directions from the prior)`` of a registration
+        rejected for degenerate geometry (see the module docstring), or None when it has no
+        usable rigid estimate or information matrix."""
+        T_est = np.asarray(registration.T_target_source, dtype=np.float64)
+        information = np.asarray(getattr(registration, 'information', np.zeros((6, 6))))
+        if rigidity_error(T_est) > RIGID_TOL or information.shape != (6, 6):
+            return None
+        if not (np.isfinite(information).all() and information.any()):
+            return None
+        step, step_covariance = self._predicted_step(dt_frame_ns, True)
+        T_prior = _inverse(self._T_odom_reference) @ self._T_odom @ step
+        Ad = adjoint(T_est)
+        right = Ad.T @ information @ Ad
+        trace_v, trace_w = np.trace(right[:3, :3]), np.trace(right[3:, 3:])
+        if not (trace_v > 0.0 and trace_w > 0.0):
+            return None
+        arm = float(np.sqrt(trace_w / trace_v))
+        S = np.diag([1.0, 1.0, 1.0, arm, arm, arm])  # y = S xi: rotation as metres at the arm
+        scaled = np.linalg.inv(S) @ right @ np.linalg.inv(S)
+        eigenvalues, vectors = np.linalg.eigh(0.5 * (scaled + scaled.T))
+        constrained = vectors[:, eigenvalues >= self.config.degenerate_min_ratio * eigenvalues[-1]]
+        P = constrained @ constrained.T
+        difference = S @ _log(_inverse(T_prior) @ T_est)
+        T = T_prior @ _exp(np.linalg.solve(S, P @ difference))
+        covariance = relative_covariance(registration, self.config.covariance_scale)
+        if covariance is not None:
+            Q = np.eye(6) - P
+            registered = S @ covariance @ S
+            prior_covariance = step_covariance
+            if self.num_predicted_in_row > 0 and step_covariance is not None:
+                # After predicted frames the prior is relative to the reference: what the
+                # predictions added to the pose since it, carried through this step.
+                pose, reference = self._pose_covariance, self._reference_covariance
+                if pose is not None and reference is not None:
+                    Ad_r = adjoint(_inverse(_inverse(self._T_odom_reference) @ self._T_odom))
+                    Ad_s = adjoint(_inverse(step))
+                    added = pose - Ad_r @ reference @ Ad_r.T
+                    prior_covariance = Ad_s @ added @ Ad_s.T + step_covariance
+            prior = registered if prior_covariance is None else S @ prior_covariance @ S
+            combined = P @ registered @ P + Q @ prior @ Q
+            S_inv = np.linalg.inv(S)
+            covariance = S_inv @ (0.5 * (combined + combined.T)) @ S_inv
+        return T, covariance, 6 - constrained.shape[1]
 
     def _predicted_step(
         self, dt_frame_ns: int, with_covariance: bool = False

@@ -679,6 +679,7 @@ class RegisterNode(Node):
             'invalid in a row': str(self.tracker.num_invalid_in_row),
             'predicted frames': str(stats.predicted),
             'predicted in a row': str(self.tracker.num_predicted_in_row),
+            'degenerate frames (partly predicted)': str(self.tracker.num_degenerate),
             'resets': str(stats.resets),
             're-initialisations': str(stats.reinitialisations),
             'refined from motion prior': str(stats.prior_starts),

@@ -140,3 +140,47 @@ def test_point_to_point_information_is_three_j_t_j() -> None:
     np.testing.assert_allclose(point_to_point_information(p), 3 * J.T @ J, atol=1e-9)
     with pytest.raises(AssertionError):
         np.testing.assert_allclose(point_to_point_information(p), J.T @ J)
+
+
+def plane_information(normal: np.ndarray, count: int = 400) -> np.ndarray:
+    """Left-twist information of points on planes through the origin with the given normals."""
+    rng = np.random.default_rng(4)
+    rows = []
+    for n in np.atleast_2d(normal):
+        n = n / np.linalg.norm(n)
+        basis = np.linalg.svd(n[None])[2][1:]
+        points = rng.uniform(-3, 3, (count, 2)) @ basis
+        rows.append(np.c_[np.tile(n, (count, 1)), np.cross(points, n)])
+    J = np.vstack(rows)
+    return J.T @ J
+
+
+def test_degenerate_registration_keeps_its_constrained_directions() -> None:
+    """A corridor along x (floor, ceiling, two walls): x is unconstrained. The remapped frame
+    takes x from the motion prior and everything else from the registration."""
+    step = make_transform((0, 0, 0), (0.5, 0.0, 0.0))
+    good = with_information(step, np.eye(6) * 1e2)  # sigma^2 1e-4: 1e-6 per direction
+    corridor = plane_information(np.array([[0, 0, 1.0], [0, 1.0, 0]]))
+    wrong_x = make_transform((0, 0, 0.5), (0.1, 0.03, -0.02))  # slid along x, small y/z/yaw
+    degenerate = with_information(wrong_x, corridor)
+    degenerate.valid = False
+    degenerate.reason = 'degenerate geometry: the matched surfaces leave a motion unconstrained'
+    for remap in (False, True):
+        registrar = ScriptedRegistrar([good, degenerate])
+        tracker = FrameTracker(registrar, TrackerConfig(remap_degenerate=remap))
+        for i in range(2):
+            tracker.process(np.full((4, 3), float(i)), i * SECOND_NS)
+        result = tracker.process(np.full((4, 3), 2.0), 2 * SECOND_NS)
+        if not remap:
+            assert result.status is TrackStatus.PREDICTED
+            continue
+        assert result.status is TrackStatus.OK and result.degenerate_directions == 1
+        assert tracker.num_degenerate == 1
+        relative = result.T_prev_current
+        np.testing.assert_allclose(relative[0, 3], 0.5, atol=0.02)  # x: the prior
+        np.testing.assert_allclose(relative[1:3, 3], [0.03, -0.02], atol=0.01)  # registered
+        variances = np.diag(result.relative_covariance)
+        # x: the prediction's variance (the last motion's, inflated); y: the registration's.
+        inflation = TrackerConfig().prediction_inflation
+        np.testing.assert_allclose(variances[0], inflation * 1e-6, rtol=0.05)
+        assert variances[1] < 1e-6 and np.isfinite(variances).all()
