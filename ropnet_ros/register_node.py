@@ -13,16 +13,17 @@ Publishes (every output stamped with the input cloud's ``header.stamp``):
         Only for registered frames.
     ``~/odometry`` (nav_msgs/Odometry): the pose of ``base_frame`` (empty: the cloud's frame)
         in ``odom_frame``, body twist from the relative motion and the stamp difference,
-        covariances from ``covariance.*`` (scaled by 1 / fitness when
-        ``covariance.scale_by_quality``). For an invalid registration the pose predicted with
-        the motion prior (status ``predicted``), its covariance inflated; nothing when
-        prediction is off (the pose did not move). Frames follow REP-105: registration runs in
-        the sensor (cloud) frame and the base pose is ``X @ T_odom_sensor @ X^-1`` with
-        ``X = T_base_sensor``, so that the odometry frame is the base at the first frame. ``X``
-        comes from tf2
-        (``base_frame <- header.frame_id``, looked up at the first cloud and again when the
-        frame id changes) where ``tf2_ros`` is importable, else (or while the lookup fails)
-        from ``frames.sensor_to_base``.
+        covariances from the registration's information matrix where the registrar gives one
+        (the pose covariance accumulated, in the odometry frame's axes; see
+        :func:`ropnet_ros.messages.build_frame_outputs`), else from ``covariance.*`` (scaled by
+        1 / fitness when ``covariance.scale_by_quality``). For an invalid registration the
+        pose predicted with the motion prior (status ``predicted``), its covariance inflated;
+        nothing when prediction is off (the pose did not move). Frames follow REP-105:
+        registration runs in the sensor (cloud) frame and the base pose is
+        ``X @ T_odom_sensor @ X^-1`` with ``X = T_base_sensor``, so that the odometry frame is
+        the base at the first frame. ``X`` comes from tf2 (``base_frame <- header.frame_id``,
+        looked up at the first cloud and again when the frame id changes) where ``tf2_ros`` is
+        importable, else (or while the lookup fails) from ``frames.sensor_to_base``.
     ``~/path`` (nav_msgs/Path): the last ``path.max_length`` published base poses.
     TF ``odom_frame -> base_frame`` when ``publish_tf`` and ``tf2_ros`` is importable (else one
         warning), for the same frames as the odometry; ``frames.invert_tf`` sends the inverse
