@@ -217,113 +217,205 @@ class ROPNet(nn.Module):
             raise InputError(f'num_iters must be at least 0, got {num_iters}')
         top_prob = cfg.top_prob_train if training else cfg.top_prob_test
         top_k = cfg.top_k_train if training else cfg.top_k_test
-
         src_xyz, src_normals = src[..., :3], src[..., 3:]
         tgt_xyz, tgt_normals = tgt[..., :3], tgt[..., 3:]
 
-        # Context-guided module: T0 and overlap scores.
-        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz, target_overlap)
-        overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
-        overlap_tgt = None if logits_tgt is None else torch.softmax(logits_tgt, dim=-1)[..., 1]
+        cg = self._context_guided(src_xyz, tgt_xyz, target_overlap)
+        rot, trans = cg.rot, cg.trans
         transforms = [geometry.se3_from_rt(rot, trans)]
-        n1 = min(cfg.top_n1, src.shape[1])
-        idx1 = overlap_src.detach().topk(n1, dim=1).indices
         if num_iters == 0:
-            return ROPNetOutput(
-                T_target_source=transforms[0],
-                transforms=transforms,
-                overlap_src=overlap_src,
-                overlap_tgt=overlap_tgt,
-                overlap_logits_src=logits_src,
-                overlap_logits_tgt=logits_tgt,
-                representative_idx=idx1,
-            )
+            return cg.output(transforms, cg.top_idx)
 
         # Target features once; neighbour lists and PPFs once per cloud (rigid motions keep them).
-        if neighbours is None:
-            src_nbrs, tgt_nbrs = self.neighbours(src_xyz), self.neighbours(tgt_xyz)
-        else:
-            src_nbrs, tgt_nbrs = neighbours
-            k = min(cfg.num_neighbors, src.shape[1])
-            if src_nbrs.shape != (*src.shape[:2], k) or tgt_nbrs.shape[:2] != tgt.shape[:2]:
-                raise InputError(
-                    f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
-                    f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})'
-                )
+        src_nbrs, tgt_nbrs = self._checked_neighbours(src_xyz, tgt_xyz, neighbours)
         src_ppf = PPFEmbedding.point_pair_features(src_xyz, src_normals, src_nbrs)
         tgt_ppf = PPFEmbedding.point_pair_features(tgt_xyz, tgt_normals, tgt_nbrs)
-        # Without gradients the features stay in the compute dtype and the similarity is scaled
-        # by their inverse norms afterwards: cos = (f_x . f_y) / (|f_x| |f_y|), the same matrix
-        # up to rounding without the float32 copies and divisions of the whole (N, blocks * C)
-        # features (the forward pass about 8 % faster on a CPU in bf16; MODEL_CARD.md, session
-        # 19). Training keeps the unit features, numerically as before.
-        scaled = not torch.is_grad_enabled()
-        if scaled:
-            tgt_feats = self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf, unit=False)
-            tgt_inv = _inverse_norms(tgt_feats)
-            # Columns once for every iteration's product (the matmul would copy them each time).
-            tgt_cols = tgt_feats.transpose(1, 2).contiguous()
-        else:
-            tgt_feats = self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf)
-
+        target = self._target_features(tgt_xyz, tgt_nbrs, tgt_ppf)
         # A shared target's features stay a batch of one (the similarity's matmul broadcasts);
         # its points are gathered per source.
         tgt_xyz = tgt_xyz.expand(src.shape[0], -1, -1)
-        n2 = max(1, round(top_prob * n1))
+        n2 = max(1, round(top_prob * cg.top_idx.shape[1]))
         k = min(top_k, tgt.shape[1])
         similarity = None
-        representative = idx1
+        representative = cg.top_idx
         for _ in range(num_iters):
-            # Transformer features of the currently transformed source X', then feature matching
-            # removal: top-N1 by O_X, then top-prob by best similarity.
             with full_precision(src_xyz):
                 moved_xyz = geometry.transform_points((rot, trans), src_xyz)
-            if scaled:
-                src_feats = geometry.gather_points(
-                    self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), idx1
-                )
-                sim1 = (
-                    (src_feats @ tgt_cols)
-                    * _inverse_norms(src_feats)[..., None]
-                    * tgt_inv[:, None]
-                )
-            else:
-                src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
-                sim1 = geometry.gather_points(src_feats, idx1) @ tgt_feats.transpose(1, 2)
-            best = sim1.detach().amax(dim=-1)
-            keep = best.topk(n2, dim=1).indices
-            representative = torch.gather(idx1, 1, keep)
-            sim2 = geometry.gather_points(sim1, keep)
-
-            # Top-k weighted correspondences in the complete target.
-            weights, cols = sim2.topk(k, dim=-1)
-            with full_precision(weights):
-                weights = weights.float().clamp_min(1e-6)
-                weights = weights / weights.sum(dim=-1, keepdim=True)
-                matched = (geometry.gather_points(tgt_xyz, cols) * weights[..., None]).sum(dim=2)
-
-                # Weighted SVD with the overlap scores as correspondence weights.
-                rot_i, trans_i = geometry.weighted_kabsch(
-                    geometry.gather_points(moved_xyz, representative),
-                    matched,
-                    torch.gather(overlap_src, 1, representative),
-                )
-                rot = rot_i @ rot
-                trans = (rot_i @ trans[..., None])[..., 0] + trans_i
+            similarity = self._similarity(moved_xyz, src_nbrs, src_ppf, cg.top_idx, target)
+            representative, weights, cols = _feature_matching_removal(
+                similarity, cg.top_idx, n2, k
+            )
+            rot, trans = _weighted_svd_update(
+                moved_xyz, tgt_xyz, representative, weights, cols, cg.overlap_src, rot, trans
+            )
             transforms.append(geometry.se3_from_rt(rot, trans))
-            similarity = sim1
+        if not training:
+            return cg.output(transforms, representative)
+        return cg.output(transforms, representative, similarity, cg.top_idx)
 
+    def _context_guided(
+        self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool
+    ) -> _ContextGuided:
+        """The CG module's T0 and overlap scores, and the source's top-N1 points by O_X."""
+        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz, target_overlap)
+        overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
+        overlap_tgt = None if logits_tgt is None else torch.softmax(logits_tgt, dim=-1)[..., 1]
+        n1 = min(self.config.tfmr.top_n1, src_xyz.shape[1])
+        top_idx = overlap_src.detach().topk(n1, dim=1).indices
+        return _ContextGuided(
+            rot, trans, logits_src, logits_tgt, overlap_src, overlap_tgt, top_idx
+        )
+
+    def _checked_neighbours(
+        self,
+        src_xyz: torch.Tensor,
+        tgt_xyz: torch.Tensor,
+        neighbours: tuple[torch.Tensor, torch.Tensor] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The neighbour lists of both clouds, (B, N, k) and (B, M, k): computed, or the
+        precomputed ones checked against the clouds' shapes (:class:`InputError`)."""
+        if neighbours is None:
+            return self.neighbours(src_xyz), self.neighbours(tgt_xyz)
+        src_nbrs, tgt_nbrs = neighbours
+        k = min(self.config.tfmr.num_neighbors, src_xyz.shape[1])
+        if src_nbrs.shape != (*src_xyz.shape[:2], k) or tgt_nbrs.shape[:2] != tgt_xyz.shape[:2]:
+            raise InputError(
+                f'precomputed neighbours have shapes {tuple(src_nbrs.shape)} '
+                f'and {tuple(tgt_nbrs.shape)}; expected (B, N, {k})'
+            )
+        return src_nbrs, tgt_nbrs
+
+    def _target_features(
+        self, tgt_xyz: torch.Tensor, tgt_nbrs: torch.Tensor, tgt_ppf: torch.Tensor
+    ) -> _TargetFeatures:
+        """The target's transformer features, computed once for every TFMR iteration.
+
+        Without gradients the features stay in the compute dtype and the similarity is scaled
+        by their inverse norms afterwards: cos = (f_x . f_y) / (|f_x| |f_y|), the same matrix
+        up to rounding without the float32 copies and divisions of the whole (N, blocks * C)
+        features (the forward pass about 8 % faster on a CPU in bf16; MODEL_CARD.md). Training
+        keeps the unit features, numerically as before.
+        """
+        if torch.is_grad_enabled():
+            return _TargetFeatures(self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf))
+        features = self.transformer(tgt_xyz, tgt_nbrs, tgt_ppf, unit=False)
+        # Columns once for every iteration's product (the matmul would copy them each time).
+        columns = features.transpose(1, 2).contiguous()
+        return _TargetFeatures(features, _inverse_norms(features), columns)
+
+    def _similarity(
+        self,
+        moved_xyz: torch.Tensor,
+        src_nbrs: torch.Tensor,
+        src_ppf: torch.Tensor,
+        top_idx: torch.Tensor,
+        target: _TargetFeatures,
+    ) -> torch.Tensor:
+        """Cosine similarity (B, N1, M) of the transformer features of the top-N1 points of the
+        currently transformed source X' (B, N, 3) to every target point."""
+        if target.inverse_norms is None:
+            src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
+            return geometry.gather_points(src_feats, top_idx) @ target.features.transpose(1, 2)
+        src_feats = geometry.gather_points(
+            self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), top_idx
+        )
+        return (
+            (src_feats @ target.columns)
+            * _inverse_norms(src_feats)[..., None]
+            * target.inverse_norms[:, None]
+        )
+
+
+@dataclass(frozen=True)
+class _ContextGuided:
+    """What the CG module gives the TFMR iterations: T0 as R0 (B, 3, 3), t0 (B, 3), the
+    overlap logits and scores, and top_idx (B, N1), the source's top-N1 points by O_X."""
+
+    rot: torch.Tensor
+    trans: torch.Tensor
+    logits_src: torch.Tensor
+    logits_tgt: torch.Tensor | None
+    overlap_src: torch.Tensor
+    overlap_tgt: torch.Tensor | None
+    top_idx: torch.Tensor
+
+    def output(
+        self,
+        transforms: list[torch.Tensor],
+        representative: torch.Tensor,
+        similarity: torch.Tensor | None = None,
+        similarity_idx: torch.Tensor | None = None,
+    ) -> ROPNetOutput:
+        """The forward pass's result, ending with the last of ``transforms``."""
         return ROPNetOutput(
             T_target_source=transforms[-1],
             transforms=transforms,
-            overlap_src=overlap_src,
-            overlap_tgt=overlap_tgt,
-            overlap_logits_src=logits_src,
-            overlap_logits_tgt=logits_tgt,
+            overlap_src=self.overlap_src,
+            overlap_tgt=self.overlap_tgt,
+            overlap_logits_src=self.logits_src,
+            overlap_logits_tgt=self.logits_tgt,
             representative_idx=representative,
-            similarity=similarity if training else None,
-            similarity_idx=idx1 if training else None,
+            similarity=similarity,
+            similarity_idx=similarity_idx,
         )
+
+
+@dataclass(frozen=True)
+class _TargetFeatures:
+    """The target's transformer features (1 or B, M, C): unit-length ones (with gradients),
+    or unscaled ones with their inverse norms (B, M) and the (B, C, M) columns."""
+
+    features: torch.Tensor
+    inverse_norms: torch.Tensor | None = None
+    columns: torch.Tensor | None = None
+
+
+def _feature_matching_removal(
+    similarity: torch.Tensor, top_idx: torch.Tensor, n2: int, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Keep the ``n2`` of the top-N1 source points with the best similarity, each with its
+    ``k`` most similar target points.
+
+    Args:
+        similarity: (B, N1, M) of the top-N1 source points ``top_idx`` (B, N1).
+
+    Returns:
+        representative (B, n2) source indices, weights (B, n2, k) their similarities and
+        cols (B, n2, k) the target indices.
+    """
+    best = similarity.detach().amax(dim=-1)
+    keep = best.topk(n2, dim=1).indices
+    representative = torch.gather(top_idx, 1, keep)
+    weights, cols = geometry.gather_points(similarity, keep).topk(k, dim=-1)
+    return representative, weights, cols
+
+
+def _weighted_svd_update(
+    moved_xyz: torch.Tensor,
+    tgt_xyz: torch.Tensor,
+    representative: torch.Tensor,
+    weights: torch.Tensor,
+    cols: torch.Tensor,
+    overlap_src: torch.Tensor,
+    rot: torch.Tensor,
+    trans: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One TFMR step's pose: the representatives of X' (B, N, 3) matched to the weighted mean
+    of their top-k target points (B, M, 3), weighted SVD with the overlap scores (B, N) as
+    correspondence weights, composed with the current R (B, 3, 3), t (B, 3): ``R = R_i R``,
+    ``t = R_i t + t_i``."""
+    with full_precision(weights):
+        weights = weights.float().clamp_min(1e-6)
+        weights = weights / weights.sum(dim=-1, keepdim=True)
+        matched = (geometry.gather_points(tgt_xyz, cols) * weights[..., None]).sum(dim=2)
+        rot_i, trans_i = geometry.weighted_kabsch(
+            geometry.gather_points(moved_xyz, representative),
+            matched,
+            torch.gather(overlap_src, 1, representative),
+        )
+        rot = rot_i @ rot
+        trans = (rot_i @ trans[..., None])[..., 0] + trans_i
+    return rot, trans
 
 
 def bf16_inference_copy(model: nn.Module) -> nn.Module:
