@@ -35,6 +35,9 @@ register_node:
       max_invalid_in_row: 5
       reset_restarts_pose: false
       motion_prior: none  # or constant_velocity: the last motion is a second ICP start
+      predict_on_invalid: true   # an invalid frame publishes the constant-velocity prediction
+      prediction_decay: 0.5      # its velocity factor per further invalid frame in a row
+      remap_degenerate: false    # degenerate frames keep the directions they constrain
     deskew:
       enabled: true           # clouds with per-point times are corrected to their stamp
       time_field: ''          # empty: t (ns), time (s), timestamp (s, absolute), offset_time (ns)

@@ -278,6 +278,25 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         choices=('constant_velocity', 'none'),
     ),
     ParameterSpec(
+        'tracking.predict_on_invalid',
+        True,
+        'an invalid registration publishes the pose predicted at constant velocity (inflated '
+        'covariance) and the next frame registers from it; false: the pose is held',
+    ),
+    ParameterSpec(
+        'tracking.prediction_decay',
+        0.5,
+        'factor on the predicted velocity per further invalid frame in a row (towards rest)',
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
+        'tracking.remap_degenerate',
+        False,
+        'a frame rejected only for degenerate geometry (corridor, plane) keeps the directions '
+        'it constrains and takes the rest from the prediction',
+    ),
+    ParameterSpec(
         'deskew.enabled',
         True,
         'correct clouds with a per-point time field to their stamp at the mean velocity of '
@@ -545,6 +564,9 @@ def tracker_config(settings: NodeSettings) -> TrackerConfig:
         restart_pose_on_reset=settings.reset_restarts_pose,
         motion_prior=settings.motion_prior,
         deskew=bool(settings.values['deskew.enabled']),
+        predict_on_invalid=bool(settings.values['tracking.predict_on_invalid']),
+        prediction_decay=float(settings.values['tracking.prediction_decay']),
+        remap_degenerate=bool(settings.values['tracking.remap_degenerate']),
     )
 
 
