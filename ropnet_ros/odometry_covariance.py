@@ -1,0 +1,108 @@
+"""ROS-free covariances of the tracker: a registration's relative pose and its propagation.
+
+All are (6, 6) in the right twist ``[v (m), w (rad)]`` of the frame the pose maps from
+(``T_true = T_estimated @ exp(xi)``); see :mod:`ropnet_ros.odometry`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ropnet_ros.odometry_motion import adjoint, rigid_inverse
+
+__all__ = [
+    'MIN_INFORMATION_RATIO',
+    'constrained_directions',
+    'propagate_covariance',
+    'relative_covariance',
+    'remapped_covariance',
+]
+
+MIN_INFORMATION_RATIO = 1e-9
+"""Eigenvalues of an information matrix below this fraction of its largest are raised to it
+before inverting: an unconstrained direction gets a large, finite variance."""
+
+
+def relative_covariance(registration: Any, scale: float = 1.0) -> np.ndarray | None:
+    """(6, 6) covariance of ``registration.T_target_source`` in the right twist of the source
+    frame (``[v (m), w (rad)]``, ``T_true = T @ exp(xi)``), or None without a usable
+    information matrix or residual.
+
+    ``scale * inlier_rmse^2 * inv(Ad(T)^T @ information @ Ad(T))``, ``information`` being that of
+    the left twist at the target origin; eigenvalues below :data:`MIN_INFORMATION_RATIO` of the
+    largest are raised to it (near-singular geometry: large, finite variances).
+    """
+    information = getattr(registration, 'information', None)
+    if information is None:
+        return None
+    information = np.asarray(information, dtype=np.float64)
+    rmse = float(getattr(registration, 'inlier_rmse', float('nan')))
+    T = np.asarray(registration.T_target_source, dtype=np.float64)
+    usable = information.shape == (6, 6) and np.isfinite(information).all()
+    if not (usable and information.any() and np.isfinite(rmse) and rmse > 0.0):
+        return None
+    Ad = adjoint(T)
+    right = Ad.T @ information @ Ad
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (right + right.T))
+    if not eigenvalues[-1] > 0.0:
+        return None
+    eigenvalues = np.maximum(eigenvalues, MIN_INFORMATION_RATIO * eigenvalues[-1])
+    covariance = float(scale) * rmse**2 * (vectors / eigenvalues) @ vectors.T
+    return 0.5 * (covariance + covariance.T)
+
+
+def propagate_covariance(
+    previous: np.ndarray | None, step: np.ndarray, step_covariance: np.ndarray | None
+) -> np.ndarray | None:
+    """Covariance of ``T_previous @ step`` in the right twist: ``Ad(step^-1) P Ad(step^-1)^T +
+    C``; None when either is unknown."""
+    if previous is None or step_covariance is None:
+        return None
+    Ad = adjoint(rigid_inverse(step))
+    out = Ad @ previous @ Ad.T + step_covariance
+    return 0.5 * (out + out.T)
+
+
+def constrained_directions(
+    T: np.ndarray, information: np.ndarray, min_ratio: float
+) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """The directions a degenerate registration constrains (solution remapping).
+
+    Args:
+        T: (4, 4) the registration's ``T_target_source``.
+        information: (6, 6) its information matrix (left twist at the target origin).
+        min_ratio: in (0, 1], the fraction of the largest eigenvalue of the scaled information
+            from which an eigen-direction counts as constrained.
+
+    Returns:
+        ``(S, P, count)``: ``S`` (6, 6) diagonal scaling of the right twist, rotation as metres
+        at the arm ``sqrt(tr I_ww / tr I_vv)``; ``P`` (6, 6) the projector on the constrained
+        directions in the scaled twist; ``count`` of them. None when either block is empty.
+    """
+    Ad = adjoint(T)
+    right = Ad.T @ information @ Ad
+    trace_v, trace_w = np.trace(right[:3, :3]), np.trace(right[3:, 3:])
+    if not (trace_v > 0.0 and trace_w > 0.0):
+        return None
+    arm = float(np.sqrt(trace_w / trace_v))
+    S = np.diag([1.0, 1.0, 1.0, arm, arm, arm])  # y = S xi: rotation as metres at the arm
+    scaled = np.linalg.inv(S) @ right @ np.linalg.inv(S)
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    constrained = vectors[:, eigenvalues >= min_ratio * eigenvalues[-1]]
+    return S, constrained @ constrained.T, constrained.shape[1]
+
+
+def remapped_covariance(
+    registered: np.ndarray, prior: np.ndarray | None, S: np.ndarray, P: np.ndarray
+) -> np.ndarray:
+    """(6, 6) covariance of a remapped motion: the registration's along the constrained
+    directions ``P``, the prior's along the others (the registration's without a prior); ``S``
+    as of :func:`constrained_directions`."""
+    Q = np.eye(6) - P
+    registered = S @ registered @ S
+    prior = registered if prior is None else S @ prior @ S
+    combined = P @ registered @ P + Q @ prior @ Q
+    S_inv = np.linalg.inv(S)
+    return S_inv @ (0.5 * (combined + combined.T)) @ S_inv
