@@ -53,32 +53,20 @@ same synchronously.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    ParameterType,
-    SetParametersResult,
-)
-from rclpy.exceptions import (
-    InvalidParameterTypeException,
-    InvalidParameterValueException,
-)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
@@ -88,9 +76,9 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from ropnet_core.deskew import TimeField, guess_time_field, point_times_s
+from ropnet_core.deskew import TimeField, point_times_s
 from ropnet_core.errors import InputError, RegistrationError, RopnetError
-from ropnet_ros.errors import ParameterError, PointCloud2Error
+from ropnet_ros.errors import PointCloud2Error
 from ropnet_ros.messages import (
     build_frame_outputs,
     make_header,
@@ -98,21 +86,25 @@ from ropnet_ros.messages import (
     rclpy_message_types,
     stamp_to_ns,
 )
-from ropnet_ros.odometry import (
-    FrameTracker,
-    RegistrarLike,
-    TrackResult,
-    TrackStatus,
-    parse_extrinsic,
+from ropnet_ros.node_frames import (
+    THROTTLE_S,
+    SensorExtrinsic,
+    TimeFieldCache,
+    TransformBroadcasterLike,
+    TransformLookupLike,
+    transform_to_matrix,
 )
-from ropnet_ros.params import (
-    PARAMETERS,
-    NodeSettings,
-    ParameterSpec,
-    build_registrar,
-    tracker_config,
+from ropnet_ros.node_parameters import build_parser, declare_parameters, validate_parameters
+from ropnet_ros.node_stats import (
+    NodeStats,
+    diagnostic_summary,
+    diagnostic_values,
+    input_rate_hz,
+    record_frame,
 )
-from ropnet_ros.pointcloud2 import cloud_to_xyz, field_names
+from ropnet_ros.odometry import FrameTracker, RegistrarLike, TrackResult, TrackStatus
+from ropnet_ros.params import NodeSettings, build_registrar, tracker_config
+from ropnet_ros.pointcloud2 import CloudArrays, cloud_to_xyz
 
 __all__ = [
     'NodeStats',
@@ -124,92 +116,8 @@ __all__ = [
 ]
 
 NODE_NAME = 'register_node'
-THROTTLE_S = 5.0
 RATE_WINDOW = 20
 """Arrivals over which the input rate is measured."""
-
-
-class TransformBroadcasterLike(Protocol):
-    """``tf2_ros.TransformBroadcaster`` or a test double."""
-
-    def sendTransform(self, transform: TransformStamped) -> None:
-        """Broadcast one transform."""
-        ...
-
-
-class TransformLookupLike(Protocol):
-    """``tf2_ros.Buffer`` or a test double."""
-
-    def lookup_transform(self, target_frame: str, source_frame: str, time: Any) -> Any:
-        """The ``TransformStamped`` mapping ``source_frame`` points into ``target_frame``."""
-        ...
-
-
-def transform_to_matrix(transform: Any) -> np.ndarray:
-    """(4, 4) float64 of a ``geometry_msgs/Transform`` (translation m, unit quaternion)."""
-    from scipy.spatial.transform import Rotation
-
-    q = transform.rotation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = (transform.translation.x, transform.translation.y, transform.translation.z)
-    return T
-
-
-@dataclass
-class NodeStats:
-    """Counters and last values reported on ``/diagnostics``."""
-
-    received: int = 0
-    processed: int = 0
-    dropped: int = 0
-    malformed: int = 0
-    rejected: int = 0
-    invalid: int = 0
-    predicted: int = 0
-    """Frames whose pose was predicted with the motion prior (invalid registrations)."""
-    resets: int = 0
-    reinitialisations: int = 0
-    prior_starts: int = 0
-    """Registrations refined from the motion prior rather than the network's estimate."""
-    deskewed: int = 0
-    """Frames corrected to their stamp with per-point times."""
-    points_in: int = 0
-    points_used: int = 0
-    fitness: float = float('nan')
-    inlier_rmse: float = float('nan')
-    processing_s: float = float('nan')
-    latency_s: float = float('nan')
-    last_status: str = ''
-    last_reason: str = ''
-
-
-def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
-    kinds = {
-        bool: ParameterType.PARAMETER_BOOL,
-        int: ParameterType.PARAMETER_INTEGER,
-        float: ParameterType.PARAMETER_DOUBLE,
-        str: ParameterType.PARAMETER_STRING,
-    }
-    descriptor = ParameterDescriptor(
-        name=spec.name,
-        type=kinds[type(spec.default)],
-        description=spec.description,
-        read_only=spec.read_only,
-    )
-    low, high = spec.min_value, spec.max_value
-    if low is not None and high is not None:
-        if isinstance(spec.default, float):
-            descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
-            ]
-        elif isinstance(spec.default, int):
-            descriptor.integer_range = [
-                IntegerRange(from_value=int(low), to_value=int(high), step=0)
-            ]
-    if spec.choices:
-        descriptor.additional_constraints = f'one of {list(spec.choices)}'
-    return descriptor
 
 
 class RegisterNode(Node):
@@ -249,18 +157,7 @@ class RegisterNode(Node):
         self.stats = NodeStats()
         try:
             self._settings = self._declare_parameters()
-            compiling = registrar is None and self._settings.values['registration.compile']
-            if compiling:
-                self.get_logger().info(
-                    'registration.compile: compiling the network (seconds to a minute)'
-                )
-            self._registrar = (
-                registrar if registrar is not None else build_registrar(self._settings)
-            )
-            if compiling and not getattr(self._registrar, 'compiled', False):
-                self.get_logger().warning(
-                    'registration.compile: no C++ compiler found, the network runs uncompiled'
-                )
+            self._registrar = self._make_registrar(registrar)
         except BaseException:
             # Nothing else is created yet; release the node handle before reporting.
             super().destroy_node()
@@ -276,10 +173,8 @@ class RegisterNode(Node):
         self._tf_listener: Any = None
         if tf_buffer is None:
             self._tf_buffer, self._tf_listener = self._create_tf_buffer()
-        self._extrinsic_frame: str | None = None
-        self._extrinsic: np.ndarray | None = None
-        self._time_field_key: tuple[tuple[str, ...], str, str, str] | None = None
-        self._time_field: TimeField | None = None
+        self._extrinsic = SensorExtrinsic()
+        self._time_fields = TimeFieldCache()
         self._path_poses: collections.deque[Any] = collections.deque(
             maxlen=max(1, self._settings.values['path.max_length'])
         )
@@ -291,7 +186,24 @@ class RegisterNode(Node):
         self._arrivals: collections.deque[float] = collections.deque(maxlen=RATE_WINDOW)
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._create_interfaces(node_name, threaded)
 
+    def _make_registrar(self, registrar: RegistrarLike | None) -> RegistrarLike:
+        """The given registrar, or the one the parameters describe (compiled if asked)."""
+        compiling = registrar is None and self._settings.values['registration.compile']
+        if compiling:
+            self.get_logger().info(
+                'registration.compile: compiling the network (seconds to a minute)'
+            )
+        registrar = registrar if registrar is not None else build_registrar(self._settings)
+        if compiling and not getattr(registrar, 'compiled', False):
+            self.get_logger().warning(
+                'registration.compile: no C++ compiler found, the network runs uncompiled'
+            )
+        return registrar
+
+    def _create_interfaces(self, node_name: str, threaded: bool) -> None:
+        """Publishers, the reset service, the diagnostics timer, the worker, the subscription."""
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=self._settings.qos_depth,
@@ -334,24 +246,10 @@ class RegisterNode(Node):
         return self._settings
 
     def _declare_parameters(self) -> NodeSettings:
-        values = {}
-        for spec in PARAMETERS:
-            try:
-                values[spec.name] = self.declare_parameter(
-                    spec.name, spec.default, _descriptor(spec)
-                ).value
-            except (InvalidParameterTypeException, InvalidParameterValueException) as err:
-                raise ParameterError(f'parameter {spec.name}: {err}') from err
-        return NodeSettings.from_values(values)
+        return declare_parameters(self)
 
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        values = dict(self._settings.values)
-        values.update({p.name: p.value for p in parameters})
-        try:
-            NodeSettings.from_values(values)
-        except ParameterError as err:
-            return SetParametersResult(successful=False, reason=str(err))
-        return SetParametersResult(successful=True)
+        return validate_parameters(self._settings, parameters)
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         values = dict(self._settings.values)
@@ -363,13 +261,13 @@ class RegisterNode(Node):
             for name in ('base_frame', 'frames.sensor_to_base')
         )
         if frames_changed:
-            self._extrinsic_frame = None
+            self._extrinsic.forget()
         if previous.values['path.max_length'] != self._settings.values['path.max_length']:
             with self._state_lock:
                 self._path_poses = collections.deque(
                     self._path_poses, maxlen=max(1, self._settings.values['path.max_length'])
                 )
-        self._time_field_key = None
+        self._time_fields.forget()
         if self._settings.publish_tf:
             self._ensure_tf_broadcaster()
 
@@ -403,61 +301,19 @@ class RegisterNode(Node):
         tf2 is asked once per frame id (again when it changes); until a lookup succeeds, and
         without tf2, ``frames.sensor_to_base`` is used.
         """
-        base = self._settings.base_frame
-        if not base or base.lstrip('/') == cloud_frame.lstrip('/'):
-            return None
-        if self._extrinsic_frame == cloud_frame:
-            return self._extrinsic
-        fallback = parse_extrinsic(self._settings.values['frames.sensor_to_base'])
-        if self._tf_buffer is None:
-            self._extrinsic_frame, self._extrinsic = cloud_frame, fallback
-            return fallback
-        try:
-            from rclpy.time import Time
+        lookup = None if self._tf_buffer is None else self._lookup_transform
+        return self._extrinsic.get(self._settings, cloud_frame, lookup, self.get_logger())
 
-            stamped = self._tf_buffer.lookup_transform(base, cloud_frame, Time())
-        except Exception as err:  # noqa: BLE001 (tf2's lookup errors have no common base here)
-            self.get_logger().warning(
-                f'no transform {base} <- {cloud_frame} from tf2 yet ({err}); using '
-                f'frames.sensor_to_base {self._settings.values["frames.sensor_to_base"]!r}',
-                throttle_duration_sec=THROTTLE_S,
-            )
-            return fallback
-        self._extrinsic_frame = cloud_frame
-        self._extrinsic = transform_to_matrix(stamped.transform)
-        self.get_logger().info(f'sensor extrinsic {base} <- {cloud_frame} from tf2')
-        return self._extrinsic
+    def _lookup_transform(self, target_frame: str, source_frame: str) -> Any:
+        """The newest ``TransformStamped`` ``target_frame <- source_frame`` from tf2."""
+        from rclpy.time import Time
+
+        return self._tf_buffer.lookup_transform(target_frame, source_frame, Time())
 
     def _time_field_for(self, msg: Any) -> TimeField | None:
         """The cloud's per-point time field, or None (no such field, or deskewing off); found
         again, and logged once, whenever the message's fields or the parameters change."""
-        values = self._settings.values
-        if not values['deskew.enabled']:
-            return None
-        names = tuple(field_names(msg))
-        key = (
-            names,
-            values['deskew.time_field'],
-            values['deskew.time_unit'],
-            values['deskew.time_base'],
-        )
-        if key == self._time_field_key:
-            return self._time_field
-        self._time_field_key = key
-        self._time_field = guess_time_field(names, *key[1:])
-        if self._time_field is None:
-            wanted = values['deskew.time_field'] or 't, time, timestamp or offset_time'
-            self.get_logger().info(
-                f'deskewing is off: the clouds have no per-point time field ({wanted}); '
-                f'fields: {list(names)}'
-            )
-        else:
-            field = self._time_field
-            self.get_logger().info(
-                f'deskewing with the per-point field {field.name!r} '
-                f'({field.unit}, {field.base} to the stamp)'
-            )
-        return self._time_field
+        return self._time_fields.get(msg, self._settings.values, self.get_logger())
 
     # Input --------------------------------------------------------------------------------------
 
@@ -519,58 +375,75 @@ class RegisterNode(Node):
         received_at = time.monotonic() if received_at is None else received_at
         with self._process_lock:
             start = time.monotonic()
-            try:
-                time_field = self._time_field_for(msg)
-                cloud = cloud_to_xyz(
-                    msg,
-                    normals=True,
-                    dtype=np.float32,
-                    extra=(time_field.name,) if time_field is not None else (),
-                    remove_zeros=True,
-                )
-                stamp_ns = stamp_to_ns(msg.header.stamp)
-                times_s = (
-                    point_times_s(cloud.extra[time_field.name], time_field, stamp_ns)
-                    if time_field is not None
-                    else None
-                )
-            # ValueError / OverflowError: a stamp that is no integer (NaN, inf, text).
-            except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
-                with self._state_lock:
-                    self.stats.malformed += 1
-                self.get_logger().warning(
-                    f'malformed PointCloud2 ignored: {err}', throttle_duration_sec=THROTTLE_S
-                )
+            converted = self._convert(msg)
+            if converted is None:
                 return None
+            cloud, stamp_ns, times_s = converted
             with self._state_lock:
                 reset, self._pending_reset = self._pending_reset, None
             if reset is not None:
                 self.tracker.reset(restart_pose=reset)
-            # Normals in the message (normal_x/y/z) go to the registrar with the points.
-            points = (
-                cloud.points
-                if cloud.normals is None
-                else np.concatenate([cloud.points, cloud.normals], axis=1)
-            )
-            try:
-                result = self.tracker.process(points, stamp_ns, times_s)
-            except (InputError, RegistrationError) as err:
-                with self._state_lock:
-                    self.stats.rejected += 1
-                self.get_logger().warning(
-                    f'cloud refused by the registrar: {err}', throttle_duration_sec=THROTTLE_S
-                )
-                return None
-            except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
-                with self._state_lock:
-                    self.stats.rejected += 1
-                self.get_logger().error(
-                    f'registrar failed, frame skipped: {err!r}', throttle_duration_sec=THROTTLE_S
-                )
+            result = self._track(cloud, stamp_ns, times_s)
+            if result is None:
                 return None
             self._publish(msg, cloud.points, result)
             self._record(msg, cloud.points.shape[0], result, start, received_at)
             return result
+
+    def _convert(self, msg: Any) -> tuple[CloudArrays, int, np.ndarray | None] | None:
+        """The message's points (and normals), stamp (ns) and per-point times (s, or None);
+        None for a malformed message (counted and logged, throttled)."""
+        try:
+            time_field = self._time_field_for(msg)
+            cloud = cloud_to_xyz(
+                msg,
+                normals=True,
+                dtype=np.float32,
+                extra=(time_field.name,) if time_field is not None else (),
+                remove_zeros=True,
+            )
+            stamp_ns = stamp_to_ns(msg.header.stamp)
+            times_s = (
+                point_times_s(cloud.extra[time_field.name], time_field, stamp_ns)
+                if time_field is not None
+                else None
+            )
+        # ValueError / OverflowError: a stamp that is no integer (NaN, inf, text).
+        except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
+            with self._state_lock:
+                self.stats.malformed += 1
+            self.get_logger().warning(
+                f'malformed PointCloud2 ignored: {err}', throttle_duration_sec=THROTTLE_S
+            )
+            return None
+        return cloud, stamp_ns, times_s
+
+    def _track(
+        self, cloud: CloudArrays, stamp_ns: int, times_s: np.ndarray | None
+    ) -> TrackResult | None:
+        """The tracker's result on the cloud; None when the registrar refuses it or fails
+        (counted and logged, throttled)."""
+        # Normals in the message (normal_x/y/z) go to the registrar with the points.
+        points = (
+            cloud.points
+            if cloud.normals is None
+            else np.concatenate([cloud.points, cloud.normals], axis=1)
+        )
+        try:
+            return self.tracker.process(points, stamp_ns, times_s)
+        except (InputError, RegistrationError) as err:
+            with self._state_lock:
+                self.stats.rejected += 1
+            self.get_logger().warning(
+                f'cloud refused by the registrar: {err}', throttle_duration_sec=THROTTLE_S
+            )
+        except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
+            with self._state_lock:
+                self.stats.rejected += 1
+            self.get_logger().error(
+                f'registrar failed, frame skipped: {err!r}', throttle_duration_sec=THROTTLE_S
+            )
+        return None
 
     def _publish(self, msg: Any, points: np.ndarray, result: TrackResult) -> None:
         # Which messages go out is build_frame_outputs' policy, shared with bag replay.
@@ -616,24 +489,14 @@ class RegisterNode(Node):
     ) -> None:
         end = time.monotonic()
         with self._state_lock:
-            stats = self.stats
-            stats.processed += 1
-            stats.points_in = int(msg.height) * int(msg.width)
-            stats.points_used = points_used
-            stats.invalid = self.tracker.num_invalid
-            stats.predicted = self.tracker.num_predicted
-            stats.resets = self.tracker.num_resets
-            stats.reinitialisations = self.tracker.num_reinitialisations
-            stats.processing_s = end - start
-            stats.latency_s = end - received_at
-            stats.last_status = result.status.value
-            stats.last_reason = result.reason
-            stats.deskewed = self.tracker.num_deskewed
-            if result.registration is not None:
-                stats.fitness = float(result.registration.fitness)
-                stats.inlier_rmse = float(result.registration.inlier_rmse)
-                # ``start`` is the Registrar's; registrars without it never use a prior.
-                stats.prior_starts += getattr(result.registration, 'start', '') == 'initial'
+            record_frame(
+                self.stats,
+                self.tracker,
+                result,
+                (int(msg.height) * int(msg.width), points_used),
+                end - start,
+                end - received_at,
+            )
         if result.status in (TrackStatus.INVALID, TrackStatus.PREDICTED):
             kept = 'predicted' if result.status is TrackStatus.PREDICTED else 'kept'
             self.get_logger().warning(
@@ -654,50 +517,17 @@ class RegisterNode(Node):
         """Arrival rate of ``points`` over the last arrivals (Hz); NaN with fewer than two."""
         with self._state_lock:
             arrivals = list(self._arrivals)
-        if len(arrivals) < 2 or arrivals[-1] <= arrivals[0]:
-            return float('nan')
-        return (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
+        return input_rate_hz(arrivals)
 
     def diagnostic_status(self) -> DiagnosticStatus:
         """The node's ``DiagnosticStatus`` now."""
         rate = self.input_rate_hz()
         with self._state_lock:
             stats = dataclasses.replace(self.stats)
-        values = {
-            'input rate (Hz)': f'{rate:.3f}',
-            'latency (s)': f'{stats.latency_s:.4f}',
-            'processing time (s)': f'{stats.processing_s:.4f}',
-            'points in': str(stats.points_in),
-            'points used': str(stats.points_used),
-            'fitness': f'{stats.fitness:.4f}',
-            'inlier rmse (m)': f'{stats.inlier_rmse:.4f}',
-            'frames received': str(stats.received),
-            'frames processed': str(stats.processed),
-            'frames dropped': str(stats.dropped),
-            'malformed messages': str(stats.malformed),
-            'refused clouds': str(stats.rejected),
-            'invalid registrations': str(stats.invalid),
-            'invalid in a row': str(self.tracker.num_invalid_in_row),
-            'predicted frames': str(stats.predicted),
-            'predicted in a row': str(self.tracker.num_predicted_in_row),
-            'degenerate frames (partly predicted)': str(self.tracker.num_degenerate),
-            'resets': str(stats.resets),
-            're-initialisations': str(stats.reinitialisations),
-            'refined from motion prior': str(stats.prior_starts),
-            'frames deskewed': str(stats.deskewed),
-            'last status': stats.last_status,
-        }
-        if stats.processed == 0:
-            level, message = DiagnosticStatus.WARN, 'waiting for point clouds'
-        elif self.tracker.num_predicted_in_row > 0:
-            level = DiagnosticStatus.WARN
-            message = f'pose predicted (invalid registration: {stats.last_reason})'
-        elif self.tracker.num_invalid_in_row > 0:
-            level, message = DiagnosticStatus.WARN, f'invalid registration: {stats.last_reason}'
-        else:
-            level, message = DiagnosticStatus.OK, 'tracking'
+        values = diagnostic_values(stats, rate, self.tracker)
+        warn, message = diagnostic_summary(stats, self.tracker)
         return DiagnosticStatus(
-            level=level,
+            level=DiagnosticStatus.WARN if warn else DiagnosticStatus.OK,
             name=f'{self.get_name()}: registration',
             message=message,
             hardware_id=self.get_fully_qualified_name(),
@@ -721,28 +551,10 @@ class RegisterNode(Node):
         super().destroy_node()
 
 
-def _parser() -> argparse.ArgumentParser:
-    lines = [
-        f'  {spec.name} (default {spec.default!r}{", read-only" if spec.read_only else ""}):'
-        f' {spec.description}'
-        for spec in PARAMETERS
-    ]
-    return argparse.ArgumentParser(
-        prog=NODE_NAME,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description='Frame-to-frame ROPNet registration of a sensor_msgs/PointCloud2 stream: '
-        'subscribes to points, publishes ~/relative_transform, ~/odometry, ~/path, '
-        '~/overlap_cloud, /diagnostics and TF; service ~/reset.',
-        epilog='ROS arguments follow --ros-args, e.g.\n'
-        '  ros2 run ropnet_ros register_node --ros-args -r points:=/velodyne_points '
-        '-p registration.voxel_size_m:=0.3\n\nparameters:\n' + '\n'.join(lines),
-    )
-
-
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point; ``args`` as ``sys.argv`` (program name first). Returns the exit code."""
     argv = list(sys.argv if args is None else args)
-    _parser().parse_args(remove_ros_args(argv)[1:])
+    build_parser(NODE_NAME).parse_args(remove_ros_args(argv)[1:])
     rclpy.init(args=argv)
     node: RegisterNode | None = None
     try:
