@@ -18,26 +18,26 @@ from ropnet_core.metrics import registration_errors
 from ropnet_core.registration import Registrar
 
 MEAN_ERROR_R_MAX_DEG = 12.0
-"""Bound on the mean rotation error of the fixed pairs below (network alone, 2 iterations); the
-shipped 192-channel weights give 8.40 deg and 0.053 (session 11's 7.87 deg; the five 96-channel
-ones before 10.22, 11.11, 10.18, 10.95 and 11.6 deg; eight pairs are too few to rank
-checkpoints, the model card's 448 pairs do), randomly initialised ones about 30 deg."""
-MEAN_ERROR_T_MAX = 0.1
+"""Bound on the mean rotation error of the fixed pairs below, each in a random world frame
+(network alone, 2 iterations); the packaged weights give 7.14 deg (one pair 27 deg) and
+Error(t) 0.18, randomly initialised ones about 30 deg; eight pairs are too few to rank
+checkpoints (the model card's 448 pairs do)."""
+MEAN_ERROR_T_MAX = 0.3
 
 REFINED_MEDIAN_ERROR_R_MAX_DEG = 1.0
 """Bound on the median rotation error of the same pairs through the default ``Registrar``
-(network + refinement); the shipped weights give 0.20-1.15 deg on seven of the eight pairs and
-3.92 deg on one (median 0.22 deg, torch's lower median; session 11's weights 0.29 deg)."""
+(network + refinement); the packaged weights give 0.16-1.58 deg on all eight pairs (median
+0.41 deg, torch's lower median)."""
 
 
-def held_out_pairs(count: int = 8) -> dict[str, torch.Tensor]:
+def held_out_pairs(count: int = 8, random_frame: bool = True) -> dict[str, torch.Tensor]:
+    """Held-out pairs of the paper's protocol, each in its own random world frame."""
     pairs = []
+    config = PairConfig(random_frame=random_frame)
     for i in range(count):
         family = HELD_OUT_FAMILIES[i % len(HELD_OUT_FAMILIES)]
         points, normals = generate_shape(family, 1000 + i)
-        pairs.append(
-            make_pair(points, normals, PairConfig(), np.random.default_rng(i), train=False)
-        )
+        pairs.append(make_pair(points, normals, config, np.random.default_rng(i), train=False))
     return {
         key: torch.from_numpy(np.stack([getattr(p, key) for p in pairs]))
         for key in ('src', 'tgt', 'T_gt')
@@ -61,6 +61,20 @@ def test_packaged_checkpoint_registers_held_out_pairs() -> None:
     errors = registration_errors(T_pred.double(), batch['T_gt'].double())
     assert float(errors.error_r_deg.mean()) < MEAN_ERROR_R_MAX_DEG, errors.error_r_deg
     assert float(errors.error_t.mean()) < MEAN_ERROR_T_MAX, errors.error_t
+
+
+def test_packaged_network_gives_the_same_motion_in_every_world_frame() -> None:
+    model = load_model()
+    framed, upright = held_out_pairs(4), held_out_pairs(4, random_frame=False)
+    with torch.inference_mode():
+        errors = [
+            registration_errors(
+                model(b['src'], b['tgt']).T_target_source.double(), b['T_gt'].double()
+            ).error_r_deg
+            for b in (framed, upright)
+        ]
+    # The same pairs in another frame: the same error, up to float32 rounding in the frame.
+    torch.testing.assert_close(errors[0], errors[1], atol=0.05, rtol=0.0)
 
 
 def test_default_registrar_refines_held_out_pairs_below_a_degree() -> None:
