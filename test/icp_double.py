@@ -73,8 +73,18 @@ class IcpRegistrar:
     ) -> Registration:
         """ICP from identity; ``initial`` (a motion prior) is recorded, not used."""
         self.initials.append(initial)
+        return self.icp_from(source, target, np.eye(4))[0]
+
+    def icp_from(
+        self, source: PreparedCloud, target: PreparedCloud, T_start: np.ndarray
+    ) -> tuple[Registration, np.ndarray, np.ndarray]:
+        """Point-to-point ICP from ``T_start`` (4, 4).
+
+        Returns:
+            ``(registration, moved (N, 3) source points at the result, inlier mask (N,))``.
+        """
         start = time.perf_counter()
-        T = np.eye(4)
+        T = np.array(T_start, dtype=np.float64)
         src = source.points
         for _ in range(self.iterations):
             moved = src @ T[:3, :3].T + T[:3, 3]
@@ -94,7 +104,7 @@ class IcpRegistrar:
         score = np.exp(-((dist / (self.max_distance_m * 0.2)) ** 2)).astype(np.float32)
         representative = np.argsort(-score)[: self.num_representative]
         valid = fitness >= self.min_fitness
-        return Registration(
+        registration = Registration(
             T_target_source=T,
             overlap_score=score,
             representative_idx=representative,
@@ -104,6 +114,7 @@ class IcpRegistrar:
             reason='' if valid else f'fitness {fitness:.2f} < {self.min_fitness}',
             timings_s={'icp': time.perf_counter() - start},
         )
+        return registration, moved, inliers
 
 
 class ScriptedRegistrar:

@@ -3,10 +3,8 @@ matrix, so that prediction and covariance tests can run without the network."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
-from icp_double import IcpRegistrar, PreparedCloud, Registration, kabsch
+from icp_double import IcpRegistrar, PreparedCloud, Registration
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -38,36 +36,8 @@ class PriorIcpRegistrar(IcpRegistrar):
         self, source: PreparedCloud, target: PreparedCloud, initial: np.ndarray | None = None
     ) -> Registration:
         self.initials.append(initial)
-        start = time.perf_counter()
-        T = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
-        src = source.points
-        for _ in range(self.iterations):
-            moved = src @ T[:3, :3].T + T[:3, 3]
-            dist, idx = target.tree.query(moved, distance_upper_bound=self.max_distance_m)
-            keep = np.isfinite(dist)
-            if keep.sum() < 3:
-                break
-            step = kabsch(moved[keep], target.points[idx[keep]])
-            T = step @ T
-            if np.linalg.norm(step[:3, 3]) < 1e-7:
-                break
-        moved = src @ T[:3, :3].T + T[:3, 3]
-        dist, _ = target.tree.query(moved)
-        inliers = dist < self.max_distance_m * 0.2
-        fitness = float(inliers.mean())
-        rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else float('inf')
-        score = np.exp(-((dist / (self.max_distance_m * 0.2)) ** 2)).astype(np.float32)
-        valid = fitness >= self.min_fitness
-        registration = Registration(
-            T_target_source=T,
-            overlap_score=score,
-            representative_idx=np.argsort(-score)[: self.num_representative],
-            fitness=fitness,
-            inlier_rmse=rmse,
-            valid=valid,
-            reason='' if valid else f'fitness {fitness:.2f} < {self.min_fitness}',
-            timings_s={'icp': time.perf_counter() - start},
-        )
+        T_start = np.eye(4) if initial is None else initial
+        registration, moved, inliers = self.icp_from(source, target, T_start)
         registration.information = (
             point_to_point_information(moved[inliers]) if inliers.sum() >= 3 else np.zeros((6, 6))
         )
