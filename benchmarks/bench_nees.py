@@ -26,6 +26,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 import time
@@ -78,10 +79,14 @@ class SequenceNees:
 def make_registrar(icp_double: bool, checkpoint: str | None) -> Any:
     """The registrar under test: the default Registrar, or the ICP double."""
     if icp_double:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test'))
-        from prior_icp_double import PriorIcpRegistrar
-
-        return PriorIcpRegistrar()
+        # The test doubles are test code, loaded from their files (they are not installed).
+        tests = Path(__file__).resolve().parents[1] / 'test'
+        for name in ('icp_double', 'prior_icp_double'):
+            spec = importlib.util.spec_from_file_location(name, tests / f'{name}.py')
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            spec.loader.exec_module(module)
+        return sys.modules['prior_icp_double'].PriorIcpRegistrar()
     from ropnet_core.registration import Registrar, RegistrarConfig
 
     config = RegistrarConfig()

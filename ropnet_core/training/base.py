@@ -7,6 +7,7 @@ provides them by overriding its hooks (:class:`ropnet_core.training.ropnet.ROPNe
 
 from __future__ import annotations
 
+import abc
 import logging
 import threading
 import time
@@ -54,7 +55,7 @@ StepCallback = Callable[[int, StepResult], None]
 """Called on every rank after each optimiser step with the global step and its result."""
 
 
-class BaseTrainer:
+class BaseTrainer(abc.ABC):
     """Set-up, resume, checkpoints and summary of one training run (one rank); the loop is
     :class:`~ropnet_core.training.trainer.Trainer`'s.
 
@@ -134,13 +135,13 @@ class BaseTrainer:
                 f'train.ema_decay must be in [0, 1), got {self.config.train.ema_decay}'
             )
 
+    @abc.abstractmethod
     def build_data(self) -> None:
         """Make the data sets; must set :attr:`steps_per_epoch` (steps per epoch per rank)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def build_model(self, state: dict[str, torch.Tensor] | None) -> nn.Module:
         """The network to train, holding ``state`` when resuming; the loss if it has one."""
-        raise NotImplementedError
 
     def prepare_model(self) -> None:
         """Called on the model on its device, before DDP wraps it (e.g. to compile it)."""
@@ -154,19 +155,19 @@ class BaseTrainer:
     def has_validation(self) -> bool:
         return False
 
+    @abc.abstractmethod
     def epoch_dataset(self) -> tuple[Dataset[Any], int | None]:
         """The data set of the epoch in progress and the global step at which the loop must
         leave it early (a phase that ends mid-epoch), or ``None``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def train_batch(self, raw: Any) -> tuple[StepResult, dict[str, float]]:
         """One optimiser step on a batch of the loader; returns the step's result and extra
         ``train_log.csv`` values."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def validate(self, model: nn.Module) -> dict[str, float]:
         """Validation metrics of ``model`` (every rank takes part, all get them)."""
-        raise NotImplementedError
 
     def run_record(self) -> dict[str, Any]:
         """The ``run`` section of ``config.yaml``."""
