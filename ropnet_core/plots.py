@@ -50,6 +50,98 @@ def _equal_axes(axes: Any, points: np.ndarray) -> None:
     axes.set_box_aspect((1.0, 1.0, 1.0))
 
 
+def _checked_figure_inputs(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    T: np.ndarray,
+    scores: np.ndarray | None,
+    truth: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The arrays of :func:`overlap_figure`, checked: src (N, 3), tgt (M, 3), T (4, 4) float64,
+    scores (N,) float64 or None, truth (N,) bool or None.
+
+    Raises:
+        InputError: an array of the wrong shape or with non-finite values.
+    """
+    src = _cloud('src', src)
+    tgt = _cloud('tgt', tgt)
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise InputError(f'T must be a finite (4, 4) transform, got shape {T.shape}')
+    if scores is not None:
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if scores.shape != (len(src),):
+            raise InputError(f'scores must be ({len(src)},), got {scores.shape}')
+    if truth is not None:
+        truth = np.asarray(truth).reshape(-1)
+        if truth.dtype != np.bool_ or truth.shape != (len(src),):
+            raise InputError(f'truth must be ({len(src)},) bool, got {truth.shape} {truth.dtype}')
+    return src, tgt, T, scores, truth
+
+
+def _score_panel(
+    figure: Figure,
+    panels: int,
+    tgt: np.ndarray,
+    aligned: np.ndarray,
+    scores: np.ndarray | None,
+    both: np.ndarray,
+) -> None:
+    """Left panel: the (N, 3) aligned source by its (N,) scores (or in one colour) over the
+    (M, 3) target in grey; ``both`` (N + M, 3) sets the axes."""
+    axes = figure.add_subplot(1, panels, 1, projection='3d')
+    axes.scatter(*tgt.T, s=2, c=_TARGET_COLOUR, alpha=0.35, depthshade=False, label='target')
+    if scores is None:
+        axes.scatter(*aligned.T, s=4, c='#e8702a', depthshade=False, label='source')
+        axes.set_title('source (aligned) over target')
+    else:
+        order = np.argsort(scores)  # high scores drawn last, on top
+        drawn = axes.scatter(
+            *aligned[order].T,
+            s=4,
+            c=scores[order],
+            cmap='viridis',
+            vmin=0.0,
+            vmax=1.0,
+            depthshade=False,
+        )
+        figure.colorbar(drawn, ax=axes, shrink=0.6, pad=0.08, label='overlap score')
+        axes.set_title('source by predicted overlap score')
+    axes.legend(handles=[_marker(_TARGET_COLOUR, 'target')], loc='upper left', fontsize='small')
+    _equal_axes(axes, both)
+    axes.view_init(**_VIEW)
+
+
+def _truth_panel(
+    figure: Figure, tgt: np.ndarray, aligned: np.ndarray, truth: np.ndarray, both: np.ndarray
+) -> None:
+    """Right panel: the (N, 3) aligned source by its (N,) bool true overlap over the (M, 3)
+    target; ``both`` (N + M, 3) sets the axes."""
+    axes = figure.add_subplot(1, 2, 2, projection='3d')
+    axes.scatter(*tgt.T, s=2, c=_TARGET_COLOUR, alpha=0.35, depthshade=False)
+    axes.scatter(
+        *aligned.T,
+        s=4,
+        c=truth.astype(float),
+        cmap=_TRUTH_COLOURS,
+        vmin=0.0,
+        vmax=1.0,
+        depthshade=False,
+    )
+    axes.set_title(f'true overlap: {int(truth.sum())} of {len(truth)} source points')
+    axes.legend(
+        handles=[
+            _marker(_TRUTH_COLOURS(1.0), 'source, in the overlap'),
+            _marker(_TRUTH_COLOURS(0.0), 'source, outside'),
+            _marker(_TARGET_COLOUR, 'target'),
+        ],
+        loc='upper left',
+        fontsize='small',
+    )
+    _equal_axes(axes, both)
+    axes.view_init(**_VIEW)
+
+
 def overlap_figure(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -82,19 +174,7 @@ def overlap_figure(
     Raises:
         InputError: arrays of the wrong shape or non-finite values.
     """
-    src = _cloud('src', src)
-    tgt = _cloud('tgt', tgt)
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise InputError(f'T must be a finite (4, 4) transform, got shape {T.shape}')
-    if scores is not None:
-        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-        if scores.shape != (len(src),):
-            raise InputError(f'scores must be ({len(src)},), got {scores.shape}')
-    if truth is not None:
-        truth = np.asarray(truth).reshape(-1)
-        if truth.dtype != np.bool_ or truth.shape != (len(src),):
-            raise InputError(f'truth must be ({len(src)},) bool, got {truth.shape} {truth.dtype}')
+    src, tgt, T, scores, truth = _checked_figure_inputs(src, tgt, T, scores, truth)
     aligned = src @ T[:3, :3].T + T[:3, 3]
     both = np.concatenate([aligned, tgt])
 
@@ -103,53 +183,9 @@ def overlap_figure(
     FigureCanvasAgg(figure)
     if title:
         figure.suptitle(title)
-
-    axes = figure.add_subplot(1, panels, 1, projection='3d')
-    axes.scatter(*tgt.T, s=2, c=_TARGET_COLOUR, alpha=0.35, depthshade=False, label='target')
-    if scores is None:
-        axes.scatter(*aligned.T, s=4, c='#e8702a', depthshade=False, label='source')
-        axes.set_title('source (aligned) over target')
-    else:
-        order = np.argsort(scores)  # high scores drawn last, on top
-        drawn = axes.scatter(
-            *aligned[order].T,
-            s=4,
-            c=scores[order],
-            cmap='viridis',
-            vmin=0.0,
-            vmax=1.0,
-            depthshade=False,
-        )
-        figure.colorbar(drawn, ax=axes, shrink=0.6, pad=0.08, label='overlap score')
-        axes.set_title('source by predicted overlap score')
-    axes.legend(handles=[_marker(_TARGET_COLOUR, 'target')], loc='upper left', fontsize='small')
-    _equal_axes(axes, both)
-    axes.view_init(**_VIEW)
-
+    _score_panel(figure, panels, tgt, aligned, scores, both)
     if truth is not None:
-        axes = figure.add_subplot(1, panels, 2, projection='3d')
-        axes.scatter(*tgt.T, s=2, c=_TARGET_COLOUR, alpha=0.35, depthshade=False)
-        axes.scatter(
-            *aligned.T,
-            s=4,
-            c=truth.astype(float),
-            cmap=_TRUTH_COLOURS,
-            vmin=0.0,
-            vmax=1.0,
-            depthshade=False,
-        )
-        axes.set_title(f'true overlap: {int(truth.sum())} of {len(truth)} source points')
-        axes.legend(
-            handles=[
-                _marker(_TRUTH_COLOURS(1.0), 'source, in the overlap'),
-                _marker(_TRUTH_COLOURS(0.0), 'source, outside'),
-                _marker(_TARGET_COLOUR, 'target'),
-            ],
-            loc='upper left',
-            fontsize='small',
-        )
-        _equal_axes(axes, both)
-        axes.view_init(**_VIEW)
+        _truth_panel(figure, tgt, aligned, truth, both)
 
     buffer = io.BytesIO()
     figure.savefig(buffer, format='png')

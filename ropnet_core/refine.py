@@ -1,12 +1,27 @@
 """Refinement of a coarse registration: point-to-plane ICP (Gauss-Newton) and alignment quality.
 
 Correspondences come from a scipy ``cKDTree`` over the target (built once per prepared cloud;
-large queries use all cores), gated coarse to fine. Each iteration linearises the rotation
-about the centroid of the matched target points (small-angle), weights residuals with Huber,
-solves the 6x6 normal equations (optionally Levenberg-Marquardt damped) and applies the exact
-rotation of the step, so the estimate stays a rigid motion. The same 6x6 system, at the
-returned estimate, is the information matrix that tells how well the matched geometry
-constrains each degree of freedom.
+large queries use all cores), gated coarse to fine: at a wide gate (to converge from a rough
+start) until the steps converge or half the iterations are spent, then at a tight one (to ignore
+what does not overlap). Each iteration linearises the rotation about the centroid of the matched
+target points (small-angle), weights residuals with Huber, solves the 6x6 normal equations
+(optionally Levenberg-Marquardt damped) and applies the exact rotation of the step, so the
+estimate stays a rigid motion. The same 6x6 system, at the returned estimate, is the information
+matrix that tells how well the matched geometry constrains each degree of freedom.
+
+With source normals the objective is the symmetric one (Rusinkiewicz, 2019): each residual is
+measured along the mean of the target normal and the moved source normal, which cancels the
+first-order curvature bias of sparse samples of curved surfaces (the plane at ``q_j`` lies
+outside a convex surface everywhere but at ``q_j``). On held-out procedural pairs started at the
+ground truth it drifts less (median 0.41 deg against 0.48 deg, asymmetric shapes;
+``benchmarks/bench_refine_pairs.py``).
+
+The damping (``step_damping``) adds this fraction of the largest eigenvalue of each step's 6x6
+system to its diagonal. A direction of eigenvalue ``lam`` then moves by
+``lam / (lam + step_damping * lam_max)`` of its Gauss-Newton step per iteration: the directions
+the geometry constrains converge in a few steps, while one it hardly constrains (the turn about
+the axis of a surface of revolution, the slide along a tube) stays near the start instead of
+following the noise. 0 = plain Gauss-Newton.
 """
 
 from __future__ import annotations
@@ -287,6 +302,123 @@ def _checked_start(
     return T, final_gate
 
 
+@dataclass(frozen=True)
+class _Schedule:
+    """The checked options of one :func:`point_to_plane_icp` run: gates, stops and step.
+
+    Attributes:
+        first_gate: correspondence gate of the first stage (m).
+        final_gate: gate of the second stage (m); ``first_gate`` for a single stage.
+        fitness_dist: inlier distance of the fitness and RMSE (m).
+        max_iters: most Gauss-Newton steps of both stages together.
+        huber_delta: Huber threshold on the plane residual (m); None = a third of the gate.
+        rotation_tol_rad: a step rotating less than this ...
+        translation_tol: ... and translating less than this (m) has converged.
+        step_damping: Levenberg-Marquardt damping of each step (see the module docstring).
+    """
+
+    first_gate: float
+    final_gate: float
+    fitness_dist: float
+    max_iters: int
+    huber_delta: float | None
+    rotation_tol_rad: float
+    translation_tol: float
+    step_damping: float
+
+    def stage(self, it: int, gate: float, converged: bool) -> tuple[float, bool]:
+        """The gate of pass ``it`` and whether the estimate still counts as converged.
+
+        The second stage starts once the first converged or spent half the iterations, not
+        converged yet: it takes at least one step.
+        """
+        if gate != self.final_gate and (converged or 2 * it >= self.max_iters):
+            return self.final_gate, False
+        return gate, converged
+
+    def huber(self, gate: float) -> float:
+        """The Huber threshold (m) of the residuals gated at ``gate`` (m)."""
+        return gate / 3.0 if self.huber_delta is None else self.huber_delta
+
+    def converged(self, omega: np.ndarray, tau: np.ndarray) -> bool:
+        """A step of rotation vector ``omega`` (3,) (rad) and translation ``tau`` (3,) is small."""
+        return (
+            float(np.linalg.norm(omega)) < self.rotation_tol_rad
+            and float(np.linalg.norm(tau)) < self.translation_tol
+        )
+
+
+def _moved_nearest(
+    source: np.ndarray, T: np.ndarray, tree: cKDTree, bound: float, workers: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) ``source`` moved by the (4, 4) ``T`` and its nearest target points.
+
+    Returns:
+        ``(moved (N, 3), dist (N,), idx (N,))``; beyond ``bound`` the distance is ``inf`` and
+        the index the number of target points.
+    """
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    dist, idx = tree.query(moved, k=1, distance_upper_bound=bound, workers=workers)
+    return moved, dist, idx
+
+
+def _gauss_newton(
+    source: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    source_normals: np.ndarray | None,
+    target_tree: cKDTree | None,
+    T: np.ndarray,
+    schedule: _Schedule,
+) -> ICPResult:
+    """The Gauss-Newton passes of :func:`point_to_plane_icp` from the checked start ``T``.
+
+    Arrays as in :func:`point_to_plane_icp`: ``source`` (N, 3), ``target`` and
+    ``target_normals`` (M, 3), ``source_normals`` (N, 3) or None, ``T`` (4, 4); the k-d tree
+    over ``target`` is built here when ``target_tree`` is None.
+    """
+    tree = cKDTree(target) if target_tree is None else target_tree
+    workers = query_workers(source.shape[0])
+    gate = schedule.first_gate
+    initial = (0.0, float('inf'))
+    quality = initial
+    information = np.zeros((6, 6))
+    converged = False
+    steps = 0
+    # One nearest-neighbour query per pass serves both the step and the quality at the current
+    # estimate; the last pass only measures (quality and information).
+    for it in range(schedule.max_iters + 1):
+        gate, converged = schedule.stage(it, gate, converged)
+        moved, dist, idx = _moved_nearest(
+            source, T, tree, max(gate, schedule.fitness_dist), workers
+        )
+        quality = _quality(dist, schedule.fitness_dist) if source.shape[0] else initial
+        if it == 0:
+            initial = quality
+        matched = dist <= gate
+        p, q, n = moved[matched], target[idx[matched]], target_normals[idx[matched]]
+        delta = schedule.huber(gate)
+        if converged or it == schedule.max_iters or p.shape[0] < _MIN_CORRESPONDENCES:
+            information = _information(p, q, n, delta)
+            break
+        if source_normals is not None:
+            n = _symmetric_normals(n, source_normals[matched] @ T[:3, :3].T)
+        step, omega, tau = _plane_step(p, q, n, delta, schedule.step_damping)
+        T = step @ T
+        steps += 1
+        converged = schedule.converged(omega, tau)
+    return ICPResult(
+        T_target_source=T,
+        fitness=quality[0],
+        inlier_rmse=quality[1],
+        initial_fitness=initial[0],
+        initial_rmse=initial[1],
+        num_iters=steps,
+        converged=converged,
+        information=information,
+    )
+
+
 def point_to_plane_icp(
     source: np.ndarray,
     target: np.ndarray,
@@ -306,101 +438,93 @@ def point_to_plane_icp(
 ) -> ICPResult:
     """Point-to-plane ICP from ``T_init``: minimise ``sum rho(n_j . (R p_i + t - q_j))``.
 
-    With ``source_normals`` the objective is the symmetric one (Rusinkiewicz, 2019): each
-    residual is measured along the mean of the target normal and the moved source normal, which
-    cancels the first-order curvature bias of sparse samples of curved surfaces (the plane at
-    ``q_j`` lies outside a convex surface everywhere but at ``q_j``). On held-out procedural pairs
-    started at the ground truth it drifts less (median 0.41 deg against 0.48 deg, asymmetric
-    shapes; ``benchmarks/bench_refine_pairs.py``).
-
-    Coarse to fine: correspondences are gated at ``max_corr_dist`` (wide enough to converge
-    from a rough start) until the steps converge or half the iterations are spent, then at
-    ``final_corr_dist`` (tight enough to ignore what does not overlap).
+    Coarse to fine, optionally symmetric and damped, as the module docstring describes.
 
     Args:
         source: (N, 3) source points (m).
         target: (M, 3) target points (m).
         target_normals: (M, 3) unit normals of ``target``.
         T_init: (4, 4) starting estimate of ``T_target_source``.
-        max_corr_dist: gate of the first stage: farther nearest neighbours are no
-            correspondence (m).
+        max_corr_dist: gate of the first stage (m): farther nearest neighbours do not match.
         fitness_dist: inlier distance of the reported fitness and RMSE (m).
         final_corr_dist: gate of the second stage (m); None = one stage at ``max_corr_dist``.
         max_iters: most Gauss-Newton steps of both stages together.
         huber_delta: Huber threshold on the plane residual (m); None = a third of the gate.
         target_tree: k-d tree over ``target`` (built here when None).
         rotation_tol_rad: convergence when the step rotates less than this ...
-        translation_tol: ... and translates less than this (m); None = ``1e-3`` of the
-            final gate.
+        translation_tol: ... and translates less than this (m); None = 1e-3 of the final gate.
         source_normals: (N, 3) unit normals of ``source``: the symmetric objective; None =
             point-to-plane. The information matrix uses the target normals either way.
-        step_damping: Levenberg-Marquardt damping: this fraction of the largest eigenvalue of
-            each step's 6x6 system is added to its diagonal. A direction of eigenvalue
-            ``lam`` then moves by ``lam / (lam + step_damping * lam_max)`` of its Gauss-Newton
-            step per iteration: the directions the geometry constrains converge in a few
-            steps, while one it hardly constrains (the turn about the axis of a surface of
-            revolution, the slide along a tube) stays near the start instead of following the
-            noise. 0 = plain Gauss-Newton.
+        step_damping: Levenberg-Marquardt damping, a fraction of the largest eigenvalue.
 
     Returns:
         :class:`ICPResult`; fitness and RMSE are measured at the returned transform.
 
     Raises:
-        InputError: inconsistent shapes or a non-finite ``T_init``.
+        InputError: inconsistent shapes, a non-finite ``T_init`` or a bad distance or damping.
     """
     source, target, target_normals, source_normals = _checked_clouds(
         source, target, target_normals, source_normals
     )
     T, final_gate = _checked_start(T_init, max_corr_dist, fitness_dist, final_corr_dist)
     _check_damping(step_damping)
-    tree = cKDTree(target) if target_tree is None else target_tree
-    trans_tol = 1e-3 * final_gate if translation_tol is None else translation_tol
-    workers = query_workers(source.shape[0])
+    schedule = _Schedule(
+        first_gate=max_corr_dist,
+        final_gate=final_gate,
+        fitness_dist=fitness_dist,
+        max_iters=max_iters,
+        huber_delta=huber_delta,
+        rotation_tol_rad=rotation_tol_rad,
+        translation_tol=1e-3 * final_gate if translation_tol is None else translation_tol,
+        step_damping=step_damping,
+    )
+    return _gauss_newton(source, target, target_normals, source_normals, target_tree, T, schedule)
 
-    gate = max_corr_dist
-    initial = (0.0, float('inf'))
-    quality = initial
-    information = np.zeros((6, 6))
-    converged = False
-    steps = 0
-    # One nearest-neighbour query per pass serves both the step and the quality at the current
-    # estimate; the last pass only measures (quality and information).
-    for it in range(max_iters + 1):
-        if gate != final_gate and (converged or 2 * it >= max_iters):
-            gate, converged = final_gate, False
-        moved = source @ T[:3, :3].T + T[:3, 3]
-        dist, idx = tree.query(
-            moved, k=1, distance_upper_bound=max(gate, fitness_dist), workers=workers
-        )
-        quality = _quality(dist, fitness_dist) if source.shape[0] else initial
-        if it == 0:
-            initial = quality
-        matched = dist <= gate
-        p = moved[matched]
-        q = target[idx[matched]]
-        n = target_normals[idx[matched]]
-        delta = gate / 3.0 if huber_delta is None else huber_delta
-        if converged or it == max_iters or p.shape[0] < _MIN_CORRESPONDENCES:
-            information = _information(p, q, n, delta)
-            break
-        if source_normals is not None:
-            n = _symmetric_normals(n, source_normals[matched] @ T[:3, :3].T)
-        step, omega, tau = _plane_step(p, q, n, delta, step_damping)
-        T = step @ T
-        steps += 1
-        converged = (
-            float(np.linalg.norm(omega)) < rotation_tol_rad
-            and float(np.linalg.norm(tau)) < trans_tol
-        )
-    return ICPResult(
-        T_target_source=T,
-        fitness=quality[0],
-        inlier_rmse=quality[1],
-        initial_fitness=initial[0],
-        initial_rmse=initial[1],
-        num_iters=steps,
-        converged=converged,
-        information=information,
+
+def _checked_starts(
+    starts: np.ndarray, max_corr_dist: float, fitness_dist: float, step_damping: float
+) -> np.ndarray:
+    """(H, 4, 4) float64 copy of ``starts``, checked with the distances and the damping.
+
+    Raises:
+        InputError: a non-finite start or one of the wrong shape, a non-positive distance or a
+            negative damping.
+    """
+    T = np.array(starts, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
+        raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
+    if not (max_corr_dist > 0 and fitness_dist > 0):
+        raise InputError('max_corr_dist and fitness_dist must be positive')
+    _check_damping(step_damping)
+    return T
+
+
+def _batched_nearest(
+    source: np.ndarray, T: np.ndarray, tree: cKDTree, bound: float, workers: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) ``source`` moved by each of the (H, 4, 4) ``T`` and its nearest target points.
+
+    One k-d tree query of all ``H * N`` points.
+
+    Returns:
+        ``(moved (H, N, 3), dist (H, N), idx (H, N))``; beyond ``bound`` the distance is
+        ``inf`` and the index the number of target points.
+    """
+    H, N = T.shape[0], source.shape[0]
+    moved = source @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+    dist, idx = tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=workers)
+    return moved, dist.reshape(H, N), idx.reshape(H, N)
+
+
+def _batched_symmetric_normals(
+    target_normals: np.ndarray, source_normals: np.ndarray, R: np.ndarray
+) -> np.ndarray:
+    """(H, N, 3) :func:`_symmetric_normals` of the matched target normals (H, N, 3) and the
+    (N, 3) source normals turned by each of the (H, 3, 3) rotations ``R``."""
+    H, N = target_normals.shape[:2]
+    turned = source_normals @ R.transpose(0, 2, 1)
+    return _symmetric_normals(target_normals.reshape(-1, 3), turned.reshape(-1, 3)).reshape(
+        H, N, 3
     )
 
 
@@ -447,34 +571,20 @@ def multi_start_icp(
     source, target, target_normals, source_normals = _checked_clouds(
         source, target, target_normals, source_normals
     )
-    T = np.array(starts, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
-        raise InputError(f'starts must be finite (H, 4, 4), got shape {T.shape}')
-    if not (max_corr_dist > 0 and fitness_dist > 0):
-        raise InputError('max_corr_dist and fitness_dist must be positive')
-    _check_damping(step_damping)
+    T = _checked_starts(starts, max_corr_dist, fitness_dist, step_damping)
     tree = cKDTree(target) if target_tree is None else target_tree
-    H, N = T.shape[0], source.shape[0]
-    delta = max_corr_dist / 3.0
     bound = max(max_corr_dist, fitness_dist)
-    workers = query_workers(H * N)
+    workers = query_workers(T.shape[0] * source.shape[0])
     for it in range(max_iters + 1):
-        R, t = T[:, :3, :3], T[:, :3, 3]
-        moved = source @ R.transpose(0, 2, 1) + t[:, None, :]  # (H, N, 3)
-        dist, idx = tree.query(
-            moved.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=workers
-        )
-        dist, idx = dist.reshape(H, N), idx.reshape(H, N)
-        if it == max_iters or N == 0:
+        moved, dist, idx = _batched_nearest(source, T, tree, bound, workers)
+        if it == max_iters or source.shape[0] == 0:
             break
         matched = dist <= max_corr_dist  # (H, N)
         safe = np.where(matched, idx, 0)
         q, n = target[safe], target_normals[safe]  # (H, N, 3)
         if source_normals is not None:
-            n = _symmetric_normals(
-                n.reshape(-1, 3), (source_normals @ R.transpose(0, 2, 1)).reshape(-1, 3)
-            ).reshape(H, N, 3)
-        T = _batched_plane_step(moved, q, n, matched, delta, step_damping) @ T
+            n = _batched_symmetric_normals(n, source_normals, T[:, :3, :3])
+        T = _batched_plane_step(moved, q, n, matched, max_corr_dist / 3.0, step_damping) @ T
     fitness, rmse = _qualities(dist, fitness_dist)
     return T, fitness, rmse
 

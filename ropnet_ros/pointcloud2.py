@@ -315,6 +315,49 @@ def cloud_to_structured(msg: Any) -> np.ndarray:
     return view.reshape(-1).astype(native)
 
 
+def _check_coordinates(view: np.ndarray, fields: Sequence[str]) -> None:
+    """PointCloud2Error unless the (N,) record ``view`` has each of ``fields`` with count 1."""
+    names = view.dtype.names or ()
+    for name in fields:
+        if name not in names:
+            raise PointCloud2Error(f'cloud has no field {name!r}; fields: {list(names)}')
+        if view.dtype.fields[name][0].shape:
+            raise PointCloud2Error(f'coordinate field {name!r} must have count 1')
+
+
+def _extra_names(
+    extra: Sequence[str] | str, names: Sequence[str], fields: Sequence[str]
+) -> Sequence[str]:
+    """The extra fields asked for (``'*'``: all but coordinates and normals), each checked.
+
+    Raises:
+        PointCloud2Error: ``extra`` is a string other than ``'*'`` or names a missing field.
+    """
+    if isinstance(extra, str):
+        if extra != '*':
+            raise PointCloud2Error(f"extra must be a sequence of names or '*', got {extra!r}")
+        skip = set(fields) | set(_NORMAL_FIELDS)
+        extra = [n for n in names if n not in skip]
+    for name in extra:
+        if name not in names:
+            raise PointCloud2Error(f'cloud has no extra field {name!r}; fields: {list(names)}')
+    return extra
+
+
+def _usable_rows(
+    points: np.ndarray, normals: np.ndarray | None, remove_nans: bool, remove_zeros: bool
+) -> np.ndarray:
+    """(N,) bool: the rows of (N, 3) ``points`` (and normals) that :func:`cloud_to_xyz` keeps."""
+    usable = np.ones(points.shape[0], dtype=bool)
+    if remove_nans:
+        usable = np.isfinite(points).all(axis=1)
+        if normals is not None:
+            usable &= np.isfinite(normals).all(axis=1)
+    if remove_zeros:
+        usable &= (points != 0).any(axis=1)
+    return usable
+
+
 def cloud_to_xyz(
     msg: Any,
     fields: Sequence[str] = ('x', 'y', 'z'),
@@ -351,11 +394,7 @@ def cloud_to_xyz(
         raise PointCloud2Error(f'fields must name 3 coordinates, got {tuple(fields)}')
     view = _strided_view(msg).reshape(-1)
     names = view.dtype.names or ()
-    for name in fields:
-        if name not in names:
-            raise PointCloud2Error(f'cloud has no field {name!r}; fields: {list(names)}')
-        if view.dtype.fields[name][0].shape:
-            raise PointCloud2Error(f'coordinate field {name!r} must have count 1')
+    _check_coordinates(view, fields)
     # Values beyond float32 become +-inf here and are dropped below like NaN.
     with np.errstate(over='ignore', invalid='ignore'):
         points = np.stack([view[name].astype(out_dtype) for name in fields], axis=1)
@@ -364,27 +403,14 @@ def cloud_to_xyz(
             n in names and not view.dtype.fields[n][0].shape for n in _NORMAL_FIELDS
         ):
             normal_array = np.stack([view[n].astype(out_dtype) for n in _NORMAL_FIELDS], axis=1)
-    if isinstance(extra, str):
-        if extra != '*':
-            raise PointCloud2Error(f"extra must be a sequence of names or '*', got {extra!r}")
-        skip = set(fields) | set(_NORMAL_FIELDS)
-        extra = [n for n in names if n not in skip]
-    for name in extra:
-        if name not in names:
-            raise PointCloud2Error(f'cloud has no extra field {name!r}; fields: {list(names)}')
+    extra = _extra_names(extra, names, fields)
     valid_index = np.arange(view.shape[0], dtype=np.int64)
     if remove_nans or remove_zeros:
-        finite = np.ones(view.shape[0], dtype=bool)
-        if remove_nans:
-            finite = np.isfinite(points).all(axis=1)
-            if normal_array is not None:
-                finite &= np.isfinite(normal_array).all(axis=1)
-        if remove_zeros:
-            finite &= (points != 0).any(axis=1)
-        if not finite.all():
-            valid_index = valid_index[finite]
-            points = points[finite]
-            normal_array = normal_array[finite] if normal_array is not None else None
+        usable = _usable_rows(points, normal_array, remove_nans, remove_zeros)
+        if not usable.all():
+            valid_index = valid_index[usable]
+            points = points[usable]
+            normal_array = normal_array[usable] if normal_array is not None else None
     extra_arrays = {}
     for name in extra:
         column = view[name][valid_index]

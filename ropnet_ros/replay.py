@@ -38,10 +38,11 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -195,16 +196,48 @@ class _CloudSource:
     T_base_sensor: np.ndarray | None
 
 
+class _Codec(NamedTuple):
+    """How the replay reads and writes messages.
+
+    Attributes:
+        typestore: the rosbags typestore of the output bag.
+        decode: the input bag's decoder, ``(data, msgtype) -> message``.
+    """
+
+    typestore: Any
+    decode: Callable[[bytes, str], Any]
+
+
 def _replay_settings(
     parameters: str | Path | Mapping[str, Any] | None,
     sensor_to_base: str | None,
     deskew: bool | None,
+    storage: str | None,
 ) -> NodeSettings:
-    """The node's settings with the replay's ``sensor_to_base`` and ``deskew`` on top."""
+    """The node's settings with the replay's ``sensor_to_base`` and ``deskew`` on top.
+
+    Raises:
+        InputError: bad parameters, or ``storage`` is neither None nor a known storage.
+    """
     settings = _with_extrinsic(load_parameters(parameters), sensor_to_base)
     if deskew is not None:
         settings = NodeSettings.from_values({**settings.values, 'deskew.enabled': bool(deskew)})
+    if storage is not None:
+        storage_plugin(storage)
     return settings
+
+
+@contextmanager
+def _opened_bag(input_path: Path) -> Iterator[tuple[Any, _Codec]]:
+    """The open reader of the input bag and the replay's codec; the reader is closed after."""
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    reader, decode = open_reader(input_path, typestore)
+    try:
+        yield reader, _Codec(typestore, decode)
+    finally:
+        reader.close()
 
 
 def _ground_truth_file(
@@ -219,7 +252,7 @@ def _ground_truth_file(
 
 def _cloud_source(
     reader: Any,
-    decode: Callable[[bytes, str], Any],
+    codec: _Codec,
     topic: str | None,
     settings: NodeSettings,
     truth_file: tuple[Trajectory | None, str],
@@ -229,11 +262,11 @@ def _cloud_source(
     """The cloud topic, its frame, the ground truth (the file's, else the bag's) and mounting."""
     cloud_topic = choose_topic(reader, topic)
     connections = [c for c in reader.connections if c.topic == cloud_topic]
-    cloud_frame = first_frame_id(reader, connections, decode)
+    cloud_frame = first_frame_id(reader, connections, codec.decode)
     truth, truth_source = truth_file
     if truth is None:
         truth, truth_source = ground_truth_from_bag(
-            reader, decode, ground_truth_topic, ground_truth_frame or cloud_frame
+            reader, codec.decode, ground_truth_topic, ground_truth_frame or cloud_frame
         )
     base = settings.base_frame
     T_base_sensor = (
@@ -295,8 +328,7 @@ def replay(
     Args:
         input_path: rosbag2 folder, a ``.db3`` / ``.mcap`` file or a ROS 1 ``.bag``.
         output_dir: folder for the outputs; refused if it exists unless ``overwrite``.
-        registrar: registrar to use; None builds the node's ROPNet ``Registrar`` from the
-            parameters.
+        registrar: None builds the node's ROPNet ``Registrar`` from the parameters.
         topic: PointCloud2 topic; None picks the only one.
         parameters: node parameter YAML file or mapping (see :func:`load_parameters`).
         storage: ``sqlite3`` or ``mcap`` for the output bag; None: the input's.
@@ -306,11 +338,9 @@ def replay(
         ground_truth_frame: child frame of the TF ground truth; None: the cloud's frame.
         overwrite: replace the outputs of an earlier replay in ``output_dir``.
         progress: show a progress bar (frames/s, ETA) on stderr when it is a terminal.
-        on_frame: called after each PointCloud2 message with its :class:`ReplayedFrame` (e.g.
-            to print a per-frame table).
-        sensor_to_base: ``T_base_sensor`` as ``'x y z roll pitch yaw'`` or
-            ``'x y z qx qy qz qw'`` (replaces ``frames.sensor_to_base``; ``base_frame``
-            defaults to ``base_link``); None: the parameters'.
+        on_frame: called with the :class:`ReplayedFrame` of each PointCloud2 message.
+        sensor_to_base: ``T_base_sensor``, ``'x y z roll pitch yaw'`` or ``'x y z qx qy qz qw'``,
+            for ``frames.sensor_to_base`` (``base_frame`` defaults to ``base_link``); None: as is.
         deskew: replaces ``deskew.enabled``; None: the parameters'.
 
     Returns:
@@ -321,21 +351,13 @@ def replay(
             a bag damaged half-way (the outputs then hold the frames read before the damage).
         InputError: no or ambiguous PointCloud2 topic, bad parameters or storage.
     """
-    from rosbags.typesys import Stores, get_typestore
-
     input_path, output = Path(input_path), Path(output_dir)
-    settings = _replay_settings(parameters, sensor_to_base, deskew)
-    if storage is not None:
-        storage_plugin(storage)
-    typestore = get_typestore(Stores.ROS2_JAZZY)
+    settings = _replay_settings(parameters, sensor_to_base, deskew, storage)
     truth_file = _ground_truth_file(ground_truth, ground_truth_topic)
-    reader, decode = open_reader(input_path, typestore)
-    try:
+    with _opened_bag(input_path) as (reader, codec):
         source = _cloud_source(
-            reader, decode, topic, settings, truth_file, ground_truth_topic, ground_truth_frame
+            reader, codec, topic, settings, truth_file, ground_truth_topic, ground_truth_frame
         )
-        storage = storage or input_storage(input_path)
-        codec = (typestore, decode)
         frames = _frame_loop(
             input_path, output, source, storage, registrar, settings, codec, on_frame, overwrite
         )
@@ -343,29 +365,26 @@ def replay(
         failure = run_frames(
             frames, reader, source.connections, output / BAG_NAME, input_path, progress
         )
-    finally:
-        reader.close()
-    frames.finish_summary(time.perf_counter() - start)
-    _finish(output, frames, source, settings, failure)
-    return frames.summary
+    return _finish(output, frames, source, settings, failure, time.perf_counter() - start)
 
 
 def _frame_loop(
     input_path: Path,
     output: Path,
     source: _CloudSource,
-    storage: str,
+    storage: str | None,
     registrar: RegistrarLike | None,
     settings: NodeSettings,
-    codec: tuple[Any, Callable[[bytes, str], Any]],
+    codec: _Codec,
     on_frame: Callable[[ReplayedFrame], None] | None,
     overwrite: bool,
 ) -> FrameLoop:
     """The frame loop of the replay, once the output folder is known to be usable and made.
 
-    ``codec`` is the rosbags typestore of the output and the input bag's decoder.
+    ``storage`` is the output bag's; None: the input's.
     """
     typestore, decode = codec
+    storage = storage or input_storage(input_path)
     _check_output_apart(output, input_path)
     # default_registrar is params.build_registrar: the registrar the node builds.
     registrar = registrar if registrar is not None else default_registrar(settings)
@@ -388,8 +407,17 @@ def _finish(
     source: _CloudSource,
     settings: NodeSettings,
     failure: DatasetError | None,
-) -> None:
-    """Write everything but the bag; DatasetError when the replay stopped early."""
+    wall_time_s: float,
+) -> ReplaySummary:
+    """Complete the summary after ``wall_time_s`` (s) and write everything but the bag.
+
+    Returns:
+        The summary.
+
+    Raises:
+        DatasetError: the replay stopped early (``failure``); the outputs are written first.
+    """
+    frames.finish_summary(wall_time_s)
     summary = frames.summary
     summary.error = str(failure) if failure is not None else ''
     truth = to_base(source.truth, source.T_base_sensor) if source.truth is not None else None
@@ -406,6 +434,7 @@ def _finish(
         raise DatasetError(
             f'{failure}; the {summary.frames} frames read before were written to {output}'
         ) from failure
+    return summary
 
 
 # ---------------------------------------------------------------------------------------------

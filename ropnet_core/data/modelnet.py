@@ -171,6 +171,41 @@ def _read_shard(path: Path, num_names: int) -> tuple[np.ndarray, np.ndarray, np.
     return points, normals, labels
 
 
+def _split_labels(root: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The (K,) int64 labels of the symmetric and the (L,) of the held-out categories.
+
+    Either list comes from its file in ``root`` when there is one, else from the defaults:
+    the ModelNet40 symmetric categories present, and the second half of ``names``.
+    """
+    symmetric_names = _optional_names(root, SYMMETRIC_NAMES_FILE, names)
+    if symmetric_names is None:
+        symmetric_names = [name for name in MODELNET40_SYMMETRIC if name in names]
+    held_out = _optional_names(root, HELD_OUT_NAMES_FILE, names)
+    if held_out is None:
+        held_out = names[len(names) // 2 :]
+    symmetric_labels = np.array([names.index(n) for n in symmetric_names], dtype=np.int64)
+    held_out_labels = np.array([names.index(n) for n in held_out], dtype=np.int64)
+    return symmetric_labels, held_out_labels
+
+
+def _read_partition(
+    root: Path, partition: str, num_names: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All shards of ``partition`` in file order: points (S, P, 3), normals (S, P, 3), labels (S,).
+
+    Raises:
+        DatasetError: a shard is missing or malformed, or the shards differ in P.
+    """
+    shards = [_read_shard(path, num_names) for path in _shard_paths(root, partition)]
+    num_points = {shard[0].shape[1] for shard in shards}
+    if len(num_points) > 1:
+        raise DatasetError(f'{root}: {partition} shards differ in points per shape: {num_points}')
+    points = np.concatenate([shard[0] for shard in shards])
+    normals = np.concatenate([shard[1] for shard in shards])
+    labels = np.concatenate([shard[2] for shard in shards])
+    return points, normals, labels
+
+
 def load_split(
     root: str | Path,
     partition: str,
@@ -204,23 +239,8 @@ def load_split(
         raise DatasetError(f'{root / SHAPE_NAMES_FILE}: lists no categories')
     if len(set(names)) != len(names):
         raise DatasetError(f'{root / SHAPE_NAMES_FILE}: category names repeat')
-
-    symmetric_names = _optional_names(root, SYMMETRIC_NAMES_FILE, names)
-    if symmetric_names is None:
-        symmetric_names = [name for name in MODELNET40_SYMMETRIC if name in names]
-    held_out = _optional_names(root, HELD_OUT_NAMES_FILE, names)
-    if held_out is None:
-        held_out = names[len(names) // 2 :]
-    symmetric_labels = np.array([names.index(n) for n in symmetric_names], dtype=np.int64)
-    held_out_labels = np.array([names.index(n) for n in held_out], dtype=np.int64)
-
-    shards = [_read_shard(path, len(names)) for path in _shard_paths(root, partition)]
-    num_points = {shard[0].shape[1] for shard in shards}
-    if len(num_points) > 1:
-        raise DatasetError(f'{root}: {partition} shards differ in points per shape: {num_points}')
-    points = np.concatenate([shard[0] for shard in shards])
-    normals = np.concatenate([shard[1] for shard in shards])
-    labels = np.concatenate([shard[2] for shard in shards])
+    symmetric_labels, held_out_labels = _split_labels(root, names)
+    points, normals, labels = _read_partition(root, partition, len(names))
 
     keep = np.ones(labels.shape, dtype=bool)
     if categories == 'unseen_train':
@@ -237,6 +257,79 @@ def load_split(
         names=names,
         symmetric_mask=symmetric_mask,
     ).subset(keep)
+
+
+def _checked_split(
+    points: np.ndarray,
+    normals: np.ndarray,
+    labels: np.ndarray,
+    shape_names: Sequence[str],
+    shard_size: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """The arguments of :func:`write_split`, checked: float32 points and normals (S, P, 3),
+    labels (S,) and the names as strings.
+
+    Raises:
+        InputError: arrays of the wrong shape or values, bad names or a shard size under 1.
+    """
+    points = np.asarray(points, dtype=np.float32)
+    normals = np.asarray(normals, dtype=np.float32)
+    labels = np.asarray(labels)
+    names = [str(name) for name in shape_names]
+    if points.ndim != 3 or points.shape[2] != 3 or points.shape[0] == 0:
+        raise InputError(f'points must be (S, P, 3) with S > 0, got {points.shape}')
+    if normals.shape != points.shape:
+        raise InputError(f'normals {normals.shape} must match points {points.shape}')
+    if labels.shape != (points.shape[0],) or not np.issubdtype(labels.dtype, np.integer):
+        raise InputError(f'labels must be ({points.shape[0]},) integers, got {labels.shape}')
+    if (
+        not names
+        or len(set(names)) != len(names)
+        or any(not name or name != name.strip() or '\n' in name for name in names)
+    ):
+        raise InputError(f'shape_names must be distinct, non-empty one-line names: {names}')
+    if labels.min() < 0 or labels.max() >= len(names):
+        raise InputError(
+            f'labels must lie in [0, {len(names)}), got [{labels.min()}, {labels.max()}]'
+        )
+    if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+        raise InputError('points and normals must be finite')
+    if shard_size < 1:
+        raise InputError(f'shard_size must be >= 1, got {shard_size}')
+    return points, normals, labels, names
+
+
+def _write_shards(
+    root: Path,
+    partition: str,
+    points: np.ndarray,
+    normals: np.ndarray,
+    labels: np.ndarray,
+    num_names: int,
+    shard_size: int,
+) -> list[Path]:
+    """Write (S, P, 3) points and normals and (S,) labels as shards of ``shard_size`` shapes.
+
+    The shards of ``partition`` beyond the new last one are removed.
+
+    Returns:
+        The shard paths written, in order.
+    """
+    label_dtype = np.uint8 if num_names <= 256 else np.int32
+    paths = []
+    for shard, start in enumerate(range(0, points.shape[0], shard_size)):
+        stop = start + shard_size
+        path = root / f'ply_data_{partition}{shard}.h5'
+        with h5py.File(path, 'w') as h5:
+            h5.create_dataset('data', data=points[start:stop])
+            h5.create_dataset('normal', data=normals[start:stop])
+            h5.create_dataset('label', data=labels[start:stop, None].astype(label_dtype))
+        paths.append(path)
+    for stale in root.glob(f'ply_data_{partition}*.h5'):
+        suffix = stale.stem[len(f'ply_data_{partition}') :]
+        if suffix.isdigit() and int(suffix) >= len(paths):
+            stale.unlink()
+    return paths
 
 
 def write_split(
@@ -270,30 +363,9 @@ def write_split(
         DatasetError: ``shape_names.txt`` already exists with other names.
     """
     _check_choice('partition', partition, PARTITIONS)
-    points = np.asarray(points, dtype=np.float32)
-    normals = np.asarray(normals, dtype=np.float32)
-    labels = np.asarray(labels)
-    names = [str(name) for name in shape_names]
-    if points.ndim != 3 or points.shape[2] != 3 or points.shape[0] == 0:
-        raise InputError(f'points must be (S, P, 3) with S > 0, got {points.shape}')
-    if normals.shape != points.shape:
-        raise InputError(f'normals {normals.shape} must match points {points.shape}')
-    if labels.shape != (points.shape[0],) or not np.issubdtype(labels.dtype, np.integer):
-        raise InputError(f'labels must be ({points.shape[0]},) integers, got {labels.shape}')
-    if (
-        not names
-        or len(set(names)) != len(names)
-        or any(not name or name != name.strip() or '\n' in name for name in names)
-    ):
-        raise InputError(f'shape_names must be distinct, non-empty one-line names: {names}')
-    if labels.min() < 0 or labels.max() >= len(names):
-        raise InputError(
-            f'labels must lie in [0, {len(names)}), got [{labels.min()}, {labels.max()}]'
-        )
-    if not (np.isfinite(points).all() and np.isfinite(normals).all()):
-        raise InputError('points and normals must be finite')
-    if shard_size < 1:
-        raise InputError(f'shard_size must be >= 1, got {shard_size}')
+    points, normals, labels, names = _checked_split(
+        points, normals, labels, shape_names, shard_size
+    )
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -301,20 +373,6 @@ def write_split(
     if names_path.exists() and read_names(names_path) != names:
         raise DatasetError(f'{names_path}: exists with other category names than {names}')
     names_path.write_text(''.join(f'{name}\n' for name in names))
-
-    label_dtype = np.uint8 if len(names) <= 256 else np.int32
-    paths = []
-    for shard, start in enumerate(range(0, points.shape[0], shard_size)):
-        stop = start + shard_size
-        path = root / f'ply_data_{partition}{shard}.h5'
-        with h5py.File(path, 'w') as h5:
-            h5.create_dataset('data', data=points[start:stop])
-            h5.create_dataset('normal', data=normals[start:stop])
-            h5.create_dataset('label', data=labels[start:stop, None].astype(label_dtype))
-        paths.append(path)
-    for stale in root.glob(f'ply_data_{partition}*.h5'):
-        suffix = stale.stem[len(f'ply_data_{partition}') :]
-        if suffix.isdigit() and int(suffix) >= len(paths):
-            stale.unlink()
+    paths = _write_shards(root, partition, points, normals, labels, len(names), shard_size)
     (root / f'{partition}_files.txt').write_text(''.join(f'{p.name}\n' for p in paths))
     return paths
