@@ -38,6 +38,13 @@ register_node:
       predict_on_invalid: true   # an invalid frame publishes the constant-velocity prediction
       prediction_decay: 0.5      # its velocity factor per further invalid frame in a row
       remap_degenerate: false    # degenerate frames keep the directions they constrain
+      target: previous           # or local_map: scan-to-map ICP, the network where it fails
+    local_map:                   # tracking.target: local_map
+      voxel_size_m: 1.0
+      max_points_per_voxel: 20   # map points <= 20 x occupied voxels
+      radius_m: 100.0            # map points farther from the sensor are dropped
+      max_correspondence_m: 2.0  # first gate of the map ICP
+      min_fitness: 0.5           # below: the network registers the frame
     deskew:
       enabled: true           # clouds with per-point times are corrected to their stamp
       time_field: ''          # empty: t (ns), time (s), timestamp (s, absolute), offset_time (ns)

@@ -68,6 +68,11 @@ registration, and the others, taken from the motion prior's prediction (solution
 directions). The frame is OK with ``degenerate_directions`` > 0, and its covariance takes the
 registration's along the constrained directions and the prediction's along the others.
 
+Targets: with ``target='local_map'`` frames are registered onto a local map of the recent frames
+by ICP from the motion prediction and the registrar takes over where the prediction is poor
+(start-up, reset, drop-out, a failed map registration); :mod:`ropnet_ros.odometry_map` has the
+rules. The pose, covariance, prediction and deskewing rules above hold for both targets.
+
 Frames (REP-105): the tracker works in the sensor (cloud) frame. With the sensor rigidly
 mounted at ``X = T_base_sensor`` and the odometry frame on the base at the first frame, the base
 pose is ``T_odom_base = X @ T_odom_sensor @ X^-1`` (:func:`base_pose`), where ``T_odom_sensor``
@@ -90,6 +95,7 @@ from ropnet_ros.odometry_covariance import (
     relative_covariance,
     remapped_covariance,
 )
+from ropnet_ros.odometry_map import DROP_OUT_FRAMES, MapTracking
 from ropnet_ros.odometry_motion import (
     adjoint,
     base_pose,
@@ -101,6 +107,8 @@ from ropnet_ros.odometry_motion import (
 )
 from ropnet_ros.odometry_types import (
     MOTION_PRIORS,
+    TRACKING_TARGETS,
+    MapTrackingConfig,
     RegistrarLike,
     RegistrationLike,
     TrackerConfig,
@@ -110,7 +118,9 @@ from ropnet_ros.odometry_types import (
 
 __all__ = [
     'MOTION_PRIORS',
+    'TRACKING_TARGETS',
     'FrameTracker',
+    'MapTrackingConfig',
     'RegistrarLike',
     'RegistrationLike',
     'TrackResult',
@@ -208,6 +218,18 @@ class FrameTracker:
         """The last valid motions with a positive duration (deskewing)."""
         self._reference_skew: tuple[np.ndarray, np.ndarray] | None = None
         """Points and point times of a reference taken as measured although it had times."""
+        self.num_map_registrations = 0
+        """Valid registrations onto the local map."""
+        self.num_frame_registrations = 0
+        """Frames the registrar registered (valid or not)."""
+        self._map = (
+            MapTracking(self.config.local_map) if self.config.target == 'local_map' else None
+        )
+
+    @property
+    def local_map(self) -> MapTracking | None:
+        """The local map and its registration (``target='local_map'``), else None."""
+        return self._map
 
     @property
     def T_odom_current(self) -> np.ndarray:
@@ -259,14 +281,14 @@ class FrameTracker:
         dt_s = (stamp_ns - self._reference_stamp_ns) / 1e9
         last_stamp_ns, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
         dt_frame_ns = stamp_ns - last_stamp_ns
-        registration, valid, reason = self._register(frame, dt_s, last_stamp_ns)
+        registration, valid, reason, target = self._register_to_target(frame, dt_s, last_stamp_ns)
         remapped = None
         if not valid and self.config.remap_degenerate and reason.startswith('degenerate geometry'):
             remapped = self._remap(registration, dt_frame_ns)
             valid = remapped is not None
         if valid:
-            return self._accept(frame, registration, remapped, dt_s)
-        return self._predict_or_hold(frame, registration, reason, dt_s, dt_frame_ns)
+            return self._accept(frame, registration, remapped, dt_s, target)
+        return self._predict_or_hold(frame, registration, reason, dt_s, dt_frame_ns, target)
 
     def _prepare(
         self, points: np.ndarray, stamp_ns: int, point_times_s: np.ndarray | None
@@ -307,6 +329,7 @@ class FrameTracker:
                 self._pose_covariance = np.zeros((6, 6))
         self._take_reference(frame.prepared, frame.stamp_ns)
         self._reference_skew = frame.skew
+        self._restart_map(frame)
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
             T_prev_current=np.eye(4),
@@ -355,12 +378,53 @@ class FrameTracker:
             reason = f'registrar failed: {type(err).__name__}: {err}'
         return registration, valid, reason
 
+    def _register_to_target(
+        self, frame: _Frame, dt_s: float, last_stamp_ns: int
+    ) -> tuple[RegistrationLike | None, bool, str, str]:
+        """:meth:`_register`'s result and what the frame was registered to (``'frame'`` or
+        ``'local_map'``): with a local map, the map and the registrar in the order of
+        :mod:`ropnet_ros.odometry_map`, the first valid one kept.
+
+        Raises:
+            InputError: the registrar refuses the cloud; the frame leaves no trace.
+        """
+        if self._map is None or not self._map.ready:
+            self.num_frame_registrations += 1
+            return (*self._register(frame, dt_s, last_stamp_ns), 'frame')
+        dt_frame_ns = frame.stamp_ns - last_stamp_ns
+        T_predicted = self._T_odom @ self._predicted_step(dt_frame_ns)[0]
+        poor = self._motion is None or self.num_predicted_in_row > 0
+        if not poor and self._motion is not None and self._motion[1] > 0.0:
+            poor = dt_frame_ns / 1e9 > DROP_OUT_FRAMES * self._motion[1]
+        reasons: dict[str, str] = {}
+        for target in ('frame', 'local_map') if poor else ('local_map', 'frame'):
+            if target == 'local_map':
+                registration = self._map.register(
+                    frame.points, T_predicted, self._T_odom_reference
+                )
+                valid, reasons[target] = registration.valid, registration.reason
+            else:
+                self.num_frame_registrations += 1
+                registration, valid, reasons[target] = self._register(frame, dt_s, last_stamp_ns)
+            if valid:
+                self.num_map_registrations += target == 'local_map'
+                return registration, True, '', target
+        # The registrar's reason first: the degenerate-geometry remapping reads it.
+        return registration, False, f'{reasons["frame"]} ({reasons["local_map"]})', target
+
+    def _restart_map(self, frame: _Frame) -> None:
+        """The local map restarts from the frame at the current pose (first, reset, re-init)."""
+        if self._map is not None:
+            self._map.clear()
+            self._map.insert(frame.points, self._T_odom, skewed=frame.skew is not None)
+
     def _accept(
         self,
         frame: _Frame,
         registration: Any,
         remapped: tuple[np.ndarray, np.ndarray | None, int] | None,
         dt_s: float,
+        target: str,
     ) -> TrackResult:
         """A valid (or remapped) registration: the pose moves, the frame becomes the reference."""
         T_prev_current = np.asarray(registration.T_target_source, dtype=np.float64)
@@ -386,6 +450,8 @@ class FrameTracker:
         self.num_invalid_in_row = 0
         self._reference, self._reference_stamp_ns = frame.prepared, frame.stamp_ns
         self._reference_skew = frame.skew
+        if self._map is not None:
+            self._map.insert(frame.points, self._T_odom, skewed=frame.skew is not None)
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
             T_prev_current=T_prev_current.copy(),
@@ -396,6 +462,7 @@ class FrameTracker:
             relative_covariance=_copy(covariance),
             pose_covariance=_copy(self._pose_covariance),
             degenerate_directions=degenerate_directions,
+            registered_to=target,
             **frame.extra(),
         )
 
@@ -406,6 +473,7 @@ class FrameTracker:
         reason: str,
         dt_s: float,
         dt_frame_ns: int,
+        target: str,
     ) -> TrackResult:
         """An invalid registration: the pose is predicted (or held); the last good frame stays
         the reference unless too many fail."""
@@ -421,6 +489,7 @@ class FrameTracker:
             self.num_reinitialisations += 1
             self._take_reference(frame.prepared, frame.stamp_ns, keep_motion=True)
             self._reference_skew = frame.skew
+            self._restart_map(frame)
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
             T_prev_current=T_reference_current,
@@ -433,6 +502,7 @@ class FrameTracker:
             predicted_in_row=self.num_predicted_in_row if predicted else 0,
             relative_covariance=covariance,
             pose_covariance=_copy(self._pose_covariance) if predicted else None,
+            registered_to=target if registration is not None else '',
             **frame.extra(),
         )
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -12,6 +12,8 @@ from ropnet_core.errors import InputError
 
 __all__ = [
     'MOTION_PRIORS',
+    'TRACKING_TARGETS',
+    'MapTrackingConfig',
     'RegistrarLike',
     'RegistrationLike',
     'TrackResult',
@@ -52,6 +54,51 @@ class RegistrarLike(Protocol):
 
 
 MOTION_PRIORS = ('constant_velocity', 'none')
+TRACKING_TARGETS = ('previous', 'local_map')
+
+
+@dataclass(frozen=True)
+class MapTrackingConfig:
+    """Registration against the local map (``TrackerConfig.target == 'local_map'``).
+
+    Attributes:
+        voxel_size_m: the map's voxel edge (m); frames go into the map voxelised at half of
+            it and are registered voxelised at 1.5 times it (as KISS-ICP).
+        max_points_per_voxel: most points a map voxel keeps. Memory bound: map points <=
+            ``max_points_per_voxel`` x occupied voxels <= ``max_points_per_voxel`` x
+            ``(2 radius_m / voxel_size_m + 1)^3``.
+        radius_m: map points farther than this from the sensor are dropped, and so are frame
+            points beyond it (m).
+        min_range_m: frame points nearer the sensor than this stay out of the map and of its
+            registration (the robot's own body; m).
+        max_correspondence_m: first gate of the map ICP (m; the final gate and the inlier
+            distance are half a voxel).
+        min_fitness: a map registration explaining less of the frame than this is a jerk or a
+            drop-out: the network registers the frame instead.
+        max_iters: most Gauss-Newton steps of the map ICP.
+    """
+
+    voxel_size_m: float = 1.0
+    max_points_per_voxel: int = 20
+    radius_m: float = 100.0
+    min_range_m: float = 0.0
+    max_correspondence_m: float = 2.0
+    min_fitness: float = 0.5
+    max_iters: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ('voxel_size_m', 'radius_m', 'max_correspondence_m'):
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and value > 0.0):
+                raise InputError(f'local_map.{name} must be > 0, got {value}')
+        if not 0.0 <= float(self.min_range_m) < float(self.radius_m):
+            raise InputError(
+                f'local_map.min_range_m must be in [0, radius_m), got {self.min_range_m}'
+            )
+        if not 0.0 <= float(self.min_fitness) <= 1.0:
+            raise InputError(f'local_map.min_fitness must be in [0, 1], got {self.min_fitness}')
+        if int(self.max_points_per_voxel) < 1 or int(self.max_iters) < 1:
+            raise InputError('local_map.max_points_per_voxel and max_iters must be >= 1')
 
 
 class TrackStatus(str, enum.Enum):
@@ -95,6 +142,11 @@ class TrackerConfig:
             degenerate geometry and take the others from the motion prior (module docstring).
         degenerate_min_ratio: in (0, 1], an eigen-direction of the (scaled) information with
             at least this fraction of the largest eigenvalue counts as constrained.
+        target: ``'previous'``: each frame is registered (by the registrar) onto the last good
+            frame; ``'local_map'``: onto a local map of the recent frames by point-to-plane ICP
+            from the motion prediction, the registrar taking over where the prediction is
+            poor (see :mod:`ropnet_ros.odometry_map`).
+        local_map: the map and its registration (``target='local_map'``).
     """
 
     max_invalid_in_row: int = 5
@@ -107,8 +159,12 @@ class TrackerConfig:
     prediction_inflation: float = 10.0
     remap_degenerate: bool = False
     degenerate_min_ratio: float = 0.02
+    target: str = 'previous'
+    local_map: MapTrackingConfig = field(default_factory=MapTrackingConfig)
 
     def __post_init__(self) -> None:
+        if self.target not in TRACKING_TARGETS:
+            raise InputError(f'target must be one of {TRACKING_TARGETS}, got {self.target!r}')
         if int(self.max_invalid_in_row) < 1:
             raise InputError(f'max_invalid_in_row must be >= 1, got {self.max_invalid_in_row}')
         if self.motion_prior not in MOTION_PRIORS:
@@ -149,6 +205,9 @@ class TrackResult:
             since the pose last restarted; None when unknown.
         degenerate_directions: of an OK frame, how many of the six directions came from the
             motion prior because the geometry left them unconstrained (``remap_degenerate``).
+        registered_to: what the registration aligned the frame to: ``'frame'`` (the registrar,
+            onto the reference frame), ``'local_map'`` (ICP onto the local map); '' without a
+            registration.
     """
 
     T_odom_current: np.ndarray
@@ -166,3 +225,4 @@ class TrackResult:
     relative_covariance: np.ndarray | None = None
     pose_covariance: np.ndarray | None = None
     degenerate_directions: int = 0
+    registered_to: str = ''

@@ -297,6 +297,60 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         'it constrains and takes the rest from the prediction',
     ),
     ParameterSpec(
+        'tracking.target',
+        'previous',
+        "what each frame is registered onto: 'previous' (the last good frame, by the network "
+        "and its refinement); 'local_map' (a voxel map of recent frames, by point-to-plane ICP "
+        'from the motion prediction; the network at start-up, after a reset or drop-out and '
+        'where the map ICP fits worse than local_map.min_fitness)',
+        choices=('previous', 'local_map'),
+    ),
+    ParameterSpec(
+        'local_map.voxel_size_m',
+        1.0,
+        'voxel edge of the local map (m); frames enter it voxelised at half of it and are '
+        'registered voxelised at 1.5 times it',
+        read_only=True,
+        min_value=1e-4,
+        max_value=100.0,
+    ),
+    ParameterSpec(
+        'local_map.max_points_per_voxel',
+        20,
+        'most points a map voxel keeps; memory bound: map points <= this x occupied voxels '
+        '<= this x (2 radius_m / voxel_size_m + 1)^3, 56 bytes each plus the k-d tree',
+        read_only=True,
+        min_value=1,
+        max_value=1000,
+    ),
+    ParameterSpec(
+        'local_map.radius_m',
+        100.0,
+        'map points farther than this from the sensor are dropped, frame points beyond it '
+        'are not used (m)',
+        read_only=True,
+        min_value=1e-3,
+        max_value=1e5,
+    ),
+    ParameterSpec(
+        'local_map.max_correspondence_m',
+        2.0,
+        'first correspondence gate of the map ICP (m; then half a voxel); bounds the '
+        'prediction error it recovers from',
+        read_only=True,
+        min_value=1e-4,
+        max_value=1e3,
+    ),
+    ParameterSpec(
+        'local_map.min_fitness',
+        0.5,
+        'a map registration explaining less of the frame (inliers within half a voxel) is '
+        'a jerk: the network registers the frame instead',
+        read_only=True,
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
         'deskew.enabled',
         True,
         'correct clouds with a per-point time field to their stamp at the mean velocity of '
@@ -470,6 +524,11 @@ class NodeSettings:
                 f'registration.max_range_m ({v["registration.max_range_m"]}) must exceed '
                 f'registration.min_range_m ({v["registration.min_range_m"]})'
             )
+        if v['registration.min_range_m'] >= v['local_map.radius_m']:
+            raise ParameterError(
+                f'local_map.radius_m ({v["local_map.radius_m"]}) must exceed '
+                f'registration.min_range_m ({v["registration.min_range_m"]})'
+            )
         position, rotation = v['covariance.position_m2'], v['covariance.rotation_rad2']
         linear = v['covariance.linear_velocity_m2_s2']
         angular = v['covariance.angular_velocity_rad2_s2']
@@ -557,8 +616,9 @@ def build_registrar(settings: NodeSettings) -> Registrar:
 
 def tracker_config(settings: NodeSettings) -> TrackerConfig:
     """The frame tracker's config from the node's ``tracking.*`` parameters (node and replay)."""
-    from ropnet_ros.odometry import TrackerConfig
+    from ropnet_ros.odometry import MapTrackingConfig, TrackerConfig
 
+    values = settings.values
     return TrackerConfig(
         max_invalid_in_row=settings.max_invalid_in_row,
         restart_pose_on_reset=settings.reset_restarts_pose,
@@ -567,6 +627,15 @@ def tracker_config(settings: NodeSettings) -> TrackerConfig:
         predict_on_invalid=bool(settings.values['tracking.predict_on_invalid']),
         prediction_decay=float(settings.values['tracking.prediction_decay']),
         remap_degenerate=bool(settings.values['tracking.remap_degenerate']),
+        target=str(values['tracking.target']),
+        local_map=MapTrackingConfig(
+            voxel_size_m=float(values['local_map.voxel_size_m']),
+            max_points_per_voxel=int(values['local_map.max_points_per_voxel']),
+            radius_m=float(values['local_map.radius_m']),
+            min_range_m=float(values['registration.min_range_m']),
+            max_correspondence_m=float(values['local_map.max_correspondence_m']),
+            min_fitness=float(values['local_map.min_fitness']),
+        ),
     )
 
 

@@ -593,6 +593,7 @@ def test_yaml_matches_schema(repo_root: Any) -> None:
         'qos',
         'registration',
         'tracking',
+        'local_map',
         'deskew',
         'path',
         'covariance',
