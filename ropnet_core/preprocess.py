@@ -360,6 +360,109 @@ def _network_sample(
     return sample_idx, dense_to_sample
 
 
+class _StageClock:
+    """Seconds per preprocessing stage, each timed from the end of the one before."""
+
+    def __init__(self) -> None:
+        self.start = self.last = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        """Record the seconds since the previous lap (or the start) as ``stage``."""
+        now = time.perf_counter()
+        self.timings[stage] = now - self.last
+        self.last = now
+
+    def stop(self) -> dict[str, float]:
+        """The laps in order, then ``total``: the seconds since the start."""
+        self.timings['total'] = time.perf_counter() - self.start
+        return self.timings
+
+
+@dataclass(frozen=True, eq=False)
+class _DenseCloud:
+    """A frame after the dense stage (clean, voxel grid, normals), before sampling.
+
+    Attributes:
+        points: (D, 3) float64 voxel means (m).
+        normals: (D, 3) float64 unit normals of ``points``.
+        tree: k-d tree over ``points``.
+        kept_idx: (K,) int64 input rows that are finite and in range.
+        point_voxel: (K,) int64 dense point of each kept row.
+        first_point: (D,) int64 one kept row (position in ``kept_idx``) of each dense point.
+        voxel_size_m: final voxel edge (m).
+        num_input: rows of the input cloud, N_input.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    kept_idx: np.ndarray
+    point_voxel: np.ndarray
+    first_point: np.ndarray
+    voxel_size_m: float
+    num_input: int
+
+
+def _dense_cloud(
+    array: np.ndarray,
+    clock: _StageClock,
+    *,
+    min_range_m: float,
+    max_range_m: float,
+    voxel_size_m: float | None,
+    voxel_auto_fraction: float,
+    max_dense_points: int,
+    min_points: int,
+    normal_neighbors: int,
+    orient_normals: str,
+) -> _DenseCloud:
+    """Clean, voxelise and add normals to an (N, 3) or (N, 6) checked cloud (stages ``clean``,
+    ``voxel``, ``normals`` on ``clock``); the options are those of :func:`prepare_cloud`."""
+    xyz, input_normals, kept_idx = _clean(array, min_range_m, max_range_m, min_points)
+    clock.lap('clean')
+    grid, point_voxel, first_point, voxel = _downsample(
+        xyz, input_normals, voxel_size_m, voxel_auto_fraction, max_dense_points, min_points
+    )
+    clock.lap('voxel')
+    tree = cKDTree(grid.points)
+    normals = _dense_normals(grid.points, tree, grid.normals, normal_neighbors, orient_normals)
+    clock.lap('normals')
+    return _DenseCloud(
+        points=grid.points,
+        normals=normals,
+        tree=tree,
+        kept_idx=kept_idx,
+        point_voxel=point_voxel,
+        first_point=first_point,
+        voxel_size_m=voxel,
+        num_input=array.shape[0],
+    )
+
+
+def _sampled_cloud(
+    dense: _DenseCloud, num_points: int, sampling: str, seed: int, clock: _StageClock
+) -> PreparedCloud:
+    """Draw the network sample of ``dense`` (stage ``sample``) and map the input onto it."""
+    sample_idx, dense_to_sample = _network_sample(dense.points, num_points, sampling, seed)
+    input_to_dense = np.full(dense.num_input, -1, dtype=np.int64)
+    input_to_dense[dense.kept_idx] = dense.point_voxel
+    clock.lap('sample')
+    timings = clock.stop()
+    return PreparedCloud(
+        points=dense.points,
+        normals=dense.normals,
+        tree=dense.tree,
+        sample_idx=sample_idx,
+        input_to_dense=input_to_dense,
+        dense_to_input=dense.kept_idx[dense.first_point],
+        dense_to_sample=np.asarray(dense_to_sample, dtype=np.int64),
+        voxel_size_m=dense.voxel_size_m,
+        num_input=dense.num_input,
+        timings_s=timings,
+    )
+
+
 def prepare_cloud(
     cloud: object,
     *,
@@ -401,44 +504,20 @@ def prepare_cloud(
     """
     if sampling not in SAMPLINGS:
         raise InputError(f'sampling must be one of {SAMPLINGS}, got {sampling!r}')
-    start = time.perf_counter()
-    timings: dict[str, float] = {}
-    array = as_cloud(cloud)
-    num_input = array.shape[0]
-    xyz, input_normals, kept_idx = _clean(array, min_range_m, max_range_m, min_points)
-    timings['clean'] = time.perf_counter() - start
-
-    tick = time.perf_counter()
-    grid, point_voxel, first_point, voxel = _downsample(
-        xyz, input_normals, voxel_size_m, voxel_auto_fraction, max_dense_points, min_points
+    clock = _StageClock()
+    dense = _dense_cloud(
+        as_cloud(cloud),
+        clock,
+        min_range_m=min_range_m,
+        max_range_m=max_range_m,
+        voxel_size_m=voxel_size_m,
+        voxel_auto_fraction=voxel_auto_fraction,
+        max_dense_points=max_dense_points,
+        min_points=min_points,
+        normal_neighbors=normal_neighbors,
+        orient_normals=orient_normals,
     )
-    points = grid.points
-    timings['voxel'] = time.perf_counter() - tick
-
-    tick = time.perf_counter()
-    tree = cKDTree(points)
-    normals = _dense_normals(points, tree, grid.normals, normal_neighbors, orient_normals)
-    timings['normals'] = time.perf_counter() - tick
-
-    tick = time.perf_counter()
-    sample_idx, dense_to_sample = _network_sample(points, num_points, sampling, seed)
-    input_to_dense = np.full(num_input, -1, dtype=np.int64)
-    input_to_dense[kept_idx] = point_voxel
-    timings['sample'] = time.perf_counter() - tick
-    timings['total'] = time.perf_counter() - start
-
-    return PreparedCloud(
-        points=points,
-        normals=normals,
-        tree=tree,
-        sample_idx=sample_idx,
-        input_to_dense=input_to_dense,
-        dense_to_input=kept_idx[first_point],
-        dense_to_sample=np.asarray(dense_to_sample, dtype=np.int64),
-        voxel_size_m=voxel,
-        num_input=num_input,
-        timings_s=timings,
-    )
+    return _sampled_cloud(dense, num_points, sampling, seed, clock)
 
 
 def pair_similarity(source_xyz: np.ndarray, target_xyz: np.ndarray) -> tuple[np.ndarray, float]:

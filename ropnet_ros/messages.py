@@ -403,6 +403,21 @@ def make_overlap_cloud(
 class FrameOutputs:
     """What ``register_node`` publishes for one tracked frame; None where it publishes nothing.
 
+    Policy (:func:`build_frame_outputs`):
+        * OK: the relative transform (parent: the reference cloud's frame), odometry, TF.
+        * FIRST / RESET: odometry and TF (the pose is where it was, or identity).
+        * PREDICTED: odometry and TF of the predicted pose; no relative transform.
+        * covariances: where the tracker has them (a registrar with an information matrix),
+          the accumulated pose covariance (:func:`published_pose_covariance`) and the relative
+          pose's as the twist's (:func:`published_twist_covariance`), the prediction's
+          inflated by the tracker; otherwise the configured ``covariance.*``, divided by the
+          fitness with ``covariance.scale_by_quality``, and for PREDICTED frames multiplied by
+          :data:`PREDICTED_INFLATION` per predicted frame in a row.
+        * INVALID: nothing but the overlap cloud; the pose did not move.
+        * the overlap cloud whenever there is a registration (OK, PREDICTED, INVALID).
+        * the current frame becomes the reference frame unless the registration was invalid
+          (PREDICTED, INVALID) and the tracker did not re-initialise on it.
+
     Attributes:
         relative: ``geometry_msgs/TransformStamped`` previous <- current (status OK only).
         odometry: ``nav_msgs/Odometry`` (not for an invalid registration without prediction:
@@ -449,22 +464,8 @@ def build_frame_outputs(
     types: MessageTypes,
     T_base_sensor: np.ndarray | None = None,
 ) -> FrameOutputs:
-    """The messages ``register_node`` publishes for a tracked frame, all stamped ``stamp``.
-
-    Policy:
-        * OK: the relative transform (parent: the reference cloud's frame), odometry, TF.
-        * FIRST / RESET: odometry and TF (the pose is where it was, or identity).
-        * PREDICTED: odometry and TF of the predicted pose; no relative transform.
-        * covariances: where the tracker has them (a registrar with an information matrix),
-          the accumulated pose covariance (:func:`published_pose_covariance`) and the relative
-          pose's as the twist's (:func:`published_twist_covariance`), the prediction's
-          inflated by the tracker; otherwise the configured ``covariance.*``, divided by the
-          fitness with ``covariance.scale_by_quality``, and for PREDICTED frames multiplied by
-          :data:`PREDICTED_INFLATION` per predicted frame in a row.
-        * INVALID: nothing but the overlap cloud; the pose did not move.
-        * the overlap cloud whenever there is a registration (OK, PREDICTED, INVALID).
-        * the current frame becomes the reference frame unless the registration was invalid
-          (PREDICTED, INVALID) and the tracker did not re-initialise on it.
+    """The messages ``register_node`` publishes for a tracked frame, all stamped ``stamp``,
+    following the policy of :class:`FrameOutputs`.
 
     Args:
         result: the tracker's result for the frame.
@@ -478,73 +479,14 @@ def build_frame_outputs(
             its twist and TF are the base's (:func:`ropnet_ros.odometry.base_pose`); None is
             the identity (the base is the sensor).
     """
-    child_frame = settings.base_frame or cloud_frame
-    invert_tf = bool(settings.values['frames.invert_tf'])
-    registration = result.registration
-    relative = odometry = tf = pose = overlap = None
-    overlap_error = ''
+    relative = odometry = tf = pose = None
     if result.status is TrackStatus.OK:
-        relative = make_transform_stamped(
-            result.T_prev_current,
-            make_header(types, stamp, previous_frame or cloud_frame),
-            cloud_frame,
-            types,
-        )
+        relative = _relative_message(result, stamp, cloud_frame, previous_frame, types)
     if result.status is not TrackStatus.INVALID:
-        fitness = (
-            registration.fitness
-            if registration is not None and settings.scale_covariance_by_quality
-            else None
+        odometry, tf, pose = _pose_messages(
+            result, stamp, cloud_frame, settings, types, T_base_sensor
         )
-        inflation = 1.0
-        if result.status is TrackStatus.PREDICTED:
-            fitness, inflation = None, PREDICTED_INFLATION * max(result.predicted_in_row, 1)
-        header = make_header(types, stamp, settings.odom_frame)
-        T_odom_base = base_pose(result.T_odom_current, T_base_sensor)
-        pose_covariance = inflation * covariance_matrix(np.array(settings.pose_variances), fitness)
-        twist_covariance = inflation * covariance_matrix(
-            np.array(settings.twist_variances), fitness
-        )
-        if result.pose_covariance is not None:
-            pose_covariance = published_pose_covariance(
-                result.pose_covariance, T_odom_base, T_base_sensor
-            )
-        if result.relative_covariance is not None and result.dt_s is not None and result.dt_s > 0:
-            twist_covariance = published_twist_covariance(
-                result.relative_covariance, result.dt_s, T_base_sensor
-            )
-        odometry = make_odometry(
-            T_odom_base,
-            header,
-            child_frame,
-            types,
-            twist=twist_from_relative(
-                base_pose(result.T_prev_current, T_base_sensor), result.dt_s
-            ),
-            pose_covariance=pose_covariance,
-            twist_covariance=twist_covariance,
-        )
-        pose = make_pose_stamped(T_odom_base, header, types)
-        if settings.publish_tf and invert_tf:
-            tf = make_transform_stamped(
-                np.linalg.inv(T_odom_base),
-                make_header(types, stamp, child_frame),
-                settings.odom_frame,
-                types,
-            )
-        elif settings.publish_tf:
-            tf = make_transform_stamped(T_odom_base, header, child_frame, types)
-    if settings.publish_overlap_cloud and registration is not None:
-        try:
-            overlap = make_overlap_cloud(
-                points,
-                registration.overlap_score,
-                registration.representative_idx,
-                make_header(types, stamp, cloud_frame),
-                types,
-            )
-        except RopnetRosError as err:
-            overlap_error = str(err)
+    overlap, overlap_error = _overlap_message(result, points, stamp, cloud_frame, settings, types)
     keeps_reference = (
         result.status in (TrackStatus.INVALID, TrackStatus.PREDICTED) and not result.reinitialised
     )
@@ -557,3 +499,134 @@ def build_frame_outputs(
         overlap_error=overlap_error,
         reference_frame=previous_frame if keeps_reference else cloud_frame,
     )
+
+
+def _relative_message(
+    result: TrackResult, stamp: Any, cloud_frame: str, previous_frame: str, types: MessageTypes
+) -> Any:
+    """``TransformStamped`` of the (4, 4) ``T_prev_current``: reference frame <- cloud frame."""
+    return make_transform_stamped(
+        result.T_prev_current,
+        make_header(types, stamp, previous_frame or cloud_frame),
+        cloud_frame,
+        types,
+    )
+
+
+def _pose_messages(
+    result: TrackResult,
+    stamp: Any,
+    cloud_frame: str,
+    settings: NodeSettings,
+    types: MessageTypes,
+    T_base_sensor: np.ndarray | None,
+) -> tuple[Any, Any, Any]:
+    """The base pose's ``(Odometry, TransformStamped or None, PoseStamped)`` in ``odom_frame``.
+
+    The (4, 4) sensor poses ``T_odom_current`` and ``T_prev_current`` become the base's with the
+    (4, 4) mounting ``T_base_sensor`` (None: the identity); the twist is the relative pose's
+    over ``dt_s``.
+    """
+    child_frame = settings.base_frame or cloud_frame
+    header = make_header(types, stamp, settings.odom_frame)
+    T_odom_base = base_pose(result.T_odom_current, T_base_sensor)
+    pose_covariance, twist_covariance = _odometry_covariances(
+        result, settings, T_odom_base, T_base_sensor
+    )
+    odometry = make_odometry(
+        T_odom_base,
+        header,
+        child_frame,
+        types,
+        twist=twist_from_relative(base_pose(result.T_prev_current, T_base_sensor), result.dt_s),
+        pose_covariance=pose_covariance,
+        twist_covariance=twist_covariance,
+    )
+    pose = make_pose_stamped(T_odom_base, header, types)
+    tf = _tf_message(T_odom_base, header, stamp, child_frame, settings, types)
+    return odometry, tf, pose
+
+
+def _odometry_covariances(
+    result: TrackResult,
+    settings: NodeSettings,
+    T_odom_base: np.ndarray,
+    T_base_sensor: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The odometry's (6, 6) pose and (6, 6) twist covariances: the tracker's where it has
+    them, else the configured ones (scaled by quality, inflated when PREDICTED).
+
+    Args:
+        result: the tracker's result (status, fitness, covariances, ``dt_s``).
+        settings: the configured variances and ``covariance.scale_by_quality``.
+        T_odom_base: (4, 4) the published base pose.
+        T_base_sensor: (4, 4) the sensor's mounting; None is the identity.
+    """
+    registration = result.registration
+    fitness = (
+        registration.fitness
+        if registration is not None and settings.scale_covariance_by_quality
+        else None
+    )
+    inflation = 1.0
+    if result.status is TrackStatus.PREDICTED:
+        fitness, inflation = None, PREDICTED_INFLATION * max(result.predicted_in_row, 1)
+    pose_covariance = inflation * covariance_matrix(np.array(settings.pose_variances), fitness)
+    twist_covariance = inflation * covariance_matrix(np.array(settings.twist_variances), fitness)
+    if result.pose_covariance is not None:
+        pose_covariance = published_pose_covariance(
+            result.pose_covariance, T_odom_base, T_base_sensor
+        )
+    if result.relative_covariance is not None and result.dt_s is not None and result.dt_s > 0:
+        twist_covariance = published_twist_covariance(
+            result.relative_covariance, result.dt_s, T_base_sensor
+        )
+    return pose_covariance, twist_covariance
+
+
+def _tf_message(
+    T_odom_base: np.ndarray,
+    header: Any,
+    stamp: Any,
+    child_frame: str,
+    settings: NodeSettings,
+    types: MessageTypes,
+) -> Any:
+    """TF of the (4, 4) base pose: odom -> base under ``header``, or base -> odom (the inverse)
+    with ``frames.invert_tf``; None unless ``publish_tf``."""
+    if not settings.publish_tf:
+        return None
+    if settings.values['frames.invert_tf']:
+        return make_transform_stamped(
+            np.linalg.inv(T_odom_base),
+            make_header(types, stamp, child_frame),
+            settings.odom_frame,
+            types,
+        )
+    return make_transform_stamped(T_odom_base, header, child_frame, types)
+
+
+def _overlap_message(
+    result: TrackResult,
+    points: np.ndarray,
+    stamp: Any,
+    cloud_frame: str,
+    settings: NodeSettings,
+    types: MessageTypes,
+) -> tuple[Any, str]:
+    """The overlap cloud of the (N, 3) ``points`` and why it failed: ``(PointCloud2, '')``,
+    ``(None, error)``, or ``(None, '')`` without a registration or ``publish_overlap_cloud``."""
+    registration = result.registration
+    if not settings.publish_overlap_cloud or registration is None:
+        return None, ''
+    try:
+        overlap = make_overlap_cloud(
+            points,
+            registration.overlap_score,
+            registration.representative_idx,
+            make_header(types, stamp, cloud_frame),
+            types,
+        )
+    except RopnetRosError as err:
+        return None, str(err)
+    return overlap, ''

@@ -32,13 +32,16 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ropnet_core.errors import DatasetError, InputError, RopnetError
 from ropnet_ros.scenes import SCENARIOS, Scenario, make_scenario, scan, scan_sweep
 from ropnet_ros.trajectory import Trajectory, write_tum
+
+if TYPE_CHECKING:
+    from ropnet_ros.messages import MessageTypes
 
 __all__ = [
     'GROUND_TRUTH_TOPIC',
@@ -247,28 +250,11 @@ def write_simulation(
             written, and the TUM file holds the complete frames; ``simulation.json`` is not
             written.
     """
-    from rosbags.rosbag2 import Writer, WriterError
-    from rosbags.typesys import Stores, get_typestore
-    from tqdm import tqdm
-
-    from ropnet_ros.messages import (
-        make_header,
-        make_odometry,
-        ns_to_stamp_parts,
-        rosbags_message_types,
-        twist_from_relative,
-    )
-    from ropnet_ros.pointcloud2 import to_ros_msg
-
-    if num_frames < 1:
-        raise InputError(f'num_frames must be >= 1, got {num_frames}')
-    plugin = storage_plugin(storage)
-    frame_stamps_ns(1, rate_hz)  # validates the rate before anything is written
-    duration_s = (num_frames - 1) / rate_hz
+    plugin = _checked_storage(num_frames, rate_hz, storage)
     scenario = scenario or make_scenario(
         scene,
         seed,
-        duration_s=duration_s,
+        duration_s=(num_frames - 1) / rate_hz,
         rolling_shutter=rolling_shutter,
         speed_m_s=speed_m_s,
         sway_deg=sway_deg,
@@ -276,22 +262,105 @@ def write_simulation(
     output = Path(output)
     prepare_output_dir(output, OUTPUT_NAMES, overwrite)
     bag_path, tum_path, info_path = (output / name for name in OUTPUT_NAMES)
+    record = _write_bag(bag_path, plugin, scenario, num_frames, rate_hz, seed, progress)
+    _write_ground_truth(tum_path, bag_path, record)
+    info = _simulation_info(scenario, seed, rate_hz, num_frames, storage, record)
+    info_path.write_text(json.dumps(info, indent=2) + '\n', encoding='utf-8')
+    return record.result(bag_path, tum_path, info_path)
+
+
+def _checked_storage(num_frames: int, rate_hz: float, storage: str) -> Any:
+    """Validate the run's arguments before anything is written; the storage plugin.
+
+    Raises:
+        InputError: ``num_frames < 1``, an unknown ``storage`` or a rate that is not > 0.
+    """
+    if num_frames < 1:
+        raise InputError(f'num_frames must be >= 1, got {num_frames}')
+    plugin = storage_plugin(storage)
+    frame_stamps_ns(1, rate_hz)  # validates the rate
+    return plugin
+
+
+@dataclass
+class _BagRecord:
+    """The frames a bag holds completely (both messages written) and how the writing ended.
+
+    Attributes:
+        stamps_ns: stamp (ns) of each complete frame.
+        poses: (4, 4) float64 ground-truth pose of each complete frame.
+        num_points: points over the complete frames.
+        interrupted: a Ctrl-C stopped the writing.
+        failure: the write error that stopped it (a full disk); None otherwise.
+    """
+
+    stamps_ns: list[int] = dataclasses.field(default_factory=list)
+    poses: list[np.ndarray] = dataclasses.field(default_factory=list)
+    num_points: int = 0
+    interrupted: bool = False
+    failure: Exception | None = None
+
+    def add(self, frame: SimulatedFrame) -> None:
+        """Count ``frame`` as complete."""
+        self.stamps_ns.append(frame.stamp_ns)
+        self.poses.append(frame.T_world_sensor)
+        self.num_points += len(frame.points)
+
+    def trajectory(self) -> Trajectory:
+        """The ground truth of the complete frames, (F,) stamps and (F, 4, 4) poses."""
+        return Trajectory(
+            np.asarray(self.stamps_ns, dtype=np.int64), np.asarray(self.poses).reshape(-1, 4, 4)
+        )
+
+    def result(self, bag_path: Path, tum_path: Path, info_path: Path) -> SimulationResult:
+        """The :class:`SimulationResult` of a run that wrote these frames to these paths."""
+        return SimulationResult(
+            bag_path=bag_path,
+            tum_path=tum_path,
+            info_path=info_path,
+            num_frames=len(self.stamps_ns),
+            num_points=self.num_points,
+            interrupted=self.interrupted,
+        )
+
+
+def _write_bag(
+    bag_path: Path,
+    plugin: Any,
+    scenario: Scenario,
+    num_frames: int,
+    rate_hz: float,
+    seed: int,
+    progress: bool,
+) -> _BagRecord:
+    """Simulate the frames into a rosbag2: /points (PointCloud2) and /ground_truth (Odometry).
+
+    A Ctrl-C or a failed write (a full disk) stops the frames but leaves the Writer's with-block
+    normally, so that the bag is closed with its metadata and holds the messages written; the
+    record says which frames are complete and why it stopped.
+
+    Raises:
+        DatasetError: the bag cannot be opened, given its topics or closed.
+    """
+    from rosbags.rosbag2 import Writer, WriterError
+    from rosbags.typesys import Stores, get_typestore
+    from tqdm import tqdm
+
+    from ropnet_ros.messages import rosbags_message_types
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     types = rosbags_message_types(typestore)
-    stamps: list[int] = []
-    poses: list[np.ndarray] = []
-    num_points = 0
-    interrupted = False
-    failure: OSError | WriterError | None = None
+    record = _BagRecord()
     frames = simulate_frames(scenario, num_frames, rate_hz, seed)
     try:
         with Writer(bag_path, version=9, storage_plugin=plugin) as writer:
-            points_conn = writer.add_connection(
-                POINTS_TOPIC, types.PointCloud2.__msgtype__, typestore=typestore
-            )
-            truth_conn = writer.add_connection(
-                GROUND_TRUTH_TOPIC, types.Odometry.__msgtype__, typestore=typestore
+            connections = (
+                writer.add_connection(
+                    POINTS_TOPIC, types.PointCloud2.__msgtype__, typestore=typestore
+                ),
+                writer.add_connection(
+                    GROUND_TRUTH_TOPIC, types.Odometry.__msgtype__, typestore=typestore
+                ),
             )
             bar = tqdm(
                 total=num_frames,
@@ -301,77 +370,136 @@ def write_simulation(
                 dynamic_ncols=True,
             )
             try:
-                for frame in frames:
-                    sec, nanosec = ns_to_stamp_parts(frame.stamp_ns)
-                    stamp = types.Time(sec=sec, nanosec=nanosec)
-                    layout = [('x', np.float32), ('y', np.float32), ('z', np.float32)]
-                    if frame.times_s is not None:
-                        layout.append(('t', np.uint32))
-                    cloud = np.zeros(len(frame.points), dtype=layout)
-                    cloud['x'], cloud['y'], cloud['z'] = frame.points.T
-                    if frame.times_s is not None:
-                        cloud['t'] = np.rint(frame.times_s * 1e9).astype(np.uint32)
-                    cloud_msg = to_ros_msg(
-                        cloud,
-                        make_header(types, stamp, SENSOR_FRAME),
-                        types.PointCloud2,
-                        types.PointField,
-                    )
-                    twist = (
-                        twist_from_relative(
-                            np.linalg.inv(poses[-1]) @ frame.T_world_sensor,
-                            (frame.stamp_ns - stamps[-1]) * 1e-9,
-                        )
-                        if poses
-                        else None
-                    )
-                    truth_msg = make_odometry(
-                        frame.T_world_sensor,
-                        make_header(types, stamp, WORLD_FRAME),
-                        SENSOR_FRAME,
-                        types,
-                        twist=twist,
-                    )
-                    writer.write(
-                        points_conn,
-                        frame.stamp_ns,
-                        typestore.serialize_cdr(cloud_msg, types.PointCloud2.__msgtype__),
-                    )
-                    writer.write(
-                        truth_conn,
-                        frame.stamp_ns,
-                        typestore.serialize_cdr(truth_msg, types.Odometry.__msgtype__),
-                    )
-                    stamps.append(frame.stamp_ns)
-                    poses.append(frame.T_world_sensor)
-                    num_points += len(frame.points)
-                    bar.update()
+                _write_frames(writer, connections, frames, typestore, types, record, bar)
             except KeyboardInterrupt:
                 # Leave the with-block normally so that the bag is closed with its metadata.
-                interrupted = True
+                record.interrupted = True
             except (WriterError, OSError) as err:
                 # A full disk: the same, or the Writer would abort the whole bag.
-                failure = err
+                record.failure = err
             finally:
                 bar.close()
     except (WriterError, OSError) as err:
         raise DatasetError(f'cannot write the bag {bag_path}: {err}') from err
-    if failure is not None:
-        _write_partial_truth(tum_path, stamps, poses, bag_path, failure)
+    return record
 
-    write_tum(
-        tum_path,
-        Trajectory(np.asarray(stamps, dtype=np.int64), np.asarray(poses).reshape(-1, 4, 4)),
+
+def _write_frames(
+    writer: Any,
+    connections: tuple[Any, Any],
+    frames: Iterator[SimulatedFrame],
+    typestore: Any,
+    types: MessageTypes,
+    record: _BagRecord,
+    bar: Any,
+) -> None:
+    """Write each frame's cloud, then its ground truth, to the (points, ground truth)
+    ``connections``; a frame joins ``record`` once both are written. Errors propagate."""
+    points_conn, truth_conn = connections
+    for frame in frames:
+        previous = (record.stamps_ns[-1], record.poses[-1]) if record.poses else None
+        cloud_msg, truth_msg = _frame_messages(frame, previous, types)
+        writer.write(
+            points_conn,
+            frame.stamp_ns,
+            typestore.serialize_cdr(cloud_msg, types.PointCloud2.__msgtype__),
+        )
+        writer.write(
+            truth_conn,
+            frame.stamp_ns,
+            typestore.serialize_cdr(truth_msg, types.Odometry.__msgtype__),
+        )
+        record.add(frame)
+        bar.update()
+
+
+def _frame_messages(
+    frame: SimulatedFrame, previous: tuple[int, np.ndarray] | None, types: MessageTypes
+) -> tuple[Any, Any]:
+    """A frame's ``(PointCloud2, Odometry)``, both stamped with the frame.
+
+    Args:
+        frame: the scan.
+        previous: stamp (ns) and (4, 4) pose of the previous frame, for the body twist; None
+            for the first frame (zero twist).
+        types: message classes.
+    """
+    from ropnet_ros.messages import (
+        make_header,
+        make_odometry,
+        ns_to_stamp_parts,
+        twist_from_relative,
     )
-    info = {
+    from ropnet_ros.pointcloud2 import to_ros_msg
+
+    sec, nanosec = ns_to_stamp_parts(frame.stamp_ns)
+    stamp = types.Time(sec=sec, nanosec=nanosec)
+    cloud_msg = to_ros_msg(
+        _frame_cloud(frame),
+        make_header(types, stamp, SENSOR_FRAME),
+        types.PointCloud2,
+        types.PointField,
+    )
+    twist = (
+        twist_from_relative(
+            np.linalg.inv(previous[1]) @ frame.T_world_sensor,
+            (frame.stamp_ns - previous[0]) * 1e-9,
+        )
+        if previous is not None
+        else None
+    )
+    truth_msg = make_odometry(
+        frame.T_world_sensor,
+        make_header(types, stamp, WORLD_FRAME),
+        SENSOR_FRAME,
+        types,
+        twist=twist,
+    )
+    return cloud_msg, truth_msg
+
+
+def _frame_cloud(frame: SimulatedFrame) -> np.ndarray:
+    """(N,) structured x, y, z float32 (m), and ``t`` uint32 (ns after the stamp) with a
+    rolling shutter."""
+    layout = [('x', np.float32), ('y', np.float32), ('z', np.float32)]
+    if frame.times_s is not None:
+        layout.append(('t', np.uint32))
+    cloud = np.zeros(len(frame.points), dtype=layout)
+    cloud['x'], cloud['y'], cloud['z'] = frame.points.T
+    if frame.times_s is not None:
+        cloud['t'] = np.rint(frame.times_s * 1e9).astype(np.uint32)
+    return cloud
+
+
+def _write_ground_truth(tum_path: Path, bag_path: Path, record: _BagRecord) -> None:
+    """The TUM file of the complete frames.
+
+    Raises:
+        DatasetError: the bag write failed (:func:`_write_partial_truth`).
+    """
+    if record.failure is not None:
+        _write_partial_truth(tum_path, record.stamps_ns, record.poses, bag_path, record.failure)
+    write_tum(tum_path, record.trajectory())
+
+
+def _simulation_info(
+    scenario: Scenario,
+    seed: int,
+    rate_hz: float,
+    num_frames: int,
+    storage: str,
+    record: _BagRecord,
+) -> dict[str, Any]:
+    """The content of ``simulation.json``: scene, seed, rate, sensor, frames and topics."""
+    return {
         'scene': scenario.name,
         'description': scenario.description,
         'seed': seed,
         'rate_hz': rate_hz,
-        'frames': len(stamps),
+        'frames': len(record.stamps_ns),
         'frames_requested': num_frames,
-        'interrupted': interrupted,
-        'points': num_points,
+        'interrupted': record.interrupted,
+        'points': record.num_points,
         'storage': storage,
         'topics': {'points': POINTS_TOPIC, 'ground_truth': GROUND_TRUTH_TOPIC},
         'frame_ids': {'sensor': SENSOR_FRAME, 'world': WORLD_FRAME},
@@ -379,15 +507,6 @@ def write_simulation(
         'primitives': len(scenario.scene),
         'rolling_shutter': scenario.rolling_shutter,
     }
-    info_path.write_text(json.dumps(info, indent=2) + '\n', encoding='utf-8')
-    return SimulationResult(
-        bag_path=bag_path,
-        tum_path=tum_path,
-        info_path=info_path,
-        num_frames=len(stamps),
-        num_points=num_points,
-        interrupted=interrupted,
-    )
 
 
 def _write_partial_truth(
