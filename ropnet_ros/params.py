@@ -303,6 +303,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "and its refinement); 'local_map' (a voxel map of recent frames, by point-to-plane ICP "
         'from the motion prediction; the network at start-up, after a reset or drop-out and '
         'where the map ICP fits worse than local_map.min_fitness)',
+        read_only=True,
         choices=('previous', 'local_map'),
     ),
     ParameterSpec(
