@@ -32,6 +32,7 @@ PRESETS = {
     'lidar': {
         'registration.min_range_m': 1.0,
         'tracking.motion_prior': 'constant_velocity',
+        'tracking.target': 'local_map',
         'deskew.enabled': True,
     },
     'depth_camera': {
