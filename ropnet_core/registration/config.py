@@ -340,6 +340,22 @@ class ValidationConfig:
 
 
 @dataclass(frozen=True)
+class OverlapConfig:
+    """How :attr:`Registration.overlap_score` is made (:mod:`.overlap`)."""
+
+    aligned_weight: float = 0.8
+    """Share of the alignment's evidence (each source point's distance to the target after a
+    valid registration) in the score; the rest is the network's score. 0: the network's score
+    alone."""
+    distance_voxels: float = 1.0
+    """Width (sigma) of the Gaussian that turns that distance into a score, in voxels."""
+
+    def __post_init__(self) -> None:
+        number(self, 'aligned_weight', 0.0, high=1)
+        number(self, 'distance_voxels', 1e-3)
+
+
+@dataclass(frozen=True)
 class RegistrarConfig:
     """How real clouds are registered: one section per stage, and the seed."""
 
@@ -350,6 +366,7 @@ class RegistrarConfig:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     network_turns: NetworkTurnsConfig = field(default_factory=NetworkTurnsConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    overlap: OverlapConfig = field(default_factory=OverlapConfig)
     seed: int = 0
     """Seed of random sampling and of the fixed subsets (results are repeatable)."""
 
@@ -362,6 +379,7 @@ class RegistrarConfig:
             ('features', FeaturesConfig),
             ('network_turns', NetworkTurnsConfig),
             ('validation', ValidationConfig),
+            ('overlap', OverlapConfig),
         ):
             if not isinstance(getattr(self, name), kind):
                 raise InputError(

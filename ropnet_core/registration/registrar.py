@@ -14,7 +14,9 @@
    its candidates and lets one replace the estimate by its own rule (:mod:`.scoring`);
 5. validate: a finite rigid motion with enough inliers on geometry that constrains all six
    degrees of freedom, else ``valid`` is False with the reason (:mod:`.validation`). No field is
-   ever NaN.
+   ever NaN;
+6. score the overlap: the network's per-point scores, sharpened by the distance of each source
+   point to the target once the registration is valid (:mod:`.overlap`).
 
 Every stage is recorded in ``Registration.trace`` (:func:`format_trace` prints it).
 """
@@ -36,6 +38,7 @@ from ropnet_core.registration.config import RegistrarConfig
 from ropnet_core.registration.features import FeaturesStage
 from ropnet_core.registration.network import Network, NetworkEstimate
 from ropnet_core.registration.network_turns import NetworkTurnsStage, RescueStage
+from ropnet_core.registration.overlap import aligned_overlap
 from ropnet_core.registration.preparation import prepare
 from ropnet_core.registration.refinement import (
     Refined,
@@ -236,9 +239,12 @@ class Registrar:
         ratio, information = _information(pair, best.refined)
         log.timings['refine'] = time.perf_counter() - tick
 
-        # 5. Validate.
+        # 5. Validate; a valid alignment sharpens the network's overlap scores.
         reason = self._validate(pair, estimate, best.refined, ratio, log)
-        return self._result(log, src, estimate, best, reason, ratio, information)
+        overlap = aligned_overlap(
+            pair, best.refined.T, src.input_values(estimate.overlap), valid=not reason
+        )
+        return self._result(log, src, estimate, best, reason, ratio, information, overlap)
 
     def _unusable(
         self, log: _Log, source: PreparedCloud, estimate: NetworkEstimate
@@ -360,14 +366,18 @@ class Registrar:
         reason: str,
         ratio: float,
         information: np.ndarray | None = None,
+        overlap: np.ndarray | None = None,
     ) -> Registration:
-        """The :class:`Registration` of ``best``, with the timings and trace."""
+        """The :class:`Registration` of ``best``, with the timings and trace; ``overlap`` is
+        the published score of every input source point (default: the network's)."""
         log.timings['total'] = time.perf_counter() - log.started
+        network_overlap = source.input_values(estimate.overlap)
         # The unusable registration's identity is returned as it is, every estimate as a rotation.
         T = best.refined.T if reason == NOT_RIGID else project_to_rotation(best.refined.T)
         return Registration(
             T_target_source=T,
-            overlap_score=source.input_values(estimate.overlap),
+            overlap_score=network_overlap if overlap is None else overlap,
+            network_overlap=network_overlap,
             representative_idx=source.dense_to_input[source.sample_idx[estimate.representative]],
             fitness=float(best.refined.fitness),
             inlier_rmse=float(best.refined.rmse),

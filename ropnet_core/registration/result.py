@@ -59,8 +59,10 @@ class Registration:
     Attributes:
         T_target_source: (4, 4) float64 rigid transform mapping source points into the target
             frame (m); identity when no estimate could be made.
-        overlap_score: (N_input,) float32 in [0, 1], the network's overlap score of every input
-            source point (that of its nearest network point); 0 for dropped points.
+        overlap_score: (N_input,) float32 in [0, 1], the overlap score of every input source
+            point: when the registration is valid, the network's score mixed with the evidence
+            of the alignment (:mod:`ropnet_core.registration.overlap`), else the network's
+            score alone; 0 for dropped points.
         representative_idx: (K,) int64 indices into the input source cloud of the points the
             network kept as representative overlapping points.
         fitness: fraction of the (subset of) dense source points within
@@ -93,6 +95,9 @@ class Registration:
             residual); with a residual variance ``sigma^2`` (m^2, e.g. ``inlier_rmse ** 2``)
             ``sigma^2 * inv(information)`` approximates the covariance of that twist. Zeros
             when unknown (no estimate, fewer than six correspondences).
+        network_overlap: (N_input,) float32 the network's own overlap score of every input
+            source point (that of its nearest network point), before the alignment's evidence;
+            None where the result was not made by :meth:`Registrar.register`.
     """
 
     T_target_source: np.ndarray
@@ -110,6 +115,7 @@ class Registration:
     candidate: str = 'first'
     trace: tuple[StageTrace, ...] = ()
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    network_overlap: np.ndarray | None = None
 
 
 def _value(value: float) -> str:

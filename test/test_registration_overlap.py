@@ -1,0 +1,82 @@
+"""The Registrar's published overlap scores: the network's, sharpened by a valid alignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from icp_double import make_transform as transform
+from synthetic_scenes import SMALL_MODEL
+
+from ropnet_core.data.pairs import overlap_labels
+from ropnet_core.data.procedural import generate_shape
+from ropnet_core.errors import InputError
+from ropnet_core.metrics import overlap_roc_auc
+from ropnet_core.model import ROPNet
+from ropnet_core.registration import Registrar
+from ropnet_core.registration.config import config_from_dotted
+
+
+@pytest.fixture(scope='module')
+def untrained() -> ROPNet:
+    torch.manual_seed(0)
+    return ROPNet(SMALL_MODEL).eval()
+
+
+@pytest.fixture(scope='module')
+def cropped_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A procedural shape seen twice, each view 70 % of it beyond a random plane, with noise:
+    (source (N, 6), target (M, 6), T_target_source)."""
+    points, normals = generate_shape('chair', 3, 1024)
+    rng = np.random.default_rng(3)
+    T_gt = transform((2.0, -1.5, 1.0), (0.2, -0.1, 0.1))
+
+    def view() -> tuple[np.ndarray, np.ndarray]:
+        height = points @ rng.normal(size=3)
+        keep = height > np.quantile(height, 0.3)
+        return points[keep] + rng.normal(0.0, 0.01, (int(keep.sum()), 3)), normals[keep]
+
+    target = np.concatenate(view(), axis=1)
+    seen, seen_normals = view()
+    source = np.c_[(seen - T_gt[:3, 3]) @ T_gt[:3, :3], seen_normals @ T_gt[:3, :3]]
+    return source, target, T_gt
+
+
+def auc(scores: np.ndarray, truth: np.ndarray) -> float:
+    return overlap_roc_auc([scores], [truth]).pooled
+
+
+def test_a_valid_alignment_makes_the_scores_predict_the_true_overlap(untrained, cropped_pair):
+    source, target, T_gt = cropped_pair
+    truth = overlap_labels(source[:, :3], target[:, :3], T_gt, 0.05)[0]
+    assert 0.2 < truth.mean() < 0.9  # both classes are there
+    result = Registrar(model=untrained).register(source, target, initial=T_gt)
+    assert result.valid
+    assert result.overlap_score.shape == result.network_overlap.shape == (len(source),)
+    assert auc(result.overlap_score, truth) > 0.9
+    assert auc(result.overlap_score, truth) > auc(result.network_overlap, truth) + 0.1
+    assert 0.0 <= result.overlap_score.min() and result.overlap_score.max() <= 1.0
+
+
+def test_an_invalid_registration_publishes_the_networks_scores(untrained, cropped_pair):
+    source, target, T_gt = cropped_pair
+    config = config_from_dotted({'validation.min_fitness': 1.0})
+    result = Registrar(config, model=untrained).register(source, target, initial=T_gt)
+    assert not result.valid
+    np.testing.assert_array_equal(result.overlap_score, result.network_overlap)
+
+
+def test_weight_zero_keeps_the_networks_scores(untrained, cropped_pair):
+    source, target, T_gt = cropped_pair
+    config = config_from_dotted({'overlap.aligned_weight': 0.0})
+    result = Registrar(config, model=untrained).register(source, target, initial=T_gt)
+    assert result.valid
+    np.testing.assert_array_equal(result.overlap_score, result.network_overlap)
+
+
+@pytest.mark.parametrize(
+    'name, value', [('overlap.aligned_weight', 1.5), ('overlap.distance_voxels', 0.0)]
+)
+def test_bad_overlap_settings_are_refused(name, value):
+    with pytest.raises(InputError, match=name.split('.')[1]):
+        config_from_dotted({name: value})
