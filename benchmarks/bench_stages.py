@@ -39,6 +39,12 @@ ROWS: dict[str, dict[str, object]] = {
     'without the rescue': NO_RESCUE,
     'network -> ICP (other starts kept)': {**NO_STARTS, **NO_FEATURES, **NO_TURNS},
     'network -> ICP + FPFH / FGR': {**NO_STARTS, **NO_TURNS},
+    'network -> ICP + turned network copies': {**NO_STARTS, **NO_FEATURES},
+    'network -> ICP + turned network copies without the rescue': {
+        **NO_STARTS,
+        **NO_FEATURES,
+        **NO_RESCUE,
+    },
 }
 """Row name -> dotted ``RegistrarConfig`` overrides."""
 
