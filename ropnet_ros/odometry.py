@@ -44,29 +44,11 @@ Rules:
       the first frame is deskewed, its reference (measured, not yet deskewed) is deskewed with
       the same motion and prepared again, so that both clouds of a pair are alike.
 
-Covariances: a registration that carries an information matrix (``information``, (6, 6), of
-the left twist ``[v, w]`` of ``T_target_source`` at the target origin, as
-:class:`ropnet_core.registration.Registration`) gives the covariance of the relative pose,
-``covariance_scale * inlier_rmse^2 * inv(information)`` moved to the right twist of the current
-frame (``T_true = T_estimated @ exp(xi)``, ``xi = [v (m), w (rad)]`` in the current sensor frame;
-:func:`relative_covariance`). Directions the geometry hardly constrains get large but finite
-variances (eigenvalues floored at ``MIN_INFORMATION_RATIO`` of the largest). A predicted frame's
-step gets the last valid motion's covariance, scaled like the motion and inflated by
-``prediction_inflation`` and by ``1 / prediction_decay`` per predicted frame in a row. The pose
-covariance is accumulated along the chain, ``P_current = Ad(T^-1) P_previous Ad(T^-1)^T + C`` for
-each step ``T`` of covariance ``C`` (from the reference for a registration, from the last frame
-for a prediction), in the same right twist; it restarts at zero with the pose. Without an
-information matrix (a registrar that has none) both are None.
-
-Degenerate geometry (``remap_degenerate``, off by default): a registration rejected only because
-the geometry leaves some motion unconstrained (reason ``degenerate geometry...``, a corridor or a
-plane) is not thrown away. Its information matrix (right twist, rotation scaled by the arm
-``sqrt(tr I_ww / tr I_vv)`` so that the directions compare without units) is split into the
-eigenvectors of eigenvalue at least ``degenerate_min_ratio`` of the largest, taken from the
-registration, and the others, taken from the motion prior's prediction (solution remapping:
-``T = T_prior @ exp(P log(T_prior^-1 T_registration))``, ``P`` the projector on the constrained
-directions). The frame is OK with ``degenerate_directions`` > 0, and its covariance takes the
-registration's along the constrained directions and the prediction's along the others.
+Covariances: of each relative pose and of the chained pose, in the right twist of the current
+frame (:mod:`ropnet_ros.odometry_covariance` has the rules). Degenerate geometry
+(``remap_degenerate``, off by default): a registration rejected only because the geometry
+leaves some motion unconstrained keeps the directions it constrains and takes the others from
+the motion prediction (:mod:`ropnet_ros.odometry_prediction` has the rules).
 
 Targets: with ``target='local_map'`` frames are registered onto a local map of the recent frames
 by ICP from the motion prediction and the registrar takes over where the prediction is poor
@@ -89,12 +71,7 @@ import numpy as np
 from ropnet_core.deskew import deskew_points, mean_motion
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_core.registration import RIGID_TOL, rigidity_error
-from ropnet_ros.odometry_covariance import (
-    constrained_directions,
-    propagate_covariance,
-    relative_covariance,
-    remapped_covariance,
-)
+from ropnet_ros.odometry_covariance import propagate_covariance, relative_covariance
 from ropnet_ros.odometry_map import DROP_OUT_FRAMES, MapTracking
 from ropnet_ros.odometry_motion import (
     adjoint,
@@ -102,8 +79,15 @@ from ropnet_ros.odometry_motion import (
     parse_extrinsic,
     rigid_inverse,
     scale_motion,
-    twist_exp,
-    twist_log,
+)
+from ropnet_ros.odometry_prediction import (
+    DESKEW_MOTIONS,
+    Motion,
+    added_prediction_covariance,
+    deskew_frame,
+    motion_prior,
+    predicted_step,
+    remap_degenerate,
 )
 from ropnet_ros.odometry_types import (
     MOTION_PRIORS,
@@ -133,12 +117,6 @@ __all__ = [
     'relative_covariance',
     'scale_motion',
 ]
-
-DESKEW_MOTIONS = 2
-"""Valid motions whose mean velocity deskews a frame (see :mod:`ropnet_core.deskew`)."""
-MAX_PRIOR_EXTRAPOLATION = 5.0
-"""The prior extrapolates the last motion over at most this many times its duration (after
-dropped frames); farther than that it is a guess no better than the network's."""
 
 
 def _copy(matrix: np.ndarray | None) -> np.ndarray | None:
@@ -212,9 +190,9 @@ class FrameTracker:
         self._T_odom_reference = np.eye(4)
         """Pose of the reference frame (the last good one; it differs from the current pose
         after predicted frames)."""
-        self._motion: tuple[np.ndarray, float] | None = None
+        self._motion: Motion | None = None
         """The last valid relative motion and the seconds it took (the motion prior)."""
-        self._deskew_motions: list[tuple[np.ndarray, float]] = []
+        self._deskew_motions: list[Motion] = []
         """The last valid motions with a positive duration (deskewing)."""
         self._reference_skew: tuple[np.ndarray, np.ndarray] | None = None
         """Points and point times of a reference taken as measured although it had times."""
@@ -532,13 +510,9 @@ class FrameTracker:
         if self.num_predicted_in_row > 0:
             T_predicted = self._T_odom @ self._predicted_step(dt_frame_ns)[0]
             return rigid_inverse(self._T_odom_reference) @ T_predicted
-        if self.config.motion_prior == 'none' or self._motion is None:
+        if self.config.motion_prior == 'none':
             return None
-        T_last, dt_last = self._motion
-        if dt_last <= 0.0 or dt_s <= 0.0:
-            # Equal stamps: no time base to scale by; the last motion is the best guess.
-            return T_last.copy()
-        return scale_motion(T_last, min(dt_s / dt_last, MAX_PRIOR_EXTRAPOLATION))
+        return motion_prior(self._motion, dt_s)
 
     def _remap(
         self, registration: Any, dt_frame_ns: int
@@ -546,66 +520,38 @@ class FrameTracker:
         """``(T_reference_current, covariance, directions from the prior)`` of a registration
         rejected for degenerate geometry (see the module docstring), or None when it has no
         usable rigid estimate or information matrix."""
-        T_est = np.asarray(registration.T_target_source, dtype=np.float64)
-        information = np.asarray(getattr(registration, 'information', np.zeros((6, 6))))
-        if rigidity_error(T_est) > RIGID_TOL or information.shape != (6, 6):
-            return None
-        if not (np.isfinite(information).all() and information.any()):
-            return None
         step, step_covariance = self._predicted_step(dt_frame_ns, True)
-        T_prior = rigid_inverse(self._T_odom_reference) @ self._T_odom @ step
-        split = constrained_directions(T_est, information, self.config.degenerate_min_ratio)
-        if split is None:
-            return None
-        S, P, num_constrained = split
-        difference = S @ twist_log(rigid_inverse(T_prior) @ T_est)
-        T = T_prior @ twist_exp(np.linalg.solve(S, P @ difference))
-        covariance = relative_covariance(registration, self.config.covariance_scale)
-        if covariance is not None:
-            prior_covariance = step_covariance
-            if self.num_predicted_in_row > 0 and step_covariance is not None:
-                prior_covariance = self._prior_covariance(step, step_covariance)
-            covariance = remapped_covariance(covariance, prior_covariance, S, P)
-        return T, covariance, 6 - num_constrained
-
-    def _prior_covariance(self, step: np.ndarray, step_covariance: np.ndarray) -> np.ndarray:
-        """After predicted frames the prior is relative to the reference: what the predictions
-        added to the pose since it, carried through this step (``step_covariance`` when the
-        pose's covariance is unknown)."""
-        pose, reference = self._pose_covariance, self._reference_covariance
-        if pose is None or reference is None:
-            return step_covariance
-        Ad_r = adjoint(rigid_inverse(rigid_inverse(self._T_odom_reference) @ self._T_odom))
-        Ad_s = adjoint(rigid_inverse(step))
-        added = pose - Ad_r @ reference @ Ad_r.T
-        return Ad_s @ added @ Ad_s.T + step_covariance
+        T_reference_last = rigid_inverse(self._T_odom_reference) @ self._T_odom
+        prior_covariance = step_covariance
+        if self.num_predicted_in_row > 0 and step_covariance is not None:
+            prior_covariance = added_prediction_covariance(
+                self._pose_covariance,
+                self._reference_covariance,
+                T_reference_last,
+                step,
+                step_covariance,
+            )
+        return remap_degenerate(
+            registration,
+            T_reference_last @ step,
+            prior_covariance,
+            self.config.degenerate_min_ratio,
+            self.config.covariance_scale,
+        )
 
     def _predicted_step(
         self, dt_frame_ns: int, with_covariance: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """The predicted motion from the last frame to one ``dt_frame_ns`` later and its
-        covariance (when asked and known).
-
-        The last valid motion at constant velocity, decayed by ``prediction_decay`` per predicted
-        frame in a row; rest without a motion or time. The covariance is the last motion's (times
-        the square of the extrapolation beyond one motion), times ``prediction_inflation`` and
-        ``1 / prediction_decay`` per predicted frame in a row before this one (zero at rest).
-        """
-        if self._motion is None or dt_frame_ns <= 0:
-            return np.eye(4), np.zeros((6, 6)) if with_covariance else None
-        T_last, dt_last = self._motion
-        # Without a time base (the last motion had equal stamps) it is taken as one frame's.
-        scale = (
-            1.0 if dt_last <= 0.0 else min(dt_frame_ns / 1e9 / dt_last, MAX_PRIOR_EXTRAPOLATION)
+        """:func:`ropnet_ros.odometry_prediction.predicted_step` from the tracker's state."""
+        return predicted_step(
+            self._motion,
+            self._motion_covariance,
+            dt_frame_ns,
+            self.num_predicted_in_row,
+            self.config.prediction_decay,
+            self.config.prediction_inflation,
+            with_covariance,
         )
-        decay = float(self.config.prediction_decay) ** self.num_predicted_in_row
-        step = scale_motion(T_last, scale * decay)
-        covariance = None
-        if with_covariance and self._motion_covariance is not None:
-            doubt = max(float(self.config.prediction_decay), 1e-3) ** -self.num_predicted_in_row
-            inflation = float(self.config.prediction_inflation) * doubt
-            covariance = inflation * max(scale, 1.0) ** 2 * self._motion_covariance
-        return step, covariance
 
     def _deskew(
         self, points: np.ndarray, stamp_ns: int, times_s: np.ndarray | None
@@ -620,14 +566,7 @@ class FrameTracker:
         )
         if self._motion is None or resetting:
             return points, False, ''
-        if not self._deskew_motions:
-            return points, False, 'no time base for the motion (equal stamps)'
-        dt_s = self._deskew_motions[-1][1]
-        try:
-            motion = mean_motion(self._deskew_motions, dt_s)
-            return deskew_points(points, times_s, motion, dt_s), True, ''
-        except InputError as err:
-            return points, False, str(err)
+        return deskew_frame(points, times_s, self._deskew_motions)
 
     def _deskew_reference(self) -> None:
         """Deskew and prepare again the reference taken as measured (see the module docstring)."""

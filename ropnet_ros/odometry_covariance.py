@@ -2,6 +2,20 @@
 
 All are (6, 6) in the right twist ``[v (m), w (rad)]`` of the frame the pose maps from
 (``T_true = T_estimated @ exp(xi)``); see :mod:`ropnet_ros.odometry`.
+
+A registration that carries an information matrix (``information``, (6, 6), of
+the left twist ``[v, w]`` of ``T_target_source`` at the target origin, as
+:class:`ropnet_core.registration.Registration`) gives the covariance of the relative pose,
+``covariance_scale * inlier_rmse^2 * inv(information)`` moved to the right twist of the current
+frame (``T_true = T_estimated @ exp(xi)``, ``xi = [v (m), w (rad)]`` in the current sensor frame;
+:func:`relative_covariance`). Directions the geometry hardly constrains get large but finite
+variances (eigenvalues floored at ``MIN_INFORMATION_RATIO`` of the largest). A predicted frame's
+step gets the last valid motion's covariance, scaled like the motion and inflated by
+``prediction_inflation`` and by ``1 / prediction_decay`` per predicted frame in a row. The pose
+covariance is accumulated along the chain, ``P_current = Ad(T^-1) P_previous Ad(T^-1)^T + C`` for
+each step ``T`` of covariance ``C`` (from the reference for a registration, from the last frame
+for a prediction), in the same right twist; it restarts at zero with the pose. Without an
+information matrix (a registrar that has none) both are None.
 """
 
 from __future__ import annotations

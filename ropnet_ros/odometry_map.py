@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ropnet_core.local_map import LocalMap, LocalMapConfig, register_to_map
+from ropnet_core.local_map import LocalMap, LocalMapConfig, MapAlignment, register_to_map
 from ropnet_core.voxels import voxel_downsample
 from ropnet_ros.odometry_motion import adjoint
 from ropnet_ros.odometry_types import MapTrackingConfig
@@ -189,25 +189,41 @@ class MapTracking:
             np.asarray(points[usable, :3], dtype=np.float64),
             SOURCE_VOXEL_FRACTION * cfg.voxel_size_m,
         )
+        alignment = self._align(grid.points, T_odom_predicted)
+        overlap[usable] = alignment.inlier[grid.point_voxel]
+        return self._result(alignment, overlap, T_odom_reference, time.perf_counter() - start)
+
+    def _align(self, points: np.ndarray, T_odom_predicted: np.ndarray) -> MapAlignment:
+        """Point-to-plane ICP of ``points`` ((M, 3) voxelised, sensor frame) onto the map."""
+        cfg = self.config
         gate = INLIER_VOXEL_FRACTION * cfg.voxel_size_m
-        alignment = register_to_map(
-            grid.points,
+        return register_to_map(
+            points,
             self.map,
             T_odom_predicted,
             max_corr_dist=max(cfg.max_correspondence_m, gate),
             fitness_dist=gate,
             max_iters=cfg.max_iters,
         )
+
+    def _result(
+        self,
+        alignment: MapAlignment,
+        overlap: np.ndarray,
+        T_odom_reference: np.ndarray,
+        seconds: float,
+    ) -> MapRegistration:
+        """The alignment as a :class:`MapRegistration` relative to the reference frame."""
+        cfg = self.config
         icp = alignment.icp
-        overlap[usable] = alignment.inlier[grid.point_voxel]
+        T_odom_reference = np.asarray(T_odom_reference, dtype=np.float64)
         # Information at the odometry origin -> at the reference frame's origin: a left twist
         # xi_ref of T_reference_current is Ad(T_odom_reference) xi_ref at the odometry origin.
-        A = adjoint(np.asarray(T_odom_reference, dtype=np.float64))
+        A = adjoint(T_odom_reference)
         information = A.T @ alignment.information @ A
         valid = icp.fitness >= cfg.min_fitness
-        seconds = time.perf_counter() - start
         return MapRegistration(
-            T_target_source=T_reference_inverse @ icp.T_target_source,
+            T_target_source=np.linalg.inv(T_odom_reference) @ icp.T_target_source,
             valid=bool(valid),
             reason='' if valid else f'local map fitness {icp.fitness:.3f} < {cfg.min_fitness}',
             fitness=float(icp.fitness),

@@ -135,11 +135,12 @@ class TrackerConfig:
         prediction_decay: in [0, 1], the factor on the predicted velocity per predicted frame
             in a row (1: constant velocity for ever, 0: rest after the first).
         covariance_scale: factor on ``inlier_rmse^2 * inv(information)`` (a calibration of the
-            residual's variance; see the module docstring).
+            residual's variance; see :mod:`ropnet_ros.odometry_covariance`).
         prediction_inflation: factor (>= 1) on the last valid motion's covariance for a
             predicted step.
         remap_degenerate: keep the constrained directions of a registration rejected for
-            degenerate geometry and take the others from the motion prior (module docstring).
+            degenerate geometry and take the others from the motion prior
+            (:mod:`ropnet_ros.odometry_prediction`).
         degenerate_min_ratio: in (0, 1], an eigen-direction of the (scaled) information with
             at least this fraction of the largest eigenvalue counts as constrained.
         target: ``'previous'``: each frame is registered (by the registrar) onto the last good
