@@ -29,7 +29,7 @@ setup(
     python_requires='>=3.10',
     packages=find_packages(exclude=['test', 'test.*']),
     # The packaged default checkpoint and its model card; the folder is not a Python package.
-    package_data={'ropnet_core': ['weights/*.pt', 'weights/*.md']},
+    package_data={'ropnet_core': ['weights/*.pt', 'weights/*.md', 'weights/*.json']},
     data_files=data_files,
     install_requires=[
         'torch==2.13.0',

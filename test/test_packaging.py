@@ -221,7 +221,7 @@ def test_colcon_build_installs_the_node(repo_root: Path, tmp_path: Path) -> None
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PACKAGE).is_file()
     # Whatever checkpoint, model card and YAML configs the tree holds are installed with it.
     site_packages = next((prefix / 'lib').glob('python3*/site-packages'))
-    for pattern in ('*.pt', '*.md'):
+    for pattern in ('*.pt', '*.md', '*.json'):
         for weights in (repo_root / 'ropnet_core' / 'weights').glob(pattern):
             assert (site_packages / 'ropnet_core' / 'weights' / weights.name).is_file()
     for config in (repo_root / 'config').glob('*.yaml'):

@@ -333,10 +333,23 @@ class ValidationConfig:
     eigenvalue ratio below this is invalid (degenerate geometry); 0 = off. The ill-posed scenes
     of ``test/test_hardening_node.py`` give <= 0.013 (corridor), well-posed rooms >= 0.08 and the
     simulated street's frames 0.027-0.06 (docs/hardening.md)."""
+    min_quality: float | None = None
+    """A registration whose :attr:`Registration.quality` (the calibrated probability that it is
+    within tolerance, docs/quality.md) is below this is invalid; 0 = off. None = the threshold
+    fitted with the quality model (``benchmarks/fit_quality.py``: the smallest that gives a
+    precision of 99 % on its tuning pairs)."""
+    quality_model: str | None = None
+    """Quality model file (JSON of ``benchmarks/fit_quality.py``); None = the packaged one."""
 
     def __post_init__(self) -> None:
         number(self, 'min_fitness', 0.0, high=1)
         number(self, 'min_condition_ratio', 0.0, high=1)
+        number(self, 'min_quality', 0.0, high=1)
+        if self.quality_model is not None and not isinstance(self.quality_model, str):
+            raise InputError(
+                'ValidationConfig.quality_model must be a path or None, '
+                f'got {self.quality_model!r}'
+            )
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,9 @@
    the pair would be rejected, on farther turned copies (:mod:`.network_turns`); each refines
    its candidates and lets one replace the estimate by its own rule (:mod:`.scoring`);
 5. validate: a finite rigid motion with enough inliers on geometry that constrains all six
-   degrees of freedom, else ``valid`` is False with the reason (:mod:`.validation`). No field is
-   ever NaN;
+   degrees of freedom, with a calibrated quality (:mod:`.quality`) of at least
+   ``validation.min_quality``, else ``valid`` is False with the reason (:mod:`.validation`).
+   No field is ever NaN;
 6. score the overlap: the network's per-point scores, sharpened by the distance of each source
    point to the target once the registration is valid (:mod:`.overlap`).
 
@@ -24,7 +25,7 @@ Every stage is recorded in ``Registration.trace`` (:func:`format_trace` prints i
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -40,6 +41,12 @@ from ropnet_core.registration.network import Network, NetworkEstimate
 from ropnet_core.registration.network_turns import NetworkTurnsStage, RescueStage
 from ropnet_core.registration.overlap import aligned_overlap
 from ropnet_core.registration.preparation import prepare
+from ropnet_core.registration.quality import (
+    QualityModel,
+    QualitySignals,
+    load_quality_model,
+    quality_signals,
+)
 from ropnet_core.registration.refinement import (
     Refined,
     choose_start,
@@ -147,13 +154,27 @@ class Registrar:
         config: behaviour; None = defaults.
         model: the network to use (see :class:`Network`); None loads
             ``config.network.checkpoint`` (or the packaged default).
+        quality: the quality model; None loads ``config.validation.quality_model`` (or the
+            packaged one).
 
     Raises:
-        CheckpointError: ``model`` is None and the checkpoint is missing or does not match.
+        CheckpointError: ``model`` is None and the checkpoint is missing or does not match,
+            or ``quality`` is None and the quality model cannot be read.
     """
 
-    def __init__(self, config: RegistrarConfig | None = None, model: ROPNet | None = None) -> None:
+    def __init__(
+        self,
+        config: RegistrarConfig | None = None,
+        model: ROPNet | None = None,
+        quality: QualityModel | None = None,
+    ) -> None:
         self.config = config or RegistrarConfig()
+        self.quality = quality or load_quality_model(self.config.validation.quality_model)
+        """The calibrated model of :attr:`Registration.quality`."""
+        self.min_quality = self.quality.threshold
+        """The smallest valid quality: ``validation.min_quality``, or the model's threshold."""
+        if self.config.validation.min_quality is not None:
+            self.min_quality = float(self.config.validation.min_quality)
         self.network = Network(self.config.network, model)
         """The network as the registrar runs it (device, bf16, compilation)."""
         self.stages: list[CandidateStage] = default_stages(self.network)
@@ -237,14 +258,35 @@ class Registrar:
         best = self._first_refinement(pair, estimate.T, initial, log)
         self._candidate_stages(pair, best, log)
         ratio, information = _information(pair, best.refined)
+        signals = self._signals(pair, estimate, best, ratio, log)
         log.timings['refine'] = time.perf_counter() - tick
 
         # 5. Validate; a valid alignment sharpens the network's overlap scores.
-        reason = self._validate(pair, estimate, best.refined, ratio, log)
+        quality = self.quality.probability(signals)
+        reason = self._validate(pair, estimate, best.refined, ratio, quality, log)
         overlap = aligned_overlap(
             pair, best.refined.T, src.input_values(estimate.overlap), valid=not reason
         )
-        return self._result(log, src, estimate, best, reason, ratio, information, overlap)
+        registration = self._result(log, src, estimate, best, reason, ratio, information, overlap)
+        return replace(registration, quality=quality, quality_signals=signals)
+
+    def _signals(
+        self, pair: ScoredPair, estimate: NetworkEstimate, best: Best, ratio: float, log: _Log
+    ) -> QualitySignals:
+        """The quality's signals at the kept estimate (:func:`quality_signals`)."""
+        T = best.refined.T
+        return quality_signals(
+            fitness=float(best.refined.fitness),
+            reverse_fitness=float(pair.reverse_fitness(T[None])[0]),
+            rmse_voxels=float(best.refined.rmse) / pair.voxel_m,
+            T=T,
+            T_coarse=estimate.T,
+            condition_ratio=ratio,
+            network_overlap=float(np.mean(estimate.overlap)) if estimate.overlap.size else 0.0,
+            candidate=best.candidate,
+            start=best.start,
+            trace=log.trace,
+        )
 
     def _unusable(
         self, log: _Log, source: PreparedCloud, estimate: NetworkEstimate
@@ -253,7 +295,7 @@ class Registrar:
         estimate: identity, no inliers."""
         log.timings['refine'] = 0.0
         unusable = Best(np.eye(4), Refined(np.eye(4), 0.0, float('inf')))
-        return self._result(log, source, estimate, unusable, NOT_RIGID, 0.0)
+        return replace(self._result(log, source, estimate, unusable, NOT_RIGID, 0.0), quality=0.0)
 
     def _validate(
         self,
@@ -261,6 +303,7 @@ class Registrar:
         estimate: NetworkEstimate,
         refined: Refined,
         ratio: float,
+        quality: float,
         log: _Log,
     ) -> str:
         """Why the registration is invalid ('' when valid), recorded in the trace."""
@@ -271,8 +314,11 @@ class Registrar:
             fitness=float(refined.fitness),
             condition_ratio=ratio,
             fitness_dist_m=pair.fitness_dist_m,
+            quality=quality,
+            min_quality=self.min_quality,
         )
-        log.stage('validation', tick, reason or f'valid, condition ratio {ratio:.3g}', False)
+        note = reason or f'valid, condition ratio {ratio:.3g}, quality {quality:.3f}'
+        log.stage('validation', tick, note, False)
         return reason
 
     def _first_refinement(

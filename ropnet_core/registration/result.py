@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ropnet_core.registration.quality import QualitySignals
 
 __all__ = ['CandidateTrace', 'Registration', 'StageTrace', 'format_trace']
 
@@ -72,8 +76,8 @@ class Registration:
             ``refine``, ``total``; and ``features``, ``network_turns`` and ``rescue``, the parts
             of ``refine`` that computed the feature candidates and ran the network on turned
             copies of the source, when they ran.
-        valid: True when the transform is a finite rigid motion with enough inliers and the
-            geometry is not degenerate.
+        valid: True when the transform is a finite rigid motion with enough inliers, the
+            geometry is not degenerate and ``quality`` reaches ``validation.min_quality``.
         reason: why ``valid`` is False ('' otherwise).
         T_coarse: (4, 4) float64 the network's estimate before refinement (m).
         condition_ratio: smallest / largest eigenvalue of the point-to-plane information
@@ -98,6 +102,11 @@ class Registration:
         network_overlap: (N_input,) float32 the network's own overlap score of every input
             source point (that of its nearest network point), before the alignment's evidence;
             None where the result was not made by :meth:`Registrar.register`.
+        quality: the calibrated probability, in [0, 1], that ``T_target_source`` is within
+            tolerance of the truth (2 deg, and 2 % of the cloud's extent capped at 5 cm;
+            docs/quality.md); 0 when no estimate could be made; None where the result was not
+            made by :meth:`Registrar.register`.
+        quality_signals: what ``quality`` was computed from; None where it was not.
     """
 
     T_target_source: np.ndarray
@@ -116,6 +125,8 @@ class Registration:
     trace: tuple[StageTrace, ...] = ()
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     network_overlap: np.ndarray | None = None
+    quality: float | None = None
+    quality_signals: QualitySignals | None = None
 
 
 def _value(value: float) -> str:
@@ -142,8 +153,9 @@ def format_trace(registration: Registration) -> str:
                 f'score {_value(c.score)}  {outcome}: {c.note}'
             )
     verdict = 'valid' if registration.valid else f'invalid: {registration.reason}'
+    quality = '' if registration.quality is None else f'quality {registration.quality:.3f}, '
     lines.append(
         f'result: candidate {registration.candidate!r}, fitness {registration.fitness:.3f}, '
-        f'condition ratio {registration.condition_ratio:.3g}, {verdict}'
+        f'condition ratio {registration.condition_ratio:.3g}, {quality}{verdict}'
     )
     return '\n'.join(lines)
