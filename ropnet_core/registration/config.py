@@ -360,7 +360,7 @@ class OverlapConfig:
     """Share of the alignment's evidence (each source point's distance to the target after a
     valid registration) in the score; the rest is the network's score. 0: the network's score
     alone."""
-    distance_voxels: float = 1.0
+    distance_voxels: float = 2.0
     """Width (sigma) of the Gaussian that turns that distance into a score, in voxels."""
 
     def __post_init__(self) -> None:
