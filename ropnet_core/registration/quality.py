@@ -60,6 +60,8 @@ class QualitySignals:
         log_coarse_angle: ``log1p`` of the angle (deg) between the network's estimate and the
             result.
         log_condition: ``log10`` of the information matrix's condition ratio (>= -6).
+        log_rotation_std: ``log10`` of the largest standard deviation (deg) of the rotation
+            that ``inlier_rmse^2 * inv(information)`` predicts, in [-4, log10(180)].
         network_overlap: the mean of the network's overlap scores of the source.
         candidate_first: 1 when the result is its start's own ICP (no candidate replaced it).
         start_network: 1 when that start was the network's estimate.
@@ -74,6 +76,7 @@ class QualitySignals:
     rmse_voxels: float
     log_coarse_angle: float
     log_condition: float
+    log_rotation_std: float
     network_overlap: float
     candidate_first: float
     start_network: float
@@ -101,11 +104,31 @@ def _runner_up_gap(trace: tuple[StageTrace, ...] | list[StageTrace], explained: 
     return float(np.clip(explained - max(losers), -0.2, 0.5))
 
 
+def _rotation_std_deg(information: np.ndarray, rmse_m: float) -> float:
+    """The largest rotation standard deviation (deg) of ``rmse_m^2 * inv(information)``
+    ((6, 6), twist ``[v, w]``); 180 when the matrix is unknown or singular."""
+    information = np.asarray(information, dtype=np.float64)
+    if information.shape != (6, 6) or not np.isfinite(information).all() or not information.any():
+        return 180.0
+    if not math.isfinite(rmse_m):
+        return 180.0
+    try:
+        covariance = np.linalg.inv(information)[3:, 3:] * rmse_m**2
+    except np.linalg.LinAlgError:
+        return 180.0
+    largest = float(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)).max())
+    if not math.isfinite(largest) or largest < 0:
+        return 180.0
+    return float(np.clip(math.degrees(math.sqrt(largest)), 1e-4, 180.0))
+
+
 def quality_signals(
     *,
     fitness: float,
     reverse_fitness: float,
     rmse_voxels: float,
+    rmse_m: float,
+    information: np.ndarray,
     T: np.ndarray,
     T_coarse: np.ndarray | None,
     condition_ratio: float,
@@ -120,6 +143,8 @@ def quality_signals(
         fitness: the source's inlier fraction at ``T``.
         reverse_fitness: the target's inlier fraction at ``T``.
         rmse_voxels: the inlier RMSE at ``T`` in voxels (``inf`` without inliers).
+        rmse_m: the same in metres.
+        information: (6, 6) ``Registration.information`` at ``T``.
         T: (4, 4) the returned transform.
         T_coarse: (4, 4) the network's estimate, None when it was not rigid.
         condition_ratio: of the information matrix at ``T``.
@@ -138,6 +163,7 @@ def quality_signals(
         rmse_voxels=float(np.clip(rmse, 0.0, 1.0)),
         log_coarse_angle=math.log1p(angle),
         log_condition=math.log10(max(float(condition_ratio), 1e-6)),
+        log_rotation_std=math.log10(_rotation_std_deg(information, rmse_m)),
         network_overlap=float(network_overlap) if math.isfinite(network_overlap) else 0.0,
         candidate_first=float(candidate == 'first'),
         start_network=float(start == 'network'),
@@ -148,7 +174,8 @@ def quality_signals(
 
 @dataclass(frozen=True)
 class QualityModel:
-    """Logistic model: ``quality = sigmoid(intercept + coef . (x - mean) / scale)``.
+    """Logistic model of the standardised signals ``z = (x - mean) / scale`` and their
+    pairwise products: ``quality = sigmoid(intercept + coef . z + z . pairwise . z)``.
 
     Attributes:
         features: the signal names of ``x``, a subset of :data:`FEATURES` in any order.
@@ -159,6 +186,7 @@ class QualityModel:
         threshold: the smallest valid quality chosen with it (``validation.min_quality``
             None), in [0, 1].
         info: how it was fitted (data, tolerance, threshold), for the record only.
+        pairwise: (F, F) the coefficients of the products ``z_i z_j``; None = a linear model.
     """
 
     features: tuple[str, ...]
@@ -168,6 +196,7 @@ class QualityModel:
     intercept: float
     threshold: float
     info: dict[str, Any]
+    pairwise: np.ndarray | None = None
 
     def probability(self, signals: QualitySignals) -> float:
         """The quality in [0, 1] of one registration's ``signals``."""
@@ -178,7 +207,10 @@ class QualityModel:
         :meth:`QualitySignals.vector`)."""
         columns = [FEATURES.index(name) for name in self.features]
         z = (np.asarray(X, dtype=np.float64)[:, columns] - self.mean) / self.scale
-        logit = np.clip(self.intercept + z @ self.coef, -50.0, 50.0)
+        logit = self.intercept + z @ self.coef
+        if self.pairwise is not None:
+            logit = logit + np.einsum('mi,ij,mj->m', z, self.pairwise, z)
+        logit = np.clip(logit, -50.0, 50.0)
         return 1.0 / (1.0 + np.exp(-logit))
 
     def to_dict(self) -> dict[str, Any]:
@@ -190,6 +222,7 @@ class QualityModel:
             'coef': self.coef.tolist(),
             'intercept': float(self.intercept),
             'threshold': float(self.threshold),
+            'pairwise': None if self.pairwise is None else self.pairwise.tolist(),
             'info': self.info,
         }
 
@@ -206,6 +239,8 @@ class QualityModel:
             intercept = float(data['intercept'])
             threshold = float(data['threshold'])
             info = dict(data.get('info', {}))
+            pairwise = data.get('pairwise')
+            pairwise = None if pairwise is None else np.asarray(pairwise, dtype=np.float64)
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise CheckpointError(f'{where}: not a quality model ({err!r})') from err
         unknown = sorted(set(names) - set(FEATURES))
@@ -217,7 +252,10 @@ class QualityModel:
             raise CheckpointError(f'{where}: the intercept must be finite and scales positive')
         if not 0.0 <= threshold <= 1.0:
             raise CheckpointError(f'{where}: threshold must be in [0, 1], got {threshold}')
-        return cls(names, *arrays, intercept, threshold, info)
+        shape = (len(names), len(names))
+        if pairwise is not None and (pairwise.shape != shape or not np.isfinite(pairwise).all()):
+            raise CheckpointError(f'{where}: pairwise must be {shape} finite numbers')
+        return cls(names, *arrays, intercept, threshold, info, pairwise)
 
 
 def default_quality_path() -> Path:

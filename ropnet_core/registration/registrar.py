@@ -258,7 +258,7 @@ class Registrar:
         best = self._first_refinement(pair, estimate.T, initial, log)
         self._candidate_stages(pair, best, log)
         ratio, information = _information(pair, best.refined)
-        signals = self._signals(pair, estimate, best, ratio, log)
+        signals = self._signals(pair, estimate, best, ratio, information, log)
         log.timings['refine'] = time.perf_counter() - tick
 
         # 5. Validate; a valid alignment sharpens the network's overlap scores.
@@ -271,7 +271,13 @@ class Registrar:
         return replace(registration, quality=quality, quality_signals=signals)
 
     def _signals(
-        self, pair: ScoredPair, estimate: NetworkEstimate, best: Best, ratio: float, log: _Log
+        self,
+        pair: ScoredPair,
+        estimate: NetworkEstimate,
+        best: Best,
+        ratio: float,
+        information: np.ndarray,
+        log: _Log,
     ) -> QualitySignals:
         """The quality's signals at the kept estimate (:func:`quality_signals`)."""
         T = best.refined.T
@@ -279,6 +285,8 @@ class Registrar:
             fitness=float(best.refined.fitness),
             reverse_fitness=float(pair.reverse_fitness(T[None])[0]),
             rmse_voxels=float(best.refined.rmse) / pair.voxel_m,
+            rmse_m=float(best.refined.rmse),
+            information=information,
             T=T,
             T_coarse=estimate.T,
             condition_ratio=ratio,
