@@ -9,6 +9,9 @@ Rules:
     * The first frame (and the first frame after a reset) becomes the reference; its pose is
       the current odometry pose (identity at start).
     * A frame's prepared cloud is computed once and reused when the frame becomes the target.
+      With ``target='local_map'`` a frame is prepared for the registrar only when the registrar
+      registers it or onto it (and at start-up and after a reset, where it does next): a frame
+      the map registers needs only the map's own voxel downsampling and range crop.
     * A valid registration of the current frame onto the reference gives its pose from the
       reference's: ``T_odom_current = T_odom_reference @ T_reference_current``; the current
       frame becomes the reference.
@@ -63,12 +66,10 @@ is the tracker's pose (the sensor's motion since the first frame).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ropnet_core.deskew import deskew_points, mean_motion
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_core.registration import RIGID_TOL, rigidity_error
 from ropnet_ros.odometry_covariance import propagate_covariance, relative_covariance
@@ -95,6 +96,7 @@ from ropnet_ros.odometry_types import (
     MapTrackingConfig,
     RegistrarLike,
     RegistrationLike,
+    TrackedFrame,
     TrackerConfig,
     TrackResult,
     TrackStatus,
@@ -123,36 +125,6 @@ def _copy(matrix: np.ndarray | None) -> np.ndarray | None:
     return None if matrix is None else matrix.copy()
 
 
-@dataclass(frozen=True)
-class _Frame:
-    """One frame on its way through :meth:`FrameTracker.process`.
-
-    Attributes:
-        prepared: the registrar's prepared cloud.
-        stamp_ns: the frame's stamp (ns).
-        deskewed: the points were corrected to the stamp.
-        points: the points given to the registrar.
-        deskew_error: why per-point times were given but not used ('' otherwise).
-        skew: the measured points and their times when the frame had times but was not
-            deskewed (a reference to deskew later), else None.
-    """
-
-    prepared: Any
-    stamp_ns: int
-    deskewed: bool
-    points: np.ndarray
-    deskew_error: str
-    skew: tuple[np.ndarray, np.ndarray] | None
-
-    def extra(self) -> dict[str, Any]:
-        """The :class:`TrackResult` fields every status reports."""
-        return {
-            'deskewed': self.deskewed,
-            'points': self.points,
-            'deskew_error': self.deskew_error,
-        }
-
-
 class FrameTracker:
     """Chains frame-to-frame registrations into odometry (see the module docstring).
 
@@ -165,7 +137,7 @@ class FrameTracker:
         self.registrar = registrar
         self.config = config or TrackerConfig()
         self._T_odom = np.eye(4)
-        self._reference: Any = None
+        self._reference: TrackedFrame | None = None
         self._reference_stamp_ns: int | None = None
         self._last_stamp_ns: int | None = None
         self._pending_reset: bool | None = None
@@ -200,6 +172,8 @@ class FrameTracker:
         """Valid registrations onto the local map."""
         self.num_frame_registrations = 0
         """Frames the registrar registered (valid or not)."""
+        self.num_prepared = 0
+        """Frames prepared for the registrar (with a local map, fewer than the frames)."""
         self._map = (
             MapTracking(self.config.local_map) if self.config.target == 'local_map' else None
         )
@@ -270,11 +244,17 @@ class FrameTracker:
 
     def _prepare(
         self, points: np.ndarray, stamp_ns: int, point_times_s: np.ndarray | None
-    ) -> _Frame:
-        """The frame deskewed (where that applies) and prepared, counted as processed."""
+    ) -> TrackedFrame:
+        """The frame deskewed (where that applies) and, unless a local map may register it,
+        prepared; counted as processed."""
         measured = points
         points, deskewed, deskew_error = self._deskew(points, stamp_ns, point_times_s)
-        prepared = self.registrar.prepare(points)
+        restarting = self._reference is None or self._pending_reset is not None
+        restarting |= self._last_stamp_ns is not None and stamp_ns < self._last_stamp_ns
+        prepared = None
+        if self._map is None or restarting:
+            prepared = self.registrar.prepare(points)
+            self.num_prepared += 1
         self.num_frames += 1
         self.num_deskewed += deskewed
         skew = (
@@ -282,7 +262,18 @@ class FrameTracker:
             if point_times_s is not None and self.config.deskew and not deskewed
             else None
         )
-        return _Frame(prepared, stamp_ns, deskewed, points, deskew_error, skew)
+        return TrackedFrame(stamp_ns, deskewed, points, deskew_error, skew, prepared)
+
+    def _prepared(self, frame: TrackedFrame) -> Any:
+        """The frame's prepared cloud, prepared now if it was not yet.
+
+        Raises:
+            InputError: the registrar refuses the cloud.
+        """
+        if frame.prepared is None:
+            frame.prepared = self.registrar.prepare(frame.points)
+            self.num_prepared += 1
+        return frame.prepared
 
     def _reset_reason(self, stamp_ns: int) -> tuple[str, bool]:
         """Why the frame resets the tracker ('' when it does not) and whether the pose
@@ -298,14 +289,14 @@ class FrameTracker:
         self._pending_reset = None
         return reset_reason, restart_pose
 
-    def _restart(self, frame: _Frame, reset_reason: str, restart_pose: bool) -> TrackResult:
+    def _restart(self, frame: TrackedFrame, reset_reason: str, restart_pose: bool) -> TrackResult:
         """The first frame, or a reset: the frame becomes the reference (FIRST / RESET)."""
         if reset_reason:
             self.num_resets += 1
             if restart_pose:
                 self._T_odom = np.eye(4)
                 self._pose_covariance = np.zeros((6, 6))
-        self._take_reference(frame.prepared, frame.stamp_ns)
+        self._take_reference(frame)
         self._reference_skew = frame.skew
         self._restart_map(frame)
         return TrackResult(
@@ -320,7 +311,7 @@ class FrameTracker:
         )
 
     def _register(
-        self, frame: _Frame, dt_s: float, last_stamp_ns: int
+        self, frame: TrackedFrame, dt_s: float, last_stamp_ns: int
     ) -> tuple[RegistrationLike | None, bool, str]:
         """The registrar's result on the frame, whether it is valid, and why not.
 
@@ -331,14 +322,17 @@ class FrameTracker:
         if frame.deskewed and self._reference_skew is not None:
             self._deskew_reference()
         try:
+            source = self._prepared(frame)
+            # A reference the map took without the registrar may be one it refuses.
+            target, refused = self._reference_prepared()
+            if target is None:
+                return None, False, refused
             # Without a prior, the two-argument call: registrars written before ``initial``
             # existed keep working while the prior is off (the default).
             if prior is None:
-                registration = self.registrar.register(frame.prepared, self._reference)
+                registration = self.registrar.register(source, target)
             else:
-                registration = self.registrar.register(
-                    frame.prepared, self._reference, initial=prior
-                )
+                registration = self.registrar.register(source, target, initial=prior)
             valid = bool(registration.valid)
             reason = '' if valid else (str(registration.reason) or 'invalid')
             if valid and rigidity_error(registration.T_target_source) > RIGID_TOL:
@@ -357,7 +351,7 @@ class FrameTracker:
         return registration, valid, reason
 
     def _register_to_target(
-        self, frame: _Frame, dt_s: float, last_stamp_ns: int
+        self, frame: TrackedFrame, dt_s: float, last_stamp_ns: int
     ) -> tuple[RegistrationLike | None, bool, str, str]:
         """:meth:`_register`'s result and what the frame was registered to (``'frame'`` or
         ``'local_map'``): with a local map, the map and the registrar in the order of
@@ -390,7 +384,7 @@ class FrameTracker:
         # The registrar's reason first: the degenerate-geometry remapping reads it.
         return registration, False, f'{reasons["frame"]} ({reasons["local_map"]})', target
 
-    def _restart_map(self, frame: _Frame) -> None:
+    def _restart_map(self, frame: TrackedFrame) -> None:
         """The local map restarts from the frame at the current pose (first, reset, re-init)."""
         if self._map is not None:
             self._map.clear()
@@ -398,7 +392,7 @@ class FrameTracker:
 
     def _accept(
         self,
-        frame: _Frame,
+        frame: TrackedFrame,
         registration: Any,
         remapped: tuple[np.ndarray, np.ndarray | None, int] | None,
         dt_s: float,
@@ -426,7 +420,7 @@ class FrameTracker:
                 -DESKEW_MOTIONS:
             ]
         self.num_invalid_in_row = 0
-        self._reference, self._reference_stamp_ns = frame.prepared, frame.stamp_ns
+        self._reference, self._reference_stamp_ns = frame, frame.stamp_ns
         self._reference_skew = frame.skew
         if self._map is not None:
             self._map.insert(frame.points, self._T_odom, skewed=frame.skew is not None)
@@ -446,7 +440,7 @@ class FrameTracker:
 
     def _predict_or_hold(
         self,
-        frame: _Frame,
+        frame: TrackedFrame,
         registration: RegistrationLike | None,
         reason: str,
         dt_s: float,
@@ -465,7 +459,7 @@ class FrameTracker:
         reinitialised = self.num_invalid_in_row >= self.config.max_invalid_in_row
         if reinitialised:
             self.num_reinitialisations += 1
-            self._take_reference(frame.prepared, frame.stamp_ns, keep_motion=True)
+            self._take_reference(frame, keep_motion=True)
             self._reference_skew = frame.skew
             self._restart_map(frame)
         return TrackResult(
@@ -571,15 +565,24 @@ class FrameTracker:
     def _deskew_reference(self) -> None:
         """Deskew and prepare again the reference taken as measured (see the module docstring)."""
         (raw, times), self._reference_skew = self._reference_skew, None
-        dt_s = self._deskew_motions[-1][1]
-        motion = mean_motion(self._deskew_motions, dt_s)
-        try:
-            self._reference = self.registrar.prepare(deskew_points(raw, times, motion, dt_s))
-        except InputError:
-            pass  # keep the measured reference: its times were refused for the current frame too
+        points, deskewed, _ = deskew_frame(raw, times, self._deskew_motions)
+        if deskewed and self._reference is not None:
+            try:
+                self._reference.prepared = self.registrar.prepare(points)
+                self._reference.points = points
+                self.num_prepared += 1
+            except InputError:
+                pass  # keep the measured reference: the registrar refuses the deskewed one
 
-    def _take_reference(self, prepared: Any, stamp_ns: int, keep_motion: bool = False) -> None:
-        """Make ``prepared`` the reference at the current pose; forget the motion prior (and
+    def _reference_prepared(self) -> tuple[Any, str]:
+        """The reference's prepared cloud and '', or None and why the registrar refuses it."""
+        try:
+            return self._prepared(self._reference), ''
+        except InputError as err:
+            return None, f'the reference cannot be prepared: {err}'
+
+    def _take_reference(self, frame: TrackedFrame, keep_motion: bool = False) -> None:
+        """Make ``frame`` the reference at the current pose; forget the motion prior (and
         the predicted frames in a row) unless ``keep_motion`` (a re-initialisation)."""
         if not keep_motion:
             self._motion = None
@@ -588,7 +591,7 @@ class FrameTracker:
         self._reference_covariance = _copy(self._pose_covariance)
         self._deskew_motions = []
         self._T_odom_reference = self._T_odom.copy()
-        self._reference = prepared
-        self._reference_stamp_ns = stamp_ns
-        self._last_stamp_ns = stamp_ns
+        self._reference = frame
+        self._reference_stamp_ns = frame.stamp_ns
+        self._last_stamp_ns = frame.stamp_ns
         self.num_invalid_in_row = 0

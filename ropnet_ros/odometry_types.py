@@ -18,6 +18,7 @@ __all__ = [
     'RegistrationLike',
     'TrackResult',
     'TrackStatus',
+    'TrackedFrame',
     'TrackerConfig',
 ]
 
@@ -227,3 +228,33 @@ class TrackResult:
     pose_covariance: np.ndarray | None = None
     degenerate_directions: int = 0
     registered_to: str = ''
+
+
+@dataclass
+class TrackedFrame:
+    """One frame on its way through ``FrameTracker.process`` (and kept as the reference).
+
+    Attributes:
+        stamp_ns: the frame's stamp (ns).
+        deskewed: the points were corrected to the stamp.
+        points: the points given to the registrar.
+        deskew_error: why per-point times were given but not used ('' otherwise).
+        skew: the measured points and their times when the frame had times but was not
+            deskewed (a reference to deskew later), else None.
+        prepared: the registrar's prepared cloud; None until the registrar needs it.
+    """
+
+    stamp_ns: int
+    deskewed: bool
+    points: np.ndarray
+    deskew_error: str
+    skew: tuple[np.ndarray, np.ndarray] | None
+    prepared: Any = None
+
+    def extra(self) -> dict[str, Any]:
+        """The :class:`TrackResult` fields every status reports."""
+        return {
+            'deskewed': self.deskewed,
+            'points': self.points,
+            'deskew_error': self.deskew_error,
+        }

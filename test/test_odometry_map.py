@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from test_deskew_replay import LIDAR, PlaneIcpRegistrar
 
+from ropnet_core.errors import InputError
 from ropnet_ros.errors import ParameterError
 from ropnet_ros.odometry import FrameTracker, MapTrackingConfig, TrackerConfig, TrackStatus
 from ropnet_ros.params import NodeSettings, tracker_config
@@ -21,6 +22,11 @@ class CountingRegistrar(PlaneIcpRegistrar):
     def __init__(self) -> None:
         super().__init__()
         self.calls = 0
+        self.prepared = 0
+
+    def prepare(self, cloud: np.ndarray) -> tuple:
+        self.prepared += 1
+        return super().prepare(cloud)
 
     def register(self, source: tuple, target: tuple, initial: np.ndarray | None = None):
         self.calls += 1
@@ -83,6 +89,54 @@ def test_local_map_recovers_the_street_and_calls_the_registrar_at_start_up(
     assert overlap.shape == (street_frames[-1].points.shape[0],)
     assert set(np.unique(overlap)) <= {0.0, 1.0} and overlap.mean() > 0.6
     assert results[-1].relative_covariance is not None
+
+
+def test_frames_the_map_registers_are_not_prepared_for_the_registrar(
+    street_frames: list,
+) -> None:
+    registrar = CountingRegistrar()
+    tracker = map_tracker(registrar)
+    results = track(tracker, street_frames[:12])
+    assert tracker.num_map_registrations >= 8
+    # The first frame (the registrar registers the next onto it), the frames the registrar
+    # registered, and the reference each of them was registered onto, at most.
+    assert registrar.prepared == tracker.num_prepared
+    assert registrar.prepared <= 1 + 2 * registrar.calls
+    assert registrar.prepared < len(results) - 6
+    # After map registrations the registrar still gets a prepared reference: a jerk.
+    frame = street_frames[12]
+    jerked = frame.points + np.array([0.0, 6.0, 0.0], dtype=np.float32)
+    result = tracker.process(jerked, frame.stamp_ns, frame.times_s)
+    assert result.registered_to == 'frame'
+    assert registrar.prepared == tracker.num_prepared
+
+
+def test_a_reference_the_registrar_refuses_makes_its_registration_invalid(
+    street_frames: list,
+) -> None:
+    class RefusingReference(CountingRegistrar):
+        allowed: int | None = None
+        """Clouds still prepared before it refuses; None: all."""
+
+        def prepare(self, cloud: np.ndarray) -> tuple:
+            if self.allowed is not None:
+                if self.allowed == 0:
+                    raise InputError('cloud refused')
+                self.allowed -= 1
+            return super().prepare(cloud)
+
+    registrar = RefusingReference()
+    tracker = map_tracker(registrar)
+    results = track(tracker, street_frames[:8])
+    assert results[-1].registered_to == 'local_map'
+    # The map took the last frame unprepared. A jerk sends the next to the registrar, which
+    # prepares the current frame but refuses the reference: an invalid registration.
+    registrar.allowed = 1
+    frame = street_frames[8]
+    jerked = frame.points + np.array([0.0, 6.0, 0.0], dtype=np.float32)
+    result = tracker.process(jerked, frame.stamp_ns, frame.times_s)
+    assert result.status is TrackStatus.PREDICTED
+    assert result.reason.startswith('the reference cannot be prepared: cloud refused')
 
 
 def test_previous_target_registers_every_frame_with_the_registrar(street_frames: list) -> None:

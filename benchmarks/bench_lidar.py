@@ -1,0 +1,234 @@
+"""Per-frame time and accuracy of the node's tracker on simulated rolling-shutter LiDAR sweeps.
+
+The frames are made in-process like ``ropnet-simulate --scene street --rolling-shutter`` (the
+same scenario, seeds and stamps; ``--size N`` swaps in a 32-beam LiDAR with enough azimuths for
+about N points and cuts every sweep to exactly N points, keeping each point's time), or, with
+``--scene turntable``, the depth camera orbiting objects. They go through
+:class:`ropnet_ros.odometry.FrameTracker` with the registrar and tracker config the node builds
+from its parameters (``--params FILE`` as ``ropnet-replay``'s, ``--set NAME=VALUE`` on top). Each
+``process`` call is timed (deskewing, preparation, registration, the map update: what the
+node's callback spends outside message conversion and publishing); the ATE is that of
+:func:`ropnet_ros.trajectory.absolute_trajectory_error` (SE(3)-aligned) against the poses at the
+stamps. The first frame is left out of the timings (it only prepares).
+
+    python benchmarks/bench_lidar.py [--params config/lidar.yaml] \\
+        [--set local_map.voxel_size_m=0.5] [--frames 200] [--rate-hz 10] [--speed 3] \\
+        [--size 20000] [--repeat 1] [--json OUT]
+
+Run several settings in one call (``--variant NAME:PARAM=VALUE,PARAM=VALUE``, repeatable): the
+variants run in turn, ``--repeat`` rounds, so a load that changes over the run touches each
+alike. The machine's load average is printed before and after. ``--cache FILE.npz`` keeps the
+simulated frames for the next call (the same frames for runs of different code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ropnet_core.errors import RopnetError
+from ropnet_ros.odometry import FrameTracker
+from ropnet_ros.params import build_registrar, tracker_config
+from ropnet_ros.replay import load_parameters
+from ropnet_ros.scenes import SpinningLidar, make_scenario, scan_sweep
+from ropnet_ros.simulate import SimulatedFrame, simulate_frames
+from ropnet_ros.trajectory import Trajectory, absolute_trajectory_error, relative_pose_error
+
+
+def parse_value(text: str) -> Any:
+    """'true' -> True, '0.5' -> 0.5, '3' -> 3, else the string."""
+    lowered = text.strip().lower()
+    if lowered in ('true', 'false'):
+        return lowered == 'true'
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_assignments(items: Sequence[str]) -> dict[str, Any]:
+    """['a.b=1', ...] -> {'a.b': 1, ...}."""
+    values = {}
+    for item in items:
+        name, sep, value = item.partition('=')
+        if not sep:
+            raise SystemExit(f'expected NAME=VALUE, got {item!r}')
+        values[name.strip()] = parse_value(value)
+    return values
+
+
+def make_frames(args: argparse.Namespace) -> list[Any]:
+    """The simulated frames (:class:`ropnet_ros.simulate.SimulatedFrame`)."""
+    if args.scene == 'turntable':
+        scenario = make_scenario('turntable', args.seed)
+        return list(simulate_frames(scenario, args.frames, args.rate_hz, args.seed))
+    scenario = make_scenario(
+        'street',
+        args.seed,
+        duration_s=(args.frames - 1) / args.rate_hz,
+        rolling_shutter=True,
+        speed_m_s=args.speed,
+    )
+    if args.size:
+        beams = 32
+        probe = scan_sweep(
+            scenario.scene,
+            SpinningLidar(num_beams=beams, num_azimuths=512),
+            scenario.pose_at,
+            0.0,
+            1.0 / args.rate_hz,
+            np.random.default_rng(args.seed),
+        )[0]
+        hit_fraction = max(len(probe) / (beams * 512), 0.05)
+        azimuths = math.ceil(1.1 * args.size / (beams * hit_fraction))
+        scenario = dataclasses.replace(
+            scenario, sensor=SpinningLidar(num_beams=beams, num_azimuths=azimuths)
+        )
+    frames = list(simulate_frames(scenario, args.frames, args.rate_hz, args.seed))
+    if args.size:
+        rng = np.random.default_rng([args.seed, args.size])
+        cut = []
+        for frame in frames:
+            keep = np.arange(len(frame.points))
+            if len(keep) > args.size:
+                keep = np.sort(rng.choice(len(keep), args.size, replace=False))
+            cut.append(
+                dataclasses.replace(frame, points=frame.points[keep], times_s=frame.times_s[keep])
+            )
+        frames = cut
+    return frames
+
+
+def cached_frames(args: argparse.Namespace) -> list[Any]:
+    """:func:`make_frames`, read from ``--cache`` when it exists (else written there)."""
+    if args.cache is None:
+        return make_frames(args)
+    if args.cache.exists():
+        with np.load(args.cache) as data:
+            ends = np.cumsum(data['counts'])[:-1]
+            times = np.split(data['times_s'], ends) if 'times_s' in data else None
+            return [
+                SimulatedFrame(
+                    index, int(stamp), points, pose, None if times is None else times[index]
+                )
+                for index, (stamp, points, pose) in enumerate(
+                    zip(data['stamps_ns'], np.split(data['points'], ends), data['poses'])
+                )
+            ]
+    frames = make_frames(args)
+    arrays = {
+        'stamps_ns': np.array([f.stamp_ns for f in frames], dtype=np.int64),
+        'points': np.concatenate([f.points for f in frames]),
+        'counts': np.array([len(f.points) for f in frames]),
+        'poses': np.stack([f.T_world_sensor for f in frames]),
+    }
+    if frames[0].times_s is not None:
+        arrays['times_s'] = np.concatenate([f.times_s for f in frames])
+    np.savez(args.cache, **arrays)
+    return frames
+
+
+def run_variant(values: dict[str, Any], frames: list[Any]) -> dict[str, Any]:
+    """One pass of the frames through a fresh tracker; times, network frames and errors."""
+    settings = load_parameters(values)
+    tracker = FrameTracker(build_registrar(settings), tracker_config(settings))
+    seconds, poses, statuses = [], [], []
+    for frame in frames:
+        start = time.perf_counter()
+        result = tracker.process(frame.points, frame.stamp_ns, frame.times_s)
+        seconds.append(time.perf_counter() - start)
+        poses.append(result.T_odom_current)
+        statuses.append(result.status.value)
+    stamps = np.array([f.stamp_ns for f in frames], dtype=np.int64)
+    estimate = Trajectory(stamps, np.stack(poses))
+    truth = Trajectory(stamps, np.stack([f.T_world_sensor for f in frames]))
+    ate = absolute_trajectory_error(estimate, truth)
+    rpe = relative_pose_error(estimate, truth)
+    ms = 1e3 * np.asarray(seconds[1:])
+    return {
+        'median_ms': float(np.median(ms)),
+        'p95_ms': float(np.percentile(ms, 95)),
+        'max_ms': float(ms.max()),
+        'ate_m': float(ate.stats.rmse),
+        'rpe_m': float(rpe.translation.rmse),
+        'rpe_deg': float(rpe.rotation.rmse),
+        'network_frames': int(tracker.num_frame_registrations),
+        'map_frames': int(tracker.num_map_registrations),
+        'not_ok': int(sum(s not in ('ok', 'first') for s in statuses)),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--params', help='node parameter YAML (as ropnet-replay --params)')
+    parser.add_argument('--set', action='append', default=[], help='NAME=VALUE on top')
+    parser.add_argument(
+        '--variant', action='append', default=[], help='NAME:PARAM=VALUE,... (repeatable)'
+    )
+    parser.add_argument('--scene', choices=('street', 'turntable'), default='street')
+    parser.add_argument('--frames', type=int, default=200)
+    parser.add_argument('--rate-hz', type=float, default=10.0)
+    parser.add_argument('--speed', type=float, default=3.0, help='street speed (m/s)')
+    parser.add_argument('--size', type=int, default=0, help='points per sweep; 0: as simulated')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--repeat', type=int, default=1, help='rounds over the variants')
+    parser.add_argument('--threads', type=int, default=0, help='torch threads; 0: as is')
+    parser.add_argument('--json', type=Path, help='write the results here')
+    parser.add_argument(
+        '--cache', type=Path, help='frames file (.npz): read when it exists, else written'
+    )
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = {}
+    if args.params:
+        base = dict(load_parameters(args.params).values)
+    base.update(parse_assignments(args.set))
+    variants = {'base': {}}
+    for item in args.variant:
+        name, _, assignments = item.partition(':')
+        variants[name] = parse_assignments([a for a in assignments.split(',') if a])
+    if args.variant:
+        variants.pop('base')
+    frames = cached_frames(args)
+    points = int(np.median([len(f.points) for f in frames]))
+    print(
+        f'{len(frames)} frames, median {points} points, cpu '
+        f'{torch.backends.cpu.get_cpu_capability()}, torch threads {torch.get_num_threads()}, '
+        f'load {os.getloadavg()}',
+        flush=True,
+    )
+    results: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
+    try:
+        for round_index in range(args.repeat):
+            for name, values in variants.items():
+                row = run_variant({**base, **values}, frames)
+                results[name].append(row)
+                figures = ', '.join(
+                    f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in row.items()
+                )
+                print(f'[{round_index}] {name}: {figures}', flush=True)
+    except RopnetError as err:
+        print(f'bench_lidar: {err}', file=sys.stderr)
+        return 1
+    print(f'load {os.getloadavg()}')
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + '\n', encoding='utf-8')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
