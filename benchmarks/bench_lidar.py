@@ -167,6 +167,7 @@ def run_variant(values: dict[str, Any], frames: list[Any]) -> dict[str, Any]:
         'rpe_deg': float(rpe.rotation.rmse),
         'network_frames': int(tracker.num_frame_registrations),
         'map_frames': int(tracker.num_map_registrations),
+        'prepared_frames': int(tracker.num_prepared),
         'not_ok': int(sum(s not in ('ok', 'first') for s in statuses)),
     }
 

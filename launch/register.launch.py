@@ -10,13 +10,16 @@ Examples::
 Arguments:
     params_file: node parameter YAML (default: the installed config/register_node.yaml).
     points: the sensor_msgs/PointCloud2 topic remapped onto the node's ``points``.
-    preset: ``default`` (the file as it is), ``lidar`` or ``depth_camera``: a few parameters
-        set on top of the file (see :data:`PRESETS`).
+    preset: ``default`` (the file as it is), ``lidar`` or ``depth_camera``: the installed
+        config/lidar.yaml or config/depth_camera.yaml set on top of the file (see
+        :data:`PRESETS`).
     odom_frame, base_frame: REP-105 frames; ``base_frame`` empty: the cloud's frame.
     rviz: also start RViz with the installed rviz/register.rviz.
 """
 
 from __future__ import annotations
+
+import os
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
@@ -28,19 +31,13 @@ from launch_ros.substitutions import FindPackageShare
 PACKAGE = 'ropnet_ros'
 
 PRESETS = {
-    'default': {},
-    'lidar': {
-        'registration.min_range_m': 1.0,
-        'tracking.motion_prior': 'constant_velocity',
-        'tracking.target': 'local_map',
-        'deskew.enabled': True,
-    },
-    'depth_camera': {
-        'registration.max_range_m': 4.0,
-        'deskew.enabled': False,
-    },
+    'default': '',
+    'lidar': 'lidar.yaml',
+    'depth_camera': 'depth_camera.yaml',
 }
-"""Preset name -> parameters set on top of ``params_file`` (names of the node's schema)."""
+"""Preset name -> parameter file of the installed config/ set on top of ``params_file`` ('':
+none). Each file holds only the parameters it changes and says how their values were chosen;
+``ropnet-replay --params config/lidar.yaml`` replays a bag with the same values."""
 
 
 def _register_node(context, *args, **kwargs):
@@ -51,13 +48,17 @@ def _register_node(context, *args, **kwargs):
         'odom_frame': LaunchConfiguration('odom_frame').perform(context),
         'base_frame': LaunchConfiguration('base_frame').perform(context),
     }
+    parameters = [LaunchConfiguration('params_file')]
+    if PRESETS[preset]:
+        share = FindPackageShare(PACKAGE).perform(context)
+        parameters.append(os.path.join(share, 'config', PRESETS[preset]))
     return [
         Node(
             package=PACKAGE,
             executable='register_node',
             name='register_node',
             output='screen',
-            parameters=[LaunchConfiguration('params_file'), PRESETS[preset], frames],
+            parameters=[*parameters, frames],
             remappings=[('points', LaunchConfiguration('points'))],
         )
     ]

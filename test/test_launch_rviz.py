@@ -11,6 +11,7 @@ from pathlib import Path
 import yaml
 
 from ropnet_ros.params import SPECS
+from ropnet_ros.replay import load_parameters
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / 'launch' / 'register.launch.py'
@@ -23,7 +24,7 @@ NODE_TOPICS = {
 }
 
 
-def _presets(tree: ast.Module) -> dict[str, dict[str, object]]:
+def _presets(tree: ast.Module) -> dict[str, str]:
     for node in tree.body:
         if isinstance(node, ast.Assign) and any(
             isinstance(t, ast.Name) and t.id == 'PRESETS' for t in node.targets
@@ -39,10 +40,12 @@ def test_launch_file_parses_and_names_schema_parameters() -> None:
     assert 'generate_launch_description' in functions
     presets = _presets(tree)
     assert {'default', 'lidar', 'depth_camera'} <= set(presets)
-    for name, values in presets.items():
-        for parameter, value in values.items():
-            assert parameter in SPECS, f'preset {name}: unknown parameter {parameter}'
-            SPECS[parameter].validate(value)
+    assert presets['default'] == ''
+    for name, file_name in presets.items():
+        if file_name:
+            # Read as the node and replay read it: every name is a schema parameter.
+            settings = load_parameters(ROOT / 'config' / file_name)
+            assert settings.values, name
     # Every other string key of a dict literal (the frames) is a parameter too.
     keys = {
         key.value
@@ -53,8 +56,22 @@ def test_launch_file_parses_and_names_schema_parameters() -> None:
     }
     assert keys - set(presets) <= set(SPECS), keys - set(presets) - set(SPECS)
     source = LAUNCH.read_text(encoding='utf-8')
+    assert "'config', PRESETS[preset]" in source  # the preset file goes on top
     assert "('points', LaunchConfiguration('points'))" in source  # the topic remap
     assert "'register_node.yaml'" in source and "'register.rviz'" in source
+
+
+def test_presets_set_their_parameters_on_the_defaults() -> None:
+    lidar = load_parameters(ROOT / 'config' / 'lidar.yaml').values
+    assert lidar['tracking.target'] == 'local_map' and lidar['deskew.enabled'] is True
+    depth = load_parameters(ROOT / 'config' / 'depth_camera.yaml').values
+    assert depth['tracking.target'] == 'local_map' and depth['local_map.voxel_size_m'] < 0.1
+    for values in (lidar, depth):
+        # A preset file names only what it changes: the rest stays at the defaults.
+        assert values['odom_frame'] == SPECS['odom_frame'].default
+    for file_name in ('lidar.yaml', 'depth_camera.yaml'):
+        document = yaml.safe_load((ROOT / 'config' / file_name).read_text(encoding='utf-8'))
+        assert set(document) == {'register_node'}
 
 
 def test_rviz_file_is_yaml_naming_the_node_topics() -> None:
