@@ -195,22 +195,20 @@ def choose_threshold(q: np.ndarray, hard: np.ndarray, y: np.ndarray, precision: 
 
 
 def design(z: np.ndarray) -> np.ndarray:
-    """(M, F + F (F + 1) / 2) the standardised signals ``z`` (M, F) and their products."""
-    i, j = np.triu_indices(z.shape[1])
-    return np.concatenate([z, z[:, i] * z[:, j]], axis=1)
+    """(M, 2 F) the standardised signals ``z`` (M, F) and their squares."""
+    return np.concatenate([z, z**2], axis=1)
 
 
 def fit(X: np.ndarray, y: np.ndarray, l2: float) -> QualityModel:
-    """The logistic model of ``y`` (M,) on the signals ``X`` (M, F) and their pairwise
-    products (threshold 0)."""
+    """The logistic model of ``y`` (M,) on the signals ``X`` (M, F) and their squares
+    (threshold 0). Products of two signals fit the tuning pairs no better out of fold and
+    extrapolate worse: a clean room scan, unlike any tuning pair, scored 0.6 with them."""
     mean = X.mean(axis=0)
     scale = X.std(axis=0)
     scale[scale < 1e-9] = 1.0
     F = X.shape[1]
     w, intercept = fit_logistic(design((X - mean) / scale), y, l2)
-    pairwise = np.zeros((F, F))
-    pairwise[np.triu_indices(F)] = w[F:]
-    return QualityModel(FEATURES, mean, scale, w[:F], intercept, 0.0, {}, pairwise)
+    return QualityModel(FEATURES, mean, scale, w[:F], intercept, 0.0, {}, np.diag(w[F:]))
 
 
 def out_of_fold(X: np.ndarray, y: np.ndarray, l2: float, folds: int = 5) -> np.ndarray:
@@ -375,6 +373,12 @@ def fitted(tune: dict, precision: float, info: dict) -> tuple[QualityModel, np.n
         f'l2 {l2:g}; threshold {threshold:.3f} (out of fold): precision {p:.1%}, '
         f'recall {r:.1%} ({n} valid)'
     )
+    for target in (0.98, 0.97, 0.95, 0.9):
+        t = choose_threshold(q_oof, hard, y, target)
+        tp, tr, _ = precision_recall(hard & (q_oof >= t), y)
+        print(
+            f'  for precision >= {target:.0%}: threshold {t:.3f}, out of fold {tp:.1%} / {tr:.1%}'
+        )
     model = fit(X, y, l2)
     for name, c in sorted(zip(FEATURES, model.coef), key=lambda nc: -abs(nc[1])):
         print(f'  {name:18s} {c:+.3f}')

@@ -186,7 +186,8 @@ class QualityModel:
         threshold: the smallest valid quality chosen with it (``validation.min_quality``
             None), in [0, 1].
         info: how it was fitted (data, tolerance, threshold), for the record only.
-        pairwise: (F, F) the coefficients of the products ``z_i z_j``; None = a linear model.
+        pairwise: (F, F) the coefficients of the products ``z_i z_j`` (diagonal: of the squares
+            alone, as ``benchmarks/fit_quality.py`` fits it); None = a linear model.
     """
 
     features: tuple[str, ...]
