@@ -1,4 +1,4 @@
-"""Speed of the network at the paper's sizes on this machine (issue: ROPNet core).
+"""Speed of the network at the paper's sizes on this machine.
 
 Prints, for one pair of 717-point clouds: forward latency (fp32 and bf16 autocast), FLOPs per pair
 (``torch.utils.flop_counter``), a training step per pair (batch 8, fp32 and bf16) and the achieved

@@ -1,6 +1,6 @@
-"""Callback latency and live behaviour of ``register_node`` (issue: the ROS node).
+"""Callback latency and live behaviour of ``register_node``.
 
-Figures asked by the issue, for the node built in-process with its default registrar (the
+Figures for the node built in-process with its default registrar (the
 packaged checkpoint, or ``--checkpoint``) and the default parameters:
 
 * callback latency of 30k- and 120k-point frames: ``process_cloud`` called synchronously on

@@ -1,4 +1,4 @@
-"""Odometry accuracy and speed on the simulated scenes (issue: bag replay).
+"""Odometry accuracy and speed on the simulated scenes.
 
 For each scene (``turntable``, ``street``) the script simulates a sequence with
 :func:`ropnet_ros.simulate.write_simulation`, replays it through the node's tracker with
