@@ -8,19 +8,22 @@ entry per pair set and configuration), so a refit takes a second. The sets:
 
 * ``--pairs FILE ...``: pairs files of ``ropnet-make-pairs`` (unit scale, random frames), the
   first ``--count`` pairs of each; the extent is the target's bounding-box diagonal;
+* ``--rooms N``: ``N`` simulated rooms seen by a depth camera before and after a small motion;
 * ``--sequences N``: consecutive frames of ``N`` turntable and ``N`` street scenarios
   (``ropnet_ros.scenarios``, seeds 101...) 0.1, 0.5 and 1 s apart, half of them with the
   motion of the interval before as the initial guess, as a tracker gives it;
 * ``--report FILE ...`` and ``--bunny DIR``: registered and scored with the fitted model, never
   fitted on (held-out pairs, the Stanford bunny).
 
-A logistic regression on the standardised signals is fitted on the tuning sets; the threshold
-``validation.min_quality`` is the smallest that gives a precision (valid => within tolerance) of
-at least ``--precision`` on them. It writes the model (``--out``) and a reliability diagram
+A logistic regression on the standardised signals and their squares is fitted on the tuning
+sets; its threshold (the value for ``validation.min_quality``) is the smallest that gives a
+precision (valid => within tolerance) of at least ``--precision`` on the tuning pairs' out-of-fold
+qualities. It writes the model with its threshold (``--out``) and a reliability diagram
 (``--plot``), and prints precision and recall per set::
 
-    python benchmarks/fit_quality.py --pairs TUNE_CROP.npz TUNE_VIEW.npz --sequences 8 \\
-        --cache CACHE.npz [--report HELDOUT.npz ...] [--bunny DIR] [--set NAME=VALUE ...]
+    python benchmarks/fit_quality.py --pairs TUNE_CROP.npz TUNE_VIEW.npz --sequences 12 \\
+        --rooms 16 --cache CACHE.npz [--report HELDOUT.npz ...] [--bunny DIR] \\
+        [--set NAME=VALUE ...]
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from overrides import parse_overrides
+from scipy.spatial.transform import Rotation
 
 from ropnet_core.checkpoint import load_model
 from ropnet_core.data.pairs import load_pairs
@@ -108,6 +112,55 @@ def sequence_pairs(count: int) -> Iterator[Pair]:
                 yield source, target, T_gt, initial, _diagonal(target)
 
 
+def _room(rng: np.random.Generator):
+    """A closed room (floor, ceiling, four walls) of 3-7 m with three to six boxes."""
+    from ropnet_ros.scenes import Box, Plane, Scene
+
+    size = rng.uniform((3.0, 3.0, 2.4), (7.0, 6.0, 3.0))
+    planes = [
+        Plane(tuple(float(v) for v in size * side), tuple(float(n) for n in normal))
+        for side, normal in (
+            ((0, 0, 0), (0, 0, 1)),
+            ((0, 0, 1), (0, 0, -1)),
+            ((0, 0, 0), (1, 0, 0)),
+            ((1, 0, 0), (-1, 0, 0)),
+            ((0, 0, 0), (0, 1, 0)),
+            ((0, 1, 0), (0, -1, 0)),
+        )
+    ]
+    boxes = []
+    for _ in range(int(rng.integers(3, 7))):
+        half = rng.uniform(0.15, 0.6, size=3)
+        centre = rng.uniform(half, size - half)
+        centre[2] = half[2]
+        boxes.append(Box(tuple(float(c) for c in centre), tuple(float(h) for h in half)))
+    return Scene([*planes, *boxes]), size
+
+
+def room_pairs(count: int) -> Iterator[Pair]:
+    """``count`` rooms seen by a depth camera (8 m range) before and after a motion of
+    5 cm / 3 deg, 15 cm / 8 deg and 30 cm / 15 deg (seeds 201...)."""
+    from ropnet_ros.scenes import DepthCamera, look_at, scan
+
+    camera = DepthCamera(max_range_m=8.0)
+    for k in range(count):
+        rng = np.random.default_rng(201 + k)
+        scene, size = _room(rng)
+        eye = size * rng.uniform((0.3, 0.3, 0.45), (0.7, 0.7, 0.6))
+        T_target = look_at(eye, size * rng.uniform((0.0, 0.0, 0.2), (1.0, 1.0, 0.5)))
+        target = scan(scene, camera, T_target, rng)
+        for step_m, turn_deg in ((0.05, 3.0), (0.15, 8.0), (0.3, 15.0)):
+            axis = rng.normal(size=3)
+            move = np.eye(4)
+            move[:3, :3] = Rotation.from_rotvec(
+                np.radians(turn_deg) * axis / np.linalg.norm(axis)
+            ).as_matrix()
+            move[:3, 3] = step_m * rng.normal(size=3) / np.sqrt(3.0)
+            T_source = T_target @ move
+            source = scan(scene, camera, T_source, rng)
+            yield source, target, move, None, _diagonal(target)
+
+
 def bunny_pairs(root: str, max_angle_deg: float) -> Iterator[Pair]:
     """The ordered Stanford bunny scan pairs of ``bench_bunny`` within ``max_angle_deg``."""
     from bench_bunny import load_bunny
@@ -162,7 +215,7 @@ def cached(cache: dict, key: str, make) -> dict:
 def load_cache(path: Path | None) -> dict:
     if path is None or not path.is_file():
         return {}
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         cache: dict = {}
         for name in data.files:
             key, _, field = name.rpartition('::')
@@ -288,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--pairs', nargs='*', default=[], help='tuning pairs files')
     parser.add_argument('--count', type=int, default=128, help='pairs used per pairs file')
     parser.add_argument('--sequences', type=int, default=12, help='tuning scenarios per kind')
+    parser.add_argument('--rooms', type=int, default=16, help='tuning rooms (3 pairs each)')
     parser.add_argument('--report', nargs='*', default=[], help='held-out pairs (report only)')
     parser.add_argument('--bunny', help='Stanford bunny directory (report only)')
     parser.add_argument('--max-angle', type=float, default=60.0, help='bunny pairs (deg)')
@@ -319,6 +373,10 @@ def gather(args: argparse.Namespace, overrides: dict, cache: dict) -> tuple[dict
         tune[name] = cached(
             cache, name, lambda: collect(registrar, sequence_pairs(args.sequences), name)
         )
+        save_cache(args.cache, cache)
+    if args.rooms:
+        name = f'rooms@{args.rooms}@{tag}'
+        tune[name] = cached(cache, name, lambda: collect(registrar, room_pairs(args.rooms), name))
         save_cache(args.cache, cache)
     for path in args.report:
         name = f'{Path(path).stem}@{args.count}@{tag}'

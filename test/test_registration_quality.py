@@ -25,6 +25,7 @@ from ropnet_core.registration.quality import (
 from ropnet_core.registration.validation import invalid_reason
 
 # Nothing but the network's estimate and its own ICP: a wrong estimate stays wrong.
+GATED = {'validation.min_quality': load_quality_model().threshold}  # 99 % precision
 NO_FALLBACKS = {
     'refine.all_starts': False,
     'starts.count': 0,
@@ -155,7 +156,8 @@ def test_logistic_fit_separates_a_noisy_threshold():
 def test_a_correct_registration_has_a_high_quality(room_pair):
     source, target, T_gt = room_pair
     probe = Registrar(model=FixedNetwork(np.eye(4)))
-    registrar = Registrar(model=network_giving(probe, source, target, T_gt))
+    gated = config_from_dotted(GATED)
+    registrar = Registrar(gated, model=network_giving(probe, source, target, T_gt))
     registration = registrar.register(source, target)
     assert within_tolerance(registration.T_target_source, T_gt, 10.0)
     # A clean room is unlike every tuning pair: high, but not always above the threshold
@@ -170,7 +172,12 @@ def test_a_wrong_registration_has_a_low_quality_and_is_invalid_for_it(room_pair)
     source, target, T_gt = room_pair
     wrong = transform((0.0, 0.0, 150.0), (4.0, -3.0, 1.0)) @ T_gt
     config = config_from_dotted(
-        {**NO_FALLBACKS, 'validation.min_fitness': 0.0, 'validation.min_condition_ratio': 0.0}
+        {
+            **NO_FALLBACKS,
+            **GATED,
+            'validation.min_fitness': 0.0,
+            'validation.min_condition_ratio': 0.0,
+        }
     )
     probe = Registrar(config, model=FixedNetwork(np.eye(4)))
     registrar = Registrar(config, model=network_giving(probe, source, target, wrong))
@@ -181,17 +188,16 @@ def test_a_wrong_registration_has_a_low_quality_and_is_invalid_for_it(room_pair)
     assert registration.reason.startswith(f'quality {registration.quality:.3f} < ')
 
 
-def test_min_quality_zero_turns_the_gate_off(room_pair):
+def test_the_gate_is_off_by_default(room_pair):
     source, target, T_gt = room_pair
     never = QualityModel(('fitness',), np.zeros(1), np.ones(1), np.zeros(1), -20.0, 0.5, {})
     network = network_giving(Registrar(model=FixedNetwork(np.eye(4))), source, target, T_gt)
-    gated = Registrar(model=network, quality=never)
-    assert gated.min_quality == 0.5  # the model's own threshold
+    config = config_from_dotted({'validation.min_quality': 0.5})
+    gated = Registrar(config, model=network, quality=never)
+    assert gated.min_quality == 0.5
     rejected = gated.register(source, target)
     assert rejected.quality < 1e-6
     assert rejected.reason.startswith('quality 0.000 < validation.min_quality 0.5')
-    off = Registrar(
-        config_from_dotted({'validation.min_quality': 0.0}), model=network, quality=never
-    )
+    off = Registrar(model=network, quality=never)  # the default: the gate is off
     accepted = off.register(source, target)
     assert accepted.valid, accepted.reason

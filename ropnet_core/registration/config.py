@@ -333,11 +333,13 @@ class ValidationConfig:
     eigenvalue ratio below this is invalid (degenerate geometry); 0 = off. The ill-posed scenes
     of ``test/test_hardening_node.py`` give <= 0.013 (corridor), well-posed rooms >= 0.08 and the
     simulated street's frames 0.027-0.06 (docs/hardening.md)."""
-    min_quality: float | None = None
+    min_quality: float = 0.0
     """A registration whose :attr:`Registration.quality` (the calibrated probability that it is
-    within tolerance, docs/quality.md) is below this is invalid; 0 = off. None = the threshold
-    fitted with the quality model (``benchmarks/fit_quality.py``: the smallest that gives a
-    precision of 99 % on its tuning pairs)."""
+    within tolerance, docs/quality.md) is below this is invalid; 0 = off. The packaged model's
+    threshold for a precision of 99 % out of fold on its tuning pairs is 0.967
+    (``Registrar.quality.threshold``, ``benchmarks/fit_quality.py``). Off by default: at that
+    threshold many correct frames of a sequence, and registrations made from an ``initial``
+    guess or with an untrained network, are rejected too (docs/quality.md)."""
     quality_model: str | None = None
     """Quality model file (JSON of ``benchmarks/fit_quality.py``); None = the packaged one."""
 

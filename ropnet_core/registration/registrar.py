@@ -171,10 +171,8 @@ class Registrar:
         self.config = config or RegistrarConfig()
         self.quality = quality or load_quality_model(self.config.validation.quality_model)
         """The calibrated model of :attr:`Registration.quality`."""
-        self.min_quality = self.quality.threshold
-        """The smallest valid quality: ``validation.min_quality``, or the model's threshold."""
-        if self.config.validation.min_quality is not None:
-            self.min_quality = float(self.config.validation.min_quality)
+        self.min_quality = float(self.config.validation.min_quality)
+        """The smallest valid quality (``validation.min_quality``; 0 = no quality gate)."""
         self.network = Network(self.config.network, model)
         """The network as the registrar runs it (device, bf16, compilation)."""
         self.stages: list[CandidateStage] = default_stages(self.network)
