@@ -117,7 +117,7 @@ def cached_frames(args: argparse.Namespace) -> list[Any]:
     if args.cache is None:
         return make_frames(args)
     if args.cache.exists():
-        with np.load(args.cache) as data:
+        with np.load(args.cache, allow_pickle=False) as data:
             ends = np.cumsum(data['counts'])[:-1]
             times = np.split(data['times_s'], ends) if 'times_s' in data else None
             return [

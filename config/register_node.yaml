@@ -31,6 +31,7 @@ register_node:
       compile: false          # torch.compile the network at start (needs a C++ compiler)
       min_fitness: 0.3
       min_condition_ratio: 0.02  # invalid when the geometry leaves a motion unconstrained
+      min_quality: 0.0        # calibrated quality gate (docs/quality.md); 0: off
     tracking:
       max_invalid_in_row: 5
       reset_restarts_pose: false

@@ -64,6 +64,7 @@ REGISTRAR_PARAMETERS: dict[str, str] = {
     'registration.compile': 'network.compile',
     'registration.min_fitness': 'validation.min_fitness',
     'registration.min_condition_ratio': 'validation.min_condition_ratio',
+    'registration.min_quality': 'validation.min_quality',
 }
 """Node parameter -> dotted ``ropnet_core.registration.RegistrarConfig`` field (section.name)."""
 

@@ -247,6 +247,16 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         max_value=1.0,
     ),
     ParameterSpec(
+        'registration.min_quality',
+        0.0,
+        'registrations whose calibrated quality (the probability of being within 2 deg and '
+        '2 % of the extent or 5 cm) is lower are invalid; 0: off. 0.967 gives 99 % '
+        'precision on tuning pairs but also rejects most correct sequence frames',
+        read_only=True,
+        min_value=0.0,
+        max_value=1.0,
+    ),
+    ParameterSpec(
         'tracking.max_invalid_in_row',
         5,
         'invalid registrations in a row before the current frame becomes the reference',
