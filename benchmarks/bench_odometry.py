@@ -40,16 +40,39 @@ Runs in an environment with the ``benchmark`` extra (open3d, kiss-icp, evo)::
     python benchmarks/bench_odometry.py --output OUT [--frames 60] \\
         [--scenes turntable,street] [--checkpoint PATH] [--threads 1] [--overwrite] \\
         [--param registration.refine_starts=0 ...]
+    python benchmarks/bench_odometry.py --output OUT --rolling-shutter --frames 200 \\
+        [--rate-hz 10] [--speed 3] [--params config/lidar.yaml] [--threads 2] [--rounds 2]
 
 ``OUT`` receives per scene ``SCENE/simulation/`` (bag, ground truth), ``SCENE/ropnet/`` (the
 replay's outputs) and ``SCENE/METHOD.tum``, and ``results.json`` and ``results.md`` (the tables).
 A method that cannot run (import failure, missing checkpoint) is reported as unavailable with
 the error.
+
+``--rolling-shutter`` benchmarks the street as ``ropnet-simulate --scene street
+--rolling-shutter`` writes it (``--rate-hz``, ``--speed``): every point carries its time after
+the stamp (``t``, ns). Then
+
+* the node's tracker (:class:`ropnet_ros.odometry.FrameTracker`, built from ``--params FILE``
+  and ``--param`` as ``ropnet-replay --params``) and KISS-ICP run on the same frames in memory,
+  each ``process`` / ``register_frame`` call timed, alternating for ``--rounds`` rounds; the
+  per-sweep median and p95 leave out the first frame (it only prepares);
+* KISS-ICP runs with its default config (``kiss_icp.config.load_config(None)``: range 0-100 m,
+  voxel 1 m, deskewing on) and the per-point times in seconds. KISS-ICP normalises a sweep's
+  times to [0, 1] and deskews onto 1, the instant of the sweep's latest point: its poses are
+  scored against the true poses at those instants (``KISS-ICP``) and, for comparison, at the
+  header stamps (``KISS-ICP at the stamps``). The tracker's poses refer to the header stamp and
+  are scored there;
+* the replay (``ropnet-replay`` with the same parameters) cross-checks the tracker's ATE and adds
+  its latency (message conversion and output messages included), and Open3D ICP runs as above.
+
+``OMP_WAIT_POLICY`` is set to ``PASSIVE`` unless given (OpenMP threads do not spin against
+torch's); torch, KISS-ICP and OpenMP all get ``--threads``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -75,8 +98,15 @@ from ropnet_ros.trajectory import (
 )
 
 METHODS = ('ropnet', 'kiss_icp', 'open3d_icp')
-LABELS = {'ropnet': 'ROPNet (replay)', 'kiss_icp': 'KISS-ICP', 'open3d_icp': 'Open3D p2plane ICP'}
+LABELS = {
+    'ropnet_tracker': 'ROPNet (tracker, in memory)',
+    'ropnet': 'ROPNet (replay)',
+    'kiss_icp': 'KISS-ICP',
+    'kiss_icp_at_stamps': 'KISS-ICP at the stamps',
+    'open3d_icp': 'Open3D p2plane ICP',
+}
 POINTS_TOPIC = '/points'
+TIME_FIELD = 't'
 
 
 @dataclass(frozen=True)
@@ -130,6 +160,23 @@ class MethodRun:
 
     trajectory: Trajectory
     seconds: float
+    frame_seconds: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class BagFrames:
+    """The clouds of a bag.
+
+    Attributes:
+        stamps_ns: (F,) int64 header stamps.
+        points: [(N, 3) float64 points (m)] * F, in the sensor frame.
+        times_s: [(N,) float64 time of each point after the stamp (s)] * F, from the ``t``
+            field (ns); None when the clouds have no such field.
+    """
+
+    stamps_ns: np.ndarray
+    points: list[np.ndarray]
+    times_s: list[np.ndarray] | None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,11 +184,9 @@ class MethodRun:
 # ---------------------------------------------------------------------------------------------
 
 
-def read_frames(bag_path: Path, topic: str = POINTS_TOPIC) -> tuple[np.ndarray, list[np.ndarray]]:
-    """The clouds of ``topic`` in a rosbag2.
-
-    Returns:
-        ``(stamps_ns (F,) int64 header stamps, [(N, 3) float64 points (m)] * F)``.
+def read_frames(bag_path: Path, topic: str = POINTS_TOPIC) -> BagFrames:
+    """The clouds of ``topic`` in a rosbag2, with their per-point times when they have a ``t``
+    field (ns after the stamp, as the simulator and Ouster drivers write it).
 
     Raises:
         DatasetError: the bag cannot be read or has no message on ``topic``.
@@ -150,23 +195,29 @@ def read_frames(bag_path: Path, topic: str = POINTS_TOPIC) -> tuple[np.ndarray, 
     from rosbags.typesys import Stores, get_typestore
 
     from ropnet_ros.messages import stamp_to_ns
-    from ropnet_ros.pointcloud2 import cloud_to_xyz
+    from ropnet_ros.pointcloud2 import cloud_to_xyz, field_names
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     stamps: list[int] = []
     frames: list[np.ndarray] = []
+    times: list[np.ndarray] = []
     try:
         with Reader(bag_path) as reader:
             connections = [c for c in reader.connections if c.topic == topic]
             for connection, _, data in reader.messages(connections=connections):
                 msg = typestore.deserialize_cdr(data, connection.msgtype)
+                extra = (TIME_FIELD,) if TIME_FIELD in field_names(msg) else ()
+                cloud = cloud_to_xyz(msg, dtype=np.float64, extra=extra)
                 stamps.append(stamp_to_ns(msg.header.stamp))
-                frames.append(cloud_to_xyz(msg, dtype=np.float64).points)
+                frames.append(cloud.points)
+                if extra:
+                    times.append(cloud.extra[TIME_FIELD].astype(np.float64) * 1e-9)
     except (ReaderError, OSError) as err:
         raise DatasetError(f'cannot read {bag_path}: {err}') from err
     if not frames:
         raise DatasetError(f'{bag_path} has no message on {topic}')
-    return np.asarray(stamps, dtype=np.int64), frames
+    per_point = times if len(times) == len(frames) else None
+    return BagFrames(np.asarray(stamps, dtype=np.int64), frames, per_point)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,37 +235,85 @@ def import_module(name: str) -> ModuleType:
         raise ImportError(f'{name} cannot be imported: {type(err).__name__}: {err}') from err
 
 
-def run_kiss_icp(
-    stamps_ns: np.ndarray, frames: list[np.ndarray], settings: BaselineSettings, threads: int
-) -> MethodRun:
-    """KISS-ICP's Python pipeline on the frames (pose of the first frame: identity).
+def kiss_icp_config(settings: BaselineSettings | None, threads: int, deskew: bool) -> Any:
+    """KISS-ICP's config: its defaults (``settings`` None: range 0-100 m, voxel max_range / 100)
+    or the scene's lengths; deskewing as given.
+
+    Raises:
+        ImportError: kiss-icp is missing or broken.
+    """
+    kiss_config = import_module('kiss_icp.config')
+    if settings is None:
+        config = kiss_config.load_config(None)
+    else:
+        config = kiss_config.KISSConfig()
+        config.data.min_range = settings.kiss_min_range_m
+        config.data.max_range = settings.kiss_max_range_m
+        config.mapping.voxel_size = settings.kiss_voxel_size_m
+        config.adaptive_threshold.initial_threshold = settings.kiss_initial_threshold_m
+        config.adaptive_threshold.min_motion_th = settings.kiss_min_motion_m
+    config.data.deskew = deskew
+    config.registration.max_num_threads = threads
+    return config
+
+
+def run_kiss_icp(frames: BagFrames, settings: BaselineSettings | None, threads: int) -> MethodRun:
+    """KISS-ICP's Python pipeline on the frames (pose of the first frame: identity), each
+    ``register_frame`` call timed.
+
+    With per-point times KISS-ICP deskews: it normalises a sweep's times to [0, 1] and moves
+    every point to the instant 1, that of the sweep's latest point, so each pose is stamped
+    with that instant (``stamp + max(times)``); without, it is stamped with the header stamp.
 
     Raises:
         ImportError: kiss-icp is missing or broken.
     """
     kiss = import_module('kiss_icp.kiss_icp')
-    kiss_config = import_module('kiss_icp.config')
-    config = kiss_config.KISSConfig()
-    config.data.min_range = settings.kiss_min_range_m
-    config.data.max_range = settings.kiss_max_range_m
-    config.data.deskew = False
-    config.mapping.voxel_size = settings.kiss_voxel_size_m
-    config.adaptive_threshold.initial_threshold = settings.kiss_initial_threshold_m
-    config.adaptive_threshold.min_motion_th = settings.kiss_min_motion_m
-    config.registration.max_num_threads = threads
-    odometry = kiss.KissICP(config)
-    poses = []
-    start = time.perf_counter()
-    for points in frames:
-        odometry.register_frame(points, np.zeros(len(points)))
+    deskew = frames.times_s is not None
+    odometry = kiss.KissICP(kiss_icp_config(settings, threads, deskew))
+    poses, seconds, instants = [], [], []
+    for index, points in enumerate(frames.points):
+        times = frames.times_s[index] if frames.times_s is not None else np.zeros(len(points))
+        start = time.perf_counter()
+        odometry.register_frame(points, times)
+        seconds.append(time.perf_counter() - start)
         poses.append(np.array(odometry.last_pose, dtype=np.float64))
-    seconds = time.perf_counter() - start
-    return MethodRun(Trajectory(stamps_ns, np.stack(poses)), seconds)
+        offset_ns = round(float(times.max()) * 1e9) if deskew else 0
+        instants.append(int(frames.stamps_ns[index]) + offset_ns)
+    trajectory = Trajectory(np.asarray(instants, dtype=np.int64), np.stack(poses))
+    return MethodRun(trajectory, float(sum(seconds)), tuple(seconds))
 
 
-def run_open3d_icp(
-    stamps_ns: np.ndarray, frames: list[np.ndarray], settings: BaselineSettings
-) -> MethodRun:
+def run_tracker(frames: BagFrames, parameters: dict[str, Any]) -> tuple[MethodRun, dict[str, int]]:
+    """The node's tracker on the frames in memory, built from the node ``parameters`` as the
+    node and ``ropnet-replay`` build it (the network loaded before the timing); each
+    ``process`` call timed. Poses refer to the header stamps.
+
+    Returns:
+        The run and the tracker's counts (frames the network and the map registered).
+    """
+    from ropnet_ros.odometry import FrameTracker
+    from ropnet_ros.params import build_registrar, tracker_config
+    from ropnet_ros.replay import load_parameters
+
+    settings = load_parameters(parameters)
+    tracker = FrameTracker(build_registrar(settings), tracker_config(settings))
+    poses, seconds = [], []
+    for index, points in enumerate(frames.points):
+        times = None if frames.times_s is None else frames.times_s[index]
+        start = time.perf_counter()
+        result = tracker.process(points, int(frames.stamps_ns[index]), times)
+        seconds.append(time.perf_counter() - start)
+        poses.append(np.asarray(result.T_odom_current, dtype=np.float64))
+    counts = {
+        'network_frames': int(tracker.num_frame_registrations),
+        'map_frames': int(tracker.num_map_registrations),
+    }
+    run = MethodRun(Trajectory(frames.stamps_ns, np.stack(poses)), float(sum(seconds)))
+    return dataclasses.replace(run, frame_seconds=tuple(seconds)), counts
+
+
+def run_open3d_icp(frames: BagFrames, settings: BaselineSettings) -> MethodRun:
     """Open3D point-to-plane ICP of each frame onto the previous one, from the identity.
 
     Raises:
@@ -236,9 +335,9 @@ def run_open3d_icp(
         return cloud
 
     start = time.perf_counter()
-    previous = downsampled(frames[0])
+    previous = downsampled(frames.points[0])
     poses = [np.eye(4)]
-    for points in frames[1:]:
+    for points in frames.points[1:]:
         current = downsampled(points)
         result = registration.registration_icp(
             current, previous, settings.open3d_max_corr_m, np.eye(4), estimation, criteria
@@ -247,7 +346,7 @@ def run_open3d_icp(
         poses.append(poses[-1] @ np.asarray(result.transformation))
         previous = current
     seconds = time.perf_counter() - start
-    return MethodRun(Trajectory(stamps_ns, np.stack(poses)), seconds)
+    return MethodRun(Trajectory(frames.stamps_ns, np.stack(poses)), seconds)
 
 
 def run_ropnet(
@@ -383,7 +482,7 @@ def bench_scene(
         'rows': [],
     }
     truth = read_tum(simulation.tum_path)
-    stamps_ns, clouds = read_frames(simulation.bag_path)
+    clouds = read_frames(simulation.bag_path)
 
     try:
         ropnet, summary = run_ropnet(
@@ -404,8 +503,8 @@ def bench_scene(
         report['rows'].append(row)
 
     baselines = (
-        ('kiss_icp', lambda: run_kiss_icp(stamps_ns, clouds, settings, threads)),
-        ('open3d_icp', lambda: run_open3d_icp(stamps_ns, clouds, settings)),
+        ('kiss_icp', lambda: run_kiss_icp(clouds, settings, threads)),
+        ('open3d_icp', lambda: run_open3d_icp(clouds, settings)),
     )
     for name, runner in baselines:
         try:
@@ -414,8 +513,142 @@ def bench_scene(
             report['rows'].append({'method': name, 'available': False, 'error': str(err)})
             continue
         write_tum(output / f'{name}.tum', run.trajectory)
-        report['rows'].append(evaluate(name, run, truth, len(clouds)))
+        report['rows'].append(evaluate(name, run, truth, len(clouds.points)))
     return report
+
+
+def frame_times(run: MethodRun) -> dict[str, float]:
+    """Median, p95 and max of the per-frame times (ms), the first frame left out."""
+    ms = 1e3 * np.asarray(run.frame_seconds[1:])
+    return {
+        'median_ms': float(np.median(ms)),
+        'p95_ms': float(np.percentile(ms, 95)),
+        'max_ms': float(ms.max()),
+    }
+
+
+def truth_at(pose_at: Any, stamps_ns: np.ndarray) -> Trajectory:
+    """The simulated true poses at ``stamps_ns`` (``pose_at``: seconds after the first frame)."""
+    from ropnet_ros.simulate import START_STAMP_NS
+
+    poses = [pose_at((int(stamp) - START_STAMP_NS) * 1e-9) for stamp in stamps_ns]
+    return Trajectory(np.asarray(stamps_ns, dtype=np.int64), np.stack(poses))
+
+
+def timing_round(
+    frames: BagFrames, parameters: dict[str, Any], threads: int
+) -> tuple[dict[str, Any], MethodRun, MethodRun, dict[str, int]]:
+    """One round: the tracker, then KISS-ICP (defaults, deskewing with the per-point times)."""
+    load = os.getloadavg()[0]
+    ours, counts = run_tracker(frames, parameters)
+    kiss = run_kiss_icp(frames, None, threads)
+    row = {
+        'load_average_start': load,
+        'load_average_end': os.getloadavg()[0],
+        'ropnet_tracker': frame_times(ours),
+        'kiss_icp': frame_times(kiss),
+    }
+    for key in ('median_ms', 'p95_ms'):
+        row[f'ratio_{key[:-3]}'] = row['ropnet_tracker'][key] / row['kiss_icp'][key]
+    return row, ours, kiss, counts
+
+
+def rolling_shutter_rows(
+    frames: BagFrames, truth: Trajectory, pose_at: Any, runs: tuple[MethodRun, MethodRun]
+) -> list[dict[str, Any]]:
+    """Rows of the tracker (scored at the stamps) and KISS-ICP (at its instants and at the
+    stamps), from one timing round."""
+    ours, kiss = runs
+    count = len(frames.points)
+    at_stamps = MethodRun(Trajectory(frames.stamps_ns, kiss.trajectory.poses), kiss.seconds)
+    rows = [
+        evaluate('ropnet_tracker', ours, truth, count),
+        evaluate('kiss_icp', kiss, truth_at(pose_at, kiss.trajectory.stamps_ns), count),
+        evaluate('kiss_icp_at_stamps', at_stamps, truth, count),
+    ]
+    rows[0]['frame_ms'] = frame_times(ours)
+    rows[1]['frame_ms'] = frame_times(kiss)
+    offsets_ms = 1e-6 * (kiss.trajectory.stamps_ns - frames.stamps_ns)
+    rows[1]['pose_instant_after_stamp_ms'] = float(np.median(offsets_ms))
+    return rows
+
+
+def bench_rolling_shutter(
+    output: Path, args: argparse.Namespace, parameters: dict[str, Any]
+) -> dict[str, Any]:
+    """The rolling-shutter street: simulate, alternate the tracker and KISS-ICP for
+    ``args.rounds`` rounds, then the replay and Open3D ICP; returns the scene's report."""
+    from ropnet_ros.scenes import make_scenario
+    from ropnet_ros.simulate import write_simulation
+
+    scenario = make_scenario(
+        'street',
+        args.seed,
+        duration_s=(args.frames - 1) / args.rate_hz,
+        rolling_shutter=True,
+        speed_m_s=args.speed,
+    )
+    simulation = write_simulation(
+        output / 'simulation',
+        scene='street',
+        num_frames=args.frames,
+        seed=args.seed,
+        rate_hz=args.rate_hz,
+        overwrite=True,
+        scenario=scenario,
+    )
+    truth = read_tum(simulation.tum_path)
+    frames = read_frames(simulation.bag_path)
+    if frames.times_s is None:
+        raise DatasetError(f'{simulation.bag_path} has no per-point {TIME_FIELD!r} field')
+    report: dict[str, Any] = {
+        'scene': f'street, rolling shutter, {args.rate_hz:g} Hz',
+        'frames': simulation.num_frames,
+        'points_per_frame': simulation.num_points / max(simulation.num_frames, 1),
+        'rounds': [],
+    }
+    for index in range(args.rounds):
+        row, ours, kiss, counts = timing_round(frames, parameters, args.threads)
+        report['rounds'].append(row)
+        print(f'round {index}: {json.dumps(row)}', flush=True)
+        if index == 0:
+            report['rows'] = rolling_shutter_rows(frames, truth, scenario.pose_at, (ours, kiss))
+            report['rows'][0].update(counts)
+            write_tum(output / 'ropnet_tracker.tum', ours.trajectory)
+            write_tum(output / 'kiss_icp.tum', kiss.trajectory)
+    replay_run, summary = run_ropnet(
+        simulation.bag_path, simulation.tum_path, output / 'ropnet', args.checkpoint, parameters
+    )
+    replay_row = evaluate('ropnet', replay_run, truth, summary['frames'])
+    replay_row.update(latency_s=summary['latency_s'], frames_per_s=summary['frames_per_s'])
+    report['rows'].append(replay_row)
+    report['rows'].append(
+        evaluate(
+            'open3d_icp',
+            run_open3d_icp(frames, SCENE_SETTINGS['street']),
+            truth,
+            len(frames.points),
+        )
+    )
+    return report
+
+
+def timing_lines(report: dict[str, Any]) -> list[str]:
+    """Markdown table of the per-sweep times of the rounds (rolling-shutter mode)."""
+    header = (
+        '| round | ROPNet tracker median / p95 (ms) | KISS-ICP median / p95 (ms) | '
+        'ratio median / p95 | load average |'
+    )
+    lines = [header, '|---|---|---|---|---|']
+    for index, row in enumerate(report.get('rounds', [])):
+        ours, kiss = row['ropnet_tracker'], row['kiss_icp']
+        lines.append(
+            f'| {index} | {ours["median_ms"]:.1f} / {ours["p95_ms"]:.1f} | '
+            f'{kiss["median_ms"]:.1f} / {kiss["p95_ms"]:.1f} | '
+            f'{row["ratio_median"]:.2f} / {row["ratio_p95"]:.2f} | '
+            f'{row["load_average_start"]:.1f}-{row["load_average_end"]:.1f} |'
+        )
+    return lines
 
 
 def number(value: float | None, digits: int = 4) -> str:
@@ -454,7 +687,9 @@ def table_lines(report: dict[str, Any]) -> list[str]:
             f'{evo_text} |'
         )
     ropnet = next((r for r in report['rows'] if r['method'] == 'ropnet' and r['available']), None)
-    if ropnet is not None:
+    if report.get('rounds'):
+        lines += ['', *timing_lines(report)]
+    elif ropnet is not None:
         note = (
             f'ROPNet: {ropnet["registered"]} registered, {ropnet["invalid"]} invalid, '
             f'{ropnet["reinitialisations"]} re-initialisations; latency median '
@@ -466,11 +701,14 @@ def table_lines(report: dict[str, Any]) -> list[str]:
 
 def markdown(results: dict[str, Any]) -> str:
     """The whole report as markdown."""
-    changed = ', '.join(f'{k}={v}' for k, v in results.get('parameters', {}).items())
+    changed = ', '.join(f'{k}={v}' for k, v in results.get('overrides', {}).items())
+    params = results.get('params_file') or 'defaults'
     intro = (
-        f'Checkpoint: {results["checkpoint"]}; node parameters: '
-        f'{changed or "defaults"}; {results["threads"]} thread(s) per method; '
-        f'load average {results["load_average_start"]:.1f} on {results["cpus"]} CPUs. '
+        f'Checkpoint: {results["checkpoint"]}; node parameters: {params}'
+        f'{", " + changed if changed else ""}; {results["threads"]} thread(s) per method '
+        f'(OMP_WAIT_POLICY {results.get("omp_wait_policy")}), CPU '
+        f'{results.get("cpu_capability")}; load average {results["load_average_start"]:.1f} '
+        f'on {results["cpus"]} CPUs. '
         'ATE after SE(3) Umeyama alignment; RPE over consecutive frames. Frames/s: ROPNet '
         'the replay (read, register, write the output bag), the baselines their per-frame '
         'calls.'
@@ -481,11 +719,11 @@ def markdown(results: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns 0, or 1 on an error."""
+def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """The command line and the node parameters of the ROPNet runs (``--params``, ``--param``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--output', type=Path, required=True, help='output folder')
-    parser.add_argument('--scenes', default='turntable,street', help='comma list of scenes')
+    parser.add_argument('--scenes', help='comma list of scenes (default: turntable,street)')
     parser.add_argument('--frames', type=int, default=60, help='frames per scene')
     parser.add_argument('--seed', type=int, default=0, help='scene layout and noise seed')
     parser.add_argument(
@@ -496,63 +734,114 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         '--threads', type=int, default=1, help='threads of torch, KISS-ICP and Open3D (OpenMP)'
     )
+    parser.add_argument('--params', help='node parameter YAML for ROPNet (as ropnet-replay)')
     parser.add_argument(
         '--param',
         action='append',
         default=[],
         metavar='NAME=VALUE',
         help='a register_node parameter for the ROPNet replay, e.g. '
-        'registration.refine_starts=0 (repeatable; YAML values)',
+        'registration.refine_starts=0 (repeatable; YAML values, on top of --params)',
     )
+    parser.add_argument(
+        '--rolling-shutter',
+        action='store_true',
+        help='the rolling-shutter street: tracker and KISS-ICP (deskewing) timed side by side',
+    )
+    parser.add_argument('--rate-hz', type=float, default=10.0, help='frame rate (Hz)')
+    parser.add_argument('--speed', type=float, help='street speed (m/s; default 3)')
+    parser.add_argument('--rounds', type=int, default=1, help='alternating timing rounds')
     parser.add_argument('--json', type=Path, help='JSON report (default: OUTPUT/results.json)')
     parser.add_argument('--overwrite', action='store_true', help='reuse an existing --output')
     args = parser.parse_args(argv)
-    scenes = [s for s in args.scenes.split(',') if s]
+    scenes = [s for s in (args.scenes or 'turntable,street').split(',') if s]
+    if args.rolling_shutter:
+        scenes = [s for s in (args.scenes or 'street').split(',') if s]
+        if scenes != ['street']:
+            parser.error('--rolling-shutter simulates the street only')
     unknown = sorted(set(scenes) - set(SCENE_SETTINGS))
     if unknown or not scenes:
         parser.error(f'--scenes: unknown {unknown}; choose from {sorted(SCENE_SETTINGS)}')
-    if args.frames < 2 or args.threads < 1:
-        parser.error('--frames must be >= 2 and --threads >= 1')
+    if args.frames < 2 or args.threads < 1 or args.rounds < 1 or not args.rate_hz > 0:
+        parser.error('--frames must be >= 2, --threads and --rounds >= 1, --rate-hz > 0')
     if args.output.exists() and not args.overwrite:
         parser.error(f'{args.output} exists; pass --overwrite to reuse it')
+    args.scene_list = scenes
     parameters = parse_overrides(parser, '--param', args.param)
-    # Before open3d is imported: its OpenMP pool reads this once.
+    args.overrides = dict(parameters)
+    if args.params:
+        from ropnet_ros.replay import load_parameters
+
+        try:
+            base = dict(load_parameters(args.params).values)
+        except RopnetError as err:
+            parser.error(f'--params: {err}')
+        parameters = {**base, **parameters}
+    return args, parameters
+
+
+def machine_load() -> str:
+    """``uptime``'s line, or the load averages where it cannot run."""
+    import subprocess
+
+    try:
+        return subprocess.run(
+            ['uptime'], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return 'load average: ' + ', '.join(f'{x:.2f}' for x in os.getloadavg())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns 0, or 1 on an error."""
+    args, parameters = parse_args(argv)
+    # Before torch and open3d are imported: their OpenMP runtimes read these once.
     os.environ['OMP_NUM_THREADS'] = str(args.threads)
+    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     import torch
 
     torch.set_num_threads(args.threads)
-
     results: dict[str, Any] = {
         'checkpoint': args.checkpoint or 'packaged default',
-        'parameters': parameters,
+        'overrides': args.overrides,
+        'params_file': args.params,
         'threads': args.threads,
+        'omp_wait_policy': os.environ['OMP_WAIT_POLICY'],
+        'cpu_capability': torch.backends.cpu.get_cpu_capability(),
         'frames': args.frames,
         'seed': args.seed,
         'cpus': os.cpu_count(),
         'load_average_start': os.getloadavg()[0],
+        'uptime_start': machine_load(),
         'platform': platform.platform(),
         'scenes': [],
     }
+    print(f'{results["cpu_capability"]}, {args.threads} thread(s); {results["uptime_start"]}')
     try:
-        for scene in scenes:
+        for scene in args.scene_list:
             print(
                 f'{scene}: simulating {args.frames} frames and running the odometries', flush=True
             )
-            report = bench_scene(
-                scene,
-                args.output / scene,
-                args.frames,
-                args.seed,
-                args.checkpoint,
-                args.threads,
-                parameters,
-            )
+            if args.rolling_shutter:
+                report = bench_rolling_shutter(args.output / scene, args, parameters)
+            else:
+                report = bench_scene(
+                    scene,
+                    args.output / scene,
+                    args.frames,
+                    args.seed,
+                    args.checkpoint,
+                    args.threads,
+                    parameters,
+                )
             results['scenes'].append(report)
             print('\n'.join(table_lines(report)) + '\n', flush=True)
     except RopnetError as err:
         print(f'bench_odometry: error: {err}', file=sys.stderr)
         return 1
     results['load_average_end'] = os.getloadavg()[0]
+    results['uptime_end'] = machine_load()
+    print(results['uptime_end'])
     json_path = args.json or args.output / 'results.json'
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(results, indent=2) + '\n', encoding='utf-8')
