@@ -8,8 +8,10 @@ Imported by the test modules as a plain module (pytest puts ``test/`` on the imp
 from __future__ import annotations
 
 import numpy as np
+from icp_double import make_transform as transform
 
 from ropnet_core.config import CGConfig, ModelConfig, TFMRConfig
+from ropnet_core.data.procedural import generate_shape
 
 SMALL_MODEL = ModelConfig(
     cg=CGConfig(
@@ -78,3 +80,22 @@ def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     E = np.linalg.inv(T_gt) @ T
     angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
     return float(angle), float(np.linalg.norm(E[:3, 3]))
+
+
+def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A procedural shape seen twice as in the benchmarks: each view keeps the 70 % of the
+    points beyond a random plane and gets N(0, 0.01) noise. (source (N, 6), target (M, 6),
+    T_target_source)."""
+    points, normals = generate_shape(family, seed, 1024)
+    rng = np.random.default_rng(seed)
+    T_gt = transform((20.0, -15.0, 10.0), (0.2, -0.1, 0.1))
+
+    def view() -> tuple[np.ndarray, np.ndarray]:
+        height = points @ rng.normal(size=3)
+        keep = height > np.quantile(height, 0.3)
+        return points[keep] + rng.normal(0.0, 0.01, (int(keep.sum()), 3)), normals[keep]
+
+    target = np.concatenate(view(), axis=1)
+    seen, seen_normals = view()
+    source = np.c_[(seen - T_gt[:3, 3]) @ T_gt[:3, :3], seen_normals @ T_gt[:3, :3]]
+    return source, target, T_gt

@@ -16,11 +16,18 @@ import pytest
 import torch
 from icp_double import make_transform as transform
 from icp_double import synthetic_scene
-from synthetic_scenes import SMALL_MODEL, corridor, errors, plane, room, sphere
+from synthetic_scenes import (
+    SMALL_MODEL,
+    corridor,
+    errors,
+    partial_noisy_pair,
+    plane,
+    room,
+    sphere,
+)
 from torch import nn
 
 from ropnet_core.config import config_from_dict
-from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.geometry import weighted_kabsch
 from ropnet_core.model import ROPNet, ROPNetOutput
@@ -719,25 +726,6 @@ STARTS_ONLY = config_from_dotted(
 )
 """The near and far extra starts, without the tight-gate ICP, the network on turned copies and
 the feature candidate."""
-
-
-def partial_noisy_pair(family: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A procedural shape seen twice as in the benchmarks: each view keeps the 70 % of the
-    points beyond a random plane and gets N(0, 0.01) noise. (source (N, 6), target (M, 6),
-    T_target_source)."""
-    points, normals = generate_shape(family, seed, 1024)
-    rng = np.random.default_rng(seed)
-    T_gt = transform((20.0, -15.0, 10.0), (0.2, -0.1, 0.1))
-
-    def view() -> tuple[np.ndarray, np.ndarray]:
-        height = points @ rng.normal(size=3)
-        keep = height > np.quantile(height, 0.3)
-        return points[keep] + rng.normal(0.0, 0.01, (int(keep.sum()), 3)), normals[keep]
-
-    target = np.concatenate(view(), axis=1)
-    seen, seen_normals = view()
-    source = np.c_[(seen - T_gt[:3, 3]) @ T_gt[:3, :3], seen_normals @ T_gt[:3, :3]]
-    return source, target, T_gt
 
 
 def network_at(

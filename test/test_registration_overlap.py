@@ -5,11 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from icp_double import make_transform as transform
-from synthetic_scenes import SMALL_MODEL
+from synthetic_scenes import SMALL_MODEL, partial_noisy_pair
 
 from ropnet_core.data.pairs import overlap_labels
-from ropnet_core.data.procedural import generate_shape
 from ropnet_core.errors import InputError
 from ropnet_core.metrics import overlap_roc_auc
 from ropnet_core.model import ROPNet
@@ -25,21 +23,8 @@ def untrained() -> ROPNet:
 
 @pytest.fixture(scope='module')
 def cropped_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A procedural shape seen twice, each view 70 % of it beyond a random plane, with noise:
-    (source (N, 6), target (M, 6), T_target_source)."""
-    points, normals = generate_shape('chair', 3, 1024)
-    rng = np.random.default_rng(3)
-    T_gt = transform((2.0, -1.5, 1.0), (0.2, -0.1, 0.1))
-
-    def view() -> tuple[np.ndarray, np.ndarray]:
-        height = points @ rng.normal(size=3)
-        keep = height > np.quantile(height, 0.3)
-        return points[keep] + rng.normal(0.0, 0.01, (int(keep.sum()), 3)), normals[keep]
-
-    target = np.concatenate(view(), axis=1)
-    seen, seen_normals = view()
-    source = np.c_[(seen - T_gt[:3, 3]) @ T_gt[:3, :3], seen_normals @ T_gt[:3, :3]]
-    return source, target, T_gt
+    """A procedural shape seen twice, each view 70 % of it beyond a random plane, with noise."""
+    return partial_noisy_pair('chair', 3)
 
 
 def auc(scores: np.ndarray, truth: np.ndarray) -> float:
