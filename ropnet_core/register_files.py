@@ -2,10 +2,10 @@
 
 ``ropnet-register A B`` reads the source A and the target B (PLY, PCD, NPY or XYZ, by extension;
 normals are used when the file has them), registers A to B and prints ``T_target_source`` (the
-4x4 transform mapping A's points into B's frame), the fitness, the inlier RMSE, whether the
-result is valid and, if not, why. ``--output`` writes A moved into B's frame (normals turned
-too) in the format of its extension; ``--figure`` writes a PNG of both clouds aligned, A
-coloured by the network's overlap score; ``--json`` writes the result; ``--explain`` prints
+4x4 transform mapping A's points into B's frame), the fitness, the inlier RMSE, the calibrated
+quality, whether the result is valid and, if not, why. ``--output`` writes A moved into B's
+frame (normals turned too) in the format of its extension; ``--figure`` writes a PNG of both
+clouds aligned, A coloured by its overlap score; ``--json`` writes the result; ``--explain`` prints
 what every stage of the registrar did. ``--set NAME=VALUE`` changes a
 :class:`~ropnet_core.registration.config.RegistrarConfig` field by its dotted name (values
 parsed as YAML), ``--checkpoint`` the network's weights.
@@ -99,6 +99,7 @@ def result_summary(result: Registration, source: Path, target: Path) -> dict[str
         'inlier_rmse_m': number(result.inlier_rmse),
         'valid': bool(result.valid),
         'reason': result.reason,
+        'quality': None if result.quality is None else number(result.quality),
         'condition_ratio': number(result.condition_ratio),
         'start': result.start,
         'candidate': result.candidate,
@@ -277,6 +278,13 @@ def _write_json(path: Path, record: dict[str, Any]) -> None:
         raise DatasetError(f'{path}: cannot write JSON: {err}') from err
 
 
+def _quality(result: Registration) -> str:
+    """The calibrated quality as printed: the probability of being within tolerance."""
+    if result.quality is None:
+        return '-'
+    return f'{result.quality:.3f} (probability of being within tolerance)'
+
+
 def _format_result(result: Registration, source: _InputCloud, target: _InputCloud) -> str:
     rows = '\n'.join(
         '  ' + ' '.join(f'{value:12.6f}' for value in row) for row in result.T_target_source
@@ -290,6 +298,7 @@ def _format_result(result: Registration, source: _InputCloud, target: _InputClou
             rows,
             f'fitness      {result.fitness:.4f}',
             f'inlier RMSE  {result.inlier_rmse:.6g} m',
+            f'quality      {_quality(result)}',
             f'valid        {verdict}',
             f'reason       {result.reason or "-"}',
         ]

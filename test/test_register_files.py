@@ -76,7 +76,9 @@ def test_a_known_transform_is_recovered_from_two_files(registered) -> None:
     assert np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) < 0.01
     assert record['valid'] is True and record['reason'] == ''
     assert record['fitness'] > 0.9
+    assert 0.0 <= record['quality'] <= 1.0
     stdout = registered['stdout']
+    assert f'quality      {record["quality"]:.3f}' in stdout
     assert 'T_target_source' in stdout and 'valid        yes' in stdout
     assert f'{T[0, 3]:12.6f}' in stdout and 'inlier RMSE' in stdout
 
