@@ -262,10 +262,7 @@ class Registrar:
         # 5. Validate; a valid alignment sharpens the network's overlap scores.
         quality = self.quality.probability(signals)
         reason = self._validate(pair, estimate, best.refined, ratio, quality, log)
-        overlap = aligned_overlap(
-            pair, best.refined.T, src.input_values(estimate.overlap), valid=not reason
-        )
-        registration = self._result(log, src, estimate, best, reason, ratio, information, overlap)
+        registration = self._result(log, src, estimate, best, reason, ratio, information, pair)
         return replace(registration, quality=quality, quality_signals=signals)
 
     def _signals(
@@ -418,17 +415,21 @@ class Registrar:
         reason: str,
         ratio: float,
         information: np.ndarray | None = None,
-        overlap: np.ndarray | None = None,
+        pair: ScoredPair | None = None,
     ) -> Registration:
-        """The :class:`Registration` of ``best``, with the timings and trace; ``overlap`` is
-        the published score of every input source point (default: the network's)."""
-        log.timings['total'] = time.perf_counter() - log.started
+        """The :class:`Registration` of ``best``, with the timings and trace; with ``pair`` the
+        published overlap scores are sharpened by the alignment (:func:`aligned_overlap`), else
+        they are the network's."""
         network_overlap = source.input_values(estimate.overlap)
+        overlap = network_overlap
+        if pair is not None:
+            overlap = aligned_overlap(pair, best.refined.T, network_overlap, valid=not reason)
+        log.timings['total'] = time.perf_counter() - log.started
         # The unusable registration's identity is returned as it is, every estimate as a rotation.
         T = best.refined.T if reason == NOT_RIGID else project_to_rotation(best.refined.T)
         return Registration(
             T_target_source=T,
-            overlap_score=network_overlap if overlap is None else overlap,
+            overlap_score=overlap,
             network_overlap=network_overlap,
             representative_idx=source.dense_to_input[source.sample_idx[estimate.representative]],
             fitness=float(best.refined.fitness),
