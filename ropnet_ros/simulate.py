@@ -38,6 +38,13 @@ import numpy as np
 
 from ropnet_core.errors import DatasetError, InputError, RopnetError
 from ropnet_ros.scenes import SCENARIOS, Scenario, make_scenario, scan, scan_sweep
+from ropnet_ros.simulate_messages import (
+    GROUND_TRUTH_TOPIC,
+    POINTS_TOPIC,
+    SENSOR_FRAME,
+    WORLD_FRAME,
+    _frame_messages,
+)
 from ropnet_ros.trajectory import Trajectory, write_tum
 
 if TYPE_CHECKING:
@@ -60,10 +67,6 @@ __all__ = [
     'write_simulation',
 ]
 
-POINTS_TOPIC = '/points'
-GROUND_TRUTH_TOPIC = '/ground_truth'
-SENSOR_FRAME = 'sensor'
-WORLD_FRAME = 'world'
 START_STAMP_NS = 1_700_000_000_000_000_000
 """Stamp of the first frame (ns since the epoch): fixed, so that outputs are reproducible."""
 BAG_NAME = 'bag'
@@ -411,64 +414,6 @@ def _write_frames(
         )
         record.add(frame)
         bar.update()
-
-
-def _frame_messages(
-    frame: SimulatedFrame, previous: tuple[int, np.ndarray] | None, types: MessageTypes
-) -> tuple[Any, Any]:
-    """A frame's ``(PointCloud2, Odometry)``, both stamped with the frame.
-
-    Args:
-        frame: the scan.
-        previous: stamp (ns) and (4, 4) pose of the previous frame, for the body twist; None
-            for the first frame (zero twist).
-        types: message classes.
-    """
-    from ropnet_ros.messages import (
-        make_header,
-        make_odometry,
-        ns_to_stamp_parts,
-        twist_from_relative,
-    )
-    from ropnet_ros.pointcloud2 import to_ros_msg
-
-    sec, nanosec = ns_to_stamp_parts(frame.stamp_ns)
-    stamp = types.Time(sec=sec, nanosec=nanosec)
-    cloud_msg = to_ros_msg(
-        _frame_cloud(frame),
-        make_header(types, stamp, SENSOR_FRAME),
-        types.PointCloud2,
-        types.PointField,
-    )
-    twist = (
-        twist_from_relative(
-            np.linalg.inv(previous[1]) @ frame.T_world_sensor,
-            (frame.stamp_ns - previous[0]) * 1e-9,
-        )
-        if previous is not None
-        else None
-    )
-    truth_msg = make_odometry(
-        frame.T_world_sensor,
-        make_header(types, stamp, WORLD_FRAME),
-        SENSOR_FRAME,
-        types,
-        twist=twist,
-    )
-    return cloud_msg, truth_msg
-
-
-def _frame_cloud(frame: SimulatedFrame) -> np.ndarray:
-    """(N,) structured x, y, z float32 (m), and ``t`` uint32 (ns after the stamp) with a
-    rolling shutter."""
-    layout = [('x', np.float32), ('y', np.float32), ('z', np.float32)]
-    if frame.times_s is not None:
-        layout.append(('t', np.uint32))
-    cloud = np.zeros(len(frame.points), dtype=layout)
-    cloud['x'], cloud['y'], cloud['z'] = frame.points.T
-    if frame.times_s is not None:
-        cloud['t'] = np.rint(frame.times_s * 1e9).astype(np.uint32)
-    return cloud
 
 
 def _write_ground_truth(tum_path: Path, bag_path: Path, record: _BagRecord) -> None:
