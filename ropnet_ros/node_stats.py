@@ -1,17 +1,38 @@
 """ROS-free bookkeeping of ``register_node``: its counters and the content of its diagnostics.
 
 The node builds the ``diagnostic_msgs/DiagnosticStatus`` from :func:`diagnostic_values` and
-:func:`diagnostic_summary`; nothing here imports ROS.
+:func:`diagnostic_summary`; :class:`StreamWatch` notices a cloud stream that changes its frame or
+its field layout. Nothing here imports ROS.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
 
 from ropnet_ros.odometry import FrameTracker, TrackResult
 
-__all__ = ['NodeStats', 'diagnostic_summary', 'diagnostic_values', 'input_rate_hz', 'record_frame']
+__all__ = [
+    'DiagnosticLevel',
+    'NodeStats',
+    'StreamWatch',
+    'diagnostic_summary',
+    'diagnostic_values',
+    'field_layout',
+    'input_rate_hz',
+    'record_fault',
+    'record_frame',
+]
+
+
+class DiagnosticLevel(IntEnum):
+    """Levels of ``diagnostic_msgs/DiagnosticStatus`` (the same numbers)."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
 
 
 @dataclass
@@ -40,6 +61,15 @@ class NodeStats:
     latency_s: float = float('nan')
     last_status: str = ''
     last_reason: str = ''
+    last_fault: str = ''
+    """The last fault of the input stream: a refused cloud, a stamp going backwards, a frame or
+    field layout change."""
+    faults_in_row: int = 0
+    """Faults since the last frame the tracker took (cleared by :func:`record_frame`)."""
+    registrar_error: str = ''
+    """Why no registrar could be built ('' once one is); clouds are refused meanwhile."""
+    cloud_frame: str = ''
+    field_layout: str = ''
 
 
 def record_frame(
@@ -61,6 +91,7 @@ def record_frame(
         latency_s: seconds from reception to now.
     """
     stats.processed += 1
+    stats.faults_in_row = 0
     stats.points_in, stats.points_used = points
     stats.invalid = tracker.num_invalid
     stats.predicted = tracker.num_predicted
@@ -76,6 +107,52 @@ def record_frame(
         stats.inlier_rmse = float(result.registration.inlier_rmse)
         # ``start`` is the Registrar's; registrars without it never use a prior.
         stats.prior_starts += getattr(result.registration, 'start', '') == 'initial'
+
+
+def record_fault(stats: NodeStats, fault: str) -> None:
+    """Count a fault of the input stream (the caller holds the node's state lock)."""
+    stats.last_fault = fault
+    stats.faults_in_row += 1
+
+
+def field_layout(msg: Any) -> str:
+    """A PointCloud2's field layout as text: ``'x:0:f4 y:4:f4 z:8:f4 / 16 B'``.
+
+    Compared between messages to notice a driver that changes its layout mid-stream.
+    """
+    names = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
+    fields = ' '.join(
+        f'{f.name}:{f.offset}:{names.get(f.datatype, f.datatype)}'
+        + (f'x{f.count}' if f.count != 1 else '')
+        for f in msg.fields
+    )
+    order = ' big-endian' if msg.is_bigendian else ''
+    return f'{fields} / {msg.point_step} B{order}'
+
+
+class StreamWatch:
+    """Notices a cloud stream that changes its ``frame_id`` or its field layout.
+
+    :meth:`changes` returns a sentence per change since the last message (none for the first).
+    """
+
+    def __init__(self) -> None:
+        self.frame_id: str | None = None
+        self.layout: str | None = None
+
+    def changes(self, msg: Any) -> list[str]:
+        """What changed from the last message to ``msg`` (a well-formed PointCloud2)."""
+        frame_id, layout = str(msg.header.frame_id), field_layout(msg)
+        found = []
+        if self.frame_id is not None and frame_id != self.frame_id:
+            found.append(
+                f'cloud frame changed from {self.frame_id!r} to {frame_id!r}: registering on '
+                'as the same sensor; the extrinsic is looked up again'
+            )
+        if self.layout is not None and layout != self.layout:
+            found.append(f'PointCloud2 field layout changed from [{self.layout}] to [{layout}]')
+        self.frame_id, self.layout = frame_id, layout
+        return found
 
 
 def input_rate_hz(arrivals: Sequence[float]) -> float:
@@ -110,15 +187,28 @@ def diagnostic_values(stats: NodeStats, rate_hz: float, tracker: FrameTracker) -
         'refined from motion prior': str(stats.prior_starts),
         'frames deskewed': str(stats.deskewed),
         'last status': stats.last_status,
+        'input faults in a row': str(stats.faults_in_row),
+        'last fault': stats.last_fault,
+        'cloud frame': stats.cloud_frame,
+        'field layout': stats.field_layout,
+        'registrar': stats.registrar_error or 'ready',
     }
 
 
-def diagnostic_summary(stats: NodeStats, tracker: FrameTracker) -> tuple[bool, str]:
-    """``(warn, message)`` of the node's diagnostic status: OK while tracking."""
-    if stats.processed == 0:
-        return True, 'waiting for point clouds'
+def diagnostic_summary(stats: NodeStats, tracker: FrameTracker) -> tuple[DiagnosticLevel, str]:
+    """``(level, message)`` of the node's diagnostic status: OK while tracking, WARN while
+    predicting or while the input is faulty (until the tracker takes a frame again), ERROR
+    without a registrar."""
+    if stats.registrar_error:
+        return DiagnosticLevel.ERROR, (
+            f'no registrar, clouds are not registered: {stats.registrar_error}'
+        )
     if tracker.num_predicted_in_row > 0:
-        return True, f'pose predicted (invalid registration: {stats.last_reason})'
+        return DiagnosticLevel.WARN, f'pose predicted (invalid registration: {stats.last_reason})'
     if tracker.num_invalid_in_row > 0:
-        return True, f'invalid registration: {stats.last_reason}'
-    return False, 'tracking'
+        return DiagnosticLevel.WARN, f'invalid registration: {stats.last_reason}'
+    if stats.faults_in_row:
+        return DiagnosticLevel.WARN, f'input fault: {stats.last_fault}'
+    if stats.processed == 0:
+        return DiagnosticLevel.WARN, 'waiting for point clouds'
+    return DiagnosticLevel.OK, 'tracking'

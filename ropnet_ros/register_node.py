@@ -45,6 +45,15 @@ registered motions (:mod:`ropnet_core.deskew`) before registration; the pose ref
 stamp.
 Clouds without a time field are registered as measured (said once in the log).
 
+Faults of the input stream (a cloud with no usable point, a stamp going backwards, a
+``frame_id`` or field layout change) are logged as warnings, counted and named in
+``/diagnostics`` (``last fault``; the status is WARN until the tracker takes a frame again); the
+next good cloud is registered as usual. A default
+registrar that cannot be built (a checkpoint that does not load) stops the node at start, or,
+with ``registrar_retry_s``, leaves it running without one: every cloud is refused, the
+diagnostics say ERROR with the reason, and the registrar is built again every
+``registrar_retry_s`` until it loads.
+
 The subscription callback only stores the newest message (older unprocessed ones are dropped and
 counted, ``frames dropped`` in the diagnostics); a worker thread converts, tracks and publishes
 it, so a slow registration never builds a backlog. :meth:`RegisterNode.process_cloud` does the
@@ -97,9 +106,11 @@ from ropnet_ros.node_frames import (
 from ropnet_ros.node_parameters import build_parser, declare_parameters, validate_parameters
 from ropnet_ros.node_stats import (
     NodeStats,
+    StreamWatch,
     diagnostic_summary,
     diagnostic_values,
     input_rate_hz,
+    record_fault,
     record_frame,
 )
 from ropnet_ros.odometry import FrameTracker, RegistrarLike, TrackResult, TrackStatus
@@ -120,6 +131,19 @@ RATE_WINDOW = 20
 """Arrivals over which the input rate is measured."""
 
 
+class UnavailableRegistrar:
+    """Stands in for a registrar that could not be built: refuses every cloud, saying why."""
+
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+    def prepare(self, points: np.ndarray) -> Any:
+        raise RegistrationError(f'no registrar: {self.error}')
+
+    def register(self, source: Any, target: Any, initial: Any = None) -> Any:
+        raise RegistrationError(f'no registrar: {self.error}')
+
+
 class RegisterNode(Node):
     """The ``register_node`` node (see the module docstring).
 
@@ -133,6 +157,9 @@ class RegisterNode(Node):
             ``frames.sensor_to_base`` is the extrinsic).
         threaded: process subscribed clouds in a worker thread (newest wins); False processes
             them in the subscription callback.
+        registrar_retry_s: None: a default registrar that cannot be built raises. A period
+            (s, > 0): the node starts without one (clouds refused, diagnostics ERROR) and
+            builds it again at that period until it loads.
         node_name: the node's name.
         **node_kwargs: passed to ``rclpy.node.Node`` (``context``, ``namespace``,
             ``parameter_overrides``, ``cli_args``...).
@@ -149,15 +176,22 @@ class RegisterNode(Node):
         tf_broadcaster: TransformBroadcasterLike | None = None,
         tf_buffer: TransformLookupLike | None = None,
         threaded: bool = True,
+        registrar_retry_s: float | None = None,
         node_name: str = NODE_NAME,
         **node_kwargs: Any,
     ) -> None:
         super().__init__(node_name, **node_kwargs)
         self.types = rclpy_message_types()
         self.stats = NodeStats()
+        self._registrar_retry: Any = None
         try:
             self._settings = self._declare_parameters()
-            self._registrar = self._make_registrar(registrar)
+            try:
+                self._registrar = self._make_registrar(registrar)
+            except RopnetError as err:
+                if registrar is not None or registrar_retry_s is None:
+                    raise
+                self._registrar = self._registrar_unavailable(err, registrar_retry_s)
         except BaseException:
             # Nothing else is created yet; release the node handle before reporting.
             super().destroy_node()
@@ -174,6 +208,7 @@ class RegisterNode(Node):
         if tf_buffer is None:
             self._tf_buffer, self._tf_listener = self._create_tf_buffer()
         self._extrinsic = SensorExtrinsic()
+        self._stream = StreamWatch()
         self._time_fields = TimeFieldCache()
         self._path_poses: collections.deque[Any] = collections.deque(
             maxlen=max(1, self._settings.values['path.max_length'])
@@ -187,6 +222,10 @@ class RegisterNode(Node):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._create_interfaces(node_name, threaded)
+        if registrar_retry_s is not None and self.stats.registrar_error:
+            self._registrar_retry = self.create_timer(
+                float(registrar_retry_s), self.retry_registrar
+            )
 
     def _make_registrar(self, registrar: RegistrarLike | None) -> RegistrarLike:
         """The given registrar, or the one the parameters describe (compiled if asked)."""
@@ -201,6 +240,40 @@ class RegisterNode(Node):
                 'registration.compile: no C++ compiler found, the network runs uncompiled'
             )
         return registrar
+
+    def _registrar_unavailable(self, err: RopnetError, retry_s: float) -> RegistrarLike:
+        """The stand-in that refuses every cloud while the registrar cannot be built."""
+        if not float(retry_s) > 0.0:
+            raise ValueError(f'registrar_retry_s must be > 0, got {retry_s}') from err
+        self.stats.registrar_error = str(err)
+        self.get_logger().error(
+            f'cannot build the registrar: {err}; clouds are refused until it loads '
+            f'(tried again every {float(retry_s):g} s)'
+        )
+        return UnavailableRegistrar(err)
+
+    def retry_registrar(self) -> bool:
+        """Build the default registrar again after it failed; True once one is in use."""
+        if not self.stats.registrar_error:
+            return True
+        try:
+            registrar = self._make_registrar(None)
+        except RopnetError as err:
+            with self._state_lock:
+                self.stats.registrar_error = str(err)
+            self.get_logger().error(
+                f'registrar still unavailable: {err}', throttle_duration_sec=THROTTLE_S
+            )
+            return False
+        with self._process_lock:
+            self._registrar = self.tracker.registrar = registrar
+            self.tracker.reset()
+        with self._state_lock:
+            self.stats.registrar_error = ''
+        if self._registrar_retry is not None:
+            self._registrar_retry.cancel()
+        self.get_logger().info('registrar built: clouds are registered from now on')
+        return True
 
     def _create_interfaces(self, node_name: str, threaded: bool) -> None:
         """Publishers, the reset service, the diagnostics timer, the worker, the subscription."""
@@ -379,6 +452,9 @@ class RegisterNode(Node):
             if converted is None:
                 return None
             cloud, stamp_ns, times_s = converted
+            self._watch_stream(msg)
+            if not self._usable(msg, cloud.points.shape[0]):
+                return None
             with self._state_lock:
                 reset, self._pending_reset = self._pending_reset, None
             if reset is not None:
@@ -418,6 +494,38 @@ class RegisterNode(Node):
             return None
         return cloud, stamp_ns, times_s
 
+    def _fault(self, fault: str) -> None:
+        """Log a fault of the input stream and report it in the next diagnostics."""
+        with self._state_lock:
+            record_fault(self.stats, fault)
+        self.get_logger().warning(fault, throttle_duration_sec=THROTTLE_S)
+
+    def _watch_stream(self, msg: Any) -> None:
+        """Report a change of the cloud frame or of the field layout (each is logged)."""
+        for change in self._stream.changes(msg):
+            with self._state_lock:
+                record_fault(self.stats, change)
+            # Not throttled: a layout or frame change is rare and each one matters.
+            self.get_logger().warning(change)
+        with self._state_lock:
+            self.stats.cloud_frame = self._stream.frame_id or ''
+            self.stats.field_layout = self._stream.layout or ''
+
+    def _usable(self, msg: Any, num_points: int) -> bool:
+        """False (counted, logged, reported) for a cloud without one usable point."""
+        if num_points > 0:
+            return True
+        total = int(msg.height) * int(msg.width)
+        with self._state_lock:
+            self.stats.rejected += 1
+        self._fault(
+            'empty cloud refused (0 points)'
+            if total == 0
+            else f'cloud refused: none of its {total} points is usable (non-finite, or at the '
+            'origin: a beam without a return)'
+        )
+        return False
+
     def _track(
         self, cloud: CloudArrays, stamp_ns: int, times_s: np.ndarray | None
     ) -> TrackResult | None:
@@ -434,9 +542,7 @@ class RegisterNode(Node):
         except (InputError, RegistrationError) as err:
             with self._state_lock:
                 self.stats.rejected += 1
-            self.get_logger().warning(
-                f'cloud refused by the registrar: {err}', throttle_duration_sec=THROTTLE_S
-            )
+            self._fault(f'cloud refused by the registrar: {err}')
         except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
             with self._state_lock:
                 self.stats.rejected += 1
@@ -504,6 +610,8 @@ class RegisterNode(Node):
                 + ('; current frame is the new reference' if result.reinitialised else ''),
                 throttle_duration_sec=THROTTLE_S,
             )
+        elif result.status is TrackStatus.RESET and result.reason.startswith('stamp'):
+            self._fault(f'{result.reason}: tracker reset, the frame is the new reference')
         elif result.status is TrackStatus.RESET:
             self.get_logger().info(f'tracker reset: {result.reason}')
         if result.deskew_error:
@@ -525,9 +633,9 @@ class RegisterNode(Node):
         with self._state_lock:
             stats = dataclasses.replace(self.stats)
         values = diagnostic_values(stats, rate, self.tracker)
-        warn, message = diagnostic_summary(stats, self.tracker)
+        level, message = diagnostic_summary(stats, self.tracker)
         return DiagnosticStatus(
-            level=DiagnosticStatus.WARN if warn else DiagnosticStatus.OK,
+            level=bytes([int(level)]),
             name=f'{self.get_name()}: registration',
             message=message,
             hardware_id=self.get_fully_qualified_name(),
