@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 
-MODEL_FRAMES = ('input', 'canonical')
+MODEL_FRAMES = ('input', 'canonical', 'invariant')
 """Values of ``ModelConfig.frame``."""
 
 
@@ -88,7 +88,11 @@ class ModelConfig:
     """Frame the network runs in (not in the paper): ``'input'`` (the pair as given, as in the
     paper, whose targets are always upright) or ``'canonical'`` (the target's centroid and
     principal axes, :func:`ropnet_core.frames.canonical_frame`; the estimate is mapped back),
-    which makes the estimate independent of the world frame the pair comes in."""
+    which makes the estimate independent of the world frame the pair comes in; or
+    ``'invariant'``: rotation-invariant features, where the CG module and the transformer see
+    only the point pair features of each point's neighbours, coordinates enter only the weighted
+    SVD, and T0 is the centroid offset (no transformation decoder), so the estimate is
+    equivariant by construction in any frame."""
 
     def __post_init__(self) -> None:
         if self.frame not in MODEL_FRAMES:

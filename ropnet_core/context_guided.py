@@ -16,13 +16,24 @@ __all__ = ['ContextGuidedModule']
 
 
 class ContextGuidedModule(nn.Module):
-    """CG module: initial pose (q0, t0) and overlap scores from a shared PointNet encoder."""
+    """CG module: initial pose (q0, t0) and overlap scores from a shared PointNet encoder.
 
-    def __init__(self, config: CGConfig) -> None:
+    With ``invariant_channels`` (the rotation-invariant network, ``model.frame: invariant``) the
+    encoder reads that many rotation-invariant channels per point instead of coordinates, and
+    there is no transformation decoder: a pose cannot be regressed from invariant features, so
+    :meth:`forward` returns no T0 and the caller starts from the centroid offset.
+    """
+
+    def __init__(self, config: CGConfig, invariant_channels: int | None = None) -> None:
         super().__init__()
         self.config = config
-        self.encoder = mlp(config.encoder_channels, config.in_channels, last_relu=True)
+        self.invariant = invariant_channels is not None
+        in_channels = invariant_channels if self.invariant else config.in_channels
+        self.encoder = mlp(config.encoder_channels, in_channels, last_relu=True)
         feat = config.encoder_channels[-1]
+        if self.invariant:
+            self.overlap_decoder = mlp(config.overlap_decoder_channels, 4 * feat, last_relu=False)
+            return
         self.transform_decoder = mlp(config.transform_decoder_channels, 2 * feat, last_relu=False)
         self.overlap_decoder = mlp(config.overlap_decoder_channels, 4 * feat, last_relu=False)
         # Start from the identity pose: a random quaternion would make the first updates fight
@@ -71,18 +82,20 @@ class ContextGuidedModule(nn.Module):
 
     def forward(
         self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool = True
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
         """Initial pose and overlap logits.
 
         Args:
-            src_xyz: (B, N, 3) source points X.
+            src_xyz: (B, N, 3) source points X; in the invariant module (B, N, C) invariant
+                features of them.
             tgt_xyz: (B, M, 3) target points Y, or (1, M, 3): one target for every source,
-                encoded once.
+                encoded once; in the invariant module (B or 1, M, C) features.
             target_overlap: also decode the target's overlap logits (the loss needs them; the
                 pose does not).
 
         Returns:
-            R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2) or None.
+            R0 (B, 3, 3), t0 (B, 3), logits_src (B, N, 2), logits_tgt (B, M, 2) or None;
+            R0 and t0 are None in the invariant module.
         """
         batch = src_xyz.shape[0]
         f_src = self.encoder(src_xyz)
@@ -92,6 +105,11 @@ class ContextGuidedModule(nn.Module):
         g_src = f_src.max(dim=1).values
         g_tgt = f_tgt.max(dim=1).values.expand(batch, -1)
         f_tgt = f_tgt.expand(batch, -1, -1)
+        if self.invariant:
+            logits_src = self._overlap_logits(f_src, g_src, g_tgt).float()
+            if not target_overlap:
+                return None, None, logits_src, None
+            return None, None, logits_src, self._overlap_logits(f_tgt, g_tgt, g_src).float()
         v = self.transform_decoder(torch.cat([g_src, g_tgt], dim=-1)).float()
         quat = v[:, :4] / v[:, :4].norm(dim=-1, keepdim=True).clamp_min(1e-8)
         with full_precision(quat):

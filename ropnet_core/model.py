@@ -124,8 +124,11 @@ class ROPNet(nn.Module):
                 'tfmr.neighbour_dilation must be at least 1, got '
                 f'{self.config.tfmr.neighbour_dilation}'
             )
-        self.cg = ContextGuidedModule(self.config.cg)
-        self.transformer = PointTransformer(self.config.tfmr)
+        invariant = self.config.frame == 'invariant'
+        self.cg = ContextGuidedModule(
+            self.config.cg, self.config.tfmr.local_channels[-1] if invariant else None
+        )
+        self.transformer = PointTransformer(self.config.tfmr, invariant)
 
     def neighbours(self, xyz: torch.Tensor) -> torch.Tensor:
         """Ball-query neighbour lists, computed once per cloud (rigid motions keep them),
@@ -178,9 +181,13 @@ class ROPNet(nn.Module):
         With ``config.frame == 'canonical'`` both clouds are first moved into the target's
         canonical frame ``C`` (:func:`ropnet_core.frames.canonical_frame`) and every estimate
         is mapped back, ``T = C^-1 T_c C``: the result no longer depends on the world frame the
-        pair is given in. Neighbour lists, overlap scores and indices are frame-free.
+        pair is given in. Neighbour lists, overlap scores and indices are frame-free. With
+        ``'invariant'`` the features are rotation-invariant (PPFs only) and the estimate is
+        equivariant without a frame.
         """
         validate_clouds(src, tgt)
+        if self.config.frame == 'invariant':
+            return self._register_invariant(src, tgt, num_iters, neighbours, target_overlap)
         if self.config.frame == 'input':
             return self._register(src, tgt, num_iters, neighbours, target_overlap)
         with full_precision(tgt):
@@ -211,10 +218,7 @@ class ROPNet(nn.Module):
         """:meth:`forward` in the frame the clouds are given in."""
         cfg = self.config.tfmr
         training = self.training
-        if num_iters is None:
-            num_iters = cfg.iters_train if training else cfg.iters_test
-        if num_iters < 0:
-            raise InputError(f'num_iters must be at least 0, got {num_iters}')
+        num_iters = _checked_iterations(num_iters, cfg.iters_train if training else cfg.iters_test)
         top_prob = cfg.top_prob_train if training else cfg.top_prob_test
         top_k = cfg.top_k_train if training else cfg.top_k_test
         src_xyz, src_normals = src[..., :3], src[..., 3:]
@@ -253,14 +257,83 @@ class ROPNet(nn.Module):
             return cg.output(transforms, representative)
         return cg.output(transforms, representative, similarity, cg.top_idx)
 
+    def _register_invariant(
+        self,
+        src: torch.Tensor,
+        tgt: torch.Tensor,
+        num_iters: int | None,
+        neighbours: tuple[torch.Tensor, torch.Tensor] | None,
+        target_overlap: bool,
+    ) -> ROPNetOutput:
+        """:meth:`forward` with rotation-invariant features: each cloud's transformer runs once,
+        its PPF embedding also feeds the CG module's encoder, T0 is the centroid offset, and the
+        similarity, which no rigid motion of the source changes, serves every iteration's
+        weighted SVD (a second iteration only re-solves the same correspondences)."""
+        cfg = self.config.tfmr
+        training = self.training
+        num_iters = _checked_iterations(num_iters, cfg.iters_train if training else cfg.iters_test)
+        src_xyz, tgt_xyz = src[..., :3], tgt[..., :3]
+        src_nbrs, tgt_nbrs = self._checked_neighbours(src_xyz, tgt_xyz, neighbours)
+        unit = torch.is_grad_enabled()
+        src_feats, src_local = self._invariant_features(src, src_nbrs, unit)
+        tgt_feats, tgt_local = self._invariant_features(tgt, tgt_nbrs, unit)
+        rot, trans = _centroid_offset(src_xyz, tgt_xyz)
+        cg = self._context_guided(src_local, tgt_local, target_overlap, (rot, trans))
+        transforms = [geometry.se3_from_rt(rot, trans)]
+        if num_iters == 0:
+            return cg.output(transforms, cg.top_idx)
+        target = (
+            _TargetFeatures(tgt_feats)
+            if unit
+            else _TargetFeatures(
+                tgt_feats, _inverse_norms(tgt_feats), tgt_feats.transpose(1, 2).contiguous()
+            )
+        )
+        similarity = _similarity_of(geometry.gather_points(src_feats, cg.top_idx), target)
+        tgt_xyz = tgt_xyz.expand(src.shape[0], -1, -1)
+        n2 = max(
+            1, round((cfg.top_prob_train if training else cfg.top_prob_test) * cg.top_idx.shape[1])
+        )
+        k = min(cfg.top_k_train if training else cfg.top_k_test, tgt.shape[1])
+        representative, weights, cols = _feature_matching_removal(similarity, cg.top_idx, n2, k)
+        for _ in range(num_iters):
+            with full_precision(src_xyz):
+                moved_xyz = geometry.transform_points((rot, trans), src_xyz)
+            rot, trans = _weighted_svd_update(
+                moved_xyz, tgt_xyz, representative, weights, cols, cg.overlap_src, rot, trans
+            )
+            transforms.append(geometry.se3_from_rt(rot, trans))
+        if not training:
+            return cg.output(transforms, representative)
+        return cg.output(transforms, representative, similarity, cg.top_idx)
+
+    def _invariant_features(
+        self, cloud: torch.Tensor, nbrs: torch.Tensor, unit: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The invariant transformer's features (B, N, blocks * C) of a cloud (B, N, 6) with
+        its neighbour lists (B, N, k), and its PPF embedding's local features (B, N, C_p)."""
+        xyz = cloud[..., :3]
+        ppf = PPFEmbedding.point_pair_features(xyz, cloud[..., 3:], nbrs)
+        return self.transformer(xyz, nbrs, ppf, unit=unit, local=True)
+
     def _context_guided(
-        self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, target_overlap: bool
+        self,
+        src_in: torch.Tensor,
+        tgt_in: torch.Tensor,
+        target_overlap: bool,
+        start: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> _ContextGuided:
-        """The CG module's T0 and overlap scores, and the source's top-N1 points by O_X."""
-        rot, trans, logits_src, logits_tgt = self.cg(src_xyz, tgt_xyz, target_overlap)
+        """The CG module's T0 and overlap scores, and the source's top-N1 points by O_X.
+
+        ``src_in`` (B, N, C) and ``tgt_in`` are the encoder's inputs (coordinates, or the
+        invariant features); ``start``, R0 (B, 3, 3) and t0 (B, 3), replaces the T0 of an
+        invariant CG module, which regresses none."""
+        rot, trans, logits_src, logits_tgt = self.cg(src_in, tgt_in, target_overlap)
+        if start is not None:
+            rot, trans = start
         overlap_src = torch.softmax(logits_src, dim=-1)[..., 1]
         overlap_tgt = None if logits_tgt is None else torch.softmax(logits_tgt, dim=-1)[..., 1]
-        n1 = min(self.config.tfmr.top_n1, src_xyz.shape[1])
+        n1 = min(self.config.tfmr.top_n1, src_in.shape[1])
         top_idx = overlap_src.detach().topk(n1, dim=1).indices
         return _ContextGuided(
             rot, trans, logits_src, logits_tgt, overlap_src, overlap_tgt, top_idx
@@ -313,17 +386,9 @@ class ROPNet(nn.Module):
     ) -> torch.Tensor:
         """Cosine similarity (B, N1, M) of the transformer features of the top-N1 points of the
         currently transformed source X' (B, N, 3) to every target point."""
-        if target.inverse_norms is None:
-            src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf)
-            return geometry.gather_points(src_feats, top_idx) @ target.features.transpose(1, 2)
-        src_feats = geometry.gather_points(
-            self.transformer(moved_xyz, src_nbrs, src_ppf, unit=False), top_idx
-        )
-        return (
-            (src_feats @ target.columns)
-            * _inverse_norms(src_feats)[..., None]
-            * target.inverse_norms[:, None]
-        )
+        unit = target.inverse_norms is None
+        src_feats = self.transformer(moved_xyz, src_nbrs, src_ppf, unit=unit)
+        return _similarity_of(geometry.gather_points(src_feats, top_idx), target)
 
 
 @dataclass(frozen=True)
@@ -368,6 +433,40 @@ class _TargetFeatures:
     features: torch.Tensor
     inverse_norms: torch.Tensor | None = None
     columns: torch.Tensor | None = None
+
+
+def _centroid_offset(
+    src_xyz: torch.Tensor, tgt_xyz: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The invariant network's T0: no rotation, the offset of the centroids; R0 (B, 3, 3) and
+    t0 (B, 3) float32 from src_xyz (B, N, 3) and tgt_xyz (B or 1, M, 3). It moves with the pair:
+    in another world frame G it is G T0 G^-1."""
+    batch = src_xyz.shape[0]
+    with full_precision(src_xyz):
+        rot = torch.eye(3, device=src_xyz.device).expand(batch, 3, 3)
+        trans = tgt_xyz.float().mean(dim=1) - src_xyz.float().mean(dim=1)
+    return rot, trans.expand(batch, 3)
+
+
+def _checked_iterations(num_iters: int | None, default: int) -> int:
+    """``num_iters``, or ``default`` when None; :class:`InputError` when negative."""
+    if num_iters is None:
+        num_iters = default
+    if num_iters < 0:
+        raise InputError(f'num_iters must be at least 0, got {num_iters}')
+    return num_iters
+
+
+def _similarity_of(src_feats: torch.Tensor, target: _TargetFeatures) -> torch.Tensor:
+    """Cosine similarity (B, N1, M) of source features (B, N1, C) to the target's: unit
+    features multiplied, or unscaled ones scaled by both inverse norms afterwards."""
+    if target.inverse_norms is None:
+        return src_feats @ target.features.transpose(1, 2)
+    return (
+        (src_feats @ target.columns)
+        * _inverse_norms(src_feats)[..., None]
+        * target.inverse_norms[:, None]
+    )
 
 
 def _feature_matching_removal(

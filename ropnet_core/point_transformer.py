@@ -32,13 +32,17 @@ class PPFEmbedding(nn.Module):
       twice as fast on a CPU as ``W @ X`` with a broadcast bias; Group Normalisation runs as the
       channels-last kernel on a ``(B, C, k, N)`` view, and the max reduces k contiguous blocks
       of ``N * C`` (the network's forward pass about 10 % faster, benchmarks/bench_model.py).
+
+    ``invariant`` drops the coordinate terms: ``max_k mu(PPF_i)``, a rotation-invariant feature
+    whose first layer reads the 4 PPF channels alone.
     """
 
-    def __init__(self, config: TFMRConfig) -> None:
+    def __init__(self, config: TFMRConfig, invariant: bool = False) -> None:
         super().__init__()
         self.config = config
+        self.invariant = invariant
         channels = config.local_channels
-        self.first = nn.Linear(10, channels[0])
+        self.first = nn.Linear(4 if invariant else 10, channels[0])
         self.first_norm = nn.GroupNorm(config.group_norm_groups, channels[0])
         layers: list[nn.Module] = []
         for c_in, c_out in pairwise(channels):
@@ -85,6 +89,8 @@ class PPFEmbedding(nn.Module):
         Returns:
             (B, C_p, N) features, channels-first (at inference a transposed view).
         """
+        if self.invariant:
+            return self._invariant(ppf)
         # The first layer is linear in [m, m - x, ppf]:
         # W_m m + W_d (m - x) = (W_m + W_d) m - W_d x, so the coordinate terms are projected once
         # per point and gathered, not once per neighbour pair.
@@ -95,6 +101,11 @@ class PPFEmbedding(nn.Module):
             return self._channels_first(per_point, centre, nbr_idx, ppf, w_p)
         h = geometry.gather_points(per_point, nbr_idx.transpose(1, 2)) - centre[:, None]
         h = h + F.linear(ppf.to(h.dtype), w_p.to(h.dtype))
+        return self._rows_rest(h)
+
+    def _rows_rest(self, h: torch.Tensor) -> torch.Tensor:
+        """The inference layout from the first layer's output (B, k, N, C) on: its norm and
+        ReLU, the rest of the MLP, the max over the neighbours -> (B, C_p, N)."""
         h = F.relu(self._norm_rows(self.first_norm, h), inplace=True)
         for layer in self.rest:
             if isinstance(layer, nn.GroupNorm):
@@ -104,6 +115,18 @@ class PPFEmbedding(nn.Module):
             else:
                 h = layer(h)
         return h.amax(dim=1).transpose(1, 2)  # max()'s values, faster without the indices
+
+    def _invariant(self, ppf: torch.Tensor) -> torch.Tensor:
+        """``max_k mu(PPF_i)`` of ppf (B, k, N, 4) -> (B, C_p, N), in either layout."""
+        ppf = ppf.to(self.first.weight.dtype)
+        if not torch.is_grad_enabled():
+            return self._rows_rest(F.linear(ppf, self.first.weight, self.first.bias))
+        batch, k, n, _ = ppf.shape
+        flat = ppf.permute(0, 3, 1, 2).reshape(batch, 4, k * n)
+        h = torch.matmul(self.first.weight, flat) + self.first.bias[:, None]
+        h = F.relu(self.first_norm(h), inplace=True)
+        h = self.rest(h)
+        return h.view(batch, h.shape[1], k, n).max(dim=2).values
 
     def _channels_first(
         self,
@@ -166,9 +189,9 @@ class OffsetAttention(nn.Module):
 class PointTransformer(nn.Module):
     """PPF embedding, then offset-attention blocks; outputs concatenated and L2-normalised."""
 
-    def __init__(self, config: TFMRConfig) -> None:
+    def __init__(self, config: TFMRConfig, invariant: bool = False) -> None:
         super().__init__()
-        self.embedding = PPFEmbedding(config)
+        self.embedding = PPFEmbedding(config, invariant)
         c_in = config.local_channels[-1]
         c = config.attention_channels
         self.input_proj = nn.Identity() if c_in == c else ChannelsFirstLinear(c_in, c)
@@ -178,21 +201,30 @@ class PointTransformer(nn.Module):
         )
 
     def forward(
-        self, xyz: torch.Tensor, nbr_idx: torch.Tensor, ppf: torch.Tensor, unit: bool = True
-    ) -> torch.Tensor:
+        self,
+        xyz: torch.Tensor,
+        nbr_idx: torch.Tensor,
+        ppf: torch.Tensor,
+        unit: bool = True,
+        local: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Per-point features of one cloud.
 
         Args:
-            xyz: (B, N, 3) points in the current frame.
+            xyz: (B, N, 3) points in the current frame (unused by the invariant embedding).
             nbr_idx: (B, N, k) neighbour indices.
             ppf: (B, k, N, 4) point pair features (:meth:`PPFEmbedding.point_pair_features`).
             unit: L2-normalise the features in float32; False returns the blocks' outputs as
                 they are, in the compute dtype (bf16 under autocast).
+            local: also return the PPF embedding's local features (B, N, C_p), e.g. for the
+                invariant CG module.
 
         Returns:
-            (B, N, blocks * C) features, contiguous; unit-length float32 when ``unit``.
+            (B, N, blocks * C) features, contiguous; unit-length float32 when ``unit``; with
+            ``local``, the pair (features, local features).
         """
-        x = self.input_proj(self.embedding(xyz, nbr_idx, ppf))
+        embedded = self.embedding(xyz, nbr_idx, ppf)
+        x = self.input_proj(embedded)
         outputs = []
         for block in self.blocks:
             x = block(x)
@@ -201,4 +233,6 @@ class PointTransformer(nn.Module):
         # innermost dimension and the feature matching gathers whole rows (normalising the
         # channels-first layout over its strided dimension cost twice as much on a CPU).
         features = torch.cat([x.transpose(1, 2) for x in outputs], dim=2)
-        return F.normalize(features.float(), dim=-1) if unit else features
+        if unit:
+            features = F.normalize(features.float(), dim=-1)
+        return (features, embedded.transpose(1, 2)) if local else features

@@ -24,6 +24,9 @@ __all__ = [
 
 WEIGHTS_KIND = 'ropnet-weights'
 """``extra['kind']`` of a weights-only checkpoint (:func:`export_weights`, ``last_ema.pt``)."""
+PPF_CHANNELS = 4
+"""Channels of a point pair feature (distance and three angles)."""
+_PPF_FIRST = 'embedding.first.weight'
 
 
 def weights_digest(model: torch.nn.Module) -> str:
@@ -40,6 +43,10 @@ def copy_matching_weights(
 ) -> tuple[list[str], list[str]]:
     """Copy into ``model`` every tensor of ``source`` with the same name and shape.
 
+    One tensor is adapted rather than matched: a rotation-invariant PPF embedding's first layer
+    (4 input channels, the PPFs alone) takes the PPF columns, the last 4, of a first layer that
+    also reads coordinates (10 channels: ``[m_i, m_i - x, PPF_i]``).
+
     Returns:
         ``(copied, kept)``: the names copied and the names of ``model`` left as they were.
 
@@ -49,6 +56,14 @@ def copy_matching_weights(
     target = model.state_dict()
     offered = source.state_dict()
     copied = [k for k, v in target.items() if k in offered and offered[k].shape == v.shape]
+    adapted = {
+        name: offered[name][:, -PPF_CHANNELS:]
+        for name, value in target.items()
+        if name.endswith(_PPF_FIRST)
+        and name in offered
+        and value.shape[1] == PPF_CHANNELS
+        and offered[name].shape == (value.shape[0], PPF_CHANNELS + 6)
+    }
     if not copied:
         raise InputError(
             '--init-partial: no tensor of the checkpoint matches this model in name and shape'
@@ -56,6 +71,9 @@ def copy_matching_weights(
     with torch.no_grad():
         for name in copied:
             target[name].copy_(offered[name])
+        for name, value in adapted.items():
+            target[name].copy_(value)
+    copied += list(adapted)
     done = set(copied)
     return copied, [k for k in target if k not in done]
 
