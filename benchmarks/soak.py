@@ -1,9 +1,12 @@
-"""Soak test of ``register_node``'s callback: memory stays bounded and latency does not drift.
+"""Soak test of ``register_node``: memory stays bounded, latency does not drift, faults recover.
 
-Runs ``--frames`` (default 10,000) sensor frames of a moving scene through
-:meth:`ropnet_ros.register_node.RegisterNode.process_cloud` (in-process, ``threaded=False``, on
-a private rclpy context; every output is really published), with a malformed message every
-``--malformed-every`` frames and ``/diagnostics`` every 10 frames, as a node would see them.
+Two modes.
+
+**Frame count** (default): runs ``--frames`` (default 10,000) sensor frames of a moving scene
+through :meth:`ropnet_ros.register_node.RegisterNode.process_cloud` (in-process,
+``threaded=False``, on a private rclpy context; every output is really published), with a
+malformed message every ``--malformed-every`` frames and ``/diagnostics`` every 10 frames, as a
+node would see them.
 
 The registrar is :class:`CentroidRegistrar`, a cheap deterministic stand-in (centroid
 difference, fitness from a k-d tree query) so that the soak measures the node, not the network.
@@ -19,17 +22,43 @@ Reported (and written as JSON with ``--output``):
 
     nice -n 19 env OMP_NUM_THREADS=1 python benchmarks/soak.py [--frames 10000] [--points 2000]
         [--output soak.json]
+
+**Real time** (``--duration-min``): simulated LiDAR sweeps of the simulator's street (``--sweeps``
+of them, played forwards and backwards so that the motion never jumps) are published at
+``--rate-hz`` on the node's ``points`` topic and go through its subscription, its keep-newest
+slot and its worker thread, as on a robot (``threaded=True``, the node's default parameters).
+``--registrar network`` (the default in this mode) builds the node's own Registrar with the
+packaged weights; ``--registrar centroid`` injects the stand-in. A frame that arrives while the
+worker is busy replaces the waiting one: those are counted as dropped. Latency is from
+``publish`` to the odometry's arrival at a probe subscriber. Reported: RSS after the warm-up and
+at the end (sampled every 10 s), p95 and median latency of the first and the last
+``--window-min`` minutes after the warm-up and their ratio, frames published, received,
+processed and dropped, errors logged and exceptions. Then the faults, one after the other, each
+published when the worker is idle (so that the keep-newest slot cannot drop it) and followed by
+good sweeps at ``--rate-hz`` until one registers: non-finite points in a sweep, a sweep with no
+finite point, an empty cloud, a sweep with every point at the origin, the stamp and the scene
+going back to the first sweep (a bag looping), a ``frame_id`` change, a field layout change
+(float64 coordinates behind a ``ring`` field) and a second node started with a damaged
+checkpoint (once as the node starts by default, then with ``registrar_retry_s``, the damaged file
+replaced by the packaged weights while it runs). For each: the warnings and errors logged, the
+diagnostics status after it, and how many good sweeps and seconds until one registered again.
+
+    nice -n 5 python benchmarks/soak.py --duration-min 30 --rate-hz 10 --registrar network
+        [--warmup-min 2] [--window-min 5] [--sweeps 60] [--output soak_network.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import ctypes
 import ctypes.util
+import dataclasses
 import gc
 import json
 import os
 import resource
+import threading
 import time
 import tracemalloc
 from dataclasses import dataclass
@@ -286,6 +315,530 @@ def soak(
     }
 
 
+# Real-time mode -----------------------------------------------------------------------------
+
+RSS_PERIOD_S = 10.0
+"""Seconds between RSS samples in real-time mode."""
+RECOVERY_TIMEOUT_S = 60.0
+"""Longest wait for a good sweep to register after a fault."""
+
+
+class RecordingLogger:
+    """Forwards to the node's logger and keeps its warnings and errors (bounded)."""
+
+    def __init__(self, logger: Any) -> None:
+        self.logger = logger
+        self.lines: collections.deque[tuple[float, str, str]] = collections.deque(maxlen=2000)
+        self.counts: dict[str, int] = {}
+        self.emitted = 0
+        """Warnings and errors so far (the index into the stream of ``lines``)."""
+
+    def _log(self, level: str) -> Any:
+        forward = getattr(self.logger, level)
+
+        def log(message: str, **kwargs: Any) -> Any:
+            # A throttled call that the logger suppresses is still the node's decision to log;
+            # only what is forwarded is counted, through the return value (True when logged).
+            logged = forward(message, **kwargs)
+            if level in ('warning', 'warn', 'error', 'fatal') and logged is not False:
+                self.counts[level] = self.counts.get(level, 0) + 1
+                self.emitted += 1
+                self.lines.append((time.monotonic(), level, message))
+            return logged
+
+        return log
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ('debug', 'info', 'warning', 'warn', 'error', 'fatal'):
+            return self._log(name)
+        return getattr(self.logger, name)
+
+    def since(self, emitted: int) -> list[str]:
+        """Warnings and errors logged after ``emitted`` of them had been."""
+        new = self.emitted - emitted
+        return (
+            [f'[{level}] {message}' for _, level, message in list(self.lines)[-new:]]
+            if new
+            else []
+        )
+
+
+def street_sweeps(count: int) -> list[np.ndarray]:
+    """``count`` simulated sweeps of the street (float32, sensor frame, m), at 10 Hz."""
+    from ropnet_ros.scenes import make_scenario
+    from ropnet_ros.simulate import simulate_frames
+
+    scenario = make_scenario('street', seed=0, duration_s=count / 10.0 + 1.0)
+    return [f.points.astype(np.float32) for f in simulate_frames(scenario, count, seed=0)]
+
+
+def sweep_message(
+    points: np.ndarray, stamp_ns: int, frame_id: str = 'lidar', layout: str = 'xyzi'
+) -> PointCloud2:
+    """A fresh PointCloud2 of a sweep: ``xyzi`` (float32 x, y, z, intensity) or ``ring64``
+    (uint16 ring, float64 x, y, z, float32 intensity)."""
+    if layout == 'xyzi':
+        dtype = [('x', 'f4'), ('y', 'f4'), ('z', 'f4'), ('intensity', 'f4')]
+    else:
+        dtype = [('ring', 'u2'), ('x', 'f8'), ('y', 'f8'), ('z', 'f8'), ('intensity', 'f4')]
+    cloud = np.zeros(len(points), dtype=dtype)
+    cloud['x'], cloud['y'], cloud['z'] = points[:, :3].T
+    cloud['intensity'] = 0.5
+    header = Header(frame_id=frame_id)
+    header.stamp.sec, header.stamp.nanosec = divmod(int(stamp_ns), 10**9)
+    return to_ros_msg(cloud, header, PointCloud2, PointField)
+
+
+def status_record(status: Any) -> dict[str, Any]:
+    """A DiagnosticStatus as the report keeps it."""
+    values = {kv.key: kv.value for kv in status.values}
+    level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
+    return {
+        'level': ('OK', 'WARN', 'ERROR', 'STALE')[level],
+        'message': status.message,
+        'last fault': values.get('last fault', ''),
+        'registrar': values.get('registrar', ''),
+    }
+
+
+class Stream:
+    """Publishes sweeps on the node's topic at a rate and follows what the node makes of them.
+
+    Args:
+        node: the node under test (threaded).
+        probe: a node on the same context that publishes and listens.
+        sweeps: the sweeps, played forwards then backwards.
+        rate_hz: publishing rate.
+        capacity: frames whose publish time and latency are kept.
+    """
+
+    def __init__(
+        self,
+        node: RegisterNode,
+        probe: Any,
+        sweeps: list[np.ndarray],
+        rate_hz: float,
+        capacity: int,
+    ) -> None:
+        from geometry_msgs.msg import TransformStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import qos_profile_sensor_data
+
+        self.node, self.sweeps, self.period_s = node, sweeps, 1.0 / rate_hz
+        self.order = list(range(len(sweeps))) + list(range(len(sweeps) - 2, 0, -1))
+        self.publisher = probe.create_publisher(
+            PointCloud2, node.subscription.topic_name, qos_profile_sensor_data
+        )
+        self.base_ns = 10**18
+        self.period_ns = round(1e9 / rate_hz)
+        self.published_at = np.full(capacity, np.nan)
+        self.latency_s = np.full(capacity, np.nan)
+        self.count = 0
+        """Frames published by :meth:`publish_good` (their index)."""
+        self.published = 0
+        self.relative = 0
+        self.frame_id, self.layout = 'lidar', 'xyzi'
+        self.scene_index = 0
+        self.stamp_ns = self.base_ns
+        probe.create_subscription(Odometry, node.odometry_pub.topic_name, self._on_odometry, 50)
+        probe.create_subscription(
+            TransformStamped, node.relative_pub.topic_name, self._on_relative, 50
+        )
+
+    def _on_odometry(self, msg: Any) -> None:
+        index = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec - self.base_ns) // (
+            self.period_ns
+        )
+        if 0 <= index < len(self.latency_s) and np.isnan(self.latency_s[index]):
+            self.latency_s[index] = time.monotonic() - self.published_at[index]
+
+    def _on_relative(self, msg: Any) -> None:
+        self.relative += 1
+
+    def next_sweep(self) -> np.ndarray:
+        sweep = self.sweeps[self.order[self.scene_index % len(self.order)]]
+        self.scene_index += 1
+        return sweep
+
+    def publish(self, msg: PointCloud2) -> None:
+        self.publisher.publish(msg)
+        self.published += 1
+
+    def publish_good(self) -> None:
+        """The next sweep, stamped one period after the last one."""
+        msg = sweep_message(self.next_sweep(), self.stamp_ns, self.frame_id, self.layout)
+        index = (self.stamp_ns - self.base_ns) // self.period_ns
+        if 0 <= index < len(self.published_at):
+            self.published_at[index] = time.monotonic()
+        self.publish(msg)
+        self.stamp_ns += self.period_ns
+        self.count += 1
+
+    def idle(self) -> bool:
+        """Every message received has been processed, refused or dropped."""
+        s = self.node.stats
+        done = s.processed + s.malformed + s.rejected + s.dropped
+        return s.received == self.published and done == s.received
+
+    def wait_idle(self, timeout_s: float = RECOVERY_TIMEOUT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.idle():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+
+def spin_in_thread(nodes: list[Any], context: Context) -> tuple[Any, threading.Thread]:
+    """An executor spinning ``nodes`` in a daemon thread."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, name='soak_executor', daemon=True)
+    thread.start()
+    return executor, thread
+
+
+def fault_messages(name: str, stream: Stream) -> list[PointCloud2]:
+    """The faulty message(s) of a fault, with the stream's next stamp (advanced)."""
+    stamp = stream.stamp_ns
+    stream.stamp_ns += stream.period_ns
+    sweep = stream.next_sweep().copy()
+    if name == 'nan_inf_points':
+        rng = np.random.default_rng(1)
+        rows = rng.random(len(sweep))
+        sweep[rows < 0.1] = np.nan
+        sweep[(rows >= 0.1) & (rows < 0.15), 0] = np.inf
+        sweep[(rows >= 0.15) & (rows < 0.2), 2] = -np.inf
+    elif name == 'all_non_finite':
+        sweep[: len(sweep) // 2] = np.nan
+        sweep[len(sweep) // 2 :] = np.inf
+    elif name == 'empty':
+        sweep = sweep[:0]
+    elif name == 'no_return':
+        sweep[:] = 0.0
+    elif name == 'stamp_backwards':
+        # A bag looping: the first stamp and the first sweep again; the stream goes on from there.
+        stream.stamp_ns, stream.scene_index = stream.base_ns - 10**9, 0
+        stamp = stream.stamp_ns
+        stream.stamp_ns += stream.period_ns
+        sweep = stream.next_sweep()
+    elif name == 'frame_id':
+        stream.frame_id = 'lidar_top'
+    elif name == 'field_layout':
+        stream.layout = 'ring64'
+    return [sweep_message(sweep, stamp, stream.frame_id, stream.layout)]
+
+
+STREAM_FAULTS = (
+    'nan_inf_points',
+    'all_non_finite',
+    'empty',
+    'no_return',
+    'stamp_backwards',
+    'frame_id',
+    'field_layout',
+)
+
+
+def run_fault(name: str, stream: Stream, logger: RecordingLogger) -> dict[str, Any]:
+    """Publish one fault when the node is idle, then good sweeps until one registers."""
+    stream.wait_idle()
+    emitted, relative = logger.emitted, stream.relative
+    processed, rejected = stream.node.stats.processed, stream.node.stats.rejected
+    for msg in fault_messages(name, stream):
+        stream.publish(msg)
+        stream.wait_idle()
+    status = status_record(stream.node.diagnostic_status())
+    fault_registered = stream.relative > relative or (
+        stream.node.stats.processed > processed and stream.node.stats.last_status == 'ok'
+    )
+    outcome = {
+        'fault': name,
+        'outcome': (
+            'refused'
+            if stream.node.stats.rejected > rejected
+            else stream.node.stats.last_status or 'nothing'
+        ),
+        'log': logger.since(emitted),
+        'diagnostics': status,
+    }
+    start, good = time.monotonic(), 0
+    relative = stream.relative
+    while time.monotonic() - start < RECOVERY_TIMEOUT_S:
+        stream.publish_good()
+        good += 1
+        time.sleep(stream.period_s)
+        if stream.relative > relative and stream.node.stats.last_status == 'ok':
+            break
+    stream.wait_idle()
+    outcome.update(
+        {
+            'fault_frame_registered': fault_registered,
+            'registered_again': stream.relative > relative,
+            'good_sweeps_until_registered': good,
+            'seconds_until_registered': time.monotonic() - start,
+            'diagnostics_after_recovery': status_record(stream.node.diagnostic_status()),
+        }
+    )
+    return outcome
+
+
+def checkpoint_fault(context: Context, sweeps: list[np.ndarray], rate_hz: float) -> dict[str, Any]:
+    """A second node started with a damaged checkpoint: by default, then with a retry period;
+    the file is replaced by the packaged weights while it runs."""
+    import shutil
+    import tempfile
+
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from ropnet_core.checkpoint import default_checkpoint_path
+    from ropnet_core.errors import RopnetError
+
+    packaged = default_checkpoint_path()
+    folder = Path(tempfile.mkdtemp(prefix='soak_checkpoint_'))
+    path = folder / 'model.pt'
+    path.write_bytes(packaged.read_bytes()[:4096])  # truncated, as an interrupted copy leaves it
+    overrides = [Parameter('checkpoint', value=str(path))]
+    record: dict[str, Any] = {'fault': 'checkpoint', 'file': 'the packaged weights cut to 4 KiB'}
+    try:
+        RegisterNode(
+            context=context, namespace='/soak_default_start', parameter_overrides=overrides
+        )
+        record['default_start'] = 'started (unexpected)'
+    except RopnetError as err:
+        record['default_start'] = f'raised {type(err).__name__}: {err}'
+    retry_s = 2.0
+    node = RegisterNode(
+        context=context,
+        namespace='/soak_checkpoint',
+        parameter_overrides=overrides,
+        registrar_retry_s=retry_s,
+    )
+    logger = RecordingLogger(node.get_logger())
+    node.get_logger = lambda: logger
+    probe = Node('soak_checkpoint_probe', context=context, namespace='/soak_checkpoint')
+    executor, thread = spin_in_thread([node, probe], context)
+    try:
+        stream = Stream(node, probe, sweeps, rate_hz, capacity=1)
+        deadline = time.monotonic() + 10.0
+        while stream.publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        record['registrar_retry_s'] = retry_s
+        record['diagnostics_at_start'] = status_record(node.diagnostic_status())
+        record['start_error'] = node.stats.registrar_error
+        emitted = logger.emitted
+        for _ in range(3):
+            stream.publish_good()
+            stream.wait_idle(10.0)
+            time.sleep(stream.period_s)
+        record['clouds_while_unavailable'] = {
+            'published': 3,
+            'refused': node.stats.rejected,
+            'odometry_or_relative_published': stream.relative,
+        }
+        record['log_while_unavailable'] = logger.since(emitted)
+        shutil.copyfile(packaged, path)
+        start = time.monotonic()
+        emitted = logger.emitted
+        while node.stats.registrar_error and time.monotonic() - start < RECOVERY_TIMEOUT_S:
+            time.sleep(0.05)
+        record['seconds_until_loaded'] = time.monotonic() - start
+        relative, good = stream.relative, 0
+        while stream.relative <= relative and time.monotonic() - start < RECOVERY_TIMEOUT_S:
+            stream.publish_good()
+            good += 1
+            time.sleep(stream.period_s)
+        stream.wait_idle()
+        record.update(
+            {
+                'registered_again': stream.relative > relative,
+                'good_sweeps_until_registered': good,
+                'log_after_replacing_the_file': logger.since(emitted),
+                'diagnostics_after_recovery': status_record(node.diagnostic_status()),
+            }
+        )
+    finally:
+        executor.shutdown()
+        thread.join(timeout=5.0)
+        probe.destroy_node()
+        node.destroy_node()
+        shutil.rmtree(folder, ignore_errors=True)
+    return record
+
+
+def latency_window(stream: Stream, since_s: float, until_s: float) -> dict[str, float]:
+    """Median and p95 latency (ms) of the frames published in ``[since_s, until_s)`` after the
+    first one, and how many of them produced an odometry."""
+    times = stream.published_at[: stream.count] - stream.published_at[0]
+    inside = (times >= since_s) & (times < until_s)
+    latency = stream.latency_s[: stream.count][inside]
+    measured = latency[np.isfinite(latency)] * 1e3
+    if not len(measured):
+        return {'frames_published': int(inside.sum()), 'frames_with_odometry': 0}
+    return {
+        'frames_published': int(inside.sum()),
+        'frames_with_odometry': len(measured),
+        'median_ms': float(np.median(measured)),
+        'p95_ms': float(np.percentile(measured, 95)),
+    }
+
+
+def realtime_soak(
+    registrar: str,
+    duration_min: float,
+    rate_hz: float,
+    warmup_min: float,
+    window_min: float,
+    num_sweeps: int,
+    faults: bool = True,
+) -> dict[str, Any]:
+    """The real-time soak (see the module docstring); returns the report."""
+    import threading as threading_module
+
+    import torch
+    from rclpy.node import Node
+
+    duration_s, warmup_s, window_s = duration_min * 60, warmup_min * 60, window_min * 60
+    if duration_s < warmup_s + 2 * window_s:
+        raise SystemExit('--duration-min must be at least --warmup-min + 2 * --window-min')
+    exceptions: list[str] = []
+    threading_module.excepthook = lambda args: exceptions.append(
+        f'{args.thread.name if args.thread else "?"}: {args.exc_type.__name__}: {args.exc_value}'
+    )
+    sweeps = street_sweeps(num_sweeps)
+    context = Context()
+    rclpy.init(context=context, domain_id=150 + os.getpid() % 50)
+    node = RegisterNode(
+        CentroidRegistrar() if registrar == 'centroid' else None,
+        threaded=True,
+        context=context,
+        namespace='/soak',
+    )
+    logger = RecordingLogger(node.get_logger())
+    node.get_logger = lambda: logger
+    probe = Node('soak_probe', context=context, namespace='/soak')
+    capacity = int(duration_s * rate_hz) + 10
+    stream = Stream(node, probe, sweeps, rate_hz, capacity)
+    executor, thread = spin_in_thread([node, probe], context)
+    rss: list[tuple[float, float]] = []
+    start_rss = float('nan')
+    report: dict[str, Any] = {}
+    try:
+        deadline = time.monotonic() + 10.0
+        while stream.publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        start = time.monotonic()
+        next_rss = start
+        while True:
+            now = time.monotonic()
+            elapsed = now - start
+            if elapsed >= duration_s:
+                break
+            due = start + stream.count * stream.period_s
+            if now < due:
+                time.sleep(due - now)
+                continue
+            stream.publish_good()
+            if now >= next_rss:
+                rss.append((elapsed, rss_mib()))
+                next_rss += RSS_PERIOD_S
+            if np.isnan(start_rss) and elapsed >= warmup_s:
+                gc.collect()
+                start_rss = rss_mib()
+        steady_published = stream.count
+        stream.wait_idle()
+        gc.collect()
+        end_rss = rss_mib()
+        steady_stats = dataclasses.asdict(node.stats)
+        first = latency_window(stream, warmup_s, warmup_s + window_s)
+        last = latency_window(stream, duration_s - window_s, duration_s)
+        fault_records = []
+        if faults:
+            fault_records = [run_fault(name, stream, logger) for name in STREAM_FAULTS]
+            fault_records.append(checkpoint_fault(context, sweeps, rate_hz))
+        report = {
+            'mode': 'real time',
+            'registrar': (
+                'CentroidRegistrar (stand-in)'
+                if registrar == 'centroid'
+                else "the node's default Registrar (packaged weights, default parameters)"
+            ),
+            'cpu_capability': torch.backends.cpu.get_cpu_capability(),
+            'torch_threads': torch.get_num_threads(),
+            'load_average_at_end': os.getloadavg(),
+            'duration_s': duration_s,
+            'rate_hz': rate_hz,
+            'warmup_s': warmup_s,
+            'window_s': window_s,
+            'sweeps': {
+                'simulated': num_sweeps,
+                'points_mean': float(np.mean([len(s) for s in sweeps])),
+            },
+            'steady': {
+                'published': steady_published,
+                'received': steady_stats['received'],
+                'processed': steady_stats['processed'],
+                'dropped_keep_newest': steady_stats['dropped'],
+                'lost_before_the_callback': steady_published - steady_stats['received'],
+                'refused': steady_stats['rejected'],
+                'malformed': steady_stats['malformed'],
+                'invalid': steady_stats['invalid'],
+                'predicted': steady_stats['predicted'],
+                'resets': steady_stats['resets'],
+                'processed_hz': steady_stats['processed'] / duration_s,
+            },
+            'rss_mib': {
+                'after_warmup': start_rss,
+                'end': end_rss,
+                'growth': end_rss - start_rss,
+                'max_during_run': max(r for _, r in rss),
+                'end_after_malloc_trim': trimmed_rss_mib(),
+            },
+            'rss_trace_mib': rss,
+            'latency': {
+                'first_window': first,
+                'last_window': last,
+                'p95_ratio_last_first': last.get('p95_ms', float('nan'))
+                / first.get('p95_ms', float('nan')),
+            },
+            'errors_logged': logger.counts.get('error', 0),
+            'warnings_logged': logger.counts.get('warning', 0) + logger.counts.get('warn', 0),
+            'exceptions': exceptions,
+            'faults': fault_records,
+        }
+    finally:
+        executor.shutdown()
+        thread.join(timeout=5.0)
+        probe.destroy_node()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    report['summary'] = {
+        'rss_growth_mib': report['rss_mib']['growth'],
+        'p95_ms_first_last': [first.get('p95_ms'), last.get('p95_ms')],
+        'p95_ratio_last_first': report['latency']['p95_ratio_last_first'],
+        'published_received_processed_dropped': [
+            report['steady'][k]
+            for k in ('published', 'received', 'processed', 'dropped_keep_newest')
+        ],
+        'exceptions': len(exceptions),
+        'errors_logged': report['errors_logged'],
+        'faults': {
+            f['fault']: {
+                'registered_again': f.get('registered_again'),
+                'diagnostics': (f.get('diagnostics') or f.get('diagnostics_at_start') or {}).get(
+                    'level'
+                ),
+            }
+            for f in report['faults']
+        },
+    }
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--frames', type=int, default=10_000, help='frames to process')
@@ -308,7 +861,41 @@ def main(argv: list[str] | None = None) -> int:
         help='measure the Python heap growth with tracemalloc (slower)',
     )
     parser.add_argument('--output', type=Path, help='write the figures as JSON')
+    parser.add_argument(
+        '--duration-min',
+        type=float,
+        help='real-time mode: publish sweeps at --rate-hz for this long (min), then the faults',
+    )
+    parser.add_argument('--rate-hz', type=float, default=10.0, help='real-time mode: rate')
+    parser.add_argument(
+        '--registrar',
+        choices=('network', 'centroid'),
+        default=None,
+        help="real-time mode: the node's own Registrar (packaged weights; default) or the "
+        'stand-in',
+    )
+    parser.add_argument('--warmup-min', type=float, default=2.0, help='real-time mode')
+    parser.add_argument(
+        '--window-min', type=float, default=5.0, help='real-time mode: latency windows (min)'
+    )
+    parser.add_argument('--sweeps', type=int, default=60, help='real-time mode: sweeps simulated')
+    parser.add_argument('--no-faults', action='store_true', help='real-time mode: skip faults')
     args = parser.parse_args(argv)
+    if args.duration_min is not None:
+        report = realtime_soak(
+            args.registrar or 'network',
+            args.duration_min,
+            args.rate_hz,
+            args.warmup_min,
+            args.window_min,
+            args.sweeps,
+            faults=not args.no_faults,
+        )
+        if args.output is not None:
+            args.output.parent.mkdir(parents=True, exist_ok=True)
+            args.output.write_text(json.dumps(report, indent=2) + '\n', encoding='utf-8')
+        print(json.dumps(report['summary'], indent=2))
+        return 0
     report = soak(args.frames, args.points, args.malformed_every, args.warmup, args.trace_python)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
