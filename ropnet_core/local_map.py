@@ -35,7 +35,14 @@ from ropnet_core.errors import InputError
 from ropnet_core.preprocess import estimate_normals, query_workers
 from ropnet_core.refine import ICPResult, point_to_plane_icp
 
-__all__ = ['LocalMap', 'LocalMapConfig', 'MapAlignment', 'register_to_map']
+__all__ = [
+    'LocalMap',
+    'LocalMapConfig',
+    'MapAlignment',
+    'origin_information',
+    'register_to_map',
+    'voxel_keys',
+]
 
 _KEY_BITS = 21
 """Bits per voxel coordinate in a key: voxel indices in [-2^20, 2^20)."""
@@ -186,7 +193,13 @@ class LocalMap:
         new = points_odom[near & np.isfinite(points_odom).all(axis=1)]
         added = self._insert(new)
         added = added[self._prune(origin)]
-        self._tree = cKDTree(self._points) if self.num_points else None
+        # Unbalanced, uncompacted: half the build time of scipy's default on a map of street
+        # sweeps (the queries are exact either way), and the tree is rebuilt every frame.
+        self._tree = (
+            cKDTree(self._points, balanced_tree=False, compact_nodes=False)
+            if self.num_points
+            else None
+        )
         self._estimate_new_normals(added)
         self.num_updates += 1
         return int(added.sum())
@@ -291,14 +304,16 @@ def register_to_map(
         moved, k=1, distance_upper_bound=fitness_dist, workers=query_workers(moved.shape[0])
     )
     inlier = dist <= fitness_dist
-    information = _origin_information(moved[inlier], target, normals, idx[inlier], fitness_dist)
+    information = origin_information(moved[inlier], target, normals, idx[inlier], fitness_dist)
     return MapAlignment(icp, inlier, information)
 
 
-def _origin_information(
+def origin_information(
     p: np.ndarray, target: np.ndarray, normals: np.ndarray, idx: np.ndarray, gate: float
 ) -> np.ndarray:
-    """(6, 6) Huber-weighted ``J^T W J``, ``J = [n, p x n]`` (left twist at the origin)."""
+    """(6, 6) Huber-weighted ``J^T W J``, ``J = [n, p x n]``, of the plane residuals of ``p``
+    ((K, 3), moved source points) against ``target[idx]`` with ``normals[idx]``: the
+    information of the left twist ``[v, w]`` at the origin; zeros under six points."""
     if p.shape[0] < 6:
         return np.zeros((6, 6))
     q, n = target[idx], normals[idx]
