@@ -47,6 +47,8 @@ setup(
         'ros': ['ros-jazzy-rclpy[fastrtps]==7.1.6', 'ros-jazzy-common-interfaces==5.3.6'],
         # TensorBoard event files from ropnet-train (skipped with a warning without it).
         'train': ['tensorboard'],
+        # The local map's small_gicp backend (tracking.target local_map; numpy without it).
+        'lidar': ['small_gicp'],
         # colcon builds the package in the packaging test; the training tests check TensorBoard.
         'test': [
             'pytest',

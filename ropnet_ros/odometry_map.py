@@ -21,21 +21,46 @@ the reference frame like the registrar's, and ``overlap_score`` each input point
 status (1: its voxel of the registered cloud lies within the inlier distance of the map after
 the registration, 0: not, or the point was cropped by range), so the published overlap cloud
 shows what the map explains. Frames the registrar registered keep the network's overlap scores.
+
+Backends (``backend``): ``'numpy'`` is :class:`ropnet_core.local_map.LocalMap` (points with
+normals, a k-d tree rebuilt per frame, our point-to-plane ICP); ``'small_gicp'`` is
+:class:`ropnet_core.small_gicp_backend.GaussianMap` (Gaussian voxels updated in place, VGICP in
+C++; the optional small_gicp package); ``'auto'`` takes small_gicp where it can be imported,
+else numpy. On the simulated rolling-shutter street the small_gicp backend takes less time per
+sweep with a lower ATE (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
+from ropnet_core.errors import InputError
 from ropnet_core.local_map import LocalMap, LocalMapConfig, MapAlignment, register_to_map
+from ropnet_core.small_gicp_backend import (
+    GaussianMap,
+    GaussianMapConfig,
+    PreparedFrame,
+    prepare_frame,
+    register_to_gaussian_map,
+    small_gicp_available,
+)
 from ropnet_core.voxels import voxel_downsample
 from ropnet_ros.odometry_motion import adjoint
 from ropnet_ros.odometry_types import MapTrackingConfig
 
-__all__ = ['DROP_OUT_FRAMES', 'MapRegistration', 'MapTracking', 'nearest_rigid']
+__all__ = [
+    'BACKENDS',
+    'DROP_OUT_FRAMES',
+    'MapBackend',
+    'MapRegistration',
+    'MapTracking',
+    'nearest_rigid',
+    'resolve_backend',
+]
 
 DROP_OUT_FRAMES = 2.5
 """A gap since the last frame tracked longer than this many times the last motion's duration
@@ -47,6 +72,27 @@ SOURCE_VOXEL_FRACTION = 1.5
 INLIER_VOXEL_FRACTION = 0.5
 """The map ICP's final gate and inlier distance, as a fraction of the voxel."""
 MIN_SOURCE_POINTS = 6
+
+MapBackend = Literal['auto', 'numpy', 'small_gicp']
+BACKENDS: tuple[str, ...] = ('auto', 'numpy', 'small_gicp')
+
+
+def resolve_backend(backend: str) -> str:
+    """``'numpy'`` or ``'small_gicp'`` for a requested backend (``'auto'``: small_gicp where
+    it can be imported).
+
+    Raises:
+        InputError: an unknown backend, or ``'small_gicp'`` without small_gicp installed.
+    """
+    if backend not in BACKENDS:
+        raise InputError(f'local map backend must be one of {BACKENDS}, got {backend!r}')
+    if backend == 'auto':
+        return 'small_gicp' if small_gicp_available() else 'numpy'
+    if backend == 'small_gicp' and not small_gicp_available():
+        raise InputError(
+            "local map backend 'small_gicp' needs small_gicp ('pip install small_gicp')"
+        )
+    return backend
 
 
 def nearest_rigid(T: np.ndarray) -> np.ndarray:
@@ -100,29 +146,61 @@ class MapTracking:
 
     Args:
         config: the ``local_map`` section of the tracker's config.
+        backend: ``'auto'``, ``'numpy'`` or ``'small_gicp'`` (the module docstring).
+        num_threads: small_gicp's OpenMP threads (the numpy backend ignores it).
+
+    Raises:
+        InputError: an unknown backend, or small_gicp asked for and not installed.
     """
 
-    def __init__(self, config: MapTrackingConfig) -> None:
+    def __init__(
+        self, config: MapTrackingConfig, backend: MapBackend = 'auto', num_threads: int = 1
+    ) -> None:
         self.config = config
-        self.map = LocalMap(
-            LocalMapConfig(
-                voxel_size_m=config.voxel_size_m,
-                max_points_per_voxel=config.max_points_per_voxel,
-                radius_m=config.radius_m,
+        self.backend = resolve_backend(backend)
+        """The backend in use: ``'numpy'`` or ``'small_gicp'``."""
+        self.map: LocalMap | GaussianMap
+        if self.backend == 'small_gicp':
+            self.map = GaussianMap(
+                GaussianMapConfig(voxel_size_m=config.voxel_size_m, num_threads=num_threads)
             )
-        )
+        else:
+            self.map = LocalMap(
+                LocalMapConfig(
+                    voxel_size_m=config.voxel_size_m,
+                    max_points_per_voxel=config.max_points_per_voxel,
+                    radius_m=config.radius_m,
+                )
+            )
         self._skewed = False
         """The map holds only frames that had per-point times but were not deskewed."""
+        self._prepared: tuple[np.ndarray, PreparedFrame] | None = None
+        """The last frame registered (the array given) and its preparation (small_gicp): the
+        same frame is then inserted without preparing it again."""
 
     @property
     def ready(self) -> bool:
-        """The map holds points to register onto."""
+        """The map holds points to register onto (small_gicp: and not only a sweep that could
+        not be deskewed, which VGICP slides along a street from; the registrar takes those)."""
+        if isinstance(self.map, GaussianMap):
+            return self.map.voxels is not None and not self._skewed
         return self.map.tree is not None
 
     def clear(self) -> None:
         """Forget the map (a reset, a re-initialisation)."""
         self.map.clear()
         self._skewed = False
+        self._prepared = None
+
+    def _prepare(self, points: np.ndarray, usable: np.ndarray) -> PreparedFrame:
+        """The frame's in-range points prepared for the Gaussian map (reused for the array
+        registered last)."""
+        if self._prepared is not None and self._prepared[0] is points:
+            return self._prepared[1]
+        xyz = np.asarray(points[usable, :3], dtype=np.float64)
+        frame = prepare_frame(xyz, self.map.config)
+        self._prepared = (points, frame)
+        return frame
 
     def _in_range(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: finite xyz rows within [min_range_m, radius_m] of the sensor."""
@@ -140,17 +218,23 @@ class MapTracking:
             skewed: the frame had per-point times but was not deskewed: it enters an empty map
                 only, and is replaced by the first frame that was deskewed.
         """
-        if skewed and self.map.num_points:
+        empty = self.map.num_points == 0
+        if skewed and not empty:
             return
         if not skewed and self._skewed:
             self.map.clear()
         self._skewed = skewed
+        T = np.asarray(T_odom_sensor, dtype=np.float64)
+        if isinstance(self.map, GaussianMap):
+            usable = self._in_range(points)
+            if usable.any():
+                self.map.update(self._prepare(points, usable), T)
+            return
         xyz = np.asarray(points, dtype=np.float64)[:, :3]
         xyz = xyz[self._in_range(xyz)]
         if xyz.shape[0] == 0:
             return
         cloud = voxel_downsample(xyz, INSERT_VOXEL_FRACTION * self.config.voxel_size_m).points
-        T = np.asarray(T_odom_sensor, dtype=np.float64)
         self.map.update(cloud @ T[:3, :3].T + T[:3, 3], T[:3, 3])
 
     def register(
@@ -185,6 +269,17 @@ class MapTracking:
                 float('inf'),
                 overlap,
             )
+        if isinstance(self.map, GaussianMap):
+            frame = self._prepare(points, usable)
+            alignment = register_to_gaussian_map(
+                frame,
+                self.map,
+                T_odom_predicted,
+                fitness_dist=INLIER_VOXEL_FRACTION * cfg.voxel_size_m,
+                max_iters=cfg.max_iters,
+            )
+            overlap[usable] = alignment.inlier[frame.point_voxel]
+            return self._result(alignment, overlap, T_odom_reference, time.perf_counter() - start)
         grid = voxel_downsample(
             np.asarray(points[usable, :3], dtype=np.float64),
             SOURCE_VOXEL_FRACTION * cfg.voxel_size_m,
