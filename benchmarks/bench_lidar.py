@@ -15,6 +15,10 @@ stamps. The first frame is left out of the timings (it only prepares).
         [--set local_map.voxel_size_m=0.5] [--frames 200] [--rate-hz 10] [--speed 3] \\
         [--size 20000] [--repeat 1] [--json OUT]
 
+``--backends numpy,small_gicp`` runs every variant once per local-map backend
+(:mod:`ropnet_ros.odometry_map`), alternating within each round; ``--map-threads`` sets
+small_gicp's OpenMP threads.
+
 Run several settings in one call (``--variant NAME:PARAM=VALUE,PARAM=VALUE``, repeatable): the
 variants run in turn, ``--repeat`` rounds, so a load that changes over the run touches each
 alike. The machine's load average is printed before and after. ``--cache FILE.npz`` keeps the
@@ -39,6 +43,7 @@ import torch
 
 from ropnet_core.errors import RopnetError
 from ropnet_ros.odometry import FrameTracker
+from ropnet_ros.odometry_map import BACKENDS, MapTracking
 from ropnet_ros.params import build_registrar, tracker_config
 from ropnet_ros.replay import load_parameters
 from ropnet_ros.scenes import SpinningLidar, make_scenario, scan_sweep
@@ -141,10 +146,15 @@ def cached_frames(args: argparse.Namespace) -> list[Any]:
     return frames
 
 
-def run_variant(values: dict[str, Any], frames: list[Any]) -> dict[str, Any]:
+def run_variant(
+    values: dict[str, Any], frames: list[Any], backend: str = 'auto', map_threads: int = 1
+) -> dict[str, Any]:
     """One pass of the frames through a fresh tracker; times, network frames and errors."""
     settings = load_parameters(values)
     tracker = FrameTracker(build_registrar(settings), tracker_config(settings))
+    if tracker.local_map is not None:
+        # The tracker builds its map with the default backend; swap in the one asked for.
+        tracker._map = MapTracking(tracker.config.local_map, backend, map_threads)
     seconds, poses, statuses = [], [], []
     for frame in frames:
         start = time.perf_counter()
@@ -169,6 +179,7 @@ def run_variant(values: dict[str, Any], frames: list[Any]) -> dict[str, Any]:
         'map_frames': int(tracker.num_map_registrations),
         'prepared_frames': int(tracker.num_prepared),
         'not_ok': int(sum(s not in ('ok', 'first') for s in statuses)),
+        'backend': tracker.local_map.backend if tracker.local_map is not None else '',
     }
 
 
@@ -187,6 +198,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--repeat', type=int, default=1, help='rounds over the variants')
     parser.add_argument('--threads', type=int, default=0, help='torch threads; 0: as is')
+    parser.add_argument(
+        '--backends', default='auto', help=f'comma list of local-map backends of {BACKENDS}'
+    )
+    parser.add_argument('--map-threads', type=int, default=1, help="small_gicp's threads")
     parser.add_argument('--json', type=Path, help='write the results here')
     parser.add_argument(
         '--cache', type=Path, help='frames file (.npz): read when it exists, else written'
@@ -204,6 +219,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         variants[name] = parse_assignments([a for a in assignments.split(',') if a])
     if args.variant:
         variants.pop('base')
+    backends = [b.strip() for b in args.backends.split(',') if b.strip()]
+    runs = {
+        (name if len(backends) == 1 else f'{name}/{backend}'): (values, backend)
+        for name, values in variants.items()
+        for backend in backends
+    }
     frames = cached_frames(args)
     points = int(np.median([len(f.points) for f in frames]))
     print(
@@ -212,11 +233,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         f'load {os.getloadavg()}',
         flush=True,
     )
-    results: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
+    results: dict[str, list[dict[str, Any]]] = {name: [] for name in runs}
     try:
         for round_index in range(args.repeat):
-            for name, values in variants.items():
-                row = run_variant({**base, **values}, frames)
+            for name, (values, backend) in runs.items():
+                row = run_variant({**base, **values}, frames, backend, args.map_threads)
                 results[name].append(row)
                 figures = ', '.join(
                     f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}' for k, v in row.items()
