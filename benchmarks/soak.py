@@ -58,6 +58,7 @@ import gc
 import json
 import os
 import resource
+import sys
 import threading
 import time
 import tracemalloc
@@ -474,19 +475,25 @@ class Stream:
         self.stamp_ns += self.period_ns
         self.count += 1
 
-    def idle(self) -> bool:
+    def settled(self) -> bool:
         """Every message received has been processed, refused or dropped."""
         s = self.node.stats
-        done = s.processed + s.malformed + s.rejected + s.dropped
-        return s.received == self.published and done == s.received
+        return s.processed + s.malformed + s.rejected + s.dropped == s.received
 
     def wait_idle(self, timeout_s: float = RECOVERY_TIMEOUT_S) -> bool:
+        """Wait until every published message arrived (or none arrived for a second: lost on
+        the way, best effort) and the node has dealt with all of them."""
         deadline = time.monotonic() + timeout_s
-        while not self.idle():
-            if time.monotonic() > deadline:
-                return False
+        received, since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            now, count = time.monotonic(), self.node.stats.received
+            if count != received:
+                received, since = count, now
+            arrived = count == self.published or now - since > 1.0
+            if arrived and self.settled():
+                return True
             time.sleep(0.005)
-        return True
+        return False
 
 
 def spin_in_thread(nodes: list[Any], context: Context) -> tuple[Any, threading.Thread]:
@@ -758,7 +765,9 @@ def realtime_soak(
         last = latency_window(stream, duration_s - window_s, duration_s)
         fault_records = []
         if faults:
-            fault_records = [run_fault(name, stream, logger) for name in STREAM_FAULTS]
+            for name in STREAM_FAULTS:
+                fault_records.append(run_fault(name, stream, logger))
+                print(f'fault {name}: {fault_records[-1]["outcome"]}', file=sys.stderr, flush=True)
             fault_records.append(checkpoint_fault(context, sweeps, rate_hz))
         report = {
             'mode': 'real time',
