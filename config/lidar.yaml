@@ -13,6 +13,8 @@
 #   deskew on: ATE 0.031 against 0.053 m without (10 Hz), 0.076 against 0.201 m (5 Hz).
 #   min_range_m 1.0 (the robot's own body) and the constant-velocity prior for the network's
 #     frames: no change on the street (nothing within 1 m; the network ran on 1 frame of 199).
+# The local map runs on small_gicp where it is installed (the `lidar` extra), else on numpy:
+#   ATE 0.0074 / 0.040 m and about half the time per sweep against 0.035 / 0.086 m.
 register_node:
   ros__parameters:
     registration:
