@@ -324,44 +324,40 @@ RECOVERY_TIMEOUT_S = 60.0
 """Longest wait for a good sweep to register after a fault."""
 
 
-class RecordingLogger:
-    """Forwards to the node's logger and keeps its warnings and errors (bounded)."""
+class LogRecorder:
+    """Keeps the warnings and errors a node publishes on ``/rosout`` (bounded).
 
-    def __init__(self, logger: Any) -> None:
-        self.logger = logger
-        self.lines: collections.deque[tuple[float, str, str]] = collections.deque(maxlen=2000)
+    Listening is the user's view (``rqt_console``) and leaves the node's logger as it is: rclpy
+    keys throttling and severity checks by the calling line, which a wrapper would share.
+    """
+
+    def __init__(self, probe: Any, node_name: str) -> None:
+        from rcl_interfaces.msg import Log
+
+        self.node_name, self.warn_level = node_name, Log.WARN
+        self.names = {Log.WARN: 'warning', Log.ERROR: 'error', Log.FATAL: 'fatal'}
+        self.lines: collections.deque[tuple[str, str]] = collections.deque(maxlen=2000)
         self.counts: dict[str, int] = {}
         self.emitted = 0
         """Warnings and errors so far (the index into the stream of ``lines``)."""
+        probe.create_subscription(Log, '/rosout', self._on_log, 100)
 
-    def _log(self, level: str) -> Any:
-        forward = getattr(self.logger, level)
-
-        def log(message: str, **kwargs: Any) -> Any:
-            # A throttled call that the logger suppresses is still the node's decision to log;
-            # only what is forwarded is counted, through the return value (True when logged).
-            logged = forward(message, **kwargs)
-            if level in ('warning', 'warn', 'error', 'fatal') and logged is not False:
-                self.counts[level] = self.counts.get(level, 0) + 1
-                self.emitted += 1
-                self.lines.append((time.monotonic(), level, message))
-            return logged
-
-        return log
-
-    def __getattr__(self, name: str) -> Any:
-        if name in ('debug', 'info', 'warning', 'warn', 'error', 'fatal'):
-            return self._log(name)
-        return getattr(self.logger, name)
+    def _on_log(self, msg: Any) -> None:
+        if msg.name != self.node_name or msg.level < self.warn_level:
+            return
+        level = self.names.get(msg.level, str(msg.level))
+        self.counts[level] = self.counts.get(level, 0) + 1
+        self.emitted += 1
+        self.lines.append((level, msg.msg))
 
     def since(self, emitted: int) -> list[str]:
-        """Warnings and errors logged after ``emitted`` of them had been."""
+        """Warnings and errors logged after ``emitted`` of them had been (waits 0.3 s for the
+        last ones to arrive)."""
+        time.sleep(0.3)
         new = self.emitted - emitted
-        return (
-            [f'[{level}] {message}' for _, level, message in list(self.lines)[-new:]]
-            if new
-            else []
-        )
+        if not new:
+            return []
+        return [f'[{level}] {message}' for level, message in list(self.lines)[-new:]]
 
 
 def street_sweeps(count: int) -> list[np.ndarray]:
@@ -550,7 +546,7 @@ STREAM_FAULTS = (
 )
 
 
-def run_fault(name: str, stream: Stream, logger: RecordingLogger) -> dict[str, Any]:
+def run_fault(name: str, stream: Stream, logger: LogRecorder) -> dict[str, Any]:
     """Publish one fault when the node is idle, then good sweeps until one registers."""
     stream.wait_idle()
     emitted, relative = logger.emitted, stream.relative
@@ -625,9 +621,8 @@ def checkpoint_fault(context: Context, sweeps: list[np.ndarray], rate_hz: float)
         parameter_overrides=overrides,
         registrar_retry_s=retry_s,
     )
-    logger = RecordingLogger(node.get_logger())
-    node.get_logger = lambda: logger
     probe = Node('soak_checkpoint_probe', context=context, namespace='/soak_checkpoint')
+    logger = LogRecorder(probe, node.get_logger().name)
     executor, thread = spin_in_thread([node, probe], context)
     try:
         stream = Stream(node, probe, sweeps, rate_hz, capacity=1)
@@ -725,9 +720,8 @@ def realtime_soak(
         context=context,
         namespace='/soak',
     )
-    logger = RecordingLogger(node.get_logger())
-    node.get_logger = lambda: logger
     probe = Node('soak_probe', context=context, namespace='/soak')
+    logger = LogRecorder(probe, node.get_logger().name)
     capacity = int(duration_s * rate_hz) + 10
     stream = Stream(node, probe, sweeps, rate_hz, capacity)
     executor, thread = spin_in_thread([node, probe], context)
