@@ -754,6 +754,7 @@ def realtime_soak(
         stream.wait_idle()
         gc.collect()
         end_rss = rss_mib()
+        trimmed_rss = trimmed_rss_mib()
         steady_stats = dataclasses.asdict(node.stats)
         first = latency_window(stream, warmup_s, warmup_s + window_s)
         last = latency_window(stream, duration_s - window_s, duration_s)
@@ -799,7 +800,7 @@ def realtime_soak(
                 'end': end_rss,
                 'growth': end_rss - start_rss,
                 'max_during_run': max(r for _, r in rss),
-                'end_after_malloc_trim': trimmed_rss_mib(),
+                'end_after_malloc_trim': trimmed_rss,
             },
             'rss_trace_mib': rss,
             'latency': {

@@ -209,6 +209,7 @@ class RegisterNode(Node):
             self._tf_buffer, self._tf_listener = self._create_tf_buffer()
         self._extrinsic = SensorExtrinsic()
         self._stream = StreamWatch()
+        self._last_fault_kind = ''
         self._time_fields = TimeFieldCache()
         self._path_poses: collections.deque[Any] = collections.deque(
             maxlen=max(1, self._settings.values['path.max_length'])
@@ -494,11 +495,16 @@ class RegisterNode(Node):
             return None
         return cloud, stamp_ns, times_s
 
-    def _fault(self, fault: str) -> None:
-        """Log a fault of the input stream and report it in the next diagnostics."""
+    def _fault(self, kind: str, fault: str) -> None:
+        """Log a fault of the input stream and report it in the diagnostics; a fault of another
+        kind than the last one is always logged, repeats are throttled."""
         with self._state_lock:
             record_fault(self.stats, fault)
-        self.get_logger().warning(fault, throttle_duration_sec=THROTTLE_S)
+            repeated, self._last_fault_kind = kind == self._last_fault_kind, kind
+        if repeated:
+            self.get_logger().warning(fault, throttle_duration_sec=THROTTLE_S)
+        else:
+            self.get_logger().warning(fault)
 
     def _watch_stream(self, msg: Any) -> None:
         """Report a change of the cloud frame or of the field layout (each is logged)."""
@@ -519,10 +525,11 @@ class RegisterNode(Node):
         with self._state_lock:
             self.stats.rejected += 1
         self._fault(
+            'empty' if total == 0 else 'unusable',
             'empty cloud refused (0 points)'
             if total == 0
             else f'cloud refused: none of its {total} points is usable (non-finite, or at the '
-            'origin: a beam without a return)'
+            'origin: a beam without a return)',
         )
         return False
 
@@ -542,7 +549,7 @@ class RegisterNode(Node):
         except (InputError, RegistrationError) as err:
             with self._state_lock:
                 self.stats.rejected += 1
-            self._fault(f'cloud refused by the registrar: {err}')
+            self._fault('refused', f'cloud refused by the registrar: {err}')
         except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
             with self._state_lock:
                 self.stats.rejected += 1
@@ -611,7 +618,7 @@ class RegisterNode(Node):
                 throttle_duration_sec=THROTTLE_S,
             )
         elif result.status is TrackStatus.RESET and result.reason.startswith('stamp'):
-            self._fault(f'{result.reason}: tracker reset, the frame is the new reference')
+            self._fault('stamp', f'{result.reason}: tracker reset, the frame is the new reference')
         elif result.status is TrackStatus.RESET:
             self.get_logger().info(f'tracker reset: {result.reason}')
         if result.deskew_error:

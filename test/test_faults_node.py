@@ -53,9 +53,15 @@ class RecordingLogger:
 
     def __init__(self) -> None:
         self.lines: list[tuple[str, str]] = []
+        self.throttled: list[str] = []
 
     def __getattr__(self, level: str) -> Callable[..., None]:
-        return lambda message, **_: self.lines.append((level, message))
+        def log(message: str, **kwargs: Any) -> None:
+            self.lines.append((level, message))
+            if 'throttle_duration_sec' in kwargs:
+                self.throttled.append(message)
+
+        return log
 
 
 class Probe:
@@ -198,6 +204,29 @@ def test_a_cloud_without_usable_points_is_refused_and_reported(
     assert len(probe.odometry) == odometry  # nothing published for the refused cloud
     assert probe.node.stats.last_status == 'ok'
     assert_registers_again(probe, 2, 13 * 10**8)
+
+
+def test_a_fault_of_another_kind_is_always_logged_repeats_are_throttled(
+    make_probe: Callable[..., Probe],
+) -> None:
+    probe = make_probe()
+    start(probe)
+    empty = cloud(frame_points(2)[:0], 12 * 10**8)
+    no_return = cloud(np.zeros((1500, 3)), 13 * 10**8)
+    for msg in (empty, no_return, empty, empty):
+        assert probe.node.process_cloud(msg) is None
+    assert probe.warnings() == [
+        'empty cloud refused (0 points)',
+        (
+            'cloud refused: none of its 1500 points is usable (non-finite, or at the origin: a '
+            'beam without a return)'
+        ),
+        'empty cloud refused (0 points)',
+        'empty cloud refused (0 points)',
+    ]
+    assert probe.logger.throttled == ['empty cloud refused (0 points)']
+    assert values_of(probe.status())['input faults in a row'] == '4'
+    assert_registers_again(probe, 2, 14 * 10**8)
 
 
 def test_nan_and_inf_points_are_dropped_and_the_rest_registers(
