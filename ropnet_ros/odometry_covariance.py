@@ -5,11 +5,23 @@ All are (6, 6) in the right twist ``[v (m), w (rad)]`` of the frame the pose map
 
 A registration that carries an information matrix (``information``, (6, 6), of
 the left twist ``[v, w]`` of ``T_target_source`` at the target origin, as
-:class:`ropnet_core.registration.Registration`) gives the covariance of the relative pose,
-``covariance_scale * inlier_rmse^2 * inv(information)`` moved to the right twist of the current
-frame (``T_true = T_estimated @ exp(xi)``, ``xi = [v (m), w (rad)]`` in the current sensor frame;
-:func:`relative_covariance`). Directions the geometry hardly constrains get large but finite
-variances (eigenvalues floored at ``MIN_INFORMATION_RATIO`` of the largest). A predicted frame's
+:class:`ropnet_core.registration.Registration`) gives the covariance of the relative pose
+(:func:`relative_covariance`), in the right twist of the current frame (``T_true = T_estimated @
+exp(xi)``, ``xi = [v (m), w (rad)]`` in the current sensor frame)::
+
+    covariance_scale * inlier_rmse^2 * (RESIDUAL_SCALE * inv(information) + FLOOR_RATIO^2 * D)
+
+``RESIDUAL_SCALE`` turns the inlier RMSE, a point-to-point distance, into the point-to-plane
+residual that the information matrix models (on the simulated turntable and street that
+residual is 0.33 and 0.39 of the RMSE, squared 0.11 and 0.15). ``D = diag(1, 1, 1, 1/a^2, 1/a^2,
+1/a^2)``, ``a`` the RMS arm of the matched points (``sqrt(tr I_ww / tr I_vv)``), is a floor:
+neighbouring correspondences share their errors (the sensor's sampling pattern, normals
+estimated on the voxel grid), so however many points match, a registration does not know its
+translation better than ``FLOOR_RATIO * inlier_rmse`` per axis, nor its rotation better than
+that at the arm. Both constants were chosen for a NEES near 6 on simulated sequences of tuning
+seeds (``benchmarks/bench_nees.py``, ``docs/hardening.md``). Directions the geometry hardly
+constrains still get large but finite variances (eigenvalues floored at
+``MIN_INFORMATION_RATIO`` of the largest). A predicted frame's
 step gets the last valid motion's covariance, scaled like the motion and inflated by
 ``prediction_inflation`` and by ``1 / prediction_decay`` per predicted frame in a row. The pose
 covariance is accumulated along the chain, ``P_current = Ad(T^-1) P_previous Ad(T^-1)^T + C`` for
@@ -27,7 +39,9 @@ import numpy as np
 from ropnet_ros.odometry_motion import adjoint, rigid_inverse
 
 __all__ = [
+    'FLOOR_RATIO',
     'MIN_INFORMATION_RATIO',
+    'RESIDUAL_SCALE',
     'constrained_directions',
     'propagate_covariance',
     'relative_covariance',
@@ -37,16 +51,30 @@ __all__ = [
 MIN_INFORMATION_RATIO = 1e-9
 """Eigenvalues of an information matrix below this fraction of its largest are raised to it
 before inverting: an unconstrained direction gets a large, finite variance."""
+RESIDUAL_SCALE = 0.1
+"""Factor on ``inlier_rmse^2 * inv(information)``: the point-to-plane residual variance that the
+information models, as a fraction of the squared point-to-point RMSE."""
+FLOOR_RATIO = 0.05
+"""Standard deviation of the translation per axis that no number of correspondences reduces, as a
+fraction of the inlier RMSE (and of the rotation, at the RMS arm)."""
 
 
-def relative_covariance(registration: Any, scale: float = 1.0) -> np.ndarray | None:
+def relative_covariance(
+    registration: Any,
+    scale: float = 1.0,
+    residual_scale: float = RESIDUAL_SCALE,
+    floor_ratio: float = FLOOR_RATIO,
+) -> np.ndarray | None:
     """(6, 6) covariance of ``registration.T_target_source`` in the right twist of the source
     frame (``[v (m), w (rad)]``, ``T_true = T @ exp(xi)``), or None without a usable
     information matrix or residual.
 
-    ``scale * inlier_rmse^2 * inv(Ad(T)^T @ information @ Ad(T))``, ``information`` being that of
-    the left twist at the target origin; eigenvalues below :data:`MIN_INFORMATION_RATIO` of the
+    ``scale * inlier_rmse^2 * (residual_scale * inv(R) + floor_ratio^2 * D)`` with ``R =
+    Ad(T)^T @ information @ Ad(T)`` (``information`` being that of the left twist at the target
+    origin) and ``D = diag(1, 1, 1, 1/a^2, 1/a^2, 1/a^2)``, ``a = sqrt(tr R_ww / tr R_vv)`` (see
+    the module docstring); eigenvalues of ``R`` below :data:`MIN_INFORMATION_RATIO` of the
     largest are raised to it (near-singular geometry: large, finite variances).
+    ``residual_scale=1, floor_ratio=0`` is the plain ``inlier_rmse^2 * inv(R)``.
     """
     information = getattr(registration, 'information', None)
     if information is None:
@@ -63,7 +91,12 @@ def relative_covariance(registration: Any, scale: float = 1.0) -> np.ndarray | N
     if not eigenvalues[-1] > 0.0:
         return None
     eigenvalues = np.maximum(eigenvalues, MIN_INFORMATION_RATIO * eigenvalues[-1])
-    covariance = float(scale) * rmse**2 * (vectors / eigenvalues) @ vectors.T
+    covariance = float(residual_scale) * (vectors / eigenvalues) @ vectors.T
+    trace_v, trace_w = np.trace(right[:3, :3]), np.trace(right[3:, 3:])
+    if floor_ratio > 0.0 and trace_v > 0.0 and trace_w > 0.0:
+        arm_sq = trace_w / trace_v
+        covariance += float(floor_ratio) ** 2 * np.diag([1.0, 1.0, 1.0, *(3 * [1.0 / arm_sq])])
+    covariance *= float(scale) * rmse**2
     return 0.5 * (covariance + covariance.T)
 
 
