@@ -6,7 +6,7 @@ Usage:
     python3 dev.py test [args...]   run the test suite (arguments go to pytest)
 
 Creates ``.venv`` when it is missing and (re)installs the package into it with
-``pip install -e .[ros,test]`` whenever the venv is new or the packaging files changed, then runs
+``pip install -e .[ros,test,lidar]`` whenever the venv is new or the packaging files changed, then runs
 the command inside the venv and returns its exit code.
 """
 
@@ -50,8 +50,8 @@ def ensure_venv() -> None:
     wanted = packaging_hash()
     if STAMP.exists() and STAMP.read_text().strip() == wanted:
         return
-    log('installing the package: pip install -e .[ros,test] (first run or packaging changed)')
-    command = [str(BIN / 'python'), '-m', 'pip', 'install', '-e', '.[ros,test]']
+    log('installing the package: pip install -e .[ros,test,lidar] (first run or packaging changed)')
+    command = [str(BIN / 'python'), '-m', 'pip', 'install', '-e', '.[ros,test,lidar]']
     if subprocess.run(command, cwd=ROOT, check=False).returncode != 0:
         sys.exit(
             f'[dev.py] error: `{" ".join(command)}` failed (see pip output above); '

@@ -43,7 +43,7 @@ import torch
 
 from ropnet_core.errors import RopnetError
 from ropnet_ros.odometry import FrameTracker
-from ropnet_ros.odometry_map import BACKENDS, MapTracking
+from ropnet_ros.odometry_map import BACKENDS
 from ropnet_ros.params import build_registrar, tracker_config
 from ropnet_ros.replay import load_parameters
 from ropnet_ros.scenes import SpinningLidar, make_scenario, scan_sweep
@@ -150,11 +150,9 @@ def run_variant(
     values: dict[str, Any], frames: list[Any], backend: str = 'auto', map_threads: int = 1
 ) -> dict[str, Any]:
     """One pass of the frames through a fresh tracker; times, network frames and errors."""
+    values = {**values, 'local_map.backend': backend, 'local_map.num_threads': map_threads}
     settings = load_parameters(values)
     tracker = FrameTracker(build_registrar(settings), tracker_config(settings))
-    if tracker.local_map is not None:
-        # The tracker builds its map with the default backend; swap in the one asked for.
-        tracker._map = MapTracking(tracker.config.local_map, backend, map_threads)
     seconds, poses, statuses = [], [], []
     for frame in frames:
         start = time.perf_counter()

@@ -50,7 +50,7 @@ from ropnet_core.small_gicp_backend import (
 )
 from ropnet_core.voxels import voxel_downsample
 from ropnet_ros.odometry_motion import adjoint
-from ropnet_ros.odometry_types import MapTrackingConfig
+from ropnet_ros.odometry_types import MAP_BACKENDS, MapTrackingConfig
 
 __all__ = [
     'BACKENDS',
@@ -74,7 +74,7 @@ INLIER_VOXEL_FRACTION = 0.5
 MIN_SOURCE_POINTS = 6
 
 MapBackend = Literal['auto', 'numpy', 'small_gicp']
-BACKENDS: tuple[str, ...] = ('auto', 'numpy', 'small_gicp')
+BACKENDS: tuple[str, ...] = MAP_BACKENDS
 
 
 def resolve_backend(backend: str) -> str:

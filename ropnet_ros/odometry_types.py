@@ -10,7 +10,11 @@ import numpy as np
 
 from ropnet_core.errors import InputError
 
+MAP_BACKENDS = ('auto', 'numpy', 'small_gicp')
+"""Values of ``MapTrackingConfig.backend``."""
+
 __all__ = [
+    'MAP_BACKENDS',
     'MOTION_PRIORS',
     'TRACKING_TARGETS',
     'MapTrackingConfig',
@@ -77,6 +81,10 @@ class MapTrackingConfig:
         min_fitness: a map registration explaining less of the frame than this is a jerk or a
             drop-out: the network registers the frame instead.
         max_iters: most Gauss-Newton steps of the map ICP.
+        backend: ``'auto'`` (small_gicp where it is installed, else numpy), ``'numpy'`` (a
+            voxel hash of points with normals, point-to-plane ICP) or ``'small_gicp'`` (a
+            Gaussian voxel map, VGICP; :mod:`ropnet_core.small_gicp_backend`).
+        num_threads: small_gicp's OpenMP threads (the numpy backend ignores it).
     """
 
     voxel_size_m: float = 1.0
@@ -86,6 +94,8 @@ class MapTrackingConfig:
     max_correspondence_m: float = 2.0
     min_fitness: float = 0.5
     max_iters: int = 20
+    backend: str = 'auto'
+    num_threads: int = 1
 
     def __post_init__(self) -> None:
         for name in ('voxel_size_m', 'radius_m', 'max_correspondence_m'):
@@ -100,6 +110,12 @@ class MapTrackingConfig:
             raise InputError(f'local_map.min_fitness must be in [0, 1], got {self.min_fitness}')
         if int(self.max_points_per_voxel) < 1 or int(self.max_iters) < 1:
             raise InputError('local_map.max_points_per_voxel and max_iters must be >= 1')
+        if self.backend not in MAP_BACKENDS:
+            raise InputError(
+                f'local_map.backend must be one of {MAP_BACKENDS}, got {self.backend!r}'
+            )
+        if int(self.num_threads) < 1:
+            raise InputError(f'local_map.num_threads must be >= 1, got {self.num_threads}')
 
 
 class TrackStatus(str, enum.Enum):

@@ -258,5 +258,7 @@ def tracker_config(settings: NodeSettings) -> TrackerConfig:
             min_range_m=float(values['registration.min_range_m']),
             max_correspondence_m=float(values['local_map.max_correspondence_m']),
             min_fitness=float(values['local_map.min_fitness']),
+            backend=str(values['local_map.backend']),
+            num_threads=int(values['local_map.num_threads']),
         ),
     )

@@ -351,6 +351,24 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         max_value=1.0,
     ),
     ParameterSpec(
+        'local_map.backend',
+        'auto',
+        "'small_gicp' (a Gaussian voxel map and VGICP onto it, the pip extra 'lidar'), "
+        "'numpy' (points with normals per voxel, point-to-plane ICP) or 'auto' (small_gicp "
+        'where it is installed)',
+        read_only=True,
+        choices=('auto', 'numpy', 'small_gicp'),
+    ),
+    ParameterSpec(
+        'local_map.num_threads',
+        1,
+        "small_gicp's OpenMP threads (beside torch's; its idle threads sleep, "
+        'OMP_WAIT_POLICY=PASSIVE)',
+        read_only=True,
+        min_value=1,
+        max_value=64,
+    ),
+    ParameterSpec(
         'deskew.enabled',
         True,
         'correct clouds with a per-point time field to their stamp at the mean velocity of '

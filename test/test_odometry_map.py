@@ -41,12 +41,12 @@ def street_frames() -> list:
     return list(simulate_frames(scenario, 30, seed=3))
 
 
-def map_tracker(registrar: CountingRegistrar) -> FrameTracker:
+def map_tracker(registrar: CountingRegistrar, backend: str = 'auto') -> FrameTracker:
     config = TrackerConfig(
         motion_prior='constant_velocity',
         deskew=True,
         target='local_map',
-        local_map=MapTrackingConfig(voxel_size_m=0.5, radius_m=40.0),
+        local_map=MapTrackingConfig(voxel_size_m=0.5, radius_m=40.0, backend=backend),
     )
     return FrameTracker(registrar, config)
 

@@ -126,8 +126,8 @@ def test_both_backends_track_the_street_alike(street_frames: list) -> None:
     errors = {}
     for backend in ('numpy', 'small_gicp'):
         registrar = CountingRegistrar()
-        tracker = map_tracker(registrar)
-        tracker._map = MapTracking(tracker.config.local_map, backend)
+        tracker = map_tracker(registrar, backend)
+        assert tracker.local_map is not None and tracker.local_map.backend == backend
         results = track(tracker, street_frames)
         assert all(r.status.value in ('first', 'ok') for r in results)
         assert tracker.num_map_registrations >= len(street_frames) - 3
