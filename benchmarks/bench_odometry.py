@@ -13,6 +13,13 @@ runs two classical odometries on the same frames read back from the bag:
   ``TransformationEstimationPointToPlane`` starting from the identity (no motion prior, like
   ROPNet's frame-to-frame registration).
 
+With ``--rolling-shutter`` small_gicp's frame-to-frame odometry joins them (``small_gicp.align``
+of each sweep onto the previous one, both as measured, not deskewed, with small_gicp's own
+preprocessing: ``preprocess_points`` at its default 0.25 m voxel and 10 neighbours, a k-d tree
+on the target, correspondences within 1 m, 20 iterations), point-to-plane (``PLANE_ICP``) and
+GICP, from the constant-velocity prediction (the last relative motion), as small_gicp's
+odometry example starts each sweep. Its poses are scored at the header stamps.
+
 Every trajectory is scored by :mod:`ropnet_ros.trajectory` against the ground truth: ATE (RMSE of
 the positions after SE(3) Umeyama alignment) and RPE between consecutive frames (translation RMSE
 in m, rotation RMSE in deg); with ``evo`` importable the same figures are recomputed with
@@ -104,7 +111,14 @@ LABELS = {
     'kiss_icp': 'KISS-ICP',
     'kiss_icp_at_stamps': 'KISS-ICP at the stamps',
     'open3d_icp': 'Open3D p2plane ICP',
+    'small_gicp_plane': 'small_gicp p2plane ICP, frame to frame',
+    'small_gicp_gicp': 'small_gicp GICP, frame to frame',
 }
+SMALL_GICP_TYPES = {'small_gicp_plane': 'PLANE_ICP', 'small_gicp_gicp': 'GICP'}
+SMALL_GICP_VOXEL_M = 0.25
+SMALL_GICP_NEIGHBOURS = 10
+SMALL_GICP_MAX_CORR_M = 1.0
+SMALL_GICP_MAX_ITERS = 20
 POINTS_TOPIC = '/points'
 TIME_FIELD = 't'
 
@@ -349,6 +363,50 @@ def run_open3d_icp(frames: BagFrames, settings: BaselineSettings) -> MethodRun:
     return MethodRun(Trajectory(frames.stamps_ns, np.stack(poses)), seconds)
 
 
+def run_small_gicp(frames: BagFrames, registration_type: str, threads: int) -> MethodRun:
+    """small_gicp frame to frame (see the module docstring), each sweep's preprocessing and
+    ``align`` call timed together; the first sweep's pose is the identity.
+
+    Raises:
+        ImportError: small_gicp is missing or broken.
+    """
+    small_gicp = import_module('small_gicp')
+
+    def preprocess(points: np.ndarray) -> Any:
+        return small_gicp.preprocess_points(
+            np.ascontiguousarray(points, dtype=np.float64),
+            downsampling_resolution=SMALL_GICP_VOXEL_M,
+            num_neighbors=SMALL_GICP_NEIGHBOURS,
+            num_threads=threads,
+        )
+
+    poses, seconds = [np.eye(4)], []
+    start = time.perf_counter()
+    previous, previous_tree = preprocess(frames.points[0])
+    seconds.append(time.perf_counter() - start)
+    T_last_current = np.eye(4)
+    for points in frames.points[1:]:
+        start = time.perf_counter()
+        current, current_tree = preprocess(points)
+        result = small_gicp.align(
+            previous,
+            current,
+            previous_tree,
+            init_T_target_source=T_last_current,
+            registration_type=registration_type,
+            max_correspondence_distance=SMALL_GICP_MAX_CORR_M,
+            num_threads=threads,
+            max_iterations=SMALL_GICP_MAX_ITERS,
+        )
+        seconds.append(time.perf_counter() - start)
+        # T_target_source maps the current sweep into the previous one: T_last_current.
+        T_last_current = np.asarray(result.T_target_source, dtype=np.float64)
+        poses.append(poses[-1] @ T_last_current)
+        previous, previous_tree = current, current_tree
+    trajectory = Trajectory(frames.stamps_ns, np.stack(poses))
+    return MethodRun(trajectory, float(sum(seconds)), tuple(seconds))
+
+
 def run_ropnet(
     bag_path: Path,
     truth_path: Path,
@@ -537,27 +595,39 @@ def truth_at(pose_at: Any, stamps_ns: np.ndarray) -> Trajectory:
 
 def timing_round(
     frames: BagFrames, parameters: dict[str, Any], threads: int
-) -> tuple[dict[str, Any], MethodRun, MethodRun, dict[str, int]]:
-    """One round: the tracker, then KISS-ICP (defaults, deskewing with the per-point times)."""
+) -> tuple[dict[str, Any], MethodRun, MethodRun, dict[str, int], dict[str, MethodRun]]:
+    """One round: the tracker, KISS-ICP (defaults, deskewing with the per-point times), then
+    small_gicp frame to frame (each registration type; skipped where small_gicp is missing)."""
     load = os.getloadavg()[0]
     ours, counts = run_tracker(frames, parameters)
     kiss = run_kiss_icp(frames, None, threads)
+    peers: dict[str, MethodRun] = {}
+    for name, registration_type in SMALL_GICP_TYPES.items():
+        try:
+            peers[name] = run_small_gicp(frames, registration_type, threads)
+        except ImportError as err:
+            print(f'{name}: {err}', file=sys.stderr)
     row = {
         'load_average_start': load,
         'load_average_end': os.getloadavg()[0],
         'ropnet_tracker': frame_times(ours),
         'kiss_icp': frame_times(kiss),
+        **{name: frame_times(run) for name, run in peers.items()},
     }
     for key in ('median_ms', 'p95_ms'):
         row[f'ratio_{key[:-3]}'] = row['ropnet_tracker'][key] / row['kiss_icp'][key]
-    return row, ours, kiss, counts
+    return row, ours, kiss, counts, peers
 
 
 def rolling_shutter_rows(
-    frames: BagFrames, truth: Trajectory, pose_at: Any, runs: tuple[MethodRun, MethodRun]
+    frames: BagFrames,
+    truth: Trajectory,
+    pose_at: Any,
+    runs: tuple[MethodRun, MethodRun],
+    peers: dict[str, MethodRun] | None = None,
 ) -> list[dict[str, Any]]:
-    """Rows of the tracker (scored at the stamps) and KISS-ICP (at its instants and at the
-    stamps), from one timing round."""
+    """Rows of the tracker (scored at the stamps), KISS-ICP (at its instants and at the
+    stamps) and the small_gicp peers (at the stamps), from one timing round."""
     ours, kiss = runs
     count = len(frames.points)
     at_stamps = MethodRun(Trajectory(frames.stamps_ns, kiss.trajectory.poses), kiss.seconds)
@@ -570,6 +640,9 @@ def rolling_shutter_rows(
     rows[1]['frame_ms'] = frame_times(kiss)
     offsets_ms = 1e-6 * (kiss.trajectory.stamps_ns - frames.stamps_ns)
     rows[1]['pose_instant_after_stamp_ms'] = float(np.median(offsets_ms))
+    for name, run in (peers or {}).items():
+        rows.append(evaluate(name, run, truth, count))
+        rows[-1]['frame_ms'] = frame_times(run)
     return rows
 
 
@@ -608,14 +681,18 @@ def bench_rolling_shutter(
         'rounds': [],
     }
     for index in range(args.rounds):
-        row, ours, kiss, counts = timing_round(frames, parameters, args.threads)
+        row, ours, kiss, counts, peers = timing_round(frames, parameters, args.threads)
         report['rounds'].append(row)
         print(f'round {index}: {json.dumps(row)}', flush=True)
         if index == 0:
-            report['rows'] = rolling_shutter_rows(frames, truth, scenario.pose_at, (ours, kiss))
+            report['rows'] = rolling_shutter_rows(
+                frames, truth, scenario.pose_at, (ours, kiss), peers
+            )
             report['rows'][0].update(counts)
             write_tum(output / 'ropnet_tracker.tum', ours.trajectory)
             write_tum(output / 'kiss_icp.tum', kiss.trajectory)
+            for name, run in peers.items():
+                write_tum(output / f'{name}.tum', run.trajectory)
     replay_run, summary = run_ropnet(
         simulation.bag_path, simulation.tum_path, output / 'ropnet', args.checkpoint, parameters
     )
@@ -635,16 +712,19 @@ def bench_rolling_shutter(
 
 def timing_lines(report: dict[str, Any]) -> list[str]:
     """Markdown table of the per-sweep times of the rounds (rolling-shutter mode)."""
+    rounds = report.get('rounds', [])
+    peers = [name for name in SMALL_GICP_TYPES if rounds and name in rounds[0]]
     header = (
         '| round | ROPNet tracker median / p95 (ms) | KISS-ICP median / p95 (ms) | '
-        'ratio median / p95 | load average |'
+        + ''.join(f'{LABELS[name]} median / p95 (ms) | ' for name in peers)
+        + 'ROPNet / KISS-ICP median / p95 | load average |'
     )
-    lines = [header, '|---|---|---|---|---|']
-    for index, row in enumerate(report.get('rounds', [])):
-        ours, kiss = row['ropnet_tracker'], row['kiss_icp']
+    lines = [header, '|---|---|---|' + '---|' * len(peers) + '---|---|']
+    for index, row in enumerate(rounds):
+        cells = [row['ropnet_tracker'], row['kiss_icp'], *(row[name] for name in peers)]
+        times = ''.join(f'{c["median_ms"]:.1f} / {c["p95_ms"]:.1f} | ' for c in cells)
         lines.append(
-            f'| {index} | {ours["median_ms"]:.1f} / {ours["p95_ms"]:.1f} | '
-            f'{kiss["median_ms"]:.1f} / {kiss["p95_ms"]:.1f} | '
+            f'| {index} | {times}'
             f'{row["ratio_median"]:.2f} / {row["ratio_p95"]:.2f} | '
             f'{row["load_average_start"]:.1f}-{row["load_average_end"]:.1f} |'
         )
