@@ -219,8 +219,6 @@ class ROPNet(nn.Module):
         cfg = self.config.tfmr
         training = self.training
         num_iters = _checked_iterations(num_iters, cfg.iters_train if training else cfg.iters_test)
-        top_prob = cfg.top_prob_train if training else cfg.top_prob_test
-        top_k = cfg.top_k_train if training else cfg.top_k_test
         src_xyz, src_normals = src[..., :3], src[..., 3:]
         tgt_xyz, tgt_normals = tgt[..., :3], tgt[..., 3:]
 
@@ -238,8 +236,7 @@ class ROPNet(nn.Module):
         # A shared target's features stay a batch of one (the similarity's matmul broadcasts);
         # its points are gathered per source.
         tgt_xyz = tgt_xyz.expand(src.shape[0], -1, -1)
-        n2 = max(1, round(top_prob * cg.top_idx.shape[1]))
-        k = min(top_k, tgt.shape[1])
+        n2, k = self._matching_sizes(cg.top_idx.shape[1], tgt.shape[1])
         similarity = None
         representative = cg.top_idx
         for _ in range(num_iters):
@@ -291,10 +288,7 @@ class ROPNet(nn.Module):
         )
         similarity = _similarity_of(geometry.gather_points(src_feats, cg.top_idx), target)
         tgt_xyz = tgt_xyz.expand(src.shape[0], -1, -1)
-        n2 = max(
-            1, round((cfg.top_prob_train if training else cfg.top_prob_test) * cg.top_idx.shape[1])
-        )
-        k = min(cfg.top_k_train if training else cfg.top_k_test, tgt.shape[1])
+        n2, k = self._matching_sizes(cg.top_idx.shape[1], tgt.shape[1])
         representative, weights, cols = _feature_matching_removal(similarity, cg.top_idx, n2, k)
         for _ in range(num_iters):
             with full_precision(src_xyz):
@@ -306,6 +300,14 @@ class ROPNet(nn.Module):
         if not training:
             return cg.output(transforms, representative)
         return cg.output(transforms, representative, similarity, cg.top_idx)
+
+    def _matching_sizes(self, n1: int, m: int) -> tuple[int, int]:
+        """How many of the top-N1 ``n1`` source points the feature matching removal keeps and
+        how many target points each is matched to (of ``m``), in this mode (train or test)."""
+        cfg = self.config.tfmr
+        top_prob = cfg.top_prob_train if self.training else cfg.top_prob_test
+        top_k = cfg.top_k_train if self.training else cfg.top_k_test
+        return max(1, round(top_prob * n1)), min(top_k, m)
 
     def _invariant_features(
         self, cloud: torch.Tensor, nbrs: torch.Tensor, unit: bool

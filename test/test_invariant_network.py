@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from test_model import SMALL, make_batch
+from test_model import SMALL, fit_one_batch, make_batch
 
 from ropnet_core import geometry
 from ropnet_core.config import LossConfig
@@ -52,17 +52,8 @@ def test_the_invariant_network_has_no_transformation_decoder() -> None:
 
 def test_training_lowers_the_loss_on_one_batch() -> None:
     torch.manual_seed(4)
-    model = ROPNet(INVARIANT).train()
     loss_fn = ROPNetLoss(LossConfig(weight_init=0.0, weight_similarity=1.0))
-    batch = make_batch(2, 64, seed=5)
-    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(60):
-        terms = loss_fn(model(batch['src'], batch['tgt']), batch)
-        optimiser.zero_grad()
-        terms.total.backward()
-        optimiser.step()
-        losses.append(float(terms.total.detach()))
+    losses = fit_one_batch(ROPNet(INVARIANT), loss_fn)
     assert np.isfinite(losses).all()
     assert min(losses[-5:]) < 0.5 * losses[0], losses
 

@@ -322,19 +322,24 @@ def test_dilated_neighbours_spread_over_a_cloud_smaller_than_the_span() -> None:
         )
 
 
-def test_overfitting_one_batch_lowers_the_loss() -> None:
-    torch.manual_seed(4)
-    model = ROPNet(SMALL).train()
-    loss_fn = ROPNetLoss(LossConfig())
+def fit_one_batch(model: ROPNet, loss_fn: ROPNetLoss, steps: int = 60) -> list[float]:
+    """The total loss of each of ``steps`` Adam steps (lr 3e-3) on one fixed batch."""
+    model.train()
     batch = make_batch(2, 64, seed=5)
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(60):
+    for _ in range(steps):
         terms = loss_fn(model(batch['src'], batch['tgt']), batch)
         optimiser.zero_grad()
         terms.total.backward()
         optimiser.step()
         losses.append(float(terms.total.detach()))
+    return losses
+
+
+def test_overfitting_one_batch_lowers_the_loss() -> None:
+    torch.manual_seed(4)
+    losses = fit_one_batch(ROPNet(SMALL), ROPNetLoss(LossConfig()))
     assert all(torch.isfinite(torch.tensor(losses)))
     assert min(losses[-5:]) < 0.4 * losses[0], losses
 
