@@ -31,9 +31,10 @@ slot and its worker thread, as on a robot (``threaded=True``, the node's default
 packaged weights; ``--registrar centroid`` injects the stand-in. A frame that arrives while the
 worker is busy replaces the waiting one: those are counted as dropped. Latency is from
 ``publish`` to the odometry's arrival at a probe subscriber. Reported: RSS after the warm-up and
-at the end (sampled every 10 s), p95 and median latency of the first and the last
-``--window-min`` minutes after the warm-up and their ratio, frames published, received,
-processed and dropped, errors logged and exceptions. Then the faults, one after the other, each
+at the end (sampled every 10 s with the 1-minute load average), p95 and median latency of the
+first and the last ``--window-min`` minutes after the warm-up and their ratio (and of every
+minute, to tell a drift from the machine's load), frames published, received, processed and
+dropped, errors logged and exceptions. Then the faults, one after the other, each
 published when the worker is idle (so that the keep-newest slot cannot drop it) and followed by
 good sweeps at ``--rate-hz`` until one registers: non-finite points in a sweep, a sweep with no
 finite point, an empty cloud, a sweep with every point at the origin, the stamp and the scene
@@ -745,7 +746,7 @@ def realtime_soak(
                 continue
             stream.publish_good()
             if now >= next_rss:
-                rss.append((elapsed, rss_mib()))
+                rss.append((elapsed, rss_mib(), os.getloadavg()[0]))
                 next_rss += RSS_PERIOD_S
             if np.isnan(start_rss) and elapsed >= warmup_s:
                 gc.collect()
@@ -799,10 +800,14 @@ def realtime_soak(
                 'after_warmup': start_rss,
                 'end': end_rss,
                 'growth': end_rss - start_rss,
-                'max_during_run': max(r for _, r in rss),
+                'max_during_run': max(r for _, r, _ in rss),
                 'end_after_malloc_trim': trimmed_rss,
             },
-            'rss_trace_mib': rss,
+            'rss_trace_mib_load': rss,
+            'latency_per_minute': [
+                {'minute': m, **latency_window(stream, 60.0 * m, 60.0 * (m + 1))}
+                for m in range(int(duration_s // 60))
+            ],
             'latency': {
                 'first_window': first,
                 'last_window': last,
