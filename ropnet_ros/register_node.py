@@ -48,11 +48,10 @@ Clouds without a time field are registered as measured (said once in the log).
 Faults of the input stream (a cloud with no usable point, a stamp going backwards, a
 ``frame_id`` or field layout change) are logged as warnings, counted and named in
 ``/diagnostics`` (``last fault``; the status is WARN until the tracker takes a frame again); the
-next good cloud is registered as usual. A default
-registrar that cannot be built (a checkpoint that does not load) stops the node at start, or,
-with ``registrar_retry_s``, leaves it running without one: every cloud is refused, the
-diagnostics say ERROR with the reason, and the registrar is built again every
-``registrar_retry_s`` until it loads.
+next good cloud is registered as usual. A default registrar that cannot be built (a checkpoint
+that does not load) stops the node at start, or, with ``registrar_retry_s``, leaves it running
+without one: every cloud is refused, the diagnostics say ERROR with the reason, and the
+registrar is built again every ``registrar_retry_s`` until it loads.
 
 The subscription callback only stores the newest message (older unprocessed ones are dropped and
 counted, ``frames dropped`` in the diagnostics); a worker thread converts, tracks and publishes
