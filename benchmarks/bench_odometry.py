@@ -298,13 +298,14 @@ def run_kiss_icp(frames: BagFrames, settings: BaselineSettings | None, threads: 
     return MethodRun(trajectory, float(sum(seconds)), tuple(seconds))
 
 
-def run_tracker(frames: BagFrames, parameters: dict[str, Any]) -> tuple[MethodRun, dict[str, int]]:
+def run_tracker(frames: BagFrames, parameters: dict[str, Any]) -> tuple[MethodRun, dict[str, Any]]:
     """The node's tracker on the frames in memory, built from the node ``parameters`` as the
     node and ``ropnet-replay`` build it (the network loaded before the timing); each
     ``process`` call timed. Poses refer to the header stamps.
 
     Returns:
-        The run and the tracker's counts (frames the network and the map registered).
+        The run and the tracker's counts (frames the network and the map registered) and the
+        local map's backend.
     """
     from ropnet_ros.odometry import FrameTracker
     from ropnet_ros.params import build_registrar, tracker_config
@@ -322,6 +323,7 @@ def run_tracker(frames: BagFrames, parameters: dict[str, Any]) -> tuple[MethodRu
     counts = {
         'network_frames': int(tracker.num_frame_registrations),
         'map_frames': int(tracker.num_map_registrations),
+        'map_backend': tracker.local_map.backend if tracker.local_map is not None else '',
     }
     run = MethodRun(Trajectory(frames.stamps_ns, np.stack(poses)), float(sum(seconds)))
     return dataclasses.replace(run, frame_seconds=tuple(seconds)), counts
@@ -595,7 +597,7 @@ def truth_at(pose_at: Any, stamps_ns: np.ndarray) -> Trajectory:
 
 def timing_round(
     frames: BagFrames, parameters: dict[str, Any], threads: int
-) -> tuple[dict[str, Any], MethodRun, MethodRun, dict[str, int], dict[str, MethodRun]]:
+) -> tuple[dict[str, Any], MethodRun, MethodRun, dict[str, Any], dict[str, MethodRun]]:
     """One round: the tracker, KISS-ICP (defaults, deskewing with the per-point times), then
     small_gicp frame to frame (each registration type; skipped where small_gicp is missing)."""
     load = os.getloadavg()[0]
