@@ -46,6 +46,8 @@ register_node:
       radius_m: 100.0            # map points farther from the sensor are dropped
       max_correspondence_m: 2.0  # first gate of the map ICP
       min_fitness: 0.5           # below: the network registers the frame
+      backend: auto              # small_gicp where installed (pip extra lidar), else numpy
+      num_threads: 1             # small_gicp's OpenMP threads
     deskew:
       enabled: true           # clouds with per-point times are corrected to their stamp
       time_field: ''          # empty: t (ns), time (s), timestamp (s, absolute), offset_time (ns)

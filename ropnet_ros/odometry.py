@@ -39,13 +39,8 @@ Rules:
       guess it refines from when that fits better than the network's estimate. A reset forgets
       it.
     * With ``deskew`` on and per-point times given, the points are first moved to the sensor
-      frame at the stamp at the mean velocity of the last two valid motions
-      (:func:`ropnet_core.deskew.mean_motion`, :func:`ropnet_core.deskew.deskew_points`; the
-      mean damps the loop from one estimate to the next correction); the pose then refers to
-      the stamp. Without a
-      motion yet (the first frame, after a reset) the frame is registered as measured; when
-      the first frame is deskewed, its reference (measured, not yet deskewed) is deskewed with
-      the same motion and prepared again, so that both clouds of a pair are alike.
+      frame at the stamp (:mod:`ropnet_ros.odometry_prediction` has the rules); the pose then
+      refers to the stamp.
 
 Covariances: of each relative pose and of the chained pose, in the right twist of the current
 frame (:mod:`ropnet_ros.odometry_covariance` has the rules). Degenerate geometry

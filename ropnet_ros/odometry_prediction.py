@@ -15,6 +15,14 @@ registration, and the others, taken from the motion prior's prediction (solution
 ``T = T_prior @ exp(P log(T_prior^-1 T_registration))``, ``P`` the projector on the constrained
 directions). The frame is OK with ``degenerate_directions`` > 0, and its covariance takes the
 registration's along the constrained directions and the prediction's along the others.
+
+Deskewing (``deskew`` on, per-point times given): the points are moved to the sensor frame at
+the stamp at the mean velocity of the last two valid motions
+(:func:`ropnet_core.deskew.mean_motion`, :func:`ropnet_core.deskew.deskew_points`; the mean
+damps the loop from one estimate to the next correction). Without a motion yet (the first
+frame, after a reset) the frame is registered as measured; when the first frame is deskewed,
+its reference (measured, not yet deskewed) is deskewed with the same motion and prepared again,
+so that both clouds of a pair are alike.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from ropnet_core.errors import RegistrationError
 from ropnet_ros.errors import ParameterError
 from ropnet_ros.params_schema import (
     PARAMETERS,
@@ -38,6 +39,7 @@ __all__ = [
     'NodeSettings',
     'ParameterSpec',
     'ParameterValue',
+    'UnavailableRegistrar',
     'build_registrar',
     'default_values',
     'nested_defaults',
@@ -235,6 +237,19 @@ def build_registrar(settings: NodeSettings) -> Registrar:
         # Compile now: the first frame would otherwise wait for it.
         registrar.warm_up()
     return registrar
+
+
+class UnavailableRegistrar:
+    """Stands in for a registrar that could not be built: refuses every cloud, saying why."""
+
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+    def prepare(self, points: Any) -> Any:
+        raise RegistrationError(f'no registrar: {self.error}')
+
+    def register(self, source: Any, target: Any, initial: Any = None) -> Any:
+        raise RegistrationError(f'no registrar: {self.error}')
 
 
 def tracker_config(settings: NodeSettings) -> TrackerConfig:

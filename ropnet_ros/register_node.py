@@ -84,37 +84,37 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from ropnet_core.deskew import TimeField, point_times_s
 from ropnet_core.errors import InputError, RegistrationError, RopnetError
-from ropnet_ros.errors import PointCloud2Error
 from ropnet_ros.messages import (
     build_frame_outputs,
     make_header,
     make_path,
     rclpy_message_types,
-    stamp_to_ns,
 )
 from ropnet_ros.node_frames import (
     THROTTLE_S,
     SensorExtrinsic,
-    TimeFieldCache,
     TransformBroadcasterLike,
     TransformLookupLike,
     transform_to_matrix,
 )
+from ropnet_ros.node_input import CloudIntake, DecodedCloud
 from ropnet_ros.node_parameters import build_parser, declare_parameters, validate_parameters
 from ropnet_ros.node_stats import (
     NodeStats,
-    StreamWatch,
     diagnostic_summary,
     diagnostic_values,
     input_rate_hz,
-    record_fault,
     record_frame,
 )
+from ropnet_ros.node_tf import make_tf_broadcaster, make_tf_buffer
 from ropnet_ros.odometry import FrameTracker, RegistrarLike, TrackResult, TrackStatus
-from ropnet_ros.params import NodeSettings, build_registrar, tracker_config
-from ropnet_ros.pointcloud2 import CloudArrays, cloud_to_xyz
+from ropnet_ros.params import (
+    NodeSettings,
+    UnavailableRegistrar,
+    build_registrar,
+    tracker_config,
+)
 
 __all__ = [
     'NodeStats',
@@ -128,19 +128,6 @@ __all__ = [
 NODE_NAME = 'register_node'
 RATE_WINDOW = 20
 """Arrivals over which the input rate is measured."""
-
-
-class UnavailableRegistrar:
-    """Stands in for a registrar that could not be built: refuses every cloud, saying why."""
-
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
-
-    def prepare(self, points: np.ndarray) -> Any:
-        raise RegistrationError(f'no registrar: {self.error}')
-
-    def register(self, source: Any, target: Any, initial: Any = None) -> Any:
-        raise RegistrationError(f'no registrar: {self.error}')
 
 
 class RegisterNode(Node):
@@ -182,9 +169,11 @@ class RegisterNode(Node):
         super().__init__(node_name, **node_kwargs)
         self.types = rclpy_message_types()
         self.stats = NodeStats()
+        self._process_lock = threading.Lock()
+        self._state_lock = threading.Lock()
         self._registrar_retry: Any = None
         try:
-            self._settings = self._declare_parameters()
+            self._settings = declare_parameters(self)
             try:
                 self._registrar = self._make_registrar(registrar)
             except RopnetError as err:
@@ -205,17 +194,15 @@ class RegisterNode(Node):
         self._tf_buffer = tf_buffer
         self._tf_listener: Any = None
         if tf_buffer is None:
-            self._tf_buffer, self._tf_listener = self._create_tf_buffer()
+            self._tf_buffer, self._tf_listener = make_tf_buffer(self)
         self._extrinsic = SensorExtrinsic()
-        self._stream = StreamWatch()
-        self._last_fault_kind = ''
-        self._time_fields = TimeFieldCache()
+        self.intake = CloudIntake(
+            self.stats, self._state_lock, lambda: self.get_logger(), lambda: self._settings.values
+        )
         self._path_poses: collections.deque[Any] = collections.deque(
             maxlen=max(1, self._settings.values['path.max_length'])
         )
 
-        self._process_lock = threading.Lock()
-        self._state_lock = threading.Lock()
         self._pending: tuple[PointCloud2, float] | None = None
         self._pending_reset: bool | None = None
         self._arrivals: collections.deque[float] = collections.deque(maxlen=RATE_WINDOW)
@@ -318,9 +305,6 @@ class RegisterNode(Node):
         """The validated parameters in force."""
         return self._settings
 
-    def _declare_parameters(self) -> NodeSettings:
-        return declare_parameters(self)
-
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         return validate_parameters(self._settings, parameters)
 
@@ -340,31 +324,20 @@ class RegisterNode(Node):
                 self._path_poses = collections.deque(
                     self._path_poses, maxlen=max(1, self._settings.values['path.max_length'])
                 )
-        self._time_fields.forget()
+        self.intake.forget_time_fields()
         if self._settings.publish_tf:
             self._ensure_tf_broadcaster()
 
     def _ensure_tf_broadcaster(self) -> None:
         if self._tf_broadcaster is not None or self._tf_unavailable_warned:
             return
-        try:
-            from tf2_ros import TransformBroadcaster
-        except ImportError:
+        self._tf_broadcaster = make_tf_broadcaster(self)
+        if self._tf_broadcaster is None:
             self._tf_unavailable_warned = True
             self.get_logger().warning(
                 'publish_tf is true but tf2_ros is not importable; '
                 'TF is not broadcast (odometry still is)'
             )
-            return
-        self._tf_broadcaster = TransformBroadcaster(self)
-
-    def _create_tf_buffer(self) -> tuple[TransformLookupLike | None, Any]:
-        try:
-            from tf2_ros import Buffer, TransformListener
-        except ImportError:
-            return None, None
-        buffer = Buffer()
-        return buffer, TransformListener(buffer, self)
 
     # Frames -------------------------------------------------------------------------------------
 
@@ -382,11 +355,6 @@ class RegisterNode(Node):
         from rclpy.time import Time
 
         return self._tf_buffer.lookup_transform(target_frame, source_frame, Time())
-
-    def _time_field_for(self, msg: Any) -> TimeField | None:
-        """The cloud's per-point time field, or None (no such field, or deskewing off); found
-        again, and logged once, whenever the message's fields or the parameters change."""
-        return self._time_fields.get(msg, self._settings.values, self.get_logger())
 
     # Input --------------------------------------------------------------------------------------
 
@@ -448,107 +416,32 @@ class RegisterNode(Node):
         received_at = time.monotonic() if received_at is None else received_at
         with self._process_lock:
             start = time.monotonic()
-            converted = self._convert(msg)
-            if converted is None:
-                return None
-            cloud, stamp_ns, times_s = converted
-            self._watch_stream(msg)
-            if not self._usable(msg, cloud.points.shape[0]):
+            decoded = self.intake.take(msg)
+            if decoded is None:
                 return None
             with self._state_lock:
                 reset, self._pending_reset = self._pending_reset, None
             if reset is not None:
                 self.tracker.reset(restart_pose=reset)
-            result = self._track(cloud, stamp_ns, times_s)
+            result = self._track(decoded)
             if result is None:
                 return None
-            self._publish(msg, cloud.points, result)
-            self._record(msg, cloud.points.shape[0], result, start, received_at)
+            self._publish(msg, decoded.cloud.points, result)
+            self._record(msg, decoded.cloud.points.shape[0], result, start, received_at)
             return result
 
-    def _convert(self, msg: Any) -> tuple[CloudArrays, int, np.ndarray | None] | None:
-        """The message's points (and normals), stamp (ns) and per-point times (s, or None);
-        None for a malformed message (counted and logged, throttled)."""
-        try:
-            time_field = self._time_field_for(msg)
-            cloud = cloud_to_xyz(
-                msg,
-                normals=True,
-                dtype=np.float32,
-                extra=(time_field.name,) if time_field is not None else (),
-                remove_zeros=True,
-            )
-            stamp_ns = stamp_to_ns(msg.header.stamp)
-            times_s = (
-                point_times_s(cloud.extra[time_field.name], time_field, stamp_ns)
-                if time_field is not None
-                else None
-            )
-        # ValueError / OverflowError: a stamp that is no integer (NaN, inf, text).
-        except (PointCloud2Error, AttributeError, TypeError, ValueError, OverflowError) as err:
-            with self._state_lock:
-                self.stats.malformed += 1
-            self.get_logger().warning(
-                f'malformed PointCloud2 ignored: {err}', throttle_duration_sec=THROTTLE_S
-            )
-            return None
-        return cloud, stamp_ns, times_s
-
-    def _fault(self, kind: str, fault: str) -> None:
-        """Log a fault of the input stream and report it in the diagnostics; a fault of another
-        kind than the last one is always logged, repeats are throttled."""
-        with self._state_lock:
-            record_fault(self.stats, fault)
-            repeated, self._last_fault_kind = kind == self._last_fault_kind, kind
-        if repeated:
-            self.get_logger().warning(fault, throttle_duration_sec=THROTTLE_S)
-        else:
-            self.get_logger().warning(fault)
-
-    def _watch_stream(self, msg: Any) -> None:
-        """Report a change of the cloud frame or of the field layout (each is logged)."""
-        for change in self._stream.changes(msg):
-            with self._state_lock:
-                record_fault(self.stats, change)
-            # Not throttled: a layout or frame change is rare and each one matters.
-            self.get_logger().warning(change)
-        with self._state_lock:
-            self.stats.cloud_frame = self._stream.frame_id or ''
-            self.stats.field_layout = self._stream.layout or ''
-
-    def _usable(self, msg: Any, num_points: int) -> bool:
-        """False (counted, logged, reported) for a cloud without one usable point."""
-        if num_points > 0:
-            return True
-        total = int(msg.height) * int(msg.width)
-        with self._state_lock:
-            self.stats.rejected += 1
-        self._fault(
-            'empty' if total == 0 else 'unusable',
-            'empty cloud refused (0 points)'
-            if total == 0
-            else f'cloud refused: none of its {total} points is usable (non-finite, or at the '
-            'origin: a beam without a return)',
-        )
-        return False
-
-    def _track(
-        self, cloud: CloudArrays, stamp_ns: int, times_s: np.ndarray | None
-    ) -> TrackResult | None:
+    def _track(self, decoded: DecodedCloud) -> TrackResult | None:
         """The tracker's result on the cloud; None when the registrar refuses it or fails
         (counted and logged, throttled)."""
-        # Normals in the message (normal_x/y/z) go to the registrar with the points.
-        points = (
-            cloud.points
-            if cloud.normals is None
-            else np.concatenate([cloud.points, cloud.normals], axis=1)
-        )
         try:
-            return self.tracker.process(points, stamp_ns, times_s)
+            # Normals in the message (normal_x/y/z) go to the registrar with the points.
+            return self.tracker.process(
+                decoded.points_with_normals, decoded.stamp_ns, decoded.times_s
+            )
         except (InputError, RegistrationError) as err:
             with self._state_lock:
                 self.stats.rejected += 1
-            self._fault('refused', f'cloud refused by the registrar: {err}')
+            self.intake.fault('refused', f'cloud refused by the registrar: {err}')
         except Exception as err:  # noqa: BLE001 (a registrar bug must not stop the node)
             with self._state_lock:
                 self.stats.rejected += 1
@@ -617,7 +510,9 @@ class RegisterNode(Node):
                 throttle_duration_sec=THROTTLE_S,
             )
         elif result.status is TrackStatus.RESET and result.reason.startswith('stamp'):
-            self._fault('stamp', f'{result.reason}: tracker reset, the frame is the new reference')
+            self.intake.fault(
+                'stamp', f'{result.reason}: tracker reset, the frame is the new reference'
+            )
         elif result.status is TrackStatus.RESET:
             self.get_logger().info(f'tracker reset: {result.reason}')
         if result.deskew_error:
