@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 from icp_double import make_transform as transform
+from registrar_doubles import FixedNetwork
 from synthetic_scenes import room
-from test_registrar import FixedNetwork
 
 from ropnet_core.errors import CheckpointError, InputError
 from ropnet_core.registration import Registrar
