@@ -55,7 +55,7 @@ from ropnet_core.metrics import registration_errors
 from ropnet_core.preprocess import PreparedCloud
 from ropnet_core.refine import alignment_quality
 from ropnet_core.registration import Registrar
-from ropnet_core.registration.config import config_from_dotted, replace_dotted
+from ropnet_core.registration.config import RegistrarConfig, config_from_dotted, replace_dotted
 
 __all__ = ['BunnyPair', 'check_convention', 'load_bunny', 'main', 'read_poses']
 
@@ -277,6 +277,207 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def checkpoint_or_none(requested: Path | None) -> Path | None:
+    """The checkpoint to load (``requested`` or the packaged one); None, with the error on
+    stderr, where the file does not exist."""
+    checkpoint = requested if requested is not None else default_checkpoint_path()
+    if checkpoint.is_file():
+        return checkpoint
+    print(
+        f'bench_bunny: error: checkpoint {checkpoint} does not exist'
+        + (
+            ' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
+            if requested is None
+            else ''
+        ),
+        file=sys.stderr,
+    )
+    return None
+
+
+def print_setup(
+    args: argparse.Namespace,
+    checkpoint: Path,
+    convention: dict[str, float],
+    num_scans: int,
+    num_pairs: int,
+    size: float,
+) -> None:
+    """The checkpoint, the check of bun.conf's convention and the scans, before the tables."""
+    print(f'checkpoint: {checkpoint}')
+    print(
+        f'bun.conf convention: median NN distance bun045 -> bun000 in the world: '
+        f'{1e3 * convention["R^T p + t"]:.3f} mm under R(q)^T p + t (used), '
+        f'{1e3 * convention["R p + t"]:.3f} mm under R(q) p + t'
+    )
+    print(
+        f'{num_scans} scans, {num_pairs} ordered pairs within {args.max_angle} deg; '
+        f'bunny size (world bounding-box diagonal) {1e3 * size:.1f} mm; normals: '
+        f'{args.normals}; {args.threads} thread(s)'
+    )
+
+
+def prepare_scans(
+    registrar: Registrar, clouds: dict[str, np.ndarray], pairs: list[BunnyPair], normals: str
+) -> tuple[dict[str, PreparedCloud], dict[str, float]]:
+    """The scans of some pair prepared once (re-oriented for ``--normals scanner``), and the
+    seconds each took."""
+    prepared: dict[str, PreparedCloud] = {}
+    prepare_s: dict[str, float] = {}
+    for name, cloud in clouds.items():
+        if any(name in (p.source, p.target) for p in pairs):
+            start = time.perf_counter()
+            prepared[name] = registrar.prepare(cloud)
+            if normals == 'scanner':
+                prepared[name] = towards_scanner(prepared[name])
+            prepare_s[name] = time.perf_counter() - start
+    return prepared, prepare_s
+
+
+def open3d_ransac(skip: bool) -> tuple[type | None, str]:
+    """Open3D's baselines class where it imports, and why not otherwise ('' when it does)."""
+    if skip:
+        return None, 'skipped (--no-ransac)'
+    try:
+        from bench_baselines import Open3DBaselines, load_open3d
+
+        load_open3d()
+        return Open3DBaselines, ''
+    except ImportError as err:
+        return None, f'skipped: {err}'
+
+
+def registrar_row(
+    registrar: Registrar,
+    src: PreparedCloud,
+    tgt: PreparedCloud,
+    pair: BunnyPair,
+    size: float,
+    prep: float,
+) -> Row:
+    """One pair registered by one of the registrars; ``prep``: seconds to prepare both."""
+    result = registrar.register(src, tgt)
+    rot, trans = errors(result.T_target_source, pair.T_gt)
+    return Row(
+        f'{pair.source} -> {pair.target}',
+        pair.angle_deg,
+        rot,
+        trans,
+        trans / size,
+        result.fitness,
+        result.valid,
+        prep + result.timings_s['total'],
+        {
+            'prepare': prep,
+            'network': result.timings_s['network'],
+            'refine': result.timings_s['refine'],
+        },
+    )
+
+
+def ransac_row(
+    ransac: type,
+    base: RegistrarConfig,
+    src: PreparedCloud,
+    tgt: PreparedCloud,
+    pair: BunnyPair,
+    size: float,
+    prep: float,
+) -> Row:
+    """One pair registered by Open3D's RANSAC on FPFH, judged as the registrar judges."""
+    from bench_baselines import Open3DParams
+
+    # Distances in voxels of the coarser cloud, as the registrar measures them.
+    voxel = max(src.voxel_size_m, tgt.voxel_size_m)
+    baselines = ransac(Open3DParams(fpfh_radius=5 * voxel, ransac_max_corr=1.5 * voxel, seed=0))
+    start = time.perf_counter()
+    T = baselines.ransac_fpfh(
+        baselines.cloud(src.points, src.normals), baselines.cloud(tgt.points, tgt.normals)
+    )
+    elapsed = time.perf_counter() - start
+    fitness, _ = alignment_quality(src.points, tgt.tree, T, base.fitness_distance_voxels * voxel)
+    rot, trans = errors(T, pair.T_gt)
+    return Row(
+        f'{pair.source} -> {pair.target}',
+        pair.angle_deg,
+        rot,
+        trans,
+        trans / size,
+        fitness,
+        bool(fitness >= base.min_fitness),
+        prep + elapsed,
+        {'prepare': prep, 'fpfh_ransac': elapsed},
+    )
+
+
+def register_pairs(
+    pairs: list[BunnyPair],
+    prepared: dict[str, PreparedCloud],
+    prepare_s: dict[str, float],
+    registrars: dict[str, Registrar],
+    ransac: type | None,
+    base: RegistrarConfig,
+    size: float,
+) -> dict[str, list[Row]]:
+    """Every pair by every method; the rows per method."""
+    rows: dict[str, list[Row]] = {name: [] for name in registrars}
+    if ransac is not None:
+        rows['RANSAC-FPFH (Open3D)'] = []
+    for pair in pairs:
+        src, tgt = prepared[pair.source], prepared[pair.target]
+        prep = prepare_s[pair.source] + prepare_s[pair.target]
+        for name, registrar in registrars.items():
+            rows[name].append(registrar_row(registrar, src, tgt, pair, size, prep))
+        if ransac is not None:
+            rows['RANSAC-FPFH (Open3D)'].append(
+                ransac_row(ransac, base, src, tgt, pair, size, prep)
+            )
+    return rows
+
+
+def print_ransac_note(ransac_note: str) -> None:
+    if ransac_note:
+        print(f'\nRANSAC-FPFH (Open3D): {ransac_note}')
+    else:
+        print(
+            '\nRANSAC-FPFH: on the dense clouds and normals the registrar prepared, FPFH '
+            'radius 5 voxels, inlier distance 1.5 voxels; fitness over all dense source points, '
+            'valid = fitness >= min_fitness'
+        )
+
+
+def write_json(
+    args: argparse.Namespace,
+    checkpoint: Path,
+    size: float,
+    convention: dict[str, float],
+    ransac_note: str,
+    rows: dict[str, list[Row]],
+    summaries: dict[str, dict[str, float]],
+) -> None:
+    """The settings, each method's summary and its rows as JSON at ``--json``."""
+    payload = {
+        'checkpoint': str(checkpoint),
+        'data': str(args.data),
+        'normals': args.normals,
+        'max_angle_deg': args.max_angle,
+        'bunny_size_m': size,
+        'convention_median_nn_m': convention,
+        'threads': args.threads,
+        'ransac': ransac_note or 'run',
+        'methods': {
+            name: {
+                'summary': summaries[name],
+                'pairs': [dataclasses.asdict(r) for r in method_rows],
+            }
+            for name, method_rows in rows.items()
+        },
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(payload, indent=2, default=float) + '\n')
+    print(f'wrote {args.json}')
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -292,17 +493,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     os.environ['OMP_NUM_THREADS'] = str(args.threads)  # before open3d loads
     torch.set_num_threads(args.threads)
-    checkpoint = args.checkpoint if args.checkpoint is not None else default_checkpoint_path()
-    if not checkpoint.is_file():
-        print(
-            f'bench_bunny: error: checkpoint {checkpoint} does not exist'
-            + (
-                ' (no default checkpoint is packaged yet; pass --checkpoint PATH)'
-                if args.checkpoint is None
-                else ''
-            ),
-            file=sys.stderr,
-        )
+    checkpoint = checkpoint_or_none(args.checkpoint)
+    if checkpoint is None:
         return 2
     try:
         base = config_from_dotted(
@@ -320,133 +512,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not pairs:
         print(f'bench_bunny: error: no pair within {args.max_angle} deg', file=sys.stderr)
         return 2
-
-    print(f'checkpoint: {checkpoint}')
-    print(
-        f'bun.conf convention: median NN distance bun045 -> bun000 in the world: '
-        f'{1e3 * convention["R^T p + t"]:.3f} mm under R(q)^T p + t (used), '
-        f'{1e3 * convention["R p + t"]:.3f} mm under R(q) p + t'
-    )
-    print(
-        f'{len(clouds)} scans, {len(pairs)} ordered pairs within {args.max_angle} deg; '
-        f'bunny size (world bounding-box diagonal) {1e3 * size:.1f} mm; normals: '
-        f'{args.normals}; {args.threads} thread(s)'
-    )
-
+    print_setup(args, checkpoint, convention, len(clouds), len(pairs), size)
     # The registrar's PCA normals; ``towards_scanner`` re-orients them for --normals scanner.
     registrars = {
         'network': Registrar(replace_dotted(base, {'refine.enabled': False}), model=model),
         'network + refinement': Registrar(base, model=model),
     }
-    prepare = registrars['network']
-    prepared: dict[str, PreparedCloud] = {}
-    prepare_s: dict[str, float] = {}
-    for name, cloud in clouds.items():
-        if any(name in (p.source, p.target) for p in pairs):
-            start = time.perf_counter()
-            prepared[name] = prepare.prepare(cloud)
-            if args.normals == 'scanner':
-                prepared[name] = towards_scanner(prepared[name])
-            prepare_s[name] = time.perf_counter() - start
-
-    ransac: type | None = None
-    ransac_note = 'skipped (--no-ransac)'
-    if not args.no_ransac:
-        try:
-            from bench_baselines import Open3DBaselines, Open3DParams, load_open3d
-
-            load_open3d()
-            ransac, ransac_note = Open3DBaselines, ''
-        except ImportError as err:
-            ransac_note = f'skipped: {err}'
-
-    rows: dict[str, list[Row]] = {name: [] for name in registrars}
-    if ransac is not None:
-        rows['RANSAC-FPFH (Open3D)'] = []
-    for pair in pairs:
-        src, tgt = prepared[pair.source], prepared[pair.target]
-        label = f'{pair.source} -> {pair.target}'
-        prep = prepare_s[pair.source] + prepare_s[pair.target]
-        for name, registrar in registrars.items():
-            result = registrar.register(src, tgt)
-            rot, trans = errors(result.T_target_source, pair.T_gt)
-            rows[name].append(
-                Row(
-                    label,
-                    pair.angle_deg,
-                    rot,
-                    trans,
-                    trans / size,
-                    result.fitness,
-                    result.valid,
-                    prep + result.timings_s['total'],
-                    {
-                        'prepare': prep,
-                        'network': result.timings_s['network'],
-                        'refine': result.timings_s['refine'],
-                    },
-                )
-            )
-        if ransac is not None:
-            # Distances in voxels of the coarser cloud, as the registrar measures them.
-            voxel = max(src.voxel_size_m, tgt.voxel_size_m)
-            baselines = ransac(
-                Open3DParams(fpfh_radius=5 * voxel, ransac_max_corr=1.5 * voxel, seed=0)
-            )
-            start = time.perf_counter()
-            T = baselines.ransac_fpfh(
-                baselines.cloud(src.points, src.normals), baselines.cloud(tgt.points, tgt.normals)
-            )
-            elapsed = time.perf_counter() - start
-            fitness, _ = alignment_quality(
-                src.points, tgt.tree, T, base.fitness_distance_voxels * voxel
-            )
-            rot, trans = errors(T, pair.T_gt)
-            rows['RANSAC-FPFH (Open3D)'].append(
-                Row(
-                    label,
-                    pair.angle_deg,
-                    rot,
-                    trans,
-                    trans / size,
-                    fitness,
-                    bool(fitness >= base.min_fitness),
-                    prep + elapsed,
-                    {'prepare': prep, 'fpfh_ransac': elapsed},
-                )
-            )
-
+    prepared, prepare_s = prepare_scans(registrars['network'], clouds, pairs, args.normals)
+    ransac, ransac_note = open3d_ransac(args.no_ransac)
+    rows = register_pairs(pairs, prepared, prepare_s, registrars, ransac, base, size)
     summaries = {name: print_table(name, method_rows) for name, method_rows in rows.items()}
-    if ransac_note:
-        print(f'\nRANSAC-FPFH (Open3D): {ransac_note}')
-    else:
-        print(
-            '\nRANSAC-FPFH: on the dense clouds and normals the registrar prepared, FPFH '
-            'radius 5 voxels, inlier distance 1.5 voxels; fitness over all dense source points, '
-            'valid = fitness >= min_fitness'
-        )
-
+    print_ransac_note(ransac_note)
     if args.json is not None:
-        payload = {
-            'checkpoint': str(checkpoint),
-            'data': str(args.data),
-            'normals': args.normals,
-            'max_angle_deg': args.max_angle,
-            'bunny_size_m': size,
-            'convention_median_nn_m': convention,
-            'threads': args.threads,
-            'ransac': ransac_note or 'run',
-            'methods': {
-                name: {
-                    'summary': summaries[name],
-                    'pairs': [dataclasses.asdict(r) for r in method_rows],
-                }
-                for name, method_rows in rows.items()
-            },
-        }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(payload, indent=2, default=float) + '\n')
-        print(f'wrote {args.json}')
+        write_json(args, checkpoint, size, convention, ransac_note, rows, summaries)
     return 0
 
 
