@@ -44,12 +44,13 @@ from icp_double import (
     scene_in_sensor,
     synthetic_scene,
 )
+from pointcloud2_oracle import Cloud, fuzz_settings
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
-from test_fuzz_pointcloud2 import Cloud, clouds, fuzz_settings
+from test_fuzz_pointcloud2 import clouds
 
 from ropnet_core.errors import InputError, RegistrationError
 from ropnet_ros.odometry import TrackResult, TrackStatus

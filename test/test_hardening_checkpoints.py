@@ -17,8 +17,8 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from pointcloud2_oracle import fuzz_settings
 from synthetic_scenes import SMALL_MODEL as SMALL
-from test_fuzz_pointcloud2 import fuzz_settings
 
 from ropnet_core.checkpoint import (
     load_checkpoint,
