@@ -17,6 +17,7 @@ from node_harness import Harness, RecordingBroadcaster
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from synthetic_scenes import SMALL_MODEL, room
+from tiny_training import write_tiny_dataset
 
 from ropnet_core.model import ROPNet
 from ropnet_ros.register_node import RegisterNode
@@ -26,6 +27,12 @@ from ropnet_ros.register_node import RegisterNode
 def repo_root() -> Path:
     """The repository root (the folder holding ``setup.py`` and ``package.xml``)."""
     return Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope='module')
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny six-shape dataset of ``tiny_training``, written once per module."""
+    return write_tiny_dataset(tmp_path_factory.mktemp('tiny_modelnet'))
 
 
 # Registration -------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
-from test_train import TINY, TINY_MODEL, write_tiny_dataset
+from tiny_training import TINY, TINY_MODEL
 
 from ropnet_core.checkpoint import save_checkpoint
 from ropnet_core.data.modelnet import load_split
@@ -28,11 +28,6 @@ from ropnet_core.model import ROPNet
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
     return save_checkpoint(tmp_path_factory.mktemp('ckpt') / 'tiny.pt', ROPNet(TINY_MODEL))
-
-
-@pytest.fixture(scope='module')
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_dataset(tmp_path_factory.mktemp('tiny_modelnet'))
 
 
 @pytest.fixture(scope='module')
