@@ -47,84 +47,22 @@ import rclpy
 import torch
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
+from node_frames import cloud_message, ping_pong, street_frames
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import PointCloud2, PointField
-from std_msgs.msg import Header
+from sensor_msgs.msg import PointCloud2
 
 from ropnet_core.errors import InputError, RopnetError
 from ropnet_ros.messages import ns_to_stamp_parts, stamp_to_ns
-from ropnet_ros.pointcloud2 import to_ros_msg
 from ropnet_ros.register_node import RegisterNode
-from ropnet_ros.scenes import SpinningLidar, scan, street_scenario
 from ropnet_ros.simulate import START_STAMP_NS
 
-FRAME_ID = 'lidar'
-SPEED_M_S = 3.0
-"""Street drive speed (m/s), the scenario's default."""
 DRAIN_TIMEOUT_S = 30.0
 """Longest wait, after the publisher stops, for the node to finish its last frame."""
 DISCOVERY_TIMEOUT_S = 10.0
-
-
-# ---------------------------------------------------------------------------------------------
-# Frames
-# ---------------------------------------------------------------------------------------------
-
-
-def lidar_for(size: int, seed: int) -> SpinningLidar:
-    """A spinning LiDAR whose street scans hold at least about ``size`` points.
-
-    Args:
-        size: wanted points per frame.
-        seed: street layout seed of the probe scan.
-    """
-    beams = 32 if size < 60_000 else 64
-    probe = street_scenario(
-        seed, duration_s=1.0, sensor=SpinningLidar(num_beams=beams, num_azimuths=512)
-    )
-    hits = len(scan(probe.scene, probe.sensor, probe.pose_at(0.0), np.random.default_rng(seed)))
-    hit_fraction = max(hits / (beams * 512), 0.05)
-    # 5 % spare: the hit fraction changes along the drive.
-    azimuths = math.ceil(1.05 * size / (beams * hit_fraction))
-    return SpinningLidar(num_beams=beams, num_azimuths=azimuths)
-
-
-def street_frames(size: int, count: int, rate_hz: float, seed: int) -> list[np.ndarray]:
-    """``count`` consecutive street scans at ``rate_hz``, each cut to ``size`` points.
-
-    Returns:
-        (size, 3) float32 points in the sensor frame (m) per frame; a frame with fewer hits
-        keeps them all.
-    """
-    sensor = lidar_for(size, seed)
-    scenario = street_scenario(seed, duration_s=count / rate_hz, sensor=sensor)
-    rng = np.random.default_rng([seed, size])
-    frames = []
-    for index in range(count):
-        points = scan(scenario.scene, sensor, scenario.pose_at(index / rate_hz), rng)
-        if len(points) > size:
-            points = points[np.sort(rng.choice(len(points), size, replace=False))]
-        frames.append(np.ascontiguousarray(points))
-    return frames
-
-
-def cloud_message(points: np.ndarray, stamp_ns: int) -> PointCloud2:
-    """An rclpy ``PointCloud2`` (x, y, z float32) of (N, 3) points stamped ``stamp_ns``."""
-    cloud = np.zeros(len(points), dtype=[('x', np.float32), ('y', np.float32), ('z', np.float32)])
-    cloud['x'], cloud['y'], cloud['z'] = points.T
-    sec, nanosec = ns_to_stamp_parts(stamp_ns)
-    header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=FRAME_ID)
-    return to_ros_msg(cloud, header, PointCloud2, PointField)
-
-
-def ping_pong(count: int) -> list[int]:
-    """Frame order 0, 1, ..., count-1, count-2, ..., 1 (one period; repeat it)."""
-    forward = list(range(count))
-    return forward + forward[-2:0:-1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,54 +136,39 @@ class StageTimer:
         return registration
 
 
-def measure_latency(
-    context: Context, checkpoint: str, frames: list[np.ndarray], rate_hz: float
+def timed_record(
+    node: RegisterNode, timer: StageTimer, msg: PointCloud2, num_points: int
 ) -> dict[str, Any]:
-    """Synchronous ``process_cloud`` on ``frames``; the first only becomes the reference.
+    """One synchronous ``process_cloud`` call: its wall time, status, the stages the registrar
+    ran for it (seconds) and the registration's fitness and validity."""
+    prepare_calls, register_calls = len(timer.prepare_s), len(timer.register_s)
+    start = time.perf_counter()
+    result = node.process_cloud(msg)
+    callback_s = time.perf_counter() - start
+    record: dict[str, Any] = {
+        'points': num_points,
+        'callback_s': callback_s,
+        'status': 'refused' if result is None else result.status.value,
+    }
+    if len(timer.prepare_s) > prepare_calls:
+        record['prepare_s'] = timer.prepare_s[-1]
+        record['prepare_stages_s'] = timer.prepare_stages_s[-1]
+    if len(timer.register_s) > register_calls:
+        record['register_s'] = timer.register_s[-1]
+    if result is not None and result.registration is not None:
+        registration = result.registration
+        record['network_s'] = float(registration.timings_s.get('network', math.nan))
+        record['refine_s'] = float(registration.timings_s.get('refine', math.nan))
+        record['fitness'] = float(registration.fitness)
+        record['valid'] = bool(registration.valid)
+    if 'prepare_s' in record and 'register_s' in record:
+        record['other_s'] = callback_s - record['prepare_s'] - record['register_s']
+    return record
 
-    Args:
-        context: initialised ROS context.
-        checkpoint: node parameter ``checkpoint``.
-        frames: (N, 3) clouds in time order; ``len(frames) - 1`` are registered and timed.
-        rate_hz: stamp spacing (Hz).
 
-    Returns:
-        Per-frame records and their summaries (seconds).
-    """
-    node = make_node(context, checkpoint, threaded=False)
-    try:
-        timer = StageTimer(node.tracker.registrar)
-        node.tracker.registrar = timer
-        records = []
-        for index, points in enumerate(frames):
-            msg = cloud_message(points, START_STAMP_NS + round(index * 1e9 / rate_hz))
-            prepare_calls, register_calls = len(timer.prepare_s), len(timer.register_s)
-            start = time.perf_counter()
-            result = node.process_cloud(msg)
-            callback_s = time.perf_counter() - start
-            record: dict[str, Any] = {
-                'points': len(points),
-                'callback_s': callback_s,
-                'status': 'refused' if result is None else result.status.value,
-            }
-            if len(timer.prepare_s) > prepare_calls:
-                record['prepare_s'] = timer.prepare_s[-1]
-                record['prepare_stages_s'] = timer.prepare_stages_s[-1]
-            if len(timer.register_s) > register_calls:
-                record['register_s'] = timer.register_s[-1]
-            if result is not None and result.registration is not None:
-                registration = result.registration
-                record['network_s'] = float(registration.timings_s.get('network', math.nan))
-                record['refine_s'] = float(registration.timings_s.get('refine', math.nan))
-                record['fitness'] = float(registration.fitness)
-                record['valid'] = bool(registration.valid)
-            if 'prepare_s' in record and 'register_s' in record:
-                record['other_s'] = callback_s - record['prepare_s'] - record['register_s']
-            records.append(record)
-        stats = dataclasses.asdict(node.stats)
-    finally:
-        node.destroy_node()
-
+def latency_summary(records: list[dict[str, Any]], stats: dict[str, Any]) -> dict[str, Any]:
+    """The summaries of the per-frame records (the first, the reference, is left out of the
+    latency figures) and the records themselves."""
     timed = [r for r in records[1:] if 'register_s' in r]
     stages: dict[str, Any] = {
         name: summary([r[name] for r in timed if name in r])
@@ -269,6 +192,34 @@ def measure_latency(
         'node_stats': stats,
         'frames': records,
     }
+
+
+def measure_latency(
+    context: Context, checkpoint: str, frames: list[np.ndarray], rate_hz: float
+) -> dict[str, Any]:
+    """Synchronous ``process_cloud`` on ``frames``; the first only becomes the reference.
+
+    Args:
+        context: initialised ROS context.
+        checkpoint: node parameter ``checkpoint``.
+        frames: (N, 3) clouds in time order; ``len(frames) - 1`` are registered and timed.
+        rate_hz: stamp spacing (Hz).
+
+    Returns:
+        Per-frame records and their summaries (seconds).
+    """
+    node = make_node(context, checkpoint, threaded=False)
+    try:
+        timer = StageTimer(node.tracker.registrar)
+        node.tracker.registrar = timer
+        records = []
+        for index, points in enumerate(frames):
+            msg = cloud_message(points, START_STAMP_NS + round(index * 1e9 / rate_hz))
+            records.append(timed_record(node, timer, msg, len(points)))
+        stats = dataclasses.asdict(node.stats)
+    finally:
+        node.destroy_node()
+    return latency_summary(records, stats)
 
 
 class LiveRun:
@@ -479,8 +430,7 @@ def parse_sizes(text: str) -> list[int]:
     return sizes
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns 0, or 1 on an error (e.g. no checkpoint)."""
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         '--checkpoint',
@@ -507,17 +457,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help='ROS domain of the private context',
     )
     parser.add_argument('--json', type=Path, help='write the figures to this JSON file')
-    args = parser.parse_args(argv)
-    try:
-        sizes = parse_sizes(args.sizes)
-        if args.frames < 1 or args.rate_hz <= 0 or args.duration < 0:
-            raise InputError('--frames must be >= 1, --rate-hz > 0 and --duration >= 0')
-    except InputError as err:
-        parser.error(str(err))
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    return parser
 
-    report: dict[str, Any] = {
+
+def new_report(args: argparse.Namespace, sizes: list[int]) -> dict[str, Any]:
+    """The report's settings and machine, its measurements still empty."""
+    return {
         'checkpoint': args.checkpoint or 'packaged default',
         'sizes': sizes,
         'frames': args.frames,
@@ -532,6 +477,49 @@ def main(argv: Sequence[str] | None = None) -> int:
         'latency': {},
         'live': {},
     }
+
+
+def measure_size(args: argparse.Namespace, context: Context, size: int, report: dict) -> None:
+    """Simulate the frames of one size, then its latency and (``--duration``) live figures
+    into ``report``."""
+    start = time.perf_counter()
+    frames = street_frames(size, args.frames + 1, args.rate_hz, args.seed)
+    print(
+        f'{size} points: {len(frames)} street frames simulated in '
+        f'{time.perf_counter() - start:.1f} s',
+        flush=True,
+    )
+    report['latency'][size] = measure_latency(context, args.checkpoint, frames, args.rate_hz)
+    if args.duration > 0:
+        report['live'][size] = measure_live(
+            context, args.checkpoint, frames, args.duration, args.rate_hz
+        )
+
+
+def print_and_write(report: dict[str, Any], args: argparse.Namespace) -> None:
+    """The tables, and the report as JSON with ``--json``."""
+    print_latency(report['latency'])
+    if report['live']:
+        print_live(report['live'], args.rate_hz)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + '\n', encoding='utf-8')
+        print(f'figures written to {args.json}')
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns 0, or 1 on an error (e.g. no checkpoint)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        sizes = parse_sizes(args.sizes)
+        if args.frames < 1 or args.rate_hz <= 0 or args.duration < 0:
+            raise InputError('--frames must be >= 1, --rate-hz > 0 and --duration >= 0')
+    except InputError as err:
+        parser.error(str(err))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    report = new_report(args, sizes)
     print(
         f'register_node benchmark: checkpoint {report["checkpoint"]}, default parameters, '
         f'torch threads {report["torch_threads"]}, load average '
@@ -541,34 +529,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     rclpy.init(context=context, domain_id=args.domain_id)
     try:
         for size in sizes:
-            start = time.perf_counter()
-            frames = street_frames(size, args.frames + 1, args.rate_hz, args.seed)
-            print(
-                f'{size} points: {len(frames)} street frames simulated in '
-                f'{time.perf_counter() - start:.1f} s',
-                flush=True,
-            )
-            report['latency'][size] = measure_latency(
-                context, args.checkpoint, frames, args.rate_hz
-            )
-            if args.duration > 0:
-                report['live'][size] = measure_live(
-                    context, args.checkpoint, frames, args.duration, args.rate_hz
-                )
+            measure_size(args, context, size, report)
     except RopnetError as err:
         print(f'bench_node: error: {err}', file=sys.stderr)
         return 1
     finally:
         rclpy.try_shutdown(context=context)
     report['load_average_end'] = os.getloadavg()[0]
-
-    print_latency(report['latency'])
-    if report['live']:
-        print_live(report['live'], args.rate_hz)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + '\n', encoding='utf-8')
-        print(f'figures written to {args.json}')
+    print_and_write(report, args)
     return 0
 
 
