@@ -48,7 +48,7 @@ def test_unusable_clouds_raise_input_errors(scan_pair, cloud, message):
 @pytest.mark.parametrize('refine', [True, False])
 def test_low_fitness_is_invalid_with_a_reason(scan_pair, refine):
     source, target, _ = scan_pair
-    # Without the feature candidate (which finds this shift, see below) nothing reaches 50 m.
+    # Without the feature candidate (which finds this shift) nothing reaches 50 m.
     registrar = Registrar(
         config_from_dotted({'refine.enabled': refine, 'features.enabled': False}),
         model=FixedNetwork(np.eye(4)),
