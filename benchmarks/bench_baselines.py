@@ -288,8 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def checked_methods(args: argparse.Namespace) -> list[str] | None:
+    """The methods of ``--methods``; None, with the error on stderr, where an argument is
+    wrong."""
     methods = [m.strip() for m in args.methods.split(',') if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown or not methods:
@@ -297,13 +298,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             f'bench_baselines: error: unknown methods {unknown}; choose from {METHODS}',
             file=sys.stderr,
         )
-        return 2
+        return None
     if args.count is not None and args.count < 1:
         print('bench_baselines: error: --count must be >= 1', file=sys.stderr)
-        return 2
-    # Open3D reads OMP_NUM_THREADS when it loads, which is below.
-    os.environ['OMP_NUM_THREADS'] = str(args.threads)
-    torch.set_num_threads(args.threads)
+        return None
+    return methods
+
+
+def load_inputs(args: argparse.Namespace) -> tuple[PairsFile, Open3DBaselines] | None:
+    """The pairs (the first ``--count``) and Open3D's baselines; None, with the error on
+    stderr, where either cannot be had."""
     try:
         pairs = load_pairs(args.pairs)
         if pairs.T_gt is None:
@@ -318,15 +322,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         baselines = Open3DBaselines()
     except (RopnetError, ImportError) as err:
         print(f'bench_baselines: error: {err}', file=sys.stderr)
-        return 2
+        return None
+    return pairs, baselines
 
-    params = dataclasses.asdict(baselines.params)
-    print(
-        f'{len(pairs)} pairs from {args.pairs}; open3d {baselines.o3d.__version__}, '
-        f'{args.threads} thread(s); normals: '
-        f'{"from the file" if pairs.src_normals is not None else "estimated"}'
-    )
-    print('parameters: ' + ', '.join(f'{k}={v}' for k, v in params.items()))
+
+def score_methods(
+    baselines: Open3DBaselines, methods: list[str], pairs: PairsFile
+) -> tuple[dict[str, dict[str, float]], dict[str, Predictions]]:
+    """Every method on every pair; its summary with the paper's metrics, and its predictions."""
     summaries: dict[str, dict[str, float]] = {}
     predictions: dict[str, Predictions] = {}
     for name in methods:
@@ -338,6 +341,64 @@ def main(argv: Sequence[str] | None = None) -> int:
             'time_s_mean': float(predictions[name].time_s.mean()),
             'time_s_median': float(np.median(predictions[name].time_s)),
         }
+    return summaries, predictions
+
+
+def write_outputs(
+    args: argparse.Namespace,
+    pairs: PairsFile,
+    baselines: Open3DBaselines,
+    params: dict[str, Any],
+    summaries: dict[str, dict[str, float]],
+    predictions: dict[str, Predictions],
+    table: str,
+) -> None:
+    """METHOD.npz, results.md and results.json in ``--output-dir``."""
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    for name, prediction in predictions.items():
+        write_predictions(args.output_dir / f'{name}.npz', prediction)
+    _write_text(args.output_dir / 'results.md', table)
+    _write_text(
+        args.output_dir / 'results.json',
+        json.dumps(
+            {
+                'pairs': str(args.pairs),
+                'count': len(pairs),
+                'threads': args.threads,
+                'open3d': baselines.o3d.__version__,
+                'parameters': params,
+                'summaries': summaries,
+            },
+            indent=2,
+        )
+        + '\n',
+    )
+    print(
+        f'wrote {", ".join(f"{n}.npz" for n in predictions)}, results.md and '
+        f'results.json to {args.output_dir}'
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    methods = checked_methods(args)
+    if methods is None:
+        return 2
+    # Open3D reads OMP_NUM_THREADS when it loads, which is below.
+    os.environ['OMP_NUM_THREADS'] = str(args.threads)
+    torch.set_num_threads(args.threads)
+    inputs = load_inputs(args)
+    if inputs is None:
+        return 2
+    pairs, baselines = inputs
+    params = dataclasses.asdict(baselines.params)
+    print(
+        f'{len(pairs)} pairs from {args.pairs}; open3d {baselines.o3d.__version__}, '
+        f'{args.threads} thread(s); normals: '
+        f'{"from the file" if pairs.src_normals is not None else "estimated"}'
+    )
+    print('parameters: ' + ', '.join(f'{k}={v}' for k, v in params.items()))
+    summaries, predictions = score_methods(baselines, methods, pairs)
     table = markdown_table(
         summaries,
         f'{args.pairs.name}: {len(pairs)} pairs, from identity, '
@@ -346,29 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(table)
     if args.output_dir is not None:
-        args.output_dir.mkdir(parents=True, exist_ok=True)
-        for name, prediction in predictions.items():
-            write_predictions(args.output_dir / f'{name}.npz', prediction)
-        _write_text(args.output_dir / 'results.md', table)
-        _write_text(
-            args.output_dir / 'results.json',
-            json.dumps(
-                {
-                    'pairs': str(args.pairs),
-                    'count': len(pairs),
-                    'threads': args.threads,
-                    'open3d': baselines.o3d.__version__,
-                    'parameters': params,
-                    'summaries': summaries,
-                },
-                indent=2,
-            )
-            + '\n',
-        )
-        print(
-            f'wrote {", ".join(f"{n}.npz" for n in predictions)}, results.md and '
-            f'results.json to {args.output_dir}'
-        )
+        write_outputs(args, pairs, baselines, params, summaries, predictions, table)
     return 0
 
 
