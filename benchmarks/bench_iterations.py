@@ -104,7 +104,7 @@ def plot(curves: dict[str, list[dict[str, float]]], default_iters: int, output: 
     figure.savefig(output, dpi=120)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument(
         '--checkpoint',
@@ -132,42 +132,60 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         '--output', type=Path, default=Path('runs/figures/iterations.png'), help='PNG to write'
     )
-    args = parser.parse_args(argv)
-    if args.max_iters < 1 or args.batch_size < 1 or args.count < 0:
-        parser.error('--max-iters and --batch-size must be >= 1, --count >= 0')
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        dataset = split_dataset(
-            args.data, 'test', unseen=not args.seen, symmetric=args.symmetric, noise=args.noise
+    return parser
+
+
+def print_curve(
+    checkpoint: Path,
+    args: argparse.Namespace,
+    count: int,
+    seconds: float,
+    rows: list[dict[str, float]],
+) -> None:
+    """One checkpoint's metrics per iteration count, under a line with its time per pair."""
+    print(
+        f'{checkpoint}: {count} pairs ({args.symmetric}, '
+        f'{"noise" if args.noise else "clean"}), {args.max_iters} iterations in '
+        f'{1e3 * seconds / count:.1f} ms per pair\n'
+        '  iters  Error(R) mean  median  Error(t) mean  recall 1 / 5 deg'
+    )
+    for iters, row in enumerate(rows):
+        print(
+            f'  {iters:5d} {row["error_r_mean"]:14.3f} {row["error_r_median"]:7.3f} '
+            f'{row["error_t_mean"]:14.4f}  {100 * row["recall_1deg"]:5.1f} / '
+            f'{100 * row["recall_5deg"]:5.1f} %'
         )
-        count = len(dataset) if args.count == 0 else min(args.count, len(dataset))
-        loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size)
-        checkpoints = args.checkpoint or [default_checkpoint_path()]
-        curves: dict[str, list[dict[str, float]]] = {}
-        default_iters = 2
-        for checkpoint in checkpoints:
-            model = load_model(checkpoint)
-            default_iters = model.config.tfmr.iters_test
-            rows, seconds = iteration_errors(model, loader, args.max_iters)
-            curves[str(checkpoint)] = rows
-            print(
-                f'{checkpoint}: {count} pairs ({args.symmetric}, '
-                f'{"noise" if args.noise else "clean"}), {args.max_iters} iterations in '
-                f'{1e3 * seconds / count:.1f} ms per pair\n'
-                '  iters  Error(R) mean  median  Error(t) mean  recall 1 / 5 deg'
-            )
-            for iters, row in enumerate(rows):
-                print(
-                    f'  {iters:5d} {row["error_r_mean"]:14.3f} {row["error_r_median"]:7.3f} '
-                    f'{row["error_t_mean"]:14.4f}  {100 * row["recall_1deg"]:5.1f} / '
-                    f'{100 * row["recall_5deg"]:5.1f} %'
-                )
-    except RopnetError as err:
-        print(f'bench_iterations: error: {err}', file=sys.stderr)
-        return 2
-    plot(curves, default_iters, args.output)
-    json_path = args.json or args.output.with_suffix('.json')
+
+
+def score_checkpoints(
+    args: argparse.Namespace,
+) -> tuple[dict[str, list[dict[str, float]]], int, int]:
+    """Every checkpoint's curve on the split, printed as it comes; the curves, the pairs
+    scored and the last checkpoint's test-time iteration count."""
+    dataset = split_dataset(
+        args.data, 'test', unseen=not args.seen, symmetric=args.symmetric, noise=args.noise
+    )
+    count = len(dataset) if args.count == 0 else min(args.count, len(dataset))
+    loader = DataLoader(Subset(dataset, range(count)), batch_size=args.batch_size)
+    checkpoints = args.checkpoint or [default_checkpoint_path()]
+    curves: dict[str, list[dict[str, float]]] = {}
+    default_iters = 2
+    for checkpoint in checkpoints:
+        model = load_model(checkpoint)
+        default_iters = model.config.tfmr.iters_test
+        rows, seconds = iteration_errors(model, loader, args.max_iters)
+        curves[str(checkpoint)] = rows
+        print_curve(checkpoint, args, count, seconds, rows)
+    return curves, count, default_iters
+
+
+def write_json(
+    json_path: Path,
+    args: argparse.Namespace,
+    count: int,
+    curves: dict[str, list[dict[str, float]]],
+) -> None:
+    """The split and every curve."""
     json_path.write_text(
         json.dumps(
             {
@@ -183,6 +201,23 @@ def main(argv: list[str] | None = None) -> int:
         )
         + '\n'
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.max_iters < 1 or args.batch_size < 1 or args.count < 0:
+        parser.error('--max-iters and --batch-size must be >= 1, --count >= 0')
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        curves, count, default_iters = score_checkpoints(args)
+    except RopnetError as err:
+        print(f'bench_iterations: error: {err}', file=sys.stderr)
+        return 2
+    plot(curves, default_iters, args.output)
+    json_path = args.json or args.output.with_suffix('.json')
+    write_json(json_path, args, count, curves)
     print(f'wrote {args.output} and {json_path}')
     return 0
 
