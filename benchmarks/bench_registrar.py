@@ -313,7 +313,7 @@ def bench_accuracy(
     return refine_times
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--checkpoint', help='checkpoint (default: the packaged one)')
     parser.add_argument('--repeats', type=int, default=15)
@@ -324,15 +324,10 @@ def main(argv: list[str] | None = None) -> int:
         action='store_true',
         help='torch.compile the CG module and the transformer (after the FLOP count)',
     )
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    model, origin = load_network(args.checkpoint)
-    if args.compile:
-        origin += ', compiled (torch.compile) after the FLOP count'
-    base = replace_dotted(RegistrarConfig(), {'network.checkpoint': args.checkpoint})
+    return parser
 
-    peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
+
+def print_setup(origin: str, peaks: dict[str, float]) -> None:
     print(
         f'torch threads: {torch.get_num_threads()}; matmul peak: fp32 '
         f'{peaks["fp32"] / 1e9:.0f} GFLOP/s, bf16 {peaks["bf16"] / 1e9:.0f} GFLOP/s'
@@ -343,17 +338,37 @@ def main(argv: list[str] | None = None) -> int:
         f'{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (other jobs inflate wall times)'
     )
 
-    print('preprocessing (one frame):')
-    rng = np.random.default_rng(0)
+
+def lidar_frames(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two consecutive street sweeps (0.1 s apart) of a 64-beam LiDAR, 100k points each."""
     lidar = street_scenario(0, sensor=SpinningLidar(num_beams=64, num_azimuths=2048))
     frame_a = scan(lidar.scene, lidar.sensor, lidar.pose_at(0.0), rng)[:100_000]
     frame_b = scan(lidar.scene, lidar.sensor, lidar.pose_at(0.1), rng)[:100_000]
+    return frame_a, frame_b
+
+
+def depth_frame(rng: np.random.Generator) -> np.ndarray:
+    """A depth camera's frame of the turntable, 100k points."""
+    depth = turntable_scenario(0, sensor=DepthCamera(width=960, height=720))
+    return scan(depth.scene, depth.sensor, depth.pose_at(0.0), rng)[:100_000]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model, origin = load_network(args.checkpoint)
+    if args.compile:
+        origin += ', compiled (torch.compile) after the FLOP count'
+    base = replace_dotted(RegistrarConfig(), {'network.checkpoint': args.checkpoint})
+    peaks = {'fp32': matmul_peak(torch.float32), 'bf16': matmul_peak(torch.bfloat16)}
+    print_setup(origin, peaks)
+    print('preprocessing (one frame):')
+    rng = np.random.default_rng(0)
+    frame_a, frame_b = lidar_frames(rng)
     registrar = Registrar(base, model=model)
     bench_preprocess(registrar, frame_a, args.repeats)
-    depth = turntable_scenario(0, sensor=DepthCamera(width=960, height=720))
-    bench_preprocess(
-        registrar, scan(depth.scene, depth.sensor, depth.pose_at(0.0), rng)[:100_000], args.repeats
-    )
+    bench_preprocess(registrar, depth_frame(rng), args.repeats)
 
     print('network per pair (default: 2 TFMR iterations):')
     src, tgt = registrar.prepare(frame_b), registrar.prepare(frame_a)
