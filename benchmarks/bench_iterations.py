@@ -8,7 +8,7 @@ time"); its figure shows the error still falling after two. Writes a JSON of the
 metrics per iteration count and a PNG of Error(R) mean and median and Error(t) mean against it.
 
     python benchmarks/bench_iterations.py --checkpoint ropnet_core/weights/ropnet_default.pt \\
-        --symmetric TO --noise --max-iters 6 --output runs/figures/s23/iterations.png
+        --symmetric TO --noise --max-iters 6 --output runs/figures/iterations.png
 """
 
 from __future__ import annotations
