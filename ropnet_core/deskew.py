@@ -260,7 +260,11 @@ def deskew_points(
             f'point times reach {float(np.abs(times).max()):.3g} s from the stamp (more than '
             f'{max_sweep_s:g} s): wrong time unit or base?'
         )
-    R, t = interpolate_motion(T_prev_current, times / dt_s)
+    # A spinning LiDAR fires its beams together: one motion per distinct time (a sweep of 131k
+    # Ouster points has 1,024), the same values as one per point.
+    unique, inverse = np.unique(times, return_inverse=True)
+    R, t = interpolate_motion(T_prev_current, unique / dt_s)
+    R, t = R[inverse], t[inverse]
     xyz = points[:, :3].astype(np.float64)
     out = np.empty_like(points)
     out[:, :3] = np.einsum('nij,nj->ni', R, xyz) + t

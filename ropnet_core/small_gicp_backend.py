@@ -28,6 +28,7 @@ set) before the first import, so idle OpenMP threads sleep instead of spinning a
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from importlib import import_module
@@ -238,8 +239,14 @@ def register_to_gaussian_map(
     *,
     fitness_dist: float,
     max_iters: int = 20,
+    score_initial: bool = True,
 ) -> MapAlignment:
     """VGICP of a prepared frame onto the map from ``T_init`` (``T_odom_source`` (4, 4)).
+
+    Args:
+        score_initial: also score ``T_init`` (``icp.initial_fitness`` / ``initial_rmse``);
+            False leaves them NaN and saves a pass over the frame (about a tenth of a sweep's
+            time), for callers that judge the result alone.
 
     Returns:
         :class:`~ropnet_core.local_map.MapAlignment` over ``frame.points``: ``icp.fitness`` is
@@ -263,8 +270,14 @@ def register_to_gaussian_map(
         max_iterations=int(max_iters),
     )
     T = np.asarray(result.T_target_source, dtype=np.float64)
-    initial = _plane_inliers(frame.points, T_init, gaussian_map, fitness_dist)
     moved, inlier, idx, residual = _plane_inliers(frame.points, T, gaussian_map, fitness_dist)
+    initial_fitness = initial_rmse = math.nan
+    if score_initial:
+        _, initial, _, initial_residual = _plane_inliers(
+            frame.points, T_init, gaussian_map, fitness_dist
+        )
+        initial_fitness = float(initial.mean()) if initial.size else 0.0
+        initial_rmse = _rms(initial_residual[initial])
     _, means = gaussian_map.planes()
     delta = fitness_dist / 3.0  # the numpy backend's Huber threshold
     matched = idx[inlier]
@@ -273,8 +286,8 @@ def register_to_gaussian_map(
         T_target_source=T,
         fitness=float(inlier.mean()) if inlier.size else 0.0,
         inlier_rmse=_rms(residual[inlier]),
-        initial_fitness=float(initial[1].mean()) if inlier.size else 0.0,
-        initial_rmse=_rms(initial[3][initial[1]]),
+        initial_fitness=initial_fitness,
+        initial_rmse=initial_rmse,
         num_iters=int(result.iterations),
         converged=bool(result.converged),
         information=_information(p, q, n, delta),

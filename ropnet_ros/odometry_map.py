@@ -277,6 +277,8 @@ class MapTracking:
                 T_odom_predicted,
                 fitness_dist=INLIER_VOXEL_FRACTION * cfg.voxel_size_m,
                 max_iters=cfg.max_iters,
+                # The map judges the result alone (min_fitness): the start needs no score.
+                score_initial=False,
             )
             overlap[usable] = alignment.inlier[frame.point_voxel]
             return self._result(alignment, overlap, T_odom_reference, time.perf_counter() - start)

@@ -80,6 +80,18 @@ def _sweep(scene, T_world_start, T_prev_current, dt_s, times_s):
     return out
 
 
+def test_beams_fired_together_are_deskewed_exactly() -> None:
+    # A spinning LiDAR's beams share each column's time: 16 beams x 40 columns here.
+    scene = synthetic_scene(640)
+    T_world_start = make_transform((0.0, 0.0, 10.0), (1.0, 0.5, 0.0))
+    motion = make_transform((0.5, 0.2, 8.0), (1.2, 0.1, 0.02))
+    times = np.repeat(np.linspace(0.0, 0.0975, 40), 16)
+    measured = _sweep(scene, T_world_start, motion, 0.1, times)
+    at_stamp = np.linalg.inv(T_world_start)
+    expected = scene @ at_stamp[:3, :3].T + at_stamp[:3, 3]
+    np.testing.assert_allclose(deskew_points(measured, times, motion, 0.1), expected, atol=1e-9)
+
+
 def test_deskew_recovers_the_cloud_at_the_stamp() -> None:
     scene = synthetic_scene(600)
     T_world_start = make_transform((0.0, 0.0, 10.0), (1.0, 0.5, 0.0))
