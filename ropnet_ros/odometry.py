@@ -44,9 +44,7 @@ Rules:
 
 Covariances: of each relative pose and of the chained pose, in the right twist of the current
 frame (:mod:`ropnet_ros.odometry_covariance` has the rules). Degenerate geometry
-(``remap_degenerate``, off by default): a registration rejected only because the geometry
-leaves some motion unconstrained keeps the directions it constrains and takes the others from
-the motion prediction (:mod:`ropnet_ros.odometry_prediction` has the rules).
+(``remap_degenerate``, off by default): :mod:`ropnet_ros.odometry_prediction` has the rules.
 
 Targets: with ``target='local_map'`` frames are registered onto a local map of the recent frames
 by ICP from the motion prediction and the registrar takes over where the prediction is poor
@@ -82,6 +80,7 @@ from ropnet_ros.odometry_prediction import (
     added_prediction_covariance,
     deskew_frame,
     motion_prior,
+    points_for_map,
     predicted_step,
     remap_degenerate,
 )
@@ -424,7 +423,8 @@ class FrameTracker:
         self._reference, self._reference_stamp_ns = frame, frame.stamp_ns
         self._reference_skew = frame.skew
         if self._map is not None:
-            self._map.insert(frame.points, self._T_odom, skewed=frame.skew is not None)
+            points, skewed = points_for_map(frame.points, frame.skew, self._deskew_motions)
+            self._map.insert(points, self._T_odom, skewed=skewed)
         return TrackResult(
             T_odom_current=self._T_odom.copy(),
             T_prev_current=T_prev_current.copy(),

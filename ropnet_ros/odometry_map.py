@@ -14,7 +14,9 @@ Where the prediction is poor the registrar goes first and the map is the fallbac
 the map goes first and the registrar is the fallback. Valid frames (and the first frame, a
 reset, a re-initialisation) go into the map at their pose; predicted frames do not. A frame
 with per-point times that could not be deskewed (start-up, reset) enters the map only while
-the map is empty, and the first deskewed frame after it replaces that content.
+the map is empty, and the first deskewed frame after it replaces that content; the frame the
+registrar registers next enters deskewed with the motion it found, so that the map registers
+from the frame after it.
 
 A map registration is reported as a :class:`MapRegistration`: ``T_target_source`` relative to
 the reference frame like the registrar's, and ``overlap_score`` each input point's inlier

@@ -48,6 +48,7 @@ __all__ = [
     'added_prediction_covariance',
     'deskew_frame',
     'motion_prior',
+    'points_for_map',
     'predicted_step',
     'remap_degenerate',
 ]
@@ -197,3 +198,28 @@ def added_prediction_covariance(
     Ad_s = adjoint(rigid_inverse(step))
     added = pose_covariance - Ad_r @ reference_covariance @ Ad_r.T
     return Ad_s @ added @ Ad_s.T + step_covariance
+
+
+def points_for_map(
+    points: np.ndarray,
+    skew: tuple[np.ndarray, np.ndarray] | None,
+    motions: list[Motion],
+) -> tuple[np.ndarray, bool]:
+    """The points an accepted frame adds to the local map, and whether they are still skewed.
+
+    A frame measured before any motion was known (start-up, reset: ``skew`` holds its measured
+    points and times) is deskewed with ``motions``, which then hold the motion its own
+    registration found, so that the map holds a deskewed sweep from the next frame on.
+
+    Args:
+        points: (N, 3|6) the frame as registered.
+        skew: ``(measured points, per-point times (s))`` of a frame that was not deskewed, or
+            None.
+        motions: the tracker's last motions for deskewing (``(T, dt_s)``).
+    """
+    if skew is None:
+        return points, False
+    if not motions:
+        return points, True
+    deskewed_points, deskewed, _ = deskew_frame(skew[0], skew[1], motions)
+    return (deskewed_points, False) if deskewed else (points, True)

@@ -135,6 +135,19 @@ def test_both_backends_track_the_street_alike(street_frames: list) -> None:
         overlap = results[-1].registration.overlap_score
         assert overlap.shape == (len(street_frames[-1].points),)
         assert 0.5 < float(overlap.mean()) <= 1.0
-    # 30 sweeps at 5 m/s drift about 0.1 m with either; the start-up sweeps are the registrar's.
-    np.testing.assert_allclose(errors['small_gicp'][:3], errors['numpy'][:3], atol=5e-3)
-    assert errors['small_gicp'].max() < 1.25 * errors['numpy'].max() + 0.01 < 0.15
+    # The start-up sweep is the registrar's; then 30 sweeps at 5 m/s (15 m) drift less than
+    # 0.1 m with either map (it holds a deskewed sweep from the second on).
+    np.testing.assert_allclose(errors['small_gicp'][:2], errors['numpy'][:2], atol=5e-3)
+    assert errors['small_gicp'].max() < 0.1 and errors['numpy'].max() < 0.1
+
+
+@pytest.mark.parametrize('backend', ['numpy', 'small_gicp'])
+def test_the_map_takes_over_from_the_second_sweep(street_frames: list, backend: str) -> None:
+    if backend == 'small_gicp':
+        pytest.importorskip('small_gicp')
+    # The first sweep comes before any motion is known and cannot be deskewed; the registrar
+    # registers the second, and the second enters the map deskewed with the motion it found.
+    tracker = map_tracker(CountingRegistrar(), backend)
+    results = track(tracker, street_frames[:5])
+    assert [r.registered_to for r in results[1:]] == ['frame'] + ['local_map'] * 3
+    assert tracker.num_frame_registrations == 1
