@@ -14,7 +14,8 @@
 #   min_range_m 1.0 (the robot's own body) and the constant-velocity prior for the network's
 #     frames: no change on the street (nothing within 1 m; the network ran on 1 frame of 199).
 # The local map runs on small_gicp where it is installed (the `lidar` extra), else on numpy:
-#   ATE 0.0074 / 0.040 m and about half the time per sweep against 0.035 / 0.086 m.
+#   ATE 0.0069 / 0.040 m (10 / 5 Hz) and about a third of the time per sweep against
+#   0.035 / 0.086 m on numpy.
 register_node:
   ros__parameters:
     registration:
