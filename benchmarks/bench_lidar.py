@@ -128,7 +128,7 @@ def bag_frames(bag: Path, ground_truth: Path, topic: str) -> list[Any]:
         RopnetError: the bag or the reference cannot be read, or a sweep has no reference pose
             within 10 ms.
     """
-    from bench_odometry import read_frames
+    from odometry_methods import read_frames
 
     from ropnet_core.errors import DatasetError
     from ropnet_ros.trajectory import associate, read_tum
@@ -285,7 +285,7 @@ def median_p95(rows: list[dict[str, Any]]) -> float:
     return float(np.median([r['p95_ms'] for r in rows]))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--params', help='node parameter YAML (as ropnet-replay --params)')
     parser.add_argument('--set', action='append', default=[], help='NAME=VALUE on top')
@@ -316,18 +316,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         '--cache', type=Path, help='frames file (.npz): read when it exists, else written'
     )
-    args = parser.parse_args(argv)
-    neighbours = [n.strip() for n in args.neighbours.split(',') if n.strip()]
-    if not neighbours or set(neighbours) - set(NEIGHBOURS):
-        parser.error(f'--neighbours: choose from {tuple(NEIGHBOURS)}')
-    if (args.bag is None) != (args.ground_truth is None):
-        parser.error('--bag and --ground-truth go together')
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    base = {}
-    if args.params:
-        base = dict(load_parameters(args.params).values)
-    base.update(parse_assignments(args.set))
+    return parser
+
+
+def variant_runs(
+    args: argparse.Namespace, neighbours: list[str]
+) -> dict[str, tuple[dict[str, Any], str, str]]:
+    """Every variant (``base`` without ``--variant``) with every backend and neighbour, by
+    name (the backend and the neighbour in it where there are several)."""
     variants = {'base': {}}
     for item in args.variant:
         name, _, assignments = item.partition(':')
@@ -335,7 +331,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.variant:
         variants.pop('base')
     backends = [b.strip() for b in args.backends.split(',') if b.strip()]
-    runs = {
+    return {
         '/'.join(
             [name]
             + ([backend] if len(backends) > 1 else [])
@@ -345,34 +341,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         for backend in backends
         for neighbour in neighbours
     }
-    try:
-        frames = cached_frames(args)
-    except RopnetError as err:
-        print(f'bench_lidar: {err}', file=sys.stderr)
-        return 1
-    points = int(np.median([len(f.points) for f in frames]))
-    print(
-        f'{len(frames)} frames, median {points} points, cpu '
-        f'{torch.backends.cpu.get_cpu_capability()}, torch threads {torch.get_num_threads()}, '
-        f'load {os.getloadavg()}',
-        flush=True,
-    )
+
+
+def run_rounds(
+    args: argparse.Namespace,
+    base: dict[str, Any],
+    runs: dict[str, tuple[dict[str, Any], str, str]],
+    frames: list[Any],
+) -> dict[str, list[dict[str, Any]]]:
+    """``--repeat`` rounds over the runs, each row printed as it ends; the rows per run."""
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in runs}
-    try:
-        for round_index in range(args.repeat):
-            for name, (values, backend, neighbour) in runs.items():
-                row = run_variant({**base, **values}, frames, backend, args.map_threads, neighbour)
-                results[name].append(row)
-                figures = ', '.join(
-                    f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
-                    for k, v in row.items()
-                    if k != 'load_average'
-                )
-                figures += ', load {:.2f}-{:.2f}'.format(*row['load_average'])
-                print(f'[{round_index}] {name}: {figures}', flush=True)
-    except RopnetError as err:
-        print(f'bench_lidar: {err}', file=sys.stderr)
-        return 1
+    for round_index in range(args.repeat):
+        for name, (values, backend, neighbour) in runs.items():
+            row = run_variant({**base, **values}, frames, backend, args.map_threads, neighbour)
+            results[name].append(row)
+            figures = ', '.join(
+                f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
+                for k, v in row.items()
+                if k != 'load_average'
+            )
+            figures += ', load {:.2f}-{:.2f}'.format(*row['load_average'])
+            print(f'[{round_index}] {name}: {figures}', flush=True)
+    return results
+
+
+def print_summary(results: dict[str, list[dict[str, Any]]], neighbours: list[str]) -> None:
+    """The p95 of every round per run and, with busy neighbours beside a quiet one, each busy
+    round's p95 over the quiet round's."""
     print(f'load {os.getloadavg()}')
     for name, rows in results.items():
         if not rows:
@@ -388,6 +383,41 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ]
                 text = ', '.join(f'{r:.2f}' for r in ratios)
                 print(f'{name} p95 / quiet p95, round by round: {text}')
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    neighbours = [n.strip() for n in args.neighbours.split(',') if n.strip()]
+    if not neighbours or set(neighbours) - set(NEIGHBOURS):
+        parser.error(f'--neighbours: choose from {tuple(NEIGHBOURS)}')
+    if (args.bag is None) != (args.ground_truth is None):
+        parser.error('--bag and --ground-truth go together')
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = {}
+    if args.params:
+        base = dict(load_parameters(args.params).values)
+    base.update(parse_assignments(args.set))
+    runs = variant_runs(args, neighbours)
+    try:
+        frames = cached_frames(args)
+    except RopnetError as err:
+        print(f'bench_lidar: {err}', file=sys.stderr)
+        return 1
+    points = int(np.median([len(f.points) for f in frames]))
+    print(
+        f'{len(frames)} frames, median {points} points, cpu '
+        f'{torch.backends.cpu.get_cpu_capability()}, torch threads {torch.get_num_threads()}, '
+        f'load {os.getloadavg()}',
+        flush=True,
+    )
+    try:
+        results = run_rounds(args, base, runs, frames)
+    except RopnetError as err:
+        print(f'bench_lidar: {err}', file=sys.stderr)
+        return 1
+    print_summary(results, neighbours)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + '\n', encoding='utf-8')
     return 0
