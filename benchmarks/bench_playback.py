@@ -95,6 +95,23 @@ def summary_ms(seconds: Sequence[float]) -> dict[str, float | int | None]:
     }
 
 
+def frames_behind_network(
+    not_processed: list[int],
+    published_at: dict[int, float],
+    windows: dict[int, tuple[float, float]],
+    network: list[int],
+) -> list[int]:
+    """The sweeps never processed that were published while the worker processed a sweep the
+    network registered (``windows``: each processed sweep's start and end, monotonic s)."""
+
+    def busy_with(index: int) -> int | None:
+        """The sweep the worker was processing when sweep ``index`` was published."""
+        when = published_at.get(index, float('nan'))
+        return next((i for i, (a, b) in windows.items() if a <= when <= b), None)
+
+    return [i for i in not_processed if busy_with(i) in network]
+
+
 class Playback:
     """The node, a publisher of the sweeps and an odometry probe on one private context.
 
@@ -235,15 +252,8 @@ class Playback:
             published_at = dict(self.published_at)
         count = len(self.frames)
         not_processed = sorted(set(range(count)) - set(processed))
-
-        def busy_with(index: int) -> int | None:
-            """The sweep the worker was processing when sweep ``index`` was published."""
-            when = published_at.get(index, float('nan'))
-            return next((i for i, (a, b) in windows.items() if a <= when <= b), None)
-
-        behind_network = [i for i in not_processed if busy_with(i) in network]
+        behind_network = frames_behind_network(not_processed, published_at, windows, network)
         map_s = [process_s[i] for i in processed if i not in network and i != 0]
-        stamps = np.array([int(self.frames[i].stamp_ns) for i in sorted(poses)], dtype=np.int64)
         report: dict[str, Any] = {
             'frames': count,
             'rate_hz': 1.0 / self.period_s,
@@ -270,15 +280,18 @@ class Playback:
             'load_average_end': load_end,
         }
         if len(poses) >= 3:
-            estimate = Trajectory(stamps, np.stack([poses[i] for i in sorted(poses)]))
-            truth_stamps = np.array([int(f.stamp_ns) for f in self.frames], dtype=np.int64)
-            truth = Trajectory(truth_stamps, np.stack([f.T_world_sensor for f in self.frames]))
-            index_estimate, index_truth = associate(estimate, truth)
-            ate = absolute_trajectory_error(
-                estimate.subset(index_estimate), truth.subset(index_truth)
-            )
-            report['ate_m'] = float(ate.stats.rmse)
+            report['ate_m'] = self._ate_m(poses)
         return report
+
+    def _ate_m(self, poses: dict[int, np.ndarray]) -> float:
+        """ATE RMSE (m) of the odometry received, by sweep index, against the true poses."""
+        stamps = np.array([int(self.frames[i].stamp_ns) for i in sorted(poses)], dtype=np.int64)
+        estimate = Trajectory(stamps, np.stack([poses[i] for i in sorted(poses)]))
+        truth_stamps = np.array([int(f.stamp_ns) for f in self.frames], dtype=np.int64)
+        truth = Trajectory(truth_stamps, np.stack([f.T_world_sensor for f in self.frames]))
+        index_estimate, index_truth = associate(estimate, truth)
+        ate = absolute_trajectory_error(estimate.subset(index_estimate), truth.subset(index_truth))
+        return float(ate.stats.rmse)
 
     def close(self) -> None:
         """Destroy the probe and the node."""
@@ -286,8 +299,7 @@ class Playback:
         self.node.destroy_node()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns 0, or 1 when the node cannot be built."""
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--frames', type=int, default=200)
     parser.add_argument('--rate-hz', type=float, default=10.0)
@@ -301,6 +313,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument('--threads', type=int, default=0, help='torch threads; 0: as is')
     parser.add_argument('--json', type=Path, help='write the report here')
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns 0, or 1 when the node cannot be built."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.frames < 3 or not args.rate_hz > 0:
         parser.error('--frames must be >= 3 and --rate-hz > 0')
