@@ -6,8 +6,8 @@ Usage:
     python3 dev.py test [args...]   run the test suite (arguments go to pytest)
 
 Creates ``.venv`` when it is missing and (re)installs the package into it with
-``pip install -e .[ros,test,lidar]`` whenever the venv is new or the packaging files changed, then runs
-the command inside the venv and returns its exit code.
+``pip install -e .[ros,test,lidar]`` whenever the venv is new or the packaging files changed,
+then runs the command inside the venv and returns its exit code.
 """
 
 from __future__ import annotations
@@ -50,7 +50,9 @@ def ensure_venv() -> None:
     wanted = packaging_hash()
     if STAMP.exists() and STAMP.read_text().strip() == wanted:
         return
-    log('installing the package: pip install -e .[ros,test,lidar] (first run or packaging changed)')
+    log(
+        'installing the package: pip install -e .[ros,test,lidar] (first run or packaging changed)'
+    )
     command = [str(BIN / 'python'), '-m', 'pip', 'install', '-e', '.[ros,test,lidar]']
     if subprocess.run(command, cwd=ROOT, check=False).returncode != 0:
         sys.exit(

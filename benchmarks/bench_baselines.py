@@ -39,9 +39,9 @@ import torch
 
 from ropnet_core.atomic import atomic_open
 from ropnet_core.data.pairs import PairsFile, load_pairs
-from ropnet_core.engine import Predictions
 from ropnet_core.errors import InputError, RopnetError
 from ropnet_core.evaluate import write_predictions
+from ropnet_core.inference import Predictions
 from ropnet_core.metrics import registration_errors, summarise
 
 __all__ = [

@@ -19,8 +19,8 @@ from ropnet_core.config import PairConfig
 from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset, load_pairs, overlap_labels, pairs_in_random_frames
 from ropnet_core.data.procedural import ensure_dataset
-from ropnet_core.engine import iterate_in_batches
 from ropnet_core.errors import InputError
+from ropnet_core.inference import iterate_in_batches
 
 __all__ = ['PairSource', 'pair_source', 'pairs_file_source', 'split_dataset', 'split_source']
 

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ropnet_core.engine import Predictions
 from ropnet_core.errors import InputError
+from ropnet_core.inference import Predictions
 from ropnet_core.metrics import registration_errors, rotation_error_about_axis, summarise
 
 __all__ = [
@@ -107,7 +107,7 @@ def format_table(summary: Mapping[str, float], description: str = '') -> str:
     """The paper's columns (means and medians), recalls, overlap precision and latency.
 
     Args:
-        summary: the output of :func:`ropnet_core.engine.summarise_predictions`.
+        summary: the output of :func:`ropnet_core.inference.summarise_predictions`.
         description: a header line (which pairs, which checkpoint).
     """
     lines = [description] if description else []
@@ -180,7 +180,7 @@ def format_protocol_table(paper: Mapping[str, Any], random_frame: Mapping[str, A
     ratio random-frame / paper (1 = no change; above 1 for an error: worse in random frames).
 
     Args:
-        paper: :func:`ropnet_core.engine.summarise_predictions` of the paper protocol.
+        paper: :func:`ropnet_core.inference.summarise_predictions` of the paper protocol.
         random_frame: that of the random-frame protocol (the same pairs in random frames).
     """
     lines = [f'{"":18}{"paper":>12}{"random frame":>14}{"ratio":>9}']

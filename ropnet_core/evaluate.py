@@ -53,7 +53,6 @@ from ropnet_core.checkpoint import default_checkpoint_path, load_model
 from ropnet_core.config import PairConfig
 from ropnet_core.data.pairs import PARTIALITIES
 from ropnet_core.device import batch_to_device, resolve_device
-from ropnet_core.engine import Predictions, predict, summarise_predictions
 from ropnet_core.errors import InputError, RopnetError
 from ropnet_core.eval_sources import PairSource, pair_source, split_dataset
 from ropnet_core.eval_tables import (
@@ -63,6 +62,7 @@ from ropnet_core.eval_tables import (
     format_table,
     summarise_by_category,
 )
+from ropnet_core.inference import Predictions, predict, summarise_predictions
 from ropnet_core.model import ROPNet
 
 __all__ = [
@@ -100,7 +100,7 @@ def evaluate(
         warmup_batch: the batch for them (needed when ``warmup`` > 0).
 
     Returns:
-        :class:`ropnet_core.engine.Predictions` in input order.
+        :class:`ropnet_core.inference.Predictions` in input order.
     """
     if warmup > 0:
         if warmup_batch is None:

@@ -218,7 +218,7 @@ def overlap_roc_auc(
     The AUC is the probability that a random overlapping point scores above a random
     non-overlapping one, ties counting one half (the Mann-Whitney statistic). Points whose
     score is not finite are left out: that is how padded points of pairs with fewer points
-    (:meth:`ropnet_core.engine.Predictions.concatenate`) are marked.
+    (:meth:`ropnet_core.inference.Predictions.concatenate`) are marked.
 
     Args:
         scores: (P, N) scores (any real values; higher means more likely in the overlap), or P

@@ -17,9 +17,9 @@ from tiny_training import TINY, TINY_MODEL
 from ropnet_core.checkpoint import save_checkpoint
 from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset, load_pairs, pairs_in_random_frames, save_pairs
-from ropnet_core.engine import Predictions, summarise_predictions
 from ropnet_core.errors import InputError
 from ropnet_core.evaluate import format_table, main, split_dataset, summarise_by_category
+from ropnet_core.inference import Predictions, summarise_predictions
 from ropnet_core.metrics import overlap_roc_auc
 from ropnet_core.model import ROPNet
 

@@ -24,8 +24,8 @@ from torch.utils.data import default_collate
 from ropnet_core.checkpoint import load_checkpoint, load_model, save_checkpoint
 from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset
-from ropnet_core.engine import predict, summarise_predictions
 from ropnet_core.errors import CheckpointError, InputError
+from ropnet_core.inference import predict, summarise_predictions
 from ropnet_core.model import ROPNet
 from ropnet_core.training import (
     VALIDATION_SEED,

@@ -27,8 +27,8 @@ from ropnet_core.data.modelnet import load_split
 from ropnet_core.data.pairs import PairDataset
 from ropnet_core.data.procedural import ensure_dataset
 from ropnet_core.device import batch_to_device
-from ropnet_core.engine import Predictions, predict, summarise_predictions
 from ropnet_core.errors import InputError
+from ropnet_core.inference import Predictions, predict, summarise_predictions
 from ropnet_core.losses import ROPNetLoss
 from ropnet_core.model import ROPNet, compile_network
 from ropnet_core.training.base import StepCallback
@@ -138,7 +138,7 @@ def compile_model(model: ROPNet, device: torch.device) -> bool:
 class ROPNetTrainer(Trainer):
     """ROPNet on RPMNet pairs: fewer points early, a rotation curriculum, the CG module alone
     first (``train.early_*``, ``train.rotation_curriculum_*``, ``train.cg_first_steps``), and
-    validation with :func:`ropnet_core.engine.predict` on fixed pairs."""
+    validation with :func:`ropnet_core.inference.predict` on fixed pairs."""
 
     train_fields = TRAIN_FIELDS
     val_fields = VAL_FIELDS
