@@ -395,7 +395,8 @@ def ransac_row(
         baselines.cloud(src.points, src.normals), baselines.cloud(tgt.points, tgt.normals)
     )
     elapsed = time.perf_counter() - start
-    fitness, _ = alignment_quality(src.points, tgt.tree, T, base.fitness_distance_voxels * voxel)
+    gate = base.refine.fitness_distance_voxels * voxel
+    fitness, _ = alignment_quality(src.points, tgt.tree, T, gate)
     rot, trans = errors(T, pair.T_gt)
     return Row(
         f'{pair.source} -> {pair.target}',
@@ -404,7 +405,7 @@ def ransac_row(
         trans,
         trans / size,
         fitness,
-        bool(fitness >= base.min_fitness),
+        bool(fitness >= base.validation.min_fitness),
         prep + elapsed,
         {'prepare': prep, 'fpfh_ransac': elapsed},
     )
