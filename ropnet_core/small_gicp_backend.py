@@ -271,13 +271,11 @@ def register_to_gaussian_map(
     )
     T = np.asarray(result.T_target_source, dtype=np.float64)
     moved, inlier, idx, residual = _plane_inliers(frame.points, T, gaussian_map, fitness_dist)
-    initial_fitness = initial_rmse = math.nan
-    if score_initial:
-        _, initial, _, initial_residual = _plane_inliers(
-            frame.points, T_init, gaussian_map, fitness_dist
-        )
-        initial_fitness = float(initial.mean()) if initial.size else 0.0
-        initial_rmse = _rms(initial_residual[initial])
+    initial_fitness, initial_rmse = (
+        _score(frame.points, T_init, gaussian_map, fitness_dist)
+        if score_initial
+        else (math.nan, math.nan)
+    )
     _, means = gaussian_map.planes()
     delta = fitness_dist / 3.0  # the numpy backend's Huber threshold
     matched = idx[inlier]
@@ -294,6 +292,14 @@ def register_to_gaussian_map(
     )
     information = origin_information(p, q, n, np.arange(matched.shape[0]), fitness_dist)
     return MapAlignment(icp, inlier, information)
+
+
+def _score(
+    points: np.ndarray, T: np.ndarray, gaussian_map: GaussianMap, fitness_dist: float
+) -> tuple[float, float]:
+    """``(fitness, inlier RMSE)`` of ``points`` moved by ``T`` on the map's planes."""
+    _, inlier, _, residual = _plane_inliers(points, T, gaussian_map, fitness_dist)
+    return (float(inlier.mean()) if inlier.size else 0.0), _rms(residual[inlier])
 
 
 def _rms(values: np.ndarray) -> float:
