@@ -204,12 +204,67 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
     msg = replace(msg, fields=fields, mutations=msg.mutations + [mutation])
     has_fields = isinstance(fields, list) and bool(fields)
     pick = draw(st.integers(0, len(fields) - 1)) if has_fields else 0
-    data = data_bytes(msg.data)
+    if mutation in FIELD_MUTATIONS:
+        _mutate_field(draw, msg, fields, pick, mutation)
+    else:
+        _mutate_layout(draw, msg, mutation)
+    return msg
+
+
+FIELD_MUTATIONS = frozenset(
+    {
+        'offset_past_step',
+        'unknown_datatype',
+        'duplicate_name',
+        'empty_name',
+        'count_zero',
+        'huge_count',
+        'huge_int',
+        'drop_field',
+        'name_not_str',
+        'random_field',
+    }
+)
+
+
+def _mutate_field(draw: st.DrawFn, msg: Cloud, fields: Any, pick: int, mutation: str) -> None:
+    """The mutations of field ``pick`` (``fields`` is the mutated message's list)."""
+    has_fields = isinstance(fields, list) and bool(fields)
     if mutation == 'offset_past_step' and has_fields:
         fields[pick].offset = (
             msg.point_step + draw(st.integers(-3, 64)) if is_uint32(msg.point_step) else 5
         )
-    elif mutation == 'row_step_short' and is_uint32(msg.row_step):
+    elif mutation == 'unknown_datatype' and has_fields:
+        fields[pick].datatype = draw(st.sampled_from([0, 9, 10, 255, 2**31, -1]))
+    elif mutation == 'duplicate_name' and has_fields:
+        fields.append(replace(fields[pick]))
+    elif mutation == 'empty_name' and has_fields:
+        fields[pick].name = ''
+    elif mutation == 'count_zero' and has_fields:
+        fields[pick].count = 0
+    elif mutation == 'huge_count' and has_fields:
+        fields[pick].count = draw(st.sampled_from([2**20, 2**31, UINT32_MAX, 2**40]))
+    elif mutation == 'huge_int' and has_fields:
+        setattr(fields[pick], draw(st.sampled_from(['offset', 'count', 'datatype'])), 2**70)
+    elif mutation == 'drop_field' and has_fields:
+        del fields[pick]
+    elif mutation == 'name_not_str' and has_fields:
+        fields[pick].name = draw(st.sampled_from([None, 3, b'x']))
+    elif mutation == 'random_field' and isinstance(fields, list):
+        fields.append(
+            Field(
+                draw(st.text(max_size=4)),
+                draw(st.integers(0, 80)),
+                draw(st.integers(-1, 10)),
+                draw(st.integers(-1, 4)),
+            )
+        )
+
+
+def _mutate_layout(draw: st.DrawFn, msg: Cloud, mutation: str) -> None:
+    """The mutations of the message's sizes, steps, data and flags."""
+    data = data_bytes(msg.data)
+    if mutation == 'row_step_short' and is_uint32(msg.row_step):
         msg.row_step = max(0, msg.row_step - draw(st.integers(1, 32)))
     elif mutation == 'row_step_long' and is_uint32(msg.row_step):
         msg.row_step += draw(st.integers(1, 32))
@@ -223,22 +278,12 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
         msg.width = 0
     elif mutation == 'zero_height':
         msg.height = 0
-    elif mutation == 'unknown_datatype' and has_fields:
-        fields[pick].datatype = draw(st.sampled_from([0, 9, 10, 255, 2**31, -1]))
-    elif mutation == 'duplicate_name' and has_fields:
-        fields.append(replace(fields[pick]))
-    elif mutation == 'empty_name' and has_fields:
-        fields[pick].name = ''
-    elif mutation == 'count_zero' and has_fields:
-        fields[pick].count = 0
     elif mutation == 'huge_declared':
         setattr(
             msg,
             draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
             draw(st.sampled_from([2**16, 2**31 - 1, 2**31, UINT32_MAX, 2**32, 2**64])),
         )
-    elif mutation == 'huge_count' and has_fields:
-        fields[pick].count = draw(st.sampled_from([2**20, 2**31, UINT32_MAX, 2**40]))
     elif mutation == 'point_step_zero':
         msg.point_step = 0
     elif mutation == 'point_step_small' and is_uint32(msg.point_step):
@@ -255,12 +300,8 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
             draw(st.sampled_from(['height', 'width', 'row_step', 'point_step'])),
             draw(st.sampled_from([1.0, np.nan, np.inf, 2.5, '3', None])),
         )
-    elif mutation == 'huge_int' and has_fields:
-        setattr(fields[pick], draw(st.sampled_from(['offset', 'count', 'datatype'])), 2**70)
     elif mutation == 'bigendian_flip':
         msg.is_bigendian = draw(st.sampled_from([not msg.is_bigendian, 'yes', None, 2]))
-    elif mutation == 'drop_field' and has_fields:
-        del fields[pick]
     elif mutation == 'foreign_data':
         msg.data = draw(
             st.sampled_from(
@@ -277,18 +318,6 @@ def _mutate(draw: st.DrawFn, msg: Cloud, mutation: str) -> Cloud:
         )
     elif mutation == 'fields_not_list':
         msg.fields = draw(st.sampled_from([None, 7, 'xyz']))
-    elif mutation == 'name_not_str' and has_fields:
-        fields[pick].name = draw(st.sampled_from([None, 3, b'x']))
-    elif mutation == 'random_field' and isinstance(fields, list):
-        fields.append(
-            Field(
-                draw(st.text(max_size=4)),
-                draw(st.integers(0, 80)),
-                draw(st.integers(-1, 10)),
-                draw(st.integers(-1, 4)),
-            )
-        )
-    return msg
 
 
 @st.composite

@@ -190,20 +190,9 @@ HEAR_SIGINT_THEN_TRAIN = (
 (a job a non-interactive shell put in the background starts with SIGINT ignored)."""
 
 
-@pytest.mark.parametrize(
-    ('signum', 'workers'),
-    [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
-    ids=['sigterm', 'ctrl-c-to-the-group-with-a-worker'],
-)
-def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
-    tmp_path: Path, dataset: Path, signum: signal.Signals, workers: int
-) -> None:
-    config = tiny_yaml(
-        tmp_path / 'tiny.yaml',
-        dataclasses.replace(TINY, train=TrainConfig(batch_size=2, epochs=100000)),
-    )
-    run = tmp_path / 'run'
-    command = [
+def _signalled_train_command(dataset: Path, run: Path, config: Path, workers: int) -> list[str]:
+    """The ``ropnet-train`` command line of the signal test (in a child that hears SIGINT)."""
+    return [
         sys.executable,
         '-c',
         HEAR_SIGINT_THEN_TRAIN,
@@ -225,6 +214,22 @@ def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
         '--no-tensorboard',
         '--no-compile',
     ]
+
+
+@pytest.mark.parametrize(
+    ('signum', 'workers'),
+    [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
+    ids=['sigterm', 'ctrl-c-to-the-group-with-a-worker'],
+)
+def test_a_signal_stops_the_cli_with_a_checkpoint_of_the_last_step(
+    tmp_path: Path, dataset: Path, signum: signal.Signals, workers: int
+) -> None:
+    config = tiny_yaml(
+        tmp_path / 'tiny.yaml',
+        dataclasses.replace(TINY, train=TrainConfig(batch_size=2, epochs=100000)),
+    )
+    run = tmp_path / 'run'
+    command = _signalled_train_command(dataset, run, config, workers)
     # A session of its own, so that the signal can go to the whole group, as Ctrl-C does.
     process = subprocess.Popen(
         command,
