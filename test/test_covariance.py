@@ -15,6 +15,7 @@ from ropnet_ros.odometry import (
     adjoint,
     relative_covariance,
 )
+from ropnet_ros.odometry_covariance import FLOOR_RATIO, RESIDUAL_SCALE
 
 SECOND_NS = 1_000_000_000
 
@@ -52,11 +53,20 @@ def test_relative_covariance_is_the_right_twist_of_the_left_information() -> Non
     rng = np.random.default_rng(0)
     A = rng.normal(size=(6, 6))
     left_information = A @ A.T + 6 * np.eye(6)
-    covariance = relative_covariance(with_information(T, left_information, 0.02))
+    registration = with_information(T, left_information, 0.02)
+    plain = relative_covariance(registration, residual_scale=1.0, floor_ratio=0.0)
     # A left perturbation delta ~ N(0, sigma^2 inv(I)) is the right one Ad(T^-1) delta.
     Ad_inv = adjoint(np.linalg.inv(T))
     expected = 0.02**2 * Ad_inv @ np.linalg.inv(left_information) @ Ad_inv.T
-    np.testing.assert_allclose(covariance, expected, rtol=1e-9)
+    np.testing.assert_allclose(plain, expected, rtol=1e-9)
+    # The calibrated default: the plain covariance scaled to the plane residual, plus a floor
+    # of FLOOR_RATIO * rmse per translation axis and that over the arm per rotation axis.
+    right = adjoint(T).T @ left_information @ adjoint(T)
+    arm_sq = np.trace(right[3:, 3:]) / np.trace(right[:3, :3])
+    floor = FLOOR_RATIO**2 * 0.02**2 * np.diag([1.0, 1.0, 1.0, *(3 * [1.0 / arm_sq])])
+    np.testing.assert_allclose(
+        relative_covariance(registration), RESIDUAL_SCALE * expected + floor, rtol=1e-9
+    )
     assert relative_covariance(with_information(T, np.zeros((6, 6)))) is None
     assert relative_covariance(with_information(T, left_information, float('inf'))) is None
 
@@ -182,5 +192,6 @@ def test_degenerate_registration_keeps_its_constrained_directions() -> None:
         variances = np.diag(result.relative_covariance)
         # x: the prediction's variance (the last motion's, inflated); y: the registration's.
         inflation = TrackerConfig().prediction_inflation
-        np.testing.assert_allclose(variances[0], inflation * 1e-6, rtol=0.05)
+        last_motion = relative_covariance(good)[0, 0]
+        np.testing.assert_allclose(variances[0], inflation * last_motion, rtol=0.05)
         assert variances[1] < 1e-6 and np.isfinite(variances).all()
