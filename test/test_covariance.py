@@ -111,6 +111,7 @@ def test_tracker_accumulates_the_pose_covariance_and_inflates_predictions() -> N
     np.testing.assert_allclose(predicted.relative_covariance, inflation * C, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_published_covariances_follow_the_base_frame_and_odometry_axes() -> None:
     X = make_transform((0, 90, 0), (0.2, 0.0, 1.0))  # sensor mounted pitched down
     T_odom_sensor = make_transform((0, 0, 30), (2.0, 1.0, 0.0))

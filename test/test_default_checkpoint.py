@@ -8,6 +8,7 @@ categories), with the test-time protocol and noise.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from ropnet_core.checkpoint import default_checkpoint_path, load_checkpoint, load_model
@@ -77,6 +78,7 @@ def test_packaged_network_gives_the_same_motion_in_every_world_frame() -> None:
     torch.testing.assert_close(errors[0], errors[1], atol=0.05, rtol=0.0)
 
 
+@pytest.mark.slow
 def test_default_registrar_refines_held_out_pairs_below_a_degree() -> None:
     registrar = Registrar()  # the packaged checkpoint and the default refinement
     batch = held_out_pairs()

@@ -109,6 +109,7 @@ def test_rolling_shutter_bag_has_an_ouster_t_field(tmp_path: Path) -> None:
         make_scenario('turntable', rolling_shutter=True)
 
 
+@pytest.mark.slow
 def test_deskewing_a_swaying_rolling_shutter_lidar_lowers_the_errors(tmp_path: Path) -> None:
     scenario = make_scenario('street', 1, 3.0, rolling_shutter=True, speed_m_s=5.0, sway_deg=30.0)
     scenario = dataclasses.replace(scenario, sensor=LIDAR)

@@ -541,6 +541,7 @@ def chaotic(context: Context) -> Iterator[NodeUnderTest]:
     under_test.node.destroy_node()
 
 
+@pytest.mark.slow
 @fuzz_settings(300)
 @given(plans=st.lists(CHAOS, min_size=1, max_size=4))
 def test_a_misbehaving_registrar_never_crashes_the_node_or_moves_the_pose(

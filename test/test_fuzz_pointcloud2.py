@@ -398,6 +398,7 @@ def check_xyz(msg: Any, reference: Cloud, dtype: type) -> None:
         np.testing.assert_array_equal(out.normals, normals[keep])
 
 
+@pytest.mark.slow
 @fuzz_settings(900)
 @given(msg=clouds(), dtype=st.sampled_from([np.float32, np.float64]))
 def test_converter_raises_only_its_error_and_decodes_exactly(msg: Cloud, dtype: type) -> None:

@@ -194,6 +194,7 @@ def test_every_module_of_the_packages_imports(repo_root: Path) -> None:
     assert not broken, 'modules that do not import:\n' + '\n'.join(broken)
 
 
+@pytest.mark.slow
 def test_colcon_build_installs_the_node(repo_root: Path, tmp_path: Path) -> None:
     colcon = Path(sys.executable).with_name('colcon')
     if not colcon.exists():

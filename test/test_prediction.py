@@ -92,6 +92,7 @@ def sequence() -> tuple[list, list[int], list[int]]:
     return corrupted_sequence()
 
 
+@pytest.mark.slow
 def test_prediction_keeps_the_trajectory_going(sequence: tuple) -> None:
     frames, garbage, empty = sequence
     predicted, truth, statuses = run(frames, garbage, empty, TrackerConfig())

@@ -216,6 +216,7 @@ def _signalled_train_command(dataset: Path, run: Path, config: Path, workers: in
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ('signum', 'workers'),
     [(signal.SIGTERM, 0), (signal.SIGINT, 1)],
