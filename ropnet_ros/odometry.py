@@ -169,13 +169,7 @@ class FrameTracker:
         self.num_prepared = 0
         """Frames prepared for the registrar (with a local map, fewer than the frames)."""
         self._map = (
-            MapTracking(
-                self.config.local_map,
-                self.config.local_map.backend,  # type: ignore[arg-type]
-                self.config.local_map.num_threads,
-            )
-            if self.config.target == 'local_map'
-            else None
+            MapTracking(self.config.local_map) if self.config.target == 'local_map' else None
         )
 
     @property

@@ -147,24 +147,22 @@ class MapTracking:
     """The local map of a tracker and the registration onto it (see the module docstring).
 
     Args:
-        config: the ``local_map`` section of the tracker's config.
-        backend: ``'auto'``, ``'numpy'`` or ``'small_gicp'`` (the module docstring).
-        num_threads: small_gicp's OpenMP threads (the numpy backend ignores it).
+        config: the ``local_map`` section of the tracker's config (``backend``: ``'auto'``,
+            ``'numpy'`` or ``'small_gicp'``, the module docstring; ``num_threads``: small_gicp's
+            OpenMP threads).
 
     Raises:
         InputError: an unknown backend, or small_gicp asked for and not installed.
     """
 
-    def __init__(
-        self, config: MapTrackingConfig, backend: MapBackend = 'auto', num_threads: int = 1
-    ) -> None:
+    def __init__(self, config: MapTrackingConfig) -> None:
         self.config = config
-        self.backend = resolve_backend(backend)
+        self.backend = resolve_backend(config.backend)
         """The backend in use: ``'numpy'`` or ``'small_gicp'``."""
         self.map: LocalMap | GaussianMap
         if self.backend == 'small_gicp':
             self.map = GaussianMap(
-                GaussianMapConfig(voxel_size_m=config.voxel_size_m, num_threads=num_threads)
+                GaussianMapConfig(voxel_size_m=config.voxel_size_m, num_threads=config.num_threads)
             )
         else:
             self.map = LocalMap(

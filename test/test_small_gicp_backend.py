@@ -49,7 +49,7 @@ def test_without_small_gicp_auto_is_numpy_and_small_gicp_is_refused(
 def test_auto_takes_small_gicp_where_it_is_installed() -> None:
     pytest.importorskip('small_gicp')
     assert resolve_backend('auto') == 'small_gicp'
-    tracking = MapTracking(MapTrackingConfig(), 'auto', num_threads=1)
+    tracking = MapTracking(MapTrackingConfig(backend='auto', num_threads=1))
     assert tracking.backend == 'small_gicp' and not tracking.ready
 
 
