@@ -4,6 +4,7 @@
 register_node:
   ros__parameters:
     checkpoint: ''            # empty: the packaged default checkpoint
+    checkpoint_retry_s: 5.0   # a checkpoint that fails to load is tried again; 0: stop at start
     device: cpu               # cpu, cuda or cuda:N
     odom_frame: odom
     base_frame: ''            # empty: the cloud's frame_id

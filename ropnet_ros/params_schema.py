@@ -79,6 +79,15 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         'checkpoint', '', 'ROPNet checkpoint file; empty: the packaged default', read_only=True
     ),
     ParameterSpec(
+        'checkpoint_retry_s',
+        5.0,
+        'when the checkpoint fails to load at start: seconds between further attempts, the '
+        'node running and refusing clouds meanwhile; 0: the node stops at start',
+        read_only=True,
+        min_value=0.0,
+        max_value=3600.0,
+    ),
+    ParameterSpec(
         'device', 'cpu', "torch device of the network: 'cpu', 'cuda' or 'cuda:N'", read_only=True
     ),
     ParameterSpec('odom_frame', 'odom', 'frame_id of the odometry and the TF parent'),

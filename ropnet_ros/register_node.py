@@ -49,9 +49,10 @@ Faults of the input stream (a cloud with no usable point, a stamp going backward
 ``frame_id`` or field layout change) are logged as warnings, counted and named in
 ``/diagnostics`` (``last fault``; the status is WARN until the tracker takes a frame again); the
 next good cloud is registered as usual. A default registrar that cannot be built (a checkpoint
-that does not load) stops the node at start, or, with ``registrar_retry_s``, leaves it running
-without one: every cloud is refused, the diagnostics say ERROR with the reason, and the
-registrar is built again every ``registrar_retry_s`` until it loads.
+that does not load) leaves the node running without one: every cloud is refused, the
+diagnostics say ERROR with the reason, and the registrar is built again every
+``checkpoint_retry_s`` (5 s) until it loads; with ``checkpoint_retry_s`` 0 the node stops at
+start instead (``main`` exits with 1).
 
 The subscription callback only stores the newest message (older unprocessed ones are dropped and
 counted, ``frames dropped`` in the diagnostics); a worker thread converts, tracks and publishes
@@ -143,9 +144,10 @@ class RegisterNode(Node):
             ``frames.sensor_to_base`` is the extrinsic).
         threaded: process subscribed clouds in a worker thread (newest wins); False processes
             them in the subscription callback.
-        registrar_retry_s: None: a default registrar that cannot be built raises. A period
-            (s, > 0): the node starts without one (clouds refused, diagnostics ERROR) and
-            builds it again at that period until it loads.
+        registrar_retry_s: what happens when the default registrar cannot be built: a
+            period (s, > 0): the node starts without one (clouds refused, diagnostics ERROR)
+            and builds it again at that period until it loads; 0: the error is raised; None:
+            the ``checkpoint_retry_s`` parameter decides.
         node_name: the node's name.
         **node_kwargs: passed to ``rclpy.node.Node`` (``context``, ``namespace``,
             ``parameter_overrides``, ``cli_args``...).
@@ -177,7 +179,9 @@ class RegisterNode(Node):
             try:
                 self._registrar = self._make_registrar(registrar)
             except RopnetError as err:
-                if registrar is not None or registrar_retry_s is None:
+                if registrar_retry_s is None:
+                    registrar_retry_s = self._settings.values['checkpoint_retry_s']
+                if registrar is not None or float(registrar_retry_s) == 0.0:
                     raise
                 self._registrar = self._registrar_unavailable(err, registrar_retry_s)
         except BaseException:
@@ -209,7 +213,7 @@ class RegisterNode(Node):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._create_interfaces(node_name, threaded)
-        if registrar_retry_s is not None and self.stats.registrar_error:
+        if self.stats.registrar_error:
             self._registrar_retry = self.create_timer(
                 float(registrar_retry_s), self.retry_registrar
             )

@@ -319,7 +319,10 @@ def test_a_checkpoint_that_fails_to_load_keeps_the_node_up_until_it_loads(
         'registration.voxel_size_m': 0.2,
     }
     with pytest.raises(CheckpointError, match='model.pt cannot be read'):
-        make_probe(parameters=parameters, registrar=None)
+        make_probe(parameters={**parameters, 'checkpoint_retry_s': 0.0}, registrar=None)
+    by_default = make_probe(parameters=parameters, registrar=None)
+    assert by_default.status().level == DiagnosticStatus.ERROR
+    assert by_default.node.process_cloud(cloud(frame_points(0), 10**9)) is None
     probe = make_probe(parameters=parameters, registrar=None, registrar_retry_s=3600.0)
     errors = [m for level, m in probe.logger.lines if level == 'error']
     status = probe.status()

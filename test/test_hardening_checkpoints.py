@@ -247,7 +247,14 @@ def test_registrar_and_node_report_a_bad_checkpoint_parameter(
         == SMALL
     )
     code = register_node.main(
-        ['register_node', '--ros-args', '-p', f'checkpoint:={tmp_path / "nope.pt"}']
+        [
+            'register_node',
+            '--ros-args',
+            '-p',
+            f'checkpoint:={tmp_path / "nope.pt"}',
+            '-p',
+            'checkpoint_retry_s:=0.0',
+        ]
     )
     assert code == 1
 

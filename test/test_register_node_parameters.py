@@ -116,6 +116,7 @@ def test_yaml_matches_schema(repo_root: Any) -> None:
     assert values == {spec.name: spec.default for spec in PARAMETERS}
     assert set(nested_defaults()) == {
         'checkpoint',
+        'checkpoint_retry_s',
         'device',
         'odom_frame',
         'base_frame',
