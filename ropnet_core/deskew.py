@@ -261,13 +261,28 @@ def deskew_points(
             f'{max_sweep_s:g} s): wrong time unit or base?'
         )
     # A spinning LiDAR fires its beams together: one motion per distinct time (a sweep of 131k
-    # Ouster points has 1,024), the same values as one per point.
-    unique, inverse = np.unique(times, return_inverse=True)
-    R, t = interpolate_motion(T_prev_current, unique / dt_s)
-    R, t = R[inverse], t[inverse]
-    xyz = points[:, :3].astype(np.float64)
+    # Ouster points has 1,024), the same values as one per point. The times are grouped by
+    # their float64 bit patterns: an integer sort, the same groups (about twice as fast).
+    bits, inverse = np.unique(np.ascontiguousarray(times).view(np.int64), return_inverse=True)
+    R, t = interpolate_motion(T_prev_current, bits.view(np.float64) / dt_s)
+    inverse = inverse.reshape(-1)
     out = np.empty_like(points)
-    out[:, :3] = np.einsum('nij,nj->ni', R, xyz) + t
+    out[:, :3] = _rotate(R, inverse, points[:, :3]) + t[inverse]
     if points.shape[1] == 6:
-        out[:, 3:] = np.einsum('nij,nj->ni', R, points[:, 3:].astype(np.float64))
+        out[:, 3:] = _rotate(R, inverse, points[:, 3:])
+    return out
+
+
+def _rotate(R: np.ndarray, inverse: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 ``R[inverse[n]] @ vectors[n]`` for (U, 3, 3) ``R``, entry by entry:
+    nine gathers of (N,) columns instead of an (N, 3, 3) stack."""
+    v = np.asarray(vectors, dtype=np.float64)
+    out = np.empty((v.shape[0], 3))
+    for i in range(3):
+        row = R[:, i, :]
+        out[:, i] = (
+            row[:, 0][inverse] * v[:, 0]
+            + row[:, 1][inverse] * v[:, 1]
+            + row[:, 2][inverse] * v[:, 2]
+        )
     return out
