@@ -123,6 +123,15 @@ def test_export_weights_drops_the_training_state(tmp_path: Path, dataset: Path) 
     reference = load_model(tmp_path / 'run' / 'best.pt')
     for name, tensor in model.state_dict().items():
         assert torch.allclose(tensor, reference.state_dict()[name], rtol=1e-3, atol=1e-4)
+    three = export_weights(tmp_path / 'run' / 'best.pt', tmp_path / 'three.pt', test_iterations=3)
+    _, config, extra = load_checkpoint(three)
+    assert config.tfmr.iters_test == 3 and config.tfmr.iters_train == TINY_MODEL.tfmr.iters_train
+    assert extra['config']['model']['tfmr']['iters_test'] == 3
+    src = torch.rand(1, 64, 6)
+    output = load_model(three).eval()(src, src)
+    assert len(output.transforms) == 4  # T0 and one per iteration
+    with pytest.raises(InputError, match='test_iterations'):
+        export_weights(tmp_path / 'run' / 'best.pt', tmp_path / 'zero.pt', test_iterations=0)
 
 
 def test_average_weights_is_the_mean_of_the_checkpoints(tmp_path: Path) -> None:

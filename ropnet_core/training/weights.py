@@ -3,6 +3,7 @@ the weights a new run starts from (``--init-from``, ``--init-partial``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from collections.abc import Sequence
@@ -79,7 +80,11 @@ def copy_matching_weights(
 
 
 def export_weights(
-    checkpoint: str | os.PathLike[str], destination: str | os.PathLike[str], half: bool = True
+    checkpoint: str | os.PathLike[str],
+    destination: str | os.PathLike[str],
+    half: bool = True,
+    *,
+    test_iterations: int | None = None,
 ) -> Path:
     """Weights-only copy of a training checkpoint (no optimiser or RNG state), e.g. to package.
 
@@ -89,11 +94,19 @@ def export_weights(
         checkpoint: a ``last.pt`` or ``best.pt``.
         destination: the file to write (atomically).
         half: store the weights as fp16 (half the size; loaded back as fp32).
+        test_iterations: TFMR iterations the exported network runs at test time
+            (``tfmr.iters_test``, chosen on tuning pairs); None keeps the checkpoint's.
 
     Raises:
         CheckpointError: ``checkpoint`` is missing or unreadable.
+        InputError: ``test_iterations`` is below 1.
     """
     state, model_config, extra = load_checkpoint(checkpoint)
+    if test_iterations is not None:
+        if int(test_iterations) < 1:
+            raise InputError(f'test_iterations must be >= 1, got {test_iterations}')
+        tfmr = dataclasses.replace(model_config.tfmr, iters_test=int(test_iterations))
+        model_config = dataclasses.replace(model_config, tfmr=tfmr)
     model = ROPNet(model_config)
     model.load_state_dict(state)
     kept = {
@@ -101,6 +114,14 @@ def export_weights(
         for key in ('config', 'epoch', 'global_step', 'best_error_r', 'val')
         if key in extra
     }
+    config = kept.get('config')
+    if test_iterations is not None and isinstance(config, dict) and 'model' in config:
+        model_section = dict(config['model'])
+        model_section['tfmr'] = {
+            **model_section.get('tfmr', {}),
+            'iters_test': int(test_iterations),
+        }
+        kept['config'] = {**config, 'model': model_section}
     kept.update(kind=WEIGHTS_KIND, source=str(checkpoint))
     return save_checkpoint(destination, model, kept, half=half)
 
