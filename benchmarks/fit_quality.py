@@ -56,6 +56,7 @@ from ropnet_core.registration.quality import (
     within_tolerance,
 )
 from ropnet_core.registration.rigid import rotation_angle_deg
+from ropnet_core.training.weights import weights_digest
 
 REPO = Path(__file__).resolve().parents[1]
 NEUTRAL = QualityModel(
@@ -355,12 +356,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def configuration_tag(config: RegistrarConfig, registrar: Registrar) -> str:
+    """8 hex digits naming the whole configuration and the network's weights, so that cached
+    signals are registered again after a change of either (a new default included)."""
+    digest = hashlib.sha1(
+        json.dumps(dataclasses.asdict(config), sort_keys=True, default=str).encode()
+    )
+    digest.update(weights_digest(registrar.model).encode())
+    return digest.hexdigest()[:8]
+
+
 def gather(args: argparse.Namespace, overrides: dict, cache: dict) -> tuple[dict, dict]:
     """The tuning and report sets' signals (``name -> collect()``), from the cache or made."""
     model = load_model(args.checkpoint) if args.checkpoint else None
     config = config_from_dotted({**overrides, 'validation.min_quality': 0.0})
     registrar = Registrar(config, model=model or None, quality=NEUTRAL)
-    tag = hashlib.sha1(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
+    tag = configuration_tag(config, registrar)
     tune, held = {}, {}
     for path in args.pairs:
         name = f'{Path(path).stem}@{args.count}@{tag}'
