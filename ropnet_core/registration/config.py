@@ -61,8 +61,11 @@ class NetworkConfig:
     it took 18-20 % off the network (``benchmarks/bench_registrar.py --compile``), but the
     first registration compiles (2-20 s) and a CPU needs a C++ compiler (without one the
     network stays eager, see ``Registrar.compiled``). Off so that a node starts at once."""
-    num_iters: int | None = None
-    """TFMR iterations; None = the model's test-time default (2)."""
+    num_iters: int | None = 2
+    """TFMR iterations; None = the checkpoint's test-time value (3 for the packaged one). Two:
+    after the refinement they are as accurate as three on tuning pairs (random frames, 64 crop
+    pairs 5.16° / 0.74° mean / median against 4.11° / 0.73°, 64 view pairs 5.08° / 0.44°
+    against 6.39° / 0.48°; one pair each way decides the means) and 23-29 % faster."""
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None and not isinstance(self.checkpoint, str):
@@ -336,7 +339,7 @@ class ValidationConfig:
     min_quality: float = 0.0
     """A registration whose :attr:`Registration.quality` (the calibrated probability that it is
     within tolerance, docs/quality.md) is below this is invalid; 0 = off. The packaged model's
-    threshold for a precision of 99 % out of fold on its tuning pairs is 0.956
+    threshold for a precision of 99 % out of fold on its tuning pairs is 0.952
     (``Registrar.quality.threshold``, ``benchmarks/fit_quality.py``). Off by default: at that
     threshold many correct frames of a sequence, and registrations made from an ``initial``
     guess or with an untrained network, are rejected too (docs/quality.md)."""
