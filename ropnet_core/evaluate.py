@@ -252,7 +252,7 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         '--iters',
         type=_positive_int,
         default=None,
-        help='TFMR iterations (default: the test-time value, 2)',
+        help="TFMR iterations (default: the checkpoint's test-time value, 3 for the packaged one)",
     )
     parser.add_argument('--device', default='auto', help='auto, cpu, cuda or cuda:N')
     parser.add_argument(

@@ -259,7 +259,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         'registration.min_quality',
         0.0,
         'registrations whose calibrated quality (the probability of being within 2 deg and '
-        '2 % of the extent or 5 cm) is lower are invalid; 0: off. 0.956 gives 99 % '
+        '2 % of the extent or 5 cm) is lower are invalid; 0: off. 0.952 gives 99 % '
         'precision on tuning pairs but also rejects most correct sequence frames',
         read_only=True,
         min_value=0.0,

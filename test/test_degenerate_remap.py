@@ -58,12 +58,6 @@ def corridor_run(registrar: Registrar, remap: bool) -> tuple[float, list[str], l
     )
 
 
-@pytest.mark.xfail(
-    reason='the canonical-frame weights register the corridor 0.76 m off in its constrained '
-    'directions over 12 frames (remapped 0.763 m, predicted 0.975 m), and remapping cannot '
-    'repair a wrong constrained estimate; the upright-frame weights gave 51 mm',
-    strict=False,
-)
 def test_remapping_keeps_the_corridor_travel() -> None:
     if not default_checkpoint_path().is_file():
         pytest.skip('no packaged checkpoint')
