@@ -162,10 +162,52 @@ def _left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
     return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector of one (3, 3) rotation matrix, through its unit quaternion
+    (Shepperd's choice of the largest component, so it is accurate near 0 and near pi).
+
+    The same as ``scipy``'s ``Rotation.from_matrix(R).as_rotvec()`` for a rotation matrix,
+    without its per-call overhead (a twentieth of the time); the tracker takes a few per frame.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    largest = int(np.argmax([trace, R[0, 0], R[1, 1], R[2, 2]]))
+    if largest == 0:
+        w = 0.5 * np.sqrt(max(1.0 + trace, 0.0))
+        f = 0.25 / w
+        x, y, z = (R[2, 1] - R[1, 2]) * f, (R[0, 2] - R[2, 0]) * f, (R[1, 0] - R[0, 1]) * f
+    else:
+        i = largest - 1
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = np.empty(3)
+        q[i] = 0.5 * np.sqrt(max(1.0 + 2.0 * R[i, i] - trace, 0.0))
+        f = 0.25 / q[i]
+        w = (R[k, j] - R[j, k]) * f
+        q[j], q[k] = (R[j, i] + R[i, j]) * f, (R[k, i] + R[i, k]) * f
+        x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = float(np.sqrt(x * x + y * y + z * z))
+    scale = 2.0 / w if s < 1e-12 else 2.0 * float(np.arctan2(s, w)) / s
+    return scale * np.array([x, y, z])
+
+
+def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of one (3,) rotation vector (Rodrigues)."""
+    w = np.asarray(rotvec, dtype=np.float64).reshape(3)
+    theta = float(np.linalg.norm(w))
+    K = _skew(w[None])[0]
+    if theta < 1e-6:
+        a, b = 1.0 - theta**2 / 6.0, 0.5 - theta**2 / 24.0
+    else:
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2
+    return np.eye(3) + a * K + b * (K @ K)
+
+
 def se3_log(T: np.ndarray) -> np.ndarray:
     """(6,) twist ``[v, w]`` (m, rad) with ``se3_exp(twist) = T`` (rotation angle below pi)."""
     T = np.asarray(T, dtype=np.float64)
-    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(T[:3, :3])
     return np.concatenate([np.linalg.solve(_left_jacobians(rotvec[None])[0], T[:3, 3]), rotvec])
 
 
@@ -173,7 +215,7 @@ def se3_exp(twist: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform of a (6,) twist ``[v, w]`` (m, rad)."""
     twist = np.asarray(twist, dtype=np.float64)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(twist[3:]).as_matrix()
+    T[:3, :3] = rotation_matrix(twist[3:])
     T[:3, 3] = _left_jacobians(twist[None, 3:])[0] @ twist[:3]
     return T
 
@@ -211,7 +253,7 @@ def interpolate_motion(T: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise InputError(f'expected a finite (4, 4) transform, got shape {T.shape}')
     fractions = np.asarray(fractions, dtype=np.float64).reshape(-1)
-    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(T[:3, :3])
     twist_t = np.linalg.solve(_left_jacobians(rotvec[None])[0], T[:3, 3])
     rotvecs = fractions[:, None] * rotvec
     R = Rotation.from_rotvec(rotvecs).as_matrix().reshape(-1, 3, 3)

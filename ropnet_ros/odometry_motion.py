@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ropnet_core.deskew import rotation_matrix, rotation_vector
 from ropnet_core.errors import InputError
 
 __all__ = [
@@ -46,10 +47,10 @@ def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
     Returns:
         (4, 4) float64 rigid transform (identity for ``factor`` 0, ``T`` for 1).
     """
-    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(T[:3, :3])
     twist_t = np.linalg.solve(_left_jacobian(rotvec), np.asarray(T[:3, 3], dtype=np.float64))
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(factor * rotvec).as_matrix()
+    out[:3, :3] = rotation_matrix(factor * rotvec)
     out[:3, 3] = _left_jacobian(factor * rotvec) @ (factor * twist_t)
     return out
 
@@ -124,14 +125,14 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 def twist_log(T: np.ndarray) -> np.ndarray:
     """(6,) twist ``[v, w]`` with ``exp([v, w]) = T`` (rotation angle below pi)."""
-    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(T[:3, :3])
     return np.concatenate([np.linalg.solve(_left_jacobian(rotvec), T[:3, 3]), rotvec])
 
 
 def twist_exp(xi: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform ``exp([v, w])``."""
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(xi[3:]).as_matrix()
+    out[:3, :3] = rotation_matrix(xi[3:])
     out[:3, 3] = _left_jacobian(xi[3:]) @ xi[:3]
     return out
 

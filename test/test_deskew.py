@@ -140,3 +140,22 @@ def test_se3_exp_log_and_mean_motion() -> None:
     np.testing.assert_allclose(mean_motion([(slow, 0.1), (fast, 0.1)], 0.1), T, atol=1e-10)
     with pytest.raises(InputError, match='at least one'):
         mean_motion([], 0.1)
+
+
+def test_rotation_vector_and_matrix_match_scipy_near_zero_and_pi() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from ropnet_core.deskew import rotation_matrix, rotation_vector
+
+    rotvecs = Rotation.random(400, random_state=3).as_rotvec()
+    axes = rotvecs / np.linalg.norm(rotvecs, axis=1, keepdims=True)
+    rotvecs[:100] = axes[:100] * 1e-9  # near the identity
+    rotvecs[100:200] = axes[100:200] * 1e-3
+    rotvecs[200:300] = axes[200:300] * (np.pi - 1e-6)  # near a half turn
+    for rotvec in rotvecs:
+        expected = Rotation.from_rotvec(rotvec).as_matrix()
+        np.testing.assert_allclose(rotation_matrix(rotvec), expected, atol=1e-12)
+        recovered = rotation_vector(expected)
+        if np.linalg.norm(rotvec) > np.pi - 1e-3 and recovered @ rotvec < 0:
+            recovered = -recovered  # a half turn about -axis is the same rotation
+        np.testing.assert_allclose(recovered, rotvec, atol=1e-9)
