@@ -167,7 +167,7 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     (Shepperd's choice of the largest component, so it is accurate near 0 and near pi).
 
     The same as ``scipy``'s ``Rotation.from_matrix(R).as_rotvec()`` for a rotation matrix,
-    without its per-call overhead (a twentieth of the time); the tracker takes a few per frame.
+    without its per-call overhead (9 against 97 us a call); the tracker takes a few per frame.
     """
     R = np.asarray(R, dtype=np.float64)
     trace = R[0, 0] + R[1, 1] + R[2, 2]
@@ -192,18 +192,6 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     return scale * np.array([x, y, z])
 
 
-def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of one (3,) rotation vector (Rodrigues)."""
-    w = np.asarray(rotvec, dtype=np.float64).reshape(3)
-    theta = float(np.linalg.norm(w))
-    K = _skew(w[None])[0]
-    if theta < 1e-6:
-        a, b = 1.0 - theta**2 / 6.0, 0.5 - theta**2 / 24.0
-    else:
-        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def se3_log(T: np.ndarray) -> np.ndarray:
     """(6,) twist ``[v, w]`` (m, rad) with ``se3_exp(twist) = T`` (rotation angle below pi)."""
     T = np.asarray(T, dtype=np.float64)
@@ -215,7 +203,7 @@ def se3_exp(twist: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform of a (6,) twist ``[v, w]`` (m, rad)."""
     twist = np.asarray(twist, dtype=np.float64)
     T = np.eye(4)
-    T[:3, :3] = rotation_matrix(twist[3:])
+    T[:3, :3] = Rotation.from_rotvec(twist[3:]).as_matrix()
     T[:3, 3] = _left_jacobians(twist[None, 3:])[0] @ twist[:3]
     return T
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ropnet_core.deskew import rotation_matrix, rotation_vector
+from ropnet_core.deskew import se3_exp, se3_log
 from ropnet_core.errors import InputError
 
 __all__ = [
@@ -20,19 +20,6 @@ __all__ = [
     'twist_exp',
     'twist_log',
 ]
-
-
-def _left_jacobian(rotvec: np.ndarray) -> np.ndarray:
-    """(3, 3) ``V`` of the SE(3) exponential: ``exp([w, u]) = [R(w) | V(w) u]``."""
-    theta = float(np.linalg.norm(rotvec))
-    K = np.array(
-        [[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]]
-    )
-    if theta < 1e-6:  # series: 1/2 - theta^2/24 and 1/6 - theta^2/120
-        a, b = 0.5 - theta**2 / 24.0, 1.0 / 6.0 - theta**2 / 120.0
-    else:
-        a, b = (1.0 - np.cos(theta)) / theta**2, (theta - np.sin(theta)) / theta**3
-    return np.eye(3) + a * K + b * (K @ K)
 
 
 def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
@@ -47,12 +34,7 @@ def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
     Returns:
         (4, 4) float64 rigid transform (identity for ``factor`` 0, ``T`` for 1).
     """
-    rotvec = rotation_vector(T[:3, :3])
-    twist_t = np.linalg.solve(_left_jacobian(rotvec), np.asarray(T[:3, 3], dtype=np.float64))
-    out = np.eye(4)
-    out[:3, :3] = rotation_matrix(factor * rotvec)
-    out[:3, 3] = _left_jacobian(factor * rotvec) @ (factor * twist_t)
-    return out
+    return se3_exp(factor * se3_log(T))
 
 
 def parse_extrinsic(text: str) -> np.ndarray:
@@ -123,18 +105,11 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def twist_log(T: np.ndarray) -> np.ndarray:
-    """(6,) twist ``[v, w]`` with ``exp([v, w]) = T`` (rotation angle below pi)."""
-    rotvec = rotation_vector(T[:3, :3])
-    return np.concatenate([np.linalg.solve(_left_jacobian(rotvec), T[:3, 3]), rotvec])
+twist_log = se3_log
+"""(6,) twist ``[v, w]`` with ``exp([v, w]) = T`` (:func:`ropnet_core.deskew.se3_log`)."""
 
-
-def twist_exp(xi: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid transform ``exp([v, w])``."""
-    out = np.eye(4)
-    out[:3, :3] = rotation_matrix(xi[3:])
-    out[:3, 3] = _left_jacobian(xi[3:]) @ xi[:3]
-    return out
+twist_exp = se3_exp
+"""(4, 4) rigid transform ``exp([v, w])`` (:func:`ropnet_core.deskew.se3_exp`)."""
 
 
 def rigid_inverse(T: np.ndarray) -> np.ndarray:

@@ -142,10 +142,10 @@ def test_se3_exp_log_and_mean_motion() -> None:
         mean_motion([], 0.1)
 
 
-def test_rotation_vector_and_matrix_match_scipy_near_zero_and_pi() -> None:
+def test_rotation_vector_matches_scipy_near_zero_and_pi() -> None:
     from scipy.spatial.transform import Rotation
 
-    from ropnet_core.deskew import rotation_matrix, rotation_vector
+    from ropnet_core.deskew import rotation_vector
 
     rotvecs = Rotation.random(400, random_state=3).as_rotvec()
     axes = rotvecs / np.linalg.norm(rotvecs, axis=1, keepdims=True)
@@ -154,7 +154,6 @@ def test_rotation_vector_and_matrix_match_scipy_near_zero_and_pi() -> None:
     rotvecs[200:300] = axes[200:300] * (np.pi - 1e-6)  # near a half turn
     for rotvec in rotvecs:
         expected = Rotation.from_rotvec(rotvec).as_matrix()
-        np.testing.assert_allclose(rotation_matrix(rotvec), expected, atol=1e-12)
         recovered = rotation_vector(expected)
         if np.linalg.norm(rotvec) > np.pi - 1e-3 and recovered @ rotvec < 0:
             recovered = -recovered  # a half turn about -axis is the same rotation
