@@ -1,10 +1,12 @@
 """What each Registrar stage buys: the same pairs registered with one stage removed at a time.
 
 Every row is a ``Registrar`` built from the defaults with a few dotted overrides (the first row,
-``all stages``, has none; ``network -> ICP`` removes every fallback). Each pair of a pairs file
-(e.g. ``ropnet-make-pairs --random-frame`` tuning pairs) is registered once per row, in the
-same process and thread count, and scored with the paper's metrics beside the share the
-Registrar calls valid and the per-pair wall time (median and p95)::
+``all stages``, has none; ``network -> ICP`` removes every fallback; the quality-gate rows move
+``refine.fallback_below_quality``, where a confident first refinement skips the stages).
+Each pair of a pairs file (e.g. ``ropnet-make-pairs --random-frame`` tuning pairs) is
+registered once per row, in the same process and thread count, and scored with the paper's
+metrics beside the share the Registrar calls valid and the per-pair wall time (median, mean
+and p95)::
 
     python benchmarks/bench_stages.py PAIRS.npz [--checkpoint CKPT] [--count 96] \\
         [--threads 1] [--json OUT.json]
@@ -37,6 +39,9 @@ ROWS: dict[str, dict[str, object]] = {
     'without the FPFH / FGR candidate': NO_FEATURES,
     'without the turned network copies': NO_TURNS,
     'without the rescue': NO_RESCUE,
+    'without the quality gate': {'refine.fallback_below_quality': 1.0},
+    'quality gate at 0.9': {'refine.fallback_below_quality': 0.9},
+    'quality gate at 0.8': {'refine.fallback_below_quality': 0.8},
     'network -> ICP (other starts kept)': {**NO_STARTS, **NO_FEATURES, **NO_TURNS},
     'network -> ICP + FPFH / FGR': {**NO_STARTS, **NO_TURNS},
     'network -> ICP + turned network copies': {**NO_STARTS, **NO_FEATURES},
@@ -76,6 +81,7 @@ def run_row(
         'valid': float(kept.mean()),
         'valid_within_2deg': float((error_r[kept] < 2.0).mean()) if kept.any() else float('nan'),
         'time_ms_median': 1e3 * float(np.median(seconds)),
+        'time_ms_mean': 1e3 * float(np.mean(seconds)),
         'time_ms_p95': 1e3 * float(np.percentile(seconds, 95)),
     }
 
@@ -85,7 +91,7 @@ def markdown(rows: dict[str, dict[str, float]]) -> str:
     lines = [
         (
             '| stages | Error(R) mean / median / max (deg) | Error(t) | < 2 deg | valid | '
-            'valid and < 2 deg | ms median / p95 |'
+            'valid and < 2 deg | ms median / mean / p95 |'
         ),
         '|---|---|---|---|---|---|---|',
     ]
@@ -94,7 +100,7 @@ def markdown(rows: dict[str, dict[str, float]]) -> str:
             f'| {name} | {r["error_r_mean"]:.2f} / {r["error_r_median"]:.2f} / '
             f'{r["error_r_max"]:.1f} | {r["error_t_mean"]:.4f} | {r["recall_2deg"]:.1%} | '
             f'{r["valid"]:.1%} | {r["valid_within_2deg"]:.1%} | '
-            f'{r["time_ms_median"]:.0f} / {r["time_ms_p95"]:.0f} |'
+            f'{r["time_ms_median"]:.0f} / {r["time_ms_mean"]:.0f} / {r["time_ms_p95"]:.0f} |'
         )
     return '\n'.join(lines)
 

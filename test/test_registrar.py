@@ -95,7 +95,7 @@ def test_dotted_names_build_and_replace_the_nested_config():
     assert changed.starts == StartsConfig(count=2, margin=0.2)
     assert changed.validation == ValidationConfig(min_fitness=0.5)
     assert changed.refine == config.refine and config.starts.margin == StartsConfig().margin
-    assert len(field_paths()) == 58 and 'refine.max_iters' in field_paths()
+    assert len(field_paths()) == 59 and 'refine.max_iters' in field_paths()
     with pytest.raises(InputError, match='unknown keys'):
         config_from_dotted({'refine.gate': 3.0})
     with pytest.raises(InputError, match='RefineConfig.max_iters'):

@@ -28,6 +28,7 @@ from ropnet_core.model import ROPNetOutput
 from ropnet_core.registration import Registrar, RegistrarConfig, format_trace
 from ropnet_core.registration.config import config_from_dotted, replace_dotted
 from ropnet_core.registration.features import cloud_features
+from ropnet_core.registration.quality import QualityModel
 
 # ------------------------------------------------------------------------------------------
 # The network on turned copies of the source
@@ -220,6 +221,34 @@ def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, name):
     assert (
         not skipped.ran and skipped.candidates == () and 'fallback_below_fitness' in skipped.note
     )
+
+
+def constant_quality(logit: float) -> QualityModel:
+    """A quality model that gives every registration ``sigmoid(logit)``."""
+    return QualityModel(('fitness',), np.zeros(1), np.ones(1), np.zeros(1), logit, 0.5, {})
+
+
+def test_a_confident_first_refinement_skips_the_candidate_stages(scan_pair):
+    source, target, T_gt = scan_pair
+    # Every fit counts as poor, so that the quality alone decides whether the stages run.
+    poor = {'refine.fallback_below_fitness': 1.0}
+    sure, unsure = constant_quality(20.0), constant_quality(-20.0)
+    skipped = Registrar(config_from_dotted(poor), model=IcpNetwork(), quality=sure).register(
+        source, target
+    )
+    assert skipped.quality > 0.99 and 'network_turns' not in skipped.timings_s
+    for name in ('starts', 'features', 'network_turns', 'rescue'):
+        note = stage(skipped, name).note
+        assert not stage(skipped, name).ran and 'refine.fallback_below_quality 0.95' in note
+    assert errors(skipped.T_target_source, T_gt)[0] < 0.5
+    ran = Registrar(config_from_dotted(poor), model=IcpNetwork(), quality=unsure).register(
+        source, target
+    )
+    assert ran.quality < 0.01 and stage(ran, 'network_turns').ran
+    # 1 turns the quality's say off: the stages run however sure it is.
+    always = config_from_dotted({**poor, 'refine.fallback_below_quality': 1.0})
+    forced = Registrar(always, model=IcpNetwork(), quality=sure).register(source, target)
+    assert forced.quality > 0.99 and stage(forced, 'network_turns').ran
 
 
 def test_features_of_a_large_frame_use_a_bounded_subset(scan_pair):

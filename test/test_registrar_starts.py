@@ -292,7 +292,13 @@ def test_extra_starts_run_only_when_the_first_refinement_fits_poorly(scan_pair):
     assert fits.fitness >= ONE_START.refine.fallback_below_fitness
     assert not stage(fits, 'starts').ran and candidate_kinds(fits) == []
     always = Registrar(
-        config_from_dotted({'refine.all_starts': False, 'refine.fallback_below_fitness': 1.0}),
+        config_from_dotted(
+            {
+                'refine.all_starts': False,
+                'refine.fallback_below_fitness': 1.0,
+                'refine.fallback_below_quality': 1.0,
+            }
+        ),
         model=IcpNetwork(),
     ).register(source, target)
     assert stage(always, 'starts').ran and 'near' in candidate_kinds(always)

@@ -167,6 +167,14 @@ class RefineConfig:
     """The candidate stages after the first ICP run only when its fitness is below this
     (1 = always): consecutive frames that fit do not pay for them. Sparse object scans fit
     below it even when aligned (0.4-0.6 on held-out procedural pairs)."""
+    fallback_below_quality: float = 0.95
+    """They also run only when the calibrated quality of the first refinement (the
+    :attr:`Registration.quality` it would have without them) is below this (1 = the fitness
+    alone decides): a sparse pair that fits below ``fallback_below_fitness`` but is plainly
+    right does not pay for them. Chosen on 128 + 128 tuning pairs in random frames
+    (docs/registrar.md): 0.95, about the validity threshold of the packaged quality model,
+    skipped them on 41 % of the crop and 61 % of the view pairs at the same accuracy; 0.8
+    saved more time but lost 3 view pairs in 100 within 2 deg."""
     all_starts: bool = True
     """ICP also runs from the starts the fit did not choose: the identity and, when both are
     given, the other of the network's estimate and the caller's ``initial`` (a motion prior).
@@ -187,6 +195,7 @@ class RefineConfig:
         number(self, 'fitness_distance_voxels', 1e-6)
         number(self, 'drift_penalty', 0.0)
         number(self, 'fallback_below_fitness', 0.0)
+        number(self, 'fallback_below_quality', 0.0, high=1)
 
 
 @dataclass(frozen=True)

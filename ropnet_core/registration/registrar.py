@@ -7,11 +7,12 @@
    (:mod:`.network`);
 3. refine with point-to-plane ICP from the network's estimate or, when it explains more of the
    source, the caller's ``initial`` (:mod:`.refinement`);
-4. where the result still leaves much of the pair unexplained, the candidate stages in turn
-   (``Registrar.stages``): the tight-gate ICP and the near and far starts (:mod:`.starts`), the
-   FPFH / FGR candidate (:mod:`.features`), the network on turned copies of the source and, where
-   the pair would be rejected, on farther turned copies (:mod:`.network_turns`); each refines
-   its candidates and lets one replace the estimate by its own rule (:mod:`.scoring`);
+4. where the result still leaves much of the pair unexplained and its calibrated quality
+   (:mod:`.quality`) is not already high, the candidate stages in turn (``Registrar.stages``):
+   the tight-gate ICP and the near and far starts (:mod:`.starts`), the FPFH / FGR candidate
+   (:mod:`.features`), the network on turned copies of the source and, where the pair would be
+   rejected, on farther turned copies (:mod:`.network_turns`); each refines its candidates and
+   lets one replace the estimate by its own rule (:mod:`.scoring`);
 5. validate: a finite rigid motion with enough inliers on geometry that constrains all six
    degrees of freedom, with a calibrated quality (:mod:`.quality`) of at least
    ``validation.min_quality``, else ``valid`` is False with the reason (:mod:`.validation`).
@@ -254,16 +255,24 @@ class Registrar:
         tick = time.perf_counter()
         pair = ScoredPair.of(src, tgt, self.config)
         best = self._first_refinement(pair, estimate.T, initial, log)
-        self._candidate_stages(pair, best, log)
-        ratio, information = _information(pair, best.refined)
-        signals = self._signals(pair, estimate, best, ratio, information, log)
+        ratio, information, signals, quality = self._assess(pair, estimate, best, log)
+        if self._candidate_stages(pair, best, log, quality):
+            ratio, information, signals, quality = self._assess(pair, estimate, best, log)
         log.timings['refine'] = time.perf_counter() - tick
 
         # 5. Validate; a valid alignment sharpens the network's overlap scores.
-        quality = self.quality.probability(signals)
         reason = self._validate(pair, estimate, best.refined, ratio, quality, log)
         registration = self._result(log, src, estimate, best, reason, ratio, information, pair)
         return replace(registration, quality=quality, quality_signals=signals)
+
+    def _assess(
+        self, pair: ScoredPair, estimate: NetworkEstimate, best: Best, log: _Log
+    ) -> tuple[float, np.ndarray, QualitySignals, float]:
+        """The condition ratio, metric information matrix, quality signals and quality of the
+        current estimate."""
+        ratio, information = _information(pair, best.refined)
+        signals = self._signals(pair, estimate, best, ratio, information, log)
+        return ratio, information, signals, self.quality.probability(signals)
 
     def _signals(
         self,
@@ -387,11 +396,14 @@ class Registrar:
             tuple(candidates),
         )
 
-    def _candidate_stages(self, pair: ScoredPair, best: Best, log: _Log) -> None:
-        """Every candidate stage in turn, where the first refinement leaves the pair poorly
-        explained (below ``refine.fallback_below_fitness``) and any stage is enabled."""
+    def _candidate_stages(self, pair: ScoredPair, best: Best, log: _Log, quality: float) -> bool:
+        """Every candidate stage in turn, where the first refinement (of calibrated ``quality``)
+        leaves the pair poorly explained (below ``refine.fallback_below_fitness``) and is not
+        plainly right (below ``refine.fallback_below_quality``), and any stage is enabled.
+        Returns whether they ran."""
         cfg = self.config
         below = cfg.refine.fallback_below_fitness
+        confident = cfg.refine.fallback_below_quality
         skip = ''
         if not (cfg.refine.enabled and cfg.refine.max_iters > 0):
             skip = 'refinement is off'
@@ -399,12 +411,15 @@ class Registrar:
             skip = 'no candidate stage is enabled'
         elif best.refined.fitness >= below:
             skip = f'fitness {best.refined.fitness:.3f} >= refine.fallback_below_fitness {below}'
+        elif confident < 1.0 and quality >= confident:
+            skip = f'quality {quality:.3f} >= refine.fallback_below_quality {confident}'
         if skip:
             log.trace.extend(StageTrace(s.name, ran=False, note=skip) for s in self.stages)
-            return
+            return False
         best.start_search(pair)
         for stage in self.stages:
             log.trace.append(stage.run(pair, best, log.timings))
+        return True
 
     def _result(
         self,
