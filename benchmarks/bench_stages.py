@@ -31,25 +31,18 @@ from ropnet_core.registration.config import config_from_dotted
 NO_STARTS = {'starts.count': 0, 'starts.turn_candidates': 0, 'starts.tight_corr_voxels': 0.0}
 NO_FEATURES = {'features.enabled': False}
 NO_TURNS = {'network_turns.count': 0}
-NO_RESCUE = {'network_turns.rescue_angle_deg': 0.0}
 ROWS: dict[str, dict[str, object]] = {
     'all stages': {},
     'without the other starts (identity, initial)': {'refine.all_starts': False},
     'without the near / far starts': NO_STARTS,
     'without the FPFH / FGR candidate': NO_FEATURES,
     'without the turned network copies': NO_TURNS,
-    'without the rescue': NO_RESCUE,
     'without the quality gate': {'refine.fallback_below_quality': 1.0},
     'quality gate at 0.9': {'refine.fallback_below_quality': 0.9},
     'quality gate at 0.8': {'refine.fallback_below_quality': 0.8},
     'network -> ICP (other starts kept)': {**NO_STARTS, **NO_FEATURES, **NO_TURNS},
     'network -> ICP + FPFH / FGR': {**NO_STARTS, **NO_TURNS},
     'network -> ICP + turned network copies': {**NO_STARTS, **NO_FEATURES},
-    'network -> ICP + turned network copies without the rescue': {
-        **NO_STARTS,
-        **NO_FEATURES,
-        **NO_RESCUE,
-    },
 }
 """Row name -> dotted ``RegistrarConfig`` overrides."""
 

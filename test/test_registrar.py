@@ -95,7 +95,7 @@ def test_dotted_names_build_and_replace_the_nested_config():
     assert changed.starts == StartsConfig(count=2, margin=0.2)
     assert changed.validation == ValidationConfig(min_fitness=0.5)
     assert changed.refine == config.refine and config.starts.margin == StartsConfig().margin
-    assert len(field_paths()) == 59 and 'refine.max_iters' in field_paths()
+    assert len(field_paths()) == 58 and 'refine.max_iters' in field_paths()
     with pytest.raises(InputError, match='unknown keys'):
         config_from_dotted({'refine.gate': 3.0})
     with pytest.raises(InputError, match='RefineConfig.max_iters'):
@@ -153,7 +153,6 @@ def test_bf16_auto_follows_the_hardware(small_ropnet) -> None:
         ({'network_turns': {'candidates': 0}}, 'NetworkTurnsConfig.candidates'),
         ({'network_turns': {'angle_deg': float('nan')}}, 'NetworkTurnsConfig.angle_deg'),
         ({'network_turns': {'margin': -0.1}}, 'NetworkTurnsConfig.margin'),
-        ({'network_turns': {'rescue_angle_deg': -1.0}}, 'NetworkTurnsConfig.rescue_angle_deg'),
         ({'refine': {'fitness_tolerance': -0.01}}, 'RefineConfig.fitness_tolerance'),
         ({'refine': {'fitness_tolerance': 1.5}}, 'RefineConfig.fitness_tolerance'),
         ({'voxel': 0.1}, 'unknown keys'),

@@ -104,7 +104,6 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     assert found.candidate == 'network_turn' and found.restarted and found.valid
     assert errors(found.T_target_source, T_gt)[0] < 1.0
     assert found.fitness > alone.fitness + 0.1 and found.timings_s['network_turns'] > 0.0
-    assert 'rescue' not in found.timings_s  # valid after the 30 deg copies: no farther ones
     np.testing.assert_allclose(found.T_coarse, alone.T_coarse, atol=1e-12)
     # With a margin no gain can reach, the turned copies change nothing.
     refused = Registrar(
@@ -112,37 +111,6 @@ def test_a_turned_copy_recovers_a_pose_the_first_pass_missed():
     ).register(source, target)
     assert refused.candidate == 'first' and not refused.restarted
     np.testing.assert_array_equal(refused.T_target_source, alone.T_target_source)
-
-
-def test_farther_copies_rescue_a_pair_that_would_be_rejected():
-    # The chair turned 100 deg about y: the stand-in network ends 80 deg off, no copy turned
-    # 30 deg reaches the right basin and the pair would be rejected for its fitness; the
-    # copies turned rescue_turn_deg (60 deg) do reach it.
-    source, target, T_gt = partial_noisy_pair('chair', 0)
-    turn = transform((0.0, 100.0, 0.0), (0.0, 0.0, 0.0))
-    source = np.c_[source[:, :3] @ turn[:3, :3].T, source[:, 3:] @ turn[:3, :3].T]
-    T_gt = T_gt @ np.linalg.inv(turn)
-    config = replace_dotted(NETWORK_TURNS_ONLY, {'network_turns.rescue_angle_deg': 0.0})
-    without = Registrar(config, model=IcpNetwork()).register(source, target)
-    assert errors(without.T_target_source, T_gt)[0] > 45.0 and not without.valid
-    assert without.fitness < config.validation.min_fitness and 'rescue' not in without.timings_s
-    rescued = Registrar(NETWORK_TURNS_ONLY, model=IcpNetwork()).register(source, target)
-    assert NETWORK_TURNS_ONLY.network_turns.rescue_angle_deg == 60.0
-    assert rescued.candidate == 'rescue' and rescued.restarted and rescued.valid
-    assert errors(rescued.T_target_source, T_gt)[0] < 1.0
-    assert rescued.fitness > config.validation.min_fitness and rescued.timings_s['rescue'] > 0.0
-    # The copies are turned by rescue_turn_deg: at 30 deg they are the first copies again.
-    same = Registrar(
-        replace_dotted(NETWORK_TURNS_ONLY, {'network_turns.rescue_angle_deg': 30.0}),
-        model=IcpNetwork(),
-    ).register(source, target)
-    assert not same.valid and same.candidate == without.candidate
-    np.testing.assert_array_equal(same.T_target_source, without.T_target_source)
-    # A rescue that would leave the pair rejected changes nothing: here no pose reaches 0.9.
-    strict = replace_dotted(NETWORK_TURNS_ONLY, {'validation.min_fitness': 0.9})
-    kept = Registrar(strict, model=IcpNetwork()).register(source, target)
-    assert kept.timings_s['rescue'] > 0.0 and kept.candidate == without.candidate
-    np.testing.assert_array_equal(kept.T_target_source, without.T_target_source)
 
 
 # ------------------------------------------------------------------------------------------
@@ -212,7 +180,7 @@ def test_features_are_computed_once_per_prepared_cloud(far_off_sofa):
     np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
 
 
-@pytest.mark.parametrize('name', ['features', 'network_turns', 'rescue'])
+@pytest.mark.parametrize('name', ['features', 'network_turns'])
 def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, name):
     source, target, _ = scan_pair
     fits = Registrar(RegistrarConfig(), model=IcpNetwork()).register(source, target)
@@ -237,7 +205,7 @@ def test_a_confident_first_refinement_skips_the_candidate_stages(scan_pair):
         source, target
     )
     assert skipped.quality > 0.99 and 'network_turns' not in skipped.timings_s
-    for name in ('starts', 'features', 'network_turns', 'rescue'):
+    for name in ('starts', 'features', 'network_turns'):
         note = stage(skipped, name).note
         assert not stage(skipped, name).ran and 'refine.fallback_below_quality 0.95' in note
     assert errors(skipped.T_target_source, T_gt)[0] < 0.5
@@ -279,7 +247,6 @@ STAGES = (
     'starts',
     'features',
     'network_turns',
-    'rescue',
     'validation',
 )
 

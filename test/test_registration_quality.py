@@ -33,7 +33,6 @@ NO_FALLBACKS = {
     'starts.tight_corr_voxels': 0.0,
     'features.enabled': False,
     'network_turns.count': 0,
-    'network_turns.rescue_angle_deg': 0.0,
 }
 
 

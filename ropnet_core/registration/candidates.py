@@ -1,6 +1,6 @@
 """What every candidate stage shares: the current best estimate and the stage interface.
 
-A candidate stage (``starts``, ``features``, ``network_turns``, ``rescue``) produces estimates
+A candidate stage (``starts``, ``features``, ``network_turns``) produces estimates
 of ``T_target_source``, refines each one (:func:`~ropnet_core.registration.refinement.refine`),
 scores it on the pair (:class:`ScoredPair`) and lets it replace the :class:`Best` estimate by
 its own rule. To add a stage, implement :class:`CandidateStage` and put an instance in
@@ -9,7 +9,7 @@ its own rule. To add a stage, implement :class:`CandidateStage` and put an insta
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -63,7 +63,6 @@ class Best:
         candidate: which candidate it came from ('first' until one wins).
         explained: how much of the pair it explains (set by :meth:`start_search`).
         score: ``explained`` less its drift from ``T_start``.
-        network_turn_angles_deg: the angles the network has run on turned copies at.
     """
 
     T_start: np.ndarray
@@ -72,7 +71,6 @@ class Best:
     candidate: str = 'first'
     explained: float = 0.0
     score: float = 0.0
-    network_turn_angles_deg: list[float] = field(default_factory=list)
 
     def start_search(self, pair: ScoredPair) -> None:
         """Score the first refinement on the pair, before any candidate is compared with it."""

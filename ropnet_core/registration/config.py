@@ -304,11 +304,11 @@ class FeaturesConfig:
 
 @dataclass(frozen=True)
 class NetworkTurnsConfig:
-    """The network on turned copies of the source, and the farther 'rescue' copies."""
+    """The network on turned copies of the source."""
 
     count: int = 6
     """Copies of the source turned by ``angle_deg`` about its centroid (the axes of
-    ``refine.perturbed_starts``), one network batch; 0 = off (rescue too). The network's error
+    ``refine.perturbed_starts``), one network batch; 0 = off. The network's error
     depends on how the source is posed: 20-30 deg off, a turned copy often lands in the right
     basin. Run after the feature candidate: run first, a copy could win on a pair the feature
     candidate solves better (five of 384 pairs of the training families, MODEL_CARD.md)."""
@@ -320,17 +320,11 @@ class NetworkTurnsConfig:
     margin: float = 0.02
     """A copy's refined estimate wins when its score beats the current one by more than this,
     its drift counted from its own network estimate."""
-    rescue_angle_deg: float = 60.0
-    """Where the registration would still be invalid for its fitness (below
-    ``ValidationConfig.min_fitness``), ``count`` copies turned this far (deg), compared as
-    above (candidate 'rescue'), a winner also reaching ``min_fitness``; 0 = off; skipped when
-    equal to an angle already run. The network is sometimes 40-60 deg off, out of reach of the
-    30 deg copies; only pairs that would otherwise be rejected pay for it (MODEL_CARD.md)."""
 
     def __post_init__(self) -> None:
         integer(self, 'count', 0)
         integer(self, 'candidates', 1)
-        for name in ('angle_deg', 'margin', 'rescue_angle_deg'):
+        for name in ('angle_deg', 'margin'):
             number(self, name, 0.0)
 
 

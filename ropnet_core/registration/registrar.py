@@ -10,9 +10,9 @@
 4. where the result still leaves much of the pair unexplained and its calibrated quality
    (:mod:`.quality`) is not already high, the candidate stages in turn (``Registrar.stages``):
    the tight-gate ICP and the near and far starts (:mod:`.starts`), the FPFH / FGR candidate
-   (:mod:`.features`), the network on turned copies of the source and, where the pair would be
-   rejected, on farther turned copies (:mod:`.network_turns`); each refines its candidates and
-   lets one replace the estimate by its own rule (:mod:`.scoring`);
+   (:mod:`.features`) and the network on turned copies of the source (:mod:`.network_turns`);
+   each refines its candidates and lets one replace the estimate by its own rule
+   (:mod:`.scoring`);
 5. validate: a finite rigid motion with enough inliers on geometry that constrains all six
    degrees of freedom, with a calibrated quality (:mod:`.quality`) of at least
    ``validation.min_quality``, else ``valid`` is False with the reason (:mod:`.validation`).
@@ -39,7 +39,7 @@ from ropnet_core.registration.candidates import Best, CandidateStage
 from ropnet_core.registration.config import RegistrarConfig
 from ropnet_core.registration.features import FeaturesStage
 from ropnet_core.registration.network import Network, NetworkEstimate
-from ropnet_core.registration.network_turns import NetworkTurnsStage, RescueStage
+from ropnet_core.registration.network_turns import NetworkTurnsStage
 from ropnet_core.registration.overlap import aligned_overlap
 from ropnet_core.registration.preparation import prepare
 from ropnet_core.registration.quality import (
@@ -65,8 +65,8 @@ __all__ = ['Registrar', 'default_stages']
 
 
 def default_stages(network: Network) -> list[CandidateStage]:
-    """The candidate stages in the order they run: starts, features, network turns, rescue."""
-    return [StartsStage(), FeaturesStage(), NetworkTurnsStage(network), RescueStage(network)]
+    """The candidate stages in the order they run: starts, features, network turns."""
+    return [StartsStage(), FeaturesStage(), NetworkTurnsStage(network)]
 
 
 @dataclass

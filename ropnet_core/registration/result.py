@@ -42,7 +42,7 @@ class StageTrace:
 
     Attributes:
         name: the stage ('prepare', 'network', 'start', 'refine', 'other_starts', 'starts',
-            'features', 'network_turns', 'rescue', 'validation').
+            'features', 'network_turns', 'validation').
         seconds: time spent in it.
         ran: False when it was skipped.
         note: what it found, or why it was skipped.
@@ -73,7 +73,7 @@ class Registration:
             ``refine.fitness_distance_voxels`` of the target after alignment, in [0, 1].
         inlier_rmse: RMS distance of those inliers (m); ``inf`` without inliers.
         timings_s: seconds per stage: ``prepare`` (spent in this call), ``network``,
-            ``refine``, ``total``; and ``features``, ``network_turns`` and ``rescue``, the parts
+            ``refine``, ``total``; and ``features`` and ``network_turns``, the parts
             of ``refine`` that computed the feature candidates and ran the network on turned
             copies of the source, when they ran.
         valid: True when the transform is a finite rigid motion with enough inliers, the
@@ -89,8 +89,8 @@ class Registration:
         restarted: True when a candidate other than ``start``'s own ICP replaced it.
         candidate: which estimate the returned one was refined from: ``'first'`` (``start``),
             ``'tight'`` (``start`` with the tight gate), ``'near'`` or ``'far'`` (an extra
-            start), ``'features'`` (the feature candidate), ``'network_turn'`` or ``'rescue'``
-            (the network's estimate for a turned copy of the source).
+            start), ``'features'`` (the feature candidate) or ``'network_turn'`` (the network's
+            estimate for a turned copy of the source).
         trace: what every stage did, in order (:func:`format_trace` prints it).
         information: (6, 6) float64 point-to-plane information ``J^T W J`` at the returned
             transform, for the left twist ``[v (m), w (rad)]`` of ``T_target_source`` about the
