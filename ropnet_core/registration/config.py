@@ -341,8 +341,8 @@ class ValidationConfig:
     simulated street's frames 0.027-0.06 (docs/hardening.md)."""
     min_quality: float = 0.0
     """A registration whose :attr:`Registration.quality` (the calibrated probability that it is
-    within tolerance, docs/quality.md) is below this is invalid; 0 = off. The packaged model's
-    threshold for a precision of 99 % out of fold on its tuning pairs is 0.952
+    within tolerance, docs/quality.md) is below this is invalid; 0 = off. The packaged model
+    carries its threshold for a precision of 99 % out of fold on its tuning pairs
     (``Registrar.quality.threshold``, ``benchmarks/fit_quality.py``). Off by default: at that
     threshold many correct frames of a sequence, and registrations made from an ``initial``
     guess or with an untrained network, are rejected too (docs/quality.md)."""

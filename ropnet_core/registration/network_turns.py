@@ -67,4 +67,3 @@ class NetworkTurnsStage:
         if wins:
             best.adopt(scored, self.kind)
         return scored.trace(self.kind, wins, note)
-
