@@ -113,16 +113,21 @@ def run_fault(name: str, stream: Stream, logger: LogRecorder) -> dict[str, Any]:
 
 
 def default_start(context: Context, overrides: list[Any]) -> str:
-    """How a node started as by default (no retry period) meets the damaged checkpoint."""
+    """How a node started with the default parameters (``checkpoint_retry_s`` 5 s) meets the
+    damaged checkpoint: it should start, refuse clouds and say so in its diagnostics."""
     from ropnet_core.errors import RopnetError
 
     try:
-        RegisterNode(
+        node = RegisterNode(
             context=context, namespace='/soak_default_start', parameter_overrides=overrides
         )
-        return 'started (unexpected)'
     except RopnetError as err:
         return f'raised {type(err).__name__}: {err}'
+    try:
+        status = status_record(node.diagnostic_status())
+    finally:
+        node.destroy_node()
+    return f'started; diagnostics {status["level"]}: {status["message"]}'
 
 
 def clouds_while_unavailable(
