@@ -19,6 +19,7 @@ from ropnet_core.model import ROPNetOutput
 from ropnet_core.refine import point_to_plane_icp
 from ropnet_core.registration import PreparedCloud, Registrar, Registration, StageTrace
 from ropnet_core.registration.config import config_from_dotted
+from ropnet_core.registration.quality import QualityModel
 
 # The fallback stages' own rules, isolated from the other starts of ``refine.all_starts``.
 ONE_START = config_from_dotted({'refine.all_starts': False})
@@ -137,3 +138,8 @@ def stage(registration: Registration, name: str) -> StageTrace:
 def candidate_kinds(registration: Registration) -> list[str]:
     """The kinds of every candidate the stages produced, in order."""
     return [c.kind for s in registration.trace for c in s.candidates]
+
+
+def constant_quality(logit: float) -> QualityModel:
+    """A quality model that gives every registration ``sigmoid(logit)``."""
+    return QualityModel(('fitness',), np.zeros(1), np.ones(1), np.zeros(1), logit, 0.5, {})

@@ -16,6 +16,7 @@ from registrar_doubles import (
     FixedNetwork,
     IcpNetwork,
     candidate_kinds,
+    constant_quality,
     network_at,
     network_output,
     stage,
@@ -28,7 +29,6 @@ from ropnet_core.model import ROPNetOutput
 from ropnet_core.registration import Registrar, RegistrarConfig, format_trace
 from ropnet_core.registration.config import config_from_dotted, replace_dotted
 from ropnet_core.registration.features import cloud_features
-from ropnet_core.registration.quality import QualityModel
 
 # ------------------------------------------------------------------------------------------
 # The network on turned copies of the source
@@ -189,11 +189,6 @@ def test_no_last_candidates_when_the_first_refinement_fits(scan_pair, name):
     assert (
         not skipped.ran and skipped.candidates == () and 'fallback_below_fitness' in skipped.note
     )
-
-
-def constant_quality(logit: float) -> QualityModel:
-    """A quality model that gives every registration ``sigmoid(logit)``."""
-    return QualityModel(('fitness',), np.zeros(1), np.ones(1), np.zeros(1), logit, 0.5, {})
 
 
 def test_a_confident_first_refinement_skips_the_candidate_stages(scan_pair):

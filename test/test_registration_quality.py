@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 from icp_double import make_transform as transform
-from registrar_doubles import FixedNetwork
+from registrar_doubles import FixedNetwork, constant_quality
 from synthetic_scenes import room
 
 from ropnet_core.errors import CheckpointError, InputError
@@ -15,7 +15,6 @@ from ropnet_core.registration import Registrar
 from ropnet_core.registration.config import ValidationConfig, config_from_dotted
 from ropnet_core.registration.quality import (
     FEATURES,
-    QualityModel,
     default_quality_path,
     fit_logistic,
     load_quality_model,
@@ -189,7 +188,7 @@ def test_a_wrong_registration_has_a_low_quality_and_is_invalid_for_it(room_pair)
 
 def test_the_gate_is_off_by_default(room_pair):
     source, target, T_gt = room_pair
-    never = QualityModel(('fitness',), np.zeros(1), np.ones(1), np.zeros(1), -20.0, 0.5, {})
+    never = constant_quality(-20.0)
     network = network_giving(Registrar(model=FixedNetwork(np.eye(4))), source, target, T_gt)
     config = config_from_dotted({'validation.min_quality': 0.5})
     gated = Registrar(config, model=network, quality=never)

@@ -171,10 +171,10 @@ class RefineConfig:
     """They also run only when the calibrated quality of the first refinement (the
     :attr:`Registration.quality` it would have without them) is below this (1 = the fitness
     alone decides): a sparse pair that fits below ``fallback_below_fitness`` but is plainly
-    right does not pay for them. Chosen on 128 + 128 tuning pairs in random frames
-    (docs/registrar.md): 0.95, about the validity threshold of the packaged quality model,
-    skipped them on 41 % of the crop and 61 % of the view pairs at the same accuracy; 0.8
-    saved more time but lost 3 view pairs in 100 within 2 deg."""
+    right does not pay for them. Chosen on 128 + 128 tuning pairs in random frames (the model
+    card's stage table): at 0.95 no pair's accuracy changed and the mean time per crop / view
+    pair fell by a quarter / an eighth; 0.9 lost a crop pair within 2 deg, 0.8 also raised
+    the view pairs' mean error."""
     all_starts: bool = True
     """ICP also runs from the starts the fit did not choose: the identity and, when both are
     given, the other of the network's estimate and the caller's ``initial`` (a motion prior).
