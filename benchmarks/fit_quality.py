@@ -21,8 +21,8 @@ precision (valid => within tolerance) of at least ``--precision`` on the tuning 
 qualities. It writes the model with its threshold (``--out``) and a reliability diagram
 (``--plot``), and prints precision and recall per set::
 
-    python benchmarks/fit_quality.py --pairs TUNE_CROP.npz TUNE_VIEW.npz --sequences 12 \\
-        --rooms 16 --cache CACHE.npz [--report HELDOUT.npz ...] [--bunny DIR] \\
+    python benchmarks/fit_quality.py --pairs TUNE_CROP.npz TUNE_VIEW.npz --sequences 24 \\
+        --rooms 24 --cache CACHE.npz [--report HELDOUT.npz ...] [--bunny DIR] \\
         [--set NAME=VALUE ...]
 """
 
@@ -253,32 +253,41 @@ def design(z: np.ndarray) -> np.ndarray:
     return np.concatenate([z, z**2], axis=1)
 
 
-def fit(X: np.ndarray, y: np.ndarray, l2: float) -> QualityModel:
-    """The logistic model of ``y`` (M,) on the signals ``X`` (M, F) and their squares
-    (threshold 0). Products of two signals fit the tuning pairs no better out of fold and
-    extrapolate worse: a clean room scan, unlike any tuning pair, scored 0.6 with them."""
+def fit(
+    X: np.ndarray, y: np.ndarray, l2: float, features: tuple[str, ...] = FEATURES
+) -> QualityModel:
+    """The logistic model of ``y`` (M,) on the ``features`` of the signals ``X`` (M, F) and
+    their squares (threshold 0). Products of two signals fit the tuning pairs no better out of
+    fold and extrapolate worse: a clean room scan, unlike any tuning pair, scored 0.6 with
+    them."""
+    X = X[:, [FEATURES.index(name) for name in features]]
     mean = X.mean(axis=0)
     scale = X.std(axis=0)
     scale[scale < 1e-9] = 1.0
     F = X.shape[1]
     w, intercept = fit_logistic(design((X - mean) / scale), y, l2)
-    return QualityModel(FEATURES, mean, scale, w[:F], intercept, 0.0, {}, np.diag(w[F:]))
+    return QualityModel(features, mean, scale, w[:F], intercept, 0.0, {}, np.diag(w[F:]))
 
 
-def out_of_fold(X: np.ndarray, y: np.ndarray, l2: float, folds: int = 5) -> np.ndarray:
+def out_of_fold(
+    X: np.ndarray, y: np.ndarray, l2: float, features: tuple[str, ...] = FEATURES, folds: int = 5
+) -> np.ndarray:
     """(M,) every pair's quality from the model fitted on the other folds (fixed by seed)."""
     fold = np.random.default_rng(0).permutation(len(y)) % folds
     q = np.zeros(len(y))
     for k in range(folds):
-        q[fold == k] = fit(X[fold != k], y[fold != k], l2).probabilities(X[fold == k])
+        model = fit(X[fold != k], y[fold != k], l2, features)
+        q[fold == k] = model.probabilities(X[fold == k])
     return q
 
 
-def cross_validated_l2(X: np.ndarray, y: np.ndarray, choices=(1.0, 3.0, 10.0, 30.0)) -> float:
+def cross_validated_l2(
+    X: np.ndarray, y: np.ndarray, features: tuple[str, ...], choices=(1.0, 3.0, 10.0, 30.0)
+) -> float:
     """The penalty of the lowest 5-fold log-loss on the tuning pairs."""
     losses = []
     for l2 in choices:
-        p = np.clip(out_of_fold(X, y, l2), 1e-6, 1 - 1e-6)
+        p = np.clip(out_of_fold(X, y, l2, features), 1e-6, 1 - 1e-6)
         losses.append(-float(np.mean(np.where(y, np.log(p), np.log(1 - p)))))
         print(f'  l2 {l2:g}: cross-validated log-loss {losses[-1]:.4f}')
     return float(choices[int(np.argmin(losses))])
@@ -340,9 +349,9 @@ def report(name: str, data: dict, model: QualityModel) -> tuple[np.ndarray, np.n
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--pairs', nargs='*', default=[], help='tuning pairs files')
-    parser.add_argument('--count', type=int, default=128, help='pairs used per pairs file')
-    parser.add_argument('--sequences', type=int, default=12, help='tuning scenarios per kind')
-    parser.add_argument('--rooms', type=int, default=16, help='tuning rooms (3 pairs each)')
+    parser.add_argument('--count', type=int, default=256, help='pairs used per pairs file')
+    parser.add_argument('--sequences', type=int, default=24, help='tuning scenarios per kind')
+    parser.add_argument('--rooms', type=int, default=24, help='tuning rooms (3 pairs each)')
     parser.add_argument('--report', nargs='*', default=[], help='held-out pairs (report only)')
     parser.add_argument('--bunny', help='Stanford bunny directory (report only)')
     parser.add_argument('--max-angle', type=float, default=60.0, help='bunny pairs (deg)')
@@ -353,6 +362,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--checkpoint', help='network checkpoint (default: the packaged one)')
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE')
+    parser.add_argument(
+        '--features',
+        nargs='+',
+        choices=FEATURES,
+        default=list(FEATURES),
+        metavar='SIGNAL',
+        help='the signals the model reads (default: all of them; fewer for an ablation)',
+    )
     return parser
 
 
@@ -363,6 +380,7 @@ def configuration_tag(config: RegistrarConfig, registrar: Registrar) -> str:
         json.dumps(dataclasses.asdict(config), sort_keys=True, default=str).encode()
     )
     digest.update(weights_digest(registrar.model).encode())
+    digest.update(','.join(FEATURES).encode())  # the signals a cached row holds
     return digest.hexdigest()[:8]
 
 
@@ -424,7 +442,9 @@ def gather_bunny(args, overrides: dict, cache: dict, model, tag: str) -> dict:
     return {name: data}
 
 
-def fitted(tune: dict, precision: float, info: dict) -> tuple[QualityModel, np.ndarray]:
+def fitted(
+    tune: dict, precision: float, info: dict, features: tuple[str, ...] = FEATURES
+) -> tuple[QualityModel, np.ndarray]:
     """The model fitted on every tuning set, with its threshold and a record of the fit.
 
     The threshold is chosen on out-of-fold qualities (each pair scored by the model fitted
@@ -434,8 +454,8 @@ def fitted(tune: dict, precision: float, info: dict) -> tuple[QualityModel, np.n
     y = np.concatenate([d['y'] for d in tune.values()])
     hard = np.concatenate([d['hard'] for d in tune.values()])
     print(f'fitting on {len(y)} tuning pairs, {y.mean():.1%} within tolerance')
-    l2 = cross_validated_l2(X, y)
-    q_oof = out_of_fold(X, y, l2)
+    l2 = cross_validated_l2(X, y, features)
+    q_oof = out_of_fold(X, y, l2, features)
     threshold = choose_threshold(q_oof, hard, y, precision)
     p, r, n = precision_recall(hard & (q_oof >= threshold), y)
     print(
@@ -448,8 +468,8 @@ def fitted(tune: dict, precision: float, info: dict) -> tuple[QualityModel, np.n
         print(
             f'  for precision >= {target:.0%}: threshold {t:.3f}, out of fold {tp:.1%} / {tr:.1%}'
         )
-    model = fit(X, y, l2)
-    for name, c in sorted(zip(FEATURES, model.coef), key=lambda nc: -abs(nc[1])):
+    model = fit(X, y, l2, features)
+    for name, c in sorted(zip(features, model.coef), key=lambda nc: -abs(nc[1])):
         print(f'  {name:18s} {c:+.3f}')
     record = {
         **info,
@@ -482,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
         'tolerance': '2 deg and min(2 % of the extent, 0.05 m)',
         'precision_target': args.precision,
     }
-    model, q_oof = fitted(tune, args.precision, info)
+    model, q_oof = fitted(tune, args.precision, info, tuple(args.features))
     args.out.write_text(json.dumps(model.to_dict(), indent=1) + '\n')
     print(f'wrote {args.out}')
     y_tune = np.concatenate([d['y'] for d in tune.values()])

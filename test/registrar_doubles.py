@@ -136,8 +136,8 @@ def stage(registration: Registration, name: str) -> StageTrace:
 
 
 def candidate_kinds(registration: Registration) -> list[str]:
-    """The kinds of every candidate the stages produced, in order."""
-    return [c.kind for s in registration.trace for c in s.candidates]
+    """The kinds of every candidate after the first refinement, in order."""
+    return [c.kind for s in registration.trace if s.name != 'refine' for c in s.candidates]
 
 
 def constant_quality(logit: float) -> QualityModel:

@@ -15,7 +15,6 @@ from registrar_doubles import (
     ONE_START,
     FixedNetwork,
     IcpNetwork,
-    candidate_kinds,
     constant_quality,
     network_at,
     network_output,
@@ -263,7 +262,9 @@ def test_the_trace_records_every_stage_and_the_winner(far_off_sofa):
     assert not stage(registration, 'network_turns').ran
     assert 'count is 0' in stage(registration, 'network_turns').note
     text = format_trace(registration)
-    assert len(text.splitlines()) == len(STAGES) + len(candidate_kinds(registration)) + 1
+    lines = len(STAGES) + sum(len(s.candidates) for s in registration.trace) + 1
+    assert len(text.splitlines()) == lines
+    assert stage(registration, 'refine').candidates[0].note in text  # the first refinement
     assert 'skipped: network_turns.count is 0' in text and "candidate 'features'" in text
 
 

@@ -39,7 +39,13 @@ class Scored:
     def trace(self, kind: str, won: bool, note: str) -> CandidateTrace:
         """Its line in the stage trace."""
         return CandidateTrace(
-            kind, self.refined.fitness, self.explained, self.score, won=won, note=note
+            kind,
+            self.refined.fitness,
+            self.explained,
+            self.score,
+            won=won,
+            note=note,
+            T=self.refined.T,
         )
 
 
@@ -61,7 +67,8 @@ class Best:
         refined: the current estimate.
         start: where ``T_start`` came from: 'network' or 'initial'.
         candidate: which candidate it came from ('first' until one wins).
-        explained: how much of the pair it explains (set by :meth:`start_search`).
+        explained: how much of the pair it explains (set after the first refinement and by
+            :meth:`start_search`).
         score: ``explained`` less its drift from ``T_start``.
     """
 

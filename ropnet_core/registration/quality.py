@@ -69,6 +69,16 @@ class QualitySignals:
         runner_up_gap: how much more of the pair the result explains than the best candidate
             that lost (other starts and candidate stages), clipped to [-0.2, 0.5]; 0.5 when no
             candidate was compared.
+        rival_gap: the same against the refined candidates that ended outside the tolerance
+            of the result (:func:`within_tolerance`): a rival pose that explains the pair
+            about as well makes the result ambiguous (a symmetric shape, a turn the geometry
+            barely sees), where a candidate that converged to the result confirms it; 0.5 when
+            every other refined candidate ended within tolerance of the result, 0 when no
+            other candidate was refined (nothing confirms it).
+        log_translation_std: ``log10`` of the largest standard deviation of the translation
+            that ``inlier_rmse^2 * inv(information)`` predicts, as a share of the translation
+            tolerance (:func:`translation_tolerance`), in [-4, 3]: above 0 where a direction
+            (the axis of a corridor) is constrained less than the tolerance asks.
     """
 
     fitness: float
@@ -82,6 +92,8 @@ class QualitySignals:
     start_network: float
     fallback_ran: float
     runner_up_gap: float
+    rival_gap: float
+    log_translation_std: float
 
     def vector(self) -> np.ndarray:
         """(F,) float64 in the order of :data:`FEATURES`."""
@@ -104,22 +116,59 @@ def _runner_up_gap(trace: tuple[StageTrace, ...] | list[StageTrace], explained: 
     return float(np.clip(explained - max(losers), -0.2, 0.5))
 
 
-def _rotation_std_deg(information: np.ndarray, rmse_m: float) -> float:
-    """The largest rotation standard deviation (deg) of ``rmse_m^2 * inv(information)``
-    ((6, 6), twist ``[v, w]``); 180 when the matrix is unknown or singular."""
+def _rival_gap(
+    trace: tuple[StageTrace, ...] | list[StageTrace],
+    T: np.ndarray,
+    explained: float,
+    extent_m: float,
+) -> float:
+    refined = [
+        c
+        for stage in trace
+        for c in stage.candidates
+        if c.T is not None and math.isfinite(c.explained)
+    ]
+    if len(refined) < 2:  # the result alone
+        return 0.0
+    rivals = [c.explained for c in refined if not within_tolerance(c.T, T, extent_m)]
+    if not rivals:
+        return 0.5
+    return float(np.clip(explained - max(rivals), -0.2, 0.5))
+
+
+def _largest_std(information: np.ndarray, rmse_m: float, block: slice) -> float | None:
+    """The largest standard deviation of one block (``slice(0, 3)`` translation in m,
+    ``slice(3, 6)`` rotation in rad) of ``rmse_m^2 * inv(information)`` ((6, 6), twist
+    ``[v, w]``); None when the matrix is unknown or singular."""
     information = np.asarray(information, dtype=np.float64)
     if information.shape != (6, 6) or not np.isfinite(information).all() or not information.any():
-        return 180.0
+        return None
     if not math.isfinite(rmse_m):
-        return 180.0
+        return None
     try:
-        covariance = np.linalg.inv(information)[3:, 3:] * rmse_m**2
+        covariance = np.linalg.inv(information)[block, block] * rmse_m**2
     except np.linalg.LinAlgError:
-        return 180.0
+        return None
     largest = float(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)).max())
     if not math.isfinite(largest) or largest < 0:
-        return 180.0
-    return float(np.clip(math.degrees(math.sqrt(largest)), 1e-4, 180.0))
+        return None
+    return math.sqrt(largest)
+
+
+def _rotation_std_deg(information: np.ndarray, rmse_m: float) -> float:
+    """The largest rotation standard deviation (deg), in [1e-4, 180]; 180 when unknown."""
+    std = _largest_std(information, rmse_m, slice(3, 6))
+    return 180.0 if std is None else float(np.clip(math.degrees(std), 1e-4, 180.0))
+
+
+def _log_translation_std(information: np.ndarray, rmse_m: float, extent_m: float) -> float:
+    """``log10`` of the largest translation standard deviation over the translation
+    tolerance of ``extent_m``, in [-4, 3]; 3 when unknown."""
+    std = _largest_std(information, rmse_m, slice(0, 3))
+    tolerance = translation_tolerance(extent_m)
+    if std is None or not tolerance > 0:
+        return 3.0
+    return float(np.clip(math.log10(max(std / tolerance, 1e-300)), -4.0, 3.0))
 
 
 def quality_signals(
@@ -136,6 +185,7 @@ def quality_signals(
     candidate: str,
     start: str,
     trace: tuple[StageTrace, ...] | list[StageTrace],
+    extent_m: float,
 ) -> QualitySignals:
     """The signals of one registration.
 
@@ -151,7 +201,8 @@ def quality_signals(
         network_overlap: the mean of the network's overlap scores.
         candidate: ``Registration.candidate``.
         start: ``Registration.start``.
-        trace: the stage trace so far.
+        trace: the stage trace so far (its refined candidates with their poses).
+        extent_m: the target's extent (m, bounding-box diagonal), for the tolerance.
     """
     angle = 180.0 if T_coarse is None else rotation_angle_deg(T, T_coarse)
     rmse = float(rmse_voxels) if math.isfinite(rmse_voxels) else 1.0
@@ -169,6 +220,8 @@ def quality_signals(
         start_network=float(start == 'network'),
         fallback_ran=float(fallback),
         runner_up_gap=_runner_up_gap(trace, explained),
+        rival_gap=_rival_gap(trace, T, explained, extent_m),
+        log_translation_std=_log_translation_std(information, rmse_m, extent_m),
     )
 
 

@@ -298,6 +298,7 @@ class Registrar:
             candidate=best.candidate,
             start=best.start,
             trace=log.trace,
+            extent_m=pair.extent_m,
         )
 
     def _unusable(
@@ -351,10 +352,22 @@ class Registrar:
                 '' if refined.information is not None else ' (ICP result discarded)'
             )
             log.stage('refine', tick, note, timed=False)
+            explained = pair.pair_fitness(refined.T, refined.fitness)
+            first = CandidateTrace(
+                start,
+                refined.fitness,
+                explained,
+                explained,
+                won=True,
+                note='the first refinement',
+                T=refined.T,
+            )
+            log.trace[-1] = replace(log.trace[-1], candidates=(first,))
+            best = Best(T_start, refined, start=start, explained=explained)
         else:
             refined = Refined(T_start, *pair.quality(T_start))
             log.trace.append(StageTrace('refine', ran=False, note='refinement is off'))
-        best = Best(T_start, refined, start=start)
+            best = Best(T_start, refined, start=start)
         if cfg.enabled and cfg.max_iters > 0 and cfg.all_starts:
             log.trace.append(self._other_starts(pair, best, T_network, initial))
         return best
@@ -369,7 +382,7 @@ class Registrar:
         """ICP from each start :func:`choose_start` passed over (``refine.all_starts``); one
         that explains more of the pair than the first refinement replaces it as the start."""
         tick = time.perf_counter()
-        explained = pair.pair_fitness(best.refined.T, best.refined.fitness)
+        explained = best.explained
         candidates = []
         for name, T in other_starts(best.T_start, T_network, initial):
             refined = refine(pair, T)
@@ -383,11 +396,12 @@ class Registrar:
                     candidate_explained,
                     won=won,
                     note='explains more of the pair' if won else 'explains no more',
+                    T=refined.T,
                 )
             )
             if won:
                 best.T_start, best.refined, best.start = T, refined, name
-                explained = candidate_explained
+                best.explained = explained = candidate_explained
         return StageTrace(
             'other_starts',
             time.perf_counter() - tick,

@@ -26,6 +26,7 @@ class CandidateTrace:
             refined.
         won: whether it replaced the estimate.
         note: why it won, lost or was not refined.
+        T: (4, 4) float64 the candidate after refinement; None when it was not refined.
     """
 
     kind: str
@@ -34,6 +35,7 @@ class CandidateTrace:
     score: float = float('nan')
     won: bool = False
     note: str = ''
+    T: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,14 @@ class ScoredPair:
         """(S, 3) the ICP subset of the dense source (m)."""
         return self.source.points[self.icp_subset]
 
+    @cached_property
+    def extent_m(self) -> float:
+        """The dense target's extent (m): the diagonal of its bounding box."""
+        points = self.target.points
+        if not len(points):
+            return 0.0
+        return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
     @property
     def fitness_dist_m(self) -> float:
         """Inlier distance (m): ``refine.fitness_distance_voxels`` voxels."""
