@@ -509,6 +509,14 @@ class FrameTracker:
         """``(T_reference_current, covariance, directions from the prior)`` of a registration
         rejected for degenerate geometry (see the module docstring), or None when it has no
         usable rigid estimate or information matrix."""
+        if self._motion is None:  # no motion prior yet: nothing to take directions from
+            return remap_degenerate(
+                registration,
+                None,
+                None,
+                self.config.degenerate_min_ratio,
+                self.config.covariance_scale,
+            )
         step, step_covariance = self._predicted_step(dt_frame_ns, True)
         T_reference_last = rigid_inverse(self._T_odom_reference) @ self._T_odom
         prior_covariance = step_covariance

@@ -14,7 +14,10 @@ eigenvectors of eigenvalue at least ``degenerate_min_ratio`` of the largest, tak
 registration, and the others, taken from the motion prior's prediction (solution remapping:
 ``T = T_prior @ exp(P log(T_prior^-1 T_registration))``, ``P`` the projector on the constrained
 directions). The frame is OK with ``degenerate_directions`` > 0, and its covariance takes the
-registration's along the constrained directions and the prediction's along the others.
+registration's along the constrained directions and the prediction's along the others. Before
+there is a motion (the first registration after a start or reset) there is no prior: the
+registration is kept as it is, with its own covariance, large along the directions it barely
+constrains (the rest at zero uncertainty would fix the travel at zero for every later frame).
 
 Deskewing (``deskew`` on, per-point times given): the points are moved to the sensor frame at
 the stamp at the mean velocity of the last two valid motions
@@ -137,7 +140,7 @@ def deskew_frame(
 
 def remap_degenerate(
     registration: Any,
-    T_prior: np.ndarray,
+    T_prior: np.ndarray | None,
     prior_covariance: np.ndarray | None,
     min_ratio: float,
     covariance_scale: float,
@@ -147,13 +150,16 @@ def remap_degenerate(
 
     Args:
         registration: has ``T_target_source`` (4, 4) and ``information`` (6, 6).
-        T_prior: (4, 4) the predicted ``T_reference_current``.
+        T_prior: (4, 4) the predicted ``T_reference_current``; None without a motion yet (the
+            first registration after a start or reset), when the registration is kept in
+            every direction: nothing knows the unconstrained ones better, and its covariance
+            says how little it does.
         prior_covariance: (6, 6) its covariance, or None.
         min_ratio: ``degenerate_min_ratio``.
         covariance_scale: as :func:`ropnet_ros.odometry_covariance.relative_covariance`'s.
 
     Returns:
-        ``(T_reference_current, covariance, directions from the prior)``, or None when the
+        ``(T_reference_current, covariance, unconstrained directions)``, or None when the
         registration has no usable rigid estimate or information matrix.
     """
     T_est = np.asarray(registration.T_target_source, dtype=np.float64)
@@ -166,6 +172,8 @@ def remap_degenerate(
     if split is None:
         return None
     S, P, num_constrained = split
+    if T_prior is None:
+        return T_est, relative_covariance(registration, covariance_scale), 6 - num_constrained
     difference = S @ twist_log(rigid_inverse(T_prior) @ T_est)
     T = T_prior @ twist_exp(np.linalg.solve(S, P @ difference))
     covariance = relative_covariance(registration, covariance_scale)

@@ -221,8 +221,9 @@ class TrackResult:
             sensor frame; None when unknown (FIRST, RESET, INVALID, no information matrix).
         pose_covariance: (6, 6) covariance of ``T_odom_current`` in the same twist, accumulated
             since the pose last restarted; None when unknown.
-        degenerate_directions: of an OK frame, how many of the six directions came from the
-            motion prior because the geometry left them unconstrained (``remap_degenerate``).
+        degenerate_directions: of an OK frame, how many of the six directions the geometry
+            left unconstrained (``remap_degenerate``): taken from the motion prior, or, before
+            there is a motion, kept from the registration with its large covariance.
         registered_to: what the registration aligned the frame to: ``'frame'`` (the registrar,
             onto the reference frame), ``'local_map'`` (ICP onto the local map); '' without a
             registration.

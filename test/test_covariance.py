@@ -196,3 +196,21 @@ def test_degenerate_registration_keeps_its_constrained_directions() -> None:
         last_motion = relative_covariance(good)[0, 0]
         np.testing.assert_allclose(variances[0], inflation * last_motion, rtol=0.05)
         assert variances[1] < 1e-6 and np.isfinite(variances).all()
+
+
+def test_a_degenerate_first_registration_keeps_its_estimate_and_its_doubt() -> None:
+    """Before any motion there is no prior to take the corridor's travel from: the first
+    registration is kept in every direction, with its own large variance along x (the rest at
+    zero variance would fix the travel at zero for every later frame)."""
+    corridor = plane_information(np.array([[0, 0, 1.0], [0, 1.0, 0]]))
+    slid = make_transform((0, 0, 0.5), (0.3, 0.03, -0.02))
+    degenerate = with_information(slid, corridor)
+    degenerate.valid = False
+    degenerate.reason = 'degenerate geometry: the matched surfaces leave a motion unconstrained'
+    tracker = FrameTracker(ScriptedRegistrar([degenerate]), TrackerConfig(remap_degenerate=True))
+    tracker.process(np.full((4, 3), 0.0), 0)
+    result = tracker.process(np.full((4, 3), 1.0), SECOND_NS)
+    assert result.status is TrackStatus.OK and result.degenerate_directions == 1
+    np.testing.assert_allclose(result.T_prev_current, slid, atol=1e-9)
+    variances = np.diag(result.relative_covariance)
+    assert variances[0] > 1e3 * variances[1] and np.isfinite(variances).all()

@@ -59,9 +59,11 @@ def corridor_run(registrar: Registrar, remap: bool) -> tuple[float, list[str], l
 
 
 @pytest.mark.xfail(
-    reason='the packaged weights register the corridor 0.76 m off in its constrained directions '
-    'over 12 frames (remapped 0.764 m, predicted 0.975 m), and remapping cannot repair a wrong '
-    'constrained estimate; the same Registrar with the previous packaged weights gave 0.129 m',
+    reason='with the packaged weights the first frame without the wall across the corridor '
+    'registers 0.22 m short along it while its information matrix still counts that direction '
+    'constrained (the wall of the reference), so the frame is kept as measured and its travel '
+    'becomes the motion prior of every later, remapped frame (ATE 0.764 m remapped, 0.975 m '
+    'predicted; the previous packaged weights registered it right: 0.129 m)',
     strict=False,
 )
 def test_remapping_keeps_the_corridor_travel() -> None:
