@@ -261,7 +261,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         'registrations whose calibrated quality (the probability of being within 2 deg and '
         "2 % of the extent or 5 cm) is lower are invalid; 0: off. The packaged model's "
         'threshold (docs/quality.md) gives 99 % precision on tuning pairs but also rejects '
-        'most correct sequence frames',
+        'about half of the correct sequence frames',
         read_only=True,
         min_value=0.0,
         max_value=1.0,

@@ -60,10 +60,10 @@ def corridor_run(registrar: Registrar, remap: bool) -> tuple[float, list[str], l
 
 @pytest.mark.xfail(
     reason='with the packaged weights the first frame without the wall across the corridor '
-    'registers 0.22 m short along it while its information matrix still counts that direction '
+    'registers 0.15 m short along it while its information matrix still counts that direction '
     'constrained (the wall of the reference), so the frame is kept as measured and its travel '
-    'becomes the motion prior of every later, remapped frame (ATE 0.764 m remapped, 0.975 m '
-    'predicted; the previous packaged weights registered it right: 0.129 m)',
+    'becomes the motion prior of every later, remapped frame (ATE 0.508 m remapped, 0.975 m '
+    'predicted; run 6 of the weights 0.764 m, run 5, which registered it right, 0.129 m)',
     strict=False,
 )
 def test_remapping_keeps_the_corridor_travel() -> None:

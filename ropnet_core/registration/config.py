@@ -172,9 +172,8 @@ class RefineConfig:
     :attr:`Registration.quality` it would have without them) is below this (1 = the fitness
     alone decides): a sparse pair that fits below ``fallback_below_fitness`` but is plainly
     right does not pay for them. Chosen on 128 + 128 tuning pairs in random frames (the model
-    card's stage table): at 0.95 no pair's accuracy changed and the mean time per crop / view
-    pair fell by a quarter / an eighth; 0.9 lost a crop pair within 2 deg, 0.8 also raised
-    the view pairs' mean error."""
+    card's stage table): at 0.95 no pair's share within 2 deg changed and the mean time per
+    crop / view pair fell by 37 % / 10 %; 0.9 and 0.8 lost a pair within 2 deg on each set."""
     all_starts: bool = True
     """ICP also runs from the starts the fit did not choose: the identity and, when both are
     given, the other of the network's estimate and the caller's ``initial`` (a motion prior).
