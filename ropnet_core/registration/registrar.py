@@ -77,11 +77,18 @@ class _Log:
     timings: dict[str, float] = field(default_factory=dict)
     trace: list[StageTrace] = field(default_factory=list)
 
-    def stage(self, name: str, since: float, note: str = '', timed: bool = True) -> None:
+    def stage(
+        self,
+        name: str,
+        since: float,
+        note: str = '',
+        timed: bool = True,
+        candidates: tuple[CandidateTrace, ...] = (),
+    ) -> None:
         seconds = time.perf_counter() - since
         if timed:
             self.timings[name] = seconds
-        self.trace.append(StageTrace(name, seconds, True, note))
+        self.trace.append(StageTrace(name, seconds, True, note, candidates))
 
 
 def _information(pair: ScoredPair, refined: Refined) -> tuple[float, np.ndarray]:
@@ -351,7 +358,6 @@ class Registrar:
             note = f'fitness {refined.fitness:.3f}' + (
                 '' if refined.information is not None else ' (ICP result discarded)'
             )
-            log.stage('refine', tick, note, timed=False)
             explained = pair.pair_fitness(refined.T, refined.fitness)
             first = CandidateTrace(
                 start,
@@ -362,7 +368,7 @@ class Registrar:
                 note='the first refinement',
                 T=refined.T,
             )
-            log.trace[-1] = replace(log.trace[-1], candidates=(first,))
+            log.stage('refine', tick, note, timed=False, candidates=(first,))
             best = Best(T_start, refined, start=start, explained=explained)
         else:
             refined = Refined(T_start, *pair.quality(T_start))
